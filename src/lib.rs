@@ -1,0 +1,44 @@
+//! relax: a companion-computer service for a PX4 drone with one 2D lidar (after the RELAX paper).
+//!
+//! # Layout
+//! - [`time`], [`msg`], [`frames`]: the shared vocabulary: timestamps, the messages that cross
+//!   module boundaries, and every frame conversion (ENU/FLU inside, NED/FRD at the autopilot,
+//!   clockwise degrees at the lidar).
+//! - [`lidar`]: the Slamtec RPLiDAR protocol as a sans-IO codec, the per-revolution scan
+//!   assembler, the host session (start-up, health, stall restart) and its tokio driver.
+//! - [`autopilot`]: the MAVLink session with PX4 (heartbeat, telemetry into
+//!   [`msg::VehicleState`], commands with acknowledgement, the offboard setpoint stream) and its
+//!   transports.
+//! - [`perception`]: the paper's lidar noise filter (Algorithm 2) and 8-sector min-pooling (Eq. 3).
+//! - [`policy`]: observations and actions shared by the daemon and the trainer, and the policies
+//!   (the classical reactive baseline now, the learned D3QN later).
+//! - [`navigator`]: one decision per scan: observation -> policy -> position setpoint.
+//! - [`mission`]: the mission executive (preflight, arm, offboard, climb, cruise, land, failsafes).
+//! - [`flight`]: the daemon's whole pure core (lidar session + autopilot link + mission), the one
+//!   thing the tokio daemon and the lockstep simulator both drive.
+//! - [`mapping`], [`planning`]: occupancy grids and map files; mission planners.
+//! - [`sim`]: the software-in-the-loop stand-in for PX4, the RPLiDAR and the world.
+//! - [`config`]: the daemon's TOML configuration.
+//! - [`daemon`]: the only place that spawns tasks and touches sockets and serial ports for the
+//!   flight daemon.
+//!
+//! # The sans-IO rule
+//! Everything but `daemon`, the `*::driver`/`*::transport` edges and `sim::server` is plain
+//! synchronous Rust that takes `now` as an argument and never reads a clock or a socket.
+#![warn(missing_docs)]
+
+pub mod autopilot;
+pub mod config;
+pub mod daemon;
+pub mod flight;
+pub mod frames;
+pub mod lidar;
+pub mod mapping;
+pub mod mission;
+pub mod msg;
+pub mod navigator;
+pub mod perception;
+pub mod planning;
+pub mod policy;
+pub mod sim;
+pub mod time;

@@ -1,0 +1,1 @@
+//! lidar (being written).

@@ -1,0 +1,1 @@
+//! mapping (being written).

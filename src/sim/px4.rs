@@ -1,0 +1,1 @@
+//! px4 (being written).

@@ -1,0 +1,1 @@
+//! rplidar (being written).
