@@ -1,1 +1,313 @@
-//! navigator (being written).
+//! One decision per scan: levelled scan -> sectors -> noise filter -> policy -> position setpoint.
+//!
+//! [`Navigator::step`] is the only implementation of the paper's re-planner step. The flight
+//! daemon, the SITL lockstep harness and the RL trainer's environment all call it, so what the
+//! policy is trained on is what it flies with. It is pure: no I/O, no clock (time comes in with
+//! the scan and the vehicle state).
+//!
+//! # Per step
+//! 1. Level the scan with roll/pitch, drop ground hits, deskew by the yaw rate to the attitude's
+//!    time ([`crate::perception::level`]).
+//! 2. Eq. 3 min-pooling into eight map-frame sectors ([`crate::perception::sectors`]).
+//! 3. The paper's Algorithm 2 noise filter, then the `trust_raw_below_m` guard (below).
+//! 4. The observation `[target - position, d_0..d_7]` goes to the [`Policy`].
+//! 5. The action becomes a position setpoint: `position + step_m · delta` horizontally, at the
+//!    target's altitude, yaw held at the current yaw.
+//!
+//! # Choices *(ours)*
+//! - **The drone does not turn.** Actions are map-frame moves and sectors are map-frame, so the
+//!   heading does not matter to the decision; holding it avoids the extra deskew error and the
+//!   lidar blur of yawing. The setpoint's yaw is the current yaw.
+//! - **Altitude.** The paper has no vertical moves; the setpoint's `z` is the target's `z`, so a
+//!   target at another height is approached by PX4's own altitude control.
+//! - **Arrival.** Eq. 6 moves are grid steps, which cannot land on an arbitrary target. When the
+//!   target is within one step (`step_m`) horizontally and its sector is clear beyond it
+//!   (both raw and filtered distance > distance + `arrive_margin_m`), the setpoint is the target
+//!   itself. The policy is still asked (so stateful policies and the trainer see every step) and
+//!   its action is reported in [`NavDecision::action`].
+//! - **`trust_raw_below_m`.** Algorithm 2, as written, never reports a sudden persistent drop to
+//!   1.5 m or less at its value (see [`crate::perception::filter`]). After the filter, any sector
+//!   whose raw distance is below this threshold and below the filtered value takes the raw value.
+//!   A one-scan spurious close return then costs one detour step, not a collision. `0` gives the
+//!   paper's filter alone.
+//! - **No target.** Until [`Navigator::set_target`], the target is the current position: the
+//!   decision holds position and reports `reached`.
+
+use crate::msg::{Scan, Setpoint, VehicleState};
+use crate::perception::{
+    LevelOptions, LevelSample, LevelStats, NoiseFilter, PerceptionError, SECTORS, ScanMotion,
+    level_into, min_pool, sector_of,
+};
+use crate::policy::{Action, Observation, Policy};
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+/// Errors of the navigator.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum NavigatorError {
+    /// An option is outside its documented range.
+    #[error("navigator option `{field}` = {value} is out of range: {why}")]
+    OutOfRange {
+        /// The option's name.
+        field: &'static str,
+        /// The offending value.
+        value: f64,
+        /// The allowed range, in words.
+        why: &'static str,
+    },
+    /// A levelling option is out of range.
+    #[error(transparent)]
+    Perception(#[from] PerceptionError),
+}
+
+/// The re-planner's settings (`[navigator]` in the daemon's TOML).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NavigatorOptions {
+    /// Length of one axis move, metres, `> 0`; diagonal moves are `√2 ·` this (Eq. 6).
+    /// Default 1.0 (the paper's unit moves).
+    pub step_m: f64,
+    /// Eq. 3's `det_range`: sector distances are capped here and the noise filter's
+    /// `d_r = floor(det_range / 2)` derives from it, metres, `[2, 12]`. Default 5.0: five axis
+    /// steps of warning, within the A1's reliable range on dark surfaces outdoors (its 12 m
+    /// rating is for white targets), and `d_r = 2`, so a persistent drop triggers the filter's
+    /// reset after two decisions.
+    pub det_range_m: f64,
+    /// Returns closer than this are the vehicle itself (arms, legs, props) and are ignored,
+    /// metres, `[0, det_range_m)`. Default 0.15 (the A1's minimum range).
+    pub min_range_m: f64,
+    /// The target counts as reached within this horizontal distance, metres, `>= 0`.
+    /// Default 1.0 (the paper's training used 3 m).
+    pub reach_radius_m: f64,
+    /// When the target is within one step, fly straight to it only if its sector is clear for at
+    /// least this beyond it, metres, `>= 0`. Default 0.5.
+    pub arrive_margin_m: f64,
+    /// Apply the paper's Algorithm 2 noise filter. Default `true`.
+    pub noise_filter: bool,
+    /// After the filter, raw sector distances below this are trusted (see the module doc),
+    /// metres, `>= 0`; 0 disables. Default 1.5 (the filter's own jump threshold).
+    pub trust_raw_below_m: f64,
+    /// Deskew bearings by the yaw rate over the revolution. Default `true`.
+    pub deskew: bool,
+    /// Drop returns that are the ground seen by a tilted scan plane. Default `true`.
+    pub ground_reject: bool,
+    /// Only beams pointing down by more than this can be ground hits, degrees, `[0, 90)`.
+    /// Default 2.0.
+    pub ground_min_depression_deg: f64,
+    /// A downward beam ending within this height of the ground is a ground hit, metres, `>= 0`.
+    /// Default 0.3.
+    pub ground_tolerance_m: f64,
+}
+
+impl Default for NavigatorOptions {
+    fn default() -> Self {
+        let level = LevelOptions::default();
+        NavigatorOptions {
+            step_m: 1.0,
+            det_range_m: 5.0,
+            min_range_m: 0.15,
+            reach_radius_m: 1.0,
+            arrive_margin_m: 0.5,
+            noise_filter: true,
+            trust_raw_below_m: 1.5,
+            deskew: true,
+            ground_reject: level.ground_reject,
+            ground_min_depression_deg: level.ground_min_depression_deg,
+            ground_tolerance_m: level.ground_tolerance_m,
+        }
+    }
+}
+
+impl NavigatorOptions {
+    /// The levelling part.
+    pub fn level_options(&self) -> LevelOptions {
+        LevelOptions {
+            ground_reject: self.ground_reject,
+            ground_min_depression_deg: self.ground_min_depression_deg,
+            ground_tolerance_m: self.ground_tolerance_m,
+        }
+    }
+
+    /// Checks every field against its documented range.
+    pub fn validate(&self) -> Result<(), NavigatorError> {
+        fn check(
+            field: &'static str,
+            value: f64,
+            ok: bool,
+            why: &'static str,
+        ) -> Result<(), NavigatorError> {
+            if ok && value.is_finite() {
+                Ok(())
+            } else {
+                Err(NavigatorError::OutOfRange { field, value, why })
+            }
+        }
+        check("step_m", self.step_m, self.step_m > 0.0, "must be > 0")?;
+        let det = self.det_range_m;
+        check("det_range_m", det, (2.0..=12.0).contains(&det), "must be in [2, 12]")?;
+        let min = self.min_range_m;
+        check(
+            "min_range_m",
+            min,
+            min >= 0.0 && min < det,
+            "must be in [0, det_range_m)",
+        )?;
+        let r = self.reach_radius_m;
+        check("reach_radius_m", r, r >= 0.0, "must be >= 0")?;
+        let m = self.arrive_margin_m;
+        check("arrive_margin_m", m, m >= 0.0, "must be >= 0")?;
+        let t = self.trust_raw_below_m;
+        check("trust_raw_below_m", t, t >= 0.0, "must be >= 0")?;
+        self.level_options().validate()?;
+        Ok(())
+    }
+}
+
+/// Everything one step decided, for the caller and for logs.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct NavDecision {
+    /// What the policy saw: direction to the target and the sectors after the filter (and the
+    /// `trust_raw_below_m` guard).
+    pub observation: Observation,
+    /// The sectors straight from min-pooling, before the filter.
+    pub raw_sectors: [f32; SECTORS],
+    /// The policy's action.
+    pub action: Action,
+    /// The position setpoint to send (always [`Setpoint::Position`]).
+    pub setpoint: Setpoint,
+    /// Horizontal distance from the vehicle to the target, metres.
+    pub distance_to_target: f64,
+    /// Within `reach_radius_m` of the target.
+    pub reached: bool,
+    /// The setpoint is the target itself (arrival), not a step along the action.
+    pub final_approach: bool,
+    /// What levelling kept and dropped.
+    pub level_stats: LevelStats,
+}
+
+/// The per-scan decision chain with its state (the noise filter, the target, the policy).
+pub struct Navigator {
+    opts: NavigatorOptions,
+    level_opts: LevelOptions,
+    policy: Box<dyn Policy>,
+    filter: NoiseFilter,
+    target: Option<Vector3<f64>>,
+    levelled: Vec<LevelSample>,
+}
+
+impl std::fmt::Debug for Navigator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Navigator")
+            .field("opts", &self.opts)
+            .field("policy", &self.policy.name())
+            .field("filter", &self.filter)
+            .field("target", &self.target)
+            .finish()
+    }
+}
+
+impl Navigator {
+    /// A navigator with these options and this policy; fails if an option is out of range.
+    pub fn new(opts: NavigatorOptions, policy: Box<dyn Policy>) -> Result<Self, NavigatorError> {
+        opts.validate()?;
+        Ok(Navigator {
+            level_opts: opts.level_options(),
+            filter: NoiseFilter::new(opts.det_range_m as f32),
+            opts,
+            policy,
+            target: None,
+            levelled: Vec::with_capacity(1024),
+        })
+    }
+
+    /// Sets the target (map frame ENU, metres). The filter keeps its history: the scene did not
+    /// change because the goal did.
+    pub fn set_target(&mut self, target: Vector3<f64>) {
+        self.target = Some(target);
+    }
+
+    /// The current target (`None` before [`Navigator::set_target`]).
+    pub fn target(&self) -> Option<Vector3<f64>> {
+        self.target
+    }
+
+    /// Forgets the filter's history and the policy's state (new episode or flight, or after a
+    /// gap in the scans). The target is kept.
+    pub fn reset(&mut self) {
+        self.filter.reset();
+        self.policy.reset();
+    }
+
+    /// The options in use.
+    pub fn options(&self) -> &NavigatorOptions {
+        &self.opts
+    }
+
+    /// The policy's name.
+    pub fn policy_name(&self) -> &str {
+        self.policy.name()
+    }
+
+    /// One decision for one revolution and the vehicle state that goes with it.
+    pub fn step(&mut self, scan: &Scan, state: &VehicleState) -> NavDecision {
+        let o = &self.opts;
+        let mut motion = ScanMotion::from_state(scan, state);
+        if !o.deskew {
+            motion.yaw_rate = 0.0;
+        }
+        let level_stats = level_into(&scan.samples, &motion, &self.level_opts, &mut self.levelled);
+        let det = o.det_range_m as f32;
+        let raw = min_pool(&self.levelled, state.yaw, det, o.min_range_m as f32);
+        let mut sectors = if o.noise_filter {
+            self.filter.apply(raw)
+        } else {
+            raw
+        };
+        let trust = o.trust_raw_below_m as f32;
+        for (s, &r) in sectors.iter_mut().zip(&raw) {
+            if r < trust && r < *s {
+                *s = r;
+            }
+        }
+
+        let pos = state.position;
+        let target = self.target.unwrap_or(pos);
+        let dir = target - pos;
+        let observation = Observation {
+            direction: [dir.x as f32, dir.y as f32, dir.z as f32],
+            sectors,
+        };
+        let action = self.policy.act(&observation);
+
+        let distance_to_target = dir.x.hypot(dir.y);
+        let reached = distance_to_target <= o.reach_radius_m;
+        let ts = sector_of(dir.y.atan2(dir.x));
+        let direct_free = f64::from(raw[ts].min(sectors[ts]));
+        // Within a millimetre there is no line to check: hold (this is also the no-target case).
+        let final_approach = distance_to_target <= o.step_m
+            && (distance_to_target < 1e-3
+                || direct_free > distance_to_target + o.arrive_margin_m);
+        let position = if final_approach {
+            target
+        } else {
+            let (dx, dy) = action.delta();
+            Vector3::new(pos.x + o.step_m * dx, pos.y + o.step_m * dy, target.z)
+        };
+        NavDecision {
+            observation,
+            raw_sectors: raw,
+            action,
+            setpoint: Setpoint::Position {
+                position,
+                yaw: state.yaw,
+            },
+            distance_to_target,
+            reached,
+            final_approach,
+            level_stats,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,1 +1,32 @@
-//! policy (being written).
+//! What the re-planner decides with: the observation (Eq. 3-5), the action (Eq. 6), and the
+//! [`Policy`] trait that the classical [`ReactiveBaseline`], test scripts and (later) the learned
+//! D3QN implement.
+//!
+//! The trainer and the daemon share these definitions; [`LAYOUT_VERSION`] changes whenever the
+//! meaning or order of an observation value or of an action changes, so a model card can state
+//! which layout its network was trained on.
+
+pub mod action;
+pub mod baseline;
+pub mod observation;
+
+pub use action::{ACTIONS, Action};
+pub use baseline::{ReactiveBaseline, ReactiveBaselineOptions, ScriptedPolicy};
+pub use observation::{OBS_LEN, Observation};
+
+/// Version of the observation/action layout: observation `[x_d, y_d, z_d, d_0..d_7]` in the map
+/// frame (metres), sectors and actions as in [`crate::perception::sectors`] and [`Action`].
+pub const LAYOUT_VERSION: u32 = 1;
+
+/// A decision rule: one observation in, one of the eight moves out.
+///
+/// `Send` so the daemon can own it in its decision task. Implementations may keep state (a
+/// scripted sequence, a recurrent network); [`Policy::reset`] clears it between episodes.
+pub trait Policy: Send {
+    /// A short name for logs and evaluation tables (e.g. `"reactive-baseline"`).
+    fn name(&self) -> &str;
+    /// Chooses a move for this observation.
+    fn act(&mut self, obs: &Observation) -> Action;
+    /// Forgets any per-episode state. The default does nothing.
+    fn reset(&mut self) {}
+}
