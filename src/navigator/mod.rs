@@ -144,7 +144,12 @@ impl NavigatorOptions {
         }
         check("step_m", self.step_m, self.step_m > 0.0, "must be > 0")?;
         let det = self.det_range_m;
-        check("det_range_m", det, (2.0..=12.0).contains(&det), "must be in [2, 12]")?;
+        check(
+            "det_range_m",
+            det,
+            (2.0..=12.0).contains(&det),
+            "must be in [2, 12]",
+        )?;
         let min = self.min_range_m;
         check(
             "min_range_m",
@@ -285,8 +290,7 @@ impl Navigator {
         let direct_free = f64::from(raw[ts].min(sectors[ts]));
         // Within a millimetre there is no line to check: hold (this is also the no-target case).
         let final_approach = distance_to_target <= o.step_m
-            && (distance_to_target < 1e-3
-                || direct_free > distance_to_target + o.arrive_margin_m);
+            && (distance_to_target < 1e-3 || direct_free > distance_to_target + o.arrive_margin_m);
         let position = if final_approach {
             target
         } else {

@@ -75,18 +75,36 @@ fn options_defaults_validate_and_parse() {
     // GIVEN the defaults THEN they validate and match the documented values
     let o = NavigatorOptions::default();
     assert!(o.validate().is_ok());
-    assert_eq!((o.step_m, o.det_range_m, o.min_range_m, o.reach_radius_m), (1.0, 5.0, 0.15, 1.0));
+    assert_eq!(
+        (o.step_m, o.det_range_m, o.min_range_m, o.reach_radius_m),
+        (1.0, 5.0, 0.15, 1.0)
+    );
     // AND a partial TOML fills the rest with defaults, unknown keys are rejected
     let o: NavigatorOptions = toml::from_str("step_m = 0.5\ndet_range_m = 6.0").expect("parses");
     assert_eq!((o.step_m, o.det_range_m, o.reach_radius_m), (0.5, 6.0, 1.0));
     assert!(toml::from_str::<NavigatorOptions>("stepm = 1.0").is_err());
     // AND out-of-range values are refused by name
     for bad in [
-        NavigatorOptions { step_m: 0.0, ..Default::default() },
-        NavigatorOptions { det_range_m: 1.0, ..Default::default() },
-        NavigatorOptions { min_range_m: 6.0, ..Default::default() },
-        NavigatorOptions { reach_radius_m: f64::NAN, ..Default::default() },
-        NavigatorOptions { ground_min_depression_deg: 90.0, ..Default::default() },
+        NavigatorOptions {
+            step_m: 0.0,
+            ..Default::default()
+        },
+        NavigatorOptions {
+            det_range_m: 1.0,
+            ..Default::default()
+        },
+        NavigatorOptions {
+            min_range_m: 6.0,
+            ..Default::default()
+        },
+        NavigatorOptions {
+            reach_radius_m: f64::NAN,
+            ..Default::default()
+        },
+        NavigatorOptions {
+            ground_min_depression_deg: 90.0,
+            ..Default::default()
+        },
     ] {
         let e = Navigator::new(bad, Box::new(ReactiveBaseline::default())).expect_err("invalid");
         assert!(e.to_string().contains("out of range"), "{e}");
@@ -98,7 +116,10 @@ fn setpoint_is_position_plus_step_times_delta_at_target_altitude_yaw_held() {
     // GIVEN a scripted policy that plays east, north-east, south-west, and step 0.5 m
     let script = ScriptedPolicy::new(vec![Action::ALL[1], Action::ALL[2], Action::ALL[6]])
         .expect("non-empty");
-    let opts = NavigatorOptions { step_m: 0.5, ..Default::default() };
+    let opts = NavigatorOptions {
+        step_m: 0.5,
+        ..Default::default()
+    };
     let mut nav = Navigator::new(opts, Box::new(script)).expect("valid");
     nav.set_target(Vector3::new(20.0, 2.0, 5.0));
     let st = state_at(1.0, 2.0, 3.0, 0.7);
@@ -109,7 +130,10 @@ fn setpoint_is_position_plus_step_times_delta_at_target_altitude_yaw_held() {
         let d = nav.step(&scan, &st);
         let (p, yaw) = setpoint_pos(&d);
         // THEN the setpoint is position + 0.5·delta, at the target's z, at the current yaw
-        assert!((p - Vector3::new(wx, wy, 5.0)).norm() < 1e-12, "step {k}: {p}");
+        assert!(
+            (p - Vector3::new(wx, wy, 5.0)).norm() < 1e-12,
+            "step {k}: {p}"
+        );
         assert_eq!(yaw, 0.7);
         assert_eq!(d.action, Action::ALL[[1, 2, 6][k]]);
         assert!(!d.final_approach && !d.reached);
@@ -137,7 +161,11 @@ fn close_target_with_clear_line_is_the_setpoint_itself() {
 #[test]
 fn close_target_behind_an_obstacle_is_not_flown_to() {
     // GIVEN the target 0.8 m east and a pole whose face is 1.0 m east (< 0.8 + 0.5 margin)
-    let pole = Circle { x: 11.3, y: 0.0, r: 0.3 };
+    let pole = Circle {
+        x: 11.3,
+        y: 0.0,
+        r: 0.3,
+    };
     let mut nav = baseline_nav(NavigatorOptions::default());
     nav.set_target(Vector3::new(10.8, 0.0, 2.0));
     let st = state_at(10.0, 0.0, 2.0, 0.0);
@@ -157,7 +185,20 @@ fn no_target_holds_position() {
     // GIVEN no target set and a wall-like pole 0.5 m east
     let mut nav = baseline_nav(NavigatorOptions::default());
     let st = state_at(3.0, 4.0, 2.0, 0.0);
-    let d = nav.step(&scan_of(&[Circle { x: 3.8, y: 4.0, r: 0.3 }], 3.0, 4.0, 0.0, 12.0), &st);
+    let d = nav.step(
+        &scan_of(
+            &[Circle {
+                x: 3.8,
+                y: 4.0,
+                r: 0.3,
+            }],
+            3.0,
+            4.0,
+            0.0,
+            12.0,
+        ),
+        &st,
+    );
     // THEN the setpoint is the current position, reached
     assert_eq!(setpoint_pos(&d).0, Vector3::new(3.0, 4.0, 2.0));
     assert!(d.reached && d.final_approach);
@@ -167,13 +208,24 @@ fn no_target_holds_position() {
 #[test]
 fn sectors_follow_the_map_frame_whatever_the_heading() {
     // GIVEN a pole 2 m north of the vehicle, seen with four different headings
-    let pole = Circle { x: 0.0, y: 2.3, r: 0.3 };
+    let pole = Circle {
+        x: 0.0,
+        y: 2.3,
+        r: 0.3,
+    };
     for yaw in [0.0, 1.0, PI, -2.5] {
         let mut nav = baseline_nav(NavigatorOptions::default());
         nav.set_target(Vector3::new(10.0, 0.0, 1.0));
-        let d = nav.step(&scan_of(&[pole], 0.0, 0.0, yaw, 12.0), &state_at(0.0, 0.0, 1.0, yaw));
+        let d = nav.step(
+            &scan_of(&[pole], 0.0, 0.0, yaw, 12.0),
+            &state_at(0.0, 0.0, 1.0, yaw),
+        );
         // THEN sector 3 (north, action [0,1]) reads 2 m and the south sectors are empty
-        assert!((d.raw_sectors[3] - 2.0).abs() < 0.01, "yaw {yaw}: {:?}", d.raw_sectors);
+        assert!(
+            (d.raw_sectors[3] - 2.0).abs() < 0.01,
+            "yaw {yaw}: {:?}",
+            d.raw_sectors
+        );
         assert_eq!(d.raw_sectors[7], 5.0);
     }
 }
@@ -194,13 +246,26 @@ fn filter_suppresses_a_one_scan_spike_and_trust_guard_reports_close_obstacles() 
     assert_eq!(d.observation.sectors[1], 4.0);
     assert_eq!(d.action.index(), 1);
     // WHEN a pole suddenly appears 1 m east (a sudden drop to within 1.5 m)
-    let near = scan_of(&[Circle { x: 1.3, y: 0.0, r: 0.3 }], 0.0, 0.0, 0.0, 12.0);
+    let near = scan_of(
+        &[Circle {
+            x: 1.3,
+            y: 0.0,
+            r: 0.3,
+        }],
+        0.0,
+        0.0,
+        0.0,
+        12.0,
+    );
     let d = nav.step(&near, &st);
     // THEN the trust guard reports the raw 1 m and the baseline does not go east
     assert!((d.observation.sectors[1] - 1.0).abs() < 1e-3);
     assert_ne!(d.action.index(), 1);
     // AND with the guard off, the paper's filter alone would have hidden it
-    let mut paper = baseline_nav(NavigatorOptions { trust_raw_below_m: 0.0, ..Default::default() });
+    let mut paper = baseline_nav(NavigatorOptions {
+        trust_raw_below_m: 0.0,
+        ..Default::default()
+    });
     paper.set_target(Vector3::new(10.0, 0.0, 1.0));
     paper.step(&clear, &st);
     let d = paper.step(&near, &st);
@@ -232,7 +297,10 @@ fn tilted_scan_ground_hits_do_not_block() {
     assert_eq!(d.raw_sectors[1], 5.0);
     assert_eq!(d.action.index(), 1);
     // AND without ground rejection the same scan blocks the way east
-    let mut blind = baseline_nav(NavigatorOptions { ground_reject: false, ..Default::default() });
+    let mut blind = baseline_nav(NavigatorOptions {
+        ground_reject: false,
+        ..Default::default()
+    });
     blind.set_target(Vector3::new(10.0, 0.0, 1.0));
     let d = blind.step(&scan, &st);
     assert!(d.raw_sectors[1] < 3.0);
@@ -254,9 +322,17 @@ fn closed_loop(circles: &[Circle], start: (f64, f64), target: (f64, f64), yaw: f
     let mut min_clearance = f64::INFINITY;
     let mut path = vec![(x, y)];
     for steps in 0..200 {
-        let d = nav.step(&scan_of(circles, x, y, yaw, 12.0), &state_at(x, y, 3.0, yaw));
+        let d = nav.step(
+            &scan_of(circles, x, y, yaw, 12.0),
+            &state_at(x, y, 3.0, yaw),
+        );
         if d.reached && d.final_approach {
-            return Run { reached: true, steps, min_clearance, path };
+            return Run {
+                reached: true,
+                steps,
+                min_clearance,
+                path,
+            };
         }
         let (p, held_yaw) = setpoint_pos(&d);
         assert_eq!(held_yaw, yaw);
@@ -271,19 +347,33 @@ fn closed_loop(circles: &[Circle], start: (f64, f64), target: (f64, f64), yaw: f
         (x, y) = (p.x, p.y);
         path.push((x, y));
     }
-    Run { reached: false, steps: 200, min_clearance, path }
+    Run {
+        reached: false,
+        steps: 200,
+        min_clearance,
+        path,
+    }
 }
 
 #[test]
 fn closed_loop_reaches_a_target_behind_an_obstacle() {
     // GIVEN a 1.5 m pole straight between start and target
-    let pole = [Circle { x: 6.0, y: 0.0, r: 1.5 }];
+    let pole = [Circle {
+        x: 6.0,
+        y: 0.0,
+        r: 1.5,
+    }];
     for yaw in [0.0, 0.8, -2.0] {
         // WHEN the baseline flies the loop
         let run = closed_loop(&pole, (0.0, 0.0), (12.0, 0.0), yaw);
         // THEN it arrives, without touching the pole (0.3 m body radius), in a sensible time
         assert!(run.reached, "yaw {yaw}: {:?}", run.path);
-        assert!(run.min_clearance > 0.3, "yaw {yaw}: clearance {} {:?}", run.min_clearance, run.path);
+        assert!(
+            run.min_clearance > 0.3,
+            "yaw {yaw}: clearance {} {:?}",
+            run.min_clearance,
+            run.path
+        );
         assert!(run.steps < 30, "yaw {yaw}: {} steps", run.steps);
         // AND it did go around: the path left the straight line
         assert!(run.path.iter().any(|&(_, y)| y.abs() > 1.5));
@@ -305,14 +395,21 @@ fn closed_loop_threads_a_field_of_poles() {
                 r: rng.random_range(0.2..0.8),
             };
             let far = |px: f64, py: f64| (c.x - px).hypot(c.y - py) > c.r + 2.0;
-            let apart = poles.iter().all(|o: &Circle| (o.x - c.x).hypot(o.y - c.y) > o.r + c.r + 2.5);
+            let apart = poles
+                .iter()
+                .all(|o: &Circle| (o.x - c.x).hypot(o.y - c.y) > o.r + c.r + 2.5);
             if far(0.0, 0.0) && far(16.0, 0.0) && apart {
                 poles.push(c);
             }
         }
         let run = closed_loop(&poles, (0.0, 0.0), (16.0, 0.0), 0.0);
         // THEN it never touches a pole, and it gets through most fields
-        assert!(run.min_clearance > 0.3, "{poles:?}: {} {:?}", run.min_clearance, run.path);
+        assert!(
+            run.min_clearance > 0.3,
+            "{poles:?}: {} {:?}",
+            run.min_clearance,
+            run.path
+        );
         reached += run.reached as usize;
     }
     assert!(reached >= 8, "reached {reached}/10");

@@ -159,12 +159,21 @@ mod tests {
     #[test]
     fn persistent_drop_triggers_the_reset_after_d_r_steps() {
         // GIVEN det_range 10 (d_r = 5) and a wall that appears at 2 m and stays
-        let (out, counts) = run(10.0, &[10.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0]);
+        let (out, counts) = run(
+            10.0,
+            &[10.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0],
+        );
         // THEN the output ramps down by 1 for d_r - 1 steps, at the d_r-th step it is set to
         // det - d_r + 1 = 6 with the counter reduced by det - d_r - 1 = 4, ramps again,
         // and once the ramp is within 1.5 m of the reading the reading is believed
-        assert_eq!(out, vec![10.0, 9.0, 8.0, 7.0, 6.0, 6.0, 5.0, 4.0, 3.0, 2.0, 2.0]);
-        assert_eq!(counts, vec![0.0, 1.0, 2.0, 3.0, 4.0, 1.0, 2.0, 3.0, 4.0, 3.0, 2.0]);
+        assert_eq!(
+            out,
+            vec![10.0, 9.0, 8.0, 7.0, 6.0, 6.0, 5.0, 4.0, 3.0, 2.0, 2.0]
+        );
+        assert_eq!(
+            counts,
+            vec![0.0, 1.0, 2.0, 3.0, 4.0, 1.0, 2.0, 3.0, 4.0, 3.0, 2.0]
+        );
     }
 
     #[test]
@@ -195,7 +204,10 @@ mod tests {
             // THEN the filter keeps reporting between 3 m and det - d_r + 1 (the documented hazard)
             let d_r = (0.5 * det).floor();
             let top = (det - d_r + 1.0).max(det - 1.0);
-            assert!(out[1..].iter().all(|&v| (3.0..=top).contains(&v)), "det {det}: {out:?}");
+            assert!(
+                out[1..].iter().all(|&v| (3.0..=top).contains(&v)),
+                "det {det}: {out:?}"
+            );
         }
     }
 

@@ -233,21 +233,52 @@ mod tests {
     #[test]
     fn level_attitude_passes_through_and_drops_dropouts() {
         // GIVEN a level vehicle and three samples, one a dropout
-        let s = [sample(0.3, 2.0, 0), sample(1.0, 0.0, 10), sample(6.0, 4.0, 20)];
+        let s = [
+            sample(0.3, 2.0, 0),
+            sample(1.0, 0.0, 10),
+            sample(6.0, 4.0, 20),
+        ];
         // WHEN levelled
         let (out, st) = level(&s, &ScanMotion::default());
         // THEN bearings and ranges are unchanged and the dropout is gone
-        assert_eq!(st, LevelStats { kept: 2, dropouts: 1, ground: 0 });
-        assert_eq!(out[0], LevelSample { bearing_rad: 0.3, range_m: 2.0 });
-        assert_eq!(out[1], LevelSample { bearing_rad: 6.0, range_m: 4.0 });
+        assert_eq!(
+            st,
+            LevelStats {
+                kept: 2,
+                dropouts: 1,
+                ground: 0
+            }
+        );
+        assert_eq!(
+            out[0],
+            LevelSample {
+                bearing_rad: 0.3,
+                range_m: 2.0
+            }
+        );
+        assert_eq!(
+            out[1],
+            LevelSample {
+                bearing_rad: 6.0,
+                range_m: 4.0
+            }
+        );
     }
 
     #[test]
     fn pitch_shortens_forward_beams_not_side_beams() {
         // GIVEN 10° nose down, high above the ground (no ground hits)
         let p = 10f64.to_radians();
-        let m = ScanMotion { pitch: p, height_agl_m: Some(100.0), ..Default::default() };
-        let s = [sample(0.0, 3.0, 0), sample(FRAC_PI_2, 3.0, 0), sample(PI, 3.0, 0)];
+        let m = ScanMotion {
+            pitch: p,
+            height_agl_m: Some(100.0),
+            ..Default::default()
+        };
+        let s = [
+            sample(0.0, 3.0, 0),
+            sample(FRAC_PI_2, 3.0, 0),
+            sample(PI, 3.0, 0),
+        ];
         // WHEN levelled
         let (out, _) = level(&s, &m);
         // THEN forward and back beams lose cos(pitch), the side beam keeps its range and bearing
@@ -263,7 +294,12 @@ mod tests {
     fn roll_and_pitch_bend_a_diagonal_bearing() {
         // GIVEN 20° roll and 20° pitch and a beam at 45° (forward-left)
         let (r, p) = (20f64.to_radians(), 20f64.to_radians());
-        let m = ScanMotion { roll: r, pitch: p, height_agl_m: None, ..Default::default() };
+        let m = ScanMotion {
+            roll: r,
+            pitch: p,
+            height_agl_m: None,
+            ..Default::default()
+        };
         let a = std::f64::consts::FRAC_PI_4;
         let (out, _) = level(&[sample(a as f32, 1.0, 0)], &m);
         // THEN the result matches the rotation Ry(p)·Rx(r) computed independently with nalgebra
@@ -272,7 +308,11 @@ mod tests {
         let d = rot * nalgebra::Vector3::new(a.cos(), a.sin(), 0.0);
         let want_bearing = d.y.atan2(d.x) as f32;
         let want_range = (d.x * d.x + d.y * d.y).sqrt() as f32;
-        assert!(ang_close(out[0].bearing_rad, want_bearing, 1e-5), "{:?}", out[0]);
+        assert!(
+            ang_close(out[0].bearing_rad, want_bearing, 1e-5),
+            "{:?}",
+            out[0]
+        );
         assert!((out[0].range_m - want_range).abs() < 1e-5);
     }
 
@@ -280,7 +320,11 @@ mod tests {
     fn ground_hits_are_dropped_obstacles_are_kept() {
         // GIVEN 1.5 m up, pitched 15° nose down: the forward beam meets the ground at 1.5/sin15° = 5.8 m
         let p = 15f64.to_radians();
-        let m = ScanMotion { pitch: p, height_agl_m: Some(1.5), ..Default::default() };
+        let m = ScanMotion {
+            pitch: p,
+            height_agl_m: Some(1.5),
+            ..Default::default()
+        };
         let ground_r = (1.5 / p.sin()) as f32;
         let s = [
             sample(0.0, ground_r, 0),       // the ground
@@ -295,18 +339,28 @@ mod tests {
         assert_eq!(out.len(), 2);
         assert!((out[0].range_m - 2.0 * p.cos() as f32).abs() < 1e-5);
         // AND without an altitude nothing is called ground
-        let m2 = ScanMotion { height_agl_m: None, ..m };
+        let m2 = ScanMotion {
+            height_agl_m: None,
+            ..m
+        };
         assert_eq!(level(&s, &m2).1.ground, 0);
         // AND with rejection switched off neither
         let mut out2 = Vec::new();
-        let off = LevelOptions { ground_reject: false, ..Default::default() };
+        let off = LevelOptions {
+            ground_reject: false,
+            ..Default::default()
+        };
         assert_eq!(level_into(&s, &m, &off, &mut out2).ground, 0);
     }
 
     #[test]
     fn small_tilt_never_calls_ground() {
         // GIVEN 1° pitch (below the 2° minimum depression), a long return ahead, 0.5 m up
-        let m = ScanMotion { pitch: 1f64.to_radians(), height_agl_m: Some(0.5), ..Default::default() };
+        let m = ScanMotion {
+            pitch: 1f64.to_radians(),
+            height_agl_m: Some(0.5),
+            ..Default::default()
+        };
         let (_, st) = level(&[sample(0.0, 40.0, 0)], &m);
         // THEN it stays an obstacle
         assert_eq!(st.ground, 0);
@@ -315,8 +369,15 @@ mod tests {
     #[test]
     fn deskew_adds_yaw_rate_times_offset() {
         // GIVEN a vehicle yawing 1 rad/s CCW, samples 0, 100 and 200 ms into the revolution
-        let m = ScanMotion { yaw_rate: 1.0, ..Default::default() };
-        let s = [sample(1.0, 2.0, 0), sample(1.0, 2.0, 100_000), sample(TAU - 0.05, 2.0, 200_000)];
+        let m = ScanMotion {
+            yaw_rate: 1.0,
+            ..Default::default()
+        };
+        let s = [
+            sample(1.0, 2.0, 0),
+            sample(1.0, 2.0, 100_000),
+            sample(TAU - 0.05, 2.0, 200_000),
+        ];
         // WHEN levelled with the reference at the scan's start
         let (out, _) = level(&s, &m);
         // THEN each bearing gains offset·rate (wrapped)
@@ -325,7 +386,10 @@ mod tests {
         assert!(ang_close(out[2].bearing_rad, 0.15, 1e-5));
         assert!(out.iter().all(|o| (0.0..TAU).contains(&o.bearing_rad)));
         // AND with the reference at the end, the last sample is unchanged and earlier ones lag
-        let m_end = ScanMotion { reference_offset_us: 200_000, ..m };
+        let m_end = ScanMotion {
+            reference_offset_us: 200_000,
+            ..m
+        };
         let (out, _) = level(&s, &m_end);
         assert!(ang_close(out[0].bearing_rad, 0.8, 1e-5));
         assert!(ang_close(out[2].bearing_rad, TAU - 0.05, 1e-5));
@@ -334,7 +398,10 @@ mod tests {
     #[test]
     fn motion_from_state_references_the_attitude_time() {
         // GIVEN a scan stamped at 1 s and an attitude received at 1.15 s
-        let scan = Scan { stamp: Timestamp(1_000_000), samples: vec![] };
+        let scan = Scan {
+            stamp: Timestamp(1_000_000),
+            samples: vec![],
+        };
         let state = VehicleState {
             attitude_at: Some(Timestamp(1_150_000)),
             roll: 0.1,
@@ -353,9 +420,15 @@ mod tests {
     #[test]
     fn options_validate() {
         assert!(LevelOptions::default().validate().is_ok());
-        let bad = LevelOptions { ground_min_depression_deg: 95.0, ..Default::default() };
+        let bad = LevelOptions {
+            ground_min_depression_deg: 95.0,
+            ..Default::default()
+        };
         assert!(bad.validate().is_err());
-        let bad = LevelOptions { ground_tolerance_m: -1.0, ..Default::default() };
+        let bad = LevelOptions {
+            ground_tolerance_m: -1.0,
+            ..Default::default()
+        };
         assert!(bad.validate().is_err());
     }
 }

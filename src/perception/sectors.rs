@@ -91,7 +91,10 @@ mod tests {
                 // THEN exactly sector a.index() reads 2 m, the others det_range
                 for (i, v) in d.iter().enumerate() {
                     let want = if i == a.index() { 2.0 } else { 5.0 };
-                    assert!((v - want).abs() < 1e-6, "heading {heading} action {a:?}: {d:?}");
+                    assert!(
+                        (v - want).abs() < 1e-6,
+                        "heading {heading} action {a:?}: {d:?}"
+                    );
                 }
             }
         }
@@ -124,7 +127,12 @@ mod tests {
     #[test]
     fn min_pool_caps_at_det_range_and_takes_the_minimum() {
         // GIVEN returns beyond det_range in sector 1 and two returns in sector 3
-        let s = [ls(0.0, 12.0), ls(0.05, 7.0), ls(PI / 2.0, 3.0), ls(PI / 2.0 + 0.1, 2.5)];
+        let s = [
+            ls(0.0, 12.0),
+            ls(0.05, 7.0),
+            ls(PI / 2.0, 3.0),
+            ls(PI / 2.0 + 0.1, 2.5),
+        ];
         // WHEN pooled with det_range 5 at heading 0
         let d = min_pool(&s, 0.0, 5.0, 0.15);
         // THEN sector 1 is capped at 5, sector 3 is the minimum 2.5, empty sectors read 5
@@ -134,7 +142,13 @@ mod tests {
     #[test]
     fn self_hits_and_dropouts_are_ignored() {
         // GIVEN a self-hit, a dropout and a NaN in sector 5, and one real return
-        let s = [ls(PI, 0.1), ls(PI, 0.0), ls(PI, f32::NAN), ls(PI, f32::INFINITY), ls(PI, 4.0)];
+        let s = [
+            ls(PI, 0.1),
+            ls(PI, 0.0),
+            ls(PI, f32::NAN),
+            ls(PI, f32::INFINITY),
+            ls(PI, 4.0),
+        ];
         let d = min_pool(&s, 0.0, 5.0, 0.15);
         // THEN only the real return counts
         assert_eq!(d[5], 4.0);

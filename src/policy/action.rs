@@ -92,7 +92,16 @@ mod tests {
     #[test]
     fn deltas_match_eq6_and_bearings() {
         // THEN the table is Eq. 6 in order
-        let want = [(1, -1), (1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1)];
+        let want = [
+            (1, -1),
+            (1, 0),
+            (1, 1),
+            (0, 1),
+            (-1, 1),
+            (-1, 0),
+            (-1, -1),
+            (0, -1),
+        ];
         for (a, (x, y)) in Action::ALL.iter().zip(want) {
             assert_eq!(a.delta(), (x as f64, y as f64));
             // AND the bearing is the delta's direction

@@ -198,7 +198,10 @@ mod tests {
             for v in d.iter_mut() {
                 *v = rng.random_range(0.2..5.0);
             }
-            let o = obs((rng.random_range(-10.0..10.0), rng.random_range(-10.0..10.0)), d);
+            let o = obs(
+                (rng.random_range(-10.0..10.0), rng.random_range(-10.0..10.0)),
+                d,
+            );
             let a = b.choose(&o);
             let any_free = (0..8).any(|i| b.is_free(&d, i));
             if any_free {
