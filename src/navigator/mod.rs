@@ -30,6 +30,11 @@
 //!   whose raw distance is below this threshold and below the filtered value takes the raw value.
 //!   A one-scan spurious close return then costs one detour step, not a collision. `0` gives the
 //!   paper's filter alone.
+//! - **Rate.** The daemon calls `step` once per revolution (5-10 Hz), faster than the paper's
+//!   one action per completed move. The setpoint then stays about one step ahead of the vehicle,
+//!   so PX4's position controller flies at roughly `MPC_XY_P · step_m` (capped by its velocity
+//!   limit), and a sector changes by much less than √2 between two decisions: the noise filter's
+//!   bound still holds, with margin.
 //! - **No target.** Until [`Navigator::set_target`], the target is the current position: the
 //!   decision holds position and reports `reached`.
 

@@ -17,10 +17,24 @@ struct Circle {
 /// An ideal 360-sample revolution from `(px, py)` with heading `yaw`, ranges computed
 /// analytically against the circles; beyond `max_range` there is no return (0).
 fn scan_of(circles: &[Circle], px: f64, py: f64, yaw: f64, max_range: f64) -> Scan {
+    scan_yawing(circles, px, py, yaw, 0.0, max_range)
+}
+
+/// As [`scan_of`], for a vehicle yawing at `yaw_rate` whose heading is `yaw` at the state's
+/// attitude time (180 ms after the scan's stamp; sample `k` is taken `k · 0.5 ms` after it).
+fn scan_yawing(
+    circles: &[Circle],
+    px: f64,
+    py: f64,
+    yaw: f64,
+    yaw_rate: f64,
+    max_range: f64,
+) -> Scan {
     let samples = (0..360)
         .map(|k| {
             let sensor = k as f64 * TAU / 360.0;
-            let (uy, ux) = (yaw + sensor).sin_cos();
+            let heading = yaw + yaw_rate * (k as f64 * 500e-6 - 0.18);
+            let (uy, ux) = (heading + sensor).sin_cos();
             let mut best = f64::INFINITY;
             for c in circles {
                 // |p + t·u - c|² = r²  =>  t² + 2bt + q = 0
@@ -413,4 +427,32 @@ fn closed_loop_threads_a_field_of_poles() {
         reached += run.reached as usize;
     }
     assert!(reached >= 8, "reached {reached}/10");
+}
+
+#[test]
+fn deskew_puts_a_pole_in_its_sector_while_yawing() {
+    // GIVEN the vehicle yawing at 6 rad/s (a fast spin; heading 0 at the attitude's time, 180 ms
+    // into the revolution) and a pole 2 m due north, which the sensor sees at about 130° because
+    // the vehicle had turned 40° less when those samples were taken
+    let pole = Circle {
+        x: 0.0,
+        y: 2.3,
+        r: 0.3,
+    };
+    let scan = scan_yawing(&[pole], 0.0, 0.0, 0.0, 6.0, 12.0);
+    let mut st = state_at(0.0, 0.0, 1.0, 0.0);
+    st.yaw_rate = 6.0;
+    // WHEN deskewed THEN the pole is in the north sector (3)
+    let mut nav = baseline_nav(NavigatorOptions::default());
+    let d = nav.step(&scan, &st);
+    assert!((d.raw_sectors[3] - 2.0).abs() < 0.02, "{:?}", d.raw_sectors);
+    assert_eq!(d.raw_sectors[4], 5.0);
+    // AND without deskew it lands in the north-west sector (4) instead
+    let mut skewed = baseline_nav(NavigatorOptions {
+        deskew: false,
+        ..Default::default()
+    });
+    let d = skewed.step(&scan, &st);
+    assert!(d.raw_sectors[4] < 2.1, "{:?}", d.raw_sectors);
+    assert_eq!(d.raw_sectors[3], 5.0);
 }

@@ -69,7 +69,8 @@ impl ReactiveBaseline {
     /// The rule, as a pure function of the observation.
     pub fn choose(&self, obs: &Observation) -> Action {
         let target = obs.target_bearing();
-        let off = |a: Action| wrap_pi(a.bearing() - target).abs();
+        let offs = Action::ALL.map(|a| wrap_pi(a.bearing() - target).abs());
+        let off = |a: Action| offs[a.index()];
         let d = &obs.sectors;
         // (angle off target, -distance, index): lexicographic minimum.
         let free_best = Action::ALL
