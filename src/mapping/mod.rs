@@ -1,8 +1,13 @@
-//! Occupancy mapping: map files (ROS `map_server` PGM + YAML) now; the log-odds grid, the
-//! multi-resolution map, the Hector-style scan matcher and the mapper follow.
+//! Occupancy mapping: map files (ROS `map_server` PGM + YAML), the log-odds grid, the
+//! multi-resolution map, the Hector-style Gauss-Newton scan matcher, the mapper, and the tools
+//! to run it on CARMEN logs and score it with the Kuemmerle relations metric.
 //!
-//! Everything here is pure synchronous Rust except [`map_file`], whose job is file I/O.
+//! Everything here is pure synchronous Rust except [`map_file`], [`clf`], [`eval`] readers and
+//! [`bench`], whose job is file I/O (and, in `bench`, timing the run).
 
+pub mod grid;
 pub mod map_file;
+pub mod matcher;
+pub mod pyramid;
 
 pub use map_file::{Cell, MapFileError, MapImage, load_map, save_map};

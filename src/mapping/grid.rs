@@ -1,0 +1,376 @@
+//! Log-odds occupancy grid with Hector's update rules and its bilinear map access.
+//!
+//! Cell values are `f32` log-odds, 0 for never seen (probability 0.5). A scan update walks each
+//! beam with Bresenham's line, lowering the cells it crosses by the free increment and raising
+//! the end cell by the occupied increment; a cell is updated at most once per scan, and an
+//! occupied hit overrides a free pass of the same scan (Hector's update-index trick).
+//!
+//! Continuous map coordinates put each cell's value at its centre: world point `p` has map
+//! coordinates `(p - origin) / resolution - 0.5`, so bilinear interpolation between the four
+//! nearest cell centres gives Hector's smooth map function `M(P)` and its gradient.
+
+use super::map_file::{Cell, MapImage};
+use nalgebra::Vector2;
+
+/// Log-odds of a probability.
+pub fn log_odds(p: f64) -> f32 {
+    (p / (1.0 - p)).ln() as f32
+}
+
+/// Probability of a log-odds value.
+pub fn probability(l: f32) -> f32 {
+    1.0 - 1.0 / (1.0 + l.exp())
+}
+
+/// How scans change the grid.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct UpdateOptions {
+    /// Probability a beam crossing a cell implies (Hector `update_factor_free`), in (0, 0.5).
+    pub update_factor_free: f64,
+    /// Probability a beam ending in a cell implies (Hector `update_factor_occupied`), in (0.5, 1).
+    pub update_factor_occupied: f64,
+    /// Lowest log-odds a cell can reach (negative; clamping keeps cells able to change back).
+    pub log_odds_min: f32,
+    /// Highest log-odds a cell can reach (positive).
+    pub log_odds_max: f32,
+}
+
+impl Default for UpdateOptions {
+    fn default() -> Self {
+        UpdateOptions {
+            update_factor_free: 0.4,
+            update_factor_occupied: 0.9,
+            log_odds_min: -20.0,
+            log_odds_max: 20.0,
+        }
+    }
+}
+
+/// A fixed-size log-odds occupancy grid.
+#[derive(Clone, Debug)]
+pub struct OccupancyGrid {
+    width: u32,
+    height: u32,
+    resolution: f64,
+    origin: Vector2<f64>,
+    cells: Vec<f32>,
+    /// Per cell: the update index it was last touched with (Hector's trick).
+    marks: Vec<u32>,
+    update_index: u32,
+    free_inc: f32,
+    occ_inc: f32,
+    opts: UpdateOptions,
+}
+
+/// Occupancy probability and its gradient (per metre, world axes) at a point.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct MapSample {
+    /// Interpolated occupancy probability, 0..1.
+    pub value: f64,
+    /// d value / d x and d value / d y, per metre.
+    pub gradient: Vector2<f64>,
+}
+
+impl OccupancyGrid {
+    /// A grid of `width` x `height` cells of `resolution` m; `origin` is the world position of
+    /// the lower-left corner of cell (0, 0).
+    pub fn new(
+        width: u32,
+        height: u32,
+        resolution: f64,
+        origin: Vector2<f64>,
+        opts: UpdateOptions,
+    ) -> Self {
+        let n = width as usize * height as usize;
+        OccupancyGrid {
+            width,
+            height,
+            resolution,
+            origin,
+            cells: vec![0.0; n],
+            marks: vec![0; n],
+            update_index: 0,
+            free_inc: log_odds(opts.update_factor_free),
+            occ_inc: log_odds(opts.update_factor_occupied),
+            opts,
+        }
+    }
+
+    /// Cells per row.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Rows.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Metres per cell.
+    pub fn resolution(&self) -> f64 {
+        self.resolution
+    }
+
+    /// World position of the lower-left corner of cell (0, 0).
+    pub fn origin(&self) -> Vector2<f64> {
+        self.origin
+    }
+
+    /// Log-odds of cell `(ix, iy)`; `None` outside the grid.
+    pub fn log_odds_at(&self, ix: i64, iy: i64) -> Option<f32> {
+        self.index(ix, iy).map(|i| self.cells[i])
+    }
+
+    fn index(&self, ix: i64, iy: i64) -> Option<usize> {
+        if ix < 0 || iy < 0 || ix >= self.width as i64 || iy >= self.height as i64 {
+            None
+        } else {
+            Some(iy as usize * self.width as usize + ix as usize)
+        }
+    }
+
+    /// The cell containing world point `p` (may be outside the grid).
+    pub fn world_to_cell(&self, p: Vector2<f64>) -> (i64, i64) {
+        let m = (p - self.origin) / self.resolution;
+        (m.x.floor() as i64, m.y.floor() as i64)
+    }
+
+    /// Probability of the cell at `(ix, iy)`, 0.5 outside the grid (unknown).
+    fn prob_cell(&self, ix: i64, iy: i64) -> f64 {
+        self.index(ix, iy)
+            .map_or(0.5, |i| probability(self.cells[i]) as f64)
+    }
+
+    /// Bilinearly interpolated occupancy probability and gradient at world point `p`
+    /// (Kohlbrecher et al. 2011, Eq. 4-6).
+    pub fn sample(&self, p: Vector2<f64>) -> MapSample {
+        let m = (p - self.origin) / self.resolution - Vector2::new(0.5, 0.5);
+        let x0 = m.x.floor();
+        let y0 = m.y.floor();
+        let fx = m.x - x0;
+        let fy = m.y - y0;
+        let (ix, iy) = (x0 as i64, y0 as i64);
+        let m00 = self.prob_cell(ix, iy);
+        let m10 = self.prob_cell(ix + 1, iy);
+        let m01 = self.prob_cell(ix, iy + 1);
+        let m11 = self.prob_cell(ix + 1, iy + 1);
+        let value = (1.0 - fy) * ((1.0 - fx) * m00 + fx * m10) + fy * ((1.0 - fx) * m01 + fx * m11);
+        let dx = (1.0 - fy) * (m10 - m00) + fy * (m11 - m01);
+        let dy = (1.0 - fx) * (m01 - m00) + fx * (m11 - m10);
+        MapSample {
+            value,
+            gradient: Vector2::new(dx, dy) / self.resolution,
+        }
+    }
+
+    /// Integrates one scan: `origin` is the sensor position and `endpoints` the beam end points,
+    /// both in world metres. Beams whose ends leave the grid are clipped (free cells only).
+    pub fn insert_scan(&mut self, origin: Vector2<f64>, endpoints: &[Vector2<f64>]) {
+        // Fresh marks for this scan: free = base + 1, occupied = base + 2.
+        if self.update_index > u32::MAX - 4 {
+            self.marks.iter_mut().for_each(|m| *m = 0);
+            self.update_index = 0;
+        }
+        let mark_free = self.update_index + 1;
+        let mark_occ = self.update_index + 2;
+        self.update_index += 3;
+        let start = self.world_to_cell(origin);
+        for &e in endpoints {
+            let end = self.world_to_cell(e);
+            self.trace_free(start, end, mark_free);
+            if let Some(i) = self.index(end.0, end.1) {
+                let mk = self.marks[i];
+                if mk < mark_occ {
+                    if mk == mark_free {
+                        // Undo this scan's free pass: the hit wins.
+                        self.cells[i] -= self.free_inc;
+                    }
+                    self.cells[i] = (self.cells[i] + self.occ_inc).min(self.opts.log_odds_max);
+                    self.marks[i] = mark_occ;
+                }
+            }
+        }
+    }
+
+    /// Marks the cells from `a` up to (not including) `b` free.
+    fn trace_free(&mut self, a: (i64, i64), b: (i64, i64), mark_free: u32) {
+        let (mut x, mut y) = a;
+        let dx = (b.0 - a.0).abs();
+        let dy = -(b.1 - a.1).abs();
+        let sx = if a.0 < b.0 { 1 } else { -1 };
+        let sy = if a.1 < b.1 { 1 } else { -1 };
+        let mut err = dx + dy;
+        let w = self.width as i64;
+        let h = self.height as i64;
+        while (x, y) != b {
+            if x >= 0 && y >= 0 && x < w && y < h {
+                let i = y as usize * self.width as usize + x as usize;
+                // Marks of earlier scans are all below this scan's free mark.
+                if self.marks[i] < mark_free {
+                    self.cells[i] = (self.cells[i] + self.free_inc).max(self.opts.log_odds_min);
+                    self.marks[i] = mark_free;
+                }
+            }
+            let e2 = 2 * err;
+            if e2 >= dy {
+                err += dy;
+                x += sx;
+            }
+            if e2 <= dx {
+                err += dx;
+                y += sy;
+            }
+        }
+    }
+
+    /// The grid as a three-state map: probability above 0.65 occupied, below 0.196 free (the
+    /// `map_server` thresholds), otherwise unknown.
+    pub fn to_map_image(&self) -> MapImage {
+        let occ = log_odds(0.65);
+        let free = log_odds(0.196);
+        MapImage {
+            width: self.width,
+            height: self.height,
+            resolution: self.resolution,
+            origin: [self.origin.x, self.origin.y, 0.0],
+            cells: self
+                .cells
+                .iter()
+                .map(|&l| {
+                    if l > occ {
+                        Cell::Occupied
+                    } else if l < free {
+                        Cell::Free
+                    } else {
+                        Cell::Unknown
+                    }
+                })
+                .collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid() -> OccupancyGrid {
+        OccupancyGrid::new(
+            100,
+            100,
+            0.1,
+            Vector2::new(-5.0, -5.0),
+            UpdateOptions::default(),
+        )
+    }
+
+    #[test]
+    fn log_odds_increments_match_hector_factors() {
+        assert!((log_odds(0.4) - (0.4f32 / 0.6).ln()).abs() < 1e-6);
+        assert!((log_odds(0.9) - 9f32.ln()).abs() < 1e-6);
+        assert!((probability(log_odds(0.9)) - 0.9).abs() < 1e-6);
+        assert_eq!(probability(0.0), 0.5);
+    }
+
+    #[test]
+    fn beam_clears_and_hits() {
+        let mut g = grid();
+        g.insert_scan(Vector2::new(0.05, 0.05), &[Vector2::new(1.05, 0.05)]);
+        let (ex, ey) = g.world_to_cell(Vector2::new(1.05, 0.05));
+        assert_eq!((ex, ey), (60, 50));
+        assert!((g.log_odds_at(60, 50).unwrap() - log_odds(0.9)).abs() < 1e-6);
+        for x in 50..60 {
+            assert!(
+                (g.log_odds_at(x, 50).unwrap() - log_odds(0.4)).abs() < 1e-6,
+                "{x}"
+            );
+        }
+        assert_eq!(g.log_odds_at(61, 50), Some(0.0));
+        assert_eq!(g.log_odds_at(55, 51), Some(0.0));
+    }
+
+    #[test]
+    fn once_per_scan_and_hit_wins() {
+        let mut g = grid();
+        // Two beams: one passes through (55, 50), another ends there.
+        g.insert_scan(
+            Vector2::new(0.05, 0.05),
+            &[
+                Vector2::new(1.05, 0.05),
+                Vector2::new(0.55, 0.05),
+                Vector2::new(1.05, 0.05),
+            ],
+        );
+        assert!((g.log_odds_at(55, 50).unwrap() - log_odds(0.9)).abs() < 1e-6);
+        assert!((g.log_odds_at(60, 50).unwrap() - log_odds(0.9)).abs() < 1e-6);
+        assert!((g.log_odds_at(52, 50).unwrap() - log_odds(0.4)).abs() < 1e-6);
+        // A later scan that passes through the wall lowers it again.
+        g.insert_scan(Vector2::new(0.05, 0.05), &[Vector2::new(2.05, 0.05)]);
+        let l = g.log_odds_at(55, 50).unwrap();
+        assert!((l - log_odds(0.9) - log_odds(0.4)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn clamping() {
+        let mut g = grid();
+        for _ in 0..100 {
+            g.insert_scan(Vector2::new(0.05, 0.05), &[Vector2::new(1.05, 0.05)]);
+        }
+        assert_eq!(g.log_odds_at(60, 50), Some(20.0));
+        assert_eq!(g.log_odds_at(55, 50), Some(-20.0));
+    }
+
+    #[test]
+    fn bilinear_value_and_gradient() {
+        let mut g = grid();
+        // A wall column at ix = 60 hit many times: probability ~1 there, 0.5 elsewhere.
+        for _ in 0..20 {
+            let ends: Vec<_> = (40..60)
+                .map(|iy| Vector2::new(1.05, iy as f64 * 0.1 - 5.0 + 0.05))
+                .collect();
+            g.insert_scan(Vector2::new(1.05 + 2.0, 0.05), &ends);
+        }
+        let centre = g.sample(Vector2::new(1.05, 0.05));
+        assert!(centre.value > 0.99, "{centre:?}");
+        // Halfway between the wall centre and its free neighbour to the left.
+        let half = g.sample(Vector2::new(1.0, 0.05));
+        let left = probability(g.log_odds_at(59, 50).unwrap()) as f64;
+        let wall = probability(g.log_odds_at(60, 50).unwrap()) as f64;
+        assert!((half.value - 0.5 * (left + wall)).abs() < 1e-9);
+        assert!((half.gradient.x - (wall - left) / 0.1).abs() < 1e-9);
+        assert!(half.gradient.y.abs() < 1e-9);
+        // Finite differences agree with the analytic gradient inside a cell.
+        let p = Vector2::new(0.97, 0.02);
+        let s = g.sample(p);
+        let h = 1e-6;
+        let gx = (g.sample(p + Vector2::new(h, 0.0)).value
+            - g.sample(p - Vector2::new(h, 0.0)).value)
+            / (2.0 * h);
+        let gy = (g.sample(p + Vector2::new(0.0, h)).value
+            - g.sample(p - Vector2::new(0.0, h)).value)
+            / (2.0 * h);
+        assert!((gx - s.gradient.x).abs() < 1e-5 && (gy - s.gradient.y).abs() < 1e-5);
+        // Outside the grid: unknown, flat.
+        let out = g.sample(Vector2::new(50.0, 50.0));
+        assert_eq!(out.value, 0.5);
+        assert_eq!(out.gradient, Vector2::zeros());
+    }
+
+    #[test]
+    fn converts_to_map_image() {
+        let mut g = grid();
+        // Four free passes: log-odds -1.62, p = 0.165 < 0.196 (three leave p = 0.23: unknown).
+        for _ in 0..4 {
+            g.insert_scan(Vector2::new(0.05, 0.05), &[Vector2::new(1.05, 0.05)]);
+        }
+        let m = g.to_map_image();
+        assert_eq!((m.width, m.height, m.resolution), (100, 100, 0.1));
+        assert_eq!(m.origin, [-5.0, -5.0, 0.0]);
+        assert_eq!(m.get(60, 50), Some(Cell::Occupied));
+        assert_eq!(m.get(55, 50), Some(Cell::Free));
+        assert_eq!(m.get(55, 51), Some(Cell::Unknown));
+        // The same cell through world coordinates.
+        assert_eq!(m.world_to_cell(1.05, 0.05), Some((60, 50)));
+    }
+}

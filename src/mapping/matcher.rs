@@ -1,0 +1,380 @@
+//! Gauss-Newton scan matching on the bilinearly interpolated map (Kohlbrecher et al. 2011,
+//! "A flexible and scalable SLAM system with full 3D motion estimation", Sec. IV-B).
+//!
+//! Minimises `sum_i (1 - M(S_i(xi)))^2` over the pose `xi = (x, y, yaw)`, where `S_i` is scan
+//! point `i` moved into the world by `xi` and `M` the interpolated occupancy probability. Each
+//! iteration solves `(H + W) dxi = b + W (xi0 - xi)`, where `H = sum J^T J`, `b = sum J^T r`; the
+//! small prior `W` toward the initial guess is our addition: it keeps the solution where it was
+//! along directions the scan cannot see (a featureless corridor), where plain Gauss-Newton would
+//! invert a singular Hessian. Levels are matched coarse to fine.
+
+use super::grid::OccupancyGrid;
+use super::pyramid::MapPyramid;
+use crate::msg::Pose2;
+use nalgebra::{Matrix3, Vector2, Vector3};
+
+/// Scan matcher settings.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MatcherOptions {
+    /// Gauss-Newton iterations on every level but the finest (Hector: 3), 1-50.
+    pub iterations_coarse: u32,
+    /// Gauss-Newton iterations on the finest level (Hector: 5), 1-50.
+    pub iterations_fine: u32,
+    /// Largest yaw change per iteration, radians (Hector: 0.2), > 0.
+    pub max_angle_step_rad: f64,
+    /// Largest translation change per iteration, metres, > 0.
+    pub max_translation_step_m: f64,
+    /// Prior weight toward the initial guess on x and y, per scan point, 1/m^2, >= 0.
+    pub prior_weight_translation: f64,
+    /// Prior weight toward the initial guess on yaw, per scan point, 1/rad^2, >= 0.
+    pub prior_weight_rotation: f64,
+}
+
+impl Default for MatcherOptions {
+    fn default() -> Self {
+        MatcherOptions {
+            iterations_coarse: 3,
+            iterations_fine: 5,
+            max_angle_step_rad: 0.2,
+            max_translation_step_m: 0.5,
+            prior_weight_translation: 1.0,
+            prior_weight_rotation: 1.0,
+        }
+    }
+}
+
+/// The outcome of matching one scan.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct MatchResult {
+    /// The matched pose.
+    pub pose: Pose2,
+    /// `sum J^T J` of the data term at the final pose on the finest level (world units: m, rad).
+    /// Small eigenvalues flag directions the scan does not constrain.
+    pub hessian: Matrix3<f64>,
+    /// Pose covariance estimate: the inverse of the (prior-regularised) Hessian scaled by the
+    /// mean squared residual.
+    pub covariance: Matrix3<f64>,
+    /// Mean interpolated occupancy probability at the matched scan points, 0..1 (1: every point
+    /// on a certain wall).
+    pub score: f64,
+}
+
+fn to_vec(p: Pose2) -> Vector3<f64> {
+    Vector3::new(p.x, p.y, p.yaw)
+}
+
+fn wrap(a: f64) -> f64 {
+    let t = std::f64::consts::TAU;
+    let r = a.rem_euclid(t);
+    if r > std::f64::consts::PI { r - t } else { r }
+}
+
+/// Data-term Hessian, gradient and residual statistics at `xi`.
+fn linearise(
+    grid: &OccupancyGrid,
+    points: &[Vector2<f64>],
+    xi: Vector3<f64>,
+) -> (Matrix3<f64>, Vector3<f64>, f64, f64) {
+    let (s, c) = xi.z.sin_cos();
+    let t = Vector2::new(xi.x, xi.y);
+    let mut h = Matrix3::zeros();
+    let mut b = Vector3::zeros();
+    let mut sum_r2 = 0.0;
+    let mut sum_m = 0.0;
+    for p in points {
+        let w = Vector2::new(c * p.x - s * p.y, s * p.x + c * p.y) + t;
+        let m = grid.sample(w);
+        let r = 1.0 - m.value;
+        let g = m.gradient;
+        let dyaw = g.x * (-s * p.x - c * p.y) + g.y * (c * p.x - s * p.y);
+        let j = Vector3::new(g.x, g.y, dyaw);
+        h += j * j.transpose();
+        b += j * r;
+        sum_r2 += r * r;
+        sum_m += m.value;
+    }
+    (h, b, sum_r2, sum_m)
+}
+
+/// Runs `iterations` Gauss-Newton steps on one grid from `guess`, pulled toward `prior`.
+pub fn match_level(
+    grid: &OccupancyGrid,
+    points: &[Vector2<f64>],
+    guess: Pose2,
+    prior: Pose2,
+    iterations: u32,
+    opts: &MatcherOptions,
+) -> Pose2 {
+    let n = points.len().max(1) as f64;
+    let w = Matrix3::from_diagonal(&Vector3::new(
+        opts.prior_weight_translation * n,
+        opts.prior_weight_translation * n,
+        opts.prior_weight_rotation * n,
+    ));
+    let xi0 = to_vec(prior);
+    let mut xi = to_vec(guess);
+    for _ in 0..iterations {
+        let (h, b, _, _) = linearise(grid, points, xi);
+        let mut diff = xi0 - xi;
+        diff.z = wrap(diff.z);
+        let a = h + w;
+        let rhs = b + w * diff;
+        let Some(mut d) = a.try_inverse().map(|inv| inv * rhs) else {
+            break;
+        };
+        if !d.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        d.z = d.z.clamp(-opts.max_angle_step_rad, opts.max_angle_step_rad);
+        let dt = (d.x * d.x + d.y * d.y).sqrt();
+        if dt > opts.max_translation_step_m {
+            let k = opts.max_translation_step_m / dt;
+            d.x *= k;
+            d.y *= k;
+        }
+        xi += d;
+    }
+    Pose2 {
+        x: xi.x,
+        y: xi.y,
+        yaw: wrap(xi.z),
+    }
+}
+
+/// Matches `points` (robot frame, metres) against the pyramid, coarse to fine, from `guess`.
+pub fn match_scan(
+    pyramid: &MapPyramid,
+    points: &[Vector2<f64>],
+    guess: Pose2,
+    opts: &MatcherOptions,
+) -> MatchResult {
+    let mut pose = guess;
+    for (i, grid) in pyramid.levels().iter().enumerate().rev() {
+        let it = if i == 0 {
+            opts.iterations_fine
+        } else {
+            opts.iterations_coarse
+        };
+        pose = match_level(grid, points, pose, guess, it, opts);
+    }
+    let n = points.len().max(1) as f64;
+    let (h, _, sum_r2, sum_m) = linearise(pyramid.finest(), points, to_vec(pose));
+    let w = Matrix3::from_diagonal(&Vector3::new(
+        opts.prior_weight_translation * n,
+        opts.prior_weight_translation * n,
+        opts.prior_weight_rotation * n,
+    ));
+    let covariance = (h + w)
+        .try_inverse()
+        .map_or(Matrix3::from_diagonal_element(f64::INFINITY), |inv| {
+            inv * (sum_r2 / n)
+        });
+    MatchResult {
+        pose,
+        hessian: h,
+        covariance,
+        score: sum_m / n,
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::mapping::grid::UpdateOptions;
+
+    /// Wall segments of a synthetic world.
+    pub(crate) type Segments = Vec<(Vector2<f64>, Vector2<f64>)>;
+
+    /// An 8 m x 6 m room with an off-centre pillar and a wall stub (no symmetry).
+    pub(crate) fn room() -> Segments {
+        let v = Vector2::new;
+        let mut s = vec![
+            (v(-4.0, -3.0), v(4.0, -3.0)),
+            (v(4.0, -3.0), v(4.0, 3.0)),
+            (v(4.0, 3.0), v(-4.0, 3.0)),
+            (v(-4.0, 3.0), v(-4.0, -3.0)),
+            (v(-4.0, 1.0), v(-2.5, 1.0)),
+        ];
+        let (a, b, c, d) = (v(1.5, 0.8), v(2.1, 0.8), v(2.1, 1.6), v(1.5, 1.6));
+        s.extend([(a, b), (b, c), (c, d), (d, a)]);
+        // Walls through cell centres of a 0.05 m grid centred on 0: a wall on a cell border
+        // would be drawn half a cell to one side or the other depending on rounding.
+        let shift = v(0.025, 0.025);
+        s.into_iter().map(|(p, q)| (p + shift, q + shift)).collect()
+    }
+
+    /// Ray-casts `beams` beams over 360 degrees from `pose`; returns robot-frame end points.
+    pub(crate) fn cast(world: &Segments, pose: Pose2, beams: usize, max: f64) -> Vec<Vector2<f64>> {
+        let o = Vector2::new(pose.x, pose.y);
+        let mut out = Vec::new();
+        for k in 0..beams {
+            let a = k as f64 / beams as f64 * std::f64::consts::TAU;
+            let d = Vector2::new((pose.yaw + a).cos(), (pose.yaw + a).sin());
+            let mut best = f64::INFINITY;
+            for (p, q) in world {
+                let e = q - p;
+                let den = d.x * (-e.y) - d.y * (-e.x);
+                if den.abs() < 1e-12 {
+                    continue;
+                }
+                let w = p - o;
+                let t = (w.x * (-e.y) - w.y * (-e.x)) / den;
+                let u = (d.x * w.y - d.y * w.x) / den;
+                if t > 0.0 && (0.0..=1.0).contains(&u) && t < best {
+                    best = t;
+                }
+            }
+            if best < max {
+                out.push(Vector2::new(a.cos() * best, a.sin() * best));
+            }
+        }
+        out
+    }
+
+    pub(crate) fn to_world(pose: Pose2, pts: &[Vector2<f64>]) -> Vec<Vector2<f64>> {
+        let (s, c) = pose.yaw.sin_cos();
+        pts.iter()
+            .map(|p| Vector2::new(pose.x + c * p.x - s * p.y, pose.y + s * p.x + c * p.y))
+            .collect()
+    }
+
+    fn room_map() -> MapPyramid {
+        let world = room();
+        let mut pyr = MapPyramid::new(256, 0.05, Vector2::zeros(), 3, UpdateOptions::default());
+        for pose in [
+            Pose2 {
+                x: 0.0,
+                y: 0.0,
+                yaw: 0.0,
+            },
+            Pose2 {
+                x: -2.0,
+                y: -1.5,
+                yaw: 0.5,
+            },
+            Pose2 {
+                x: 2.5,
+                y: -1.0,
+                yaw: -0.3,
+            },
+            Pose2 {
+                x: 0.5,
+                y: 2.0,
+                yaw: 1.0,
+            },
+        ] {
+            let pts = cast(&world, pose, 360, 20.0);
+            for _ in 0..3 {
+                pyr.insert_scan(Vector2::new(pose.x, pose.y), &to_world(pose, &pts));
+            }
+        }
+        pyr
+    }
+
+    #[test]
+    fn converges_from_known_offsets() {
+        let pyr = room_map();
+        let world = room();
+        let truth = Pose2 {
+            x: 0.7,
+            y: -0.4,
+            yaw: 0.25,
+        };
+        let scan = cast(&world, truth, 360, 20.0);
+        for (dx, dy, dyaw) in [
+            (0.15, -0.1, 0.08),
+            (-0.25, 0.2, -0.1),
+            (0.3, 0.0, 0.0),
+            (0.0, 0.0, 0.15),
+        ] {
+            let guess = Pose2 {
+                x: truth.x + dx,
+                y: truth.y + dy,
+                yaw: truth.yaw + dyaw,
+            };
+            let r = match_scan(&pyr, &scan, guess, &MatcherOptions::default());
+            let et = ((r.pose.x - truth.x).powi(2) + (r.pose.y - truth.y).powi(2)).sqrt();
+            let er = wrap(r.pose.yaw - truth.yaw).abs();
+            assert!(et < 0.02 && er < 0.01, "offset ({dx}, {dy}, {dyaw}): {r:?}");
+            assert!(r.score > 0.8, "{r:?}");
+            assert!(r.covariance[(0, 0)] < 1e-3, "{r:?}");
+        }
+        // Zero iterations leave the guess alone.
+        let same = match_level(
+            pyr.finest(),
+            &scan,
+            truth,
+            truth,
+            0,
+            &MatcherOptions::default(),
+        );
+        assert_eq!(same, truth);
+    }
+
+    #[test]
+    fn angle_step_is_capped() {
+        let pyr = room_map();
+        let truth = Pose2 {
+            x: 0.0,
+            y: 0.0,
+            yaw: 0.0,
+        };
+        let scan = cast(&room(), truth, 360, 20.0);
+        let guess = Pose2 { yaw: 0.6, ..truth };
+        let opts = MatcherOptions {
+            prior_weight_rotation: 0.0,
+            prior_weight_translation: 0.0,
+            ..Default::default()
+        };
+        for grid in pyr.levels() {
+            let one = match_level(grid, &scan, guess, guess, 1, &opts);
+            assert!((one.yaw - guess.yaw).abs() <= 0.2 + 1e-12, "{one:?}");
+        }
+        let capped = MatcherOptions {
+            max_angle_step_rad: 0.05,
+            ..opts
+        };
+        let r = match_level(&pyr.levels()[2], &scan, guess, guess, 3, &capped);
+        assert!((r.yaw - guess.yaw).abs() <= 0.15 + 1e-12, "{r:?}");
+    }
+
+    #[test]
+    fn featureless_corridor_does_not_run_away() {
+        let v = Vector2::new;
+        let corridor: Segments = vec![
+            (v(-40.0, -1.0), v(40.0, -1.0)),
+            (v(-40.0, 1.0), v(40.0, 1.0)),
+        ];
+        let mut pyr = MapPyramid::new(512, 0.05, Vector2::zeros(), 3, UpdateOptions::default());
+        for x in [-3.0, 0.0, 3.0] {
+            let pose = Pose2 {
+                x,
+                y: 0.0,
+                yaw: 0.0,
+            };
+            let pts = cast(&corridor, pose, 360, 8.0);
+            for _ in 0..3 {
+                pyr.insert_scan(v(pose.x, pose.y), &to_world(pose, &pts));
+            }
+        }
+        let truth = Pose2 {
+            x: 0.4,
+            y: 0.1,
+            yaw: 0.02,
+        };
+        let scan = cast(&corridor, truth, 360, 8.0);
+        let guess = Pose2 {
+            x: 0.0,
+            y: 0.25,
+            yaw: -0.03,
+        };
+        let r = match_scan(&pyr, &scan, guess, &MatcherOptions::default());
+        // Across the corridor and in yaw the scan is informative; along it, stay near the guess.
+        assert!((r.pose.y - truth.y).abs() < 0.03, "{r:?}");
+        assert!(wrap(r.pose.yaw - truth.yaw).abs() < 0.01, "{r:?}");
+        assert!((r.pose.x - guess.x).abs() < 0.2, "{r:?}");
+        // The Hessian says so: x is (nearly) unconstrained compared with y.
+        assert!(r.hessian[(0, 0)] < 0.05 * r.hessian[(1, 1)], "{r:?}");
+    }
+}
