@@ -6,7 +6,8 @@
 //! iteration solves `(H + W) dxi = b + W (xi0 - xi)`, where `H = sum J^T J`, `b = sum J^T r`; the
 //! small prior `W` toward the initial guess is our addition: it keeps the solution where it was
 //! along directions the scan cannot see (a featureless corridor), where plain Gauss-Newton would
-//! invert a singular Hessian. Levels are matched coarse to fine.
+//! invert a singular Hessian. A step is kept only if it lowers the cost (else it is halved, up
+//! to four times), also our addition. Levels are matched coarse to fine.
 
 use super::grid::OccupancyGrid;
 use super::pyramid::MapPyramid;
@@ -114,13 +115,17 @@ pub fn match_level(
     ));
     let xi0 = to_vec(prior);
     let mut xi = to_vec(guess);
+    let prior_cost = |x: &Vector3<f64>| {
+        let mut d = x - xi0;
+        d.z = wrap(d.z);
+        (d.transpose() * w * d)[(0, 0)]
+    };
+    let (mut h, mut b, r2, _) = linearise(grid, points, xi);
+    let mut cost = r2 + prior_cost(&xi);
     for _ in 0..iterations {
-        let (h, b, _, _) = linearise(grid, points, xi);
         let mut diff = xi0 - xi;
         diff.z = wrap(diff.z);
-        let a = h + w;
-        let rhs = b + w * diff;
-        let Some(mut d) = a.try_inverse().map(|inv| inv * rhs) else {
+        let Some(mut d) = (h + w).try_inverse().map(|inv| inv * (b + w * diff)) else {
             break;
         };
         if !d.iter().all(|v| v.is_finite()) {
@@ -133,7 +138,23 @@ pub fn match_level(
             d.x *= k;
             d.y *= k;
         }
-        xi += d;
+        // Accept the step only if it lowers the cost, else halve it: the interpolated map is
+        // piecewise linear with its ridge below 1, where a full Gauss-Newton step overshoots.
+        let mut accepted = false;
+        for _ in 0..4 {
+            let cand = xi + d;
+            let (h2, b2, r2, _) = linearise(grid, points, cand);
+            let c2 = r2 + prior_cost(&cand);
+            if c2 < cost {
+                (xi, h, b, cost) = (cand, h2, b2, c2);
+                accepted = true;
+                break;
+            }
+            d *= 0.5;
+        }
+        if !accepted {
+            break;
+        }
     }
     Pose2 {
         x: xi.x,

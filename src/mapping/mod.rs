@@ -9,5 +9,6 @@ pub mod grid;
 pub mod map_file;
 pub mod matcher;
 pub mod pyramid;
+pub mod slam;
 
 pub use map_file::{Cell, MapFileError, MapImage, load_map, save_map};
