@@ -5,6 +5,8 @@
 //! Everything here is pure synchronous Rust except [`map_file`], [`clf`], [`eval`] readers and
 //! [`bench`], whose job is file I/O (and, in `bench`, timing the run).
 
+pub mod clf;
+pub mod eval;
 pub mod grid;
 pub mod map_file;
 pub mod matcher;
