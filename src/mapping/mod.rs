@@ -5,6 +5,7 @@
 //! Everything here is pure synchronous Rust except [`map_file`], [`clf`], [`eval`] readers and
 //! [`bench`], whose job is file I/O (and, in `bench`, timing the run).
 
+pub mod bench;
 pub mod clf;
 pub mod eval;
 pub mod grid;
@@ -13,4 +14,6 @@ pub mod matcher;
 pub mod pyramid;
 pub mod slam;
 
+pub use bench::{BenchOptions, MappingError, SlamBenchResult, bench_dataset, build_map_from_log};
 pub use map_file::{Cell, MapFileError, MapImage, load_map, save_map};
+pub use slam::{Slam, SlamOptions};

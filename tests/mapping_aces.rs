@@ -1,0 +1,95 @@
+//! Regression of the mapper on real laser data: the ACES log (shared/data/slam), decompressed
+//! with the `bzip2` tool into a temporary folder. Skips with a note when the data or the tool is
+//! absent.
+
+use relax::mapping::bench::{BenchOptions, bench_dataset};
+use std::path::{Path, PathBuf};
+
+fn shared_slam() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    ["../shared/data/slam", "../../shared/data/slam"]
+        .iter()
+        .map(|r| root.join(r))
+        .find(|d| d.join("aces.clf.bz2").is_file())
+}
+
+/// Decompresses `name.clf.bz2` once per test process into the temp folder.
+fn decompressed(dir: &Path, name: &str) -> Option<PathBuf> {
+    let out = std::env::temp_dir().join(format!("relax-{}-{name}.clf", std::process::id()));
+    if out.is_file() {
+        return Some(out);
+    }
+    let src = dir.join(format!("{name}.clf.bz2"));
+    let result = std::process::Command::new("bzip2")
+        .arg("-dc")
+        .arg(&src)
+        .output()
+        .ok()?;
+    if !result.status.success() {
+        println!("skipping: bzip2 -dc {} failed", src.display());
+        return None;
+    }
+    std::fs::write(&out, result.stdout).ok()?;
+    Some(out)
+}
+
+#[test]
+fn aces_first_500_scans() {
+    let Some(dir) = shared_slam() else {
+        println!("skipping: shared/data/slam not found beside the checkout");
+        return;
+    };
+    let Some(clf) = decompressed(&dir, "aces") else {
+        println!("skipping: could not decompress aces.clf.bz2 (is bzip2 installed?)");
+        return;
+    };
+    let opts = BenchOptions {
+        max_scans: Some(500),
+        ..Default::default()
+    };
+    let r = bench_dataset(&clf, &dir.join("aces.relations"), &opts).expect("bench runs");
+    println!(
+        "ACES first 500 scans: {} relations, {:.4} +- {:.4} m, {:.3} +- {:.3} deg",
+        r.relations_used, r.trans_mean_m, r.trans_std_m, r.rot_mean_deg, r.rot_std_deg
+    );
+    assert_eq!(r.scans, 500);
+    assert!(r.relations_used > 50, "{}", r.relations_used);
+    assert!(r.trans_mean_m < 0.10, "{:.4} m", r.trans_mean_m);
+    assert!(r.rot_mean_deg < 1.5, "{:.3} deg", r.rot_mean_deg);
+}
+
+/// The full logs, for the figures in the report: `cargo test --test mapping_aces -- --ignored
+/// --nocapture` (with optimisation: `CARGO_PROFILE_DEV_OPT_LEVEL=3` or `--release`).
+#[test]
+#[ignore]
+fn full_logs_figures() {
+    let Some(dir) = shared_slam() else {
+        println!("skipping: shared/data/slam not found beside the checkout");
+        return;
+    };
+    for name in ["aces", "fr079"] {
+        let Some(clf) = decompressed(&dir, name) else {
+            return;
+        };
+        let r = bench_dataset(
+            &clf,
+            &dir.join(format!("{name}.relations")),
+            &BenchOptions::default(),
+        )
+        .expect("bench runs");
+        println!(
+            "{name}: {} scans, {} relations ({} missing): {:.4} +- {:.4} m, {:.3} +- {:.3} deg; \
+             {:.1} s wall, {:.0} scans/s, realtime x{:.1}",
+            r.scans,
+            r.relations_used,
+            r.relations_missing,
+            r.trans_mean_m,
+            r.trans_std_m,
+            r.rot_mean_deg,
+            r.rot_std_deg,
+            r.wall_s,
+            r.scans_per_s,
+            r.realtime_factor
+        );
+    }
+}
