@@ -67,19 +67,29 @@ fn full_logs_figures() {
         println!("skipping: shared/data/slam not found beside the checkout");
         return;
     };
+    // Optional overrides for tuning: RELAX_SLAM_BENCH='{"slam": {...}}' (BenchOptions as JSON).
+    let opts: BenchOptions = std::env::var("RELAX_SLAM_BENCH")
+        .ok()
+        .map(|j| serde_json::from_str(&j).expect("RELAX_SLAM_BENCH is BenchOptions JSON"))
+        .unwrap_or_default();
     for name in ["aces", "fr079"] {
         let Some(clf) = decompressed(&dir, name) else {
             return;
         };
-        let r = bench_dataset(
-            &clf,
-            &dir.join(format!("{name}.relations")),
-            &BenchOptions::default(),
-        )
-        .expect("bench runs");
+        let r =
+            bench_dataset(&clf, &dir.join(format!("{name}.relations")), &opts).expect("bench runs");
+        if let Ok(dir) = std::env::var("RELAX_SLAM_TRAJ_DIR") {
+            let text: String = r
+                .trajectory
+                .iter()
+                .map(|(t, p)| format!("{t:.6} {} {} {}\n", p.x, p.y, p.yaw))
+                .collect();
+            std::fs::write(Path::new(&dir).join(format!("{name}.traj")), text)
+                .expect("trajectory written");
+        }
         println!(
             "{name}: {} scans, {} relations ({} missing): {:.4} +- {:.4} m, {:.3} +- {:.3} deg; \
-             {:.1} s wall, {:.0} scans/s, realtime x{:.1}",
+             {:.1} s wall, {:.0} scans/s, realtime x{:.1}; local: {:?}",
             r.scans,
             r.relations_used,
             r.relations_missing,
@@ -89,7 +99,8 @@ fn full_logs_figures() {
             r.rot_std_deg,
             r.wall_s,
             r.scans_per_s,
-            r.realtime_factor
+            r.realtime_factor,
+            r.local
         );
     }
 }

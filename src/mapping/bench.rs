@@ -5,7 +5,7 @@
 //! (`std::time::Instant`) to report throughput. The replay itself ([`run_log`]) is pure.
 
 use super::clf::{ClfError, ClfLog, LaserReading, read_clf};
-use super::eval::{EvalError, evaluate, read_relations};
+use super::eval::{EvalError, RelationErrors, evaluate, evaluate_within, read_relations};
 use super::map_file::MapImage;
 use super::slam::{Slam, SlamOptions, compose};
 use crate::msg::Pose2;
@@ -38,6 +38,9 @@ pub struct SlamBenchResult {
     pub relations_used: usize,
     /// Relations without both poses in the replayed part of the log.
     pub relations_missing: usize,
+    /// The same metric over the relations spanning at most [`LOCAL_GAP_S`] seconds (local
+    /// accuracy, free of the drift that only loop closure removes); None if there are none.
+    pub local: Option<RelationErrors>,
     /// Laser readings processed.
     pub scans: usize,
     /// Wall time of the replay (parsing excluded), seconds.
@@ -49,6 +52,9 @@ pub struct SlamBenchResult {
     /// Robot pose per laser reading: (ipc_timestamp s, pose), file order.
     pub trajectory: Vec<(f64, Pose2)>,
 }
+
+/// Largest time gap of a "local" relation, seconds.
+pub const LOCAL_GAP_S: f64 = 10.0;
 
 /// Errors of the log tools.
 #[derive(Debug, thiserror::Error)]
@@ -137,6 +143,7 @@ pub fn bench_dataset(
     let wall_s = t0.elapsed().as_secs_f64().max(1e-9);
     let keyed: Vec<(i64, Pose2)> = traj.iter().map(|&(us, _, p)| (us, p)).collect();
     let e = evaluate(&keyed, &rel)?;
+    let local = evaluate_within(&keyed, &rel, Some((LOCAL_GAP_S * 1e6) as i64)).ok();
     let (first, last) = (
         traj.first().map_or(0.0, |t| t.1),
         traj.last().map_or(0.0, |t| t.1),
@@ -148,6 +155,7 @@ pub fn bench_dataset(
         rot_std_deg: e.rot_std_deg,
         relations_used: e.used,
         relations_missing: e.missing,
+        local,
         scans: traj.len(),
         wall_s,
         scans_per_s: traj.len() as f64 / wall_s,

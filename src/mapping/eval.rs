@@ -132,6 +132,21 @@ pub fn evaluate(
     trajectory: &[(i64, Pose2)],
     relations: &[Relation],
 ) -> Result<RelationErrors, EvalError> {
+    evaluate_within(trajectory, relations, None)
+}
+
+/// Like [`evaluate`], but scores only relations whose stamps are at most `max_gap_us` apart
+/// (None: all). Short-gap relations measure local accuracy (scan matching); long-gap ones
+/// (revisits) also measure drift, which only loop closure removes.
+pub fn evaluate_within(
+    trajectory: &[(i64, Pose2)],
+    relations: &[Relation],
+    max_gap_us: Option<i64>,
+) -> Result<RelationErrors, EvalError> {
+    let relations: Vec<&Relation> = relations
+        .iter()
+        .filter(|r| max_gap_us.is_none_or(|g| (r.t2_us - r.t1_us).abs() <= g))
+        .collect();
     let mut by_stamp: HashMap<i64, Pose2> = HashMap::with_capacity(trajectory.len());
     for &(t, p) in trajectory {
         by_stamp.entry(t).or_insert(p);
@@ -139,7 +154,7 @@ pub fn evaluate(
     let mut et = Vec::new();
     let mut er = Vec::new();
     let mut missing = 0;
-    for r in relations {
+    for r in &relations {
         let (Some(&a), Some(&b)) = (by_stamp.get(&r.t1_us), by_stamp.get(&r.t2_us)) else {
             missing += 1;
             continue;
@@ -234,6 +249,48 @@ mod tests {
             (e.rot_mean_deg - m).abs() < 1e-9 && (e.rot_std_deg - s).abs() < 1e-9,
             "{e:?}"
         );
+    }
+
+    #[test]
+    fn gap_filter() {
+        let traj = vec![
+            (0, Pose2::default()),
+            (
+                1_000_000,
+                Pose2 {
+                    x: 1.0,
+                    ..Default::default()
+                },
+            ),
+            (
+                100_000_000,
+                Pose2 {
+                    x: 3.0,
+                    ..Default::default()
+                },
+            ),
+        ];
+        let rel = [
+            Relation {
+                t1_us: 0,
+                t2_us: 1_000_000,
+                x: 1.0,
+                y: 0.0,
+                yaw: 0.0,
+            },
+            Relation {
+                t1_us: 0,
+                t2_us: 100_000_000,
+                x: 2.0,
+                y: 0.0,
+                yaw: 0.0,
+            },
+        ];
+        let all = evaluate(&traj, &rel).expect("all");
+        assert!((all.trans_mean_m - 0.5).abs() < 1e-12);
+        let local = evaluate_within(&traj, &rel, Some(10_000_000)).expect("local");
+        assert_eq!(local.used, 1);
+        assert!(local.trans_mean_m < 1e-12);
     }
 
     #[test]
