@@ -3,7 +3,7 @@
 //! to run it on CARMEN logs and score it with the Kuemmerle relations metric.
 //!
 //! Everything here is pure synchronous Rust except [`map_file`], [`clf`], [`eval`] readers and
-//! [`bench`], whose job is file I/O (and, in `bench`, timing the run).
+//! [`bench`](mod@bench), whose job is file I/O (and, in `bench`, timing the run).
 
 pub mod bench;
 pub mod clf;
