@@ -78,6 +78,11 @@ fn full_logs_figures() {
         };
         let r =
             bench_dataset(&clf, &dir.join(format!("{name}.relations")), &opts).expect("bench runs");
+        if let Ok(dir) = std::env::var("RELAX_SLAM_MAP_DIR") {
+            let (map, _) = relax::mapping::build_map_from_log(&clf, &opts).expect("map builds");
+            relax::mapping::save_map(Path::new(&dir).join(format!("{name}.yaml")), &map)
+                .expect("map saved");
+        }
         if let Ok(dir) = std::env::var("RELAX_SLAM_TRAJ_DIR") {
             let text: String = r
                 .trajectory
