@@ -19,7 +19,8 @@ pub struct SlamOptions {
     /// Finest cell size, metres (Hector: 0.05), 0.01-1.
     pub resolution_m: f64,
     /// Finest grid side, cells (the map is a square of `cells * resolution_m` metres centred on
-    /// the first pose), 16-16384. Default 2048 (102 m at 0.05 m; 16 MB per grid of f32).
+    /// the first pose), 16-16384. Default 2048 (102 m at 0.05 m); memory is 8 bytes per cell
+    /// (f32 log-odds + u32 update mark), about 45 MB for 2048 cells and 3 levels.
     pub cells: u32,
     /// Pyramid levels, each half the resolution of the one below (Hector: 2-3), 1-6.
     pub levels: usize,
