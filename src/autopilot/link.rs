@@ -1563,8 +1563,10 @@ mod tests {
 
     #[test]
     fn interval_request_refused_is_reported() {
-        let mut opts = LinkOptions::default();
-        opts.message_intervals = vec![MessageInterval { msg_id: 0, hz: 2.0 }];
+        let opts = LinkOptions {
+            message_intervals: vec![MessageInterval { msg_id: 0, hz: 2.0 }],
+            ..LinkOptions::default()
+        };
         let mut link = Link::new(opts);
         link.handle_message(t(0.0), PX4, &px4_heartbeat(0x0304_0000, 29));
         link.handle_timeout(t(0.0));

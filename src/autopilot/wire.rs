@@ -135,6 +135,8 @@ pub struct Deframer {
     stats: WireStats,
 }
 
+// Transient, on the stack only: boxing the message would cost an allocation per frame.
+#[allow(clippy::large_enum_variant)]
 enum Step {
     /// Need more bytes.
     Wait,
@@ -187,62 +189,59 @@ impl Deframer {
     /// The next frame or error, `None` when the buffered bytes hold no complete frame.
     #[allow(clippy::should_implement_trait)] // a fallible pull over pushed input, not an iterator
     pub fn next(&mut self) -> Option<Result<(MavHeader, MavMessage), WireError>> {
-        loop {
-            let rest = &self.buf[self.pos..];
-            let Some(start) = rest.iter().position(|&b| b == STX_V1 || b == STX_V2) else {
-                self.stats.skipped_bytes += rest.len() as u64;
-                self.pos = self.buf.len();
-                return None;
-            };
-            self.stats.skipped_bytes += start as u64;
-            self.pos += start;
-            let limit = match self.boundary {
-                Some(b) if b > self.pos => b,
-                Some(_) => self.buf.len(),
-                None => self.buf.len(),
-            };
-            let avail = &self.buf[self.pos..limit.max(self.pos)];
-            let step = if avail[0] == STX_V2 {
-                Self::try_v2(avail)
-            } else {
-                Self::try_v1(avail)
-            };
-            let at_boundary = self.boundary.is_some_and(|b| b > self.pos);
-            match step {
-                Step::Wait if at_boundary => {
-                    let (have, need) = (avail.len(), Self::announced_len(avail));
-                    self.stats.truncated += 1;
-                    self.reject_start();
-                    return Some(Err(WireError::Truncated { have, need }));
+        let rest = &self.buf[self.pos..];
+        let Some(start) = rest.iter().position(|&b| b == STX_V1 || b == STX_V2) else {
+            self.stats.skipped_bytes += rest.len() as u64;
+            self.pos = self.buf.len();
+            return None;
+        };
+        self.stats.skipped_bytes += start as u64;
+        self.pos += start;
+        let limit = match self.boundary {
+            Some(b) if b > self.pos => b,
+            _ => self.buf.len(),
+        };
+        let avail = &self.buf[self.pos..limit];
+        let step = if avail[0] == STX_V2 {
+            Self::try_v2(avail)
+        } else {
+            Self::try_v1(avail)
+        };
+        let at_boundary = self.boundary.is_some_and(|b| b > self.pos);
+        match step {
+            Step::Wait if at_boundary => {
+                let (have, need) = (avail.len(), Self::announced_len(avail));
+                self.stats.truncated += 1;
+                self.reject_start();
+                Some(Err(WireError::Truncated { have, need }))
+            }
+            Step::Wait => None,
+            Step::Reject(e) => {
+                match e {
+                    WireError::BadCrc { .. } => self.stats.bad_crc += 1,
+                    WireError::UnknownMessage { .. } => self.stats.unknown_id += 1,
+                    WireError::UnsupportedFlags { .. } => self.stats.unsupported_flags += 1,
+                    WireError::Payload { .. } => self.stats.payload_errors += 1,
+                    WireError::Truncated { .. } => self.stats.truncated += 1,
                 }
-                Step::Wait => return None,
-                Step::Reject(e) => {
-                    match e {
-                        WireError::BadCrc { .. } => self.stats.bad_crc += 1,
-                        WireError::UnknownMessage { .. } => self.stats.unknown_id += 1,
-                        WireError::UnsupportedFlags { .. } => self.stats.unsupported_flags += 1,
-                        WireError::Payload { .. } => self.stats.payload_errors += 1,
-                        WireError::Truncated { .. } => self.stats.truncated += 1,
-                    }
-                    self.reject_start();
-                    return Some(Err(e));
+                self.reject_start();
+                Some(Err(e))
+            }
+            Step::BadPayload(len, e) => {
+                self.stats.payload_errors += 1;
+                self.pos += len;
+                Some(Err(e))
+            }
+            Step::Frame(len, header, msg) => {
+                let first = self.buf[self.pos];
+                self.stats.frames += 1;
+                if first == STX_V1 {
+                    self.stats.frames_v1 += 1;
+                } else if self.buf[self.pos + 2] & IFLAG_SIGNED != 0 {
+                    self.stats.signed += 1;
                 }
-                Step::BadPayload(len, e) => {
-                    self.stats.payload_errors += 1;
-                    self.pos += len;
-                    return Some(Err(e));
-                }
-                Step::Frame(len, header, msg) => {
-                    let first = self.buf[self.pos];
-                    self.stats.frames += 1;
-                    if first == STX_V1 {
-                        self.stats.frames_v1 += 1;
-                    } else if self.buf[self.pos + 2] & IFLAG_SIGNED != 0 {
-                        self.stats.signed += 1;
-                    }
-                    self.pos += len;
-                    return Some(Ok((header, msg)));
-                }
+                self.pos += len;
+                Some(Ok((header, msg)))
             }
         }
     }
