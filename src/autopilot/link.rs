@@ -769,7 +769,6 @@ impl Link {
         let home_alt = self.home.map(|(_, a)| a);
         let timeout = Duration::from_secs_f64(self.opts.command_timeout_s.max(0.0));
         let mut i = 0;
-        let mut finished = false;
         while i < self.pending.len() {
             let p = &mut self.pending[i];
             match p.deadline {
@@ -791,7 +790,6 @@ impl Link {
                         let ev = self.result_event(i, CommandOutcome::Timeout);
                         self.events.extend(ev);
                         self.pending.remove(i);
-                        finished = true;
                     }
                 }
                 _ => i += 1,
@@ -799,7 +797,6 @@ impl Link {
         }
         // Queued commands may be waiting for one that just finished; and commands issued before
         // the autopilot was known go out now.
-        let _ = finished;
         self.send_ready_commands(now);
     }
 

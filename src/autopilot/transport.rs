@@ -590,6 +590,45 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn serial_over_a_pseudo_terminal() {
+        use serialport::SerialPort;
+        use std::io::{Read, Write};
+        let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
+        let path = slave.name().expect("slave has a path");
+        let ours = Transport::open(&ConnectionString::Serial {
+            path: path.clone(),
+            baud: 921_600,
+        })
+        .await
+        .expect("open the pty slave");
+        assert!(!ours.is_datagram());
+        let mut frame = Vec::new();
+        let h = MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: 3,
+        };
+        wire::encode(h, &px4_heartbeat(), &mut frame);
+        master.write_all(&frame).expect("write to master");
+        let mut d = Deframer::new();
+        let (hh, _) = wait_for_heartbeat(&ours, &mut d, Duration::from_secs(5))
+            .await
+            .expect("heartbeat over the pty");
+        assert_eq!(hh.sequence, 3);
+        ours.send(b"hello").await.expect("send");
+        let mut buf = [0u8; 5];
+        let got = tokio::task::spawn_blocking(move || {
+            master.set_timeout(Duration::from_secs(5)).expect("timeout");
+            master.read_exact(&mut buf).map(|_| buf)
+        })
+        .await
+        .expect("join")
+        .expect("read from master");
+        assert_eq!(&got, b"hello");
+        drop(slave);
+    }
+
+    #[tokio::test]
     async fn no_heartbeat_error_names_the_connection() {
         let ours = Transport::open(&"udpin:127.0.0.1:0".parse().expect("valid"))
             .await
