@@ -235,3 +235,100 @@ fn real_frames_count_no_errors() {
     assert_eq!(d.stats().errors(), 0);
     assert_eq!(d.stats().skipped_bytes, 0);
 }
+
+/// The composition the daemon uses: Link frames onto bytes, a scripted PX4 deframes them and
+/// answers in bytes, which a Deframer hands back to the Link.
+#[test]
+fn link_talks_to_a_scripted_px4_through_bytes() {
+    use relax::autopilot::{Command, CommandOutcome, Link, LinkEvent, LinkOptions};
+    use relax::time::Timestamp;
+    use std::time::Duration;
+
+    let px4 = MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: 0,
+    };
+    let heartbeat = |armed: bool| {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0x0304_0000,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: MavModeFlag::from_bits_retain(if armed { 157 } else { 29 }),
+            system_status: MavState::MAV_STATE_STANDBY,
+            mavlink_version: 3,
+        })
+    };
+    let mut link = Link::new(LinkOptions::default());
+    let mut to_px4 = Deframer::new();
+    let mut to_link = Deframer::new();
+    let mut armed = false;
+    let mut arm_id = None;
+    let mut events = Vec::new();
+    let mut ours_seen = 0;
+    let mut now = Timestamp::ZERO;
+    while now < Timestamp::from_secs_f64(3.0) {
+        // PX4 side: 1 Hz heartbeat, answer what arrives.
+        let mut reply = Vec::new();
+        if now.as_micros() % 1_000_000 == 0 {
+            encode(px4, &heartbeat(armed), &mut reply);
+        }
+        link.handle_timeout(now);
+        let mut bytes = Vec::new();
+        while link.poll_transmit_frame(&mut bytes) {}
+        to_px4.push_datagram(&bytes);
+        while let Some(r) = to_px4.next() {
+            let (h, m) = r.expect("the link sends valid frames");
+            assert_eq!((h.system_id, h.component_id), (1, 191));
+            match m {
+                MavMessage::HEARTBEAT(hb) => {
+                    assert_eq!(hb.mavtype, MavType::MAV_TYPE_ONBOARD_CONTROLLER);
+                    ours_seen += 1;
+                }
+                MavMessage::COMMAND_LONG(c) => {
+                    if c.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM {
+                        armed = c.param1 == 1.0;
+                    }
+                    let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                        command: c.command,
+                        result: MavResult::MAV_RESULT_ACCEPTED,
+                        progress: 0,
+                        result_param2: 0,
+                        target_system: h.system_id as u8,
+                        target_component: h.component_id,
+                    });
+                    encode(px4, &ack, &mut reply);
+                }
+                _ => {}
+            }
+        }
+        to_link.push_datagram(&reply);
+        while let Some(r) = to_link.next() {
+            let (h, m) = r.expect("valid");
+            link.handle_message(now, h, &m);
+        }
+        while let Some(e) = link.poll_event() {
+            if e == (LinkEvent::Connected {
+                system_id: 1,
+                component_id: 1,
+            }) {
+                arm_id = Some(link.command(now, Command::Arm));
+            }
+            events.push(e);
+        }
+        now += Duration::from_millis(10);
+    }
+    let arm_id = arm_id.expect("connected");
+    assert!(events.contains(&LinkEvent::CommandResult {
+        id: arm_id,
+        command: Command::Arm,
+        result: CommandOutcome::Accepted
+    }));
+    assert!(events.contains(&LinkEvent::ArmedChanged(true)));
+    assert!(link.vehicle().armed);
+    assert!(
+        (3..=5).contains(&ours_seen),
+        "{ours_seen} heartbeats in 3 s"
+    );
+    assert_eq!(to_px4.stats().errors(), 0);
+}
