@@ -270,7 +270,7 @@ fn link_talks_to_a_scripted_px4_through_bytes() {
     while now < Timestamp::from_secs_f64(3.0) {
         // PX4 side: 1 Hz heartbeat, answer what arrives.
         let mut reply = Vec::new();
-        if now.as_micros() % 1_000_000 == 0 {
+        if now.as_micros().is_multiple_of(1_000_000) {
             encode(px4, &heartbeat(armed), &mut reply);
         }
         link.handle_timeout(now);
