@@ -769,7 +769,6 @@ impl Link {
         let home_alt = self.home.map(|(_, a)| a);
         let timeout = Duration::from_secs_f64(self.opts.command_timeout_s.max(0.0));
         let mut i = 0;
-        let mut finished = false;
         while i < self.pending.len() {
             let p = &mut self.pending[i];
             match p.deadline {
@@ -791,7 +790,6 @@ impl Link {
                         let ev = self.result_event(i, CommandOutcome::Timeout);
                         self.events.extend(ev);
                         self.pending.remove(i);
-                        finished = true;
                     }
                 }
                 _ => i += 1,
@@ -799,7 +797,6 @@ impl Link {
         }
         // Queued commands may be waiting for one that just finished; and commands issued before
         // the autopilot was known go out now.
-        let _ = finished;
         self.send_ready_commands(now);
     }
 
@@ -1563,8 +1560,10 @@ mod tests {
 
     #[test]
     fn interval_request_refused_is_reported() {
-        let mut opts = LinkOptions::default();
-        opts.message_intervals = vec![MessageInterval { msg_id: 0, hz: 2.0 }];
+        let opts = LinkOptions {
+            message_intervals: vec![MessageInterval { msg_id: 0, hz: 2.0 }],
+            ..LinkOptions::default()
+        };
         let mut link = Link::new(opts);
         link.handle_message(t(0.0), PX4, &px4_heartbeat(0x0304_0000, 29));
         link.handle_timeout(t(0.0));
