@@ -39,6 +39,13 @@ fn decode_nodes(d: &mut ResponseDecoder) -> Vec<ScanNode> {
 const RESYNC_BUDGET: usize = 8;
 
 proptest! {
+    // Deterministic: a fixed seed, and no regression files written.
+    #![proptest_config(ProptestConfig {
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_0001),
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    })]
+
     #[test]
     fn garbage_never_panics_either_decoder(garbage in prop::collection::vec(any::<u8>(), 0..2000),
                                            split in 1usize..64) {
@@ -70,7 +77,7 @@ proptest! {
         let got = decode_nodes(&mut d);
         // Everything but a bounded prefix of the valid stream comes back, in order.
         let tail = &nodes[RESYNC_BUDGET.min(nodes.len())..];
-        prop_assert!(got.ends_with(tail), "{} of {} nodes recovered", got.len(), nodes.len());
+        prop_assert!(got.ends_with(tail), "{} of {} nodes recovered: {:?}", got.len(), nodes.len(), &got);
     }
 
     #[test]
@@ -154,7 +161,11 @@ fn express_angle_reconstruction_matches_a_known_sweep() {
         let err = (smp.angle_rad as f64 - want).abs();
         let err = err.min(std::f64::consts::TAU - err);
         // Start angles are quantised to 1/64°.
-        assert!(err.to_degrees() < 0.02, "sample {i}: err {}°", err.to_degrees());
+        assert!(
+            err.to_degrees() < 0.02,
+            "sample {i}: err {}°",
+            err.to_degrees()
+        );
     }
     assert_eq!(first.samples.len(), 900);
 }
@@ -212,10 +223,11 @@ impl Lockstep {
         let end = self.now + d;
         self.drain();
         while self.now < end {
-            let next = relax::time::earliest(self.session.poll_timeout(), self.device.poll_timeout())
-                .unwrap_or(end)
-                .min(self.now + Duration::from_millis(1))
-                .max(self.now + Duration::from_micros(1));
+            let next =
+                relax::time::earliest(self.session.poll_timeout(), self.device.poll_timeout())
+                    .unwrap_or(end)
+                    .min(self.now + Duration::from_millis(1))
+                    .max(self.now + Duration::from_micros(1));
             self.now = next.min(end);
             let bytes = self.device.poll_output(self.now, &mut Circle3m);
             let cut = self.cut_until.is_some_and(|u| self.now < u);
@@ -243,9 +255,16 @@ fn check_scans(scans: &[Scan], samples: std::ops::RangeInclusive<usize>) {
             assert!((0.0..std::f32::consts::TAU).contains(&smp.angle_rad));
         }
         // Offsets grow through the revolution, which lasts about 1 / 5.5 s.
-        assert!(s.samples.windows(2).all(|w| w[0].offset_us <= w[1].offset_us));
+        assert!(
+            s.samples
+                .windows(2)
+                .all(|w| w[0].offset_us <= w[1].offset_us)
+        );
         let last = s.samples.last().map_or(0, |x| x.offset_us);
-        assert!((170_000..=190_000).contains(&last), "revolution took {last} µs");
+        assert!(
+            (170_000..=190_000).contains(&last),
+            "revolution took {last} µs"
+        );
     }
     // Revolution rate from the stamps.
     let span = scans.last().unwrap().stamp.secs_since(scans[0].stamp); // len >= 3 checked
@@ -259,11 +278,18 @@ fn lockstep_standard_scan_of_a_3m_circle() {
     l.run_for(Duration::from_secs(3));
     assert_eq!(l.session.status().state, LidarState::Scanning);
     let info = l.session.status().info.expect("GET_INFO answered");
-    assert_eq!((info.model, info.firmware, info.hardware), (0x18, (1, 29), 7));
+    assert_eq!(
+        (info.model, info.firmware, info.hardware),
+        (0x18, (1, 29), 7)
+    );
     // 2000 samples/s at 5.5 Hz: about 364 per revolution.
     check_scans(&l.scans, 355..=372);
     let st = l.session.status().decode;
-    assert_eq!(st.bad_check_bit + st.bad_start_flags + st.junk_bytes, 0, "{st:?}");
+    assert_eq!(
+        st.bad_check_bit + st.bad_start_flags + st.junk_bytes,
+        0,
+        "{st:?}"
+    );
 }
 
 #[test]
@@ -294,7 +320,9 @@ fn lockstep_motor_is_switched_and_spinup_is_waited_for() {
     l.run_for(Duration::from_secs(4));
     // No restart needed: the first-data timeout (3 s) covers the spin-up.
     assert!(
-        !l.events.iter().any(|(_, e)| matches!(e, LidarEvent::Restarting { .. })),
+        !l.events
+            .iter()
+            .any(|(_, e)| matches!(e, LidarEvent::Restarting { .. })),
         "{:?}",
         l.events
     );

@@ -25,6 +25,9 @@
 //! Serial lines drop and corrupt bytes. Both decoders hunt byte by byte: a stream record that
 //! fails its check bit, its S/!S pair or its capsule checksum costs exactly one byte, and the
 //! decoder tries again at the next offset. Every such event is counted in [`DecodeStats`].
+//! A standard node has only two check bits (a misaligned record passes one time in four), so
+//! after a failure the node decoder accepts an alignment only when two consecutive records pass;
+//! once locked, single records are accepted.
 
 use std::collections::VecDeque;
 
@@ -284,16 +287,16 @@ impl RequestDecoder {
             // Payload lengths the protocol allows; anything else is junk, rejected before we
             // wait for a payload that never comes.
             let lens = match command {
-                cmd::EXPRESS_SCAN => 5..=5,
-                cmd::GET_LIDAR_CONF => 4..=64,
-                cmd::SET_MOTOR_PWM => 2..=2,
-                _ => 1..=0,
+                cmd::EXPRESS_SCAN => Some(5..=5),
+                cmd::GET_LIDAR_CONF => Some(4..=64),
+                cmd::SET_MOTOR_PWM => Some(2..=2),
+                _ => None,
             };
-            if lens.is_empty() {
+            let Some(lens) = lens else {
                 self.buf.pop_front();
                 self.stats.bad_requests += 1;
                 continue;
-            }
+            };
             if self.buf.len() < 3 {
                 return;
             }
@@ -706,6 +709,8 @@ pub struct ResponseDecoder {
     state: RxState,
     out: VecDeque<Response>,
     stats: DecodeStats,
+    /// A standard node stream is aligned: the last record passed its checks.
+    node_locked: bool,
 }
 
 impl Default for ResponseDecoder {
@@ -722,6 +727,7 @@ impl ResponseDecoder {
             state: RxState::Descriptor,
             out: VecDeque::new(),
             stats: DecodeStats::default(),
+            node_locked: false,
         }
     }
 
@@ -731,6 +737,7 @@ impl ResponseDecoder {
         self.buf.clear();
         self.out.clear();
         self.state = RxState::Descriptor;
+        self.node_locked = false;
     }
 
     /// Feeds bytes from the wire.
@@ -775,7 +782,8 @@ impl ResponseDecoder {
                     if self.buf.len() < 7 {
                         return;
                     }
-                    let word = u32::from_le_bytes([self.buf[2], self.buf[3], self.buf[4], self.buf[5]]);
+                    let word =
+                        u32::from_le_bytes([self.buf[2], self.buf[3], self.buf[4], self.buf[5]]);
                     let len = word & 0x3FFF_FFFF;
                     let mode = match word >> 30 {
                         0 => Some(SendMode::Single),
@@ -819,7 +827,9 @@ impl ResponseDecoder {
                                 answer::SAMPLE_RATE => {
                                     SampleRate::decode(&p).map(Response::SampleRate)
                                 }
-                                answer::LIDAR_CONF => LidarConf::decode(&p).map(Response::LidarConf),
+                                answer::LIDAR_CONF => {
+                                    LidarConf::decode(&p).map(Response::LidarConf)
+                                }
                                 _ => None,
                             };
                             self.emit(r.unwrap_or(Response::Unknown {
@@ -831,7 +841,34 @@ impl ResponseDecoder {
                             let rec: Vec<u8> = self.buf.range(..len).copied().collect();
                             let r = match (d.data_type, len) {
                                 (answer::MEASUREMENT, NODE_LEN) => {
-                                    ScanNode::decode(&rec, &mut self.stats).map(Response::ScanNode)
+                                    match ScanNode::decode(&rec, &mut self.stats) {
+                                        Some(n) if self.node_locked => Some(Response::ScanNode(n)),
+                                        Some(n) => {
+                                            // Not locked (start or after a bad record): two
+                                            // check bits are weak, so the following record
+                                            // must pass too before we trust this alignment.
+                                            if self.buf.len() < 2 * NODE_LEN {
+                                                return;
+                                            }
+                                            let next: Vec<u8> = self
+                                                .buf
+                                                .range(NODE_LEN..2 * NODE_LEN)
+                                                .copied()
+                                                .collect();
+                                            let mut scratch = DecodeStats::default();
+                                            if ScanNode::decode(&next, &mut scratch).is_some() {
+                                                self.node_locked = true;
+                                                Some(Response::ScanNode(n))
+                                            } else {
+                                                self.stats.junk_bytes += 1;
+                                                None
+                                            }
+                                        }
+                                        None => {
+                                            self.node_locked = false;
+                                            None
+                                        }
+                                    }
                                 }
                                 (answer::CAPSULED, CAPSULE_LEN) => {
                                     ExpressCapsule::decode(&rec, &mut self.stats)
@@ -1052,7 +1089,12 @@ mod tests {
         }
         // A node has only two check bits, so a misaligned decoder may accept a bogus record or
         // two before a check fails and it shifts; here nodes 2-4 are lost, all later ones kept.
-        assert!(got.ends_with(&nodes[5..]), "got {} nodes: {:?}", got.len(), &got[..8]);
+        assert!(
+            got.ends_with(&nodes[5..]),
+            "got {} nodes: {:?}",
+            got.len(),
+            &got[..8]
+        );
         assert!(got.len() <= nodes.len());
         let s = d.stats();
         assert!(s.bad_check_bit + s.bad_start_flags >= 1);

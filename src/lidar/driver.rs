@@ -79,7 +79,11 @@ impl Clock {
 
     /// Now, as a [`Timestamp`] (tokio's clock, so paused test time works too).
     pub fn now(&self) -> Timestamp {
-        Timestamp(tokio::time::Instant::now().duration_since(self.epoch).as_micros() as u64)
+        Timestamp(
+            tokio::time::Instant::now()
+                .duration_since(self.epoch)
+                .as_micros() as u64,
+        )
     }
 
     /// The runtime instant of a [`Timestamp`].
@@ -250,7 +254,8 @@ pub fn open_serial(path: &str, baud: u32) -> Result<(SerialStream, SerialMotor),
     // SAFETY: `into_raw_fd` hands over ownership of a valid, open descriptor; nothing else
     // closes it.
     let fd = unsafe { OwnedFd::from_raw_fd(dup.into_raw_fd()) };
-    let flags = nix::fcntl::fcntl(&fd, nix::fcntl::FcntlArg::F_GETFL).map_err(|e| setup(e.into()))?;
+    let flags =
+        nix::fcntl::fcntl(&fd, nix::fcntl::FcntlArg::F_GETFL).map_err(|e| setup(e.into()))?;
     let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
     nix::fcntl::fcntl(&fd, nix::fcntl::FcntlArg::F_SETFL(flags)).map_err(|e| setup(e.into()))?;
     let fd = register_file(File::from(fd)).map_err(setup)?;
@@ -338,7 +343,10 @@ where
         let deadline = if pending_events.is_empty() {
             deadline
         } else {
-            crate::time::earliest(deadline, Some(clock.now() + std::time::Duration::from_millis(20)))
+            crate::time::earliest(
+                deadline,
+                Some(clock.now() + std::time::Duration::from_millis(20)),
+            )
         };
         tokio::select! {
             _ = &mut shutdown => {
@@ -374,11 +382,15 @@ async fn flush_session<S: AsyncWrite + Unpin, M: MotorControl>(
     while let Some(bytes) = session.poll_transmit() {
         io.write_all(&bytes)
             .await
-            .map_err(|source| LidarError::Io { op: "write", source })?;
+            .map_err(|source| LidarError::Io {
+                op: "write",
+                source,
+            })?;
     }
-    io.flush()
-        .await
-        .map_err(|source| LidarError::Io { op: "write", source })?;
+    io.flush().await.map_err(|source| LidarError::Io {
+        op: "write",
+        source,
+    })?;
     while let Some(on) = session.poll_motor() {
         if let Err(e) = motor.set_motor(on) {
             tracing::warn!("lidar motor {}: {e}", if on { "on" } else { "off" });
@@ -475,7 +487,10 @@ mod tests {
         let scans = collect_scans(&mut rx, 2).await;
         check_circle(&scans);
         let _ = stop_tx.send(());
-        let status = task.await.expect("driver task panicked").expect("driver failed");
+        let status = task
+            .await
+            .expect("driver task panicked")
+            .expect("driver failed");
         assert!(status.scans >= 2);
         assert_eq!(status.info.map(|i| i.model), Some(0x18));
     }

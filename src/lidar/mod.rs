@@ -23,6 +23,9 @@ pub mod scan;
 pub mod session;
 
 pub use codec::{DecodeStats, DeviceInfo, Health, HealthStatus, Request, Response};
-pub use driver::{Clock, LidarError, LidarOutput, MotorControl, SerialMotor};
+pub use driver::{
+    Clock, LidarError, LidarOutput, MotorControl, NoMotor, SerialMotor, SerialStream, open_serial,
+    run,
+};
 pub use scan::ScanAssembler;
 pub use session::{LidarEvent, LidarOptions, LidarSession, LidarState, LidarStatus, ScanMode};

@@ -100,7 +100,11 @@ impl ScanAssembler {
             now,
             node.angle_deg(),
             node.distance_m() as f32,
-            if node.distance_q2 == 0 { 0 } else { node.quality },
+            if node.distance_q2 == 0 {
+                0
+            } else {
+                node.quality
+            },
         );
         done
     }
@@ -112,9 +116,7 @@ impl ScanAssembler {
             // First capsule of a new scan: nothing before it belongs to the same sweep.
             self.reset();
         }
-        let Some((t_prev, prev)) = self.prev_capsule.replace((now, capsule)) else {
-            return None;
-        };
+        let (t_prev, prev) = self.prev_capsule.replace((now, capsule))?;
         let a0 = prev.start_angle_deg();
         let span = (capsule.start_angle_deg() - a0).rem_euclid(360.0);
         if span > MAX_CAPSULE_SPAN_DEG || span == 0.0 {

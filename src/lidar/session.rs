@@ -21,8 +21,8 @@
 //! without a completed revolution the session fails.
 
 use crate::lidar::codec::{
-    DecodeStats, Descriptor, DeviceInfo, Health, HealthStatus, Request, Response,
-    ResponseDecoder, answer,
+    DecodeStats, Descriptor, DeviceInfo, Health, HealthStatus, Request, Response, ResponseDecoder,
+    answer,
 };
 use crate::lidar::scan::ScanAssembler;
 use crate::msg::Scan;
@@ -151,14 +151,29 @@ pub struct LidarStatus {
 enum Phase {
     Idle,
     /// After STOP: wait, discard input.
-    Settling { until: Timestamp },
+    Settling {
+        until: Timestamp,
+    },
     /// After RESET: wait, discard input.
-    Resetting { until: Timestamp },
-    AwaitHealth { deadline: Timestamp, tries: u32 },
-    AwaitInfo { deadline: Timestamp, tries: u32 },
-    AwaitDescriptor { deadline: Timestamp, tries: u32 },
+    Resetting {
+        until: Timestamp,
+    },
+    AwaitHealth {
+        deadline: Timestamp,
+        tries: u32,
+    },
+    AwaitInfo {
+        deadline: Timestamp,
+        tries: u32,
+    },
+    AwaitDescriptor {
+        deadline: Timestamp,
+        tries: u32,
+    },
     /// Streaming; `deadline` is the stall deadline.
-    Scanning { deadline: Timestamp },
+    Scanning {
+        deadline: Timestamp,
+    },
     Failed,
     Stopped,
 }
@@ -367,7 +382,8 @@ impl LidarSession {
                     ScanMode::Express => Descriptor::EXPRESS,
                 };
                 if d == want {
-                    self.events.push_back(LidarEvent::ScanStarted(self.opts.mode));
+                    self.events
+                        .push_back(LidarEvent::ScanStarted(self.opts.mode));
                     self.got_data = false;
                     self.phase = Phase::Scanning {
                         deadline: now + Self::ms(self.opts.first_data_timeout_ms),
@@ -545,6 +561,44 @@ mod tests {
 
     fn events(s: &mut LidarSession) -> Vec<LidarEvent> {
         std::iter::from_fn(|| s.poll_event()).collect()
+    }
+
+    #[test]
+    fn options_parse_from_toml_and_reject_unknown_keys() {
+        let o: LidarOptions =
+            toml::from_str("port = \"/dev/rplidar\"\nmode = \"express\"\nstall_timeout_ms = 500\n")
+                .expect("valid [lidar] section");
+        assert_eq!(o.mode, ScanMode::Express);
+        assert_eq!(o.stall_timeout_ms, 500);
+        assert_eq!(o.baud, 115_200);
+        assert!(toml::from_str::<LidarOptions>("stall_timeout = 5").is_err());
+        assert_eq!(
+            toml::from_str::<LidarOptions>("").ok(),
+            Some(LidarOptions::default())
+        );
+    }
+
+    #[test]
+    fn bytes_during_settle_are_discarded() {
+        let mut s = LidarSession::new(LidarOptions::default());
+        s.start(Timestamp(0));
+        requests(&mut s);
+        // Leftover scan data and a descriptor-looking pair while settling.
+        reply(&mut s, Timestamp(10), |v| {
+            Descriptor::SCAN.encode(v);
+            v.extend_from_slice(&[0x3d, 0x01, 0x00, 0xa0, 0x0f, 0xA5]);
+        });
+        let t = s.poll_timeout().unwrap();
+        s.handle_timeout(t);
+        assert_eq!(requests(&mut s), vec![Request::GetHealth]);
+        reply(&mut s, t, |v| {
+            Health {
+                status: HealthStatus::Good,
+                error_code: 0,
+            }
+            .encode(v)
+        });
+        assert_eq!(requests(&mut s), vec![Request::GetInfo]);
     }
 
     #[test]

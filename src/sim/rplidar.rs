@@ -310,7 +310,11 @@ impl RplidarDevice {
             0x74 => (12u32 << 8).to_le_bytes().to_vec(),
             0x75 => vec![if mode == 1 { 0x82 } else { 0x81 }],
             0x7F => {
-                let mut n = if mode == 1 { b"Express".to_vec() } else { b"Standard".to_vec() };
+                let mut n = if mode == 1 {
+                    b"Express".to_vec()
+                } else {
+                    b"Standard".to_vec()
+                };
                 n.push(0);
                 n
             }
@@ -352,6 +356,8 @@ impl RplidarDevice {
     /// Takes the samples due by `now` and returns the bytes that have left the UART by `now`.
     pub fn poll_output(&mut self, now: Timestamp, source: &mut dyn RangeSource) -> Vec<u8> {
         if self.silent {
+            // The head keeps turning; what it measures is lost.
+            self.skip_samples(now);
             return Vec::new();
         }
         if self.resetting_until.is_some_and(|u| now >= u) {
@@ -368,6 +374,16 @@ impl RplidarDevice {
             self.tx.pop_front();
         }
         out
+    }
+
+    fn skip_samples(&mut self, now: Timestamp) {
+        if let Some(s) = self.scan.as_mut()
+            && now >= s.t0
+        {
+            s.next_k = s.next_k.max((now.0 - s.t0.0) / s.period_us + 1);
+            s.last_angle = None;
+            s.capsule.clear();
+        }
     }
 
     fn take_samples(&mut self, now: Timestamp, source: &mut dyn RangeSource) {
@@ -444,7 +460,8 @@ impl RplidarDevice {
         }
         // The host reconstructs nominal angles from the quantised start angles; sample the world
         // where that reconstruction (minus dθ) points.
-        let nominal = s.capsule_start_q6 as f64 / 64.0 + (head - s.capsule_start_deg).rem_euclid(360.0);
+        let nominal =
+            s.capsule_start_q6 as f64 / 64.0 + (head - s.capsule_start_deg).rem_euclid(360.0);
         let max_q3 = (jitter * 16.0).round().clamp(0.0, 63.0) as u8;
         let dtheta = if max_q3 > 0 {
             self.rng.random_range(0..=max_q3)
