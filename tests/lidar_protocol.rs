@@ -187,6 +187,8 @@ struct Lockstep {
     events: Vec<(Timestamp, LidarEvent)>,
     /// Device output is lost while this is set (a cable pulled).
     cut_until: Option<Timestamp>,
+    /// Longest step between reads (a USB adapter delivers in chunks of its latency timer).
+    step: Duration,
 }
 
 impl Lockstep {
@@ -198,6 +200,7 @@ impl Lockstep {
             scans: Vec::new(),
             events: Vec::new(),
             cut_until: None,
+            step: Duration::from_millis(1),
         };
         l.session.start(l.now);
         l
@@ -218,18 +221,26 @@ impl Lockstep {
         }
     }
 
-    /// Runs for `d`, in steps of at most 1 ms (a serial driver's read granularity).
+    /// Runs for `d`, in steps of at most `self.step` (a serial driver's read granularity).
     fn run_for(&mut self, d: Duration) {
         let end = self.now + d;
+        let mut next_read = self.now;
         self.drain();
         while self.now < end {
-            let next =
-                relax::time::earliest(self.session.poll_timeout(), self.device.poll_timeout())
-                    .unwrap_or(end)
-                    .min(self.now + Duration::from_millis(1))
-                    .max(self.now + Duration::from_micros(1));
+            // The device is driven by time alone; the host reads it every `step`.
+            let next = relax::time::earliest(self.session.poll_timeout(), Some(next_read))
+                .unwrap_or(end)
+                .max(self.now + Duration::from_micros(1));
             self.now = next.min(end);
-            let bytes = self.device.poll_output(self.now, &mut Circle3m);
+            let read_due = self.now >= next_read;
+            if read_due {
+                next_read = self.now + self.step;
+            }
+            let bytes = if read_due {
+                self.device.poll_output(self.now, &mut Circle3m)
+            } else {
+                Vec::new()
+            };
             let cut = self.cut_until.is_some_and(|u| self.now < u);
             if !bytes.is_empty() && !cut {
                 self.session.handle_bytes(self.now, &bytes);
@@ -381,4 +392,20 @@ fn lockstep_cut_cable_resyncs_without_restart_if_short() {
         .cloned()
         .collect();
     check_scans(&late, 355..=372);
+}
+
+#[test]
+fn lockstep_chunked_reads_still_give_smooth_sample_times() {
+    let mut l = Lockstep::new(LidarOptions::default(), DeviceOptions::default());
+    // Reads every 16 ms (the FTDI/CP210x latency timer), each carrying about 32 nodes.
+    l.step = Duration::from_millis(16);
+    l.run_for(Duration::from_secs(4));
+    check_scans(&l.scans[1..], 355..=372);
+    for s in &l.scans[1..] {
+        for w in s.samples.windows(2) {
+            let dt = w[1].offset_us - w[0].offset_us;
+            // 500 µs per sample on the wire; reading in 16 ms chunks must not show through.
+            assert!((300..=800).contains(&dt), "step {dt} µs");
+        }
+    }
 }

@@ -707,7 +707,8 @@ enum RxState {
 pub struct ResponseDecoder {
     buf: VecDeque<u8>,
     state: RxState,
-    out: VecDeque<Response>,
+    /// Decoded responses with the number of bytes that were buffered behind each.
+    out: VecDeque<(Response, usize)>,
     stats: DecodeStats,
     /// A standard node stream is aligned: the last record passed its checks.
     node_locked: bool,
@@ -750,6 +751,13 @@ impl ResponseDecoder {
     /// The next decoded response, if any.
     #[allow(clippy::should_implement_trait)]
     pub fn next(&mut self) -> Option<Response> {
+        self.out.pop_front().map(|(r, _)| r)
+    }
+
+    /// The next decoded response and how many bytes arrived after its last byte (all of them in
+    /// the latest [`ResponseDecoder::push`] if the response ended there): at a known baud rate
+    /// that dates the response more finely than the read that delivered it.
+    pub fn next_with_lag(&mut self) -> Option<(Response, usize)> {
         self.out.pop_front()
     }
 
@@ -768,7 +776,7 @@ impl ResponseDecoder {
 
     fn emit(&mut self, r: Response) {
         self.stats.messages += 1;
-        self.out.push_back(r);
+        self.out.push_back((r, self.buf.len()));
     }
 
     fn parse(&mut self) {

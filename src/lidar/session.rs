@@ -13,7 +13,8 @@
 //! motor on, STOP, settle `settle_ms` (bytes arriving meanwhile are discarded: leftovers of an
 //! earlier scan) -> GET_HEALTH (status Error: RESET, wait `reset_ms`, start over, at most
 //! `max_health_resets` times, then [`LidarEvent::Error`] and [`LidarState::Failed`]) ->
-//! GET_INFO -> SCAN or EXPRESS_SCAN (per [`ScanMode`]) -> wait for the stream descriptor -> the
+//! GET_INFO -> GET_SAMPLERATE (optional: without a reply the A1's 500/250 µs are assumed; the
+//! durations date the records of one read) -> SCAN or EXPRESS_SCAN (per [`ScanMode`]) -> wait for the stream descriptor -> the
 //! first data must come within `first_data_timeout_ms` (the motor spins up) and then data must
 //! keep coming: a gap of `stall_timeout_ms` is a stall. Every reply has `reply_timeout_ms` and
 //! `reply_retries` resends. A stall or an exhausted retry restarts the whole sequence (STOP
@@ -21,8 +22,8 @@
 //! without a completed revolution the session fails.
 
 use crate::lidar::codec::{
-    DecodeStats, Descriptor, DeviceInfo, Health, HealthStatus, Request, Response, ResponseDecoder,
-    answer,
+    CAPSULE_LEN, DecodeStats, Descriptor, DeviceInfo, Health, HealthStatus, NODE_LEN, Request,
+    Response, ResponseDecoder, SampleRate, answer,
 };
 use crate::lidar::scan::ScanAssembler;
 use crate::msg::Scan;
@@ -48,7 +49,8 @@ pub enum ScanMode {
 pub struct LidarOptions {
     /// Serial device, e.g. `/dev/ttyUSB0` or a udev alias (used by the daemon, not the session).
     pub port: String,
-    /// Baud rate; the A1 talks 115200.
+    /// Baud rate (A1: 115200). The session also uses it to date the records of one read by the
+    /// bytes that followed them on the wire.
     pub baud: u32,
     /// `standard` or `express`.
     pub mode: ScanMode,
@@ -166,6 +168,10 @@ enum Phase {
         deadline: Timestamp,
         tries: u32,
     },
+    /// Optional: on timeout the A1 defaults are kept.
+    AwaitSampleRate {
+        deadline: Timestamp,
+    },
     AwaitDescriptor {
         deadline: Timestamp,
         tries: u32,
@@ -197,6 +203,10 @@ pub struct LidarSession {
     scan_count: u64,
     last_scan_at: Option<Timestamp>,
     got_data: bool,
+    /// Arrival time given to the latest decoded record (keeps record times monotonic).
+    last_record_at: Timestamp,
+    /// Sample durations (GET_SAMPLERATE, A1 defaults until answered).
+    sample_rate: SampleRate,
 }
 
 /// Scans kept for a consumer that does not poll; older ones are dropped first.
@@ -222,6 +232,11 @@ impl LidarSession {
             scan_count: 0,
             last_scan_at: None,
             got_data: false,
+            last_record_at: Timestamp::ZERO,
+            sample_rate: SampleRate {
+                standard_us: 500,
+                express_us: 250,
+            },
         }
     }
 
@@ -343,9 +358,27 @@ impl LidarSession {
             _ => {}
         }
         self.decoder.push(bytes);
-        while let Some(r) = self.decoder.next() {
-            self.handle_response(now, r);
+        // One read may carry many records: date each by the stream time of the bytes behind it,
+        // never earlier than the record before it. A stream byte stands for the longer of its
+        // wire time (10 bits at `baud`) and its share of the samples it carries.
+        let wire_us = 10_000_000.0 / self.opts.baud.max(1) as f64;
+        let data_us = match self.opts.mode {
+            ScanMode::Standard => self.sample_rate.standard_us as f64 / NODE_LEN as f64,
+            ScanMode::Express => self.sample_rate.express_us as f64 * 32.0 / CAPSULE_LEN as f64,
+        };
+        let byte_us = if matches!(self.phase, Phase::Scanning { .. }) {
+            wire_us.max(data_us)
+        } else {
+            wire_us
+        };
+        let lag_limit = now.0.saturating_sub(self.last_record_at.0);
+        while let Some((r, behind)) = self.decoder.next_with_lag() {
+            let lag = ((behind as f64 * byte_us) as u64).min(lag_limit);
+            let at = Timestamp(now.0 - lag).max(self.last_record_at);
+            self.last_record_at = at;
+            self.handle_response(at, r);
         }
+        self.last_record_at = now;
     }
 
     fn handle_response(&mut self, now: Timestamp, r: Response) {
@@ -374,6 +407,15 @@ impl LidarSession {
             (Phase::AwaitInfo { .. }, Response::DeviceInfo(i)) => {
                 self.info = Some(i);
                 self.events.push_back(LidarEvent::Info(i));
+                self.request(Request::GetSampleRate);
+                self.phase = Phase::AwaitSampleRate {
+                    deadline: now + Self::ms(self.opts.reply_timeout_ms),
+                };
+            }
+            (Phase::AwaitSampleRate { .. }, Response::SampleRate(r)) => {
+                if r.standard_us > 0 && r.express_us > 0 {
+                    self.sample_rate = r;
+                }
                 self.ask_scan(now, 0);
             }
             (Phase::AwaitDescriptor { .. }, Response::Descriptor(d)) => {
@@ -450,6 +492,10 @@ impl LidarSession {
                     self.restart(now, "no reply to GET_INFO".into());
                 }
             }
+            Phase::AwaitSampleRate { deadline } if now >= deadline => {
+                // Old firmware may not know GET_SAMPLERATE: keep the A1 defaults.
+                self.ask_scan(now, 0);
+            }
             Phase::AwaitDescriptor { deadline, tries } if now >= deadline => {
                 if tries < self.opts.reply_retries {
                     // A scan request may have been half-heard: STOP before asking again.
@@ -501,6 +547,7 @@ impl LidarSession {
             Phase::Settling { until } | Phase::Resetting { until } => Some(until),
             Phase::AwaitHealth { deadline, .. }
             | Phase::AwaitInfo { deadline, .. }
+            | Phase::AwaitSampleRate { deadline }
             | Phase::AwaitDescriptor { deadline, .. }
             | Phase::Scanning { deadline } => Some(deadline),
             Phase::Idle | Phase::Failed | Phase::Stopped => None,
@@ -692,6 +739,14 @@ mod tests {
             serial: [7; 16],
         };
         reply(&mut s, now, |v| info.encode(v));
+        assert_eq!(requests(&mut s), vec![Request::GetSampleRate]);
+        reply(&mut s, now, |v| {
+            SampleRate {
+                standard_us: 500,
+                express_us: 250,
+            }
+            .encode(v)
+        });
         assert_eq!(requests(&mut s), vec![Request::Scan]);
         reply(&mut s, now, |v| Descriptor::SCAN.encode(v));
         assert_eq!(s.status().state, LidarState::Scanning);
