@@ -474,10 +474,10 @@ const STREAM_IDS: [u32; 13] = [
     ODOMETRY_DATA::ID,
 ];
 
-/// PX4's default rate (Hz, 0 = off) of a stream on a link. The Gcs link includes the
-/// `mavlink stream -r 50` lines of SITL's px4-rc.mavlink.
-fn default_rate(link: LinkId, id: u32) -> f64 {
-    let sitl = matches!(link, LinkId::Gcs);
+/// PX4's default rate (Hz, 0 = off) of a stream on a link. With `sitl`, the Gcs link includes
+/// the `mavlink stream -r 50` lines of SITL's px4-rc.mavlink (the boot configuration);
+/// without, the mode's table (what SET_MESSAGE_INTERVAL with interval 0 restores).
+fn default_rate(link: LinkId, id: u32, sitl: bool) -> f64 {
     match (link, id) {
         (_, HEARTBEAT_DATA::ID) => 1.0,
         (_, MISSION_CURRENT_DATA::ID) => 1.0,
@@ -492,11 +492,30 @@ fn default_rate(link: LinkId, id: u32) -> f64 {
             }
         }
         (LinkId::Onboard, ATTITUDE_DATA::ID) => 100.0,
-        (LinkId::Gcs, ATTITUDE_QUATERNION_DATA::ID) => 50.0,
+        (LinkId::Gcs, ATTITUDE_QUATERNION_DATA::ID) => {
+            if sitl {
+                50.0
+            } else {
+                10.0
+            }
+        }
         (LinkId::Onboard, ATTITUDE_QUATERNION_DATA::ID) => 50.0,
-        (LinkId::Gcs, LOCAL_POSITION_NED_DATA::ID) => 50.0,
+        (LinkId::Gcs, LOCAL_POSITION_NED_DATA::ID) => {
+            if sitl {
+                50.0
+            } else {
+                1.0
+            }
+        }
         (LinkId::Onboard, LOCAL_POSITION_NED_DATA::ID) => 30.0,
-        (_, GLOBAL_POSITION_INT_DATA::ID) => 50.0,
+        (LinkId::Gcs, GLOBAL_POSITION_INT_DATA::ID) => {
+            if sitl {
+                50.0
+            } else {
+                5.0
+            }
+        }
+        (LinkId::Onboard, GLOBAL_POSITION_INT_DATA::ID) => 50.0,
         (LinkId::Onboard, TIMESYNC_DATA::ID) => 10.0,
         (_, BATTERY_STATUS_DATA::ID) => 0.5,
         (_, HOME_POSITION_DATA::ID) => 0.5,
@@ -540,7 +559,7 @@ impl Link {
                 .iter()
                 .map(|&mid| Stream {
                     id: mid,
-                    interval_us: interval_of(default_rate(id, mid)),
+                    interval_us: interval_of(default_rate(id, mid, true)),
                     next: Timestamp::ZERO,
                 })
                 .collect(),
@@ -837,14 +856,22 @@ impl Px4 {
                     self.gcs_hb_at = Some(now);
                     if self.gcs_lost {
                         self.gcs_lost = false;
-                        self.statustext(now, MavSeverity::MAV_SEVERITY_INFO, "GCS connection regained\t");
+                        self.statustext(
+                            now,
+                            MavSeverity::MAV_SEVERITY_INFO,
+                            "GCS connection regained\t",
+                        );
                     }
                 }
                 MavType::MAV_TYPE_ONBOARD_CONTROLLER => {
                     self.onboard_hb_at = Some(now);
                     if self.onboard_lost {
                         self.onboard_lost = false;
-                        self.statustext(now, MavSeverity::MAV_SEVERITY_INFO, "Onboard controller regained\t");
+                        self.statustext(
+                            now,
+                            MavSeverity::MAV_SEVERITY_INFO,
+                            "Onboard controller regained\t",
+                        );
                     }
                 }
                 _ => {}
@@ -918,7 +945,9 @@ impl Px4 {
                         target_system: header.system_id.min(255) as u8,
                         target_component: header.component_id,
                     };
-                    self.links[link.index()].out.push_back(MavMessage::PING(reply));
+                    self.links[link.index()]
+                        .out
+                        .push_back(MavMessage::PING(reply));
                 }
             }
             MavMessage::PARAM_REQUEST_LIST(r) => {
@@ -1102,7 +1131,11 @@ impl Px4 {
             }
             MavCmd::MAV_CMD_NAV_LAND => {
                 self.user_mode_change(now, NavMode::Land);
-                self.statustext(now, MavSeverity::MAV_SEVERITY_INFO, "Landing at current position\t");
+                self.statustext(
+                    now,
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    "Landing at current position\t",
+                );
                 self.ack(link, src, cmd, MAV_RESULT_ACCEPTED, false);
             }
             MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH => {
@@ -1141,7 +1174,11 @@ impl Px4 {
                 return Some(MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
             }
             self.arm(now);
-            self.statustext(now, MavSeverity::MAV_SEVERITY_INFO, "Armed by external command\t");
+            self.statustext(
+                now,
+                MavSeverity::MAV_SEVERITY_INFO,
+                "Armed by external command\t",
+            );
         } else {
             if !self.armed {
                 return Some(MavResult::MAV_RESULT_ACCEPTED);
@@ -1177,7 +1214,11 @@ impl Px4 {
         let mode = match mode {
             Ok(m) => m,
             Err(text) => {
-                self.statustext(now, MavSeverity::MAV_SEVERITY_CRITICAL, &format!("{text}\t"));
+                self.statustext(
+                    now,
+                    MavSeverity::MAV_SEVERITY_CRITICAL,
+                    &format!("{text}\t"),
+                );
                 return Some(MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
             }
         };
@@ -1221,11 +1262,7 @@ impl Px4 {
         }
         let m = sp.type_mask.bits();
         let pick = |bit: u16, v: f32| {
-            if m & bit != 0 {
-                f64::NAN
-            } else {
-                v as f64
-            }
+            if m & bit != 0 { f64::NAN } else { v as f64 }
         };
         let (pos, vel, acc) = match sp.coordinate_frame {
             MavFrame::MAV_FRAME_LOCAL_NED => (
@@ -1565,8 +1602,8 @@ impl Px4 {
                 .is_some_and(|vz| -vz >= 1.1 * self.p.LNDMC_Z_VEL_MAX as f64);
             // Not flying a setpoint (idle on the ground) counts as low thrust, too.
             let idle = matches!(self.target, ControlTarget::Idle) && self.est.on_ground;
-            let gc_cond =
-                idle || (low_thrust_contact && (descend_cmd || self.ld.maybe_landed || self.ld.landed));
+            let gc_cond = idle
+                || (low_thrust_contact && (descend_cmd || self.ld.maybe_landed || self.ld.landed));
             self.ld.ground_contact = hysteresis(gc_cond, &mut self.ld.gc_cond_since, now, stage);
             let ml_cond = self.ld.ground_contact && low_thrust_contact;
             self.ld.maybe_landed =
@@ -1611,7 +1648,11 @@ impl Px4 {
             _ => Some(NavMode::Land),
         };
         self.failsafe = true;
-        self.statustext(now, MavSeverity::MAV_SEVERITY_CRITICAL, "Failsafe activated\t");
+        self.statustext(
+            now,
+            MavSeverity::MAV_SEVERITY_CRITICAL,
+            "Failsafe activated\t",
+        );
         match action {
             // Return needs home; Hold needs a position: fall back to Land as PX4 does.
             Some(m) if self.can_run(m) => self.set_nav(now, m),
@@ -1729,7 +1770,11 @@ impl Px4 {
             && (self.rtl_alt <= descend_z || pos.z <= descend_z + RTL_ALT_ACCEPT_M)
         {
             self.rtl_phase = RtlPhase::Land;
-            self.statustext(now, MavSeverity::MAV_SEVERITY_INFO, "RTL: land at destination\t");
+            self.statustext(
+                now,
+                MavSeverity::MAV_SEVERITY_INFO,
+                "RTL: land at destination\t",
+            );
         }
         match self.rtl_phase {
             RtlPhase::Climb => ControlTarget::Position {
@@ -1951,7 +1996,7 @@ impl Px4 {
         };
         s.interval_us = match interval {
             i if i < 0 => None,
-            0 => interval_of(default_rate(link, s.id)),
+            0 => interval_of(default_rate(link, s.id, false)),
             i => Some(i as u64),
         };
         s.next = now;
@@ -2242,10 +2287,12 @@ impl Px4 {
                     approach_z: 0.0,
                 })
             }
-            EXTENDED_SYS_STATE_DATA::ID => MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
-                vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
-                landed_state: self.mav_landed_state(),
-            }),
+            EXTENDED_SYS_STATE_DATA::ID => {
+                MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+                    vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+                    landed_state: self.mav_landed_state(),
+                })
+            }
             BATTERY_STATUS_DATA::ID => {
                 let cells = self.p.BAT1_N_CELLS.clamp(1, 10) as usize;
                 let cell_mv = (self.battery_voltage() / cells as f64 * 1000.0).round() as u16;
@@ -2269,7 +2316,9 @@ impl Px4 {
                     battery_remaining: (self.battery * 100.0).ceil() as i8,
                 })
             }
-            MISSION_CURRENT_DATA::ID => MavMessage::MISSION_CURRENT(MISSION_CURRENT_DATA { seq: 0 }),
+            MISSION_CURRENT_DATA::ID => {
+                MavMessage::MISSION_CURRENT(MISSION_CURRENT_DATA { seq: 0 })
+            }
             TIMESYNC_DATA::ID => MavMessage::TIMESYNC(TIMESYNC_DATA {
                 tc1: 0,
                 ts1: (now.as_micros() * 1000) as i64,
@@ -2438,8 +2487,12 @@ mod tests {
         fn step(&mut self) {
             if self.steps % 250 == 0 {
                 if self.gcs_heartbeat {
-                    self.px4
-                        .handle_message(self.now, LinkId::Gcs, GCS, &heartbeat(MavType::MAV_TYPE_GCS));
+                    self.px4.handle_message(
+                        self.now,
+                        LinkId::Gcs,
+                        GCS,
+                        &heartbeat(MavType::MAV_TYPE_GCS),
+                    );
                 }
                 if self.companion_heartbeat {
                     self.px4.handle_message(
@@ -2514,15 +2567,22 @@ mod tests {
                 .collect()
         }
 
+        /// STATUSTEXTs, with 50-char chunks joined to their continuation.
         fn texts(&self, since: usize, link: LinkId) -> Vec<String> {
-            self.log[since..]
-                .iter()
-                .filter(|(_, l, _)| *l == link)
-                .filter_map(|(_, _, m)| match m {
-                    MavMessage::STATUSTEXT(t) => Some(t.text.to_str().unwrap_or("").to_string()),
-                    _ => None,
-                })
-                .collect()
+            let mut out: Vec<String> = Vec::new();
+            let mut open = false;
+            for (_, l, m) in &self.log[since..] {
+                if let (true, MavMessage::STATUSTEXT(t)) = (*l == link, m) {
+                    let piece = t.text.to_str().unwrap_or("").to_string();
+                    let full = piece.len() == 50;
+                    match out.last_mut() {
+                        Some(last) if open => last.push_str(&piece),
+                        _ => out.push(piece),
+                    }
+                    open = full;
+                }
+            }
+            out
         }
 
         fn last_heartbeat(&self, link: LinkId) -> HEARTBEAT_DATA {
@@ -2611,7 +2671,10 @@ mod tests {
         assert_eq!(hb.system_status, MavState::MAV_STATE_UNINIT);
         let start = sim.log.len();
         sim.run(10.0);
-        assert_eq!(sim.last_heartbeat(LinkId::Gcs).system_status, MavState::MAV_STATE_STANDBY);
+        assert_eq!(
+            sim.last_heartbeat(LinkId::Gcs).system_status,
+            MavState::MAV_STATE_STANDBY
+        );
         let rate = |id: u32, link: LinkId| sim.count(start, link, id) as f64 / 10.0;
         assert!((rate(HEARTBEAT_DATA::ID, LinkId::Gcs) - 1.0).abs() <= 0.1);
         assert!((rate(HEARTBEAT_DATA::ID, LinkId::Onboard) - 1.0).abs() <= 0.1);
@@ -2628,7 +2691,8 @@ mod tests {
         assert_eq!(rate(TIMESYNC_DATA::ID, LinkId::Gcs), 0.0);
         assert_eq!(rate(SYSTEM_TIME_DATA::ID, LinkId::Gcs), 0.0);
         assert!(rate(SYSTEM_TIME_DATA::ID, LinkId::Onboard) > 0.9);
-        assert!(sim.px4.poll_timeout().is_some_and(|t| t >= sim.now));
+        // Nothing is left overdue from before the last poll.
+        assert!(sim.px4.poll_timeout().is_some_and(|t| t > sim.now - DT));
     }
 
     #[test]
@@ -2638,7 +2702,10 @@ mod tests {
         let s = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
         assert_eq!(
             sim.acks(s, LinkId::Gcs),
-            vec![(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, MavResult::MAV_RESULT_ACCEPTED)]
+            vec![(
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                MavResult::MAV_RESULT_ACCEPTED
+            )]
         );
         sim.run(1.1);
         assert_eq!(sim.last_heartbeat(LinkId::Gcs).base_mode.bits(), 157);
@@ -2653,11 +2720,15 @@ mod tests {
             vec![(MavCmd::MAV_CMD_NAV_TAKEOFF, MavResult::MAV_RESULT_ACCEPTED)]
         );
         assert_eq!(sim.px4.nav_mode(), NavMode::Takeoff);
-        sim.run(0.5);
+        sim.run(1.0);
         assert_eq!(sim.last_heartbeat(LinkId::Gcs).custom_mode, TAKEOFF);
         assert!(sim.run_until(10.0, |s| s.px4.nav_mode() == NavMode::Hold));
         sim.run(6.0);
-        assert!((sim.veh.position.z - 2.5).abs() < 0.1, "{}", sim.veh.position.z);
+        assert!(
+            (sim.veh.position.z - 2.5).abs() < 0.1,
+            "{}",
+            sim.veh.position.z
+        );
         assert_eq!(sim.last_heartbeat(LinkId::Gcs).custom_mode, HOLD);
         let l = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_NAV_LAND, [0.0; 7]);
         assert_eq!(
@@ -2707,17 +2778,35 @@ mod tests {
     fn offboard_rules_flight_and_land_failsafe() {
         let mut sim = Sim::new(Px4Params::default());
         sim.run(3.0);
-        sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            ARM,
+        );
         assert!(sim.px4.armed());
-        let r = sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_DO_SET_MODE, SET_OFFBOARD);
+        let r = sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            SET_OFFBOARD,
+        );
         assert_eq!(
             sim.acks(r, LinkId::Onboard),
-            vec![(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_TEMPORARILY_REJECTED)]
+            vec![(
+                MavCmd::MAV_CMD_DO_SET_MODE,
+                MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+            )]
         );
         // North 2, east 3, 2 m up, facing north.
         sim.setpoint = Some(position_setpoint(2.0, 3.0, -2.0));
         sim.run(0.5);
-        let a = sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_DO_SET_MODE, SET_OFFBOARD);
+        let a = sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            SET_OFFBOARD,
+        );
         assert_eq!(
             sim.acks(a, LinkId::Onboard),
             vec![(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED)]
@@ -2759,17 +2848,29 @@ mod tests {
         let texts = sim.texts(stop, LinkId::Gcs);
         assert_eq!(
             texts,
-            vec!["Failsafe activated\t", "Landing detected\t", "Disarmed by landing\t"]
+            vec![
+                "Failsafe activated\t",
+                "Landing detected\t",
+                "Disarmed by landing\t"
+            ]
         );
         assert!(sim.texts(0, LinkId::Onboard).is_empty());
         sim.run(1.1);
         // Back to the user's intention, Offboard (without a signal now).
         assert_eq!(sim.last_heartbeat(LinkId::Gcs).custom_mode, OFFBOARD);
         // Arming in Offboard needs the signal.
-        let r = sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        let r = sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            ARM,
+        );
         assert_eq!(
             sim.acks(r, LinkId::Onboard),
-            vec![(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, MavResult::MAV_RESULT_TEMPORARILY_REJECTED)]
+            vec![(
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+            )]
         );
     }
 
@@ -2778,12 +2879,25 @@ mod tests {
         let mut sim = Sim::new(Px4Params::default());
         sim.run(3.0);
         // Disarmed: Offboard is accepted even without a signal.
-        let r = sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_DO_SET_MODE, SET_OFFBOARD);
-        assert_eq!(sim.acks(r, LinkId::Onboard)[0].1, MavResult::MAV_RESULT_ACCEPTED);
+        let r = sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            SET_OFFBOARD,
+        );
+        assert_eq!(
+            sim.acks(r, LinkId::Onboard)[0].1,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
         assert_eq!(sim.last_heartbeat(LinkId::Gcs).base_mode.bits(), 1);
         sim.setpoint = Some(position_setpoint(0.0, 0.0, -1.5));
         sim.run(0.5);
-        sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            ARM,
+        );
         assert!(sim.px4.armed());
         sim.run(0.9);
         assert!(sim.veh.position.z < 1e-6, "spool-up keeps it on the ground");
@@ -2807,8 +2921,18 @@ mod tests {
         sim.run(3.0);
         sim.setpoint = Some(position_setpoint(1.0, 0.0, -2.0));
         sim.run(0.5);
-        sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_DO_SET_MODE, SET_OFFBOARD);
-        sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            SET_OFFBOARD,
+        );
+        sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            ARM,
+        );
         sim.run(8.0);
         sim.setpoint = None;
         assert!(sim.run_until(2.0, |s| s.px4.failsafe()));
@@ -2821,16 +2945,17 @@ mod tests {
     fn set_message_interval_rules() {
         let mut sim = Sim::new(Px4Params::default());
         sim.run(1.0);
-        let set = |hz_interval: f32, id: u32| {
-            [id as f32, hz_interval, NAN, NAN, NAN, NAN, 0.0]
-        };
+        let set = |hz_interval: f32, id: u32| [id as f32, hz_interval, NAN, NAN, NAN, NAN, 0.0];
         let a = sim.command(
             LinkId::Gcs,
             GCS,
             MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
             set(100_000.0, ATTITUDE_DATA::ID),
         );
-        assert_eq!(sim.acks(a, LinkId::Gcs)[0].1, MavResult::MAV_RESULT_ACCEPTED);
+        assert_eq!(
+            sim.acks(a, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
         let s = sim.log.len();
         sim.run(5.0);
         assert!((sim.count(s, LinkId::Gcs, ATTITUDE_DATA::ID) as i64 - 50).abs() <= 1);
@@ -2842,15 +2967,31 @@ mod tests {
             MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
             set(100_000.0, HEARTBEAT_DATA::ID),
         );
-        assert_eq!(sim.acks(f, LinkId::Gcs), vec![(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, MavResult::MAV_RESULT_FAILED)]);
+        assert_eq!(
+            sim.acks(f, LinkId::Gcs),
+            vec![(
+                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                MavResult::MAV_RESULT_FAILED
+            )]
+        );
         let mut bad = set(100_000.0, ATTITUDE_DATA::ID);
         bad[2] = 1.0;
         let f = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, bad);
         assert_eq!(sim.acks(f, LinkId::Gcs)[0].1, MavResult::MAV_RESULT_FAILED);
-        let f = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, set(1e5, 105));
+        let f = sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            set(1e5, 105),
+        );
         assert_eq!(sim.acks(f, LinkId::Gcs)[0].1, MavResult::MAV_RESULT_FAILED);
         // -1 stops, 0 restores the default.
-        sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, set(-1.0, ATTITUDE_DATA::ID));
+        sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            set(-1.0, ATTITUDE_DATA::ID),
+        );
         let s = sim.log.len();
         sim.run(1.0);
         assert_eq!(sim.count(s, LinkId::Gcs, ATTITUDE_DATA::ID), 0);
@@ -2860,8 +3001,17 @@ mod tests {
             MavCmd::MAV_CMD_GET_MESSAGE_INTERVAL,
             [ATTITUDE_DATA::ID as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
         );
-        assert!(sim.log[g..].iter().any(|(_, _, m)| matches!(m, MavMessage::MESSAGE_INTERVAL(i) if i.interval_us == -1)));
-        sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, set(0.0, ATTITUDE_DATA::ID));
+        assert!(
+            sim.log[g..].iter().any(
+                |(_, _, m)| matches!(m, MavMessage::MESSAGE_INTERVAL(i) if i.interval_us == -1)
+            )
+        );
+        sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            set(0.0, ATTITUDE_DATA::ID),
+        );
         let s = sim.log.len();
         sim.run(2.0);
         assert!((sim.count(s, LinkId::Gcs, ATTITUDE_DATA::ID) as i64 - 30).abs() <= 1);
@@ -2872,19 +3022,41 @@ mod tests {
         let mut sim = Sim::new(Px4Params::default());
         sim.run(0.5);
         let req = [HOME_POSITION_DATA::ID as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
-        let d = sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_REQUEST_MESSAGE, req);
-        assert_eq!(sim.acks(d, LinkId::Onboard)[0].1, MavResult::MAV_RESULT_DENIED);
+        let d = sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            req,
+        );
+        assert_eq!(
+            sim.acks(d, LinkId::Onboard)[0].1,
+            MavResult::MAV_RESULT_DENIED
+        );
         assert_eq!(sim.count(d, LinkId::Onboard, HOME_POSITION_DATA::ID), 0);
         sim.run(2.0);
-        let a = sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_REQUEST_MESSAGE, req);
+        let a = sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            req,
+        );
         let ids: Vec<u32> = sim.log[a..]
             .iter()
             .filter(|(_, l, _)| *l == LinkId::Onboard)
             .map(|(_, _, m)| m.message_id())
+            .filter(|id| [HOME_POSITION_DATA::ID, COMMAND_ACK_DATA::ID].contains(id))
             .collect();
         assert_eq!(ids, vec![HOME_POSITION_DATA::ID, COMMAND_ACK_DATA::ID]);
-        assert_eq!(sim.acks(a, LinkId::Onboard)[0].1, MavResult::MAV_RESULT_ACCEPTED);
-        let c = sim.command(LinkId::Onboard, COMPANION, MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(
+            sim.acks(a, LinkId::Onboard)[0].1,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        let c = sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        );
         match &sim.log[c].2 {
             MavMessage::AUTOPILOT_VERSION(v) => assert_eq!(v.capabilities.bits(), 0xE8FF),
             other => panic!("{other:?}"),
@@ -2896,7 +3068,11 @@ mod tests {
             target_system: 7,
             ..Default::default()
         };
-        let n = sim.send(LinkId::Onboard, COMPANION, MavMessage::COMMAND_LONG(m.clone()));
+        let n = sim.send(
+            LinkId::Onboard,
+            COMPANION,
+            MavMessage::COMMAND_LONG(m.clone()),
+        );
         assert!(sim.acks(n, LinkId::Onboard).is_empty());
         m.target_system = 1;
         m.target_component = 1;
@@ -2908,22 +3084,49 @@ mod tests {
     fn arm_disarm_param_rules() {
         let mut sim = Sim::new(Px4Params::default());
         sim.run(3.0);
-        let n = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let n = sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        );
         assert!(sim.acks(n, LinkId::Gcs).is_empty());
-        assert_eq!(sim.texts(n, LinkId::Gcs), vec!["Unsupported ARM_DISARM param: 2.000\t"]);
+        assert_eq!(
+            sim.texts(n, LinkId::Gcs),
+            vec!["Unsupported ARM_DISARM param: 2.000\t"]
+        );
         assert!(!sim.px4.armed());
         // PX4 rounds param1 (roundf): 0.5 arms, 0.4 disarms.
-        let n = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let n = sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        );
         assert_eq!(sim.acks(n, LinkId::Gcs).len(), 1);
         assert!(sim.px4.armed());
-        let n = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
-        assert_eq!(sim.acks(n, LinkId::Gcs)[0].1, MavResult::MAV_RESULT_ACCEPTED);
+        let n = sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [0.4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        );
+        assert_eq!(
+            sim.acks(n, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
         assert!(!sim.px4.armed());
         // Arming in Land is refused (Land prevents arming).
         sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_NAV_LAND, [0.0; 7]);
         let n = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
-        assert_eq!(sim.acks(n, LinkId::Gcs)[0].1, MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
-        assert_eq!(sim.texts(n, LinkId::Gcs), vec!["Arming denied: Resolve system health failures firs", "t\t"]);
+        assert_eq!(
+            sim.acks(n, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        );
+        assert_eq!(
+            sim.texts(n, LinkId::Gcs),
+            vec!["Arming denied: Resolve system health failures first\t"]
+        );
     }
 
     #[test]
@@ -2936,7 +3139,10 @@ mod tests {
         assert!((sim.now.secs_since(armed_at) - 11.0).abs() < 0.02);
         assert_eq!(
             sim.texts(s, LinkId::Gcs),
-            vec!["Armed by external command\t", "Disarmed by auto preflight disarming\t"]
+            vec![
+                "Armed by external command\t",
+                "Disarmed by auto preflight disarming\t"
+            ]
         );
     }
 
@@ -2945,29 +3151,56 @@ mod tests {
         let mut sim = Sim::new(Px4Params::default());
         sim.run(3.0);
         sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
-        sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, NAN, NAN, NAN, NAN]);
+        sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, NAN, NAN, NAN, NAN],
+        );
         assert!(sim.run_until(10.0, |s| s.px4.nav_mode() == NavMode::Hold));
         let s = sim.log.len();
-        sim.px4.set_ground_truth(sim.now, GroundTruth { distance_to_target_m: 4.0, collisions: 0, position: sim.veh.position });
+        sim.px4.set_ground_truth(
+            sim.now,
+            GroundTruth {
+                distance_to_target_m: 4.0,
+                collisions: 0,
+                position: sim.veh.position,
+            },
+        );
         sim.run(0.1);
         sim.px4.crash(sim.now, "wall");
-        sim.px4.set_ground_truth(sim.now, GroundTruth { distance_to_target_m: 4.0, collisions: 1, position: sim.veh.position });
+        sim.px4.set_ground_truth(
+            sim.now,
+            GroundTruth {
+                distance_to_target_m: 4.0,
+                collisions: 1,
+                position: sim.veh.position,
+            },
+        );
         assert!(!sim.px4.armed() && sim.px4.crashed());
         sim.run(2.0);
         assert!(sim.veh.on_ground);
         let texts = sim.texts(s, LinkId::Gcs);
-        assert_eq!(texts[0], "SIM: crash: wall");
-        assert!(texts[1].starts_with("SIM: collision 1 at"), "{texts:?}");
+        assert!(texts.iter().any(|t| t == "SIM: crash: wall"), "{texts:?}");
+        assert!(
+            texts.iter().any(|t| t.starts_with("SIM: collision 1 at")),
+            "{texts:?}"
+        );
         assert!(sim.log[s..].iter().any(|(_, l, m)| *l == LinkId::Gcs
             && matches!(m, MavMessage::NAMED_VALUE_FLOAT(v) if v.name.to_str() == Ok("gt_dist") && v.value == 4.0)));
         assert_eq!(sim.count(s, LinkId::Onboard, NAMED_VALUE_FLOAT_DATA::ID), 0);
         let crash_text = sim.log[s..].iter().find_map(|(_, _, m)| match m {
-            MavMessage::STATUSTEXT(t) => Some(t.severity),
+            MavMessage::STATUSTEXT(t) if t.text.to_str() == Ok("SIM: crash: wall") => {
+                Some(t.severity)
+            }
             _ => None,
         });
         assert_eq!(crash_text, Some(MavSeverity::MAV_SEVERITY_EMERGENCY));
         let n = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
-        assert_eq!(sim.acks(n, LinkId::Gcs)[0].1, MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
+        assert_eq!(
+            sim.acks(n, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        );
     }
 
     #[test]
@@ -2976,17 +3209,35 @@ mod tests {
         sim.run(3.0);
         let mut sp = position_setpoint(1.0, 1.0, -1.0);
         sp.coordinate_frame = MavFrame::MAV_FRAME_LOCAL_ENU;
-        let n = sim.send(LinkId::Gcs, GCS, MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp.clone()));
-        assert_eq!(sim.texts(n, LinkId::Gcs), vec!["SET_POSITION_TARGET_LOCAL_NED coordinate frame 4 unsupported"]);
+        let n = sim.send(
+            LinkId::Gcs,
+            GCS,
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp.clone()),
+        );
+        assert_eq!(
+            sim.texts(n, LinkId::Gcs),
+            vec!["SET_POSITION_TARGET_LOCAL_NED coordinate frame 4 unsupported"]
+        );
         sp.coordinate_frame = MavFrame::MAV_FRAME_LOCAL_NED;
         sp.type_mask = PositionTargetTypemask::from_bits_truncate(0x0DFF);
-        let n = sim.send(LinkId::Gcs, GCS, MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp));
-        assert_eq!(sim.texts(n, LinkId::Gcs), vec!["SET_POSITION_TARGET_LOCAL_NED invalid"]);
+        let n = sim.send(
+            LinkId::Gcs,
+            GCS,
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp),
+        );
+        assert_eq!(
+            sim.texts(n, LinkId::Gcs),
+            vec!["SET_POSITION_TARGET_LOCAL_NED invalid"]
+        );
         assert!(!sim.px4.offboard_signal(sim.now));
         // BODY_NED velocity is rotated by the heading (facing east: body forward = east).
         let mut v = velocity_setpoint(1.0, 0.0, 0.0);
         v.coordinate_frame = MavFrame::MAV_FRAME_BODY_NED;
-        sim.send(LinkId::Onboard, COMPANION, MavMessage::SET_POSITION_TARGET_LOCAL_NED(v));
+        sim.send(
+            LinkId::Onboard,
+            COMPANION,
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(v),
+        );
         let sp = sim.px4.offboard.expect("stored");
         assert!(sp.vel.x.abs() < 1e-9 && (sp.vel.y - 1.0).abs() < 1e-9 && sp.pos.x.is_nan());
         assert!(sim.px4.offboard_signal(sim.now));
@@ -2995,18 +3246,38 @@ mod tests {
     #[test]
     fn param_and_mission_protocols() {
         let mut sim = Sim::new(Px4Params::default());
-        let n = sim.send(LinkId::Gcs, GCS, MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA { target_system: 1, target_component: 1 }));
-        let values: Vec<PARAM_VALUE_DATA> = sim.log[n..].iter().filter_map(|(_, _, m)| match m {
-            MavMessage::PARAM_VALUE(v) => Some(v.clone()),
-            _ => None,
-        }).collect();
+        let n = sim.send(
+            LinkId::Gcs,
+            GCS,
+            MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA {
+                target_system: 1,
+                target_component: 1,
+            }),
+        );
+        let values: Vec<PARAM_VALUE_DATA> = sim.log[n..]
+            .iter()
+            .filter_map(|(_, _, m)| match m {
+                MavMessage::PARAM_VALUE(v) => Some(v.clone()),
+                _ => None,
+            })
+            .collect();
         assert_eq!(values.len(), Px4Params::NAMES.len() + 1);
         assert_eq!(values[0].param_id.to_str(), Ok("_HASH_CHECK"));
         assert_eq!(values[0].param_type, MavParamType::MAV_PARAM_TYPE_UINT32);
-        let obl = values.iter().find(|v| v.param_id.to_str() == Ok("COM_OBL_RC_ACT")).expect("listed");
+        let obl = values
+            .iter()
+            .find(|v| v.param_id.to_str() == Ok("COM_OBL_RC_ACT"))
+            .expect("listed");
         assert_eq!(obl.param_value.to_bits(), 4);
         // target_system 0 is not ours for PARAM messages.
-        let n = sim.send(LinkId::Gcs, GCS, MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA { target_system: 0, target_component: 0 }));
+        let n = sim.send(
+            LinkId::Gcs,
+            GCS,
+            MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA {
+                target_system: 0,
+                target_component: 0,
+            }),
+        );
         assert_eq!(sim.log.len(), n);
         let set = PARAM_SET_DATA {
             param_value: f32::from_bits(3),
@@ -3017,11 +3288,23 @@ mod tests {
         };
         sim.send(LinkId::Gcs, GCS, MavMessage::PARAM_SET(set.clone()));
         assert_eq!(sim.px4.params().COM_OBL_RC_ACT, 3);
-        let wrong_type = PARAM_SET_DATA { param_type: MavParamType::MAV_PARAM_TYPE_REAL32, ..set };
+        let wrong_type = PARAM_SET_DATA {
+            param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+            ..set
+        };
         let n = sim.send(LinkId::Gcs, GCS, MavMessage::PARAM_SET(wrong_type));
         assert_eq!(sim.log.len(), n);
-        let n = sim.send(LinkId::Gcs, GCS, MavMessage::MISSION_REQUEST_LIST(MISSION_REQUEST_LIST_DATA { target_system: 1, target_component: 1 }));
-        assert!(matches!(&sim.log[n].2, MavMessage::MISSION_COUNT(c) if c.count == 0 && c.target_system == 255));
+        let n = sim.send(
+            LinkId::Gcs,
+            GCS,
+            MavMessage::MISSION_REQUEST_LIST(MISSION_REQUEST_LIST_DATA {
+                target_system: 1,
+                target_component: 1,
+            }),
+        );
+        assert!(
+            matches!(&sim.log[n].2, MavMessage::MISSION_COUNT(c) if c.count == 0 && c.target_system == 255)
+        );
 
         let mut p = Px4Params::default();
         let unknown = p

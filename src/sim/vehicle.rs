@@ -244,12 +244,8 @@ impl Vehicle {
         let p = &self.params;
         let (pos, ff, yaw) = match *target {
             ControlTarget::Idle => (Vector3::repeat(f64::NAN), Vector3::zeros(), None),
-            ControlTarget::Position { position, yaw } => {
-                (position, Vector3::repeat(f64::NAN), yaw)
-            }
-            ControlTarget::Velocity { velocity, yaw } => {
-                (Vector3::repeat(f64::NAN), velocity, yaw)
-            }
+            ControlTarget::Position { position, yaw } => (position, Vector3::repeat(f64::NAN), yaw),
+            ControlTarget::Velocity { velocity, yaw } => (Vector3::repeat(f64::NAN), velocity, yaw),
             ControlTarget::PositionVelocity {
                 position,
                 velocity,
@@ -321,7 +317,10 @@ mod tests {
             yaw: Some(1.0),
         };
         run(&mut v, &target, 15.0, 0.004);
-        assert!((v.position - Vector3::new(3.0, -2.0, 2.5)).norm() < 0.05, "{v:?}");
+        assert!(
+            (v.position - Vector3::new(3.0, -2.0, 2.5)).norm() < 0.05,
+            "{v:?}"
+        );
         assert!(v.velocity.norm() < 0.05);
         assert!((v.yaw - 1.0).abs() < 0.01);
         assert!(!v.on_ground && !v.crashed);
@@ -344,7 +343,10 @@ mod tests {
         }
         assert!(max_speed <= 5.0 + 1e-6 && max_speed > 4.8, "{max_speed}");
         // Accelerating east while facing east: nose down, positive pitch in FLU.
-        assert!(max_pitch > 0.2 && max_pitch < 35f64.to_radians() + 1e-6, "{max_pitch}");
+        assert!(
+            max_pitch > 0.2 && max_pitch < 35f64.to_radians() + 1e-6,
+            "{max_pitch}"
+        );
         assert!(v.roll.abs() < 1e-6);
     }
 
