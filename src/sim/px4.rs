@@ -831,6 +831,8 @@ impl Px4 {
     // Input
 
     /// Handles one received message from `link` sent by `header`'s system/component.
+    // Each arm checks its message's own addressing inside, as PX4's handlers do.
+    #[allow(clippy::collapsible_match)]
     pub fn handle_message(
         &mut self,
         now: Timestamp,
@@ -1392,10 +1394,8 @@ impl Px4 {
         let prev = self.nav;
         self.nav = mode;
         match mode {
-            NavMode::Hold => {
-                if prev != NavMode::Takeoff {
-                    self.hold_target = (self.est.pos, self.est.yaw);
-                }
+            NavMode::Hold if prev != NavMode::Takeoff => {
+                self.hold_target = (self.est.pos, self.est.yaw);
             }
             NavMode::Takeoff => self.enter_takeoff(now),
             NavMode::Land => {
@@ -1520,10 +1520,12 @@ impl Px4 {
         self.land_detector(now);
 
         // Offboard loss failsafe.
-        if self.armed && self.nav == NavMode::Offboard && !self.failsafe {
-            if !self.offboard_signal(now) {
-                self.offboard_failsafe(now);
-            }
+        if self.armed
+            && self.nav == NavMode::Offboard
+            && !self.failsafe
+            && !self.offboard_signal(now)
+        {
+            self.offboard_failsafe(now);
         }
 
         self.target = self.navigate(now);
@@ -2046,13 +2048,7 @@ impl Px4 {
             NavMode::Acro => 64,
             m if m.needs_manual_control() => 64 | 16,
             m if m.is_auto() => 4 | 16 | 8,
-            NavMode::Offboard => {
-                if self.offboard.is_some() {
-                    16
-                } else {
-                    0
-                }
-            }
+            NavMode::Offboard if self.offboard.is_some() => 16,
             _ => 0,
         };
         b
@@ -2485,7 +2481,7 @@ mod tests {
         }
 
         fn step(&mut self) {
-            if self.steps % 250 == 0 {
+            if self.steps.is_multiple_of(250) {
                 if self.gcs_heartbeat {
                     self.px4.handle_message(
                         self.now,
@@ -2503,7 +2499,7 @@ mod tests {
                     );
                 }
             }
-            if self.steps % 12 == 0
+            if self.steps.is_multiple_of(12)
                 && let Some(sp) = self.setpoint.clone()
             {
                 self.px4.handle_message(

@@ -172,7 +172,7 @@ impl Vehicle {
     /// Advances the vehicle by `dt` seconds under `target`. Disarmed or crashed vehicles get no
     /// thrust (they fall and rest on the ground).
     pub fn step(&mut self, dt: f64, target: &ControlTarget, armed: bool) {
-        if !(dt > 0.0) || !dt.is_finite() {
+        if dt.is_nan() || dt <= 0.0 || !dt.is_finite() {
             return;
         }
         let p = &self.params;
