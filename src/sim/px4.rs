@@ -2424,6 +2424,7 @@ pub fn message_id(msg: &MavMessage) -> u32 {
 mod tests {
     use super::*;
     use crate::sim::vehicle::VehicleParams;
+    use std::f64::consts::FRAC_PI_2;
     use std::time::Duration;
 
     const GCS: MavHeader = MavHeader {
@@ -3237,6 +3238,51 @@ mod tests {
         let sp = sim.px4.offboard.expect("stored");
         assert!(sp.vel.x.abs() < 1e-9 && (sp.vel.y - 1.0).abs() < 1e-9 && sp.pos.x.is_nan());
         assert!(sim.px4.offboard_signal(sim.now));
+    }
+
+    #[test]
+    fn telemetry_is_converted_to_ned_frd() {
+        let mut px4 = Px4::new(Px4Params::default());
+        let mut veh = Vehicle::new(
+            VehicleParams::default(),
+            Vector3::new(1.0, 2.0, 3.0),
+            FRAC_PI_2,
+        );
+        veh.velocity = Vector3::new(0.0, 1.0, 0.0); // northward, facing north
+        veh.pitch = 0.2; // FLU: nose down
+        veh.roll = -0.1; // FLU: left wing down
+        veh.on_ground = false;
+        let now = Timestamp::from_secs_f64(3.0);
+        px4.update(now, &veh);
+        let mut got = (None, None, None, None);
+        while let Some((LinkId::Onboard, m)) | Some((LinkId::Gcs, m)) = px4.poll_transmit(now) {
+            match m {
+                MavMessage::ATTITUDE(a) => got.0 = Some(a),
+                MavMessage::LOCAL_POSITION_NED(p) => got.1 = Some(p),
+                MavMessage::ODOMETRY(o) => got.2 = Some(o),
+                MavMessage::GLOBAL_POSITION_INT(g) => got.3 = Some(g),
+                _ => {}
+            }
+        }
+        let a = got.0.expect("attitude");
+        assert!(
+            (a.pitch + 0.2).abs() < 1e-6,
+            "FRD nose down is negative pitch"
+        );
+        assert!((a.roll + 0.1).abs() < 1e-6);
+        assert!(a.yaw.abs() < 1e-6, "facing north is yaw 0 in NED");
+        let p = got.1.expect("local position");
+        assert_eq!((p.x, p.y, p.z, p.vx), (2.0, 1.0, -3.0, 1.0));
+        let o = got.2.expect("odometry");
+        assert!(
+            (o.vx - 1.0 * 0.2f32.cos()).abs() < 1e-3 && o.vy.abs() < 0.05,
+            "{o:?}"
+        );
+        let g = got.3.expect("global position");
+        // 2 m north, 1 m east of the origin; home was set here (disarmed, landed) so relative_alt 0.
+        assert!(g.lat > 473_977_420 && g.lon > 85_455_940, "{g:?}");
+        assert_eq!((g.alt, g.relative_alt), (491_000, 0));
+        assert_eq!(g.hdg, 0);
     }
 
     #[test]

@@ -181,10 +181,8 @@ impl Vehicle {
         let (a_cmd, yaw_sp) = if powered {
             let (v_sp, yaw_sp) = self.velocity_setpoint(target);
             (self.acceleration_setpoint(v_sp), yaw_sp)
-        } else if armed && !self.crashed && self.on_ground {
-            // Idle spin on the ground: thrust below weight, nothing moves.
-            (Vector3::new(0.0, 0.0, -GRAVITY), None)
         } else {
+            // Motors off or idling: thrust below weight (it rests on the ground or falls).
             (Vector3::new(0.0, 0.0, -GRAVITY), None)
         };
         // Thrust lag: the achieved control acceleration follows the command.
