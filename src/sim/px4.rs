@@ -584,6 +584,8 @@ struct OffboardSetpoint {
     vel: Vector3<f64>,
     acc: Vector3<f64>,
     yaw: f64,
+    /// NED yaw rate (clockwise), rad/s; used when yaw is ignored.
+    yaw_rate: f64,
 }
 
 impl OffboardSetpoint {
@@ -678,6 +680,8 @@ pub struct Px4 {
     target: ControlTarget,
     offboard: Option<OffboardSetpoint>,
     tko_ramp_start: Option<Timestamp>,
+    /// Integrated heading for yaw-rate setpoints: (NED yaw, time of the last integration).
+    yaw_rate_sp: Option<(f64, Timestamp)>,
     hold_target: (Vector3<f64>, f64),
     takeoff_alt: f64,
     pending_takeoff_amsl: f64,
@@ -737,6 +741,7 @@ impl Px4 {
             target: ControlTarget::Idle,
             offboard: None,
             tko_ramp_start: None,
+            yaw_rate_sp: None,
             hold_target: (Vector3::zeros(), 0.0),
             takeoff_alt: 0.0,
             pending_takeoff_amsl: f64::NAN,
@@ -1303,6 +1308,7 @@ impl Px4 {
             vel,
             acc,
             yaw: pick(1024, sp.yaw),
+            yaw_rate: pick(2048, sp.yaw_rate),
         };
         if m & 512 != 0 && set.any_acc() {
             self.statustext(
@@ -1805,7 +1811,20 @@ impl Px4 {
         let pos = ned_to_enu(sp.pos);
         let vel = ned_to_enu(sp.vel);
         let acc = ned_to_enu(sp.acc);
-        let yaw = sp.yaw.is_finite().then(|| yaw_ned_to_enu(sp.yaw));
+        let yaw = if sp.yaw.is_finite() {
+            self.yaw_rate_sp = None;
+            Some(yaw_ned_to_enu(sp.yaw))
+        } else if sp.yaw_rate.is_finite() {
+            // A yaw-rate setpoint is flown as a heading that moves at that rate.
+            let current = yaw_enu_to_ned(self.est.yaw);
+            let (y0, t0) = self.yaw_rate_sp.unwrap_or((current, now));
+            let y = wrap_pi(y0 + sp.yaw_rate * now.secs_since(t0).max(0.0));
+            self.yaw_rate_sp = Some((y, now));
+            Some(yaw_ned_to_enu(y))
+        } else {
+            self.yaw_rate_sp = None;
+            None
+        };
         if self.ld.landed {
             let want_takeoff = self.offboard_signal(now)
                 && ((pos.z.is_finite() && pos.z > self.est.pos.z)
@@ -3283,6 +3302,38 @@ mod tests {
         assert!(g.lat > 473_977_420 && g.lon > 85_455_940, "{g:?}");
         assert_eq!((g.alt, g.relative_alt), (491_000, 0));
         assert_eq!(g.hdg, 0);
+    }
+
+    #[test]
+    fn offboard_body_velocity_with_yaw_rate_turns() {
+        let mut sim = Sim::new(Px4Params::default());
+        sim.run(3.0);
+        sim.setpoint = Some(position_setpoint(0.0, 0.0, -2.0));
+        sim.run(0.5);
+        sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            SET_OFFBOARD,
+        );
+        sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            ARM,
+        );
+        sim.run(8.0);
+        // Facing north (yaw 0 NED); turn clockwise at 0.3 rad/s for 3 s while hovering.
+        let mut sp = velocity_setpoint(0.0, 0.0, 0.0);
+        sp.coordinate_frame = MavFrame::MAV_FRAME_BODY_NED;
+        sp.type_mask = PositionTargetTypemask::from_bits_truncate(0x05C7);
+        sp.yaw_rate = 0.3;
+        sim.setpoint = Some(sp);
+        let y0 = sim.veh.yaw;
+        sim.run(3.0);
+        let turned = wrap_pi(y0 - sim.veh.yaw);
+        assert!((turned - 0.9).abs() < 0.15, "turned {turned}");
+        assert!((sim.veh.position.z - 2.0).abs() < 0.1);
     }
 
     #[test]
