@@ -1370,9 +1370,6 @@ impl Px4 {
         if self.p.COM_HOME_EN != 0 {
             self.home = Some((self.est.pos, self.est.yaw));
         }
-        if self.nav == NavMode::Takeoff {
-            self.enter_takeoff(now);
-        }
     }
 
     fn disarm(&mut self, now: Timestamp, text: &str) {
