@@ -1147,8 +1147,9 @@ impl Px4 {
             }
             MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH => {
                 let r = if self.can_run(NavMode::Return) || !self.armed {
-                    self.user_mode_change(now, NavMode::Return);
+                    // Commander's text comes before the navigator's "RTL: start return ...".
                     self.statustext(now, MavSeverity::MAV_SEVERITY_INFO, "Returning to launch\t");
+                    self.user_mode_change(now, NavMode::Return);
                     MAV_RESULT_ACCEPTED
                 } else {
                     self.mode_not_available(now, src, NavMode::Return);
@@ -3331,6 +3332,61 @@ mod tests {
         let turned = wrap_pi(y0 - sim.veh.yaw);
         assert!((turned - 0.9).abs() < 0.15, "turned {turned}");
         assert!((sim.veh.position.z - 2.0).abs() < 0.1);
+    }
+
+    #[test]
+    fn mode_texts_for_gcs_senders_and_takeoff_armed_later() {
+        let mut sim = Sim::new(Px4Params::default());
+        sim.run(3.0);
+        sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        let n = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_DO_SET_MODE, SET_OFFBOARD);
+        assert_eq!(
+            sim.acks(n, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        );
+        assert_eq!(
+            sim.texts(n, LinkId::Gcs),
+            vec!["Switching to Offboard is currently not available\t"]
+        );
+        // Rate limited to 1/s.
+        let n = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_DO_SET_MODE, SET_OFFBOARD);
+        assert!(sim.texts(n, LinkId::Gcs).is_empty());
+        sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [0.0; 7],
+        );
+        // Takeoff selected while disarmed, then armed: it climbs after the spool-up.
+        let n = sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, NAN, NAN, NAN, NAN],
+        );
+        assert_eq!(
+            sim.acks(n, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        assert!(sim.run_until(10.0, |s| s.px4.nav_mode() == NavMode::Hold));
+        sim.run(5.0);
+        assert!((sim.veh.position.z - 2.5).abs() < 0.1);
+        let n = sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH,
+            [0.0; 7],
+        );
+        assert_eq!(
+            sim.acks(n, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        let texts = sim.texts(n, LinkId::Gcs);
+        assert_eq!(texts[0], "Returning to launch\t");
+        assert!(texts[1].starts_with("RTL: start return at"), "{texts:?}");
+        assert!(sim.run_until(90.0, |s| !s.px4.armed()));
+        assert_eq!(sim.px4.nav_mode(), NavMode::Hold);
     }
 
     #[test]
