@@ -1,1 +1,545 @@
-//! lidar_model (being written).
+//! The RPLiDAR A1 as a measurement model: a ray cast into the [`World`] plus the sensor's noise.
+//!
+//! The beam leaves the sensor horizontally in the body frame (FLU, see [`crate::frames`]), at a
+//! bearing counter-clockwise from the body's forward axis. The vehicle's roll and pitch tilt it:
+//! a beam that points down meets the ground plane `z = 0` at 3D distance `z / sin(depression)`,
+//! which is how a tilting multicopter sees the ground. Obstacles are vertical extrusions from the
+//! ground up to [`crate::sim::world::Obstacle::top`]; a beam hits one only where its height lies
+//! between 0 and the top (it may pass over a low obstacle or come down onto its roof).
+//!
+//! Noise ([`LidarNoise`]): Gaussian range noise, random dropouts, dropouts beyond the maximum and
+//! below the minimum range and at grazing incidence, and rare spurious short readings (dust,
+//! cross-talk, reflections of the frame): the very thing the paper's noise filter removes.
+//!
+//! # Quality scale
+//! [`LidarModel::measure`] returns the 6-bit quality of the A1's standard scan node (0-63, the
+//! value of `msg::ScanSample::quality`; on the wire it is shifted left by 2). 0 means no return.
+//! A real A1 reports 47 for nearly every valid return, and so do we, spurious readings included:
+//! quality cannot tell them apart, which is why the filter exists.
+//!
+//! Pure: the randomness comes from a seeded `ChaCha8Rng`, a fixed number of draws per call.
+
+use crate::sim::world::World;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// The quality value of a valid return (6-bit scale, 0-63); see the module docs.
+pub const QUALITY_VALID: u8 = 47;
+
+/// Noise parameters of the simulated lidar; the defaults resemble an RPLiDAR A1.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LidarNoise {
+    /// Maximum range, metres (> `min_range_m`); beyond it there is no return. A1: 12 m.
+    pub max_range_m: f64,
+    /// Minimum range, metres (>= 0); nearer returns read as no return. A1: 0.15 m.
+    pub min_range_m: f64,
+    /// Range noise standard deviation relative to the range (>= 0, 0.01 = 1 %).
+    pub range_sigma_rel: f64,
+    /// Floor of the range noise standard deviation, metres (>= 0).
+    pub range_sigma_min_m: f64,
+    /// Probability that a valid return is dropped (reads 0), in [0, 1].
+    pub dropout_prob: f64,
+    /// Incidence angle (between the beam and the surface normal) above which returns start to
+    /// drop, degrees in [0, 90]; the drop probability rises linearly to 1 at 90°.
+    pub grazing_start_deg: f64,
+    /// Probability of a spurious short reading in place of the real one, in [0, 1].
+    pub spurious_prob: f64,
+    /// Shortest spurious reading, metres.
+    pub spurious_min_m: f64,
+    /// Longest spurious reading, metres (>= `spurious_min_m`).
+    pub spurious_max_m: f64,
+    /// Whether beams that point down see the ground plane z = 0.
+    pub ground_hits: bool,
+}
+
+impl Default for LidarNoise {
+    fn default() -> Self {
+        LidarNoise {
+            max_range_m: 12.0,
+            min_range_m: 0.15,
+            range_sigma_rel: 0.01,
+            range_sigma_min_m: 0.01,
+            dropout_prob: 0.02,
+            grazing_start_deg: 80.0,
+            spurious_prob: 0.005,
+            spurious_min_m: 0.2,
+            spurious_max_m: 2.0,
+            ground_hits: true,
+        }
+    }
+}
+
+impl LidarNoise {
+    /// A noiseless sensor with the A1's range limits (for tests and ground truth).
+    pub fn ideal() -> Self {
+        LidarNoise {
+            range_sigma_rel: 0.0,
+            range_sigma_min_m: 0.0,
+            dropout_prob: 0.0,
+            grazing_start_deg: 90.0,
+            spurious_prob: 0.0,
+            ..LidarNoise::default()
+        }
+    }
+
+    /// Problems with the parameters, one message per bad field (empty when all are valid).
+    pub fn problems(&self) -> Vec<(&'static str, String)> {
+        let mut out = Vec::new();
+        let prob = |v: f64| (0.0..=1.0).contains(&v);
+        if !(self.min_range_m >= 0.0) {
+            out.push((
+                "min_range_m",
+                format!("must be >= 0, got {}", self.min_range_m),
+            ));
+        }
+        if !(self.max_range_m > self.min_range_m) {
+            out.push((
+                "max_range_m",
+                format!("must exceed min_range_m, got {}", self.max_range_m),
+            ));
+        }
+        if !(self.range_sigma_rel >= 0.0) {
+            out.push((
+                "range_sigma_rel",
+                format!("must be >= 0, got {}", self.range_sigma_rel),
+            ));
+        }
+        if !(self.range_sigma_min_m >= 0.0) {
+            out.push((
+                "range_sigma_min_m",
+                format!("must be >= 0, got {}", self.range_sigma_min_m),
+            ));
+        }
+        if !prob(self.dropout_prob) {
+            out.push((
+                "dropout_prob",
+                format!("must be in [0, 1], got {}", self.dropout_prob),
+            ));
+        }
+        if !prob(self.spurious_prob) {
+            out.push((
+                "spurious_prob",
+                format!("must be in [0, 1], got {}", self.spurious_prob),
+            ));
+        }
+        if !(0.0..=90.0).contains(&self.grazing_start_deg) {
+            out.push((
+                "grazing_start_deg",
+                format!("must be in [0, 90], got {}", self.grazing_start_deg),
+            ));
+        }
+        if !(self.spurious_min_m >= 0.0 && self.spurious_max_m >= self.spurious_min_m) {
+            out.push((
+                "spurious_max_m",
+                format!(
+                    "need 0 <= spurious_min_m <= spurious_max_m, got {}..{}",
+                    self.spurious_min_m, self.spurious_max_m
+                ),
+            ));
+        }
+        out
+    }
+}
+
+/// Where the lidar is and how it is tilted: map-frame position (ENU, metres) and FLU attitude
+/// (radians): positive roll = right side down, positive pitch = nose down, yaw CCW from east.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LidarPose {
+    /// East, metres.
+    pub x: f64,
+    /// North, metres.
+    pub y: f64,
+    /// Height above the ground, metres.
+    pub z: f64,
+    /// Roll about the forward axis, radians (positive: right side down).
+    pub roll: f64,
+    /// Pitch about the left axis, radians (positive: nose down).
+    pub pitch: f64,
+    /// Heading, radians counter-clockwise from east.
+    pub yaw: f64,
+}
+
+/// What a beam met, without noise.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub enum BeamHit {
+    /// An obstacle (index into [`World::obstacles`]).
+    Obstacle {
+        /// 3D distance along the beam, metres.
+        range_m: f64,
+        /// Which obstacle.
+        index: usize,
+        /// Angle between the beam and the surface normal, radians in [0, π/2].
+        incidence_rad: f64,
+    },
+    /// The ground plane.
+    Ground {
+        /// 3D distance along the beam, metres.
+        range_m: f64,
+        /// Angle between the beam and the vertical, radians.
+        incidence_rad: f64,
+    },
+}
+
+impl BeamHit {
+    /// 3D distance along the beam, metres.
+    pub fn range_m(&self) -> f64 {
+        match *self {
+            BeamHit::Obstacle { range_m, .. } | BeamHit::Ground { range_m, .. } => range_m,
+        }
+    }
+
+    fn incidence_rad(&self) -> f64 {
+        match *self {
+            BeamHit::Obstacle { incidence_rad, .. } | BeamHit::Ground { incidence_rad, .. } => {
+                incidence_rad
+            }
+        }
+    }
+}
+
+/// The beam's direction in the map frame for a bearing in the sensor (body FLU) frame.
+fn beam_direction(pose: &LidarPose, angle_ccw_rad: f64) -> [f64; 3] {
+    let (sa, ca) = angle_ccw_rad.sin_cos();
+    let (sr, cr) = pose.roll.sin_cos();
+    let (sp, cp) = pose.pitch.sin_cos();
+    let (sy, cy) = pose.yaw.sin_cos();
+    // R = Rz(yaw) · Ry(pitch) · Rx(roll) applied to (ca, sa, 0). Rx(roll) turns the left axis
+    // up for positive roll (right side down); Ry(pitch) turns forward down for positive pitch.
+    let v1 = [ca, sa * cr, sa * sr];
+    let v2 = [cp * v1[0] + sp * v1[2], v1[1], -sp * v1[0] + cp * v1[2]];
+    [cy * v2[0] - sy * v2[1], sy * v2[0] + cy * v2[1], v2[2]]
+}
+
+/// The noiseless first hit of a beam within `max_range_m`, if any.
+pub fn trace_beam(
+    world: &World,
+    pose: &LidarPose,
+    angle_ccw_rad: f64,
+    max_range_m: f64,
+    ground_hits: bool,
+) -> Option<BeamHit> {
+    let d = beam_direction(pose, angle_ccw_rad);
+    let h = d[0].hypot(d[1]);
+    let ground = if ground_hits && d[2] < 0.0 {
+        let s = pose.z.max(0.0) / -d[2];
+        (s <= max_range_m).then_some(BeamHit::Ground {
+            range_m: s,
+            incidence_rad: d[2].abs().clamp(0.0, 1.0).acos(),
+        })
+    } else {
+        None
+    };
+    if h < 1e-9 {
+        return ground;
+    }
+    let dir = [d[0] / h, d[1] / h];
+    // Horizontal distance t corresponds to 3D distance t / h and height z + t · slope.
+    let slope = d[2] / h;
+    let t_max = ground.map_or(max_range_m * h, |g| g.range_m() * h);
+    let z = pose.z;
+    let obstacles = world.obstacles();
+    let hit = world.ray_cast_with([pose.x, pose.y], dir, t_max, |i, t_in, t_out| {
+        let top = obstacles[i].top;
+        let t = t_in.max(0.0);
+        let height = z + t * slope;
+        if height <= top {
+            // Below zero the ground is hit first; the cap on t_max makes that win.
+            (height >= 0.0).then_some(t)
+        } else if slope < 0.0 {
+            // Coming down onto the roof.
+            let t_top = (top - z) / slope;
+            (t_top <= t_out).then_some(t_top.max(t))
+        } else {
+            None
+        }
+    });
+    match hit {
+        Some((t, index)) => {
+            let height = z + t.max(0.0) * slope;
+            let p = [pose.x + dir[0] * t, pose.y + dir[1] * t];
+            let cos_inc = if height >= obstacles[index].top - 1e-9 && slope < 0.0 && t > 0.0 {
+                d[2].abs()
+            } else {
+                let n = world.surface_normal(index, p);
+                (n[0] * d[0] + n[1] * d[1]).abs()
+            };
+            Some(BeamHit::Obstacle {
+                range_m: t / h,
+                index,
+                incidence_rad: cos_inc.clamp(0.0, 1.0).acos(),
+            })
+        }
+        None => ground,
+    }
+}
+
+/// A simulated lidar: noise parameters and its own random stream.
+#[derive(Clone, Debug)]
+pub struct LidarModel {
+    noise: LidarNoise,
+    rng: ChaCha8Rng,
+}
+
+impl LidarModel {
+    /// A lidar with these noise parameters and a seeded random stream.
+    pub fn new(noise: LidarNoise, seed: u64) -> LidarModel {
+        LidarModel {
+            noise,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// The noise parameters.
+    pub fn noise(&self) -> &LidarNoise {
+        &self.noise
+    }
+
+    /// One measurement at bearing `angle_ccw_rad` (sensor frame, CCW from forward): the range in
+    /// metres (0 = no return) and the quality (0-63, see the module docs).
+    pub fn measure(&mut self, world: &World, pose: &LidarPose, angle_ccw_rad: f64) -> (f32, u8) {
+        let n = &self.noise;
+        // A fixed number of draws per call keeps the stream aligned whatever the geometry.
+        let u_spurious: f64 = self.rng.random();
+        let u_spurious_range: f64 = self.rng.random();
+        let u_drop: f64 = self.rng.random();
+        let u_graze: f64 = self.rng.random();
+        let u1: f64 = self.rng.random();
+        let u2: f64 = self.rng.random();
+        if u_spurious < n.spurious_prob {
+            let r = n.spurious_min_m + (n.spurious_max_m - n.spurious_min_m) * u_spurious_range;
+            return (r as f32, QUALITY_VALID);
+        }
+        let Some(hit) = trace_beam(world, pose, angle_ccw_rad, n.max_range_m, n.ground_hits) else {
+            return (0.0, 0);
+        };
+        if u_drop < n.dropout_prob {
+            return (0.0, 0);
+        }
+        let inc_deg = hit.incidence_rad().to_degrees();
+        if n.grazing_start_deg < 90.0 && inc_deg > n.grazing_start_deg {
+            let p = (inc_deg - n.grazing_start_deg) / (90.0 - n.grazing_start_deg);
+            if u_graze < p {
+                return (0.0, 0);
+            }
+        }
+        let r = hit.range_m();
+        let sigma = (n.range_sigma_rel * r).max(n.range_sigma_min_m);
+        // Box-Muller; 1 - u1 lies in (0, 1], so the logarithm is finite.
+        let gauss = (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        let noisy = r + sigma * gauss;
+        if noisy < n.min_range_m || noisy > n.max_range_m {
+            return (0.0, 0);
+        }
+        (noisy as f32, QUALITY_VALID)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::world::{Obstacle, ObstacleKind, Shape};
+    use std::f64::consts::{FRAC_PI_2, PI};
+
+    fn wall_world(top: f64) -> World {
+        World::new(
+            [-20.0, -20.0],
+            [20.0, 20.0],
+            vec![Obstacle {
+                name: "w".into(),
+                kind: ObstacleKind::Wall,
+                shape: Shape::Wall {
+                    a: [5.0, -10.0],
+                    b: [5.0, 10.0],
+                    thickness: 0.2,
+                },
+                top,
+                surveyed: true,
+            }],
+        )
+    }
+
+    fn pose(z: f64, roll: f64, pitch: f64, yaw: f64) -> LidarPose {
+        LidarPose {
+            x: 0.0,
+            y: 0.0,
+            z,
+            roll,
+            pitch,
+            yaw,
+        }
+    }
+
+    #[test]
+    fn level_beam_hits_the_wall() {
+        let w = wall_world(10.0);
+        let mut m = LidarModel::new(LidarNoise::ideal(), 1);
+        let (r, q) = m.measure(&w, &pose(2.5, 0.0, 0.0, 0.0), 0.0);
+        assert!((r - 4.9).abs() < 1e-5 && q == QUALITY_VALID, "{r}");
+        // Facing north, the wall is on the right: bearing -90° = 270° CCW.
+        let (r, _) = m.measure(&w, &pose(2.5, 0.0, 0.0, FRAC_PI_2), 1.5 * PI);
+        assert!((r - 4.9).abs() < 1e-5, "{r}");
+        // Behind: nothing within 12 m.
+        assert_eq!(m.measure(&w, &pose(2.5, 0.0, 0.0, 0.0), PI), (0.0, 0));
+    }
+
+    #[test]
+    fn nose_down_sees_the_ground_ahead() {
+        let w = World::new([-20.0, -20.0], [20.0, 20.0], vec![]);
+        let mut m = LidarModel::new(LidarNoise::ideal(), 1);
+        let pitch = 15f64.to_radians();
+        // Positive pitch = nose down: the forward beam falls and meets z = 0 at z / sin(15°).
+        let (r, _) = m.measure(&w, &pose(2.5, 0.0, pitch, 0.3), 0.0);
+        assert!((r as f64 - 2.5 / pitch.sin()).abs() < 1e-4, "{r}");
+        // The backward beam rises: no return.
+        assert_eq!(m.measure(&w, &pose(2.5, 0.0, pitch, 0.3), PI).0, 0.0);
+        // Positive roll = right side down: the right beam (270°) sees the ground.
+        let roll = 20f64.to_radians();
+        let (r, _) = m.measure(&w, &pose(2.0, roll, 0.0, 0.0), 1.5 * PI);
+        assert!((r as f64 - 2.0 / roll.sin()).abs() < 1e-4, "{r}");
+        assert_eq!(m.measure(&w, &pose(2.0, roll, 0.0, 0.0), FRAC_PI_2).0, 0.0);
+        // A small tilt puts the ground beyond 12 m: no return.
+        assert_eq!(m.measure(&w, &pose(2.5, 0.0, 0.1, 0.0), 0.0).0, 0.0);
+    }
+
+    #[test]
+    fn beams_pass_over_low_obstacles_and_land_on_roofs() {
+        // Wall 2 m high, sensor at 2.5 m, level: passes over.
+        let mut m = LidarModel::new(LidarNoise::ideal(), 1);
+        assert_eq!(
+            m.measure(&wall_world(2.0), &pose(2.5, 0.0, 0.0, 0.0), 0.0)
+                .0,
+            0.0
+        );
+        // Nose down 10°: at x = 4.9 the beam is at 2.5 - 4.9·tan(10°) = 1.636 m < 2 m: it hits
+        // the face at horizontal distance 4.9.
+        let pitch = 10f64.to_radians();
+        let (r, _) = m.measure(&wall_world(2.0), &pose(2.5, 0.0, pitch, 0.0), 0.0);
+        assert!((r as f64 - 4.9 / pitch.cos()).abs() < 1e-4, "{r}");
+        // Nose down 5°: at the face it is at 2.071 m > 2 m, then descends onto the 0.2 m roof
+        // at horizontal 0.5 / tan(5°) = 5.715 m > 5.1 m, so it flies over and meets the ground.
+        let pitch = 5f64.to_radians();
+        let hit = trace_beam(
+            &wall_world(2.0),
+            &pose(2.5, 0.0, pitch, 0.0),
+            0.0,
+            40.0,
+            true,
+        );
+        assert!(matches!(hit, Some(BeamHit::Ground { .. })), "{hit:?}");
+        // Nose down 5.5°: top reached at 0.5/tan(5.5°) = 5.194 > 5.1 still over; at 6°
+        // 4.757 < 4.9 means it hits the face (height at 4.9: 1.985 m).
+        let pitch = 6f64.to_radians();
+        let hit = trace_beam(
+            &wall_world(2.0),
+            &pose(2.5, 0.0, pitch, 0.0),
+            0.0,
+            40.0,
+            true,
+        );
+        match hit {
+            Some(BeamHit::Obstacle { range_m, .. }) => {
+                assert!((range_m - 4.9 / pitch.cos()).abs() < 1e-9)
+            }
+            other => panic!("{other:?}"),
+        }
+        // A thick block 2 m high from x = 5 to 15: nose down 5° lands on its roof.
+        let block = World::new(
+            [-20.0, -20.0],
+            [20.0, 20.0],
+            vec![Obstacle {
+                name: "b".into(),
+                kind: ObstacleKind::Building,
+                shape: Shape::Box {
+                    center: [10.0, 0.0],
+                    half_extents: [5.0, 5.0],
+                    yaw: 0.0,
+                },
+                top: 2.0,
+                surveyed: true,
+            }],
+        );
+        let pitch = 5f64.to_radians();
+        match trace_beam(&block, &pose(2.5, 0.0, pitch, 0.0), 0.0, 40.0, true) {
+            Some(BeamHit::Obstacle {
+                range_m,
+                incidence_rad,
+                ..
+            }) => {
+                assert!((range_m - 0.5 / pitch.sin()).abs() < 1e-9, "{range_m}");
+                assert!((incidence_rad - (FRAC_PI_2 - pitch)).abs() < 1e-9);
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn noise_statistics_match_the_parameters() {
+        let w = wall_world(10.0);
+        let noise = LidarNoise::default();
+        let mut m = LidarModel::new(noise.clone(), 42);
+        let p = pose(2.5, 0.0, 0.0, 0.0);
+        let n = 200_000;
+        let (mut zeros, mut spurious, mut good) = (0usize, 0usize, Vec::new());
+        for _ in 0..n {
+            let (r, q) = m.measure(&w, &p, 0.0);
+            if r == 0.0 {
+                assert_eq!(q, 0);
+                zeros += 1;
+            } else if r < 2.0 {
+                spurious += 1;
+            } else {
+                assert_eq!(q, QUALITY_VALID);
+                good.push(r as f64);
+            }
+        }
+        let drop = zeros as f64 / n as f64;
+        let spur = spurious as f64 / n as f64;
+        // Dropouts: 2 % of the non-spurious readings.
+        assert!((drop - 0.02 * 0.995).abs() < 0.002, "dropout {drop}");
+        assert!((spur - 0.005).abs() < 0.001, "spurious {spur}");
+        let mean = good.iter().sum::<f64>() / good.len() as f64;
+        let var = good.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / good.len() as f64;
+        assert!((mean - 4.9).abs() < 0.001, "mean {mean}");
+        // sigma = max(1 % of 4.9 m, 1 cm) = 4.9 cm.
+        assert!((var.sqrt() - 0.049).abs() < 0.002, "sigma {}", var.sqrt());
+        // Seeded: the same seed gives the same readings.
+        let mut a = LidarModel::new(noise.clone(), 5);
+        let mut b = LidarModel::new(noise, 5);
+        for k in 0..100 {
+            let ang = k as f64 * 0.0628;
+            assert_eq!(a.measure(&w, &p, ang), b.measure(&w, &p, ang));
+        }
+    }
+
+    #[test]
+    fn grazing_and_range_limits_drop_returns() {
+        let w = wall_world(10.0);
+        let mut m = LidarModel::new(LidarNoise::default(), 9);
+        // At 87° incidence the wall is 4.9 / cos(87°) = 93 m away: beyond range anyway, so aim
+        // from near the wall instead: 0.5 m off the face, beam at 85° incidence, 5.7 m range.
+        let p = LidarPose {
+            x: 4.4,
+            y: 0.0,
+            z: 2.5,
+            ..Default::default()
+        };
+        let ang = 85f64.to_radians();
+        let hits = (0..2000).filter(|_| m.measure(&w, &p, ang).0 > 1.0).count();
+        // About half dropped (80°..90° ramp at 85°), less the other noise.
+        assert!((800..1150).contains(&hits), "{hits}");
+        // Far beyond the maximum range: nothing (bar the spurious readings).
+        let far = LidarPose { x: -10.0, ..p };
+        let long = (0..2000)
+            .filter(|_| m.measure(&w, &far, 0.0).0 > 2.0)
+            .count();
+        assert_eq!(long, 0);
+        assert!(LidarNoise::default().problems().is_empty());
+        let bad = LidarNoise {
+            dropout_prob: 1.5,
+            ..LidarNoise::default()
+        };
+        assert_eq!(bad.problems()[0].0, "dropout_prob");
+    }
+}
