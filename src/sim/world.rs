@@ -363,6 +363,16 @@ fn segments_intersect(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) ->
     false
 }
 
+/// Distance from point `p` to the segment `a`-`b`, metres.
+pub fn point_segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    point_segment(p, a, b).0
+}
+
+/// Distance between the segments `p1`-`p2` and `q1`-`q2` (0 if they cross), metres.
+pub fn segment_segment_distance(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> f64 {
+    segment_segment(p1, p2, q1, q2)
+}
+
 /// Distance between two segments.
 fn segment_segment(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> f64 {
     if segments_intersect(p1, p2, q1, q2) {
