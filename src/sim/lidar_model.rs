@@ -20,7 +20,7 @@
 //! Pure: the randomness comes from a seeded `ChaCha8Rng`, a fixed number of draws per call.
 
 use crate::sim::world::World;
-use rand::{Rng, SeedableRng};
+use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -170,15 +170,15 @@ pub enum BeamHit {
         range_m: f64,
         /// Which obstacle.
         index: usize,
-        /// Angle between the beam and the surface normal, radians in [0, π/2].
-        incidence_rad: f64,
+        /// Cosine of the angle between the beam and the surface normal, in [0, 1].
+        cos_incidence: f64,
     },
     /// The ground plane.
     Ground {
         /// 3D distance along the beam, metres.
         range_m: f64,
-        /// Angle between the beam and the vertical, radians.
-        incidence_rad: f64,
+        /// Cosine of the angle between the beam and the vertical, in [0, 1].
+        cos_incidence: f64,
     },
 }
 
@@ -190,26 +190,49 @@ impl BeamHit {
         }
     }
 
-    fn incidence_rad(&self) -> f64 {
+    /// Cosine of the angle between the beam and the surface normal, in [0, 1].
+    pub fn cos_incidence(&self) -> f64 {
         match *self {
-            BeamHit::Obstacle { incidence_rad, .. } | BeamHit::Ground { incidence_rad, .. } => {
-                incidence_rad
+            BeamHit::Obstacle { cos_incidence, .. } | BeamHit::Ground { cos_incidence, .. } => {
+                cos_incidence
             }
         }
     }
 }
 
-/// The beam's direction in the map frame for a bearing in the sensor (body FLU) frame.
-fn beam_direction(pose: &LidarPose, angle_ccw_rad: f64) -> [f64; 3] {
-    let (sa, ca) = angle_ccw_rad.sin_cos();
-    let (sr, cr) = pose.roll.sin_cos();
-    let (sp, cp) = pose.pitch.sin_cos();
-    let (sy, cy) = pose.yaw.sin_cos();
-    // R = Rz(yaw) · Ry(pitch) · Rx(roll) applied to (ca, sa, 0). Rx(roll) turns the left axis
-    // up for positive roll (right side down); Ry(pitch) turns forward down for positive pitch.
-    let v1 = [ca, sa * cr, sa * sr];
-    let v2 = [cp * v1[0] + sp * v1[2], v1[1], -sp * v1[0] + cp * v1[2]];
-    [cy * v2[0] - sy * v2[1], sy * v2[0] + cy * v2[1], v2[2]]
+/// The first two columns of the body-to-map rotation `R = Rz(yaw) · Ry(pitch) · Rx(roll)`: the
+/// map-frame images of the body's forward and left axes. Rx(roll) turns the left axis up for
+/// positive roll (right side down); Ry(pitch) turns forward down for positive pitch.
+#[derive(Copy, Clone, Debug, PartialEq)]
+struct BeamFrame {
+    forward: [f64; 3],
+    left: [f64; 3],
+}
+
+impl BeamFrame {
+    fn new(pose: &LidarPose) -> BeamFrame {
+        let (sr, cr) = pose.roll.sin_cos();
+        let (sp, cp) = pose.pitch.sin_cos();
+        let (sy, cy) = pose.yaw.sin_cos();
+        let rotate = |v1: [f64; 3]| {
+            let v2 = [cp * v1[0] + sp * v1[2], v1[1], -sp * v1[0] + cp * v1[2]];
+            [cy * v2[0] - sy * v2[1], sy * v2[0] + cy * v2[1], v2[2]]
+        };
+        BeamFrame {
+            forward: rotate([1.0, 0.0, 0.0]),
+            left: rotate([0.0, cr, sr]),
+        }
+    }
+
+    /// The beam's map-frame direction for a bearing CCW from the body's forward axis.
+    fn direction(&self, angle_ccw_rad: f64) -> [f64; 3] {
+        let (sa, ca) = angle_ccw_rad.sin_cos();
+        [
+            ca * self.forward[0] + sa * self.left[0],
+            ca * self.forward[1] + sa * self.left[1],
+            ca * self.forward[2] + sa * self.left[2],
+        ]
+    }
 }
 
 /// The noiseless first hit of a beam within `max_range_m`, if any.
@@ -220,13 +243,25 @@ pub fn trace_beam(
     max_range_m: f64,
     ground_hits: bool,
 ) -> Option<BeamHit> {
-    let d = beam_direction(pose, angle_ccw_rad);
+    let frame = BeamFrame::new(pose);
+    trace_in_frame(world, pose, &frame, angle_ccw_rad, max_range_m, ground_hits)
+}
+
+fn trace_in_frame(
+    world: &World,
+    pose: &LidarPose,
+    frame: &BeamFrame,
+    angle_ccw_rad: f64,
+    max_range_m: f64,
+    ground_hits: bool,
+) -> Option<BeamHit> {
+    let d = frame.direction(angle_ccw_rad);
     let h = d[0].hypot(d[1]);
     let ground = if ground_hits && d[2] < 0.0 {
         let s = pose.z.max(0.0) / -d[2];
         (s <= max_range_m).then_some(BeamHit::Ground {
             range_m: s,
-            incidence_rad: d[2].abs().clamp(0.0, 1.0).acos(),
+            cos_incidence: d[2].abs().min(1.0),
         })
     } else {
         None
@@ -268,7 +303,7 @@ pub fn trace_beam(
             Some(BeamHit::Obstacle {
                 range_m: t / h,
                 index,
-                incidence_rad: cos_inc.clamp(0.0, 1.0).acos(),
+                cos_incidence: cos_inc.clamp(0.0, 1.0),
             })
         }
         None => ground,
@@ -280,6 +315,8 @@ pub fn trace_beam(
 pub struct LidarModel {
     noise: LidarNoise,
     rng: ChaCha8Rng,
+    /// The rotation for the last attitude seen: a revolution usually shares one.
+    frame: Option<((f64, f64, f64), BeamFrame)>,
 }
 
 impl LidarModel {
@@ -288,6 +325,7 @@ impl LidarModel {
         LidarModel {
             noise,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            frame: None,
         }
     }
 
@@ -301,24 +339,45 @@ impl LidarModel {
     pub fn measure(&mut self, world: &World, pose: &LidarPose, angle_ccw_rad: f64) -> (f32, u8) {
         let n = &self.noise;
         // A fixed number of draws per call keeps the stream aligned whatever the geometry.
-        let u_spurious: f64 = self.rng.random();
-        let u_spurious_range: f64 = self.rng.random();
-        let u_drop: f64 = self.rng.random();
-        let u_graze: f64 = self.rng.random();
-        let u1: f64 = self.rng.random();
-        let u2: f64 = self.rng.random();
+        // Six 32-bit uniforms in [0, 1) from three 64-bit draws: plenty for noise.
+        let split = |v: u64| {
+            const SCALE: f64 = 1.0 / 4_294_967_296.0;
+            ((v >> 32) as f64 * SCALE, (v & 0xffff_ffff) as f64 * SCALE)
+        };
+        let (u_spurious, u_spurious_range) = split(self.rng.next_u64());
+        let (u_drop, u_graze) = split(self.rng.next_u64());
+        let (u1, u2) = split(self.rng.next_u64());
         if u_spurious < n.spurious_prob {
             let r = n.spurious_min_m + (n.spurious_max_m - n.spurious_min_m) * u_spurious_range;
             return (r as f32, QUALITY_VALID);
         }
-        let Some(hit) = trace_beam(world, pose, angle_ccw_rad, n.max_range_m, n.ground_hits) else {
+        let attitude = (pose.roll, pose.pitch, pose.yaw);
+        let frame = match self.frame {
+            Some((a, f)) if a == attitude => f,
+            _ => {
+                let f = BeamFrame::new(pose);
+                self.frame = Some((attitude, f));
+                f
+            }
+        };
+        let hit = trace_in_frame(
+            world,
+            pose,
+            &frame,
+            angle_ccw_rad,
+            n.max_range_m,
+            n.ground_hits,
+        );
+        let Some(hit) = hit else {
             return (0.0, 0);
         };
         if u_drop < n.dropout_prob {
             return (0.0, 0);
         }
-        let inc_deg = hit.incidence_rad().to_degrees();
-        if n.grazing_start_deg < 90.0 && inc_deg > n.grazing_start_deg {
+        let cos_inc = hit.cos_incidence();
+        // acos only for the few beams near grazing.
+        if n.grazing_start_deg < 90.0 && cos_inc < n.grazing_start_deg.to_radians().cos() {
+            let inc_deg = cos_inc.acos().to_degrees();
             let p = (inc_deg - n.grazing_start_deg) / (90.0 - n.grazing_start_deg);
             if u_graze < p {
                 return (0.0, 0);
@@ -464,11 +523,11 @@ mod tests {
         match trace_beam(&block, &pose(2.5, 0.0, pitch, 0.0), 0.0, 40.0, true) {
             Some(BeamHit::Obstacle {
                 range_m,
-                incidence_rad,
+                cos_incidence,
                 ..
             }) => {
                 assert!((range_m - 0.5 / pitch.sin()).abs() < 1e-9, "{range_m}");
-                assert!((incidence_rad - (FRAC_PI_2 - pitch)).abs() < 1e-9);
+                assert!((cos_incidence - pitch.sin()).abs() < 1e-9);
             }
             other => panic!("{other:?}"),
         }

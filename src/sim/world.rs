@@ -216,10 +216,20 @@ impl World {
         }
         let mut best: Option<Hit> = None;
         let mut best_t = max_range;
+        // Obstacles already tested by this ray (long walls span many cells); indices >= 128
+        // are simply tested again, which is only slower.
+        let mut tested: u128 = 0;
         self.grid
             .traverse(origin, dir, max_range, |cell_items, t_exit| {
                 for &i in cell_items {
                     let i = i as usize;
+                    if i < 128 {
+                        let bit = 1u128 << i;
+                        if tested & bit != 0 {
+                            continue;
+                        }
+                        tested |= bit;
+                    }
                     if let Some((t_in, t_out)) = self.prims[i].ray_interval(origin, dir)
                         && t_in.max(0.0) <= best_t
                         && let Some(t) = accept(i, t_in, t_out)
