@@ -88,25 +88,27 @@ impl LidarNoise {
     pub fn problems(&self) -> Vec<(&'static str, String)> {
         let mut out = Vec::new();
         let prob = |v: f64| (0.0..=1.0).contains(&v);
-        if !(self.min_range_m >= 0.0) {
+        // Written so that NaN fails every check.
+        let nonneg = |v: f64| v >= 0.0;
+        if !nonneg(self.min_range_m) {
             out.push((
                 "min_range_m",
                 format!("must be >= 0, got {}", self.min_range_m),
             ));
         }
-        if !(self.max_range_m > self.min_range_m) {
+        if !nonneg(self.max_range_m - self.min_range_m) || self.max_range_m == self.min_range_m {
             out.push((
                 "max_range_m",
                 format!("must exceed min_range_m, got {}", self.max_range_m),
             ));
         }
-        if !(self.range_sigma_rel >= 0.0) {
+        if !nonneg(self.range_sigma_rel) {
             out.push((
                 "range_sigma_rel",
                 format!("must be >= 0, got {}", self.range_sigma_rel),
             ));
         }
-        if !(self.range_sigma_min_m >= 0.0) {
+        if !nonneg(self.range_sigma_min_m) {
             out.push((
                 "range_sigma_min_m",
                 format!("must be >= 0, got {}", self.range_sigma_min_m),

@@ -211,7 +211,7 @@ impl World {
         max_range: f64,
         mut accept: impl FnMut(usize, f64, f64) -> Option<f64>,
     ) -> Option<Hit> {
-        if self.prims.is_empty() || !(max_range > 0.0) {
+        if self.prims.is_empty() || max_range.is_nan() || max_range <= 0.0 {
             return None;
         }
         let mut best: Option<Hit> = None;
@@ -791,7 +791,7 @@ impl Grid {
                 t1 = t1.min(b);
             }
         }
-        if !(t0 <= t1) {
+        if t0.is_nan() || t1.is_nan() || t0 > t1 {
             return;
         }
         let p = [o[0] + d[0] * t0, o[1] + d[1] * t0];
