@@ -246,7 +246,15 @@ pub fn trace_beam(
     ground_hits: bool,
 ) -> Option<BeamHit> {
     let frame = BeamFrame::new(pose);
-    trace_in_frame(world, pose, &frame, angle_ccw_rad, max_range_m, ground_hits)
+    trace_in_frame(
+        world,
+        pose,
+        &frame,
+        angle_ccw_rad,
+        max_range_m,
+        ground_hits,
+        None,
+    )
 }
 
 fn trace_in_frame(
@@ -256,6 +264,7 @@ fn trace_in_frame(
     angle_ccw_rad: f64,
     max_range_m: f64,
     ground_hits: bool,
+    near: Option<&[u32]>,
 ) -> Option<BeamHit> {
     let d = frame.direction(angle_ccw_rad);
     let h = d[0].hypot(d[1]);
@@ -277,7 +286,7 @@ fn trace_in_frame(
     let t_max = ground.map_or(max_range_m * h, |g| g.range_m() * h);
     let z = pose.z;
     let obstacles = world.obstacles();
-    let hit = world.ray_cast_with([pose.x, pose.y], dir, t_max, |i, t_in, t_out| {
+    let accept = |i: usize, t_in: f64, t_out: f64| {
         let top = obstacles[i].top;
         let t = t_in.max(0.0);
         let height = z + t * slope;
@@ -291,7 +300,12 @@ fn trace_in_frame(
         } else {
             None
         }
-    });
+    };
+    // `near` holds every obstacle within max range of the sensor (see NearCache).
+    let hit = match near {
+        Some(items) => world.ray_cast_among(items, [pose.x, pose.y], dir, t_max, accept),
+        None => world.ray_cast_with([pose.x, pose.y], dir, t_max, accept),
+    };
     match hit {
         Some((t, index)) => {
             let height = z + t.max(0.0) * slope;
@@ -319,6 +333,19 @@ pub struct LidarModel {
     rng: ChaCha8Rng,
     /// The rotation for the last attitude seen: a revolution usually shares one.
     frame: Option<((f64, f64, f64), BeamFrame)>,
+    /// Obstacles near where the sensor was: reused while it stays within [`NEAR_SLACK_M`].
+    near: Option<NearCache>,
+}
+
+/// How far the sensor may move before [`LidarModel`] recollects the nearby obstacles, metres.
+const NEAR_SLACK_M: f64 = 1.0;
+
+#[derive(Clone, Debug)]
+struct NearCache {
+    world_id: u64,
+    centre: [f64; 2],
+    reach: f64,
+    items: Vec<u32>,
 }
 
 impl LidarModel {
@@ -328,6 +355,7 @@ impl LidarModel {
             noise,
             rng: ChaCha8Rng::seed_from_u64(seed),
             frame: None,
+            near: None,
         }
     }
 
@@ -362,6 +390,25 @@ impl LidarModel {
                 f
             }
         };
+        let p = [pose.x, pose.y];
+        let fresh = self.near.as_ref().is_some_and(|c| {
+            c.world_id == world.id()
+                && c.reach >= n.max_range_m + NEAR_SLACK_M
+                && (c.centre[0] - p[0]).hypot(c.centre[1] - p[1]) <= NEAR_SLACK_M
+        });
+        if !fresh {
+            let mut items = self.near.take().map(|c| c.items).unwrap_or_default();
+            items.clear();
+            let reach = n.max_range_m + NEAR_SLACK_M;
+            world.obstacles_near(p, reach, &mut items);
+            self.near = Some(NearCache {
+                world_id: world.id(),
+                centre: p,
+                reach,
+                items,
+            });
+        }
+        let near = self.near.as_ref().map(|c| c.items.as_slice());
         let hit = trace_in_frame(
             world,
             pose,
@@ -369,6 +416,7 @@ impl LidarModel {
             angle_ccw_rad,
             n.max_range_m,
             n.ground_hits,
+            near,
         );
         let Some(hit) = hit else {
             return (0.0, 0);
@@ -533,6 +581,47 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn cached_neighbourhood_matches_the_grid_cast() {
+        use crate::sim::scenario::Scenario;
+        use rand::Rng;
+        let farm = Scenario::builtin("farm").unwrap();
+        let worlds = [farm.world(1), farm.world(2)];
+        let mut m = LidarModel::new(LidarNoise::ideal(), 3);
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut p = LidarPose {
+            x: 0.0,
+            y: 0.0,
+            z: 2.5,
+            ..Default::default()
+        };
+        let mut returns = 0;
+        for step in 0..4000 {
+            // A wandering sensor, a little tilt, and now and then the other world.
+            p.x = (p.x + rng.random_range(-0.3..0.5)).clamp(-10.0, 80.0);
+            p.y = (p.y + rng.random_range(-0.4..0.4)).clamp(-24.0, 24.0);
+            p.roll = rng.random_range(-0.1..0.1);
+            p.pitch = rng.random_range(-0.1..0.1);
+            p.yaw = rng.random_range(-3.0..3.0);
+            let w = &worlds[(step / 500) % 2];
+            let ang = rng.random_range(0.0..std::f64::consts::TAU);
+            let (r, _) = m.measure(w, &p, ang);
+            let truth = trace_beam(w, &p, ang, 12.0, true)
+                .map_or(0.0, |h| h.range_m())
+                .clamp(0.0, 12.0);
+            let truth = if truth < 0.15 { 0.0 } else { truth };
+            assert!(
+                (r as f64 - truth).abs() < 1e-5,
+                "step {step}: {r} vs {truth}"
+            );
+            returns += (r > 0.0) as usize;
+        }
+        assert!(
+            returns > 1000,
+            "only {returns} returns: the test sees too little"
+        );
     }
 
     #[test]

@@ -138,8 +138,14 @@ pub struct World {
     obstacles: Vec<Obstacle>,
     prims: Vec<Prim>,
     aabbs: Vec<[f64; 4]>,
+    /// Bounding circles `[cx, cy, r]`, the cheap reject in [`World::ray_cast_among`].
+    circles: Vec<[f64; 3]>,
     grid: Grid,
+    id: u64,
 }
+
+/// Source of [`World::id`]s.
+static NEXT_WORLD_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
 
 impl World {
     /// Builds a world and its query grid. `bounds_min`/`bounds_max` are the extent of the area
@@ -151,14 +157,70 @@ impl World {
             .collect();
         let aabbs: Vec<[f64; 4]> = prims.iter().map(Prim::aabb).collect();
         let grid = Grid::build(bounds_min, bounds_max, &prims, &aabbs);
+        let circles = prims.iter().map(Prim::bounding_circle).collect();
         World {
             bounds_min,
             bounds_max,
             obstacles,
             prims,
             aabbs,
+            circles,
             grid,
+            id: NEXT_WORLD_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
         }
+    }
+
+    /// An identifier unique to this world's contents (clones share it): lets a caller cache
+    /// per-world data such as [`World::obstacles_near`] safely.
+    pub fn id(&self) -> u64 {
+        self.id
+    }
+
+    /// Appends to `out` the obstacles whose bounding box lies within `range` metres of `p`:
+    /// every obstacle a ray from anywhere within `slack` of `p` can hit within `range - slack`.
+    pub fn obstacles_near(&self, p: [f64; 2], range: f64, out: &mut Vec<u32>) {
+        for (i, bb) in self.aabbs.iter().enumerate() {
+            if aabb_distance(bb, p) <= range {
+                out.push(i as u32);
+            }
+        }
+    }
+
+    /// [`World::ray_cast_with`] restricted to `candidates` (indices into
+    /// [`World::obstacles`], e.g. from [`World::obstacles_near`]): faster when many rays leave
+    /// from about the same place, as in one lidar revolution. Same result as the grid version
+    /// whenever `candidates` holds every obstacle within `max_range` of `origin`.
+    pub fn ray_cast_among(
+        &self,
+        candidates: &[u32],
+        origin: [f64; 2],
+        dir: [f64; 2],
+        max_range: f64,
+        mut accept: impl FnMut(usize, f64, f64) -> Option<f64>,
+    ) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        let mut best_t = max_range;
+        for &i in candidates {
+            let i = i as usize;
+            let Some(&[cx, cy, r]) = self.circles.get(i) else {
+                continue;
+            };
+            let oc = [cx - origin[0], cy - origin[1]];
+            let along = dot(oc, dir);
+            if along < -r || along - r > best_t || cross(dir, oc).abs() > r {
+                continue;
+            }
+            if let Some((t_in, t_out)) = self.prims[i].ray_interval(origin, dir)
+                && t_in.max(0.0) <= best_t
+                && let Some(t) = accept(i, t_in, t_out)
+                && t <= best_t
+                && best.is_none_or(|(bt, bi)| t < bt || (t == bt && i < bi))
+            {
+                best = Some((t, i));
+                best_t = t;
+            }
+        }
+        best
     }
 
     /// South-west corner of the area of interest, metres.
@@ -494,6 +556,18 @@ impl Prim {
     fn to_local(c: [f64; 2], ax: [f64; 2], p: [f64; 2]) -> [f64; 2] {
         let q = sub(p, c);
         [q[0] * ax[0] + q[1] * ax[1], -q[0] * ax[1] + q[1] * ax[0]]
+    }
+
+    fn bounding_circle(&self) -> [f64; 3] {
+        match *self {
+            Prim::Obb { c, h, .. } => [c[0], c[1], h[0].hypot(h[1]) + BIN_MARGIN_M],
+            Prim::Circle { c, r } => [c[0], c[1], r + BIN_MARGIN_M],
+            Prim::Capsule { a, u, len, r } => [
+                a[0] + u[0] * len * 0.5,
+                a[1] + u[1] * len * 0.5,
+                len * 0.5 + r + BIN_MARGIN_M,
+            ],
+        }
     }
 
     fn aabb(&self) -> [f64; 4] {
@@ -1007,6 +1081,14 @@ mod tests {
                 }
             }
             let got = w.ray_cast(o, ang, 12.0);
+            let mut near = Vec::new();
+            w.obstacles_near(o, 12.0, &mut near);
+            let among = w.ray_cast_among(&near, o, dir, 12.0, |_, t, _| Some(t.max(0.0)));
+            match (got, among) {
+                (Some((a, _)), Some((b, _))) => assert!(close(a, b), "{a} vs {b}"),
+                (None, None) => {}
+                other => panic!("candidates {other:?} from {o:?} at {ang}"),
+            }
             match (got, brute) {
                 (Some((a, _)), Some((b, _))) => assert!(close(a, b), "{a} vs {b}"),
                 (None, None) => {}
