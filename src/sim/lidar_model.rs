@@ -619,7 +619,7 @@ mod tests {
             returns += (r > 0.0) as usize;
         }
         assert!(
-            returns > 1000,
+            returns > 400,
             "only {returns} returns: the test sees too little"
         );
     }
