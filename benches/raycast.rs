@@ -62,6 +62,23 @@ fn bench(c: &mut Criterion) {
         t0.elapsed().as_nanos() as f64 / n,
         100.0 * hits as f64 / n
     );
+    // The same rays among the obstacles near each pose (what LidarModel does).
+    let t0 = Instant::now();
+    let mut near = Vec::new();
+    for _ in 0..reps {
+        for p in &poses {
+            near.clear();
+            world.obstacles_near(*p, max + 1.0, &mut near);
+            for &a in &angles {
+                let dir = [a.cos(), a.sin()];
+                black_box(world.ray_cast_among(&near, *p, dir, max, |_, t, _| Some(t.max(0.0))));
+            }
+        }
+    }
+    println!(
+        "farm: World::ray_cast_among (near list per pose) {:.1} ns per ray",
+        t0.elapsed().as_nanos() as f64 / n
+    );
     let mut model = LidarModel::new(LidarNoise::default(), 1);
     let t0 = Instant::now();
     for _ in 0..reps {

@@ -514,6 +514,18 @@ impl Scenario {
                     rb.region_min, rb.region_max
                 ),
             )?;
+            let within = |q: [f64; 2]| {
+                q[0] >= b.min[0] && q[0] <= b.max[0] && q[1] >= b.min[1] && q[1] <= b.max[1]
+            };
+            ck.require(
+                rb.count == 0 || (within(rb.region_min) && within(rb.region_max)),
+                t,
+                "region_min",
+                format!(
+                    "the region {:?} .. {:?} must lie inside the bounds",
+                    rb.region_min, rb.region_max
+                ),
+            )?;
             ck.require(
                 positive(rb.length[0]) && rb.length[1] >= rb.length[0] && rb.length[1].is_finite(),
                 t,
