@@ -884,25 +884,21 @@ impl FloodGrid {
     fn new(world: &World, bmin: [f64; 2], bmax: [f64; 2], inflate: f64) -> FloodGrid {
         let nx = (((bmax[0] - bmin[0]) / PATH_CELL_M).ceil() as usize).max(1);
         let ny = (((bmax[1] - bmin[1]) / PATH_CELL_M).ceil() as usize).max(1);
-        let mut blocked = vec![false; nx * ny];
-        for iy in 0..ny {
-            for ix in 0..nx {
-                let c = [
-                    bmin[0] + (ix as f64 + 0.5) * PATH_CELL_M,
-                    bmin[1] + (iy as f64 + 0.5) * PATH_CELL_M,
-                ];
-                blocked[iy * nx + ix] = world.collision(c, inflate).is_some();
-            }
-        }
-        FloodGrid {
+        let mut grid = FloodGrid {
             origin: bmin,
             nx,
             ny,
-            blocked,
+            blocked: vec![false; nx * ny],
             seen: vec![0; nx * ny],
             stamp: 0,
             queue: VecDeque::new(),
+        };
+        // Rasterise each obstacle over its own box: far fewer distance checks than asking
+        // every cell.
+        for o in world.obstacles() {
+            grid.mark(&o.shape, inflate);
         }
+        grid
     }
 
     fn cell_of(&self, p: [f64; 2]) -> Option<usize> {
@@ -1160,6 +1156,31 @@ mod tests {
             blocked_direct >= 35,
             "bars block the direct line in only {blocked_direct}/50"
         );
+    }
+
+    #[test]
+    fn flood_raster_matches_collision_queries() {
+        let farm = Scenario::builtin("farm").unwrap();
+        let w = farm.world(4);
+        let inflate = farm.vehicle.radius + PATH_MARGIN_M;
+        let g = FloodGrid::new(&w, farm.bounds.min, farm.bounds.max, inflate);
+        let mut blocked = 0;
+        for iy in 0..g.ny {
+            for ix in 0..g.nx {
+                let c = [
+                    farm.bounds.min[0] + (ix as f64 + 0.5) * PATH_CELL_M,
+                    farm.bounds.min[1] + (iy as f64 + 0.5) * PATH_CELL_M,
+                ];
+                let k = iy * g.nx + ix;
+                assert_eq!(
+                    g.blocked[k],
+                    w.collision(c, inflate).is_some(),
+                    "cell {ix},{iy}"
+                );
+                blocked += g.blocked[k] as usize;
+            }
+        }
+        assert!(blocked > 1000);
     }
 
     #[test]
