@@ -101,6 +101,16 @@ fn bench(c: &mut Criterion) {
         t0.elapsed().as_nanos() as f64 / n
     );
 
+    // Episode reset cost: building the world for a seed (bars, path checks, grid).
+    let t0 = Instant::now();
+    for seed in 0..20 {
+        black_box(farm.world(seed));
+    }
+    println!(
+        "farm: Scenario::world(seed) {:.2} ms per call",
+        t0.elapsed().as_secs_f64() * 1e3 / 20.0
+    );
+
     let mut g = c.benchmark_group("farm");
     g.throughput(Throughput::Elements((poses.len() * RAYS) as u64));
     g.bench_function("ray_cast", |b| {

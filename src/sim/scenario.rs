@@ -713,7 +713,9 @@ impl Scenario {
                 let shape = Shape::Bar { a, b, radius: r };
                 if protect {
                     let saved = flood.mark(&shape, inflate);
-                    if !flood.connected(start, target) {
+                    // Only a bar across the last known path can cut it.
+                    let touches = saved.iter().any(|&k| flood.on_path[k]);
+                    if touches && !flood.connected(start, target) {
                         flood.restore(saved);
                         continue;
                     }
@@ -878,6 +880,11 @@ struct FloodGrid {
     seen: Vec<u32>,
     stamp: u32,
     queue: VecDeque<usize>,
+    /// BFS parent of each cell seen in the last flood.
+    parent: Vec<u32>,
+    /// Cells of the last path found; a new bar that misses them cannot cut the path.
+    on_path: Vec<bool>,
+    path_cells: Vec<usize>,
 }
 
 impl FloodGrid {
@@ -892,6 +899,9 @@ impl FloodGrid {
             seen: vec![0; nx * ny],
             stamp: 0,
             queue: VecDeque::new(),
+            parent: vec![0; nx * ny],
+            on_path: vec![false; nx * ny],
+            path_cells: Vec::new(),
         };
         // Rasterise each obstacle over its own box: far fewer distance checks than asking
         // every cell.
@@ -962,12 +972,26 @@ impl FloodGrid {
         self.seen[s] = stamp;
         while let Some(k) = self.queue.pop_front() {
             if k == t {
+                for &c in &self.path_cells {
+                    self.on_path[c] = false;
+                }
+                self.path_cells.clear();
+                let mut c = t;
+                loop {
+                    self.on_path[c] = true;
+                    self.path_cells.push(c);
+                    if c == s {
+                        break;
+                    }
+                    c = self.parent[c] as usize;
+                }
                 return true;
             }
             let (ix, iy) = (k % self.nx, k / self.nx);
             let mut push = |n: usize| {
                 if !self.blocked[n] && self.seen[n] != stamp {
                     self.seen[n] = stamp;
+                    self.parent[n] = k as u32;
                     self.queue.push_back(n);
                 }
             };
