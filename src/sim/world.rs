@@ -18,6 +18,10 @@
 //! [`GRID_CELL_M`]); a ray walks the cells it crosses (Amanatides-Woo) and stops at the first cell
 //! whose exit lies beyond the nearest hit found so far. Binning is conservative (a shape goes into
 //! every cell that it may touch, plus a small margin), so a 1 cm wire is never skipped.
+//! Many rays from about the same place (a lidar revolution) can skip the grid:
+//! [`World::obstacles_near`] collects the candidates once and [`World::ray_cast_among`] tests
+//! only those, behind a bounding-circle reject; [`crate::sim::lidar_model::LidarModel`] does
+//! this, refreshing its list whenever the sensor has moved more than a metre.
 //! `benches/raycast.rs` measures ns per ray on the farm.
 //!
 //! Pure geometry: no I/O, no clock.
