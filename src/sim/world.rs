@@ -894,22 +894,37 @@ impl Grid {
                 t_delta[k] = -self.cell / d[k];
             }
         }
+        // Scalars in the loop: the per-axis arrays above would be indexed dynamically.
+        let (mut ix, mut iy) = (ic[0] as isize, ic[1] as isize);
+        let (sx, sy) = (step[0], step[1]);
+        let (mut tx, mut ty) = (t_max[0], t_max[1]);
+        let (dtx, dty) = (t_delta[0], t_delta[1]);
+        let (nx, ny) = (self.nx as isize, self.ny as isize);
+        let starts = &self.starts[..];
         loop {
-            let t_exit = t_max[0].min(t_max[1]).min(t1);
-            let items = self.cell_items(ic[0], ic[1]);
-            if !items.is_empty() && visit(items, t_exit) {
+            let t_exit = tx.min(ty).min(t1);
+            // In range: ix, iy stay within [0, nx) x [0, ny), checked before each step.
+            let k = (iy * nx + ix) as usize;
+            let (a, b) = (starts[k] as usize, starts[k + 1] as usize);
+            if a != b && visit(&self.items[a..b], t_exit) {
                 return;
             }
             if t_exit >= t1 {
                 return;
             }
-            let k = if t_max[0] < t_max[1] { 0 } else { 1 };
-            let next = ic[k] as isize + step[k];
-            if next < 0 || next >= n[k] as isize {
-                return;
+            if tx < ty {
+                ix += sx;
+                if ix < 0 || ix >= nx {
+                    return;
+                }
+                tx += dtx;
+            } else {
+                iy += sy;
+                if iy < 0 || iy >= ny {
+                    return;
+                }
+                ty += dty;
             }
-            ic[k] = next as usize;
-            t_max[k] += t_delta[k];
         }
     }
 }
