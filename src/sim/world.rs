@@ -28,8 +28,8 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Side of the square cells of the ray-casting grid, metres.
-pub const GRID_CELL_M: f64 = 2.0;
+/// Side of the square cells of the ray-casting grid, metres (4 m measured ~10% faster than 2 m on the farm).
+pub const GRID_CELL_M: f64 = 4.0;
 /// Upper bound on grid cells; huge worlds get coarser cells instead of a huge grid.
 const MAX_GRID_CELLS: usize = 1 << 20;
 /// Conservative margin when binning shapes into cells, metres (covers rounding in the traversal).
