@@ -1,1 +1,212 @@
-//! config (being written).
+//! The daemon's configuration: one TOML file (`/etc/relaxd/relaxd.toml` on the drone), each
+//! module's options in its own section, every field with a default.
+//!
+//! Errors name the file, the line and the key; [`Config::validate`] collects every bad value in
+//! one error instead of stopping at the first.
+
+use crate::autopilot::LinkOptions;
+use crate::lidar::LidarOptions;
+use crate::mission::MissionOptions;
+use crate::navigator::NavigatorOptions;
+use crate::policy::ReactiveBaselineOptions;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Errors reading or checking a configuration file.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The TOML did not parse or a key has the wrong type or is unknown.
+    #[error("{path}:{line}:{column}: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line of the offending key or value (0 when unknown).
+        line: usize,
+        /// 1-based column.
+        column: usize,
+        /// What the parser said (names the key).
+        message: String,
+    },
+    /// Values parsed but are out of range.
+    #[error("{path}: invalid configuration:\n  {}", problems.join("\n  "))]
+    Invalid {
+        /// The file (or `<defaults>` / `<command line>`).
+        path: PathBuf,
+        /// One line per bad value, each naming its key.
+        problems: Vec<String>,
+    },
+}
+
+/// How to reach the autopilot, plus the MAVLink session options.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AutopilotConfig {
+    /// Connection string: `udpin:HOST:PORT` (PX4 SITL's onboard link sends to 14540),
+    /// `udpout:HOST:PORT`, or `serial:PATH:BAUD` (TELEM2 at 921600 on the Pi's UART).
+    pub connection: String,
+    /// How long to wait for the first heartbeat at start-up before giving up, seconds.
+    pub heartbeat_wait_s: f64,
+    /// MAVLink session settings.
+    pub link: LinkOptions,
+}
+
+impl Default for AutopilotConfig {
+    fn default() -> Self {
+        AutopilotConfig {
+            connection: "udpin:0.0.0.0:14540".into(),
+            heartbeat_wait_s: 30.0,
+            link: LinkOptions::default(),
+        }
+    }
+}
+
+/// Which policy picks the navigator's moves.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// `baseline`: the classical reactive rule (steer to the free sector closest to the target).
+    pub kind: String,
+    /// `[policy.baseline]`: the baseline's clearances.
+    pub baseline: ReactiveBaselineOptions,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        PolicyConfig {
+            kind: "baseline".into(),
+            baseline: ReactiveBaselineOptions::default(),
+        }
+    }
+}
+
+/// The whole daemon configuration.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// `[lidar]`: port and protocol session.
+    pub lidar: LidarOptions,
+    /// `[autopilot]`.
+    pub autopilot: AutopilotConfig,
+    /// `[navigator]`.
+    pub navigator: NavigatorOptions,
+    /// `[policy]`.
+    pub policy: PolicyConfig,
+    /// `[mission]`.
+    pub mission: MissionOptions,
+}
+
+/// 1-based line and column of a byte offset.
+fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+    (line, column)
+}
+
+impl Config {
+    /// Parses configuration text; `path` only names the source in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| {
+            let (line, column) = e.span().map_or((0, 0), |s| line_col(text, s.start));
+            ConfigError::Parse {
+                path: path.to_path_buf(),
+                line,
+                column,
+                message: e.message().to_string(),
+            }
+        })?;
+        cfg.validate(path)?;
+        Ok(cfg)
+    }
+
+    /// Reads and checks a configuration file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Config::parse(&text, path)
+    }
+
+    /// Checks value ranges, collecting every problem.
+    pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let mut problems = self.mission.problems();
+        if self.lidar.baud == 0 {
+            problems.push("lidar.baud must be > 0".into());
+        }
+        if self.lidar.port.is_empty() {
+            problems.push("lidar.port must name the lidar's serial device".into());
+        }
+        if self.autopilot.heartbeat_wait_s <= 0.0 {
+            problems.push("autopilot.heartbeat_wait_s must be > 0".into());
+        }
+        if self.policy.kind != "baseline" {
+            problems.push(format!(
+                "policy.kind = {:?} is not known (known: \"baseline\")",
+                self.policy.kind
+            ));
+        }
+        if !(self.policy.baseline.clearance_m > 0.0) {
+            problems.push("policy.baseline.clearance_m must be > 0".into());
+        }
+        if let Err(e) = self.navigator.validate() {
+            problems.push(format!("navigator.{e}"));
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(ConfigError::Invalid {
+                path: path.to_path_buf(),
+                problems,
+            })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_default_file_equals_the_code_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd/relaxd.toml");
+        let cfg = Config::load(&path).expect("shipped config parses");
+        assert_eq!(cfg, Config::default());
+    }
+
+    #[test]
+    fn unknown_key_names_file_line_and_key() {
+        let text = "[mission]\naltitude_m = 3.0\nalitude = 4\n";
+        let err = Config::parse(text, Path::new("x.toml")).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.starts_with("x.toml:3:"), "{msg}");
+        assert!(msg.contains("alitude"), "{msg}");
+    }
+
+    #[test]
+    fn wrong_type_names_line() {
+        let text = "[mission]\n\naltitude_m = \"high\"\n";
+        let msg = Config::parse(text, Path::new("y.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.starts_with("y.toml:3:"), "{msg}");
+    }
+
+    #[test]
+    fn out_of_range_values_are_all_reported() {
+        let text = "[mission]\naltitude_m = 100.0\ntime_limit_s = -1\n";
+        let msg = Config::parse(text, Path::new("z.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("mission.altitude_m"), "{msg}");
+        assert!(msg.contains("mission.time_limit_s"), "{msg}");
+    }
+}

@@ -1,1 +1,199 @@
-//! daemon (being written).
+//! The flight daemon's tokio edge: the only place that spawns tasks and touches the serial port
+//! and the MAVLink transport. It moves bytes and messages into [`Flight`] and out again; every
+//! decision is made there.
+//!
+//! Tasks: the lidar driver (reads the serial port, runs the lidar session, hands over whole
+//! scans through a channel of depth 2 with `try_send`, so a slow decision loop drops old scans
+//! and never blocks the reader) and the decision loop here (MAVLink in and out, scans, timers,
+//! systemd readiness and watchdog). If the decision loop hangs, the setpoint stream stops with it
+//! and PX4 runs its offboard-loss failsafe; the systemd watchdog then restarts the service.
+
+use crate::autopilot::transport::{
+    ConnectionString, Transport, TransportError, wait_for_heartbeat,
+};
+use crate::autopilot::wire::Deframer;
+use crate::config::Config;
+use crate::flight::Flight;
+use crate::lidar::driver::{Clock, LidarOutput, open_serial};
+use crate::lidar::{LidarError, LidarSession};
+use crate::mission::Outcome;
+use crate::msg::Severity;
+use std::future::Future;
+use std::time::{Duration, Instant};
+use tracing::{debug, error, info, warn};
+
+/// Why the daemon could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    /// The autopilot connection string or transport failed.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The lidar's serial port failed.
+    #[error(transparent)]
+    Lidar(#[from] LidarError),
+    /// The navigator options are invalid.
+    #[error("navigator: {0}")]
+    Navigator(#[from] crate::navigator::NavigatorError),
+    /// The MAVLink transport failed while running.
+    #[error("autopilot link {connection}: {source}")]
+    Io {
+        /// The connection string.
+        connection: String,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+fn log_note(sev: Severity, text: &str) {
+    match sev {
+        Severity::Emergency | Severity::Alert | Severity::Critical | Severity::Error => {
+            error!("{text}")
+        }
+        Severity::Warning => warn!("{text}"),
+        _ => info!("{text}"),
+    }
+}
+
+/// Runs the daemon until the mission ends (or, with no target, until `shutdown`).
+///
+/// On `shutdown` (SIGTERM) in flight it lands first and returns when the vehicle is down (or
+/// after 60 s).
+pub async fn run(
+    config: Config,
+    shutdown: impl Future<Output = ()>,
+) -> Result<Option<Outcome>, DaemonError> {
+    let clock = Clock::new(Instant::now());
+    let conn: ConnectionString = config.autopilot.connection.parse()?;
+    let transport = Transport::open(&conn).await?;
+    let mut deframer = Deframer::default();
+    info!(connection = %config.autopilot.connection, "waiting for the autopilot's heartbeat");
+    let wait = Duration::from_secs_f64(config.autopilot.heartbeat_wait_s);
+    let (hb_header, _) = wait_for_heartbeat(&transport, &mut deframer, wait).await?;
+    info!(
+        system = hb_header.system_id,
+        component = hb_header.component_id,
+        "autopilot heard"
+    );
+
+    let port = config.lidar.port.clone();
+    let (io, motor) = open_serial(&port, config.lidar.baud)?;
+    info!(port = %port, baud = config.lidar.baud, "lidar port open");
+    let (lidar_tx, mut lidar_rx) = tokio::sync::mpsc::channel::<LidarOutput>(2);
+    let (lidar_stop_tx, lidar_stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let session = LidarSession::new(config.lidar.clone());
+    let lidar_task = tokio::spawn(crate::lidar::driver::run(
+        io,
+        motor,
+        session,
+        clock,
+        lidar_tx,
+        async move {
+            let _ = lidar_stop_rx.await;
+        },
+    ));
+
+    let policy = Flight::policy_from_config(&config);
+    let mut flight = Flight::new(&config, policy)?;
+    let mut buf = vec![0u8; 2048];
+    let mut out = Vec::with_capacity(2048);
+    let mut ready_sent = false;
+    let mut last_watchdog = Instant::now();
+    let mut abort_deadline: Option<Instant> = None;
+    tokio::pin!(shutdown);
+    let mut shutdown_seen = false;
+
+    loop {
+        let now = clock.now();
+        let wake = flight
+            .poll_timeout(now)
+            .map(|t| clock.instant(t))
+            .unwrap_or_else(|| tokio::time::Instant::now() + Duration::from_millis(200));
+        tokio::select! {
+            r = transport.recv(&mut buf) => {
+                let n = r.map_err(|source| DaemonError::Io {
+                    connection: config.autopilot.connection.clone(),
+                    source,
+                })?;
+                if transport.is_datagram() {
+                    deframer.push_datagram(&buf[..n]);
+                } else {
+                    deframer.push(&buf[..n]);
+                }
+                let now = clock.now();
+                while let Some(frame) = deframer.next() {
+                    match frame {
+                        Ok((h, m)) => flight.handle_mavlink(now, h, &m),
+                        Err(e) => debug!("mavlink frame dropped: {e}"),
+                    }
+                }
+            }
+            Some(item) = lidar_rx.recv() => {
+                match item {
+                    LidarOutput::Scan(scan) => {
+                        let now = clock.now();
+                        let t0 = Instant::now();
+                        if let Some(d) = flight.handle_scan(now, &scan) {
+                            let us = t0.elapsed().as_secs_f64() * 1e6;
+                            debug!(
+                                decision_us = format_args!("{us:.1}"),
+                                action = d.action.index(),
+                                distance_m = format_args!("{:.2}", d.distance_to_target),
+                                "decision"
+                            );
+                        }
+                    }
+                    LidarOutput::Event(ev) => info!("lidar: {ev:?}"),
+                }
+            }
+            _ = tokio::time::sleep_until(wake) => {
+                flight.handle_timeout(clock.now());
+            }
+            _ = &mut shutdown, if !shutdown_seen => {
+                shutdown_seen = true;
+                warn!("shutdown requested: landing if airborne");
+                flight.abort(clock.now(), "shutdown requested (SIGTERM)");
+                abort_deadline = Some(Instant::now() + Duration::from_secs(60));
+            }
+        }
+
+        out.clear();
+        while flight.poll_transmit(&mut out) {}
+        if !out.is_empty() {
+            transport
+                .send(&out)
+                .await
+                .map_err(|source| DaemonError::Io {
+                    connection: config.autopilot.connection.clone(),
+                    source,
+                })?;
+        }
+        for (sev, text) in flight.drain_notes() {
+            log_note(sev, &text);
+        }
+        if !ready_sent
+            && !matches!(
+                flight.phase(),
+                crate::mission::Phase::WaitAutopilot | crate::mission::Phase::WaitLidar
+            )
+        {
+            ready_sent = true;
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+        }
+        if last_watchdog.elapsed() >= Duration::from_secs(1) {
+            last_watchdog = Instant::now();
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+        }
+        if flight.outcome().is_some() || abort_deadline.is_some_and(|d| Instant::now() >= d) {
+            break;
+        }
+        if shutdown_seen && !flight.link().vehicle().armed && flight.outcome().is_none() {
+            break;
+        }
+    }
+    let (scans, decisions) = flight.counters();
+    info!(scans, decisions, "daemon stopping");
+    let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+    let _ = lidar_stop_tx.send(());
+    let _ = tokio::time::timeout(Duration::from_secs(2), lidar_task).await;
+    Ok(flight.outcome().cloned())
+}

@@ -1,1 +1,118 @@
-//! flight (being written).
+//! The flight daemon's whole pure core: the MAVLink session, the mission executive and the
+//! navigator, fed with scans and MAVLink messages, producing MAVLink bytes.
+//!
+//! This is the single code path that flies: `daemon` drives it from tokio tasks on the drone and
+//! in real-time SITL, and `sim::lockstep` drives it in simulated time for tests and evaluation.
+
+use crate::autopilot::{Link, LinkEvent};
+use crate::config::Config;
+use crate::mission::{Mission, Outcome, Phase};
+use crate::msg::{Scan, Severity};
+use crate::navigator::{NavDecision, Navigator, NavigatorError};
+use crate::policy::Policy;
+use crate::time::{Timestamp, earliest};
+use mavlink::MavHeader;
+use mavlink::dialects::common::MavMessage;
+
+/// The daemon core. See the module doc.
+pub struct Flight {
+    link: Link,
+    mission: Mission,
+    nav: Navigator,
+    scans: u64,
+    decisions: u64,
+}
+
+impl Flight {
+    /// A core for `config`, deciding with `policy`. Fails only on navigator options that
+    /// [`Config::validate`] would also have refused.
+    pub fn new(config: &Config, policy: Box<dyn Policy>) -> Result<Self, NavigatorError> {
+        Ok(Flight {
+            link: Link::new(config.autopilot.link.clone()),
+            mission: Mission::new(config.mission.clone()),
+            nav: Navigator::new(config.navigator.clone(), policy)?,
+            scans: 0,
+            decisions: 0,
+        })
+    }
+
+    /// The policy the configuration names.
+    pub fn policy_from_config(config: &Config) -> Box<dyn Policy> {
+        Box::new(crate::policy::ReactiveBaseline::new(
+            config.policy.baseline.clone(),
+        ))
+    }
+
+    /// A MAVLink message from the autopilot.
+    pub fn handle_mavlink(&mut self, now: Timestamp, header: MavHeader, msg: &MavMessage) {
+        self.link.handle_message(now, header, msg);
+        self.drain_link_events(now);
+    }
+
+    /// A new lidar revolution. Returns the navigator's decision when one was made.
+    pub fn handle_scan(&mut self, now: Timestamp, scan: &Scan) -> Option<NavDecision> {
+        self.scans += 1;
+        let d = self
+            .mission
+            .on_scan(now, scan, &mut self.link, &mut self.nav);
+        if d.is_some() {
+            self.decisions += 1;
+        }
+        d
+    }
+
+    /// Timers: the link's streams and retries, the mission's tick.
+    pub fn handle_timeout(&mut self, now: Timestamp) {
+        self.link.handle_timeout(now);
+        self.drain_link_events(now);
+        self.mission.tick(now, &mut self.link);
+    }
+
+    /// Ends the mission safely from outside (SIGTERM): lands if flying.
+    pub fn abort(&mut self, now: Timestamp, why: &str) {
+        self.mission.abort(now, &mut self.link, why);
+    }
+
+    fn drain_link_events(&mut self, now: Timestamp) {
+        while let Some(ev) = self.link.poll_event() {
+            if let LinkEvent::CommandResult { .. } | LinkEvent::HeartbeatLost = ev {
+                self.mission.on_link_event(now, &ev, &mut self.link);
+            }
+        }
+    }
+
+    /// Appends the next outgoing MAVLink frame to `out`; false when nothing is queued.
+    pub fn poll_transmit(&mut self, out: &mut Vec<u8>) -> bool {
+        self.link.poll_transmit_frame(out)
+    }
+
+    /// The next time [`Flight::handle_timeout`] must be called.
+    pub fn poll_timeout(&self, now: Timestamp) -> Option<Timestamp> {
+        earliest(self.link.poll_timeout(), self.mission.poll_timeout(now))
+    }
+
+    /// Status lines (phase changes, failsafes) since the last call, for the log.
+    pub fn drain_notes(&mut self) -> Vec<(Severity, String)> {
+        self.mission.drain_notes()
+    }
+
+    /// The mission phase.
+    pub fn phase(&self) -> &Phase {
+        self.mission.phase()
+    }
+
+    /// The outcome once the mission is over.
+    pub fn outcome(&self) -> Option<&Outcome> {
+        self.mission.outcome()
+    }
+
+    /// The MAVLink session (vehicle state, connection).
+    pub fn link(&self) -> &Link {
+        &self.link
+    }
+
+    /// Scans received and decisions made so far.
+    pub fn counters(&self) -> (u64, u64) {
+        (self.scans, self.decisions)
+    }
+}

@@ -1,1 +1,603 @@
-//! mission (being written).
+//! The mission executive: a pure state machine that takes the vehicle from the ground to the
+//! target and back onto the ground, and decides what to do when something goes wrong.
+//!
+//! Sequence (as MAVSDK and PX4 expect it): wait for the autopilot and the lidar, stream a hold
+//! setpoint, arm, switch to Offboard, climb to the mission altitude, cruise with the navigator
+//! (one decision per scan), land with PX4's Land mode, wait for the auto-disarm. Every phase change
+//! goes to the ground station as a STATUSTEXT.
+//!
+//! Failsafes: a stale lidar holds position, then lands; a lost heartbeat stops the setpoint stream
+//! at once, so PX4 runs its own offboard-loss failsafe (Land, per `firmware-config/`); a mode change
+//! by the pilot or PX4 hands control back and relax stops commanding; the time limit lands.
+
+use crate::autopilot::{Command, CommandOutcome, Link, LinkEvent};
+use crate::msg::{FlightMode, LandedState, Scan, Setpoint, Severity, VehicleState};
+use crate::navigator::{NavDecision, Navigator};
+use crate::time::Timestamp;
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+use std::time::Duration;
+
+/// Mission settings: the `[mission]` section of the daemon's config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MissionOptions {
+    /// Target, metres east and north of the autopilot's local origin (the EKF origin, normally
+    /// the takeoff point). `None` means no mission: the daemon flies nothing and waits.
+    pub target_m: Option<[f64; 2]>,
+    /// Cruise altitude above the local origin, metres (0.5-50). The paper flies at 4.4 m.
+    pub altitude_m: f64,
+    /// Altitude error at which the climb counts as done, metres (> 0).
+    pub altitude_tolerance_m: f64,
+    /// How long to stream the hold setpoint before arming, seconds (PX4 needs > 0.5 s of
+    /// setpoints at > 2 Hz before Offboard is allowed).
+    pub setpoint_warmup_s: f64,
+    /// The whole mission from arming must end within this, seconds; then it lands where it is.
+    pub time_limit_s: f64,
+    /// No scan for this long in flight: hold position, seconds.
+    pub lidar_timeout_s: f64,
+    /// No scan for this long in flight: land, seconds (> `lidar_timeout_s`).
+    pub lidar_land_after_s: f64,
+    /// Position or attitude older than this counts as stale telemetry, seconds.
+    pub telemetry_timeout_s: f64,
+    /// How often a refused arm or mode command is tried before the mission is aborted.
+    pub command_attempts: u32,
+    /// How long the vehicle may report a mode other than Offboard before relax accepts that the
+    /// pilot or PX4 took over, seconds (covers the heartbeat's 1 Hz lag).
+    pub mode_change_grace_s: f64,
+}
+
+impl Default for MissionOptions {
+    fn default() -> Self {
+        MissionOptions {
+            target_m: None,
+            altitude_m: 2.5,
+            altitude_tolerance_m: 0.3,
+            setpoint_warmup_s: 1.0,
+            time_limit_s: 300.0,
+            lidar_timeout_s: 0.6,
+            lidar_land_after_s: 5.0,
+            telemetry_timeout_s: 1.0,
+            command_attempts: 3,
+            mode_change_grace_s: 1.5,
+        }
+    }
+}
+
+impl MissionOptions {
+    /// Problems with the values, each naming its key.
+    pub fn problems(&self) -> Vec<String> {
+        let mut p = Vec::new();
+        let mut check = |ok: bool, msg: &str| {
+            if !ok {
+                p.push(format!("mission.{msg}"));
+            }
+        };
+        check(
+            (0.5..=50.0).contains(&self.altitude_m),
+            "altitude_m must be within 0.5..=50 m",
+        );
+        check(
+            self.altitude_tolerance_m > 0.0,
+            "altitude_tolerance_m must be > 0",
+        );
+        check(
+            self.setpoint_warmup_s >= 0.5,
+            "setpoint_warmup_s must be >= 0.5 s",
+        );
+        check(self.time_limit_s > 0.0, "time_limit_s must be > 0");
+        check(self.lidar_timeout_s > 0.0, "lidar_timeout_s must be > 0");
+        check(
+            self.lidar_land_after_s > self.lidar_timeout_s,
+            "lidar_land_after_s must be greater than lidar_timeout_s",
+        );
+        check(
+            self.telemetry_timeout_s > 0.0,
+            "telemetry_timeout_s must be > 0",
+        );
+        check(self.command_attempts >= 1, "command_attempts must be >= 1");
+        if let Some(t) = self.target_m {
+            check(
+                t.iter().all(|v| v.is_finite()),
+                "target_m must be two finite numbers",
+            );
+        }
+        p
+    }
+}
+
+/// Where the mission is.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Phase {
+    /// Waiting for the autopilot's heartbeat and fresh position and attitude.
+    WaitAutopilot,
+    /// Waiting for the lidar's first scans.
+    WaitLidar,
+    /// No target configured: connected, idle.
+    Idle,
+    /// Streaming a hold setpoint before arming.
+    Warmup {
+        /// When the stream started.
+        since: Timestamp,
+    },
+    /// Arm command sent.
+    Arming,
+    /// Offboard mode requested.
+    EnterOffboard,
+    /// Climbing to the mission altitude over the takeoff point.
+    Climb,
+    /// Flying toward the target, one navigator decision per scan.
+    Cruise,
+    /// Holding position because the lidar went quiet.
+    Hold {
+        /// Since when.
+        since: Timestamp,
+    },
+    /// Land mode requested or active.
+    Landing,
+    /// The vehicle is down and disarmed: the mission is over.
+    Done,
+    /// The autopilot's heartbeat was lost in flight; PX4 runs its own failsafe.
+    LinkLost,
+}
+
+impl Phase {
+    fn name(&self) -> &'static str {
+        match self {
+            Phase::WaitAutopilot => "waiting for autopilot",
+            Phase::WaitLidar => "waiting for lidar",
+            Phase::Idle => "idle (no target)",
+            Phase::Warmup { .. } => "streaming setpoints",
+            Phase::Arming => "arming",
+            Phase::EnterOffboard => "entering offboard",
+            Phase::Climb => "climbing",
+            Phase::Cruise => "cruising",
+            Phase::Hold { .. } => "holding (lidar stale)",
+            Phase::Landing => "landing",
+            Phase::Done => "done",
+            Phase::LinkLost => "autopilot link lost",
+        }
+    }
+}
+
+/// How a mission ended.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub enum Outcome {
+    /// Target reached, landed and disarmed.
+    Reached,
+    /// The mission was given up; the text says why (the vehicle was landed or handed back).
+    Aborted(String),
+    /// The time limit ran out; the vehicle landed where it was.
+    TimedOut,
+}
+
+/// The mission executive.
+#[derive(Debug)]
+pub struct Mission {
+    opts: MissionOptions,
+    phase: Phase,
+    outcome: Option<Outcome>,
+    /// Why the landing was started, kept for the outcome.
+    land_reason: Option<Outcome>,
+    /// Arrival time of the newest scan.
+    last_scan_at: Option<Timestamp>,
+    /// When the vehicle armed (the mission clock starts here).
+    armed_at: Option<Timestamp>,
+    /// Position over which the climb happens.
+    takeoff_xy: Option<[f64; 2]>,
+    /// The setpoint to keep streaming between decisions.
+    setpoint: Option<Setpoint>,
+    /// Outstanding command and attempts made.
+    pending: Option<(crate::autopilot::CommandId, Command)>,
+    attempts: u32,
+    retry_at: Option<Timestamp>,
+    /// When a mode other than Offboard was first seen in an Offboard phase.
+    off_mode_since: Option<Timestamp>,
+    /// Status lines for the ground station and the log (drained by the caller).
+    notes: Vec<(Severity, String)>,
+}
+
+/// Period of the executive's own tick (setpoint refresh, staleness checks).
+const TICK: Duration = Duration::from_millis(50);
+
+impl Mission {
+    /// A mission in its first phase.
+    pub fn new(opts: MissionOptions) -> Self {
+        Mission {
+            opts,
+            phase: Phase::WaitAutopilot,
+            outcome: None,
+            land_reason: None,
+            last_scan_at: None,
+            armed_at: None,
+            takeoff_xy: None,
+            setpoint: None,
+            pending: None,
+            attempts: 0,
+            retry_at: None,
+            off_mode_since: None,
+            notes: Vec::new(),
+        }
+    }
+
+    /// The current phase.
+    pub fn phase(&self) -> &Phase {
+        &self.phase
+    }
+
+    /// The outcome, once the mission is over.
+    pub fn outcome(&self) -> Option<&Outcome> {
+        self.outcome.as_ref()
+    }
+
+    /// The options in force.
+    pub fn options(&self) -> &MissionOptions {
+        &self.opts
+    }
+
+    /// The target in the local frame at cruise altitude, if any.
+    pub fn target(&self) -> Option<Vector3<f64>> {
+        self.opts
+            .target_m
+            .map(|t| Vector3::new(t[0], t[1], self.opts.altitude_m))
+    }
+
+    /// Status lines produced since the last call (phase changes, failsafes), for the log.
+    pub fn drain_notes(&mut self) -> Vec<(Severity, String)> {
+        std::mem::take(&mut self.notes)
+    }
+
+    /// When the executive wants its next [`Mission::tick`].
+    pub fn poll_timeout(&self, now: Timestamp) -> Option<Timestamp> {
+        match self.phase {
+            Phase::Done => None,
+            _ => Some(now + TICK),
+        }
+    }
+
+    fn set_phase(&mut self, link: &mut Link, phase: Phase, detail: &str, severity: Severity) {
+        let text = if detail.is_empty() {
+            format!("relax: {}", phase.name())
+        } else {
+            format!("relax: {}: {}", phase.name(), detail)
+        };
+        link.status_text(severity, &text);
+        self.notes.push((severity, text));
+        self.phase = phase;
+    }
+
+    fn finish(&mut self, link: &mut Link, outcome: Outcome) {
+        let detail = match &outcome {
+            Outcome::Reached => "target reached".to_string(),
+            Outcome::Aborted(why) => format!("aborted: {why}"),
+            Outcome::TimedOut => "time limit reached".to_string(),
+        };
+        let sev = if outcome == Outcome::Reached {
+            Severity::Info
+        } else {
+            Severity::Warning
+        };
+        link.clear_setpoint();
+        self.setpoint = None;
+        self.outcome = Some(outcome);
+        self.set_phase(link, Phase::Done, &detail, sev);
+    }
+
+    fn send(&mut self, now: Timestamp, link: &mut Link, cmd: Command) {
+        let id = link.command(now, cmd.clone());
+        self.pending = Some((id, cmd));
+        self.retry_at = None;
+    }
+
+    fn hold_here(&mut self, now: Timestamp, link: &mut Link, v: &VehicleState, z: f64) {
+        let sp = Setpoint::Position {
+            position: Vector3::new(v.position.x, v.position.y, z),
+            yaw: v.yaw,
+        };
+        self.setpoint = Some(sp);
+        link.set_setpoint(now, sp);
+    }
+
+    /// Starts a landing with PX4's Land mode (always allowed by PX4), remembering why.
+    pub fn land(&mut self, now: Timestamp, link: &mut Link, reason: Outcome, detail: &str) {
+        if matches!(self.phase, Phase::Landing | Phase::Done) {
+            return;
+        }
+        self.land_reason = Some(reason);
+        self.attempts = 0;
+        self.send(now, link, Command::Land);
+        let sev = if detail.is_empty() {
+            Severity::Info
+        } else {
+            Severity::Warning
+        };
+        self.set_phase(link, Phase::Landing, detail, sev);
+    }
+
+    /// A request from outside (SIGTERM, operator) to end the mission safely: land if flying,
+    /// otherwise stop.
+    pub fn abort(&mut self, now: Timestamp, link: &mut Link, why: &str) {
+        let v = link.vehicle().clone();
+        if v.armed {
+            self.land(now, link, Outcome::Aborted(why.to_string()), why);
+        } else if self.outcome.is_none() {
+            self.finish(link, Outcome::Aborted(why.to_string()));
+        }
+    }
+
+    fn fresh(&self, now: Timestamp, at: Option<Timestamp>, limit_s: f64) -> bool {
+        at.is_some_and(|t| now.secs_since(t) <= limit_s)
+    }
+
+    fn in_offboard_phase(&self) -> bool {
+        matches!(
+            self.phase,
+            Phase::Climb | Phase::Cruise | Phase::Hold { .. }
+        )
+    }
+
+    /// A link event (command results, heartbeat loss) from [`Link::poll_event`].
+    pub fn on_link_event(&mut self, now: Timestamp, ev: &LinkEvent, link: &mut Link) {
+        match ev {
+            LinkEvent::HeartbeatLost => {
+                if link.vehicle().armed && !matches!(self.phase, Phase::Done) {
+                    // We cannot command a vehicle we do not hear; stopping the stream makes PX4's
+                    // offboard-loss failsafe (Land) take over at once instead of after a stale hold.
+                    link.clear_setpoint();
+                    self.setpoint = None;
+                    self.set_phase(
+                        link,
+                        Phase::LinkLost,
+                        "no heartbeat; PX4 failsafe expected",
+                        Severity::Critical,
+                    );
+                } else if !matches!(self.phase, Phase::Done) {
+                    self.set_phase(
+                        link,
+                        Phase::WaitAutopilot,
+                        "heartbeat lost",
+                        Severity::Warning,
+                    );
+                }
+            }
+            LinkEvent::CommandResult { id, result, .. } => {
+                let Some((pid, cmd)) = self.pending.clone() else {
+                    return;
+                };
+                if pid != *id {
+                    return;
+                }
+                self.pending = None;
+                match result {
+                    CommandOutcome::Accepted | CommandOutcome::InProgress => {}
+                    other => {
+                        self.attempts += 1;
+                        let detail = format!("{cmd:?} refused by autopilot: {other:?}");
+                        if self.attempts >= self.opts.command_attempts {
+                            if link.vehicle().armed && !matches!(cmd, Command::Land) {
+                                self.land(now, link, Outcome::Aborted(detail.clone()), &detail);
+                            } else {
+                                self.finish(link, Outcome::Aborted(detail));
+                            }
+                        } else {
+                            self.notes.push((Severity::Warning, detail));
+                            self.retry_at = Some(now + Duration::from_secs(1));
+                            self.pending = Some((pid, cmd));
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// The periodic step: phase transitions that depend on telemetry and time, setpoint refresh.
+    pub fn tick(&mut self, now: Timestamp, link: &mut Link) {
+        let v = link.vehicle().clone();
+        // A refused command waits a second, then goes again.
+        if let (Some(at), Some((_, cmd))) = (self.retry_at, self.pending.clone()) {
+            if now >= at {
+                self.send(now, link, cmd);
+            }
+        }
+        let telemetry_ok = link.connected(now)
+            && self.fresh(now, v.position_at, self.opts.telemetry_timeout_s)
+            && self.fresh(now, v.attitude_at, self.opts.telemetry_timeout_s);
+        let lidar_ok = self.fresh(now, self.last_scan_at, self.opts.lidar_timeout_s);
+
+        // The pilot or PX4 (failsafe) took the vehicle out of Offboard: hand it back.
+        if self.in_offboard_phase() {
+            if v.mode != Some(FlightMode::Offboard) {
+                let since = *self.off_mode_since.get_or_insert(now);
+                if now.secs_since(since) > self.opts.mode_change_grace_s {
+                    let why = format!(
+                        "vehicle left Offboard (now {:?}); control handed back",
+                        v.mode
+                    );
+                    self.finish(link, Outcome::Aborted(why));
+                    return;
+                }
+            } else {
+                self.off_mode_since = None;
+            }
+            if !v.armed {
+                self.finish(link, Outcome::Aborted("disarmed in flight".into()));
+                return;
+            }
+            if let Some(armed_at) = self.armed_at {
+                if now.secs_since(armed_at) > self.opts.time_limit_s {
+                    self.land(now, link, Outcome::TimedOut, "time limit reached");
+                    return;
+                }
+            }
+        }
+
+        match self.phase.clone() {
+            Phase::WaitAutopilot => {
+                if telemetry_ok {
+                    self.set_phase(link, Phase::WaitLidar, "", Severity::Info);
+                }
+            }
+            Phase::WaitLidar => {
+                if !lidar_ok {
+                    return;
+                }
+                if self.opts.target_m.is_none() {
+                    self.set_phase(link, Phase::Idle, "no mission target", Severity::Info);
+                } else if v.armed && v.landed != LandedState::OnGround {
+                    // relaxd (re)started with the vehicle in the air: the only safe thing is down.
+                    self.land(
+                        now,
+                        link,
+                        Outcome::Aborted("started while airborne".into()),
+                        "started while airborne",
+                    );
+                } else {
+                    let z = v.position.z;
+                    self.hold_here(now, link, &v, z);
+                    self.set_phase(link, Phase::Warmup { since: now }, "", Severity::Info);
+                }
+            }
+            Phase::Idle => {}
+            Phase::Warmup { since } => {
+                if let Some(sp) = self.setpoint {
+                    link.set_setpoint(now, sp);
+                }
+                if !telemetry_ok {
+                    return;
+                }
+                if now.secs_since(since) >= self.opts.setpoint_warmup_s {
+                    self.attempts = 0;
+                    self.send(now, link, Command::Arm);
+                    self.set_phase(link, Phase::Arming, "", Severity::Info);
+                }
+            }
+            Phase::Arming => {
+                if let Some(sp) = self.setpoint {
+                    link.set_setpoint(now, sp);
+                }
+                if v.armed {
+                    self.armed_at = Some(now);
+                    self.takeoff_xy = Some([v.position.x, v.position.y]);
+                    self.attempts = 0;
+                    self.send(now, link, Command::SetMode(FlightMode::Offboard));
+                    self.set_phase(link, Phase::EnterOffboard, "", Severity::Info);
+                }
+            }
+            Phase::EnterOffboard => {
+                if let Some(sp) = self.setpoint {
+                    link.set_setpoint(now, sp);
+                }
+                if v.mode == Some(FlightMode::Offboard) {
+                    let xy = self.takeoff_xy.unwrap_or([v.position.x, v.position.y]);
+                    let sp = Setpoint::Position {
+                        position: Vector3::new(xy[0], xy[1], self.opts.altitude_m),
+                        yaw: v.yaw,
+                    };
+                    self.setpoint = Some(sp);
+                    link.set_setpoint(now, sp);
+                    let detail = format!("to {:.1} m", self.opts.altitude_m);
+                    self.set_phase(link, Phase::Climb, &detail, Severity::Info);
+                } else if !v.armed && self.armed_at.is_some() {
+                    self.finish(link, Outcome::Aborted("disarmed before Offboard".into()));
+                }
+            }
+            Phase::Climb => {
+                if let Some(sp) = self.setpoint {
+                    link.set_setpoint(now, sp);
+                }
+                if (v.position.z - self.opts.altitude_m).abs() <= self.opts.altitude_tolerance_m {
+                    let detail = match self.opts.target_m {
+                        Some(t) => format!("target ({:.1}, {:.1})", t[0], t[1]),
+                        None => String::new(),
+                    };
+                    self.set_phase(link, Phase::Cruise, &detail, Severity::Info);
+                }
+            }
+            Phase::Cruise => {
+                let stale_for = self
+                    .last_scan_at
+                    .map_or(f64::INFINITY, |t| now.secs_since(t));
+                if stale_for > self.opts.lidar_timeout_s {
+                    self.hold_here(now, link, &v, self.opts.altitude_m);
+                    let detail = format!("no scan for {stale_for:.1} s");
+                    self.set_phase(link, Phase::Hold { since: now }, &detail, Severity::Warning);
+                } else if let Some(sp) = self.setpoint {
+                    link.set_setpoint(now, sp);
+                }
+            }
+            Phase::Hold { since } => {
+                if lidar_ok {
+                    self.set_phase(link, Phase::Cruise, "lidar back", Severity::Info);
+                } else if now.secs_since(since) + self.opts.lidar_timeout_s
+                    > self.opts.lidar_land_after_s
+                {
+                    self.land(
+                        now,
+                        link,
+                        Outcome::Aborted("lidar lost".into()),
+                        "lidar lost: landing",
+                    );
+                } else if let Some(sp) = self.setpoint {
+                    link.set_setpoint(now, sp);
+                }
+            }
+            Phase::Landing => {
+                if v.mode == Some(FlightMode::Land) {
+                    // PX4 flies the descent itself now; our stream only keeps Offboard alive.
+                    link.clear_setpoint();
+                    self.setpoint = None;
+                }
+                if !v.armed && self.pending.is_none() {
+                    let outcome = self.land_reason.clone().unwrap_or(Outcome::Reached);
+                    self.finish(link, outcome);
+                }
+            }
+            Phase::LinkLost => {
+                if telemetry_ok {
+                    if v.armed {
+                        self.land(
+                            now,
+                            link,
+                            Outcome::Aborted("autopilot link lost in flight".into()),
+                            "link regained: landing",
+                        );
+                    } else {
+                        self.finish(
+                            link,
+                            Outcome::Aborted("autopilot link lost in flight".into()),
+                        );
+                    }
+                }
+            }
+            Phase::Done => {}
+        }
+    }
+
+    /// A new scan: in Cruise, one navigator decision and its setpoint.
+    pub fn on_scan(
+        &mut self,
+        now: Timestamp,
+        scan: &Scan,
+        link: &mut Link,
+        nav: &mut Navigator,
+    ) -> Option<NavDecision> {
+        self.last_scan_at = Some(now);
+        if !matches!(self.phase, Phase::Cruise | Phase::Hold { .. }) {
+            return None;
+        }
+        let target = self.target()?;
+        if nav.target() != Some(target) {
+            nav.set_target(target);
+        }
+        let v = link.vehicle().clone();
+        let decision = nav.step(scan, &v);
+        if decision.reached {
+            self.land(now, link, Outcome::Reached, "");
+        } else {
+            self.setpoint = Some(decision.setpoint);
+            link.set_setpoint(now, decision.setpoint);
+        }
+        Some(decision)
+    }
+}

@@ -1,1 +1,173 @@
-fn main() {}
+//! `relaxd`: the relax flight daemon. Parses arguments, loads the config, sets up logging and
+//! runs [`relax::daemon::run`]; everything else lives in the library.
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use relax::config::Config;
+use relax::mission::Outcome;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// The relax flight daemon: flies a PX4 drone with one 2D lidar to its target, dodging what it sees.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// Config file (TOML). Default: /etc/relaxd/relaxd.toml if it exists, else built-in defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The lidar's serial device (overrides lidar.port).
+    #[arg(long)]
+    serial: Option<String>,
+    /// The autopilot connection string, e.g. udpin:0.0.0.0:14540 or serial:/dev/serial0:921600
+    /// (overrides autopilot.connection).
+    #[arg(long)]
+    mavlink: Option<String>,
+    /// Mission target "X,Y": metres east,north of the autopilot's local origin (overrides
+    /// mission.target_m).
+    #[arg(long, value_parser = parse_xy)]
+    target: Option<[f64; 2]>,
+    /// Cruise altitude, metres (overrides mission.altitude_m).
+    #[arg(long)]
+    altitude: Option<f64>,
+    /// Mission time limit, seconds (overrides mission.time_limit_s).
+    #[arg(long)]
+    time_limit: Option<f64>,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Log format: auto (journald under systemd, else text), journald, text.
+    #[arg(long, default_value = "auto")]
+    log: String,
+}
+
+fn parse_xy(s: &str) -> Result<[f64; 2], String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    if parts.len() != 2 {
+        return Err(format!("expected X,Y (two numbers), got {s:?}"));
+    }
+    let x = parts[0]
+        .trim()
+        .parse::<f64>()
+        .map_err(|e| format!("X in {s:?}: {e}"))?;
+    let y = parts[1]
+        .trim()
+        .parse::<f64>()
+        .map_err(|e| format!("Y in {s:?}: {e}"))?;
+    Ok([x, y])
+}
+
+fn init_logging(kind: &str) -> Result<()> {
+    use tracing_subscriber::prelude::*;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let journald = match kind {
+        "journald" => true,
+        "text" => false,
+        "auto" => std::env::var_os("JOURNAL_STREAM").is_some(),
+        other => bail!("--log {other:?}: expected auto, journald or text"),
+    };
+    if journald {
+        let layer = tracing_journald::layer().context("cannot connect to journald")?;
+        tracing_subscriber::registry()
+            .with(filter)
+            .with(layer)
+            .init();
+    } else {
+        tracing_subscriber::registry()
+            .with(filter)
+            .with(tracing_subscriber::fmt::layer().with_writer(std::io::stderr))
+            .init();
+    }
+    Ok(())
+}
+
+fn load_config(args: &Args) -> Result<Config> {
+    let default_path = PathBuf::from("/etc/relaxd/relaxd.toml");
+    let mut cfg = match &args.config {
+        Some(p) => Config::load(p)?,
+        None if default_path.exists() => Config::load(&default_path)?,
+        None => Config::default(),
+    };
+    if let Some(s) = &args.serial {
+        cfg.lidar.port = s.clone();
+    }
+    if let Some(m) = &args.mavlink {
+        cfg.autopilot.connection = m.clone();
+    }
+    if let Some(t) = args.target {
+        cfg.mission.target_m = Some(t);
+    }
+    if let Some(a) = args.altitude {
+        cfg.mission.altitude_m = a;
+    }
+    if let Some(t) = args.time_limit {
+        cfg.mission.time_limit_s = t;
+    }
+    cfg.validate(std::path::Path::new("<command line>"))?;
+    Ok(cfg)
+}
+
+async fn shutdown_signal() {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = match signal(SignalKind::terminate()) {
+        Ok(s) => s,
+        Err(_) => return std::future::pending().await,
+    };
+    tokio::select! {
+        _ = term.recv() => {}
+        _ = tokio::signal::ctrl_c() => {}
+    }
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let cfg = match load_config(&args) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("relaxd: {e:#}");
+            return ExitCode::from(2);
+        }
+    };
+    if args.print_config {
+        match toml::to_string_pretty(&cfg) {
+            Ok(s) => {
+                print!("{s}");
+                return ExitCode::SUCCESS;
+            }
+            Err(e) => {
+                eprintln!("relaxd: cannot print config: {e}");
+                return ExitCode::FAILURE;
+            }
+        }
+    }
+    if let Err(e) = init_logging(&args.log) {
+        eprintln!("relaxd: {e:#}");
+        return ExitCode::from(2);
+    }
+    let rt = match tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("relaxd: cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match rt.block_on(relax::daemon::run(cfg, shutdown_signal())) {
+        Ok(Some(Outcome::Reached)) => {
+            tracing::info!("mission complete: target reached");
+            ExitCode::SUCCESS
+        }
+        Ok(Some(other)) => {
+            tracing::warn!("mission ended: {other:?}");
+            ExitCode::from(3)
+        }
+        Ok(None) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e}");
+            eprintln!("relaxd: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

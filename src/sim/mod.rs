@@ -6,11 +6,19 @@
 //! - [`vehicle`]: multicopter dynamics behind a PX4-like position controller.
 //! - [`px4`]: the PX4 stand-in (commander, navigator, offboard rules, MAVLink streams).
 //! - [`render`]: PNG pictures of the world and the flown track.
+//! - [`sitl`]: all of the above stepped together (pure).
+//! - [`lockstep`]: the daemon core against the SITL core in simulated time.
+//! - [`server`]: the SITL on real UDP ports and a pseudo-terminal in real time (the edge).
+//! - [`report`]: the ground truth's verdict on a mission.
 
 pub mod lidar_model;
+pub mod lockstep;
 pub mod px4;
 pub mod render;
+pub mod report;
 pub mod rplidar;
 pub mod scenario;
+pub mod server;
+pub mod sitl;
 pub mod vehicle;
 pub mod world;

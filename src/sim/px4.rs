@@ -932,6 +932,7 @@ impl Px4 {
                     let reply = TIMESYNC_DATA {
                         tc1: (now.as_micros() * 1000) as i64,
                         ts1: ts.ts1,
+                        ..Default::default()
                     };
                     self.links[link.index()]
                         .out
@@ -1023,6 +1024,7 @@ impl Px4 {
                         count: 0,
                         target_system: header.system_id.min(255) as u8,
                         target_component: header.component_id,
+                        ..Default::default()
                     };
                     self.links[link.index()]
                         .out
@@ -1058,6 +1060,7 @@ impl Px4 {
             target_system: header.system_id.min(255) as u8,
             target_component: header.component_id,
             mavtype: result,
+            ..Default::default()
         };
         self.links[link.index()]
             .out
@@ -1076,9 +1079,13 @@ impl Px4 {
     /// Queues a COMMAND_ACK: on the receiving link only (`local`, the mavlink module's own
     /// commands) or on every link where the sender was seen (Commander's answers).
     fn ack(&mut self, link: LinkId, src: (u32, u8), cmd: MavCmd, result: MavResult, local: bool) {
+        // PX4 addresses the ACK to the command's sender (mavlink_main.cpp).
         let m = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
             command: cmd,
             result,
+            target_system: src.0.min(255) as u8,
+            target_component: src.1,
+            ..Default::default()
         });
         for l in &mut self.links {
             if l.id == link || (!local && l.seen.contains(&src)) {
@@ -2190,6 +2197,7 @@ impl Px4 {
                     errors_count3: 0,
                     errors_count4: 0,
                     battery_remaining: (self.battery * 100.0).ceil() as i8,
+                    ..Default::default()
                 })
             }
             SYSTEM_TIME_DATA::ID => MavMessage::SYSTEM_TIME(SYSTEM_TIME_DATA {
@@ -2216,6 +2224,7 @@ impl Px4 {
                     rollspeed: rates.x as f32,
                     pitchspeed: rates.y as f32,
                     yawspeed: rates.z as f32,
+                    ..Default::default()
                 })
             }
             LOCAL_POSITION_NED_DATA::ID => {
@@ -2261,6 +2270,7 @@ impl Px4 {
                     velocity_covariance: vel_cov,
                     frame_id: MavFrame::MAV_FRAME_LOCAL_NED,
                     child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
+                    ..Default::default()
                 })
             }
             GLOBAL_POSITION_INT_DATA::ID => {
@@ -2298,6 +2308,7 @@ impl Px4 {
                     approach_x: 0.0,
                     approach_y: 0.0,
                     approach_z: 0.0,
+                    ..Default::default()
                 })
             }
             EXTENDED_SYS_STATE_DATA::ID => {
@@ -2327,14 +2338,17 @@ impl Px4 {
                     battery_function: MavBatteryFunction::MAV_BATTERY_FUNCTION_ALL,
                     mavtype: MavBatteryType::MAV_BATTERY_TYPE_LIPO,
                     battery_remaining: (self.battery * 100.0).ceil() as i8,
+                    ..Default::default()
                 })
             }
-            MISSION_CURRENT_DATA::ID => {
-                MavMessage::MISSION_CURRENT(MISSION_CURRENT_DATA { seq: 0 })
-            }
+            MISSION_CURRENT_DATA::ID => MavMessage::MISSION_CURRENT(MISSION_CURRENT_DATA {
+                seq: 0,
+                ..Default::default()
+            }),
             TIMESYNC_DATA::ID => MavMessage::TIMESYNC(TIMESYNC_DATA {
                 tc1: 0,
                 ts1: (now.as_micros() * 1000) as i64,
+                ..Default::default()
             }),
             AUTOPILOT_VERSION_DATA::ID => MavMessage::AUTOPILOT_VERSION(AUTOPILOT_VERSION_DATA {
                 capabilities: MavProtocolCapability::from_bits_truncate(0xE8FF),
@@ -2348,6 +2362,7 @@ impl Px4 {
                 flight_custom_version: *b"relaxsim",
                 middleware_custom_version: *b"relaxsim",
                 os_custom_version: [0; 8],
+                ..Default::default()
             }),
             PROTOCOL_VERSION_DATA::ID => MavMessage::PROTOCOL_VERSION(PROTOCOL_VERSION_DATA {
                 version: 200,
@@ -2390,6 +2405,7 @@ fn statustext_msg(severity: MavSeverity, text: &str) -> MavMessage {
     MavMessage::STATUSTEXT(STATUSTEXT_DATA {
         severity,
         text: text.into(),
+        ..Default::default()
     })
 }
 
@@ -3446,6 +3462,7 @@ mod tests {
             MavMessage::MISSION_REQUEST_LIST(MISSION_REQUEST_LIST_DATA {
                 target_system: 1,
                 target_component: 1,
+                ..Default::default()
             }),
         );
         assert!(

@@ -1,0 +1,170 @@
+//! Lockstep: the flight daemon's core ([`crate::flight::Flight`] and the lidar session) against the
+//! SITL core in one process, in simulated time, as fast as the CPU goes.
+//!
+//! Nothing is mocked: MAVLink crosses as real MAVLink 2 frames through the same framing code the
+//! daemon's sockets use, and the lidar as real RPLiDAR bytes at the A1's baud rate. Only the
+//! transports (UDP, the pseudo-terminal) and the wall clock are replaced.
+
+use super::px4::LinkId;
+use super::report::MissionReport;
+use super::scenario::Scenario;
+use super::sitl::{Sitl, SitlOptions};
+use crate::autopilot::wire::{Deframer, encode};
+use crate::config::Config;
+use crate::flight::Flight;
+use crate::lidar::LidarSession;
+use crate::policy::Policy;
+use crate::time::Timestamp;
+use mavlink::MavHeader;
+use std::time::Duration;
+
+/// Lockstep settings.
+#[derive(Clone, Debug)]
+pub struct LockstepOptions {
+    /// I/O exchange period (how often bytes and messages move between the two sides).
+    pub io_dt: Duration,
+    /// Extra simulated time allowed after the scenario's time limit for landing.
+    pub landing_grace: Duration,
+    /// Whether to time each decision with the wall clock (for the decision-time benchmark).
+    pub time_decisions: bool,
+}
+
+impl Default for LockstepOptions {
+    fn default() -> Self {
+        LockstepOptions {
+            io_dt: Duration::from_millis(2),
+            landing_grace: Duration::from_secs(30),
+            time_decisions: false,
+        }
+    }
+}
+
+/// A finished lockstep run.
+#[derive(Debug)]
+pub struct LockstepRun {
+    /// The ground truth's verdict.
+    pub report: MissionReport,
+    /// The flown track in the world frame.
+    pub track: Vec<[f64; 2]>,
+    /// Wall-clock nanoseconds per navigator decision (empty unless `time_decisions`).
+    pub decision_ns: Vec<u64>,
+    /// Status lines the daemon core produced, with simulated time.
+    pub notes: Vec<(f64, String)>,
+}
+
+/// Flies one mission of `scenario` with seed `seed` and returns the verdict.
+///
+/// `config.mission.target_m` is overwritten with the scenario's target in PX4's local frame, and
+/// the altitude with the scenario's.
+pub fn run_mission(
+    scenario: Scenario,
+    seed: u64,
+    mut config: Config,
+    policy: Box<dyn Policy>,
+    opts: &LockstepOptions,
+) -> LockstepRun {
+    let mut sitl = Sitl::new(scenario, seed, SitlOptions::default());
+    config.mission.target_m = Some(sitl.target_local());
+    config.mission.altitude_m = sitl.scenario().altitude;
+    config.mission.time_limit_s = sitl.scenario().time_limit_s;
+    let deadline =
+        Timestamp::from_secs_f64(sitl.scenario().time_limit_s + 30.0) + opts.landing_grace;
+    let mut flight =
+        Flight::new(&config, policy).expect("navigator options are validated with the config");
+    let mut lidar = LidarSession::new(config.lidar.clone());
+    let mut to_daemon = Deframer::default();
+    let mut to_px4 = Deframer::default();
+    let mut bytes = Vec::with_capacity(512);
+    let mut decision_ns = Vec::new();
+    let mut notes = Vec::new();
+    let px4_header = |seq: u8| MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: seq,
+    };
+    let mut px4_seq = 0u8;
+    let mut now = Timestamp::ZERO;
+    lidar.start(now);
+    let mut flight_due = Some(now);
+    let mut lidar_due = lidar.poll_timeout();
+    let mut end_at: Option<Timestamp> = None;
+
+    loop {
+        now += opts.io_dt;
+        sitl.advance_to(now);
+
+        // PX4 -> companion, through real MAVLink 2 frames.
+        while let Some((link, msg)) = sitl.px4_poll_transmit() {
+            if link != LinkId::Onboard {
+                continue;
+            }
+            bytes.clear();
+            encode(px4_header(px4_seq), &msg, &mut bytes);
+            px4_seq = px4_seq.wrapping_add(1);
+            to_daemon.push(&bytes);
+            while let Some(frame) = to_daemon.next() {
+                if let Ok((h, m)) = frame {
+                    flight.handle_mavlink(now, h, &m);
+                }
+            }
+        }
+
+        // Lidar -> companion, as RPLiDAR bytes at the A1's baud rate.
+        let out = sitl.lidar_poll_output();
+        if !out.is_empty() {
+            lidar.handle_bytes(now, &out);
+        }
+        if lidar_due.is_some_and(|t| t <= now) {
+            lidar.handle_timeout(now);
+        }
+        while let Some(scan) = lidar.poll_scan() {
+            let t0 = opts.time_decisions.then(std::time::Instant::now);
+            let d = flight.handle_scan(now, &scan);
+            if let (Some(t0), Some(_)) = (t0, d) {
+                decision_ns.push(t0.elapsed().as_nanos() as u64);
+            }
+        }
+        while lidar.poll_event().is_some() {}
+        while let Some(req) = lidar.poll_transmit() {
+            sitl.lidar_receive(&req);
+        }
+        while let Some(on) = lidar.poll_motor() {
+            sitl.lidar_set_motor(on);
+        }
+        lidar_due = lidar.poll_timeout();
+
+        // Companion timers and companion -> PX4.
+        if flight_due.is_some_and(|t| t <= now) {
+            flight.handle_timeout(now);
+        }
+        bytes.clear();
+        while flight.poll_transmit(&mut bytes) {}
+        if !bytes.is_empty() {
+            to_px4.push(&bytes);
+            while let Some(frame) = to_px4.next() {
+                if let Ok((h, m)) = frame {
+                    sitl.px4_receive(LinkId::Onboard, h, &m);
+                }
+            }
+        }
+        flight_due = flight.poll_timeout(now);
+        for (_, text) in flight.drain_notes() {
+            notes.push((now.as_secs_f64(), text));
+        }
+
+        // The run ends a little after the daemon's mission ends (or the vehicle crashed).
+        if end_at.is_none() && (flight.outcome().is_some() || !sitl.collisions().is_empty()) {
+            end_at = Some(now + Duration::from_secs(3));
+        }
+        if end_at.is_some_and(|t| now >= t) || now >= deadline {
+            break;
+        }
+    }
+    let daemon_outcome = flight.outcome().map(|o| format!("{o:?}"));
+    LockstepRun {
+        report: MissionReport::from_sitl(&sitl, seed, daemon_outcome),
+        track: sitl.track().to_vec(),
+        decision_ns,
+        notes,
+    }
+}

@@ -1,0 +1,97 @@
+//! What a simulated mission came to: the ground truth's verdict, shared by the lockstep harness
+//! and the real-time `relax sim`.
+
+use super::sitl::{Collision, Sitl};
+use serde::Serialize;
+
+/// The verdict on a simulated mission, from the simulator's ground truth (not from relaxd).
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SimOutcome {
+    /// Came within the reach radius of the target with no collision.
+    Reached,
+    /// Touched an obstacle.
+    Collided,
+    /// Neither, within the time limit (or the daemon gave up).
+    Timeout,
+}
+
+impl std::fmt::Display for SimOutcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            SimOutcome::Reached => "reached",
+            SimOutcome::Collided => "collided",
+            SimOutcome::Timeout => "timeout",
+        })
+    }
+}
+
+/// A finished simulated mission.
+#[derive(Clone, Debug, Serialize)]
+pub struct MissionReport {
+    /// Scenario name.
+    pub scenario: String,
+    /// Seed of the random obstacles and noise.
+    pub seed: u64,
+    /// The verdict.
+    pub outcome: SimOutcome,
+    /// Collisions (the first one ends the flight).
+    pub collisions: Vec<Collision>,
+    /// Simulated seconds from start to the end of the flight.
+    pub time_s: f64,
+    /// Horizontal path flown, metres.
+    pub path_m: f64,
+    /// Straight-line distance from start to target, metres.
+    pub direct_m: f64,
+    /// Closest approach to the target, metres.
+    pub final_distance_m: f64,
+    /// Whether the vehicle ended landed and disarmed.
+    pub landed: bool,
+    /// How the daemon's mission ended, in its own words (None if it never said).
+    pub daemon_outcome: Option<String>,
+}
+
+impl MissionReport {
+    /// The verdict for the SITL as it stands now.
+    pub fn from_sitl(sitl: &Sitl, seed: u64, daemon_outcome: Option<String>) -> Self {
+        let sc = sitl.scenario();
+        let outcome = if !sitl.collisions().is_empty() {
+            SimOutcome::Collided
+        } else if sitl.reached_at().is_some() {
+            SimOutcome::Reached
+        } else {
+            SimOutcome::Timeout
+        };
+        MissionReport {
+            scenario: sc.name.clone(),
+            seed,
+            outcome,
+            collisions: sitl.collisions().to_vec(),
+            time_s: sitl.now().as_secs_f64(),
+            path_m: sitl.path_m(),
+            direct_m: (sc.target.x - sc.start.x).hypot(sc.target.y - sc.start.y),
+            final_distance_m: sitl.distance_to_target(),
+            landed: sitl.flight_over(),
+            daemon_outcome,
+        }
+    }
+
+    /// The one-line human summary.
+    pub fn summary(&self) -> String {
+        format!(
+            "{} seed {}: {} in {:.1} s, path {:.1} m (direct {:.1} m), {} collision(s), {}",
+            self.scenario,
+            self.seed,
+            self.outcome,
+            self.time_s,
+            self.path_m,
+            self.direct_m,
+            self.collisions.len(),
+            if self.landed {
+                "landed and disarmed"
+            } else {
+                "not landed"
+            }
+        )
+    }
+}

@@ -1,0 +1,288 @@
+//! The SITL core: one world, one vehicle, one PX4 stand-in and one RPLiDAR, stepped together in
+//! simulated time. Pure: the real-time server ([`super::server`]) and the lockstep harness
+//! ([`super::lockstep`]) both drive this same struct, so the vehicle and world code is one.
+//!
+//! Frames: the world (scenario) frame is ENU; PX4's local frame has its origin at the scenario's
+//! start point with the same axes (as an EKF origin at the takeoff point would), so
+//! `world = local + start`.
+
+use super::lidar_model::{LidarModel, LidarPose};
+use super::px4::{LinkId, Px4, Px4Params};
+use super::rplidar::{DeviceOptions, RangeSource, RplidarDevice};
+use super::scenario::Scenario;
+use super::vehicle::{Vehicle, VehicleParams};
+use super::world::World;
+use crate::time::Timestamp;
+use mavlink::MavHeader;
+use mavlink::dialects::common::MavMessage;
+use nalgebra::Vector3;
+use serde::Serialize;
+use std::time::Duration;
+
+/// A collision of the vehicle's body with an obstacle.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Collision {
+    /// Simulated time, seconds.
+    pub t_s: f64,
+    /// World position, metres.
+    pub at: [f64; 2],
+    /// The obstacle's name.
+    pub obstacle: String,
+    /// Whether the obstacle was on the survey map.
+    pub surveyed: bool,
+}
+
+/// SITL settings beyond the scenario.
+#[derive(Clone, Debug)]
+pub struct SitlOptions {
+    /// Physics step.
+    pub physics_dt: Duration,
+    /// PX4 parameters.
+    pub px4: Px4Params,
+    /// The lidar device.
+    pub lidar: DeviceOptions,
+}
+
+impl Default for SitlOptions {
+    fn default() -> Self {
+        SitlOptions {
+            physics_dt: Duration::from_millis(4),
+            px4: Px4Params::default(),
+            lidar: DeviceOptions::default(),
+        }
+    }
+}
+
+/// The simulated vehicle, world and sensors. See the module doc.
+pub struct Sitl {
+    scenario: Scenario,
+    world: World,
+    vehicle: Vehicle,
+    px4: Px4,
+    lidar: RplidarDevice,
+    model: LidarModel,
+    now: Timestamp,
+    physics_dt: Duration,
+    start: [f64; 2],
+    track: Vec<[f64; 2]>,
+    path_m: f64,
+    collisions: Vec<Collision>,
+    reached_at: Option<Timestamp>,
+    was_armed: bool,
+    next_truth: Timestamp,
+}
+
+struct WorldRanges<'a> {
+    world: &'a World,
+    model: &'a mut LidarModel,
+    pose: LidarPose,
+}
+
+impl RangeSource for WorldRanges<'_> {
+    fn measure(&mut self, _t: Timestamp, angle_ccw_rad: f64) -> (f32, u8) {
+        self.model.measure(self.world, &self.pose, angle_ccw_rad)
+    }
+}
+
+impl Sitl {
+    /// A fresh simulation of `scenario` with its random obstacles drawn from `seed`.
+    pub fn new(scenario: Scenario, seed: u64, opts: SitlOptions) -> Self {
+        let world = scenario.world(seed);
+        let start = [scenario.start.x, scenario.start.y];
+        let mut vehicle_params = VehicleParams {
+            radius_m: scenario.vehicle.radius,
+            ..VehicleParams::default()
+        };
+        vehicle_params.max_speed_xy = scenario.vehicle.max_speed;
+        let vehicle = Vehicle::new(vehicle_params, Vector3::zeros(), scenario.start.yaw);
+        let model = LidarModel::new(scenario.lidar.clone(), seed ^ 0x5eed_1da2);
+        Sitl {
+            px4: Px4::new(opts.px4.clone()),
+            lidar: RplidarDevice::new(opts.lidar.clone()),
+            model,
+            world,
+            vehicle,
+            now: Timestamp::ZERO,
+            physics_dt: opts.physics_dt,
+            start,
+            track: vec![start],
+            path_m: 0.0,
+            collisions: Vec::new(),
+            reached_at: None,
+            was_armed: false,
+            next_truth: Timestamp::ZERO,
+            scenario,
+        }
+    }
+
+    /// Simulated time.
+    pub fn now(&self) -> Timestamp {
+        self.now
+    }
+
+    /// The scenario.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// The world with this seed's obstacles.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The vehicle (PX4 local frame).
+    pub fn vehicle(&self) -> &Vehicle {
+        &self.vehicle
+    }
+
+    /// The PX4 stand-in.
+    pub fn px4(&self) -> &Px4 {
+        &self.px4
+    }
+
+    /// The target in PX4's local frame (what the companion is told to fly to).
+    pub fn target_local(&self) -> [f64; 2] {
+        [
+            self.scenario.target.x - self.start[0],
+            self.scenario.target.y - self.start[1],
+        ]
+    }
+
+    /// The vehicle's position in the world frame.
+    pub fn position_world(&self) -> Vector3<f64> {
+        let p = self.vehicle.position;
+        Vector3::new(p.x + self.start[0], p.y + self.start[1], p.z)
+    }
+
+    /// Horizontal distance from the vehicle to the target, metres.
+    pub fn distance_to_target(&self) -> f64 {
+        let p = self.position_world();
+        (p.x - self.scenario.target.x).hypot(p.y - self.scenario.target.y)
+    }
+
+    /// The flown track in the world frame.
+    pub fn track(&self) -> &[[f64; 2]] {
+        &self.track
+    }
+
+    /// Horizontal path length flown, metres.
+    pub fn path_m(&self) -> f64 {
+        self.path_m
+    }
+
+    /// Collisions so far.
+    pub fn collisions(&self) -> &[Collision] {
+        &self.collisions
+    }
+
+    /// When the vehicle first came within the scenario's reach radius of the target.
+    pub fn reached_at(&self) -> Option<Timestamp> {
+        self.reached_at
+    }
+
+    /// Whether the vehicle has been armed and is now disarmed on the ground (a flight ended).
+    pub fn flight_over(&self) -> bool {
+        self.was_armed && !self.px4.armed()
+    }
+
+    /// Whether the vehicle was ever armed.
+    pub fn was_armed(&self) -> bool {
+        self.was_armed
+    }
+
+    /// Advances physics, PX4 and the ground truth to `t` in fixed steps.
+    pub fn advance_to(&mut self, t: Timestamp) {
+        while self.now + self.physics_dt <= t {
+            self.step_physics();
+        }
+    }
+
+    fn step_physics(&mut self) {
+        let dt = self.physics_dt;
+        self.now += dt;
+        let now = self.now;
+        self.px4.update(now, &self.vehicle);
+        let target = self.px4.control_target();
+        let before = self.position_world();
+        self.vehicle
+            .step(dt.as_secs_f64(), &target, self.px4.armed());
+        self.was_armed |= self.px4.armed();
+        let p = self.position_world();
+        let step = (p.x - before.x).hypot(p.y - before.y);
+        if step > 0.0 {
+            self.path_m += step;
+            let last = self.track.last().copied().unwrap_or([p.x, p.y]);
+            if (p.x - last[0]).hypot(p.y - last[1]) >= 0.1 {
+                self.track.push([p.x, p.y]);
+            }
+        }
+        if self.reached_at.is_none() && self.distance_to_target() <= self.scenario.reach_radius {
+            self.reached_at = Some(now);
+        }
+        if !self.vehicle.crashed {
+            if let Some(idx) = self
+                .world
+                .collision([p.x, p.y], self.scenario.vehicle.radius)
+            {
+                let ob = &self.world.obstacles()[idx];
+                let what = format!("collision with {} at ({:.2}, {:.2})", ob.name, p.x, p.y);
+                self.collisions.push(Collision {
+                    t_s: now.as_secs_f64(),
+                    at: [p.x, p.y],
+                    obstacle: ob.name.clone(),
+                    surveyed: ob.surveyed,
+                });
+                self.vehicle.crashed = true;
+                self.px4.crash(now, &what);
+            }
+        }
+        if now >= self.next_truth {
+            self.next_truth = now + Duration::from_millis(500);
+            let truth = super::px4::GroundTruth {
+                distance_to_target_m: self.distance_to_target(),
+                collisions: self.collisions.len() as u32,
+                position: p,
+            };
+            self.px4.set_ground_truth(now, truth);
+        }
+    }
+
+    /// A MAVLink message arriving at PX4 on `link`.
+    pub fn px4_receive(&mut self, link: LinkId, header: MavHeader, msg: &MavMessage) {
+        self.px4.handle_message(self.now, link, header, msg);
+    }
+
+    /// The next MAVLink message PX4 sends, and on which link.
+    pub fn px4_poll_transmit(&mut self) -> Option<(LinkId, MavMessage)> {
+        self.px4.poll_transmit(self.now)
+    }
+
+    /// Request bytes from the host arriving at the lidar.
+    pub fn lidar_receive(&mut self, bytes: &[u8]) {
+        self.lidar.handle_bytes(self.now, bytes);
+    }
+
+    /// The lidar's motor line (DTR) as the host drives it.
+    pub fn lidar_set_motor(&mut self, on: bool) {
+        self.lidar.set_motor(self.now, on);
+    }
+
+    /// Bytes the lidar sends by now, sampling the world at the vehicle's pose.
+    pub fn lidar_poll_output(&mut self) -> Vec<u8> {
+        let p = self.position_world();
+        let pose = LidarPose {
+            x: p.x,
+            y: p.y,
+            z: p.z,
+            roll: self.vehicle.roll,
+            pitch: self.vehicle.pitch,
+            yaw: self.vehicle.yaw,
+        };
+        let mut src = WorldRanges {
+            world: &self.world,
+            model: &mut self.model,
+            pose,
+        };
+        self.lidar.poll_output(self.now, &mut src)
+    }
+}
