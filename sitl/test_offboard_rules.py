@@ -41,6 +41,10 @@ def test_offboard_needs_stream_and_loss_lands(sim_factory):
     # Latch PX4's onboard link onto us and announce ourselves.
     comp.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
+    # PX4 reports UNINIT until its preflight checks pass (EKF aligned); arm only after STANDBY.
+    end = time.time() + 20
+    while wait_heartbeat(comp).system_status != mavutil.mavlink.MAV_STATE_STANDBY:
+        assert time.time() < end, "PX4 never reached STANDBY"
     assert command(comp, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
     # Armed, no setpoints ever sent: Offboard must be refused.
     r = command(comp, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_OFFBOARD, 0)

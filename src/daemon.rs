@@ -142,7 +142,8 @@ pub async fn run(
                             );
                         }
                     }
-                    LidarOutput::Event(ev) => info!("lidar: {ev:?}"),
+                    // The driver logs lidar events itself; staleness is the mission's business.
+                    LidarOutput::Event(ev) => debug!("lidar event: {ev:?}"),
                 }
             }
             _ = tokio::time::sleep_until(wake) => {
