@@ -154,7 +154,7 @@ impl Config {
                 self.policy.kind
             ));
         }
-        if !(self.policy.baseline.clearance_m > 0.0) {
+        if self.policy.baseline.clearance_m.is_nan() || self.policy.baseline.clearance_m <= 0.0 {
             problems.push("policy.baseline.clearance_m must be > 0".into());
         }
         if let Err(e) = self.navigator.validate() {

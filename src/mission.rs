@@ -25,6 +25,12 @@ pub struct MissionOptions {
     /// Target, metres east and north of the autopilot's local origin (the EKF origin, normally
     /// the takeoff point). `None` means no mission: the daemon flies nothing and waits.
     pub target_m: Option<[f64; 2]>,
+    /// Waypoints to pass on the way to the target, metres east and north of the local origin
+    /// (usually the mission planner's path; empty: straight for the target).
+    pub waypoints_m: Vec<[f64; 2]>,
+    /// The navigator steers for the first waypoint at least this far ahead, metres (> 0): a
+    /// look-ahead along the path, so the drone does not stop at every metre-spaced waypoint.
+    pub lookahead_m: f64,
     /// Cruise altitude above the local origin, metres (0.5-50). The paper flies at 4.4 m.
     pub altitude_m: f64,
     /// Altitude error at which the climb counts as done, metres (> 0).
@@ -51,6 +57,8 @@ impl Default for MissionOptions {
     fn default() -> Self {
         MissionOptions {
             target_m: None,
+            waypoints_m: Vec::new(),
+            lookahead_m: 3.0,
             altitude_m: 2.5,
             altitude_tolerance_m: 0.3,
             setpoint_warmup_s: 1.0,
@@ -96,6 +104,11 @@ impl MissionOptions {
             "telemetry_timeout_s must be > 0",
         );
         check(self.command_attempts >= 1, "command_attempts must be >= 1");
+        check(self.lookahead_m > 0.0, "lookahead_m must be > 0");
+        check(
+            self.waypoints_m.iter().flatten().all(|v| v.is_finite()),
+            "waypoints_m must hold finite numbers",
+        );
         if let Some(t) = self.target_m {
             check(
                 t.iter().all(|v| v.is_finite()),
@@ -193,6 +206,9 @@ pub struct Mission {
     retry_at: Option<Timestamp>,
     /// When a mode other than Offboard was first seen in an Offboard phase.
     off_mode_since: Option<Timestamp>,
+    /// Index of the route point the navigator steers for (the route is the waypoints, then the
+    /// target).
+    route_index: usize,
     /// Status lines for the ground station and the log (drained by the caller).
     notes: Vec<(Severity, String)>,
 }
@@ -216,6 +232,7 @@ impl Mission {
             attempts: 0,
             retry_at: None,
             off_mode_since: None,
+            route_index: 0,
             notes: Vec::new(),
         }
     }
@@ -240,6 +257,25 @@ impl Mission {
         self.opts
             .target_m
             .map(|t| Vector3::new(t[0], t[1], self.opts.altitude_m))
+    }
+
+    /// The route in the local frame at cruise altitude: the waypoints, then the target.
+    pub fn route(&self) -> Vec<Vector3<f64>> {
+        let z = self.opts.altitude_m;
+        let mut r: Vec<Vector3<f64>> = self
+            .opts
+            .waypoints_m
+            .iter()
+            .map(|w| Vector3::new(w[0], w[1], z))
+            .collect();
+        r.extend(self.target());
+        r
+    }
+
+    /// Replaces the waypoints (the mission planner's path), before the flight starts.
+    pub fn set_waypoints(&mut self, waypoints_m: Vec<[f64; 2]>) {
+        self.opts.waypoints_m = waypoints_m;
+        self.route_index = 0;
     }
 
     /// Status lines produced since the last call (phase changes, failsafes), for the log.
@@ -284,7 +320,7 @@ impl Mission {
     }
 
     fn send(&mut self, now: Timestamp, link: &mut Link, cmd: Command) {
-        let id = link.command(now, cmd.clone());
+        let id = link.command(now, cmd);
         self.pending = Some((id, cmd));
         self.retry_at = None;
     }
@@ -361,7 +397,7 @@ impl Mission {
                 }
             }
             LinkEvent::CommandResult { id, result, .. } => {
-                let Some((pid, cmd)) = self.pending.clone() else {
+                let Some((pid, cmd)) = self.pending else {
                     return;
                 };
                 if pid != *id {
@@ -395,10 +431,10 @@ impl Mission {
     pub fn tick(&mut self, now: Timestamp, link: &mut Link) {
         let v = link.vehicle().clone();
         // A refused command waits a second, then goes again.
-        if let (Some(at), Some((_, cmd))) = (self.retry_at, self.pending.clone()) {
-            if now >= at {
-                self.send(now, link, cmd);
-            }
+        if let (Some(at), Some((_, cmd))) = (self.retry_at, self.pending)
+            && now >= at
+        {
+            self.send(now, link, cmd);
         }
         let telemetry_ok = link.connected(now)
             && self.fresh(now, v.position_at, self.opts.telemetry_timeout_s)
@@ -424,11 +460,11 @@ impl Mission {
                 self.finish(link, Outcome::Aborted("disarmed in flight".into()));
                 return;
             }
-            if let Some(armed_at) = self.armed_at {
-                if now.secs_since(armed_at) > self.opts.time_limit_s {
-                    self.land(now, link, Outcome::TimedOut, "time limit reached");
-                    return;
-                }
+            if let Some(armed_at) = self.armed_at
+                && now.secs_since(armed_at) > self.opts.time_limit_s
+            {
+                self.land(now, link, Outcome::TimedOut, "time limit reached");
+                return;
             }
         }
 
@@ -586,13 +622,22 @@ impl Mission {
         if !matches!(self.phase, Phase::Cruise | Phase::Hold { .. }) {
             return None;
         }
-        let target = self.target()?;
-        if nav.target() != Some(target) {
-            nav.set_target(target);
-        }
+        let route = self.route();
         let v = link.vehicle().clone();
+        // Look ahead along the route: skip waypoints already within `lookahead_m`.
+        let here = v.position.xy();
+        while self.route_index + 1 < route.len()
+            && (route[self.route_index].xy() - here).norm() < self.opts.lookahead_m
+        {
+            self.route_index += 1;
+        }
+        let goal = *route.get(self.route_index)?;
+        if nav.target() != Some(goal) {
+            nav.set_target(goal);
+        }
+        let last = self.route_index + 1 == route.len();
         let decision = nav.step(scan, &v);
-        if decision.reached {
+        if decision.reached && last {
             self.land(now, link, Outcome::Reached, "");
         } else {
             self.setpoint = Some(decision.setpoint);

@@ -290,11 +290,11 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
         },
         |s| {
             let t = s.now().as_secs_f64();
-            if daemon_exit.is_none() {
-                if let Ok(Some(st)) = child.try_wait() {
-                    daemon_exit = Some(st);
-                    end_at.get_or_insert(t + 1.0);
-                }
+            if daemon_exit.is_none()
+                && let Ok(Some(st)) = child.try_wait()
+            {
+                daemon_exit = Some(st);
+                end_at.get_or_insert(t + 1.0);
             }
             if end_at.is_none() && (s.flight_over() || !s.collisions().is_empty()) {
                 end_at = Some(t + 3.0);

@@ -219,22 +219,21 @@ impl Sitl {
         if self.reached_at.is_none() && self.distance_to_target() <= self.scenario.reach_radius {
             self.reached_at = Some(now);
         }
-        if !self.vehicle.crashed {
-            if let Some(idx) = self
+        if !self.vehicle.crashed
+            && let Some(idx) = self
                 .world
                 .collision([p.x, p.y], self.scenario.vehicle.radius)
-            {
-                let ob = &self.world.obstacles()[idx];
-                let what = format!("collision with {} at ({:.2}, {:.2})", ob.name, p.x, p.y);
-                self.collisions.push(Collision {
-                    t_s: now.as_secs_f64(),
-                    at: [p.x, p.y],
-                    obstacle: ob.name.clone(),
-                    surveyed: ob.surveyed,
-                });
-                self.vehicle.crashed = true;
-                self.px4.crash(now, &what);
-            }
+        {
+            let ob = &self.world.obstacles()[idx];
+            let what = format!("collision with {} at ({:.2}, {:.2})", ob.name, p.x, p.y);
+            self.collisions.push(Collision {
+                t_s: now.as_secs_f64(),
+                at: [p.x, p.y],
+                obstacle: ob.name.clone(),
+                surveyed: ob.surveyed,
+            });
+            self.vehicle.crashed = true;
+            self.px4.crash(now, &what);
         }
         if now >= self.next_truth {
             self.next_truth = now + Duration::from_millis(500);
