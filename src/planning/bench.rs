@@ -1,0 +1,505 @@
+//! Benchmark maps and the planner benchmark.
+//!
+//! This is the one module of `planning` that reads a clock: [`run_bench`] times each
+//! [`Planner::plan`] call with `std::time::Instant` (wall time around the call only, the grid is
+//! inflated once per map beforehand). Everything else here is deterministic.
+//!
+//! Maps follow /work/shared/data/maps/README.md: square grids at 0.1 m (1000 x 1000 = 100 m by
+//! default), random axis-aligned rectangles at about 24% or 41% occupancy, or a perfect maze with
+//! 2 m passages and 0.5 m walls; start and goal are the centres of cells (5, 5) and
+//! (n-6, n-6), with the corner squares around them kept free.
+
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::api::{PlanOptions, make_planner};
+use super::grid::OccGrid;
+use super::inflate::{CostGrid, InflateOptions, UnknownPolicy};
+use super::smooth::shortcut;
+use super::{Budget, PlanError, Point, Problem};
+
+/// Which generated map.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum MapKind {
+    /// Random rectangles, about 24% occupied.
+    Rects24,
+    /// Random rectangles, about 41% occupied.
+    Rects41,
+    /// A perfect maze (one path between any two passages).
+    Maze,
+}
+
+impl MapKind {
+    /// Short name used in reports ("rects24", "rects41", "maze").
+    pub fn name(self) -> &'static str {
+        match self {
+            MapKind::Rects24 => "rects24",
+            MapKind::Rects41 => "rects41",
+            MapKind::Maze => "maze",
+        }
+    }
+}
+
+/// A benchmark map with its query.
+#[derive(Debug, Clone)]
+pub struct BenchMap {
+    /// Report name, e.g. "rects24_gen7" or "rects24_s1" (a shared map file).
+    pub name: String,
+    /// The map.
+    pub grid: OccGrid,
+    /// Start, world m.
+    pub start: Point,
+    /// Goal, world m.
+    pub goal: Point,
+}
+
+/// Cell side of generated maps, m.
+pub const BENCH_RESOLUTION: f64 = 0.1;
+
+/// A 1000 x 1000 map at 0.1 m of `kind` from `seed`.
+pub fn generate_map(kind: MapKind, seed: u64) -> BenchMap {
+    generate_map_sized(kind, seed, 1000)
+}
+
+/// A `size x size` map (size >= 50 cells) at 0.1 m of `kind` from `seed`.
+pub fn generate_map_sized(kind: MapKind, seed: u64, size: usize) -> BenchMap {
+    let n = size.max(50);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut occ = vec![false; n * n];
+    match kind {
+        MapKind::Rects24 | MapKind::Rects41 => {
+            let target = if kind == MapKind::Rects24 { 0.24 } else { 0.41 };
+            let (lo, hi) = ((n / 100).max(2), (n * 8 / 100).max(4));
+            let mut filled = 0usize;
+            while (filled as f64) < target * (n * n) as f64 {
+                let w = rng.random_range(lo..=hi);
+                let h = rng.random_range(lo..=hi);
+                let x0 = rng.random_range(0..n - w);
+                let y0 = rng.random_range(0..n - h);
+                for y in y0..y0 + h {
+                    for x in x0..x0 + w {
+                        let i = y * n + x;
+                        if !occ[i] && !in_corner(n, x, y) {
+                            occ[i] = true;
+                            filled += 1;
+                        }
+                    }
+                }
+            }
+        }
+        MapKind::Maze => maze(&mut occ, n, &mut rng),
+    }
+    let grid = OccGrid::from_occupied(n, n, BENCH_RESOLUTION, [0.0; 3], &occ)
+        // n >= 50 and the mask has n*n cells: construction cannot fail.
+        .expect("generated grid is well formed");
+    let c0 = 5.5 * BENCH_RESOLUTION;
+    let c1 = (n as f64 - 5.5) * BENCH_RESOLUTION;
+    BenchMap {
+        name: format!("{}_gen{seed}", kind.name()),
+        grid,
+        start: [c0, c0],
+        goal: [c1, c1],
+    }
+}
+
+/// The 12 x 12 corner squares around start and goal stay free.
+fn in_corner(n: usize, x: usize, y: usize) -> bool {
+    (x < 12 && y < 12) || (x + 12 >= n && y + 12 >= n)
+}
+
+/// A perfect maze of square rooms with a pitch of 25 cells (20 passage, 5 wall), carved by a
+/// seeded depth-first search; no outer wall (the map edge bounds it).
+fn maze(occ: &mut [bool], n: usize, rng: &mut ChaCha8Rng) {
+    const PITCH: usize = 25;
+    const WALL: usize = 5;
+    let m = (n / PITCH).max(2);
+    // east[i][j] / north[i][j]: wall on that side of room (i, j).
+    let mut east = vec![true; m * m];
+    let mut north = vec![true; m * m];
+    let mut seen = vec![false; m * m];
+    let mut stack = vec![(0usize, 0usize)];
+    seen[0] = true;
+    while let Some(&(i, j)) = stack.last() {
+        let mut options = [(0usize, 0usize, 0u8); 4];
+        let mut k = 0;
+        if i + 1 < m && !seen[j * m + i + 1] {
+            options[k] = (i + 1, j, 0);
+            k += 1;
+        }
+        if i > 0 && !seen[j * m + i - 1] {
+            options[k] = (i - 1, j, 1);
+            k += 1;
+        }
+        if j + 1 < m && !seen[(j + 1) * m + i] {
+            options[k] = (i, j + 1, 2);
+            k += 1;
+        }
+        if j > 0 && !seen[(j - 1) * m + i] {
+            options[k] = (i, j - 1, 3);
+            k += 1;
+        }
+        if k == 0 {
+            stack.pop();
+            continue;
+        }
+        let (ni, nj, dir) = options[rng.random_range(0..k)];
+        match dir {
+            0 => east[j * m + i] = false,
+            1 => east[j * m + ni] = false,
+            2 => north[j * m + i] = false,
+            _ => north[nj * m + i] = false,
+        }
+        seen[nj * m + ni] = true;
+        stack.push((ni, nj));
+    }
+    let mut fill = |x0: usize, x1: usize, y0: usize, y1: usize| {
+        for y in y0..y1.min(n) {
+            for x in x0..x1.min(n) {
+                occ[y * n + x] = true;
+            }
+        }
+    };
+    for j in 0..m {
+        for i in 0..m {
+            let (x0, y0) = (i * PITCH, j * PITCH);
+            let last_i = i + 1 == m;
+            let last_j = j + 1 == m;
+            if !last_i && east[j * m + i] {
+                fill(x0 + PITCH - WALL, x0 + PITCH, y0, y0 + PITCH - WALL);
+            }
+            if !last_j && north[j * m + i] {
+                fill(x0, x0 + PITCH - WALL, y0 + PITCH - WALL, y0 + PITCH);
+            }
+            if !last_i && !last_j {
+                fill(x0 + PITCH - WALL, x0 + PITCH, y0 + PITCH - WALL, y0 + PITCH);
+            }
+        }
+    }
+}
+
+/// Native OMPL medians from /work/shared/data/maps/README.md: (map, radius m, planner, ms).
+pub const NATIVE_OMPL_MS: &[(&str, f64, &str, f64)] = &[
+    ("rects24_s1", 0.0, "rrt", 1.33),
+    ("rects24_s1", 0.0, "rrt-connect", 0.38),
+    ("rects24_s1", 0.0, "rrt-star", 8.2),
+    ("rects24_s1", 0.3, "rrt", 1.69),
+    ("rects24_s1", 0.3, "rrt-connect", 0.73),
+    ("rects24_s1", 0.3, "rrt-star", 6.1),
+    ("rects41_s2", 0.0, "rrt", 17.6),
+    ("rects41_s2", 0.0, "rrt-connect", 7.4),
+    ("rects41_s2", 0.0, "rrt-star", 219.0),
+    ("rects41_s2", 0.3, "rrt", 118.0),
+    ("rects41_s2", 0.3, "rrt-connect", 34.0),
+    ("rects41_s2", 0.3, "rrt-star", 704.0),
+    ("maze_s3", 0.0, "rrt", 3140.0),
+    ("maze_s3", 0.0, "rrt-connect", 3890.0),
+    ("maze_s3", 0.0, "rrt-star", 6600.0),
+    ("maze_s3", 0.3, "rrt", 3880.0),
+    ("maze_s3", 0.3, "rrt-connect", 4350.0),
+];
+
+/// Benchmark settings.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// Generated maps to run (each 1000 x 1000 unless `size_cells` says otherwise).
+    pub maps: Vec<MapKind>,
+    /// Side of generated maps, cells (>= 50).
+    pub size_cells: usize,
+    /// Seed of the generated maps.
+    pub map_seed: u64,
+    /// Extra maps (e.g. the shared map files), run like the generated ones.
+    pub extra_maps: Vec<BenchMap>,
+    /// Planner names (see [`super::api::PLANNER_NAMES`]).
+    pub planners: Vec<String>,
+    /// Runs per sampling planner (seeds 0..seeds); grid planners run `min(seeds, 3)` times.
+    pub seeds: u64,
+    /// Inflation radius, m.
+    pub radius_m: f64,
+    /// Planner settings (step size, budgets).
+    pub plan: PlanOptions,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        BenchOptions {
+            maps: vec![MapKind::Rects24, MapKind::Rects41, MapKind::Maze],
+            size_cells: 1000,
+            map_seed: 1,
+            extra_maps: Vec::new(),
+            planners: ["rrt", "rrt-connect", "rrt-star", "astar", "theta-star"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            seeds: 20,
+            radius_m: 0.3,
+            plan: PlanOptions::default(),
+        }
+    }
+}
+
+/// One (map, planner) result; medians over the successful runs.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BenchRow {
+    /// Map name.
+    pub map: String,
+    /// Planner name.
+    pub planner: String,
+    /// Inflation radius, m.
+    pub radius_m: f64,
+    /// Runs attempted.
+    pub runs: u64,
+    /// Runs that found a path.
+    pub successes: u64,
+    /// Median wall time to the first solution, ms.
+    pub first_solution_ms: f64,
+    /// Median raw path length, m.
+    pub length_m: f64,
+    /// Median length after shortcutting, m.
+    pub shortcut_length_m: f64,
+    /// Median raw length / A*'s length on the same map (0 if A* was not run).
+    pub length_ratio: f64,
+    /// Median shortcut length / A*'s length.
+    pub shortcut_ratio: f64,
+    /// Median cell look-ups by the planner.
+    pub checks: f64,
+    /// Total planner time / total checks, ns (includes everything else the planner does).
+    pub ns_per_check: f64,
+    /// OMPL Python-wheel median from bench/ompl/run.py, ms, if merged.
+    pub ompl_ms: Option<f64>,
+    /// Native OMPL median from the maps README, ms, if listed.
+    pub native_ompl_ms: Option<f64>,
+}
+
+/// Benchmark results.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BenchReport {
+    /// One row per (map, planner).
+    pub rows: Vec<BenchRow>,
+    /// Time to inflate each map (two distance transforms), ms: (map, ms).
+    pub inflate_ms: Vec<(String, f64)>,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Runs every planner on every map and returns the medians.
+pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
+    let mut maps: Vec<BenchMap> = opts
+        .maps
+        .iter()
+        .map(|&k| generate_map_sized(k, opts.map_seed, opts.size_cells))
+        .collect();
+    maps.extend(opts.extra_maps.iter().cloned());
+    let inflate = InflateOptions {
+        vehicle_radius_m: opts.radius_m,
+        margin_m: 0.0,
+        unknown: UnknownPolicy::Occupied,
+    };
+    let mut rows = Vec::new();
+    let mut inflate_ms = Vec::new();
+    for m in &maps {
+        let t0 = Instant::now();
+        let grid = CostGrid::new(&m.grid, &inflate, Some(m.start))?;
+        inflate_ms.push((m.name.clone(), t0.elapsed().as_secs_f64() * 1e3));
+        let problem = Problem {
+            grid: &grid,
+            start: m.start,
+            goal: m.goal,
+        };
+        // A*'s length is the reference for the ratios.
+        let mut astar_len = None;
+        let mut map_rows = Vec::new();
+        for name in &opts.planners {
+            let mut planner = make_planner(name, &opts.plan)?;
+            let deterministic = matches!(name.as_str(), "astar" | "dijkstra" | "theta-star");
+            let runs = if deterministic { opts.seeds.min(3) } else { opts.seeds };
+            let budget = Budget {
+                refine_iterations: 0,
+                ..opts.plan.budget()
+            };
+            let (mut ms, mut len, mut slen, mut chk) = (vec![], vec![], vec![], vec![]);
+            let (mut total_s, mut total_checks) = (0.0, 0u64);
+            for seed in 0..runs {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let t = Instant::now();
+                let r = planner.plan(&problem, &mut rng, &budget);
+                let dt = t.elapsed().as_secs_f64();
+                if let Ok(p) = r {
+                    let mut n = 0;
+                    let s = shortcut(&grid, &p.waypoints, &mut n);
+                    ms.push(dt * 1e3);
+                    len.push(p.length_m);
+                    slen.push(super::polyline_length(&s));
+                    chk.push(p.checks as f64);
+                    total_s += dt;
+                    total_checks += p.checks;
+                }
+            }
+            let successes = ms.len() as u64;
+            let row = BenchRow {
+                map: m.name.clone(),
+                planner: planner.name().to_string(),
+                radius_m: opts.radius_m,
+                runs,
+                successes,
+                first_solution_ms: median(&mut ms),
+                length_m: median(&mut len),
+                shortcut_length_m: median(&mut slen),
+                length_ratio: 0.0,
+                shortcut_ratio: 0.0,
+                checks: median(&mut chk),
+                ns_per_check: if total_checks > 0 {
+                    total_s * 1e9 / total_checks as f64
+                } else {
+                    f64::NAN
+                },
+                ompl_ms: None,
+                native_ompl_ms: NATIVE_OMPL_MS
+                    .iter()
+                    .find(|(mm, r, p, _)| {
+                        *mm == m.name && (*r - opts.radius_m).abs() < 1e-9 && *p == planner.name()
+                    })
+                    .map(|x| x.3),
+            };
+            if row.planner == "astar" && successes > 0 {
+                astar_len = Some(row.length_m);
+            }
+            map_rows.push(row);
+        }
+        if let Some(a) = astar_len {
+            for r in &mut map_rows {
+                r.length_ratio = r.length_m / a;
+                r.shortcut_ratio = r.shortcut_length_m / a;
+            }
+        }
+        rows.extend(map_rows);
+    }
+    Ok(BenchReport { rows, inflate_ms })
+}
+
+/// One entry of bench/ompl/run.py's JSON `results` list.
+#[derive(Debug, Clone, serde::Deserialize)]
+struct OmplEntry {
+    map: String,
+    planner: String,
+    radius_m: f64,
+    median_ms: Option<f64>,
+}
+
+#[derive(Debug, Clone, serde::Deserialize)]
+struct OmplFile {
+    results: Vec<OmplEntry>,
+}
+
+impl BenchReport {
+    /// Merges bench/ompl/run.py's JSON: rows with the same map, planner and radius get `ompl_ms`.
+    pub fn with_ompl(mut self, json: &str) -> Result<Self, serde_json::Error> {
+        let f: OmplFile = serde_json::from_str(json)?;
+        for r in &mut self.rows {
+            if let Some(e) = f.results.iter().find(|e| {
+                e.map == r.map && e.planner == r.planner && (e.radius_m - r.radius_m).abs() < 1e-9
+            }) {
+                r.ompl_ms = e.median_ms;
+            }
+        }
+        Ok(self)
+    }
+
+    /// A fixed-width text table.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{:<14} {:<11} {:>5} {:>5} {:>10} {:>9} {:>9} {:>6} {:>6} {:>10} {:>7} {:>9} {:>9}\n",
+            "map", "planner", "r_m", "ok", "first_ms", "len_m", "short_m", "ratio", "s_rat", "checks",
+            "ns/chk", "ompl_py", "ompl_nat"
+        );
+        let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.2}"));
+        for r in &self.rows {
+            s += &format!(
+                "{:<14} {:<11} {:>5.2} {:>2}/{:<2} {:>10.3} {:>9.2} {:>9.2} {:>6.3} {:>6.3} {:>10.0} {:>7.1} {:>9} {:>9}\n",
+                r.map,
+                r.planner,
+                r.radius_m,
+                r.successes,
+                r.runs,
+                r.first_solution_ms,
+                r.length_m,
+                r.shortcut_length_m,
+                r.length_ratio,
+                r.shortcut_ratio,
+                r.checks,
+                r.ns_per_check,
+                opt(r.ompl_ms),
+                opt(r.native_ompl_ms)
+            );
+        }
+        for (m, ms) in &self.inflate_ms {
+            s += &format!("inflate {m}: {ms:.1} ms\n");
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planning::grid::CellClass;
+
+    #[test]
+    fn generated_maps_hit_their_occupancy_and_keep_corners_free() {
+        for (kind, lo, hi) in [
+            (MapKind::Rects24, 0.235, 0.26),
+            (MapKind::Rects41, 0.405, 0.43),
+            (MapKind::Maze, 0.15, 0.25),
+        ] {
+            let m = generate_map_sized(kind, 3, 200);
+            let f = m.grid.occupied_fraction();
+            assert!(f >= lo && f <= hi, "{kind:?} {f}");
+            assert_eq!(m.grid.cell_of(m.start), Some((5, 5)));
+            assert_eq!(m.grid.cell_of(m.goal), Some((194, 194)));
+            for p in [m.start, m.goal] {
+                let (c, r) = m.grid.cell_of(p).unwrap();
+                assert_eq!(m.grid.cells[m.grid.index(c, r)], CellClass::Free);
+            }
+        }
+        // Deterministic by seed.
+        assert_eq!(
+            generate_map_sized(MapKind::Maze, 9, 100).grid,
+            generate_map_sized(MapKind::Maze, 9, 100).grid
+        );
+    }
+
+    #[test]
+    fn small_bench_runs_and_merges_ompl() {
+        let opts = BenchOptions {
+            size_cells: 100,
+            seeds: 2,
+            ..BenchOptions::default()
+        };
+        let rep = run_bench(&opts).unwrap();
+        assert_eq!(rep.rows.len(), 3 * 5);
+        for r in &rep.rows {
+            assert_eq!(r.successes, r.runs, "{r:?}");
+            assert!(r.length_ratio >= 0.9, "{r:?}");
+        }
+        let js = r#"{"results":[{"map":"maze_gen1","planner":"rrt","radius_m":0.3,"median_ms":12.5}]}"#;
+        let rep = rep.with_ompl(js).unwrap();
+        assert!(rep.rows.iter().any(|r| r.ompl_ms == Some(12.5)));
+        assert!(rep.table().contains("rrt-connect"));
+        let v = serde_json::to_value(&rep).unwrap();
+        for k in ["first_solution_ms", "length_m", "length_ratio", "checks"] {
+            assert!(v["rows"][0].get(k).is_some(), "{k}");
+        }
+    }
+}

@@ -1,0 +1,486 @@
+//! The inflated cost grid: occupancy, the distance field, and exact point and segment checks.
+//!
+//! Validity rule (the same as bench/ompl/run.py): a point is free iff its cell lies inside the
+//! map, is not blocked by the unknown policy, and the distance between its centre and the
+//! nearest occupied cell's centre is greater than the inflation radius (vehicle radius + margin).
+//! With radius 0 only occupied cells themselves are blocked.
+//!
+//! A segment is free iff every cell it touches is free (a supercover walk: a segment through a
+//! cell corner touches all four cells), so no thin obstacle or corner is ever skipped. To keep long
+//! segments cheap the walk jumps ahead by the clearance: a second distance transform gives, for
+//! each cell, the distance to the nearest blocked cell, and no point of the segment within
+//! `clearance - sqrt(2)` cells of the current one can lie in a blocked cell.
+
+use super::distance::squared_edt;
+use super::grid::{self, CellClass, OccGrid};
+use super::{PlanError, Point};
+
+/// What to do with unknown cells.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum UnknownPolicy {
+    /// Unknown cells are obstacles (and inflated like them).
+    #[default]
+    Occupied,
+    /// Unknown cells are free.
+    Free,
+    /// Unknown cells are obstacles, except within `2 * radius + 1 cell` of the start, so a vehicle
+    /// that starts in unmapped space can leave it.
+    OccupiedFreeStart,
+}
+
+/// How to inflate the map.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct InflateOptions {
+    /// Vehicle radius, m (>= 0).
+    pub vehicle_radius_m: f64,
+    /// Extra safety margin added to the radius, m (>= 0).
+    pub margin_m: f64,
+    /// Unknown-cell policy.
+    pub unknown: UnknownPolicy,
+}
+
+impl Default for InflateOptions {
+    fn default() -> Self {
+        InflateOptions {
+            vehicle_radius_m: 0.3,
+            margin_m: 0.0,
+            unknown: UnknownPolicy::Occupied,
+        }
+    }
+}
+
+impl InflateOptions {
+    /// Inflation radius = vehicle radius + margin, m.
+    pub fn radius_m(&self) -> f64 {
+        self.vehicle_radius_m + self.margin_m
+    }
+}
+
+/// Why a cell is blocked, for error messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Blocked {
+    /// Not blocked.
+    No,
+    /// Outside the grid.
+    Outside,
+    /// An occupied cell.
+    Obstacle,
+    /// Free, but within the inflation radius of an occupied cell.
+    Inflation,
+    /// Unknown (or within the radius of unknown) and the policy blocks it.
+    Unknown,
+}
+
+/// Occupancy inflated by the vehicle radius plus a distance field.
+#[derive(Debug, Clone)]
+pub struct CostGrid {
+    width: usize,
+    height: usize,
+    resolution: f64,
+    origin: [f64; 3],
+    radius_m: f64,
+    classes: Vec<CellClass>,
+    /// Distance from each cell centre to the nearest occupied cell centre, m (inf if none).
+    obstacle_m: Vec<f32>,
+    why: Vec<Blocked>,
+    /// Distance from each cell centre to the nearest blocked cell centre, cells.
+    clearance: Vec<f32>,
+}
+
+impl CostGrid {
+    /// Inflates `map`. `start` (world m) is only used by [`UnknownPolicy::OccupiedFreeStart`].
+    pub fn new(map: &OccGrid, opts: &InflateOptions, start: Option<Point>) -> Result<Self, PlanError> {
+        let r = opts.radius_m();
+        if !(r.is_finite() && r >= 0.0 && opts.margin_m >= 0.0 && opts.vehicle_radius_m >= 0.0) {
+            return Err(PlanError::BadParameter {
+                name: "inflation radius",
+                why: format!(
+                    "vehicle radius {} m + margin {} m must be finite and >= 0",
+                    opts.vehicle_radius_m, opts.margin_m
+                ),
+            });
+        }
+        let (w, h) = (map.width, map.height);
+        let mut classes = map.cells.clone();
+        if let (UnknownPolicy::OccupiedFreeStart, Some(s)) = (opts.unknown, start) {
+            let c = map.world_to_cellf(s);
+            let rc = (2.0 * r / map.resolution) + 1.0;
+            let (c0, c1) = ((c[0] - rc).floor().max(0.0) as usize, (c[0] + rc).ceil().max(0.0) as usize);
+            let (r0, r1) = ((c[1] - rc).floor().max(0.0) as usize, (c[1] + rc).ceil().max(0.0) as usize);
+            for row in r0..r1.min(h) {
+                for col in c0..c1.min(w) {
+                    let dx = col as f64 + 0.5 - c[0];
+                    let dy = row as f64 + 0.5 - c[1];
+                    let i = row * w + col;
+                    if dx * dx + dy * dy <= rc * rc && classes[i] == CellClass::Unknown {
+                        classes[i] = CellClass::Free;
+                    }
+                }
+            }
+        }
+        let occ: Vec<bool> = classes.iter().map(|&c| c == CellClass::Occupied).collect();
+        let d_occ = squared_edt(&occ, w, h);
+        let rc = r / map.resolution;
+        // A small tolerance so a radius that is an exact multiple of the cell size inflates the
+        // same on every machine (and in numpy).
+        let rc2 = rc * rc + 1e-9;
+        let blocks_unknown = opts.unknown != UnknownPolicy::Free;
+        let d_unk = if blocks_unknown && classes.contains(&CellClass::Unknown) {
+            let unk: Vec<bool> = classes.iter().map(|&c| c == CellClass::Unknown).collect();
+            Some(squared_edt(&unk, w, h))
+        } else {
+            None
+        };
+        let why: Vec<Blocked> = (0..w * h)
+            .map(|i| {
+                if classes[i] == CellClass::Occupied {
+                    Blocked::Obstacle
+                } else if d_occ[i] <= rc2 {
+                    Blocked::Inflation
+                } else if d_unk.as_ref().is_some_and(|d| d[i] <= rc2) {
+                    Blocked::Unknown
+                } else {
+                    Blocked::No
+                }
+            })
+            .collect();
+        let blocked: Vec<bool> = why.iter().map(|&b| b != Blocked::No).collect();
+        let clearance = squared_edt(&blocked, w, h)
+            .into_iter()
+            .map(|d2| d2.sqrt().min(f32::MAX as f64) as f32)
+            .collect();
+        Ok(CostGrid {
+            width: w,
+            height: h,
+            resolution: map.resolution,
+            origin: map.origin,
+            radius_m: r,
+            classes,
+            obstacle_m: d_occ
+                .into_iter()
+                .map(|d2| (d2.sqrt() * map.resolution) as f32)
+                .collect(),
+            why,
+            clearance,
+        })
+    }
+
+    /// Columns.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    /// Rows.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    /// Cell side, m.
+    pub fn resolution(&self) -> f64 {
+        self.resolution
+    }
+    /// World pose (x, y, yaw) of the lower-left corner of cell (0, 0).
+    pub fn origin(&self) -> [f64; 3] {
+        self.origin
+    }
+    /// Inflation radius, m.
+    pub fn radius_m(&self) -> f64 {
+        self.radius_m
+    }
+
+    /// World m -> continuous cell coordinates.
+    pub fn to_cellf(&self, p: Point) -> [f64; 2] {
+        grid::to_cellf(self.resolution, self.origin, p)
+    }
+    /// Continuous cell coordinates -> world m.
+    pub fn to_world(&self, c: [f64; 2]) -> Point {
+        grid::to_world(self.resolution, self.origin, c)
+    }
+    /// The (col, row) holding world point `p`, or None outside.
+    pub fn cell_of(&self, p: Point) -> Option<(usize, usize)> {
+        grid::cell_of_f(self.width, self.height, self.to_cellf(p))
+    }
+
+    /// The map class of the cell holding `p` (None outside).
+    pub fn class_at(&self, p: Point) -> Option<CellClass> {
+        self.cell_of(p).map(|(c, r)| self.classes[r * self.width + c])
+    }
+
+    /// Distance from the centre of the cell holding `p` to the nearest occupied cell centre, m
+    /// (None outside; infinite if the map has no obstacle).
+    pub fn obstacle_distance_m(&self, p: Point) -> Option<f64> {
+        self.cell_of(p)
+            .map(|(c, r)| self.obstacle_m[r * self.width + c] as f64)
+    }
+
+    /// Why the cell holding `p` is blocked ([`Blocked::No`] if free).
+    pub fn blocked_reason(&self, p: Point) -> Blocked {
+        match self.cell_of(p) {
+            None => Blocked::Outside,
+            Some((c, r)) => self.why[r * self.width + c],
+        }
+    }
+
+    /// True iff world point `p` is free under the validity rule.
+    pub fn is_free(&self, p: Point) -> bool {
+        self.blocked_reason(p) == Blocked::No
+    }
+
+    /// True iff the world segment `a`-`b` touches only free cells.
+    pub fn segment_free(&self, a: Point, b: Point) -> bool {
+        let mut n = 0;
+        self.segment_free_c(self.to_cellf(a), self.to_cellf(b), &mut n)
+    }
+
+    /// Is cell (col, row) blocked? Out-of-range cells are blocked.
+    #[inline]
+    pub fn cell_blocked(&self, col: i64, row: i64) -> bool {
+        if col < 0 || row < 0 || col >= self.width as i64 || row >= self.height as i64 {
+            return true;
+        }
+        self.why[row as usize * self.width + col as usize] != Blocked::No
+    }
+
+    /// Free-space mask (true = free), row-major.
+    pub fn free_mask(&self) -> Vec<bool> {
+        self.why.iter().map(|&b| b == Blocked::No).collect()
+    }
+
+    /// Point check in continuous cell coordinates, counting one check.
+    #[inline]
+    pub fn free_c(&self, c: [f64; 2], checks: &mut u64) -> bool {
+        *checks += 1;
+        !self.cell_blocked(c[0].floor() as i64, c[1].floor() as i64)
+    }
+
+    /// Clearance of cell (col, row) in cells: distance between its centre and the nearest blocked
+    /// cell centre (0 if blocked or outside).
+    #[inline]
+    pub fn clearance_cells(&self, col: i64, row: i64) -> f64 {
+        if self.cell_blocked(col, row) {
+            return 0.0;
+        }
+        self.clearance[row as usize * self.width + col as usize] as f64
+    }
+
+    /// Segment check in continuous cell coordinates; adds the number of cell look-ups to
+    /// `checks`. Exact for the supercover of the segment (see the module doc).
+    pub fn segment_free_c(&self, a: [f64; 2], b: [f64; 2], checks: &mut u64) -> bool {
+        if !self.free_c(a, checks) || !self.free_c(b, checks) {
+            return false;
+        }
+        let dx = b[0] - a[0];
+        let dy = b[1] - a[1];
+        let len = dx.hypot(dy);
+        if len == 0.0 {
+            return true;
+        }
+        let sx: i64 = if dx > 0.0 { 1 } else if dx < 0.0 { -1 } else { 0 };
+        let sy: i64 = if dy > 0.0 { 1 } else if dy < 0.0 { -1 } else { 0 };
+        let tdx = if dx != 0.0 { 1.0 / dx.abs() } else { f64::INFINITY };
+        let tdy = if dy != 0.0 { 1.0 / dy.abs() } else { f64::INFINITY };
+        // Corner crossings within this parameter distance are treated as exact corners
+        // (conservative: the two side cells are checked too).
+        const CORNER_EPS: f64 = 1e-9;
+        let mut t = 0.0f64;
+        loop {
+            let px = a[0] + dx * t;
+            let py = a[1] + dy * t;
+            let mut cx = px.floor() as i64;
+            let mut cy = py.floor() as i64;
+            let mut tmx = match sx {
+                1 => t + ((cx + 1) as f64 - px) / dx,
+                -1 => t + (cx as f64 - px) / dx,
+                _ => f64::INFINITY,
+            };
+            let mut tmy = match sy {
+                1 => t + ((cy + 1) as f64 - py) / dy,
+                -1 => t + (cy as f64 - py) / dy,
+                _ => f64::INFINITY,
+            };
+            // Parameter at which the walk entered the current cell.
+            let mut t_cur = t;
+            let jumped = loop {
+                *checks += 1;
+                if self.cell_blocked(cx, cy) {
+                    return false;
+                }
+                let clear = self.clearance[cy as usize * self.width + cx as usize] as f64;
+                // Every point of this (closed) cell is within sqrt(2)/2 of its centre, and every
+                // blocked cell within sqrt(2)/2 of its own: points closer than clear - sqrt(2) to
+                // the entry point are free.
+                let skip = clear - std::f64::consts::SQRT_2 - 1e-6;
+                if skip > 2.0 {
+                    t = t_cur + skip / len;
+                    break true;
+                }
+                if tmx >= 1.0 && tmy >= 1.0 {
+                    break false;
+                }
+                if (tmx - tmy).abs() <= CORNER_EPS {
+                    *checks += 2;
+                    if self.cell_blocked(cx + sx, cy) || self.cell_blocked(cx, cy + sy) {
+                        return false;
+                    }
+                    t_cur = tmx.min(tmy);
+                    cx += sx;
+                    cy += sy;
+                    tmx += tdx;
+                    tmy += tdy;
+                } else if tmx < tmy {
+                    t_cur = tmx;
+                    cx += sx;
+                    tmx += tdx;
+                } else {
+                    t_cur = tmy;
+                    cy += sy;
+                    tmy += tdy;
+                }
+            };
+            if !jumped || t >= 1.0 {
+                return true;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn grid_from(rows: &[&str], res: f64) -> OccGrid {
+        // rows[0] is the top row, as drawn.
+        let h = rows.len();
+        let w = rows[0].len();
+        let mut cells = vec![CellClass::Free; w * h];
+        for (i, line) in rows.iter().enumerate() {
+            let row = h - 1 - i;
+            for (col, ch) in line.chars().enumerate() {
+                cells[row * w + col] = match ch {
+                    '#' => CellClass::Occupied,
+                    '?' => CellClass::Unknown,
+                    _ => CellClass::Free,
+                };
+            }
+        }
+        OccGrid::new(w, h, res, [0.0; 3], cells).unwrap()
+    }
+
+    fn no_inflation() -> InflateOptions {
+        InflateOptions {
+            vehicle_radius_m: 0.0,
+            margin_m: 0.0,
+            unknown: UnknownPolicy::Occupied,
+        }
+    }
+
+    #[test]
+    fn inflation_blocks_cells_within_radius() {
+        let g = grid_from(&[".....", ".....", "..#..", ".....", "....."], 1.0);
+        let opts = InflateOptions {
+            vehicle_radius_m: 1.0,
+            ..no_inflation()
+        };
+        let c = CostGrid::new(&g, &opts, None).unwrap();
+        assert_eq!(c.blocked_reason([2.5, 2.5]), Blocked::Obstacle);
+        assert_eq!(c.blocked_reason([3.5, 2.5]), Blocked::Inflation);
+        assert_eq!(c.blocked_reason([3.5, 3.5]), Blocked::No); // sqrt(2) > 1
+        assert_eq!(c.blocked_reason([-0.5, 2.5]), Blocked::Outside);
+        assert!((c.obstacle_distance_m([4.5, 4.5]).unwrap() - 8f64.sqrt()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn unknown_policies() {
+        let g = grid_from(&["??...", "??...", "....."], 1.0);
+        let occ = CostGrid::new(&g, &no_inflation(), None).unwrap();
+        assert_eq!(occ.blocked_reason([0.5, 2.5]), Blocked::Unknown);
+        let free = CostGrid::new(
+            &g,
+            &InflateOptions {
+                unknown: UnknownPolicy::Free,
+                ..no_inflation()
+            },
+            None,
+        )
+        .unwrap();
+        assert!(free.is_free([0.5, 2.5]));
+        let fs = CostGrid::new(
+            &g,
+            &InflateOptions {
+                unknown: UnknownPolicy::OccupiedFreeStart,
+                ..no_inflation()
+            },
+            Some([0.5, 2.5]),
+        )
+        .unwrap();
+        assert!(fs.is_free([0.5, 2.5]));
+        assert_eq!(fs.class_at([0.5, 2.5]), Some(CellClass::Free));
+    }
+
+    #[test]
+    fn segment_never_misses_a_corner_or_thin_wall() {
+        // A single occupied cell: a diagonal through its corner touches it.
+        let g = grid_from(&["...", ".#.", "..."], 1.0);
+        let c = CostGrid::new(&g, &no_inflation(), None).unwrap();
+        assert!(!c.segment_free([0.5, 0.5], [2.5, 2.5]));
+        // Passing exactly through the lattice point (1, 1) touches cell (1, 1).
+        assert!(!c.segment_free([0.5, 1.5], [1.5, 0.5]));
+        assert!(!c.segment_free([0.2, 0.5], [2.8, 2.2]));
+        assert!(c.segment_free([0.5, 0.5], [2.5, 0.5]));
+        assert!(c.segment_free([0.5, 0.5], [0.5, 2.5]));
+        // Endpoints in blocked cells are rejected.
+        assert!(!c.segment_free([1.5, 1.5], [1.5, 1.5]));
+    }
+
+    #[test]
+    fn segment_check_agrees_with_dense_sampling() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (w, h) = (60, 50);
+        let occ: Vec<bool> = (0..w * h).map(|_| rng.random_bool(0.04)).collect();
+        let g = OccGrid::from_occupied(w, h, 0.1, [0.0; 3], &occ).unwrap();
+        let opts = InflateOptions {
+            vehicle_radius_m: 0.1,
+            ..no_inflation()
+        };
+        let c = CostGrid::new(&g, &opts, None).unwrap();
+        let mut disagreements = 0;
+        for _ in 0..3000 {
+            let a = [rng.random_range(0.0..6.0), rng.random_range(0.0..5.0)];
+            let b = [rng.random_range(0.0..6.0), rng.random_range(0.0..5.0)];
+            let exact = c.segment_free(a, b);
+            let n = 4000;
+            let dense = (0..=n).all(|i| {
+                let t = i as f64 / n as f64;
+                c.is_free([a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t])
+            });
+            // Exact never says free when a sample is blocked.
+            assert!(!(exact && !dense), "{a:?} {b:?}");
+            if exact != dense {
+                disagreements += 1;
+            }
+        }
+        // Dense sampling can only miss tiny corner clips, rarely.
+        assert!(disagreements < 30, "{disagreements}");
+    }
+
+    #[test]
+    fn long_free_segment_uses_few_checks() {
+        let g = OccGrid::from_occupied(1000, 1000, 0.1, [0.0; 3], &vec![false; 1_000_000]).unwrap();
+        let c = CostGrid::new(&g, &InflateOptions::default(), None).unwrap();
+        let mut n = 0;
+        assert!(c.segment_free_c([0.5, 0.5], [999.5, 999.5], &mut n));
+        assert!(n < 100, "{n}");
+    }
+
+    #[test]
+    fn rejects_negative_radius() {
+        let g = grid_from(&["."], 1.0);
+        let opts = InflateOptions {
+            vehicle_radius_m: -1.0,
+            ..no_inflation()
+        };
+        assert!(CostGrid::new(&g, &opts, None).is_err());
+    }
+}
