@@ -63,15 +63,51 @@ pub fn generate_map(kind: MapKind, seed: u64) -> BenchMap {
     generate_map_sized(kind, seed, 1000)
 }
 
-/// A `size x size` map (size >= 50 cells) at 0.1 m of `kind` from `seed`.
+/// A `size x size` map (size >= 50 cells) at 0.1 m of `kind` from `seed`, connected at 0.3 m.
 pub fn generate_map_sized(kind: MapKind, seed: u64, size: usize) -> BenchMap {
+    generate_map_with(kind, seed, size, 0.3)
+}
+
+/// A `size x size` map (size >= 50 cells) at 0.1 m of `kind` from `seed` whose start and goal
+/// are connected when inflated by `connect_radius_m` (random rectangles are redrawn from the same
+/// rng stream, up to 100 times; small dense maps need a small radius).
+pub fn generate_map_with(kind: MapKind, seed: u64, size: usize, connect_radius_m: f64) -> BenchMap {
     let n = size.max(50);
+    let c0 = 5.5 * BENCH_RESOLUTION;
+    let c1 = (n as f64 - 5.5) * BENCH_RESOLUTION;
+    let (start, goal) = ([c0, c0], [c1, c1]);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // Random rectangles can close every gap. A maze is always connected.
+    let check = InflateOptions {
+        vehicle_radius_m: connect_radius_m,
+        margin_m: 0.0,
+        unknown: UnknownPolicy::Occupied,
+    };
+    let mut grid = draw(kind, n, &mut rng);
+    for _ in 0..100 {
+        let connected = CostGrid::new(&grid, &check, None)
+            .map(|g| super::validate::connected(&g, start, goal))
+            .unwrap_or(false);
+        if connected {
+            break;
+        }
+        grid = draw(kind, n, &mut rng);
+    }
+    BenchMap {
+        name: format!("{}_gen{seed}", kind.name()),
+        grid,
+        start,
+        goal,
+    }
+}
+
+fn draw(kind: MapKind, n: usize, rng: &mut ChaCha8Rng) -> OccGrid {
     let mut occ = vec![false; n * n];
     match kind {
         MapKind::Rects24 | MapKind::Rects41 => {
             let target = if kind == MapKind::Rects24 { 0.24 } else { 0.41 };
-            let (lo, hi) = ((n / 100).max(2), (n * 8 / 100).max(4));
+            // 1 m .. 8 m on the 100 m map, as in the shared maps.
+            let (lo, hi) = ((n / 100).max(3), (n * 8 / 100).max(12));
             let mut filled = 0usize;
             while (filled as f64) < target * (n * n) as f64 {
                 let w = rng.random_range(lo..=hi);
@@ -89,19 +125,11 @@ pub fn generate_map_sized(kind: MapKind, seed: u64, size: usize) -> BenchMap {
                 }
             }
         }
-        MapKind::Maze => maze(&mut occ, n, &mut rng),
+        MapKind::Maze => maze(&mut occ, n, rng),
     }
-    let grid = OccGrid::from_occupied(n, n, BENCH_RESOLUTION, [0.0; 3], &occ)
+    OccGrid::from_occupied(n, n, BENCH_RESOLUTION, [0.0; 3], &occ)
         // n >= 50 and the mask has n*n cells: construction cannot fail.
-        .expect("generated grid is well formed");
-    let c0 = 5.5 * BENCH_RESOLUTION;
-    let c1 = (n as f64 - 5.5) * BENCH_RESOLUTION;
-    BenchMap {
-        name: format!("{}_gen{seed}", kind.name()),
-        grid,
-        start: [c0, c0],
-        goal: [c1, c1],
-    }
+        .expect("generated grid is well formed")
 }
 
 /// The 12 x 12 corner squares around start and goal stay free.
@@ -299,7 +327,7 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
     let mut maps: Vec<BenchMap> = opts
         .maps
         .iter()
-        .map(|&k| generate_map_sized(k, opts.map_seed, opts.size_cells))
+        .map(|&k| generate_map_with(k, opts.map_seed, opts.size_cells, opts.radius_m))
         .collect();
     maps.extend(opts.extra_maps.iter().cloned());
     let inflate = InflateOptions {
@@ -318,6 +346,8 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
             start: m.start,
             goal: m.goal,
         };
+        // A disconnected query would only burn every planner's budget.
+        let reachable = super::validate::connected(&grid, m.start, m.goal);
         // A*'s length is the reference for the ratios.
         let mut astar_len = None;
         let mut map_rows = Vec::new();
@@ -332,6 +362,9 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
             let (mut ms, mut len, mut slen, mut chk) = (vec![], vec![], vec![], vec![]);
             let (mut total_s, mut total_checks) = (0.0, 0u64);
             for seed in 0..runs {
+                if !reachable {
+                    break;
+                }
                 let mut rng = ChaCha8Rng::seed_from_u64(seed);
                 let t = Instant::now();
                 let r = planner.plan(&problem, &mut rng, &budget);
@@ -463,11 +496,17 @@ mod tests {
             (MapKind::Rects41, 0.405, 0.43),
             (MapKind::Maze, 0.15, 0.25),
         ] {
-            let m = generate_map_sized(kind, 3, 200);
+            let m = generate_map_with(kind, 3, 200, 0.1);
             let f = m.grid.occupied_fraction();
             assert!(f >= lo && f <= hi, "{kind:?} {f}");
             assert_eq!(m.grid.cell_of(m.start), Some((5, 5)));
             assert_eq!(m.grid.cell_of(m.goal), Some((194, 194)));
+            let opts = InflateOptions {
+                vehicle_radius_m: 0.1,
+                ..InflateOptions::default()
+            };
+            let g = CostGrid::new(&m.grid, &opts, None).unwrap();
+            assert!(crate::planning::validate::connected(&g, m.start, m.goal), "{kind:?}");
             for p in [m.start, m.goal] {
                 let (c, r) = m.grid.cell_of(p).unwrap();
                 assert_eq!(m.grid.cells[m.grid.index(c, r)], CellClass::Free);
@@ -483,8 +522,13 @@ mod tests {
     #[test]
     fn small_bench_runs_and_merges_ompl() {
         let opts = BenchOptions {
-            size_cells: 100,
+            size_cells: 150,
             seeds: 2,
+            radius_m: 0.1,
+            plan: PlanOptions {
+                max_iterations: 200_000,
+                ..PlanOptions::default()
+            },
             ..BenchOptions::default()
         };
         let rep = run_bench(&opts).unwrap();
@@ -493,7 +537,7 @@ mod tests {
             assert_eq!(r.successes, r.runs, "{r:?}");
             assert!(r.length_ratio >= 0.9, "{r:?}");
         }
-        let js = r#"{"results":[{"map":"maze_gen1","planner":"rrt","radius_m":0.3,"median_ms":12.5}]}"#;
+        let js = r#"{"results":[{"map":"maze_gen1","planner":"rrt","radius_m":0.1,"median_ms":12.5}]}"#;
         let rep = rep.with_ompl(js).unwrap();
         assert!(rep.rows.iter().any(|r| r.ompl_ms == Some(12.5)));
         assert!(rep.table().contains("rrt-connect"));
