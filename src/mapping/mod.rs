@@ -1,1 +1,19 @@
-//! mapping (being written).
+//! Occupancy mapping: map files (ROS `map_server` PGM + YAML), the log-odds grid, the
+//! multi-resolution map, the Hector-style Gauss-Newton scan matcher, the mapper, and the tools
+//! to run it on CARMEN logs and score it with the Kuemmerle relations metric.
+//!
+//! Everything here is pure synchronous Rust except [`map_file`], [`clf`], [`eval`] readers and
+//! [`bench`](mod@bench), whose job is file I/O (and, in `bench`, timing the run).
+
+pub mod bench;
+pub mod clf;
+pub mod eval;
+pub mod grid;
+pub mod map_file;
+pub mod matcher;
+pub mod pyramid;
+pub mod slam;
+
+pub use bench::{BenchOptions, MappingError, SlamBenchResult, bench_dataset, build_map_from_log};
+pub use map_file::{Cell, MapFileError, MapImage, load_map, save_map};
+pub use slam::{Slam, SlamOptions};
