@@ -207,6 +207,26 @@ fn maze(occ: &mut [bool], n: usize, rng: &mut ChaCha8Rng) {
     }
 }
 
+/// A map file (e.g. /work/shared/data/maps/rects24_s1.yaml) as a benchmark map named after its
+/// file stem, with start and goal at the centres of cells (5, 5) and (w-6, h-6) as in the README.
+/// Reads the file through [`crate::mapping::map_file::load_map`].
+pub fn load_bench_map(yaml: &std::path::Path) -> Result<BenchMap, PlanError> {
+    let img = crate::mapping::map_file::load_map(yaml)
+        .map_err(|e| PlanError::InvalidGrid(format!("{}: {e}", yaml.display())))?;
+    let grid = OccGrid::try_from_map(&img)?;
+    let start = grid.cell_center(5, 5);
+    let goal = grid.cell_center(grid.width.saturating_sub(6), grid.height.saturating_sub(6));
+    Ok(BenchMap {
+        name: yaml
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default(),
+        grid,
+        start,
+        goal,
+    })
+}
+
 /// Native OMPL medians from /work/shared/data/maps/README.md: (map, radius m, planner, ms).
 pub const NATIVE_OMPL_MS: &[(&str, f64, &str, f64)] = &[
     ("rects24_s1", 0.0, "rrt", 1.33),

@@ -126,6 +126,43 @@ impl OccGrid {
     }
 }
 
+impl From<crate::mapping::map_file::Cell> for CellClass {
+    fn from(c: crate::mapping::map_file::Cell) -> Self {
+        use crate::mapping::map_file::Cell;
+        match c {
+            Cell::Free => CellClass::Free,
+            Cell::Occupied => CellClass::Occupied,
+            Cell::Unknown => CellClass::Unknown,
+        }
+    }
+}
+
+/// A loaded map file (same layout: row 0 at the bottom, same origin convention).
+impl From<&crate::mapping::map_file::MapImage> for OccGrid {
+    fn from(m: &crate::mapping::map_file::MapImage) -> Self {
+        OccGrid {
+            width: m.width as usize,
+            height: m.height as usize,
+            resolution: m.resolution,
+            origin: m.origin,
+            cells: m.cells.iter().map(|&c| c.into()).collect(),
+        }
+    }
+}
+
+impl OccGrid {
+    /// Like `From<&MapImage>`, but checks the cell count and resolution.
+    pub fn try_from_map(m: &crate::mapping::map_file::MapImage) -> Result<Self, PlanError> {
+        Self::new(
+            m.width as usize,
+            m.height as usize,
+            m.resolution,
+            m.origin,
+            m.cells.iter().map(|&c| c.into()).collect(),
+        )
+    }
+}
+
 pub(crate) fn to_cellf(res: f64, origin: [f64; 3], p: Point) -> [f64; 2] {
     let dx = p[0] - origin[0];
     let dy = p[1] - origin[1];
@@ -169,6 +206,20 @@ mod tests {
         let q = g.cellf_to_world(g.world_to_cellf([0.3, 0.9]));
         assert!((q[0] - 0.3).abs() < 1e-12 && (q[1] - 0.9).abs() < 1e-12);
         assert_eq!(g.cell_of([-100.0, 0.0]), None);
+    }
+
+    #[test]
+    fn from_map_image_keeps_layout() {
+        use crate::mapping::map_file::{Cell, MapImage};
+        let mut m = MapImage::new(3, 2, 0.05, [1.0, 2.0, 0.0], Cell::Free);
+        m.set(2, 1, Cell::Occupied);
+        m.set(0, 0, Cell::Unknown);
+        let g = OccGrid::try_from_map(&m).unwrap();
+        assert_eq!(g, OccGrid::from(&m));
+        assert_eq!(g.cells[g.index(2, 1)], CellClass::Occupied);
+        assert_eq!(g.cells[0], CellClass::Unknown);
+        let (x, y) = m.cell_center(2, 1);
+        assert_eq!(g.cell_of([x, y]), Some((2, 1)));
     }
 
     #[test]
