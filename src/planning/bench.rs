@@ -335,7 +335,7 @@ fn median(v: &mut [f64]) -> f64 {
     }
     v.sort_by(f64::total_cmp);
     let n = v.len();
-    if n % 2 == 1 {
+    if !n.is_multiple_of(2) {
         v[n / 2]
     } else {
         0.5 * (v[n / 2 - 1] + v[n / 2])
@@ -518,7 +518,7 @@ mod tests {
         ] {
             let m = generate_map_with(kind, 3, 200, 0.1);
             let f = m.grid.occupied_fraction();
-            assert!(f >= lo && f <= hi, "{kind:?} {f}");
+            assert!((lo..=hi).contains(&f), "{kind:?} {f}");
             assert_eq!(m.grid.cell_of(m.start), Some((5, 5)));
             assert_eq!(m.grid.cell_of(m.goal), Some((194, 194)));
             let opts = InflateOptions {

@@ -1,46 +1,49 @@
-//! A bucket grid for nearest-neighbour and radius queries over tree nodes (cell coordinates).
+//! Nearest-neighbour and radius queries over tree nodes (cell coordinates): a forest of static
+//! 2-d trees with sizes decreasing along the list (the Bentley-Saxe logarithmic method), so an
+//! insertion costs amortised O(log^2 n) and a query O(log^2 n) whatever the points' layout
+//! (a bucket grid degrades when a small tree is queried from far away, the usual RRT case).
+//! Ties go to the lowest id, so results do not depend on the forest's shape.
 
-/// Points stored in square buckets; queries search rings of buckets outward.
+/// Points with ids in insertion order.
 #[derive(Debug, Clone)]
 pub(crate) struct PointIndex {
-    bucket: f64,
-    bw: usize,
-    bh: usize,
-    buckets: Vec<Vec<u32>>,
     pts: Vec<[f64; 2]>,
+    /// Each tree is a slice of ids in implicit k-d order: the middle element splits on axis
+    /// `depth % 2`.
+    trees: Vec<Vec<u32>>,
+    /// Recent ids not yet in a tree (scanned linearly).
+    buf: Vec<u32>,
 }
 
-/// Below this many points a linear scan beats walking empty buckets.
-const BRUTE_FORCE_BELOW: usize = 48;
+/// Buffer size before the buffer becomes a tree.
+const BUF: usize = 24;
 
 impl PointIndex {
-    /// An index over `[0, width) x [0, height)` (cell units).
-    pub(crate) fn new(width: f64, height: f64) -> Self {
-        // About 64 buckets along the longer side.
-        let bucket = (width.max(height) / 64.0).max(1.0);
-        let bw = (width / bucket).ceil().max(1.0) as usize;
-        let bh = (height / bucket).ceil().max(1.0) as usize;
+    /// An index over `[0, width) x [0, height)` (cell units; the bounds are only a hint).
+    pub(crate) fn new(_width: f64, _height: f64) -> Self {
         PointIndex {
-            bucket,
-            bw,
-            bh,
-            buckets: vec![Vec::new(); bw * bh],
             pts: Vec::new(),
+            trees: Vec::new(),
+            buf: Vec::with_capacity(BUF),
         }
-    }
-
-    fn bucket_of(&self, p: [f64; 2]) -> (usize, usize) {
-        let bx = ((p[0] / self.bucket).max(0.0) as usize).min(self.bw - 1);
-        let by = ((p[1] / self.bucket).max(0.0) as usize).min(self.bh - 1);
-        (bx, by)
     }
 
     /// Adds a point; its id is the insertion order.
     pub(crate) fn insert(&mut self, p: [f64; 2]) -> u32 {
         let id = self.pts.len() as u32;
         self.pts.push(p);
-        let (bx, by) = self.bucket_of(p);
-        self.buckets[by * self.bw + bx].push(id);
+        self.buf.push(id);
+        if self.buf.len() >= BUF {
+            let mut t = std::mem::take(&mut self.buf);
+            while self.trees.last().is_some_and(|l| l.len() <= t.len()) {
+                if let Some(l) = self.trees.pop() {
+                    t.extend(l);
+                }
+            }
+            build(&self.pts, &mut t, 0);
+            self.trees.push(t);
+            self.buf = Vec::with_capacity(BUF);
+        }
         id
     }
 
@@ -58,78 +61,96 @@ impl PointIndex {
             return None;
         }
         let mut best = (u32::MAX, f64::INFINITY);
-        let consider = |id: u32, best: &mut (u32, f64)| {
-            let p = self.pts[id as usize];
-            let d = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
-            if d < best.1 || (d == best.1 && id < best.0) {
-                *best = (id, d);
-            }
-        };
-        if self.pts.len() < BRUTE_FORCE_BELOW {
-            for id in 0..self.pts.len() as u32 {
-                consider(id, &mut best);
-            }
-            return Some(best);
+        for &id in &self.buf {
+            consider(&self.pts, id, q, &mut best);
         }
-        let (bx, by) = self.bucket_of(q);
-        let max_ring = self.bw.max(self.bh);
-        for k in 0..=max_ring {
-            if k > 0 {
-                // Lower bound on the distance from q to anything outside the (2k-1)^2 block.
-                let x0 = (bx as f64 - (k - 1) as f64) * self.bucket;
-                let x1 = (bx as f64 + k as f64) * self.bucket;
-                let y0 = (by as f64 - (k - 1) as f64) * self.bucket;
-                let y1 = (by as f64 + k as f64) * self.bucket;
-                let m = (q[0] - x0).min(x1 - q[0]).min(q[1] - y0).min(y1 - q[1]).max(0.0);
-                if m * m > best.1 {
-                    break;
-                }
-            }
-            self.for_ring(bx, by, k, |id| consider(id, &mut best));
+        for t in &self.trees {
+            nn(&self.pts, t, 0, q, &mut best);
         }
         Some(best)
     }
 
-    /// Ids of all points within `r` of `q` (appended to `out`, ascending bucket order).
+    /// Ids of all points within `r` of `q` (appended to `out`).
     pub(crate) fn within(&self, q: [f64; 2], r: f64, out: &mut Vec<u32>) {
         let r2 = r * r;
-        let x0 = ((q[0] - r) / self.bucket).floor().max(0.0) as usize;
-        let y0 = ((q[1] - r) / self.bucket).floor().max(0.0) as usize;
-        let x1 = (((q[0] + r) / self.bucket).floor().max(0.0) as usize).min(self.bw - 1);
-        let y1 = (((q[1] + r) / self.bucket).floor().max(0.0) as usize).min(self.bh - 1);
-        for by in y0..=y1 {
-            for bx in x0..=x1 {
-                for &id in &self.buckets[by * self.bw + bx] {
-                    let p = self.pts[id as usize];
-                    if (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) <= r2 {
-                        out.push(id);
-                    }
-                }
+        for &id in &self.buf {
+            if d2(self.pts[id as usize], q) <= r2 {
+                out.push(id);
             }
+        }
+        for t in &self.trees {
+            range(&self.pts, t, 0, q, r, r2, out);
         }
     }
+}
 
-    fn for_ring(&self, bx: usize, by: usize, k: usize, mut f: impl FnMut(u32)) {
-        let (bx, by, k) = (bx as i64, by as i64, k as i64);
-        let mut visit = |x: i64, y: i64| {
-            if x >= 0 && y >= 0 && (x as usize) < self.bw && (y as usize) < self.bh {
-                for &id in &self.buckets[y as usize * self.bw + x as usize] {
-                    f(id);
-                }
-            }
-        };
-        if k == 0 {
-            visit(bx, by);
-            return;
-        }
-        for x in (bx - k)..=(bx + k) {
-            visit(x, by - k);
-            visit(x, by + k);
-        }
-        for y in (by - k + 1)..=(by + k - 1) {
-            visit(bx - k, y);
-            visit(bx + k, y);
-        }
+#[inline]
+fn d2(p: [f64; 2], q: [f64; 2]) -> f64 {
+    (p[0] - q[0]) * (p[0] - q[0]) + (p[1] - q[1]) * (p[1] - q[1])
+}
+
+#[inline]
+fn consider(pts: &[[f64; 2]], id: u32, q: [f64; 2], best: &mut (u32, f64)) {
+    let d = d2(pts[id as usize], q);
+    if d < best.1 || (d == best.1 && id < best.0) {
+        *best = (id, d);
+    }
+}
+
+fn build(pts: &[[f64; 2]], ids: &mut [u32], depth: usize) {
+    if ids.len() <= 1 {
+        return;
+    }
+    let mid = ids.len() / 2;
+    let axis = depth & 1;
+    ids.select_nth_unstable_by(mid, |&a, &b| {
+        pts[a as usize][axis]
+            .total_cmp(&pts[b as usize][axis])
+            .then(a.cmp(&b))
+    });
+    let (lo, hi) = ids.split_at_mut(mid);
+    build(pts, lo, depth + 1);
+    build(pts, &mut hi[1..], depth + 1);
+}
+
+fn nn(pts: &[[f64; 2]], ids: &[u32], depth: usize, q: [f64; 2], best: &mut (u32, f64)) {
+    if ids.is_empty() {
+        return;
+    }
+    let mid = ids.len() / 2;
+    let id = ids[mid];
+    consider(pts, id, q, best);
+    let axis = depth & 1;
+    let diff = q[axis] - pts[id as usize][axis];
+    let (near, far) = if diff < 0.0 {
+        (&ids[..mid], &ids[mid + 1..])
+    } else {
+        (&ids[mid + 1..], &ids[..mid])
+    };
+    nn(pts, near, depth + 1, q, best);
+    // `<=` keeps equal-distance candidates reachable for the lowest-id tie rule.
+    if diff * diff <= best.1 {
+        nn(pts, far, depth + 1, q, best);
+    }
+}
+
+fn range(pts: &[[f64; 2]], ids: &[u32], depth: usize, q: [f64; 2], r: f64, r2: f64, out: &mut Vec<u32>) {
+    if ids.is_empty() {
+        return;
+    }
+    let mid = ids.len() / 2;
+    let id = ids[mid];
+    let p = pts[id as usize];
+    if d2(p, q) <= r2 {
+        out.push(id);
+    }
+    let axis = depth & 1;
+    let diff = q[axis] - p[axis];
+    if diff <= r {
+        range(pts, &ids[..mid], depth + 1, q, r, r2, out);
+    }
+    if diff >= -r {
+        range(pts, &ids[mid + 1..], depth + 1, q, r, r2, out);
     }
 }
 
@@ -160,6 +181,11 @@ mod tests {
                 .map(|p: &[f64; 2]| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2))
                 .fold(f64::INFINITY, f64::min);
             assert_eq!(d, bd);
+            let want_id = pts
+                .iter()
+                .position(|p: &[f64; 2]| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) == bd)
+                .unwrap() as u32;
+            assert_eq!(id, want_id);
             assert_eq!(idx.point(id), pts[id as usize]);
             let mut got = Vec::new();
             idx.within(q, 30.0, &mut got);
