@@ -4,7 +4,8 @@
 //! `$RELAX_MAPS` (default /work/shared/data/maps) when present, prints the table and then the
 //! JSON report. `OMPL_JSON=path` merges bench/ompl/run.py's output as the `ompl_py` column.
 //! `PLAN_SEEDS` overrides the 20 runs per sampling planner; `PLAN_ONLY_SHARED=1` skips the
-//! generated maps.
+//! generated maps; `PLAN_MAPS=rects24,rects41` keeps only maps whose name starts with one of
+//! the prefixes.
 
 use std::path::Path;
 
@@ -20,7 +21,17 @@ fn main() {
     if std::env::var("PLAN_ONLY_SHARED").is_ok() {
         opts.maps.clear();
     }
+    let keep = |name: &str| match std::env::var("PLAN_MAPS") {
+        Ok(list) => list
+            .split(',')
+            .any(|p| !p.is_empty() && name.starts_with(p)),
+        Err(_) => true,
+    };
+    opts.maps.retain(|k| keep(k.name()));
     for name in ["rects24_s1", "rects41_s2", "maze_s3"] {
+        if !keep(name) {
+            continue;
+        }
         let yaml = Path::new(&dir).join(format!("{name}.yaml"));
         if !yaml.exists() {
             continue;

@@ -27,7 +27,10 @@ fn shared_rects24_rrt_connect_and_astar_paths_are_free() {
                 let n = ((w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]) / 0.002).ceil() as usize;
                 for i in 0..=n.max(1) {
                     let t = i as f64 / n.max(1) as f64;
-                    let q = [w[0][0] + (w[1][0] - w[0][0]) * t, w[0][1] + (w[1][1] - w[0][1]) * t];
+                    let q = [
+                        w[0][0] + (w[1][0] - w[0][0]) * t,
+                        w[0][1] + (w[1][1] - w[0][1]) * t,
+                    ];
                     assert!(grid.is_free(q), "{name}: {q:?}");
                 }
             }

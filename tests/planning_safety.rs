@@ -18,7 +18,10 @@ fn assert_dense_free(grid: &CostGrid, path: &[Point], what: &str) {
         let n = (len_cells / 0.02).ceil().max(1.0) as usize;
         for i in 0..=n {
             let t = i as f64 / n as f64;
-            let p = [w[0][0] + (w[1][0] - w[0][0]) * t, w[0][1] + (w[1][1] - w[0][1]) * t];
+            let p = [
+                w[0][0] + (w[1][0] - w[0][0]) * t,
+                w[0][1] + (w[1][1] - w[0][1]) * t,
+            ];
             assert!(grid.is_free(p), "{what}: {p:?} on {w:?} is blocked");
         }
     }
@@ -44,7 +47,11 @@ fn no_planner_crosses_inflated_obstacles() {
         };
         let grid = CostGrid::new(&m.grid, &inflate, Some(m.start)).unwrap();
         for name in PLANNER_NAMES {
-            let seeds: &[u64] = if name.starts_with("rrt") { &[1, 2, 3] } else { &[1] };
+            let seeds: &[u64] = if name.starts_with("rrt") {
+                &[1, 2, 3]
+            } else {
+                &[1]
+            };
             for &seed in seeds {
                 let what = format!("{kind:?}/{name}/{seed}");
                 let o = PlanOptions {
@@ -121,7 +128,11 @@ fn drawn(rows: &[&str], res: f64) -> OccGrid {
     let mut cells = vec![CellClass::Free; w * h];
     for (i, line) in rows.iter().enumerate() {
         for (c, ch) in line.chars().enumerate() {
-            cells[(h - 1 - i) * w + c] = if ch == '#' { CellClass::Occupied } else { CellClass::Free };
+            cells[(h - 1 - i) * w + c] = if ch == '#' {
+                CellClass::Occupied
+            } else {
+                CellClass::Free
+            };
         }
     }
     OccGrid::new(w, h, res, [0.0; 3], cells).unwrap()
@@ -154,13 +165,18 @@ fn one_cell_l_corridor() {
     let (from, to) = ([1.5, 1.5], [8.5, 4.5]);
     let grid = CostGrid::new(&map, &no_radius().inflate, None).unwrap();
     for name in PLANNER_NAMES {
-        let p = plan_on_map(&map, from, to, name, &no_radius()).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let p = plan_on_map(&map, from, to, name, &no_radius())
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_dense_free(&grid, &p.raw, name);
         assert_dense_free(&grid, &p.shortcut, name);
         // Shortcutting keeps exactly the corner.
         assert_eq!(p.shortcut.len(), 3, "{name}: {:?}", p.shortcut);
         // Cutting the inside corner of the L can beat the centre line (10 m) down to ~9.07 m.
-        assert!(p.length_m > 9.0 && p.length_m < 10.5, "{name}: {}", p.length_m);
+        assert!(
+            p.length_m > 9.0 && p.length_m < 10.5,
+            "{name}: {}",
+            p.length_m
+        );
     }
 }
 
@@ -183,7 +199,11 @@ fn goal_behind_a_wall_is_disconnected() {
     let map = drawn(&rows, 1.0);
     for name in PLANNER_NAMES {
         let r = plan_on_map(&map, [0.5, 0.5], [8.5, 8.5], name, &no_radius());
-        assert_eq!(r.unwrap_err(), PlanError::NoPath { disconnected: true }, "{name}");
+        assert_eq!(
+            r.unwrap_err(),
+            PlanError::NoPath { disconnected: true },
+            "{name}"
+        );
     }
     // Without the precheck, planners spend their budget, then the flood fill classifies.
     let o = PlanOptions {
@@ -193,7 +213,11 @@ fn goal_behind_a_wall_is_disconnected() {
     };
     for name in PLANNER_NAMES {
         let r = plan_on_map(&map, [0.5, 0.5], [8.5, 8.5], name, &o);
-        assert_eq!(r.unwrap_err(), PlanError::NoPath { disconnected: true }, "{name}");
+        assert_eq!(
+            r.unwrap_err(),
+            PlanError::NoPath { disconnected: true },
+            "{name}"
+        );
     }
     // A planner on its own reports an exhausted budget.
     let grid = CostGrid::new(&map, &no_radius().inflate, None).unwrap();
@@ -208,7 +232,12 @@ fn goal_behind_a_wall_is_disconnected() {
         ..Budget::default()
     };
     let r = p.plan(&problem, &mut ChaCha8Rng::seed_from_u64(1), &budget);
-    assert_eq!(r.unwrap_err(), PlanError::NoPath { disconnected: false });
+    assert_eq!(
+        r.unwrap_err(),
+        PlanError::NoPath {
+            disconnected: false
+        }
+    );
     assert!(!validate::connected(&grid, problem.start, problem.goal));
 }
 

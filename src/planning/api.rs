@@ -17,7 +17,14 @@ use super::validate::{check_endpoints, connected};
 use super::{Budget, PlanError, Planner, Point, Problem, polyline_length};
 
 /// Names accepted by [`make_planner`] and [`plan_on_map`].
-pub const PLANNER_NAMES: &[&str] = &["rrt", "rrt-connect", "rrt-star", "astar", "dijkstra", "theta-star"];
+pub const PLANNER_NAMES: &[&str] = &[
+    "rrt",
+    "rrt-connect",
+    "rrt-star",
+    "astar",
+    "dijkstra",
+    "theta-star",
+];
 
 /// Options for [`plan_on_map`].
 #[derive(Debug, Clone, PartialEq, serde::Deserialize)]

@@ -164,7 +164,10 @@ impl Planner for GridSearch {
                     let pp = parent[cur];
                     let pn = pos(n);
                     if pp != NONE && g.segment_free_c(pos(pp as usize), pn, &mut checks) {
-                        (gcost[pp as usize] + super::rrt::dist(pos(pp as usize), pn), pp)
+                        (
+                            gcost[pp as usize] + super::rrt::dist(pos(pp as usize), pn),
+                            pp,
+                        )
                     } else {
                         (gcost[cur] + super::rrt::dist(pos(cur), pn), cur as u32)
                     }

@@ -374,7 +374,11 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
         for name in &opts.planners {
             let mut planner = make_planner(name, &opts.plan)?;
             let deterministic = matches!(name.as_str(), "astar" | "dijkstra" | "theta-star");
-            let runs = if deterministic { opts.seeds.min(3) } else { opts.seeds };
+            let runs = if deterministic {
+                opts.seeds.min(3)
+            } else {
+                opts.seeds
+            };
             let budget = Budget {
                 refine_iterations: 0,
                 ..opts.plan.budget()
@@ -474,8 +478,19 @@ impl BenchReport {
     pub fn table(&self) -> String {
         let mut s = format!(
             "{:<14} {:<11} {:>5} {:>5} {:>10} {:>9} {:>9} {:>6} {:>6} {:>10} {:>7} {:>9} {:>9}\n",
-            "map", "planner", "r_m", "ok", "first_ms", "len_m", "short_m", "ratio", "s_rat", "checks",
-            "ns/chk", "ompl_py", "ompl_nat"
+            "map",
+            "planner",
+            "r_m",
+            "ok",
+            "first_ms",
+            "len_m",
+            "short_m",
+            "ratio",
+            "s_rat",
+            "checks",
+            "ns/chk",
+            "ompl_py",
+            "ompl_nat"
         );
         let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.2}"));
         for r in &self.rows {
@@ -526,7 +541,10 @@ mod tests {
                 ..InflateOptions::default()
             };
             let g = CostGrid::new(&m.grid, &opts, None).unwrap();
-            assert!(crate::planning::validate::connected(&g, m.start, m.goal), "{kind:?}");
+            assert!(
+                crate::planning::validate::connected(&g, m.start, m.goal),
+                "{kind:?}"
+            );
             for p in [m.start, m.goal] {
                 let (c, r) = m.grid.cell_of(p).unwrap();
                 assert_eq!(m.grid.cells[m.grid.index(c, r)], CellClass::Free);
@@ -557,7 +575,8 @@ mod tests {
             assert_eq!(r.successes, r.runs, "{r:?}");
             assert!(r.length_ratio >= 0.9, "{r:?}");
         }
-        let js = r#"{"results":[{"map":"maze_gen1","planner":"rrt","radius_m":0.1,"median_ms":12.5}]}"#;
+        let js =
+            r#"{"results":[{"map":"maze_gen1","planner":"rrt","radius_m":0.1,"median_ms":12.5}]}"#;
         let rep = rep.with_ompl(js).unwrap();
         assert!(rep.rows.iter().any(|r| r.ompl_ms == Some(12.5)));
         assert!(rep.table().contains("rrt-connect"));

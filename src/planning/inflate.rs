@@ -91,7 +91,11 @@ pub struct CostGrid {
 
 impl CostGrid {
     /// Inflates `map`. `start` (world m) is only used by [`UnknownPolicy::OccupiedFreeStart`].
-    pub fn new(map: &OccGrid, opts: &InflateOptions, start: Option<Point>) -> Result<Self, PlanError> {
+    pub fn new(
+        map: &OccGrid,
+        opts: &InflateOptions,
+        start: Option<Point>,
+    ) -> Result<Self, PlanError> {
         let r = opts.radius_m();
         if !(r.is_finite() && r >= 0.0 && opts.margin_m >= 0.0 && opts.vehicle_radius_m >= 0.0) {
             return Err(PlanError::BadParameter {
@@ -107,8 +111,14 @@ impl CostGrid {
         if let (UnknownPolicy::OccupiedFreeStart, Some(s)) = (opts.unknown, start) {
             let c = map.world_to_cellf(s);
             let rc = (2.0 * r / map.resolution) + 1.0;
-            let (c0, c1) = ((c[0] - rc).floor().max(0.0) as usize, (c[0] + rc).ceil().max(0.0) as usize);
-            let (r0, r1) = ((c[1] - rc).floor().max(0.0) as usize, (c[1] + rc).ceil().max(0.0) as usize);
+            let (c0, c1) = (
+                (c[0] - rc).floor().max(0.0) as usize,
+                (c[0] + rc).ceil().max(0.0) as usize,
+            );
+            let (r0, r1) = (
+                (c[1] - rc).floor().max(0.0) as usize,
+                (c[1] + rc).ceil().max(0.0) as usize,
+            );
             for row in r0..r1.min(h) {
                 for col in c0..c1.min(w) {
                     let dx = col as f64 + 0.5 - c[0];
@@ -203,7 +213,8 @@ impl CostGrid {
 
     /// The map class of the cell holding `p` (None outside).
     pub fn class_at(&self, p: Point) -> Option<CellClass> {
-        self.cell_of(p).map(|(c, r)| self.classes[r * self.width + c])
+        self.cell_of(p)
+            .map(|(c, r)| self.classes[r * self.width + c])
     }
 
     /// Distance from the centre of the cell holding `p` to the nearest occupied cell centre, m
@@ -275,10 +286,30 @@ impl CostGrid {
         if len == 0.0 {
             return true;
         }
-        let sx: i64 = if dx > 0.0 { 1 } else if dx < 0.0 { -1 } else { 0 };
-        let sy: i64 = if dy > 0.0 { 1 } else if dy < 0.0 { -1 } else { 0 };
-        let tdx = if dx != 0.0 { 1.0 / dx.abs() } else { f64::INFINITY };
-        let tdy = if dy != 0.0 { 1.0 / dy.abs() } else { f64::INFINITY };
+        let sx: i64 = if dx > 0.0 {
+            1
+        } else if dx < 0.0 {
+            -1
+        } else {
+            0
+        };
+        let sy: i64 = if dy > 0.0 {
+            1
+        } else if dy < 0.0 {
+            -1
+        } else {
+            0
+        };
+        let tdx = if dx != 0.0 {
+            1.0 / dx.abs()
+        } else {
+            f64::INFINITY
+        };
+        let tdy = if dy != 0.0 {
+            1.0 / dy.abs()
+        } else {
+            f64::INFINITY
+        };
         // Corner crossings within this parameter distance are treated as exact corners
         // (conservative: the two side cells are checked too).
         const CORNER_EPS: f64 = 1e-9;
@@ -456,7 +487,7 @@ mod tests {
                 c.is_free([a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t])
             });
             // Exact never says free when a sample is blocked.
-            assert!(!(exact && !dense), "{a:?} {b:?}");
+            assert!(!exact || dense, "{a:?} {b:?}");
             if exact != dense {
                 disagreements += 1;
             }

@@ -129,7 +129,9 @@ pub enum PlanError {
         disconnected: bool,
     },
     /// The planner name is not one of [`api::PLANNER_NAMES`].
-    #[error("unknown planner {0:?} (known: rrt, rrt-connect, rrt-star, astar, dijkstra, theta-star)")]
+    #[error(
+        "unknown planner {0:?} (known: rrt, rrt-connect, rrt-star, astar, dijkstra, theta-star)"
+    )]
     UnknownPlanner(String),
     /// A parameter is out of range.
     #[error("bad parameter {name}: {why}")]

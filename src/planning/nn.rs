@@ -134,7 +134,15 @@ fn nn(pts: &[[f64; 2]], ids: &[u32], depth: usize, q: [f64; 2], best: &mut (u32,
     }
 }
 
-fn range(pts: &[[f64; 2]], ids: &[u32], depth: usize, q: [f64; 2], r: f64, r2: f64, out: &mut Vec<u32>) {
+fn range(
+    pts: &[[f64; 2]],
+    ids: &[u32],
+    depth: usize,
+    q: [f64; 2],
+    r: f64,
+    r2: f64,
+    out: &mut Vec<u32>,
+) {
     if ids.is_empty() {
         return;
     }

@@ -123,12 +123,7 @@ pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 /// Converts a cell-coordinate path to a [`Plan`], pinning the exact world start and goal.
-pub(crate) fn finish(
-    problem: &Problem,
-    cells: &[[f64; 2]],
-    checks: u64,
-    iterations: u64,
-) -> Plan {
+pub(crate) fn finish(problem: &Problem, cells: &[[f64; 2]], checks: u64, iterations: u64) -> Plan {
     let mut waypoints: Vec<Point> = cells.iter().map(|&c| problem.grid.to_world(c)).collect();
     if let Some(first) = waypoints.first_mut() {
         *first = problem.start;

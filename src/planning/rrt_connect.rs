@@ -28,7 +28,13 @@ enum Extend {
     Reached(u32),
 }
 
-fn extend(problem: &Problem, tree: &mut Tree, target: [f64; 2], step: f64, checks: &mut u64) -> Extend {
+fn extend(
+    problem: &Problem,
+    tree: &mut Tree,
+    target: [f64; 2],
+    step: f64,
+    checks: &mut u64,
+) -> Extend {
     let Some((near, _)) = tree.index.nearest(target) else {
         return Extend::Trapped;
     };

@@ -68,7 +68,8 @@ impl Planner for RrtStar {
         let mut checks = 0u64;
         // gamma* = 2 (1 + 1/d)^(1/d) (mu(X) / zeta_d)^(1/d) with d = 2, mu = the grid area.
         let area = (g.width() * g.height()) as f64;
-        let gamma = self.params.rewire_factor * 2.0 * 1.5f64.sqrt() * (area / std::f64::consts::PI).sqrt();
+        let gamma =
+            self.params.rewire_factor * 2.0 * 1.5f64.sqrt() * (area / std::f64::consts::PI).sqrt();
         // (node next to the goal, its distance to the goal)
         let mut goal_links: Vec<(u32, f64)> = Vec::new();
         let mut first_at: Option<u64> = None;
@@ -102,7 +103,10 @@ impl Planner for RrtStar {
             tree.index.within(new, r, &mut near);
             // Choose the parent: cheapest total cost first, the first free one wins.
             cand.clear();
-            cand.extend(near.iter().map(|&i| (cost[i as usize] + dist(tree.index.point(i), new), i)));
+            cand.extend(
+                near.iter()
+                    .map(|&i| (cost[i as usize] + dist(tree.index.point(i), new), i)),
+            );
             cand.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
             let mut parent = (cost[nearest as usize] + dist(near_p, new), nearest);
             for &(c, i) in &cand {

@@ -106,7 +106,9 @@ pub fn fit_similarity(src: &[Point], dst: &[Point]) -> Result<SimilarityFit, Tra
     }
     let nf = n as f64;
     let mean = |ps: &[Point]| {
-        let s = ps.iter().fold([0.0, 0.0], |a, p| [a[0] + p[0], a[1] + p[1]]);
+        let s = ps
+            .iter()
+            .fold([0.0, 0.0], |a, p| [a[0] + p[0], a[1] + p[1]]);
         [s[0] / nf, s[1] / nf]
     };
     let (ms, md) = (mean(src), mean(dst));
@@ -118,7 +120,7 @@ pub fn fit_similarity(src: &[Point], dst: &[Point]) -> Result<SimilarityFit, Tra
         cross += x[0] * y[1] - x[1] * y[0];
         var += x[0] * x[0] + x[1] * x[1];
     }
-    if !(var.is_finite() && var > 1e-300) || !dot.is_finite() || !cross.is_finite() {
+    if !(var.is_finite() && var > 1e-300 && dot.is_finite() && cross.is_finite()) {
         return Err(TransformError::Degenerate);
     }
     let rotation_rad = cross.atan2(dot);
@@ -157,7 +159,12 @@ pub fn fit_corners(
     y_min: f64,
     y_max: f64,
 ) -> Result<SimilarityFit, TransformError> {
-    let world = [[x_min, y_max], [x_max, y_max], [x_max, y_min], [x_min, y_min]];
+    let world = [
+        [x_min, y_max],
+        [x_max, y_max],
+        [x_max, y_min],
+        [x_min, y_min],
+    ];
     fit_similarity(&map_corners, &world)
 }
 
@@ -183,7 +190,10 @@ mod tests {
             .iter()
             .map(|&p| {
                 let q = truth.apply(p);
-                [q[0] + rng.random_range(-sigma..sigma), q[1] + rng.random_range(-sigma..sigma)]
+                [
+                    q[0] + rng.random_range(-sigma..sigma),
+                    q[1] + rng.random_range(-sigma..sigma),
+                ]
             })
             .collect();
         let fit = fit_similarity(&src, &dst).unwrap();
@@ -215,7 +225,10 @@ mod tests {
         assert!((fit.transform.scale - 2.0).abs() < 1e-12);
         let p = fit.transform.apply([5.0, 2.5]);
         assert!(p[0].abs() < 1e-9 && p[1].abs() < 1e-9);
-        assert_eq!(fit_similarity(&[[0.0, 0.0]], &[[1.0, 1.0]]), Err(TransformError::TooFew(1)));
+        assert_eq!(
+            fit_similarity(&[[0.0, 0.0]], &[[1.0, 1.0]]),
+            Err(TransformError::TooFew(1))
+        );
         assert!(matches!(
             fit_similarity(&[[1.0, 1.0], [1.0, 1.0]], &[[0.0, 0.0], [1.0, 0.0]]),
             Err(TransformError::Degenerate)

@@ -111,14 +111,24 @@ mod tests {
         let g = grid();
         assert!(matches!(
             check_point(&g, [-1.0, 0.5], Endpoint::Start),
-            Err(PlanError::OutsideMap { which: Endpoint::Start, .. })
+            Err(PlanError::OutsideMap {
+                which: Endpoint::Start,
+                ..
+            })
         ));
         assert!(matches!(
             check_point(&g, [5.5, 0.5], Endpoint::Goal),
-            Err(PlanError::InObstacle { which: Endpoint::Goal, .. })
+            Err(PlanError::InObstacle {
+                which: Endpoint::Goal,
+                ..
+            })
         ));
         match check_point(&g, [4.5, 0.5], Endpoint::Goal) {
-            Err(PlanError::InInflation { clearance_m, radius_m, .. }) => {
+            Err(PlanError::InInflation {
+                clearance_m,
+                radius_m,
+                ..
+            }) => {
                 assert_eq!((clearance_m, radius_m), (1.0, 1.0));
             }
             other => panic!("{other:?}"),
