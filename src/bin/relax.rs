@@ -33,6 +33,12 @@ enum Cmd {
     Sim(SimArgs),
     /// Lockstep episodes (simulated time, no sockets) with the baseline policy, as a table.
     Eval(EvalArgs),
+    /// Plan a path on a saved map (ROS map_server YAML + PGM): waypoints as JSON and CSV, and a
+    /// PNG of the map, its inflation and the path.
+    Plan(PlanArgs),
+    /// Build a map from a recorded laser log (CARMEN .clf or .clf.bz2): PGM + YAML, PNG and the
+    /// trajectory (one pose per scan).
+    Map(MapArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -93,8 +99,78 @@ struct EvalArgs {
     json: bool,
 }
 
+#[derive(clap::Args, Debug)]
+struct PlanArgs {
+    /// The map's YAML file.
+    #[arg(long)]
+    map: PathBuf,
+    /// Start "X,Y" in the map frame, metres.
+    #[arg(long, value_parser = parse_xy)]
+    from: [f64; 2],
+    /// Goal "X,Y" in the map frame, metres.
+    #[arg(long, value_parser = parse_xy)]
+    to: [f64; 2],
+    /// Planner: rrt, rrt-connect, rrt-star, astar, dijkstra, theta-star.
+    #[arg(long, default_value = "rrt-connect")]
+    planner: String,
+    /// Vehicle radius used for inflation, metres.
+    #[arg(long, default_value_t = 0.3)]
+    radius: f64,
+    /// Extra safety margin beyond the radius, metres.
+    #[arg(long, default_value_t = 0.2)]
+    margin: f64,
+    /// Seed of the sampling planners.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Output folder (waypoints.json, waypoints.csv, plan.png).
+    #[arg(long, default_value = "out")]
+    out: PathBuf,
+}
+
+#[derive(clap::Args, Debug)]
+struct MapArgs {
+    /// The laser log: CARMEN .clf, or .clf.bz2 (decompressed with the system's bzip2).
+    #[arg(long)]
+    log: PathBuf,
+    /// Output folder (map.yaml, map.pgm, map.png, trajectory.csv).
+    #[arg(long, default_value = "out")]
+    out: PathBuf,
+}
+
 #[derive(Subcommand, Debug)]
 enum BenchCmd {
+    /// The mission planners on generated maps (1000 x 1000 cells: rectangles at ~24% and ~41%,
+    /// a maze) and the shared benchmark maps, beside OMPL's published native timings.
+    Plan {
+        /// Runs per sampling planner (median reported).
+        #[arg(long, default_value_t = 20)]
+        seeds: u64,
+        /// Maps: comma-separated from rects24, rects41, maze.
+        #[arg(long, default_value = "rects24,rects41,maze")]
+        maps: String,
+        /// Also the shared maps in this folder (skipped if absent).
+        #[arg(long, default_value = "../shared/data/maps")]
+        shared: PathBuf,
+        /// OMPL wheel results (JSON from bench/ompl/run.py) to print beside ours.
+        #[arg(long)]
+        ompl_json: Option<PathBuf>,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The mapper on the ACES and Freiburg 079 logs: the Kuemmerle relations metric beside
+    /// Cartographer's and Graph Mapping's published figures.
+    Slam {
+        /// Folder with aces.clf(.bz2), aces.relations, fr079.clf(.bz2), fr079.relations.
+        #[arg(long, default_value = "../shared/data/slam")]
+        data: PathBuf,
+        /// Replay only this many scans per log.
+        #[arg(long)]
+        max_scans: Option<usize>,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
     /// Per-scan decision time of the daemon core (navigator + policy) over lockstep missions:
     /// p50/p99 table.
     Decision {
@@ -108,6 +184,146 @@ enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+}
+
+fn parse_xy(s: &str) -> Result<[f64; 2], String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    if parts.len() != 2 {
+        return Err(format!("expected X,Y (two numbers), got {s:?}"));
+    }
+    let x = parts[0].trim().parse::<f64>().map_err(|e| format!("X in {s:?}: {e}"))?;
+    let y = parts[1].trim().parse::<f64>().map_err(|e| format!("Y in {s:?}: {e}"))?;
+    Ok([x, y])
+}
+
+/// A CARMEN log as plain text: `.bz2` files are decompressed with the system's `bzip2` into a
+/// temporary file (the library reads plain text only, to keep the daemon free of a codec).
+fn plain_log(path: &Path) -> Result<(PathBuf, Option<tempfile_guard::Guard>)> {
+    if path.extension().is_some_and(|e| e == "bz2") {
+        let out = std::env::temp_dir().join(format!(
+            "relax-{}-{}",
+            std::process::id(),
+            path.file_stem().and_then(|s| s.to_str()).unwrap_or("log")
+        ));
+        let file = std::fs::File::create(&out)
+            .with_context(|| format!("cannot create {}", out.display()))?;
+        let status = Command::new("bzip2")
+            .arg("-dc")
+            .arg(path)
+            .stdout(file)
+            .status()
+            .with_context(|| {
+                format!(
+                    "cannot run bzip2 to decompress {} (install it: apt-get install bzip2)",
+                    path.display()
+                )
+            })?;
+        if !status.success() {
+            bail!("bzip2 failed on {}: {status}", path.display());
+        }
+        Ok((out.clone(), Some(tempfile_guard::Guard(out))))
+    } else {
+        Ok((path.to_path_buf(), None))
+    }
+}
+
+mod tempfile_guard {
+    /// Removes a temporary file when dropped.
+    pub struct Guard(pub std::path::PathBuf);
+    impl Drop for Guard {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.0);
+        }
+    }
+}
+
+fn plan(args: PlanArgs) -> Result<ExitCode> {
+    use relax::planning::{CostGrid, InflateOptions, OccGrid, PlanOptions, plan_on_map};
+    let image = relax::mapping::map_file::load_map(&args.map)?;
+    let grid = OccGrid::try_from_map(&image)?;
+    let opts = PlanOptions {
+        seed: args.seed,
+        inflate: InflateOptions {
+            vehicle_radius_m: args.radius,
+            margin_m: args.margin,
+            ..InflateOptions::default()
+        },
+        ..PlanOptions::default()
+    };
+    let t0 = std::time::Instant::now();
+    let path = plan_on_map(&grid, args.from, args.to, &args.planner, &opts)?;
+    let ms = t0.elapsed().as_secs_f64() * 1e3;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create output folder {}", args.out.display()))?;
+    let json_path = args.out.join("waypoints.json");
+    let csv_path = args.out.join("waypoints.csv");
+    let png_path = args.out.join("plan.png");
+    relax::planning::api::write_json(
+        &path,
+        std::fs::File::create(&json_path).with_context(|| format!("cannot create {}", json_path.display()))?,
+    )?;
+    relax::planning::api::write_csv(
+        &path.waypoints,
+        std::fs::File::create(&csv_path).with_context(|| format!("cannot create {}", csv_path.display()))?,
+    )?;
+    let cost = CostGrid::new(&grid, &opts.inflate, Some(args.from))?;
+    relax::planning::render::write_plan_png(&png_path, &grid, &cost, &path.shortcut, args.from, args.to)
+        .with_context(|| format!("cannot write {}", png_path.display()))?;
+    println!(
+        "{}: {} waypoints, {:.1} m (raw {:.1} m), {} checks, {:.1} ms including inflation",
+        path.planner,
+        path.waypoints.len(),
+        path.length_m,
+        path.raw_length_m,
+        path.checks,
+        ms
+    );
+    println!("wrote {}, {}, {}", json_path.display(), csv_path.display(), png_path.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn map(args: MapArgs) -> Result<ExitCode> {
+    use relax::mapping::bench::{BenchOptions, build_map_from_log};
+    let (log, _guard) = plain_log(&args.log)?;
+    let t0 = std::time::Instant::now();
+    let (image, trajectory) = build_map_from_log(&log, &BenchOptions::default())?;
+    let secs = t0.elapsed().as_secs_f64();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create output folder {}", args.out.display()))?;
+    let yaml = args.out.join("map.yaml");
+    relax::mapping::map_file::save_map(&yaml, &image)?;
+    let traj = args.out.join("trajectory.csv");
+    let mut csv = String::from("stamp_s,x_m,y_m,yaw_rad\n");
+    for (t, p) in &trajectory {
+        csv.push_str(&format!("{t:.6},{:.4},{:.4},{:.5}\n", p.x, p.y, p.yaw));
+    }
+    std::fs::write(&traj, csv).with_context(|| format!("cannot write {}", traj.display()))?;
+    let png = args.out.join("map.png");
+    let grid = relax::planning::OccGrid::try_from_map(&image)?;
+    let cost = relax::planning::CostGrid::new(
+        &grid,
+        &relax::planning::InflateOptions {
+            vehicle_radius_m: 0.0,
+            ..Default::default()
+        },
+        None,
+    )?;
+    let track: Vec<[f64; 2]> = trajectory.iter().map(|(_, p)| [p.x, p.y]).collect();
+    let (first, last) = (track.first().copied().unwrap_or([0.0; 2]), track.last().copied().unwrap_or([0.0; 2]));
+    relax::planning::render::write_plan_png(&png, &grid, &cost, &track, first, last)
+        .with_context(|| format!("cannot write {}", png.display()))?;
+    println!(
+        "{} scans in {:.1} s: map {} x {} cells at {} m; wrote {}, {}, {}",
+        trajectory.len(),
+        secs,
+        image.width,
+        image.height,
+        image.resolution,
+        yaml.display(),
+        png.display(),
+        traj.display()
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 fn load_scenario(name: &str) -> Result<Scenario> {
@@ -435,6 +651,101 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
 
 fn bench(what: BenchCmd) -> Result<ExitCode> {
     match what {
+        BenchCmd::Plan { seeds, maps, shared, ompl_json, json } => {
+            use relax::planning::bench::{BenchOptions, MapKind, load_bench_map, run_bench};
+            let mut kinds = Vec::new();
+            for m in maps.split(',').map(str::trim).filter(|m| !m.is_empty()) {
+                kinds.push(match m {
+                    "rects24" => MapKind::Rects24,
+                    "rects41" => MapKind::Rects41,
+                    "maze" => MapKind::Maze,
+                    other => bail!("--maps: unknown map {other:?} (known: rects24, rects41, maze)"),
+                });
+            }
+            let mut extra = Vec::new();
+            if shared.is_dir() {
+                for name in ["rects24_s1", "rects41_s2", "maze_s3"] {
+                    let yaml = shared.join(format!("{name}.yaml"));
+                    if yaml.exists() {
+                        extra.push(load_bench_map(&yaml)?);
+                    }
+                }
+            } else {
+                eprintln!("note: {} not found; shared maps skipped", shared.display());
+            }
+            let opts = BenchOptions {
+                maps: kinds,
+                extra_maps: extra,
+                seeds,
+                ..BenchOptions::default()
+            };
+            let mut report = run_bench(&opts)?;
+            if let Some(p) = ompl_json {
+                let text = std::fs::read_to_string(&p)
+                    .with_context(|| format!("cannot read {}", p.display()))?;
+                report = report
+                    .with_ompl(&text)
+                    .with_context(|| format!("{}: not OMPL bench JSON", p.display()))?;
+            }
+            println!("{}", report.table());
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCmd::Slam { data, max_scans, json } => {
+            use relax::mapping::bench::{BenchOptions, bench_dataset};
+            // Hess et al., ICRA 2016, Table II (mean, std of translation m and rotation deg).
+            let published = [
+                ("aces", (0.0375, 0.0426, 0.373, 0.469), (0.044, 0.044, 0.4, 0.4), 1366.0, 41.0),
+                ("fr079", (0.0452, 0.0354, 0.538, 0.718), (0.056, 0.042, 0.6, 0.6), 1061.0, 62.0),
+            ];
+            let opts = BenchOptions { max_scans, ..Default::default() };
+            let mut out = serde_json::Map::new();
+            println!("| dataset | system | trans mean +- std (m) | rot mean +- std (deg) | local trans (m, <=10 s apart) | scans/s | real-time factor |");
+            println!("|---|---|---|---|---|---|---|");
+            for (name, carto, graph, data_s, carto_s) in published {
+                let clf = ["clf", "clf.bz2"]
+                    .iter()
+                    .map(|e| data.join(format!("{name}.{e}")))
+                    .find(|p| p.exists())
+                    .with_context(|| format!("{name}.clf(.bz2) not found in {}", data.display()))?;
+                let (log, _guard) = plain_log(&clf)?;
+                let r = bench_dataset(&log, &data.join(format!("{name}.relations")), &opts)?;
+                let local = r
+                    .local
+                    .as_ref()
+                    .map(|l| format!("{:.4} +- {:.4}", l.trans_mean_m, l.trans_std_m))
+                    .unwrap_or_else(|| "-".into());
+                println!(
+                    "| {name} | relax (no loop closure) | {:.4} +- {:.4} | {:.3} +- {:.3} | {local} | {:.0} | {:.0}x |",
+                    r.trans_mean_m, r.trans_std_m, r.rot_mean_deg, r.rot_std_deg, r.scans_per_s, r.realtime_factor
+                );
+                println!(
+                    "| {name} | Cartographer (published) | {:.4} +- {:.4} | {:.3} +- {:.3} | | | {:.0}x |",
+                    carto.0, carto.1, carto.2, carto.3, data_s / carto_s
+                );
+                println!(
+                    "| {name} | Graph Mapping (published) | {:.3} +- {:.3} | {:.1} +- {:.1} | | | |",
+                    graph.0, graph.1, graph.2, graph.3
+                );
+                out.insert(
+                    name.to_string(),
+                    serde_json::json!({
+                        "trans_mean_m": r.trans_mean_m,
+                        "trans_std_m": r.trans_std_m,
+                        "rot_mean_deg": r.rot_mean_deg,
+                        "rot_std_deg": r.rot_std_deg,
+                        "scans_per_s": r.scans_per_s,
+                        "realtime_factor": r.realtime_factor,
+                    }),
+                );
+            }
+            if json {
+                println!("{}", serde_json::Value::Object(out));
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         BenchCmd::Decision {
             scenario,
             episodes,
@@ -482,6 +793,8 @@ fn main() -> ExitCode {
     let r = match cli.cmd {
         Cmd::Sim(a) => sim(a),
         Cmd::Eval(a) => eval(a),
+        Cmd::Plan(a) => plan(a),
+        Cmd::Map(a) => map(a),
         Cmd::Bench { what } => bench(what),
     };
     match r {

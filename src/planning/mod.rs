@@ -32,6 +32,7 @@ pub mod bench;
 pub mod distance;
 pub mod grid;
 pub mod inflate;
+pub mod render;
 pub(crate) mod nn;
 pub mod rrt;
 pub mod rrt_connect;
