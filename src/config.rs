@@ -9,6 +9,7 @@ use crate::lidar::LidarOptions;
 use crate::mission::MissionOptions;
 use crate::navigator::NavigatorOptions;
 use crate::policy::ReactiveBaselineOptions;
+use crate::route::PlanningConfig;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -101,6 +102,8 @@ pub struct Config {
     pub policy: PolicyConfig,
     /// `[mission]`.
     pub mission: MissionOptions,
+    /// `[planning]`: the survey map and the mission planner.
+    pub planning: PlanningConfig,
 }
 
 /// 1-based line and column of a byte offset.
@@ -139,6 +142,7 @@ impl Config {
     /// Checks value ranges, collecting every problem.
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         let mut problems = self.mission.problems();
+        problems.extend(self.planning.problems());
         if self.lidar.baud == 0 {
             problems.push("lidar.baud must be > 0".into());
         }

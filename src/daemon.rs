@@ -31,6 +31,9 @@ pub enum DaemonError {
     /// The lidar's serial port failed.
     #[error(transparent)]
     Lidar(#[from] LidarError),
+    /// The survey map could not be loaded: relaxd refuses to fly on a map it cannot read.
+    #[error(transparent)]
+    Route(#[from] crate::route::RouteError),
     /// The navigator options are invalid.
     #[error("navigator: {0}")]
     Navigator(#[from] crate::navigator::NavigatorError),
@@ -63,6 +66,10 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<Option<Outcome>, DaemonError> {
     let clock = Clock::new(Instant::now());
+    let planner = crate::route::RoutePlanner::load(&config.planning)?;
+    if let Some(map) = &config.planning.map {
+        info!(map = %map.display(), planner = %config.planning.planner, "survey map loaded");
+    }
     let conn: ConnectionString = config.autopilot.connection.parse()?;
     let transport = Transport::open(&conn).await?;
     let mut deframer = Deframer::default();
@@ -93,7 +100,7 @@ pub async fn run(
     ));
 
     let policy = Flight::policy_from_config(&config);
-    let mut flight = Flight::new(&config, policy)?;
+    let mut flight = Flight::new(&config, policy, planner)?;
     let mut buf = vec![0u8; 2048];
     let mut out = Vec::with_capacity(2048);
     let mut ready_sent = false;

@@ -10,6 +10,7 @@ use crate::mission::{Mission, Outcome, Phase};
 use crate::msg::{Scan, Severity};
 use crate::navigator::{NavDecision, Navigator, NavigatorError};
 use crate::policy::Policy;
+use crate::route::RoutePlanner;
 use crate::time::{Timestamp, earliest};
 use mavlink::MavHeader;
 use mavlink::dialects::common::MavMessage;
@@ -26,10 +27,17 @@ pub struct Flight {
 impl Flight {
     /// A core for `config`, deciding with `policy`. Fails only on navigator options that
     /// [`Config::validate`] would also have refused.
-    pub fn new(config: &Config, policy: Box<dyn Policy>) -> Result<Self, NavigatorError> {
+    ///
+    /// `planner` is the survey map to plan the mission on before takeoff (see
+    /// [`RoutePlanner::load`]).
+    pub fn new(
+        config: &Config,
+        policy: Box<dyn Policy>,
+        planner: Option<RoutePlanner>,
+    ) -> Result<Self, NavigatorError> {
         Ok(Flight {
             link: Link::new(config.autopilot.link.clone()),
-            mission: Mission::new(config.mission.clone()),
+            mission: Mission::new(config.mission.clone(), planner),
             nav: Navigator::new(config.navigator.clone(), policy)?,
             scans: 0,
             decisions: 0,

@@ -13,6 +13,7 @@
 //! - [`policy`]: observations and actions shared by the daemon and the trainer, and the policies
 //!   (the classical reactive baseline now, the learned D3QN later).
 //! - [`navigator`]: one decision per scan: observation -> policy -> position setpoint.
+//! - [`route`]: the mission planner's part of a mission: survey map, planner, map-to-local shift.
 //! - [`mission`]: the mission executive (preflight, arm, offboard, climb, cruise, land, failsafes).
 //! - [`flight`]: the daemon's whole pure core (lidar session + autopilot link + mission), the one
 //!   thing the tokio daemon and the lockstep simulator both drive.
@@ -40,5 +41,6 @@ pub mod navigator;
 pub mod perception;
 pub mod planning;
 pub mod policy;
+pub mod route;
 pub mod sim;
 pub mod time;

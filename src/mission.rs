@@ -13,6 +13,7 @@
 use crate::autopilot::{Command, CommandOutcome, Link, LinkEvent};
 use crate::msg::{FlightMode, LandedState, Scan, Setpoint, Severity, VehicleState};
 use crate::navigator::{NavDecision, Navigator};
+use crate::route::RoutePlanner;
 use crate::time::Timestamp;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -206,6 +207,8 @@ pub struct Mission {
     retry_at: Option<Timestamp>,
     /// When a mode other than Offboard was first seen in an Offboard phase.
     off_mode_since: Option<Timestamp>,
+    /// The survey map and planner, when the mission is planned before takeoff.
+    planner: Option<RoutePlanner>,
     /// Index of the route point the navigator steers for (the route is the waypoints, then the
     /// target).
     route_index: usize,
@@ -217,9 +220,11 @@ pub struct Mission {
 const TICK: Duration = Duration::from_millis(50);
 
 impl Mission {
-    /// A mission in its first phase.
-    pub fn new(opts: MissionOptions) -> Self {
+    /// A mission in its first phase; with a `planner`, the route is planned on the survey map
+    /// before takeoff and the vehicle does not take off when there is no path.
+    pub fn new(opts: MissionOptions, planner: Option<RoutePlanner>) -> Self {
         Mission {
+            planner,
             opts,
             phase: Phase::WaitAutopilot,
             outcome: None,
@@ -489,6 +494,33 @@ impl Mission {
                         "started while airborne",
                     );
                 } else {
+                    if let (Some(planner), Some(target)) = (&self.planner, self.opts.target_m) {
+                        match planner.plan([v.position.x, v.position.y], target) {
+                            Ok(path) => {
+                                let detail = format!(
+                                    "{} path, {:.1} m, {} waypoints",
+                                    path.planner,
+                                    path.length_m,
+                                    path.waypoints.len()
+                                );
+                                let mut wps = path.waypoints;
+                                wps.pop(); // the target itself is the route's last point
+                                self.set_waypoints(wps);
+                                self.notes
+                                    .push((Severity::Info, format!("relax: planned: {detail}")));
+                                link.status_text(
+                                    Severity::Info,
+                                    &format!("relax: planned: {detail}"),
+                                );
+                            }
+                            Err(e) => {
+                                let why = format!("no mission: {e}");
+                                link.status_text(Severity::Critical, &format!("relax: {why}"));
+                                self.finish(link, Outcome::Aborted(why));
+                                return;
+                            }
+                        }
+                    }
                     let z = v.position.z;
                     self.hold_here(now, link, &v, z);
                     self.set_phase(link, Phase::Warmup { since: now }, "", Severity::Info);

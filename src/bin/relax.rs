@@ -5,6 +5,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use relax::config::Config;
 use relax::flight::Flight;
+use relax::route::RoutePlanner;
 use relax::sim::lockstep::{LockstepOptions, run_mission};
 use relax::sim::report::{MissionReport, SimOutcome};
 use relax::sim::scenario::Scenario;
@@ -75,6 +76,9 @@ struct SimArgs {
     /// Print the result as one JSON object on the last stdout line.
     #[arg(long)]
     json: bool,
+    /// Fly straight for the target instead of along the path planned on the survey map.
+    #[arg(long)]
+    no_plan: bool,
     /// With --serve: also create this symlink to the lidar's pseudo-terminal.
     #[arg(long)]
     lidar_link: Option<PathBuf>,
@@ -97,6 +101,9 @@ struct EvalArgs {
     /// JSON output (one object on the last line).
     #[arg(long)]
     json: bool,
+    /// Fly straight for the target instead of along the path planned on the survey map.
+    #[arg(long)]
+    no_plan: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -191,8 +198,14 @@ fn parse_xy(s: &str) -> Result<[f64; 2], String> {
     if parts.len() != 2 {
         return Err(format!("expected X,Y (two numbers), got {s:?}"));
     }
-    let x = parts[0].trim().parse::<f64>().map_err(|e| format!("X in {s:?}: {e}"))?;
-    let y = parts[1].trim().parse::<f64>().map_err(|e| format!("Y in {s:?}: {e}"))?;
+    let x = parts[0]
+        .trim()
+        .parse::<f64>()
+        .map_err(|e| format!("X in {s:?}: {e}"))?;
+    let y = parts[1]
+        .trim()
+        .parse::<f64>()
+        .map_err(|e| format!("Y in {s:?}: {e}"))?;
     Ok([x, y])
 }
 
@@ -260,15 +273,24 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
     let png_path = args.out.join("plan.png");
     relax::planning::api::write_json(
         &path,
-        std::fs::File::create(&json_path).with_context(|| format!("cannot create {}", json_path.display()))?,
+        std::fs::File::create(&json_path)
+            .with_context(|| format!("cannot create {}", json_path.display()))?,
     )?;
     relax::planning::api::write_csv(
         &path.waypoints,
-        std::fs::File::create(&csv_path).with_context(|| format!("cannot create {}", csv_path.display()))?,
+        std::fs::File::create(&csv_path)
+            .with_context(|| format!("cannot create {}", csv_path.display()))?,
     )?;
     let cost = CostGrid::new(&grid, &opts.inflate, Some(args.from))?;
-    relax::planning::render::write_plan_png(&png_path, &grid, &cost, &path.shortcut, args.from, args.to)
-        .with_context(|| format!("cannot write {}", png_path.display()))?;
+    relax::planning::render::write_plan_png(
+        &png_path,
+        &grid,
+        &cost,
+        &path.shortcut,
+        args.from,
+        args.to,
+    )
+    .with_context(|| format!("cannot write {}", png_path.display()))?;
     println!(
         "{}: {} waypoints, {:.1} m (raw {:.1} m), {} checks, {:.1} ms including inflation",
         path.planner,
@@ -278,7 +300,12 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         path.checks,
         ms
     );
-    println!("wrote {}, {}, {}", json_path.display(), csv_path.display(), png_path.display());
+    println!(
+        "wrote {}, {}, {}",
+        json_path.display(),
+        csv_path.display(),
+        png_path.display()
+    );
     Ok(ExitCode::SUCCESS)
 }
 
@@ -309,7 +336,10 @@ fn map(args: MapArgs) -> Result<ExitCode> {
         None,
     )?;
     let track: Vec<[f64; 2]> = trajectory.iter().map(|(_, p)| [p.x, p.y]).collect();
-    let (first, last) = (track.first().copied().unwrap_or([0.0; 2]), track.last().copied().unwrap_or([0.0; 2]));
+    let (first, last) = (
+        track.first().copied().unwrap_or([0.0; 2]),
+        track.last().copied().unwrap_or([0.0; 2]),
+    );
     relax::planning::render::write_plan_png(&png, &grid, &cost, &track, first, last)
         .with_context(|| format!("cannot write {}", png.display()))?;
     println!(
@@ -333,6 +363,19 @@ fn load_scenario(name: &str) -> Result<Scenario> {
     } else {
         Ok(Scenario::builtin(name)?)
     }
+}
+
+/// The survey map of a scenario as the mission planner sees it, with the map-to-local shift
+/// (PX4's local origin is the scenario's start).
+fn survey_planner(sc: &Scenario, cfg: &Config) -> Result<RoutePlanner> {
+    let image = relax::sim::survey::survey_map(sc, 0.1);
+    let mut planning = cfg.planning.clone();
+    planning.map_origin_in_local_m = [-sc.start.x, -sc.start.y];
+    Ok(RoutePlanner::from_image(
+        &image,
+        &planning,
+        Path::new("<survey map>"),
+    )?)
 }
 
 fn load_config(path: &Option<PathBuf>) -> Result<Config> {
@@ -396,11 +439,17 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
     if args.lockstep {
         let cfg = load_config(&args.config)?;
         let policy = Flight::policy_from_config(&cfg);
+        let planner = if args.no_plan {
+            None
+        } else {
+            Some(survey_planner(&scenario, &cfg)?)
+        };
         let run = run_mission(
             scenario.clone(),
             args.seed,
             cfg,
             policy,
+            planner,
             &LockstepOptions::default(),
         );
         for (t, n) in &run.notes {
@@ -470,6 +519,14 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
         .stderr(log);
     if let Some(c) = &args.config {
         cmd.arg("--config").arg(c);
+    }
+    if !args.no_plan {
+        let yaml = args.out.join(format!("survey-{}.yaml", scenario.name));
+        relax::mapping::map_file::save_map(&yaml, &relax::sim::survey::survey_map(&scenario, 0.1))?;
+        cmd.arg("--map")
+            .arg(&yaml)
+            .arg("--map-origin")
+            .arg(format!("{},{}", -scenario.start.x, -scenario.start.y));
     }
     if std::env::var_os("RUST_LOG").is_none() {
         cmd.env("RUST_LOG", "info,relax=debug");
@@ -591,11 +648,17 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
     let mut rows = Vec::new();
     for seed in args.seed..args.seed + args.episodes {
         let policy = Flight::policy_from_config(&cfg);
+        let planner = if args.no_plan {
+            None
+        } else {
+            Some(survey_planner(&scenario, &cfg)?)
+        };
         let run = run_mission(
             scenario.clone(),
             seed,
             cfg.clone(),
             policy,
+            planner,
             &LockstepOptions::default(),
         );
         println!("  {}", run.report.summary());
@@ -626,8 +689,13 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
         "| policy | episodes | success | collision | timeout | mean time (s) | path / direct |"
     );
     println!("|---|---|---|---|---|---|---|");
+    let name = if args.no_plan {
+        "baseline (no plan)"
+    } else {
+        "planned path + baseline"
+    };
     println!(
-        "| baseline | {} | {:.0}% | {:.0}% | {:.0}% | {:.1} | {:.2} |",
+        "| {name} | {} | {:.0}% | {:.0}% | {:.0}% | {:.1} | {:.2} |",
         rows.len(),
         100.0 * count(SimOutcome::Reached),
         100.0 * count(SimOutcome::Collided),
@@ -637,7 +705,7 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
     );
     if args.json {
         let v = serde_json::json!([{
-            "name": "baseline",
+            "name": name,
             "episodes": rows.len(),
             "success_rate": count(SimOutcome::Reached),
             "collision_rate": count(SimOutcome::Collided),
@@ -651,7 +719,13 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
 
 fn bench(what: BenchCmd) -> Result<ExitCode> {
     match what {
-        BenchCmd::Plan { seeds, maps, shared, ompl_json, json } => {
+        BenchCmd::Plan {
+            seeds,
+            maps,
+            shared,
+            ompl_json,
+            json,
+        } => {
             use relax::planning::bench::{BenchOptions, MapKind, load_bench_map, run_bench};
             let mut kinds = Vec::new();
             for m in maps.split(',').map(str::trim).filter(|m| !m.is_empty()) {
@@ -693,16 +767,37 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        BenchCmd::Slam { data, max_scans, json } => {
+        BenchCmd::Slam {
+            data,
+            max_scans,
+            json,
+        } => {
             use relax::mapping::bench::{BenchOptions, bench_dataset};
             // Hess et al., ICRA 2016, Table II (mean, std of translation m and rotation deg).
             let published = [
-                ("aces", (0.0375, 0.0426, 0.373, 0.469), (0.044, 0.044, 0.4, 0.4), 1366.0, 41.0),
-                ("fr079", (0.0452, 0.0354, 0.538, 0.718), (0.056, 0.042, 0.6, 0.6), 1061.0, 62.0),
+                (
+                    "aces",
+                    (0.0375, 0.0426, 0.373, 0.469),
+                    (0.044, 0.044, 0.4, 0.4),
+                    1366.0,
+                    41.0,
+                ),
+                (
+                    "fr079",
+                    (0.0452, 0.0354, 0.538, 0.718),
+                    (0.056, 0.042, 0.6, 0.6),
+                    1061.0,
+                    62.0,
+                ),
             ];
-            let opts = BenchOptions { max_scans, ..Default::default() };
+            let opts = BenchOptions {
+                max_scans,
+                ..Default::default()
+            };
             let mut out = serde_json::Map::new();
-            println!("| dataset | system | trans mean +- std (m) | rot mean +- std (deg) | local trans (m, <=10 s apart) | scans/s | real-time factor |");
+            println!(
+                "| dataset | system | trans mean +- std (m) | rot mean +- std (deg) | local trans (m, <=10 s apart) | scans/s | real-time factor |"
+            );
             println!("|---|---|---|---|---|---|---|");
             for (name, carto, graph, data_s, carto_s) in published {
                 let clf = ["clf", "clf.bz2"]
@@ -719,11 +814,20 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                     .unwrap_or_else(|| "-".into());
                 println!(
                     "| {name} | relax (no loop closure) | {:.4} +- {:.4} | {:.3} +- {:.3} | {local} | {:.0} | {:.0}x |",
-                    r.trans_mean_m, r.trans_std_m, r.rot_mean_deg, r.rot_std_deg, r.scans_per_s, r.realtime_factor
+                    r.trans_mean_m,
+                    r.trans_std_m,
+                    r.rot_mean_deg,
+                    r.rot_std_deg,
+                    r.scans_per_s,
+                    r.realtime_factor
                 );
                 println!(
                     "| {name} | Cartographer (published) | {:.4} +- {:.4} | {:.3} +- {:.3} | | | {:.0}x |",
-                    carto.0, carto.1, carto.2, carto.3, data_s / carto_s
+                    carto.0,
+                    carto.1,
+                    carto.2,
+                    carto.3,
+                    data_s / carto_s
                 );
                 println!(
                     "| {name} | Graph Mapping (published) | {:.3} +- {:.3} | {:.1} +- {:.1} | | | |",
@@ -760,7 +864,8 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             let mut all = Vec::new();
             for seed in 0..episodes {
                 let policy = Flight::policy_from_config(&cfg);
-                let run = run_mission(sc.clone(), seed, cfg.clone(), policy, &opts);
+                let planner = Some(survey_planner(&sc, &cfg)?);
+                let run = run_mission(sc.clone(), seed, cfg.clone(), policy, planner, &opts);
                 all.extend(run.decision_ns);
             }
             all.sort_unstable();

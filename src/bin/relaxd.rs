@@ -26,6 +26,14 @@ struct Args {
     /// mission.target_m).
     #[arg(long, value_parser = parse_xy)]
     target: Option<[f64; 2]>,
+    /// Survey map (ROS map_server YAML) to plan the mission on before takeoff (overrides
+    /// planning.map).
+    #[arg(long)]
+    map: Option<PathBuf>,
+    /// Where the map frame's origin is in PX4's local frame, "X,Y" metres (overrides
+    /// planning.map_origin_in_local_m).
+    #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
+    map_origin: Option<[f64; 2]>,
     /// Cruise altitude, metres (overrides mission.altitude_m).
     #[arg(long)]
     altitude: Option<f64>,
@@ -100,6 +108,12 @@ fn load_config(args: &Args) -> Result<Config> {
     }
     if let Some(t) = args.target {
         cfg.mission.target_m = Some(t);
+    }
+    if let Some(m) = &args.map {
+        cfg.planning.map = Some(m.clone());
+    }
+    if let Some(o) = args.map_origin {
+        cfg.planning.map_origin_in_local_m = o;
     }
     if let Some(a) = args.altitude {
         cfg.mission.altitude_m = a;

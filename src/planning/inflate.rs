@@ -30,7 +30,7 @@ pub enum UnknownPolicy {
 }
 
 /// How to inflate the map.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct InflateOptions {
     /// Vehicle radius, m (>= 0).

@@ -1,9 +1,9 @@
 //! A PNG of a planning problem: the map, its inflation, the path and the endpoints. File output
 //! only; the drawing itself is a pure function of the grids.
 
+use super::Point;
 use super::grid::{CellClass, OccGrid};
 use super::inflate::CostGrid;
-use super::Point;
 use image::{Rgb, RgbImage};
 use std::path::Path;
 
@@ -12,7 +12,13 @@ const MAX_SIDE_PX: usize = 1200;
 
 /// Draws `map` (free white, occupied black, unknown grey), the inflated border (pink), the path
 /// (green polyline) and the start (blue) and goal (red). Pure.
-pub fn render_plan(map: &OccGrid, cost: &CostGrid, path: &[Point], start: Point, goal: Point) -> RgbImage {
+pub fn render_plan(
+    map: &OccGrid,
+    cost: &CostGrid,
+    path: &[Point],
+    start: Point,
+    goal: Point,
+) -> RgbImage {
     let block = map.width.max(map.height).div_ceil(MAX_SIDE_PX).max(1);
     let (w, h) = (map.width.div_ceil(block), map.height.div_ceil(block));
     let free = cost.free_mask();
@@ -44,7 +50,13 @@ pub fn render_plan(map: &OccGrid, cost: &CostGrid, path: &[Point], start: Point,
         let n = ((b.0 - a.0).hypot(b.1 - a.1).ceil() as usize).max(1) * 2;
         for k in 0..=n {
             let t = k as f64 / n as f64;
-            dot(&mut img, a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t, 1, Rgb([0, 160, 60]));
+            dot(
+                &mut img,
+                a.0 + (b.0 - a.0) * t,
+                a.1 + (b.1 - a.1) * t,
+                1,
+                Rgb([0, 160, 60]),
+            );
         }
     }
     let (sx, sy) = to_px(start);
@@ -94,7 +106,13 @@ mod tests {
         let map = OccGrid::from_occupied(w, h, 0.1, [0.0, 0.0, 0.0], &occ).unwrap();
         let cost = CostGrid::new(&map, &InflateOptions::default(), None).unwrap();
         // WHEN drawn with a path over the wall's end
-        let img = render_plan(&map, &cost, &[[0.5, 0.5], [2.05, 1.9], [3.5, 0.5]], [0.5, 0.5], [3.5, 0.5]);
+        let img = render_plan(
+            &map,
+            &cost,
+            &[[0.5, 0.5], [2.05, 1.9], [3.5, 0.5]],
+            [0.5, 0.5],
+            [3.5, 0.5],
+        );
         // THEN the wall is black, its inflation pink, and some path pixels are green
         assert_eq!((img.width(), img.height()), (40, 20));
         assert_eq!(*img.get_pixel(20, 19), Rgb([20, 20, 20]));

@@ -14,6 +14,7 @@ use crate::config::Config;
 use crate::flight::Flight;
 use crate::lidar::LidarSession;
 use crate::policy::Policy;
+use crate::route::RoutePlanner;
 use crate::time::Timestamp;
 use mavlink::MavHeader;
 use std::time::Duration;
@@ -61,6 +62,7 @@ pub fn run_mission(
     seed: u64,
     mut config: Config,
     policy: Box<dyn Policy>,
+    planner: Option<RoutePlanner>,
     opts: &LockstepOptions,
 ) -> LockstepRun {
     let mut sitl = Sitl::new(scenario, seed, SitlOptions::default());
@@ -69,8 +71,8 @@ pub fn run_mission(
     config.mission.time_limit_s = sitl.scenario().time_limit_s;
     let deadline =
         Timestamp::from_secs_f64(sitl.scenario().time_limit_s + 30.0) + opts.landing_grace;
-    let mut flight =
-        Flight::new(&config, policy).expect("navigator options are validated with the config");
+    let mut flight = Flight::new(&config, policy, planner)
+        .expect("navigator options are validated with the config");
     let mut lidar = LidarSession::new(config.lidar.clone());
     let mut to_daemon = Deframer::default();
     let mut to_px4 = Deframer::default();

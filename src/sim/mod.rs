@@ -10,6 +10,7 @@
 //! - [`lockstep`]: the daemon core against the SITL core in simulated time.
 //! - [`server`]: the SITL on real UDP ports and a pseudo-terminal in real time (the edge).
 //! - [`report`]: the ground truth's verdict on a mission.
+//! - [`survey`]: the survey map (surveyed obstacles only) as a ROS map.
 
 pub mod lidar_model;
 pub mod lockstep;
@@ -20,5 +21,6 @@ pub mod rplidar;
 pub mod scenario;
 pub mod server;
 pub mod sitl;
+pub mod survey;
 pub mod vehicle;
 pub mod world;
