@@ -567,9 +567,15 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
                 && let Ok(Some(st)) = child.try_wait()
             {
                 daemon_exit = Some(st);
-                end_at.get_or_insert(t + 1.0);
             }
-            if end_at.is_none() && (s.flight_over() || !s.collisions().is_empty()) {
+            // Over when the vehicle is down and disarmed after a flight (PX4 may still be
+            // landing by itself after a failsafe when relaxd has already given up), or when the
+            // daemon quit without ever arming, or after a crash.
+            let down = !s.px4().armed();
+            let over = (s.flight_over() && down)
+                || (daemon_exit.is_some() && !s.was_armed())
+                || !s.collisions().is_empty();
+            if end_at.is_none() && over {
                 end_at = Some(t + 3.0);
             }
             end_at.is_some_and(|e| t >= e) || t >= limit

@@ -19,6 +19,43 @@ use crate::time::Timestamp;
 use mavlink::MavHeader;
 use std::time::Duration;
 
+/// A fault injected into a lockstep run, between two simulated times (seconds).
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub enum Fault {
+    /// The lidar sends nothing (cable or sensor fault).
+    LidarSilent {
+        /// Start, s.
+        from_s: f64,
+        /// End, s.
+        until_s: f64,
+    },
+    /// Everything the companion sends to PX4 is lost (link cut in one direction).
+    CompanionToPx4Lost {
+        /// Start, s.
+        from_s: f64,
+        /// End, s.
+        until_s: f64,
+    },
+    /// Everything PX4 sends to the companion is lost (telemetry cut: heartbeat loss).
+    Px4ToCompanionLost {
+        /// Start, s.
+        from_s: f64,
+        /// End, s.
+        until_s: f64,
+    },
+}
+
+impl Fault {
+    fn active(&self, t: f64) -> bool {
+        let (a, b) = match *self {
+            Fault::LidarSilent { from_s, until_s }
+            | Fault::CompanionToPx4Lost { from_s, until_s }
+            | Fault::Px4ToCompanionLost { from_s, until_s } => (from_s, until_s),
+        };
+        t >= a && t < b
+    }
+}
+
 /// Lockstep settings.
 #[derive(Clone, Debug)]
 pub struct LockstepOptions {
@@ -28,6 +65,8 @@ pub struct LockstepOptions {
     pub landing_grace: Duration,
     /// Whether to time each decision with the wall clock (for the decision-time benchmark).
     pub time_decisions: bool,
+    /// Faults to inject.
+    pub faults: Vec<Fault>,
 }
 
 impl Default for LockstepOptions {
@@ -36,6 +75,7 @@ impl Default for LockstepOptions {
             io_dt: Duration::from_millis(2),
             landing_grace: Duration::from_secs(30),
             time_decisions: false,
+            faults: Vec::new(),
         }
     }
 }
@@ -91,13 +131,26 @@ pub fn run_mission(
     let mut lidar_due = lidar.poll_timeout();
     let mut end_at: Option<Timestamp> = None;
 
+    let active = |t: Timestamp, pick: fn(&Fault) -> bool| {
+        opts.faults
+            .iter()
+            .any(|f| pick(f) && f.active(t.as_secs_f64()))
+    };
+    let mut lidar_silent = false;
     loop {
         now += opts.io_dt;
         sitl.advance_to(now);
+        let silent = active(now, |f| matches!(f, Fault::LidarSilent { .. }));
+        if silent != lidar_silent {
+            lidar_silent = silent;
+            sitl.lidar_set_silent(silent);
+        }
+        let down_lost = active(now, |f| matches!(f, Fault::Px4ToCompanionLost { .. }));
+        let up_lost = active(now, |f| matches!(f, Fault::CompanionToPx4Lost { .. }));
 
         // PX4 -> companion, through real MAVLink 2 frames.
         while let Some((link, msg)) = sitl.px4_poll_transmit() {
-            if link != LinkId::Onboard {
+            if link != LinkId::Onboard || down_lost {
                 continue;
             }
             bytes.clear();
@@ -141,7 +194,7 @@ pub fn run_mission(
         }
         bytes.clear();
         while flight.poll_transmit(&mut bytes) {}
-        if !bytes.is_empty() {
+        if !bytes.is_empty() && !up_lost {
             to_px4.push(&bytes);
             while let Some(frame) = to_px4.next() {
                 if let Ok((h, m)) = frame {
@@ -154,8 +207,12 @@ pub fn run_mission(
             notes.push((now.as_secs_f64(), text));
         }
 
-        // The run ends a little after the daemon's mission ends (or the vehicle crashed).
-        if end_at.is_none() && (flight.outcome().is_some() || !sitl.collisions().is_empty()) {
+        // The run ends a little after the daemon's mission is over and the vehicle is down and
+        // disarmed (PX4 may still be landing by itself after a failsafe), or after a crash.
+        let down = !sitl.px4().armed();
+        if end_at.is_none()
+            && ((flight.outcome().is_some() && down) || !sitl.collisions().is_empty())
+        {
             end_at = Some(now + Duration::from_secs(3));
         }
         if end_at.is_some_and(|t| now >= t) || now >= deadline {

@@ -47,6 +47,8 @@ pub struct MissionReport {
     pub final_distance_m: f64,
     /// Whether the vehicle ended landed and disarmed.
     pub landed: bool,
+    /// Whether the vehicle was ever armed.
+    pub armed: bool,
     /// How the daemon's mission ended, in its own words (None if it never said).
     pub daemon_outcome: Option<String>,
 }
@@ -72,6 +74,7 @@ impl MissionReport {
             direct_m: (sc.target.x - sc.start.x).hypot(sc.target.y - sc.start.y),
             final_distance_m: sitl.distance_to_target(),
             landed: sitl.flight_over(),
+            armed: sitl.was_armed(),
             daemon_outcome,
         }
     }

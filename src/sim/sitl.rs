@@ -261,6 +261,11 @@ impl Sitl {
         self.lidar.handle_bytes(self.now, bytes);
     }
 
+    /// Fault injection: the lidar stops sending anything (a cable fault) while `silent`.
+    pub fn lidar_set_silent(&mut self, silent: bool) {
+        self.lidar.set_silent(silent);
+    }
+
     /// The lidar's motor line (DTR) as the host drives it.
     pub fn lidar_set_motor(&mut self, on: bool) {
         self.lidar.set_motor(self.now, on);

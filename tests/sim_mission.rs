@@ -1,0 +1,161 @@
+//! Whole missions: the daemon's core (`Flight` + the lidar session) against the SITL core, in
+//! lockstep (simulated time), with real MAVLink frames and RPLiDAR bytes between them. Faults are
+//! injected to check the failsafes end in a safe state (landed, disarmed, no collision).
+
+use relax::config::Config;
+use relax::flight::Flight;
+use relax::route::RoutePlanner;
+use relax::sim::lockstep::{Fault, LockstepOptions, LockstepRun, run_mission};
+use relax::sim::report::SimOutcome;
+use relax::sim::scenario::Scenario;
+use std::path::Path;
+
+fn planner(sc: &Scenario, cfg: &Config) -> RoutePlanner {
+    let image = relax::sim::survey::survey_map(sc, 0.1);
+    let mut planning = cfg.planning.clone();
+    planning.map_origin_in_local_m = [-sc.start.x, -sc.start.y];
+    RoutePlanner::from_image(&image, &planning, Path::new("survey")).expect("survey map plans")
+}
+
+fn fly(sc: &Scenario, seed: u64, plan: bool, faults: Vec<Fault>) -> LockstepRun {
+    let cfg = Config::default();
+    let policy = Flight::policy_from_config(&cfg);
+    let planner = plan.then(|| planner(sc, &cfg));
+    let opts = LockstepOptions {
+        faults,
+        ..Default::default()
+    };
+    run_mission(sc.clone(), seed, cfg, policy, planner, &opts)
+}
+
+fn notes(run: &LockstepRun) -> String {
+    run.notes
+        .iter()
+        .map(|(t, n)| format!("{t:.1}s {n}"))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+#[test]
+fn empty_is_reached_every_time() {
+    let sc = Scenario::builtin("empty").unwrap();
+    for seed in 0..4 {
+        let run = fly(&sc, seed, true, vec![]);
+        let r = &run.report;
+        assert_eq!(
+            r.outcome,
+            SimOutcome::Reached,
+            "seed {seed}:\n{}",
+            notes(&run)
+        );
+        assert!(r.collisions.is_empty());
+        assert!(r.landed, "seed {seed} not landed:\n{}", notes(&run));
+        assert!(
+            r.final_distance_m <= sc.reach_radius + 0.5,
+            "{}",
+            r.final_distance_m
+        );
+        assert_eq!(r.daemon_outcome.as_deref(), Some("Reached"));
+        // Straight line, little detour.
+        assert!(r.path_m < r.direct_m * 1.15, "path {:.1} m", r.path_m);
+    }
+}
+
+#[test]
+fn farm_mission_follows_the_plan_through_unmapped_bars() {
+    let sc = Scenario::builtin("farm").unwrap();
+    let run = fly(&sc, 1, true, vec![]);
+    let text = notes(&run);
+    assert!(text.contains("planned: theta-star"), "{text}");
+    assert_eq!(run.report.outcome, SimOutcome::Reached, "{text}");
+    assert!(run.report.collisions.is_empty());
+    assert!(run.report.landed);
+}
+
+#[test]
+fn no_path_means_no_takeoff() {
+    // GIVEN a target inside the house (occupied on the survey map)
+    let mut sc = Scenario::builtin("farm").unwrap();
+    sc.target.x = -30.0;
+    sc.target.y = 0.0;
+    let run = fly(&sc, 1, true, vec![]);
+    // THEN the mission is refused before arming, with a reason
+    assert!(!run.report.armed, "armed although there is no path");
+    let outcome = run.report.daemon_outcome.clone().unwrap_or_default();
+    assert!(outcome.contains("no mission"), "{outcome}\n{}", notes(&run));
+}
+
+#[test]
+fn lidar_loss_in_flight_holds_then_lands() {
+    let sc = Scenario::builtin("empty").unwrap();
+    let run = fly(
+        &sc,
+        1,
+        true,
+        vec![Fault::LidarSilent {
+            from_s: 20.0,
+            until_s: 1e9,
+        }],
+    );
+    let text = notes(&run);
+    assert!(text.contains("holding (lidar stale)"), "{text}");
+    assert!(text.contains("lidar lost: landing"), "{text}");
+    assert!(run.report.collisions.is_empty());
+    assert!(run.report.landed, "{text}");
+    assert_ne!(run.report.outcome, SimOutcome::Reached);
+}
+
+#[test]
+fn short_lidar_glitch_is_ridden_out() {
+    let sc = Scenario::builtin("empty").unwrap();
+    let run = fly(
+        &sc,
+        1,
+        true,
+        vec![Fault::LidarSilent {
+            from_s: 20.0,
+            until_s: 21.5,
+        }],
+    );
+    let text = notes(&run);
+    assert!(text.contains("holding (lidar stale)"), "{text}");
+    assert!(text.contains("lidar back"), "{text}");
+    assert_eq!(run.report.outcome, SimOutcome::Reached, "{text}");
+    assert!(run.report.landed);
+}
+
+#[test]
+fn telemetry_loss_stops_the_stream_and_px4_lands() {
+    let sc = Scenario::builtin("empty").unwrap();
+    let run = fly(
+        &sc,
+        1,
+        true,
+        vec![Fault::Px4ToCompanionLost {
+            from_s: 20.0,
+            until_s: 1e9,
+        }],
+    );
+    let text = notes(&run);
+    assert!(text.contains("autopilot link lost"), "{text}");
+    assert!(run.report.collisions.is_empty());
+    assert!(run.report.landed, "PX4's failsafe should land:\n{text}");
+}
+
+#[test]
+fn uplink_loss_triggers_px4_failsafe_and_relax_hands_back() {
+    let sc = Scenario::builtin("empty").unwrap();
+    let run = fly(
+        &sc,
+        1,
+        true,
+        vec![Fault::CompanionToPx4Lost {
+            from_s: 20.0,
+            until_s: 1e9,
+        }],
+    );
+    let text = notes(&run);
+    assert!(text.contains("left Offboard"), "{text}");
+    assert!(run.report.collisions.is_empty());
+    assert!(run.report.landed, "{text}");
+}
