@@ -106,6 +106,22 @@ pub struct Config {
     pub planning: PlanningConfig,
 }
 
+/// Parses a command-line point `"X,Y"` (metres), naming what is wrong.
+pub fn parse_xy(s: &str) -> Result<[f64; 2], String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    if parts.len() != 2 {
+        return Err(format!("expected X,Y (two numbers), got {s:?}"));
+    }
+    let num = |name: &str, v: &str| {
+        v.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| format!("{name} in {s:?} is not a finite number"))
+    };
+    Ok([num("X", parts[0])?, num("Y", parts[1])?])
+}
+
 /// 1-based line and column of a byte offset.
 fn line_col(text: &str, offset: usize) -> (usize, usize) {
     let before = &text[..offset.min(text.len())];

@@ -70,6 +70,9 @@ pub async fn run(
     if let Some(map) = &config.planning.map {
         info!(map = %map.display(), planner = %config.planning.planner, "survey map loaded");
     }
+    let port = config.lidar.port.clone();
+    let (io, motor) = open_serial(&port, config.lidar.baud)?;
+    info!(port = %port, baud = config.lidar.baud, "lidar port open");
     let conn: ConnectionString = config.autopilot.connection.parse()?;
     let transport = Transport::open(&conn).await?;
     let mut deframer = Deframer::default();
@@ -82,9 +85,6 @@ pub async fn run(
         "autopilot heard"
     );
 
-    let port = config.lidar.port.clone();
-    let (io, motor) = open_serial(&port, config.lidar.baud)?;
-    info!(port = %port, baud = config.lidar.baud, "lidar port open");
     let (lidar_tx, mut lidar_rx) = tokio::sync::mpsc::channel::<LidarOutput>(2);
     let (lidar_stop_tx, lidar_stop_rx) = tokio::sync::oneshot::channel::<()>();
     let session = LidarSession::new(config.lidar.clone());

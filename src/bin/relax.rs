@@ -3,7 +3,7 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use relax::config::Config;
+use relax::config::{Config, parse_xy};
 use relax::flight::Flight;
 use relax::route::RoutePlanner;
 use relax::sim::lockstep::{LockstepOptions, run_mission};
@@ -191,22 +191,6 @@ enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
-}
-
-fn parse_xy(s: &str) -> Result<[f64; 2], String> {
-    let parts: Vec<&str> = s.split(',').collect();
-    if parts.len() != 2 {
-        return Err(format!("expected X,Y (two numbers), got {s:?}"));
-    }
-    let x = parts[0]
-        .trim()
-        .parse::<f64>()
-        .map_err(|e| format!("X in {s:?}: {e}"))?;
-    let y = parts[1]
-        .trim()
-        .parse::<f64>()
-        .map_err(|e| format!("Y in {s:?}: {e}"))?;
-    Ok([x, y])
 }
 
 /// A CARMEN log as plain text: `.bz2` files are decompressed with the system's `bzip2` into a

@@ -4,6 +4,7 @@
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use relax::config::Config;
+use relax::config::parse_xy;
 use relax::mission::Outcome;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -46,22 +47,6 @@ struct Args {
     /// Log format: auto (journald under systemd, else text), journald, text.
     #[arg(long, default_value = "auto")]
     log: String,
-}
-
-fn parse_xy(s: &str) -> Result<[f64; 2], String> {
-    let parts: Vec<&str> = s.split(',').collect();
-    if parts.len() != 2 {
-        return Err(format!("expected X,Y (two numbers), got {s:?}"));
-    }
-    let x = parts[0]
-        .trim()
-        .parse::<f64>()
-        .map_err(|e| format!("X in {s:?}: {e}"))?;
-    let y = parts[1]
-        .trim()
-        .parse::<f64>()
-        .map_err(|e| format!("Y in {s:?}: {e}"))?;
-    Ok([x, y])
 }
 
 fn init_logging(kind: &str) -> Result<()> {

@@ -1,0 +1,105 @@
+//! Bad input at the binaries' edges: clear errors that name the thing, never a panic.
+
+use std::process::Command;
+
+fn relaxd() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_relaxd"))
+}
+
+fn relax() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_relax"))
+}
+
+fn run(cmd: &mut Command) -> (i32, String) {
+    let out = cmd.output().expect("binary runs");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!text.contains("panicked"), "panic: {text}");
+    (out.status.code().unwrap_or(-1), text)
+}
+
+#[test]
+fn missing_serial_port_is_named() {
+    let (code, text) = run(relaxd().args([
+        "--serial",
+        "/dev/does-not-exist-relax",
+        "--mavlink",
+        "udpin:127.0.0.1:0",
+        "--log",
+        "text",
+    ]));
+    assert_ne!(code, 0);
+    assert!(text.contains("/dev/does-not-exist-relax"), "{text}");
+}
+
+#[test]
+fn no_heartbeat_names_the_connection() {
+    // A pseudo-terminal stands in for the lidar so start-up gets as far as the autopilot.
+    let pty = nix::pty::openpty(None, None).expect("pty");
+    let path = nix::unistd::ttyname(&pty.slave).expect("pty name");
+    let dir = std::env::temp_dir().join(format!("relax-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("hb.toml");
+    std::fs::write(&cfg, "[autopilot]\nheartbeat_wait_s = 0.5\n").unwrap();
+    let (code, text) = run(relaxd()
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--serial")
+        .arg(&path)
+        .args(["--mavlink", "udpin:127.0.0.1:0", "--log", "text"]));
+    assert_ne!(code, 0);
+    assert!(text.contains("no heartbeat"), "{text}");
+    assert!(text.contains("udpin:127.0.0.1:0"), "{text}");
+}
+
+#[test]
+fn malformed_config_names_file_line_and_key() {
+    let dir = std::env::temp_dir().join(format!("relax-cli-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("bad.toml");
+    std::fs::write(&cfg, "[mission]\naltitude_m = 3.0\nspeed = 4\n").unwrap();
+    let (code, text) = run(relaxd().arg("--config").arg(&cfg));
+    assert_ne!(code, 0);
+    assert!(text.contains("bad.toml:3"), "{text}");
+    assert!(text.contains("speed"), "{text}");
+}
+
+#[test]
+fn unreadable_map_refuses_to_fly() {
+    let (code, text) = run(relaxd().args([
+        "--map",
+        "/nonexistent/site.yaml",
+        "--serial",
+        "/dev/null",
+        "--log",
+        "text",
+    ]));
+    assert_ne!(code, 0);
+    assert!(text.contains("/nonexistent/site.yaml"), "{text}");
+}
+
+#[test]
+fn malformed_scenario_names_file_line_and_key() {
+    let dir = std::env::temp_dir().join(format!("relax-cli-sc-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sc = dir.join("bad-scenario.toml");
+    std::fs::write(
+        &sc,
+        "name = \"x\"\n[bounds]\nmin = [0, 0]\nmax = [10, 10]\n[start]\nx = 1\ny = 1\n[target]\nx = 5\ny = 5\n[vehicle]\nwingspan = 3\n",
+    )
+    .unwrap();
+    let (code, text) = run(relax().args(["sim", "--lockstep", "--scenario"]).arg(&sc));
+    assert_ne!(code, 0);
+    assert!(text.contains("bad-scenario.toml:"), "{text}");
+    assert!(text.contains("wingspan"), "{text}");
+}
+
+#[test]
+fn unknown_scenario_lists_the_known_ones() {
+    let (code, text) = run(relax().args(["sim", "--lockstep", "--scenario", "moon"]));
+    assert_ne!(code, 0);
+    assert!(text.contains("farm"), "{text}");
+}
