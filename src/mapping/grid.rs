@@ -122,6 +122,18 @@ impl OccupancyGrid {
         self.index(ix, iy).map(|i| self.cells[i])
     }
 
+    /// Sets the log-odds of cell `(ix, iy)` directly (static maps loaded from a file, which are
+    /// never updated by scans); returns false, and does nothing, outside the grid.
+    pub fn set_log_odds(&mut self, ix: i64, iy: i64, l: f32) -> bool {
+        match self.index(ix, iy) {
+            Some(i) => {
+                self.cells[i] = l;
+                true
+            }
+            None => false,
+        }
+    }
+
     fn index(&self, ix: i64, iy: i64) -> Option<usize> {
         if ix < 0 || iy < 0 || ix >= self.width as i64 || iy >= self.height as i64 {
             None
@@ -355,6 +367,15 @@ mod tests {
         let out = g.sample(Vector2::new(50.0, 50.0));
         assert_eq!(out.value, 0.5);
         assert_eq!(out.gradient, Vector2::zeros());
+    }
+
+    #[test]
+    fn set_log_odds_in_and_out() {
+        let mut g = grid();
+        assert!(g.set_log_odds(3, 4, 2.5));
+        assert_eq!(g.log_odds_at(3, 4), Some(2.5));
+        assert!(!g.set_log_odds(-1, 0, 1.0));
+        assert!(!g.set_log_odds(0, g.height() as i64, 1.0));
     }
 
     #[test]

@@ -33,6 +33,15 @@ impl MapPyramid {
         MapPyramid { levels }
     }
 
+    /// A pyramid from prebuilt levels, finest first (a static map); `None` if `levels` is empty.
+    pub fn from_levels(levels: Vec<OccupancyGrid>) -> Option<Self> {
+        if levels.is_empty() {
+            None
+        } else {
+            Some(MapPyramid { levels })
+        }
+    }
+
     /// The levels, finest first.
     pub fn levels(&self) -> &[OccupancyGrid] {
         &self.levels
@@ -77,6 +86,14 @@ mod tests {
         for g in l {
             assert_eq!(g.origin(), Vector2::new(1.0 - 6.4, 2.0 - 6.4));
         }
+    }
+
+    #[test]
+    fn from_levels_needs_one() {
+        assert!(MapPyramid::from_levels(Vec::new()).is_none());
+        let g = OccupancyGrid::new(8, 4, 0.1, Vector2::zeros(), UpdateOptions::default());
+        let p = MapPyramid::from_levels(vec![g]).unwrap();
+        assert_eq!((p.finest().width(), p.finest().height()), (8, 4));
     }
 
     #[test]

@@ -1,0 +1,855 @@
+//! Localization in a saved map: the map is loaded once into a static [`MapPyramid`] (never
+//! updated in flight) and every scan is matched against it with the Gauss-Newton matcher.
+//!
+//! # Start pose
+//! Either [`Localizer::set_pose`] (the takeoff point, known from the mission) or
+//! [`Localizer::global_search`]: an exhaustive search over free cells and headings scored on a
+//! distance field of the map's walls, whose best few distinct candidates are refined by
+//! [`match_scan`]; the candidate with the best fit wins.
+//!
+//! # Divergence rules
+//! An update is *bad* if any of these holds (all thresholds in [`LocalizerOptions`]):
+//! - fewer than `min_points` scan points;
+//! - matcher score (mean map probability at the points) below `min_score`;
+//! - fit (fraction of points within `inlier_distance_m` of a mapped wall) below
+//!   `min_inlier_fraction`; this catches scans of walls that are not on the map, whose points
+//!   fall into free or unknown space;
+//! - position covariance trace (`xx + yy`) above `max_position_variance_m2` or yaw variance
+//!   above `max_yaw_variance_rad2`;
+//! - a jump from the prediction (motion hint, else the last pose) beyond `max_jump_m` or
+//!   `max_jump_rad`.
+//!
+//! A bad update keeps the prediction instead of the match and reports [`LocStatus::Degraded`];
+//! `diverge_after` bad updates in a row report [`LocStatus::Diverged`], which is sticky: it stays
+//! until [`Localizer::set_pose`] or a successful [`Localizer::global_search`] re-initialises
+//! the pose (each re-initialisation increments `reset_counter`, for `ODOMETRY.reset_counter`).
+//! Only [`LocStatus::Tracking`] updates carry a non-zero `quality`: a degraded pose is the
+//! autopilot's own dead reckoning fed back, which adds no information.
+//!
+//! # Between scans
+//! Scans come at 5-10 Hz, ODOMETRY should go at 30 Hz: the daemon sends
+//! `propagate(last.pose, relative(autopilot_pose_at_scan, autopilot_pose_now))`, the map pose
+//! moved by the autopilot's own motion since the scan (see [`propagate`], [`relative`]).
+
+use super::grid::{OccupancyGrid, UpdateOptions, log_odds};
+use super::map_file::{Cell, MapImage};
+use super::matcher::{MatchResult, MatcherOptions, match_scan};
+use super::pyramid::MapPyramid;
+use crate::msg::Pose2;
+use crate::time::Timestamp;
+use nalgebra::{Matrix3, Vector2};
+use std::f64::consts::{PI, TAU};
+
+/// Localizer settings.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LocalizerOptions {
+    /// Pyramid levels built from the map (level k has cells 2^k times the map's), 1-6.
+    pub levels: usize,
+    /// Scan matcher settings.
+    pub matcher: MatcherOptions,
+    /// Occupancy probability given to occupied map cells, in (0.5, 1).
+    pub occupied_probability: f64,
+    /// Occupancy probability given to free map cells, in (0, 0.5). Unknown cells get 0.5.
+    pub free_probability: f64,
+    /// Fewest scan points an update or a global search needs, >= 3.
+    pub min_points: usize,
+    /// Largest accepted translation between the prediction and the match per update, metres, > 0.
+    pub max_jump_m: f64,
+    /// Largest accepted heading change between the prediction and the match, radians, > 0.
+    pub max_jump_rad: f64,
+    /// Lowest accepted matcher score (mean map probability at the matched points), 0..1.
+    pub min_score: f64,
+    /// A point within this distance of an occupied map cell centre is an inlier, metres, > 0.
+    pub inlier_distance_m: f64,
+    /// Lowest accepted fraction of inliers, 0..1.
+    pub min_inlier_fraction: f64,
+    /// Inlier fraction that earns full quality, in (`min_inlier_fraction`, 1].
+    pub full_quality_inlier_fraction: f64,
+    /// Largest accepted position covariance trace (`xx + yy`), m^2, > 0.
+    pub max_position_variance_m2: f64,
+    /// Largest accepted yaw variance, rad^2, > 0.
+    pub max_yaw_variance_rad2: f64,
+    /// Bad updates in a row before the status turns to `Diverged`, >= 1.
+    pub diverge_after: u32,
+    /// Global search: position grid step, metres, > 0 (grown if the candidate cap is hit).
+    pub search_step_m: f64,
+    /// Global search: heading step, radians, in (0, pi].
+    pub search_step_rad: f64,
+    /// Global search: largest number of (position, heading) candidates scored, >= 1.
+    pub search_max_candidates: usize,
+    /// Global search: scan points used to score candidates (the scan is thinned to this), >= 3.
+    pub search_points: usize,
+    /// Global search: distance at which a point's candidate score drops to 0, metres, > 0.
+    pub search_sigma_m: f64,
+    /// Global search: best distinct candidates refined by the matcher, >= 1.
+    pub search_refine: usize,
+}
+
+impl Default for LocalizerOptions {
+    fn default() -> Self {
+        LocalizerOptions {
+            levels: 3,
+            matcher: MatcherOptions::default(),
+            occupied_probability: 0.95,
+            free_probability: 0.05,
+            min_points: 20,
+            max_jump_m: 0.5,
+            max_jump_rad: 0.35,
+            min_score: 0.35,
+            inlier_distance_m: 0.1,
+            min_inlier_fraction: 0.5,
+            full_quality_inlier_fraction: 0.9,
+            max_position_variance_m2: 1e-3,
+            max_yaw_variance_rad2: 1e-3,
+            diverge_after: 5,
+            search_step_m: 0.3,
+            search_step_rad: 0.1,
+            search_max_candidates: 300_000,
+            search_points: 72,
+            search_sigma_m: 0.4,
+            search_refine: 10,
+        }
+    }
+}
+
+/// Why a localizer could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum LocalizerError {
+    /// The map's cell count, resolution or origin is unusable.
+    #[error("map unusable: {0}")]
+    BadMap(String),
+    /// A rotated map origin (yaw != 0) is not supported.
+    #[error("map origin yaw {0} rad is not supported (only 0)")]
+    RotatedMap(f64),
+    /// The map has no occupied cell to match against.
+    #[error("map has no occupied cells")]
+    NoWalls,
+    /// An option is out of its range.
+    #[error("localizer option {field} = {value} is out of range")]
+    BadOption {
+        /// Option name.
+        field: &'static str,
+        /// Its value.
+        value: f64,
+    },
+}
+
+/// How far the localizer trusts its pose.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum LocStatus {
+    /// The last scan matched well.
+    Tracking,
+    /// The last scan (fewer than `diverge_after` in a row) matched badly: the pose is the
+    /// prediction.
+    Degraded,
+    /// Lost (or never initialised): needs `set_pose` or a global search.
+    Diverged,
+}
+
+/// One localization output.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct Localization {
+    /// Stamp of the scan.
+    pub stamp: Timestamp,
+    /// Pose in the map frame (ENU, metres, radians CCW from east).
+    pub pose: Pose2,
+    /// Pose covariance over `(x, y, yaw)`, m^2 / rad^2. After a bad update it is the last
+    /// covariance grown by one maximal jump per bad update.
+    pub covariance: [[f64; 3]; 3],
+    /// 0-100 (MAVLink ODOMETRY.quality: 0 invalid): fit and covariance; 0 unless `Tracking`.
+    pub quality: u8,
+    /// Trust in the pose.
+    pub status: LocStatus,
+    /// Translation between the prediction and the match, metres (0 if nothing was matched).
+    pub jump_m: f64,
+    /// Increments (wrapping) every time the pose is re-initialised.
+    pub reset_counter: u8,
+    /// Matcher score of this scan, 0..1 (0 if nothing was matched).
+    pub score: f64,
+    /// Fraction of scan points within `inlier_distance_m` of a wall, 0..1.
+    pub inlier_fraction: f64,
+}
+
+/// The map pose `pose_at_scan` moved by `delta`, a motion expressed in the body frame at
+/// `pose_at_scan` (pose composition `pose_at_scan ⊕ delta`).
+pub fn propagate(pose_at_scan: Pose2, delta: Pose2) -> Pose2 {
+    let (s, c) = pose_at_scan.yaw.sin_cos();
+    Pose2 {
+        x: pose_at_scan.x + c * delta.x - s * delta.y,
+        y: pose_at_scan.y + s * delta.x + c * delta.y,
+        yaw: wrap(pose_at_scan.yaw + delta.yaw),
+    }
+}
+
+/// The motion from `from` to `to` in the body frame at `from` (`from⁻¹ ⊕ to`), so that
+/// `propagate(from, relative(from, to)) == to`. Feed it two poses of the autopilot's own
+/// estimate (any frame) to move a map pose by the autopilot's motion.
+pub fn relative(from: Pose2, to: Pose2) -> Pose2 {
+    let (s, c) = from.yaw.sin_cos();
+    let dx = to.x - from.x;
+    let dy = to.y - from.y;
+    Pose2 {
+        x: c * dx + s * dy,
+        y: -s * dx + c * dy,
+        yaw: wrap(to.yaw - from.yaw),
+    }
+}
+
+fn wrap(a: f64) -> f64 {
+    let r = a.rem_euclid(TAU);
+    if r > PI { r - TAU } else { r }
+}
+
+/// Distance from each map cell centre to the nearest occupied cell centre, metres (chamfer).
+#[derive(Clone, Debug)]
+struct DistanceField {
+    width: usize,
+    height: usize,
+    resolution: f64,
+    origin: Vector2<f64>,
+    dist: Vec<f32>,
+}
+
+impl DistanceField {
+    fn new(map: &MapImage) -> Self {
+        let (w, h) = (map.width as usize, map.height as usize);
+        let mut d: Vec<f32> = map
+            .cells
+            .iter()
+            .map(|c| if *c == Cell::Occupied { 0.0 } else { f32::INFINITY })
+            .collect();
+        let r = map.resolution as f32;
+        let diag = r * std::f32::consts::SQRT_2;
+        // Two-pass 3x3 chamfer distance transform.
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                let mut v = d[i];
+                if x > 0 {
+                    v = v.min(d[i - 1] + r);
+                }
+                if y > 0 {
+                    v = v.min(d[i - w] + r);
+                    if x > 0 {
+                        v = v.min(d[i - w - 1] + diag);
+                    }
+                    if x + 1 < w {
+                        v = v.min(d[i - w + 1] + diag);
+                    }
+                }
+                d[i] = v;
+            }
+        }
+        for y in (0..h).rev() {
+            for x in (0..w).rev() {
+                let i = y * w + x;
+                let mut v = d[i];
+                if x + 1 < w {
+                    v = v.min(d[i + 1] + r);
+                }
+                if y + 1 < h {
+                    v = v.min(d[i + w] + r);
+                    if x + 1 < w {
+                        v = v.min(d[i + w + 1] + diag);
+                    }
+                    if x > 0 {
+                        v = v.min(d[i + w - 1] + diag);
+                    }
+                }
+                d[i] = v;
+            }
+        }
+        DistanceField {
+            width: w,
+            height: h,
+            resolution: map.resolution,
+            origin: Vector2::new(map.origin[0], map.origin[1]),
+            dist: d,
+        }
+    }
+
+    /// Distance at world point `(x, y)`; infinite outside the map.
+    #[inline]
+    fn at(&self, x: f64, y: f64) -> f32 {
+        let fx = ((x - self.origin.x) / self.resolution).floor();
+        let fy = ((y - self.origin.y) / self.resolution).floor();
+        if fx < 0.0 || fy < 0.0 || fx >= self.width as f64 || fy >= self.height as f64 {
+            return f32::INFINITY;
+        }
+        self.dist[fy as usize * self.width + fx as usize]
+    }
+}
+
+/// Localization against a static saved map.
+#[derive(Clone, Debug)]
+pub struct Localizer {
+    opts: LocalizerOptions,
+    map: MapImage,
+    pyramid: MapPyramid,
+    field: DistanceField,
+    pose: Option<Pose2>,
+    covariance: Matrix3<f64>,
+    bad_in_row: u32,
+    diverged: bool,
+    reset_counter: u8,
+}
+
+fn check_options(o: &LocalizerOptions) -> Result<(), LocalizerError> {
+    let bad = |field: &'static str, value: f64| Err(LocalizerError::BadOption { field, value });
+    if !(1..=6).contains(&o.levels) {
+        return bad("levels", o.levels as f64);
+    }
+    if !(o.occupied_probability > 0.5 && o.occupied_probability < 1.0) {
+        return bad("occupied_probability", o.occupied_probability);
+    }
+    if !(o.free_probability > 0.0 && o.free_probability < 0.5) {
+        return bad("free_probability", o.free_probability);
+    }
+    if o.min_points < 3 {
+        return bad("min_points", o.min_points as f64);
+    }
+    if o.diverge_after < 1 {
+        return bad("diverge_after", 0.0);
+    }
+    for (f, v) in [
+        ("max_jump_m", o.max_jump_m),
+        ("max_jump_rad", o.max_jump_rad),
+        ("inlier_distance_m", o.inlier_distance_m),
+        ("max_position_variance_m2", o.max_position_variance_m2),
+        ("max_yaw_variance_rad2", o.max_yaw_variance_rad2),
+        ("search_step_m", o.search_step_m),
+        ("search_sigma_m", o.search_sigma_m),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            return bad(f, v);
+        }
+    }
+    if !(o.search_step_rad > 0.0 && o.search_step_rad <= PI) {
+        return bad("search_step_rad", o.search_step_rad);
+    }
+    if o.search_max_candidates < 1 {
+        return bad("search_max_candidates", 0.0);
+    }
+    if o.search_points < 3 {
+        return bad("search_points", o.search_points as f64);
+    }
+    if o.search_refine < 1 {
+        return bad("search_refine", 0.0);
+    }
+    if !(o.full_quality_inlier_fraction > o.min_inlier_fraction
+        && o.full_quality_inlier_fraction <= 1.0)
+    {
+        return bad(
+            "full_quality_inlier_fraction",
+            o.full_quality_inlier_fraction,
+        );
+    }
+    Ok(())
+}
+
+/// Builds the static pyramid: level 0 is the map itself; a coarser cell is occupied if any of
+/// its map cells is, else free if any is, else unknown (occupied wins, as in a scan-built
+/// coarse level where any endpoint in the cell marks it).
+fn build_pyramid(map: &MapImage, opts: &LocalizerOptions) -> Option<MapPyramid> {
+    let occ = log_odds(opts.occupied_probability);
+    let free = log_odds(opts.free_probability);
+    let origin = Vector2::new(map.origin[0], map.origin[1]);
+    let levels = (0..opts.levels)
+        .map(|k| {
+            let f = 1u32 << k;
+            let (w, h) = (map.width.div_ceil(f), map.height.div_ceil(f));
+            let mut g = OccupancyGrid::new(
+                w,
+                h,
+                map.resolution * f as f64,
+                origin,
+                UpdateOptions::default(),
+            );
+            let mut best = vec![Cell::Unknown; w as usize * h as usize];
+            for iy in 0..map.height {
+                for ix in 0..map.width {
+                    let i = (iy / f * w + ix / f) as usize;
+                    // Invariant: MapImage checked to hold width * height cells.
+                    let c = map.cells[(iy * map.width + ix) as usize];
+                    best[i] = match (best[i], c) {
+                        (Cell::Occupied, _) | (_, Cell::Occupied) => Cell::Occupied,
+                        (Cell::Free, _) | (_, Cell::Free) => Cell::Free,
+                        _ => Cell::Unknown,
+                    };
+                }
+            }
+            for iy in 0..h {
+                for ix in 0..w {
+                    let l = match best[(iy * w + ix) as usize] {
+                        Cell::Occupied => occ,
+                        Cell::Free => free,
+                        Cell::Unknown => 0.0,
+                    };
+                    g.set_log_odds(ix as i64, iy as i64, l);
+                }
+            }
+            g
+        })
+        .collect();
+    MapPyramid::from_levels(levels)
+}
+
+impl Localizer {
+    /// Builds a localizer over a saved map (copied; never updated).
+    pub fn from_map(map: &MapImage, opts: LocalizerOptions) -> Result<Localizer, LocalizerError> {
+        check_options(&opts)?;
+        if !(map.resolution.is_finite() && map.resolution > 0.0) {
+            return Err(LocalizerError::BadMap(format!(
+                "resolution {} must be finite and > 0",
+                map.resolution
+            )));
+        }
+        if map.origin.iter().any(|v| !v.is_finite()) {
+            return Err(LocalizerError::BadMap(format!(
+                "origin {:?} must be finite",
+                map.origin
+            )));
+        }
+        if map.width == 0
+            || map.height == 0
+            || map.cells.len() != map.width as usize * map.height as usize
+        {
+            return Err(LocalizerError::BadMap(format!(
+                "{} cells for a {} x {} map",
+                map.cells.len(),
+                map.width,
+                map.height
+            )));
+        }
+        if map.origin[2] != 0.0 {
+            return Err(LocalizerError::RotatedMap(map.origin[2]));
+        }
+        if !map.cells.contains(&Cell::Occupied) {
+            return Err(LocalizerError::NoWalls);
+        }
+        let pyramid = build_pyramid(map, &opts)
+            .ok_or_else(|| LocalizerError::BadMap("no pyramid levels".into()))?;
+        Ok(Localizer {
+            opts,
+            map: map.clone(),
+            field: DistanceField::new(map),
+            pyramid,
+            pose: None,
+            covariance: Matrix3::zeros(),
+            bad_in_row: 0,
+            diverged: true,
+            reset_counter: 0,
+        })
+    }
+
+    /// The options in use.
+    pub fn options(&self) -> &LocalizerOptions {
+        &self.opts
+    }
+
+    /// The static pyramid built from the map.
+    pub fn pyramid(&self) -> &MapPyramid {
+        &self.pyramid
+    }
+
+    /// The current pose estimate, `None` before the first initialisation.
+    pub fn pose(&self) -> Option<Pose2> {
+        self.pose
+    }
+
+    /// The current reset counter.
+    pub fn reset_counter(&self) -> u8 {
+        self.reset_counter
+    }
+
+    /// Re-initialises at a known pose (e.g. the takeoff point): clears divergence and
+    /// increments the reset counter.
+    pub fn set_pose(&mut self, pose: Pose2) {
+        self.pose = Some(Pose2 {
+            yaw: wrap(pose.yaw),
+            ..pose
+        });
+        self.covariance = Matrix3::zeros();
+        self.bad_in_row = 0;
+        self.diverged = false;
+        self.reset_counter = self.reset_counter.wrapping_add(1);
+    }
+
+    /// Fraction of `points` (robot frame) within `inlier_distance_m` of a wall from `pose`.
+    pub fn inlier_fraction(&self, pose: Pose2, points: &[Vector2<f64>]) -> f64 {
+        if points.is_empty() {
+            return 0.0;
+        }
+        let (s, c) = pose.yaw.sin_cos();
+        let lim = self.opts.inlier_distance_m as f32;
+        let n = points
+            .iter()
+            .filter(|p| {
+                let x = pose.x + c * p.x - s * p.y;
+                let y = pose.y + s * p.x + c * p.y;
+                self.field.at(x, y) <= lim
+            })
+            .count();
+        n as f64 / points.len() as f64
+    }
+
+    /// Searches the whole map for the pose that explains `points` (robot frame, metres) best.
+    /// On success (fit and score above the thresholds) the pose is re-initialised as by
+    /// [`Localizer::set_pose`] and `(pose, fit)` returned, fit being the inlier fraction 0..1.
+    /// On failure the localizer is left unchanged.
+    pub fn global_search(&mut self, points_robot: &[Vector2<f64>]) -> Option<(Pose2, f64)> {
+        let (pose, fit, r) = self.search(points_robot)?;
+        self.set_pose(pose);
+        self.covariance = r.covariance;
+        Some((pose, fit))
+    }
+
+    fn search(&self, points: &[Vector2<f64>]) -> Option<(Pose2, f64, MatchResult)> {
+        let o = &self.opts;
+        if points.len() < o.min_points {
+            return None;
+        }
+        let stride = points.len().div_ceil(o.search_points).max(1);
+        let sub: Vec<Vector2<f64>> = points.iter().step_by(stride).copied().collect();
+        let n_head = (TAU / o.search_step_rad).ceil().max(1.0) as usize;
+        let mut step = o.search_step_m;
+        let positions = loop {
+            let pos = self.free_positions(step);
+            let count = pos.len() * n_head;
+            if count <= o.search_max_candidates || pos.len() <= 1 {
+                break pos;
+            }
+            step *= (count as f64 / o.search_max_candidates as f64).sqrt() * 1.01;
+        };
+        if positions.is_empty() {
+            return None;
+        }
+        let sigma = o.search_sigma_m as f32;
+        let mut scored: Vec<(f32, usize, usize)> = Vec::with_capacity(positions.len() * n_head);
+        let mut rot = vec![Vector2::zeros(); sub.len()];
+        for h in 0..n_head {
+            let (s, c) = (h as f64 * TAU / n_head as f64).sin_cos();
+            for (r, p) in rot.iter_mut().zip(&sub) {
+                *r = Vector2::new(c * p.x - s * p.y, s * p.x + c * p.y);
+            }
+            for (pi, t) in positions.iter().enumerate() {
+                let sum: f32 = rot
+                    .iter()
+                    .map(|r| (1.0 - self.field.at(t.x + r.x, t.y + r.y) / sigma).max(0.0))
+                    .sum();
+                scored.push((sum, pi, h));
+            }
+        }
+        scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+        // Keep distinct candidates: a neighbour of a picked one would refine to the same pose.
+        let mut picked: Vec<Pose2> = Vec::new();
+        for &(_, pi, h) in &scored {
+            if picked.len() >= o.search_refine {
+                break;
+            }
+            let cand = Pose2 {
+                x: positions[pi].x,
+                y: positions[pi].y,
+                yaw: wrap(h as f64 * TAU / n_head as f64),
+            };
+            let near = picked.iter().any(|q| {
+                (q.x - cand.x).hypot(q.y - cand.y) < 2.0 * step
+                    && wrap(q.yaw - cand.yaw).abs() < 2.0 * o.search_step_rad
+            });
+            if !near {
+                picked.push(cand);
+            }
+        }
+        let mut best: Option<(Pose2, f64, MatchResult)> = None;
+        for cand in picked {
+            // Twice: the matcher's prior pulls toward the guess, which is up to half a step off.
+            let r1 = match_scan(&self.pyramid, points, cand, &o.matcher);
+            let r = match_scan(&self.pyramid, points, r1.pose, &o.matcher);
+            let fit = self.inlier_fraction(r.pose, points);
+            if best.as_ref().is_none_or(|b| fit > b.1) {
+                best = Some((r.pose, fit, r));
+            }
+        }
+        best.filter(|(_, fit, r)| *fit >= o.min_inlier_fraction && r.score >= o.min_score)
+    }
+
+    /// Candidate positions: centres of a `step` grid over the map that fall in free cells.
+    fn free_positions(&self, step: f64) -> Vec<Vector2<f64>> {
+        let m = &self.map;
+        let w = m.width as f64 * m.resolution;
+        let h = m.height as f64 * m.resolution;
+        let nx = (w / step).floor() as usize;
+        let ny = (h / step).floor() as usize;
+        let mut out = Vec::new();
+        for j in 0..ny {
+            for i in 0..nx {
+                let x = m.origin[0] + (i as f64 + 0.5) * step;
+                let y = m.origin[1] + (j as f64 + 0.5) * step;
+                if let Some((ix, iy)) = m.world_to_cell(x, y)
+                    && m.get(ix as i64, iy as i64) == Some(Cell::Free)
+                {
+                    out.push(Vector2::new(x, y));
+                }
+            }
+        }
+        out
+    }
+
+    /// Matches one scan (`points_robot`: beam end points in the robot frame, metres) taken at
+    /// `stamp`. `motion_hint` is the predicted map pose at the scan from the autopilot's own
+    /// motion since the last scan (see [`propagate`]); without it the last pose is the
+    /// prediction. Before any initialisation nothing is matched and the status is `Diverged`.
+    pub fn update(
+        &mut self,
+        stamp: Timestamp,
+        points_robot: &[Vector2<f64>],
+        motion_hint: Option<Pose2>,
+    ) -> Localization {
+        let o = self.opts;
+        let Some(last) = self.pose else {
+            return Localization {
+                stamp,
+                pose: motion_hint.unwrap_or_default(),
+                covariance: [[0.0; 3]; 3],
+                quality: 0,
+                status: LocStatus::Diverged,
+                jump_m: 0.0,
+                reset_counter: self.reset_counter,
+                score: 0.0,
+                inlier_fraction: 0.0,
+            };
+        };
+        let guess = motion_hint.unwrap_or(last);
+        let (mut jump_m, mut score, mut fit) = (0.0, 0.0, 0.0);
+        let mut good = None;
+        if points_robot.len() >= o.min_points {
+            let r = match_scan(&self.pyramid, points_robot, guess, &o.matcher);
+            jump_m = (r.pose.x - guess.x).hypot(r.pose.y - guess.y);
+            let jump_rad = wrap(r.pose.yaw - guess.yaw).abs();
+            score = r.score;
+            fit = self.inlier_fraction(r.pose, points_robot);
+            let c = r.covariance;
+            let pos_var = c[(0, 0)] + c[(1, 1)];
+            let ok = score >= o.min_score
+                && fit >= o.min_inlier_fraction
+                && pos_var.is_finite()
+                && pos_var <= o.max_position_variance_m2
+                && c[(2, 2)].is_finite()
+                && c[(2, 2)] <= o.max_yaw_variance_rad2
+                && jump_m <= o.max_jump_m
+                && jump_rad <= o.max_jump_rad;
+            if ok {
+                let q_fit = ((fit - o.min_inlier_fraction)
+                    / (o.full_quality_inlier_fraction - o.min_inlier_fraction))
+                    .clamp(0.0, 1.0);
+                let q_cov = (1.0 - pos_var / o.max_position_variance_m2).clamp(0.0, 1.0);
+                let q = (100.0 * q_fit * q_cov).round().clamp(1.0, 100.0) as u8;
+                good = Some((r, q));
+            }
+        }
+        let (pose, quality) = match good {
+            Some((r, q)) => {
+                self.bad_in_row = 0;
+                self.covariance = r.covariance;
+                (r.pose, q)
+            }
+            None => {
+                self.bad_in_row = self.bad_in_row.saturating_add(1);
+                if self.bad_in_row >= o.diverge_after {
+                    self.diverged = true;
+                }
+                self.covariance += Matrix3::from_diagonal(&nalgebra::Vector3::new(
+                    o.max_jump_m * o.max_jump_m,
+                    o.max_jump_m * o.max_jump_m,
+                    o.max_jump_rad * o.max_jump_rad,
+                ));
+                (guess, 0)
+            }
+        };
+        self.pose = Some(pose);
+        let status = if self.diverged {
+            LocStatus::Diverged
+        } else if self.bad_in_row > 0 {
+            LocStatus::Degraded
+        } else {
+            LocStatus::Tracking
+        };
+        let c = self.covariance;
+        Localization {
+            stamp,
+            pose,
+            covariance: [
+                [c[(0, 0)], c[(0, 1)], c[(0, 2)]],
+                [c[(1, 0)], c[(1, 1)], c[(1, 2)]],
+                [c[(2, 0)], c[(2, 1)], c[(2, 2)]],
+            ],
+            quality: if status == LocStatus::Tracking {
+                quality
+            } else {
+                0
+            },
+            status,
+            jump_m,
+            reset_counter: self.reset_counter,
+            score,
+            inlier_fraction: fit,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn box_map() -> MapImage {
+        // 4 m x 3 m room at 0.05 m with walls on the border and one pillar.
+        let mut m = MapImage::new(80, 60, 0.05, [-2.0, -1.5, 0.0], Cell::Free);
+        for ix in 0..80 {
+            m.set(ix, 0, Cell::Occupied);
+            m.set(ix, 59, Cell::Occupied);
+        }
+        for iy in 0..60 {
+            m.set(0, iy, Cell::Occupied);
+            m.set(79, iy, Cell::Occupied);
+        }
+        for ix in 50..56 {
+            for iy in 35..41 {
+                m.set(ix, iy, Cell::Occupied);
+            }
+        }
+        m
+    }
+
+    #[test]
+    fn propagate_and_relative_are_inverse() {
+        let a = Pose2 {
+            x: 1.0,
+            y: -2.0,
+            yaw: 3.0,
+        };
+        let d = Pose2 {
+            x: 0.3,
+            y: 0.1,
+            yaw: 0.5,
+        };
+        let b = propagate(a, d);
+        // Forward motion at yaw 3 rad goes roughly west.
+        assert!(b.x < a.x);
+        assert!((wrap(b.yaw - (3.5 - TAU))).abs() < 1e-12);
+        let back = relative(a, b);
+        assert!((back.x - d.x).abs() < 1e-12 && (back.y - d.y).abs() < 1e-12);
+        assert!((back.yaw - d.yaw).abs() < 1e-12);
+    }
+
+    #[test]
+    fn options_parse_and_reject_unknown() {
+        let o: LocalizerOptions = toml::from_str("max_jump_m = 0.8\n[matcher]\niterations_fine = 7")
+            .expect("valid options");
+        assert_eq!(o.max_jump_m, 0.8);
+        assert_eq!(o.matcher.iterations_fine, 7);
+        assert_eq!(o.levels, LocalizerOptions::default().levels);
+        assert!(toml::from_str::<LocalizerOptions>("max_jmp = 1.0").is_err());
+    }
+
+    #[test]
+    fn from_map_checks() {
+        let m = box_map();
+        assert!(Localizer::from_map(&m, LocalizerOptions::default()).is_ok());
+        let empty = MapImage::new(10, 10, 0.05, [0.0; 3], Cell::Free);
+        assert!(matches!(
+            Localizer::from_map(&empty, LocalizerOptions::default()),
+            Err(LocalizerError::NoWalls)
+        ));
+        let mut rotated = m.clone();
+        rotated.origin[2] = 0.1;
+        assert!(matches!(
+            Localizer::from_map(&rotated, LocalizerOptions::default()),
+            Err(LocalizerError::RotatedMap(_))
+        ));
+        let mut short = m.clone();
+        short.cells.pop();
+        assert!(matches!(
+            Localizer::from_map(&short, LocalizerOptions::default()),
+            Err(LocalizerError::BadMap(_))
+        ));
+        let bad = LocalizerOptions {
+            levels: 0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            Localizer::from_map(&m, bad),
+            Err(LocalizerError::BadOption {
+                field: "levels",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn pyramid_levels_follow_map() {
+        let loc = Localizer::from_map(&box_map(), LocalizerOptions::default()).unwrap();
+        let l = loc.pyramid().levels();
+        assert_eq!(l.len(), 3);
+        assert_eq!((l[2].width(), l[2].height()), (20, 15));
+        let occ = log_odds(0.95);
+        let free = log_odds(0.05);
+        assert_eq!(l[0].log_odds_at(0, 10), Some(occ));
+        assert_eq!(l[0].log_odds_at(10, 10), Some(free));
+        // Coarse cell (12, 8) at level 2 covers map cells 48..52 x 32..36: holds pillar cells.
+        assert_eq!(l[2].log_odds_at(12, 8), Some(occ));
+        assert_eq!(l[2].log_odds_at(5, 5), Some(free));
+        // Unknown cells map to log-odds 0.
+        let mut m = box_map();
+        m.set(10, 10, Cell::Unknown);
+        let loc = Localizer::from_map(&m, LocalizerOptions::default()).unwrap();
+        assert_eq!(loc.pyramid().finest().log_odds_at(10, 10), Some(0.0));
+    }
+
+    #[test]
+    fn distance_field_measures_to_walls() {
+        let loc = Localizer::from_map(&box_map(), LocalizerOptions::default()).unwrap();
+        // Cell (10, 30) centre is 10 cells from the left wall's centre.
+        let (x, y) = loc.map.cell_center(10, 30);
+        assert!((loc.field.at(x, y) - 0.5).abs() < 1e-5);
+        assert_eq!(loc.field.at(-5.0, 0.0), f32::INFINITY);
+        assert_eq!(loc.field.at(-1.99, 0.0), 0.0);
+    }
+
+    #[test]
+    fn uninitialised_update_is_diverged() {
+        let mut loc = Localizer::from_map(&box_map(), LocalizerOptions::default()).unwrap();
+        let out = loc.update(Timestamp(5), &[Vector2::new(1.0, 0.0); 30], None);
+        assert_eq!(out.status, LocStatus::Diverged);
+        assert_eq!((out.quality, out.reset_counter), (0, 0));
+        assert!(loc.pose().is_none());
+        loc.set_pose(Pose2::default());
+        assert_eq!(loc.reset_counter(), 1);
+    }
+
+    #[test]
+    fn too_few_points_degrade_then_diverge() {
+        let opts = LocalizerOptions {
+            diverge_after: 2,
+            ..Default::default()
+        };
+        let mut loc = Localizer::from_map(&box_map(), opts).unwrap();
+        let start = Pose2 {
+            x: 0.1,
+            y: 0.2,
+            yaw: 0.3,
+        };
+        loc.set_pose(start);
+        let hint = Pose2 { x: 0.2, ..start };
+        let a = loc.update(Timestamp(1), &[Vector2::new(1.0, 0.0); 3], Some(hint));
+        assert_eq!(a.status, LocStatus::Degraded);
+        assert_eq!(a.pose, hint);
+        assert_eq!(a.quality, 0);
+        assert!(a.covariance[0][0] > 0.2);
+        let b = loc.update(Timestamp(2), &[], None);
+        assert_eq!(b.status, LocStatus::Diverged);
+        assert_eq!(b.pose, hint);
+        loc.set_pose(start);
+        assert_eq!(loc.reset_counter(), 2);
+    }
+}
