@@ -19,6 +19,10 @@
 //! - a jump from the prediction (motion hint, else the last pose) beyond `max_jump_m` or
 //!   `max_jump_rad`.
 //!
+//! Right after [`Localizer::set_pose`], until the first good update, a start pose the matcher
+//! alone does not fix is searched for within `init_search_radius_m` and
+//! `init_search_range_rad` of the prediction, and the jump limits widen to match.
+//!
 //! A bad update keeps the prediction instead of the match and reports [`LocStatus::Degraded`];
 //! `diverge_after` bad updates in a row report [`LocStatus::Diverged`], which is sticky: it stays
 //! until [`Localizer::set_pose`] or a successful [`Localizer::global_search`] re-initialises
@@ -72,6 +76,11 @@ pub struct LocalizerOptions {
     pub max_yaw_variance_rad2: f64,
     /// Bad updates in a row before the status turns to `Diverged`, >= 1.
     pub diverge_after: u32,
+    /// After `set_pose`, until the first good update: radius around the prediction searched
+    /// (as the global search does, over free cells) for a start pose that is off, metres, >= 0.
+    pub init_search_radius_m: f64,
+    /// After `set_pose`: heading range searched either side of the prediction, radians, >= 0.
+    pub init_search_range_rad: f64,
     /// Global search: position grid step, metres, > 0 (grown if the candidate cap is hit).
     pub search_step_m: f64,
     /// Global search: heading step, radians, in (0, pi].
@@ -103,6 +112,8 @@ impl Default for LocalizerOptions {
             max_position_variance_m2: 1e-3,
             max_yaw_variance_rad2: 1e-3,
             diverge_after: 5,
+            init_search_radius_m: 1.0,
+            init_search_range_rad: 0.35,
             search_step_m: 0.3,
             search_step_rad: 0.1,
             search_max_candidates: 300_000,
@@ -292,6 +303,8 @@ pub struct Localizer {
     covariance: Matrix3<f64>,
     bad_in_row: u32,
     diverged: bool,
+    /// Set by a re-initialisation from outside, cleared by the first good update.
+    converging: bool,
     reset_counter: u8,
 }
 
@@ -322,6 +335,14 @@ fn check_options(o: &LocalizerOptions) -> Result<(), LocalizerError> {
         ("search_sigma_m", o.search_sigma_m),
     ] {
         if !(v.is_finite() && v > 0.0) {
+            return bad(f, v);
+        }
+    }
+    for (f, v) in [
+        ("init_search_radius_m", o.init_search_radius_m),
+        ("init_search_range_rad", o.init_search_range_rad),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
             return bad(f, v);
         }
     }
@@ -439,6 +460,7 @@ impl Localizer {
             covariance: Matrix3::zeros(),
             bad_in_row: 0,
             diverged: true,
+            converging: false,
             reset_counter: 0,
         })
     }
@@ -473,6 +495,7 @@ impl Localizer {
         self.covariance = Matrix3::zeros();
         self.bad_in_row = 0;
         self.diverged = false;
+        self.converging = true;
         self.reset_counter = self.reset_counter.wrapping_add(1);
     }
 
@@ -499,24 +522,48 @@ impl Localizer {
     /// [`Localizer::set_pose`] and `(pose, fit)` returned, fit being the inlier fraction 0..1.
     /// On failure the localizer is left unchanged.
     pub fn global_search(&mut self, points_robot: &[Vector2<f64>]) -> Option<(Pose2, f64)> {
-        let (pose, fit, r) = self.search(points_robot)?;
+        let (pose, fit, r) = self.search(points_robot, None)?;
         self.set_pose(pose);
+        self.converging = false;
         self.covariance = r.covariance;
         Some((pose, fit))
     }
 
-    fn search(&self, points: &[Vector2<f64>]) -> Option<(Pose2, f64, MatchResult)> {
+    /// Exhaustive search, over the whole map or within `(centre, radius m, heading range rad)`.
+    fn search(
+        &self,
+        points: &[Vector2<f64>],
+        region: Option<(Pose2, f64, f64)>,
+    ) -> Option<(Pose2, f64, MatchResult)> {
         let o = &self.opts;
         if points.len() < o.min_points {
             return None;
         }
         let stride = points.len().div_ceil(o.search_points).max(1);
         let sub: Vec<Vector2<f64>> = points.iter().step_by(stride).copied().collect();
-        let n_head = (TAU / o.search_step_rad).ceil().max(1.0) as usize;
+        let headings: Vec<f64> = match region {
+            None => {
+                let n = (TAU / o.search_step_rad).ceil().max(1.0) as usize;
+                (0..n).map(|h| wrap(h as f64 * TAU / n as f64)).collect()
+            }
+            Some((c, _, range)) => {
+                let n = (range / o.search_step_rad).ceil() as i64;
+                let step = if n > 0 { range / n as f64 } else { 0.0 };
+                (-n..=n).map(|h| wrap(c.yaw + h as f64 * step)).collect()
+            }
+        };
         let mut step = o.search_step_m;
+        if let Some((_, radius, _)) = region {
+            // A search near a known pose needs no coarser grid than its radius.
+            step = step.min(radius.max(o.search_step_m / 4.0));
+        }
         let positions = loop {
-            let pos = self.free_positions(step);
-            let count = pos.len() * n_head;
+            let mut pos = self.free_positions(step);
+            if let Some((c, radius, _)) = region {
+                pos.retain(|p| (p.x - c.x).hypot(p.y - c.y) <= radius);
+                pos.push(Vector2::new(c.x, c.y));
+            }
+            let count = pos.len() * headings.len();
             if count <= o.search_max_candidates || pos.len() <= 1 {
                 break pos;
             }
@@ -526,10 +573,11 @@ impl Localizer {
             return None;
         }
         let sigma = o.search_sigma_m as f32;
-        let mut scored: Vec<(f32, usize, usize)> = Vec::with_capacity(positions.len() * n_head);
+        let mut scored: Vec<(f32, usize, usize)> =
+            Vec::with_capacity(positions.len() * headings.len());
         let mut rot = vec![Vector2::zeros(); sub.len()];
-        for h in 0..n_head {
-            let (s, c) = (h as f64 * TAU / n_head as f64).sin_cos();
+        for (h, yaw) in headings.iter().enumerate() {
+            let (s, c) = yaw.sin_cos();
             for (r, p) in rot.iter_mut().zip(&sub) {
                 *r = Vector2::new(c * p.x - s * p.y, s * p.x + c * p.y);
             }
@@ -551,7 +599,7 @@ impl Localizer {
             let cand = Pose2 {
                 x: positions[pi].x,
                 y: positions[pi].y,
-                yaw: wrap(h as f64 * TAU / n_head as f64),
+                yaw: headings[h],
             };
             let near = picked.iter().any(|q| {
                 (q.x - cand.x).hypot(q.y - cand.y) < 2.0 * step
@@ -624,11 +672,23 @@ impl Localizer {
         let (mut jump_m, mut score, mut fit) = (0.0, 0.0, 0.0);
         let mut good = None;
         if points_robot.len() >= o.min_points {
-            let r = match_scan(&self.pyramid, points_robot, guess, &o.matcher);
+            let mut r = match_scan(&self.pyramid, points_robot, guess, &o.matcher);
+            fit = self.inlier_fraction(r.pose, points_robot);
+            let (mut max_jump_m, mut max_jump_rad) = (o.max_jump_m, o.max_jump_rad);
+            if self.converging && fit < o.full_quality_inlier_fraction {
+                // A start pose given from outside may be off by more than the matcher's basin.
+                let region = (guess, o.init_search_radius_m, o.init_search_range_rad);
+                if let Some((_, f, rs)) = self.search(points_robot, Some(region))
+                    && f > fit
+                {
+                    (r, fit) = (rs, f);
+                }
+                max_jump_m = max_jump_m.max(o.init_search_radius_m + o.search_step_m);
+                max_jump_rad = max_jump_rad.max(o.init_search_range_rad + o.search_step_rad);
+            }
             jump_m = (r.pose.x - guess.x).hypot(r.pose.y - guess.y);
             let jump_rad = wrap(r.pose.yaw - guess.yaw).abs();
             score = r.score;
-            fit = self.inlier_fraction(r.pose, points_robot);
             let c = r.covariance;
             let pos_var = c[(0, 0)] + c[(1, 1)];
             let ok = score >= o.min_score
@@ -637,8 +697,8 @@ impl Localizer {
                 && pos_var <= o.max_position_variance_m2
                 && c[(2, 2)].is_finite()
                 && c[(2, 2)] <= o.max_yaw_variance_rad2
-                && jump_m <= o.max_jump_m
-                && jump_rad <= o.max_jump_rad;
+                && jump_m <= max_jump_m
+                && jump_rad <= max_jump_rad;
             if ok {
                 let q_fit = ((fit - o.min_inlier_fraction)
                     / (o.full_quality_inlier_fraction - o.min_inlier_fraction))
@@ -651,6 +711,7 @@ impl Localizer {
         let (pose, quality) = match good {
             Some((r, q)) => {
                 self.bad_in_row = 0;
+                self.converging = false;
                 self.covariance = r.covariance;
                 (r.pose, q)
             }
