@@ -60,11 +60,18 @@ fn other_room() -> MapImage {
     m
 }
 
-/// Distance along the ray from `o` in direction `a` to the first occupied cell (DDA grid walk).
+/// Distance along the ray from `o` in direction `a` to the first occupied cell (DDA grid walk),
+/// measured to the plane through that cell's centre parallel to the face the ray entered by:
+/// the wall surface runs through the centres of its outermost cells, as in a map the mapper
+/// built from scans (the cell a beam ends in holds the surface). Measuring to the cell face
+/// instead biases the matcher by up to half a cell where only one wall is in range.
 fn ray(m: &MapImage, o: Vector2<f64>, a: f64, max: f64) -> Option<f64> {
     let d = Vector2::new(a.cos(), a.sin());
     let (mut ix, mut iy) = m.world_to_cell_unbounded(o.x, o.y);
-    let (sx, sy) = (if d.x > 0.0 { 1 } else { -1 }, if d.y > 0.0 { 1 } else { -1 });
+    let (sx, sy) = (
+        if d.x > 0.0 { 1 } else { -1 },
+        if d.y > 0.0 { 1 } else { -1 },
+    );
     let edge = |i: i64, s: i64, org: f64| org + (i + if s > 0 { 1 } else { 0 }) as f64 * RES;
     let mut tx = if d.x.abs() < 1e-12 {
         f64::INFINITY
@@ -78,13 +85,13 @@ fn ray(m: &MapImage, o: Vector2<f64>, a: f64, max: f64) -> Option<f64> {
     };
     let (dtx, dty) = (RES / d.x.abs(), RES / d.y.abs());
     loop {
-        let t;
+        let (t, half);
         if tx < ty {
-            t = tx;
+            (t, half) = (tx, 0.5 * dtx);
             tx += dtx;
             ix += sx;
         } else {
-            t = ty;
+            (t, half) = (ty, 0.5 * dty);
             ty += dty;
             iy += sy;
         }
@@ -92,7 +99,7 @@ fn ray(m: &MapImage, o: Vector2<f64>, a: f64, max: f64) -> Option<f64> {
             return None;
         }
         match m.get(ix, iy) {
-            Some(Cell::Occupied) => return Some(t),
+            Some(Cell::Occupied) => return Some(t + half.min(RES)),
             Some(_) => {}
             None => return None,
         }
@@ -151,16 +158,27 @@ fn tracks_a_trajectory() {
         d.y += 0.01 * gauss(&mut rng);
         d.yaw += 0.005 * gauss(&mut rng);
         let hint = propagate(est, d);
-        let out = loc.update(Timestamp(k as u64 * 100_000), &scan(&m, t, &mut rng), Some(hint));
+        let out = loc.update(
+            Timestamp(k as u64 * 100_000),
+            &scan(&m, t, &mut rng),
+            Some(hint),
+        );
         assert_eq!(out.status, LocStatus::Tracking, "step {k}: {out:?}");
         assert!(out.quality > 50, "step {k}: {out:?}");
         assert_eq!(out.reset_counter, 1);
         est = out.pose;
         let (et, er) = err(est, t);
         worst = (worst.0.max(et), worst.1.max(er));
-        assert!(et < 0.05 && er < 1f64.to_radians(), "step {k}: {out:?} vs {t:?}");
+        assert!(
+            et < 0.05 && er < 1f64.to_radians(),
+            "step {k}: {out:?} vs {t:?}"
+        );
     }
-    eprintln!("worst error {:.3} m {:.3} deg", worst.0, worst.1.to_degrees());
+    eprintln!(
+        "worst error {:.3} m {:.3} deg",
+        worst.0,
+        worst.1.to_degrees()
+    );
 }
 
 #[test]
@@ -191,6 +209,12 @@ fn displaced_start_converges() {
 fn global_search_finds_pose() {
     let (m, mut loc) = localizer();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
+    assert!(loc.global_search(&[Vector2::new(1.0, 0.0); 5]).is_none());
+    assert_eq!(
+        loc.reset_counter(),
+        0,
+        "a failed search leaves the localizer alone"
+    );
     for t in [
         Pose2 {
             x: 6.3,
@@ -207,6 +231,10 @@ fn global_search_finds_pose() {
         let pts = scan(&m, t, &mut rng);
         let (p, fit) = loc.global_search(&pts).expect("found");
         let (et, er) = err(p, t);
+        eprintln!(
+            "global search error {et:.3} m {:.2} deg fit {fit:.2}",
+            er.to_degrees()
+        );
         assert!(et < 0.2 && er < 0.05, "{p:?} (fit {fit}) vs {t:?}");
         assert!(fit > 0.8, "{fit}");
         assert_eq!(loc.reset_counter(), before.wrapping_add(1));

@@ -228,7 +228,13 @@ impl DistanceField {
         let mut d: Vec<f32> = map
             .cells
             .iter()
-            .map(|c| if *c == Cell::Occupied { 0.0 } else { f32::INFINITY })
+            .map(|c| {
+                if *c == Cell::Occupied {
+                    0.0
+                } else {
+                    f32::INFINITY
+                }
+            })
             .collect();
         let r = map.resolution as f32;
         let diag = r * std::f32::consts::SQRT_2;
@@ -805,8 +811,9 @@ mod tests {
 
     #[test]
     fn options_parse_and_reject_unknown() {
-        let o: LocalizerOptions = toml::from_str("max_jump_m = 0.8\n[matcher]\niterations_fine = 7")
-            .expect("valid options");
+        let o: LocalizerOptions =
+            toml::from_str("max_jump_m = 0.8\n[matcher]\niterations_fine = 7")
+                .expect("valid options");
         assert_eq!(o.max_jump_m, 0.8);
         assert_eq!(o.matcher.iterations_fine, 7);
         assert_eq!(o.levels, LocalizerOptions::default().levels);
