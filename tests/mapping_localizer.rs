@@ -299,11 +299,36 @@ fn unmapped_wall_degrades_single_bad_scan() {
     // One good scan recovers.
     let good = loc.update(Timestamp(2), &scan(&m, t, &mut rng), Some(t));
     assert_eq!(good.status, LocStatus::Tracking, "{good:?}");
-    // A jump far beyond the hint is rejected too.
-    let hint = Pose2 { x: 6.6, ..t };
-    let jump = loc.update(Timestamp(3), &scan(&m, t, &mut rng), Some(hint));
-    assert!(
-        jump.status == LocStatus::Degraded || (jump.pose.x - hint.x).abs() < 0.5,
-        "{jump:?}"
-    );
+}
+
+#[test]
+fn jump_beyond_limit_keeps_hint() {
+    let m = room();
+    let opts = LocalizerOptions {
+        max_jump_m: 0.1,
+        ..Default::default()
+    };
+    let mut loc = Localizer::from_map(&m, opts).expect("valid map");
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let t = Pose2 {
+        x: 10.0,
+        y: 7.0,
+        yaw: 1.0,
+    };
+    loc.set_pose(t);
+    let first = loc.update(Timestamp(1), &scan(&m, t, &mut rng), Some(t));
+    assert_eq!(first.status, LocStatus::Tracking, "{first:?}");
+    // The hint is 0.25 m off: the scan pulls the match back to the truth, a jump above 0.1 m.
+    let hint = Pose2 { x: 10.25, ..t };
+    let out = loc.update(Timestamp(2), &scan(&m, t, &mut rng), Some(hint));
+    assert_eq!(out.status, LocStatus::Degraded, "{out:?}");
+    assert!(out.jump_m > 0.1, "{out:?}");
+    assert_eq!(out.pose, hint);
+    // With the default limit the same scan is accepted.
+    let mut loose = Localizer::from_map(&m, LocalizerOptions::default()).expect("valid map");
+    loose.set_pose(t);
+    loose.update(Timestamp(1), &scan(&m, t, &mut rng), Some(t));
+    let ok = loose.update(Timestamp(2), &scan(&m, t, &mut rng), Some(hint));
+    assert_eq!(ok.status, LocStatus::Tracking, "{ok:?}");
+    assert!(err(ok.pose, t).0 < 0.05, "{ok:?}");
 }
