@@ -6,6 +6,7 @@
 
 use crate::autopilot::LinkOptions;
 use crate::lidar::LidarOptions;
+use crate::mapping::live::MappingConfig;
 use crate::mission::MissionOptions;
 use crate::navigator::NavigatorOptions;
 use crate::policy::ReactiveBaselineOptions;
@@ -104,6 +105,8 @@ pub struct Config {
     pub mission: MissionOptions,
     /// `[planning]`: the survey map and the mission planner.
     pub planning: PlanningConfig,
+    /// `[mapping]`: mapping mode (the survey map built live in flight).
+    pub mapping: MappingConfig,
 }
 
 /// Parses a command-line point `"X,Y"` (metres), naming what is wrong.
@@ -159,6 +162,7 @@ impl Config {
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         let mut problems = self.mission.problems();
         problems.extend(self.planning.problems());
+        problems.extend(self.mapping.problems());
         if self.lidar.baud == 0 {
             problems.push("lidar.baud must be > 0".into());
         }

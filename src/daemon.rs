@@ -57,6 +57,22 @@ fn log_note(sev: Severity, text: &str) {
     }
 }
 
+/// Mapping mode: writes the map when the core says one is due. A failed write is logged and
+/// retried at the next checkpoint; it never stops the flight.
+fn save_map_if_due(flight: &mut Flight, now: crate::time::Timestamp, config: &Config) {
+    let Some((reason, image)) = flight.poll_map_save(now) else {
+        return;
+    };
+    let path = config.mapping.yaml_path();
+    let result = std::fs::create_dir_all(&config.mapping.maps_dir)
+        .map_err(|e| format!("cannot create {}: {e}", config.mapping.maps_dir.display()))
+        .and_then(|_| crate::mapping::map_file::save_map(&path, &image).map_err(|e| e.to_string()));
+    match result {
+        Ok(()) => info!(path = %path.display(), ?reason, "map saved"),
+        Err(e) => error!("map not saved ({reason:?}): {e}"),
+    }
+}
+
 /// Runs the daemon until the mission ends (or, with no target, until `shutdown`).
 ///
 /// On `shutdown` (SIGTERM) in flight it lands first and returns when the vehicle is down (or
@@ -178,6 +194,7 @@ pub async fn run(
         for (sev, text) in flight.drain_notes() {
             log_note(sev, &text);
         }
+        save_map_if_due(&mut flight, clock.now(), &config);
         if !ready_sent
             && !matches!(
                 flight.phase(),
@@ -198,6 +215,8 @@ pub async fn run(
             break;
         }
     }
+    flight.shutdown_mapping();
+    save_map_if_due(&mut flight, clock.now(), &config);
     let (scans, decisions) = flight.counters();
     info!(scans, decisions, "daemon stopping");
     let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);

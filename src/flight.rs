@@ -6,6 +6,8 @@
 
 use crate::autopilot::{Link, LinkEvent};
 use crate::config::Config;
+use crate::mapping::live::{LiveMapper, SaveReason};
+use crate::mapping::map_file::MapImage;
 use crate::mission::{Mission, Outcome, Phase};
 use crate::msg::{Scan, Severity};
 use crate::navigator::{NavDecision, Navigator, NavigatorError};
@@ -20,6 +22,8 @@ pub struct Flight {
     link: Link,
     mission: Mission,
     nav: Navigator,
+    /// Mapping mode, when enabled.
+    mapper: Option<LiveMapper>,
     scans: u64,
     decisions: u64,
 }
@@ -39,6 +43,10 @@ impl Flight {
             link: Link::new(config.autopilot.link.clone()),
             mission: Mission::new(config.mission.clone(), planner),
             nav: Navigator::new(config.navigator.clone(), policy)?,
+            mapper: config
+                .mapping
+                .enabled
+                .then(|| LiveMapper::new(config.mapping.clone())),
             scans: 0,
             decisions: 0,
         })
@@ -60,6 +68,9 @@ impl Flight {
     /// A new lidar revolution. Returns the navigator's decision when one was made.
     pub fn handle_scan(&mut self, now: Timestamp, scan: &Scan) -> Option<NavDecision> {
         self.scans += 1;
+        if let Some(m) = &mut self.mapper {
+            m.on_scan(now, scan, self.link.vehicle());
+        }
         let d = self
             .mission
             .on_scan(now, scan, &mut self.link, &mut self.nav);
@@ -83,10 +94,32 @@ impl Flight {
 
     fn drain_link_events(&mut self, now: Timestamp) {
         while let Some(ev) = self.link.poll_event() {
+            if let (LinkEvent::ArmedChanged(armed), Some(m)) = (&ev, &mut self.mapper) {
+                m.on_armed(*armed);
+            }
             if let LinkEvent::CommandResult { .. } | LinkEvent::HeartbeatLost = ev {
                 self.mission.on_link_event(now, &ev, &mut self.link);
             }
         }
+    }
+
+    /// Mapping mode: a map due for saving (checkpoint, disarm, shutdown) and why. The caller
+    /// writes it (`map_file::save_map` is atomic).
+    pub fn poll_map_save(&mut self, now: Timestamp) -> Option<(SaveReason, MapImage)> {
+        self.mapper.as_mut()?.poll_save(now)
+    }
+
+    /// Mapping mode: the daemon is stopping; the next [`Flight::poll_map_save`] hands out the
+    /// unsaved map.
+    pub fn shutdown_mapping(&mut self) {
+        if let Some(m) = &mut self.mapper {
+            m.on_shutdown();
+        }
+    }
+
+    /// The live mapper, in mapping mode.
+    pub fn mapper(&self) -> Option<&LiveMapper> {
+        self.mapper.as_ref()
     }
 
     /// Appends the next outgoing MAVLink frame to `out`; false when nothing is queued.

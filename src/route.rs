@@ -57,7 +57,11 @@ impl PlanningConfig {
                 PLANNER_NAMES.join(", ")
             ));
         }
-        if !(self.inflate.vehicle_radius_m >= 0.0 && self.inflate.margin_m >= 0.0) {
+        if self.inflate.vehicle_radius_m.is_nan()
+            || self.inflate.margin_m.is_nan()
+            || self.inflate.vehicle_radius_m < 0.0
+            || self.inflate.margin_m < 0.0
+        {
             p.push("planning.inflate.vehicle_radius_m and margin_m must be >= 0".into());
         }
         p

@@ -9,6 +9,7 @@ pub mod bench;
 pub mod clf;
 pub mod eval;
 pub mod grid;
+pub mod live;
 pub mod localizer;
 pub mod map_file;
 pub mod matcher;

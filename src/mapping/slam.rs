@@ -132,6 +132,21 @@ impl Slam {
         }
     }
 
+    /// A mapper whose frame is an outside one (e.g. the autopilot's local frame): the empty map is
+    /// centred on `first`, and the first scan is placed at `first`.
+    pub fn starting_at(opts: SlamOptions, first: Pose2) -> Self {
+        let mut slam = Slam::new(opts);
+        slam.pyramid = MapPyramid::new(
+            opts.cells,
+            opts.resolution_m,
+            Vector2::new(first.x, first.y),
+            opts.levels,
+            opts.update,
+        );
+        slam.pose = first;
+        slam
+    }
+
     /// The current robot pose estimate.
     pub fn pose(&self) -> Pose2 {
         self.pose

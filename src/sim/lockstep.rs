@@ -13,6 +13,8 @@ use crate::autopilot::wire::{Deframer, encode};
 use crate::config::Config;
 use crate::flight::Flight;
 use crate::lidar::LidarSession;
+use crate::mapping::map_file::MapImage;
+use crate::msg::Pose2;
 use crate::policy::Policy;
 use crate::route::RoutePlanner;
 use crate::time::Timestamp;
@@ -91,6 +93,12 @@ pub struct LockstepRun {
     pub decision_ns: Vec<u64>,
     /// Status lines the daemon core produced, with simulated time.
     pub notes: Vec<(f64, String)>,
+    /// The true vehicle pose in PX4's local frame every 20 ms: (time, pose).
+    pub truth: Vec<(Timestamp, Pose2)>,
+    /// Mapping mode: the map the daemon core built, in PX4's local frame.
+    pub map: Option<MapImage>,
+    /// Mapping mode: the mapper's pose per scan, in PX4's local frame.
+    pub map_trajectory: Vec<(Timestamp, Pose2)>,
 }
 
 /// Flies one mission of `scenario` with seed `seed` and returns the verdict.
@@ -137,6 +145,8 @@ pub fn run_mission(
             .any(|f| pick(f) && f.active(t.as_secs_f64()))
     };
     let mut lidar_silent = false;
+    let mut truth = Vec::new();
+    let mut next_truth = Timestamp::ZERO;
     loop {
         now += opts.io_dt;
         sitl.advance_to(now);
@@ -144,6 +154,18 @@ pub fn run_mission(
         if silent != lidar_silent {
             lidar_silent = silent;
             sitl.lidar_set_silent(silent);
+        }
+        if now >= next_truth {
+            next_truth = now + Duration::from_millis(20);
+            let v = sitl.vehicle();
+            truth.push((
+                now,
+                Pose2 {
+                    x: v.position.x,
+                    y: v.position.y,
+                    yaw: v.yaw,
+                },
+            ));
         }
         let down_lost = active(now, |f| matches!(f, Fault::Px4ToCompanionLost { .. }));
         let up_lost = active(now, |f| matches!(f, Fault::CompanionToPx4Lost { .. }));
@@ -225,5 +247,11 @@ pub fn run_mission(
         track: sitl.track().to_vec(),
         decision_ns,
         notes,
+        truth,
+        map: flight.mapper().map(|m| m.map_image()),
+        map_trajectory: flight
+            .mapper()
+            .map(|m| m.trajectory().to_vec())
+            .unwrap_or_default(),
     }
 }

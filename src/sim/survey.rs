@@ -3,7 +3,99 @@
 //! constructor's output when a mission is flown in the SITL without a mapping flight first.
 
 use super::scenario::Scenario;
+use super::world::World;
 use crate::mapping::map_file::{Cell, MapImage};
+use crate::msg::Pose2;
+use crate::time::Timestamp;
+
+/// How a built map compares with the true world.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Serialize)]
+pub struct MapScore {
+    /// Occupied cells of the map that lie within `tolerance_m` of a true surface.
+    pub precision: f64,
+    /// True surface cells the map observed (known, not unknown) that the map has occupied
+    /// within `tolerance_m`.
+    pub recall: f64,
+    /// Occupied cells in the map.
+    pub occupied_cells: usize,
+    /// Observed true surface cells.
+    pub observed_surface_cells: usize,
+}
+
+/// Scores `map` (in the world frame shifted by `map_origin_in_world`) against `world`.
+///
+/// A true surface cell is a map cell whose centre lies within half a cell diagonal of an
+/// obstacle's surface (the rasterisation of [`survey_map`]); it counts as observed when the map
+/// does not mark it unknown. Tolerance: `tolerance_m` around either side.
+pub fn score_map(
+    world: &World,
+    map: &MapImage,
+    map_origin_in_world: [f64; 2],
+    tolerance_m: f64,
+) -> MapScore {
+    let half_diag = map.resolution * std::f64::consts::FRAC_1_SQRT_2;
+    let (mut occ, mut occ_ok, mut surf, mut surf_ok) = (0usize, 0usize, 0usize, 0usize);
+    let reach = (tolerance_m / map.resolution).ceil() as i64;
+    for iy in 0..map.height as i64 {
+        for ix in 0..map.width as i64 {
+            let (x, y) = map.cell_center(ix, iy);
+            let p = [x + map_origin_in_world[0], y + map_origin_in_world[1]];
+            let cell = map.get(ix, iy);
+            let d = world.clearance(p).0.abs();
+            if cell == Some(Cell::Occupied) {
+                occ += 1;
+                if d <= tolerance_m + half_diag {
+                    occ_ok += 1;
+                }
+            }
+            if d <= half_diag && cell != Some(Cell::Unknown) {
+                surf += 1;
+                let hit = (-reach..=reach).any(|dy| {
+                    (-reach..=reach).any(|dx| map.get(ix + dx, iy + dy) == Some(Cell::Occupied))
+                });
+                if hit {
+                    surf_ok += 1;
+                }
+            }
+        }
+    }
+    let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+    MapScore {
+        precision: ratio(occ_ok, occ),
+        recall: ratio(surf_ok, surf),
+        occupied_cells: occ,
+        observed_surface_cells: surf,
+    }
+}
+
+/// Absolute trajectory error (RMS of position differences, metres) of `estimate` against
+/// `truth` (both in one frame, truth sampled densely and interpolated linearly at each
+/// estimate's time plus `offset_us`), with no alignment: both start in PX4's local frame.
+pub fn ate_rms(
+    truth: &[(Timestamp, Pose2)],
+    estimate: &[(Timestamp, Pose2)],
+    offset_us: i64,
+) -> Option<f64> {
+    if truth.len() < 2 || estimate.is_empty() {
+        return None;
+    }
+    let mut sum = 0.0;
+    let mut n = 0usize;
+    for (t, p) in estimate {
+        let tq = (t.as_micros() as i64 + offset_us).max(0) as u64;
+        let k = truth.partition_point(|(tt, _)| tt.as_micros() <= tq);
+        if k == 0 || k >= truth.len() {
+            continue;
+        }
+        let (t0, a) = truth[k - 1];
+        let (t1, b) = truth[k];
+        let f = (tq - t0.as_micros()) as f64 / (t1.as_micros() - t0.as_micros()).max(1) as f64;
+        let (x, y) = (a.x + (b.x - a.x) * f, a.y + (b.y - a.y) * f);
+        sum += (p.x - x).powi(2) + (p.y - y).powi(2);
+        n += 1;
+    }
+    (n > 0).then(|| (sum / n as f64).sqrt())
+}
 
 /// Rasterises `scenario.survey_world()`: a cell is occupied when an obstacle's surface is within
 /// half a cell diagonal of its centre (so a 1 cm wire still marks its cells), free otherwise.
