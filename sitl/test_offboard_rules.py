@@ -11,15 +11,24 @@ TEMP_REJECTED = mavutil.mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 POSITION_MASK = 2552  # position + yaw, as MAVSDK sends
 
 
-def command(conn, cmd, *params, timeout=3.0):
+def drain(conn):
+    """Reads everything queued, so the socket buffer never overflows and drops an ACK."""
+    while conn.recv_match(blocking=False) is not None:
+        pass
+
+
+def command(conn, cmd, *params, timeout=1.5, attempts=3):
+    """COMMAND_LONG with MAVLink's retry rule: resend with confirmation + 1 when no ACK came."""
     p = list(params) + [0.0] * (7 - len(params))
-    conn.mav.command_long_send(1, 1, cmd, 0, *p)
-    end = time.time() + timeout
-    while time.time() < end:
-        m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
-        if m is not None and m.command == cmd:
-            return m.result
-    raise AssertionError(f"no COMMAND_ACK for {cmd}")
+    drain(conn)
+    for confirmation in range(attempts):
+        conn.mav.command_long_send(1, 1, cmd, confirmation, *p)
+        end = time.time() + timeout
+        while time.time() < end:
+            m = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.2)
+            if m is not None and m.command == cmd:
+                return m.result
+    raise AssertionError(f"no COMMAND_ACK for {cmd} after {attempts} attempts")
 
 
 def setpoint(conn, z_ned):
@@ -54,6 +63,7 @@ def test_offboard_needs_stream_and_loss_lands(sim_factory):
     t0 = time.time()
     while time.time() - t0 < 1.0:
         setpoint(comp, -2.5)
+        drain(comp)
         time.sleep(0.05)
     assert command(comp, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_OFFBOARD, 0) == ACCEPTED
     climbed = False

@@ -6,6 +6,7 @@
 
 use crate::autopilot::LinkOptions;
 use crate::lidar::LidarOptions;
+use crate::localization::LocalizationConfig;
 use crate::mapping::live::MappingConfig;
 use crate::mission::MissionOptions;
 use crate::navigator::NavigatorOptions;
@@ -107,6 +108,8 @@ pub struct Config {
     pub planning: PlanningConfig,
     /// `[mapping]`: mapping mode (the survey map built live in flight).
     pub mapping: MappingConfig,
+    /// `[localization]`: localization mode in the survey map (`planning.map`).
+    pub localization: LocalizationConfig,
 }
 
 /// Parses a command-line point `"X,Y"` (metres), naming what is wrong.
@@ -163,6 +166,7 @@ impl Config {
         let mut problems = self.mission.problems();
         problems.extend(self.planning.problems());
         problems.extend(self.mapping.problems());
+        problems.extend(self.localization.problems());
         if self.lidar.baud == 0 {
             problems.push("lidar.baud must be > 0".into());
         }

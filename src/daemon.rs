@@ -34,6 +34,12 @@ pub enum DaemonError {
     /// The survey map could not be loaded: relaxd refuses to fly on a map it cannot read.
     #[error(transparent)]
     Route(#[from] crate::route::RouteError),
+    /// Localization mode needs a map.
+    #[error("localization.enabled needs planning.map (or --map): the survey map to localize in")]
+    NoLocalizationMap,
+    /// The saved map cannot be localized in.
+    #[error("localization map: {0}")]
+    Localizer(String),
     /// The navigator options are invalid.
     #[error("navigator: {0}")]
     Navigator(#[from] crate::navigator::NavigatorError),
@@ -117,6 +123,23 @@ pub async fn run(
 
     let policy = Flight::policy_from_config(&config);
     let mut flight = Flight::new(&config, policy, planner)?;
+    if config.localization.enabled {
+        let path = config
+            .planning
+            .map
+            .clone()
+            .ok_or(DaemonError::NoLocalizationMap)?;
+        let image = crate::mapping::map_file::load_map(&path)
+            .map_err(|e| DaemonError::Route(crate::route::RouteError::Map(e)))?;
+        let loc = crate::localization::LiveLocalizer::new(
+            &image,
+            config.localization.clone(),
+            config.planning.map_origin_in_local_m,
+        )
+        .map_err(|e| DaemonError::Localizer(e.to_string()))?;
+        info!(map = %path.display(), "localization mode: ODOMETRY to PX4");
+        flight = flight.with_localizer(loc);
+    }
     let mut buf = vec![0u8; 2048];
     let mut out = Vec::with_capacity(2048);
     let mut ready_sent = false;

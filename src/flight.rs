@@ -6,7 +6,9 @@
 
 use crate::autopilot::{Link, LinkEvent};
 use crate::config::Config;
+use crate::localization::LiveLocalizer;
 use crate::mapping::live::{LiveMapper, SaveReason};
+use crate::mapping::localizer::LocStatus;
 use crate::mapping::map_file::MapImage;
 use crate::mission::{Mission, Outcome, Phase};
 use crate::msg::{Scan, Severity};
@@ -24,6 +26,10 @@ pub struct Flight {
     nav: Navigator,
     /// Mapping mode, when enabled.
     mapper: Option<LiveMapper>,
+    /// Localization mode, when enabled.
+    localizer: Option<LiveLocalizer>,
+    /// Status lines of the core itself (localization), merged with the mission's.
+    notes: Vec<(Severity, String)>,
     scans: u64,
     decisions: u64,
 }
@@ -47,9 +53,22 @@ impl Flight {
                 .mapping
                 .enabled
                 .then(|| LiveMapper::new(config.mapping.clone())),
+            localizer: None,
+            notes: Vec::new(),
             scans: 0,
             decisions: 0,
         })
+    }
+
+    /// Localization mode: match every scan in the saved map and send ODOMETRY to PX4.
+    pub fn with_localizer(mut self, localizer: LiveLocalizer) -> Self {
+        self.localizer = Some(localizer);
+        self
+    }
+
+    /// The live localizer, in localization mode (its `status()` is the failsafe hook).
+    pub fn localizer(&self) -> Option<&LiveLocalizer> {
+        self.localizer.as_ref()
     }
 
     /// The policy the configuration names.
@@ -71,6 +90,18 @@ impl Flight {
         if let Some(m) = &mut self.mapper {
             m.on_scan(now, scan, self.link.vehicle());
         }
+        if let Some(l) = &mut self.localizer {
+            let (_, note) = l.on_scan(scan, self.link.vehicle());
+            if let Some(text) = note {
+                let sev = match l.status() {
+                    Some(LocStatus::Diverged) => Severity::Critical,
+                    Some(LocStatus::Degraded) => Severity::Warning,
+                    _ => Severity::Info,
+                };
+                self.link.status_text(sev, &text);
+                self.notes.push((sev, text));
+            }
+        }
         let d = self
             .mission
             .on_scan(now, scan, &mut self.link, &mut self.nav);
@@ -85,6 +116,11 @@ impl Flight {
         self.link.handle_timeout(now);
         self.drain_link_events(now);
         self.mission.tick(now, &mut self.link);
+        if let Some(l) = &mut self.localizer
+            && let Some(odo) = l.poll_odometry(now, self.link.vehicle())
+        {
+            self.link.odometry(now, &odo);
+        }
     }
 
     /// Ends the mission safely from outside (SIGTERM): lands if flying.
@@ -129,12 +165,21 @@ impl Flight {
 
     /// The next time [`Flight::handle_timeout`] must be called.
     pub fn poll_timeout(&self, now: Timestamp) -> Option<Timestamp> {
-        earliest(self.link.poll_timeout(), self.mission.poll_timeout(now))
+        let odometry = self
+            .localizer
+            .as_ref()
+            .map(|_| now + std::time::Duration::from_millis(10));
+        earliest(
+            earliest(self.link.poll_timeout(), self.mission.poll_timeout(now)),
+            odometry,
+        )
     }
 
     /// Status lines (phase changes, failsafes) since the last call, for the log.
     pub fn drain_notes(&mut self) -> Vec<(Severity, String)> {
-        self.mission.drain_notes()
+        let mut notes = std::mem::take(&mut self.notes);
+        notes.extend(self.mission.drain_notes());
+        notes
     }
 
     /// The mission phase.

@@ -17,6 +17,7 @@
 //! - [`mission`]: the mission executive (preflight, arm, offboard, climb, cruise, land, failsafes).
 //! - [`flight`]: the daemon's whole pure core (lidar session + autopilot link + mission), the one
 //!   thing the tokio daemon and the lockstep simulator both drive.
+//! - [`localization`]: localization mode: the pose in the saved map, ODOMETRY to PX4.
 //! - [`mapping`], [`planning`]: occupancy grids and map files; mission planners.
 //! - [`sim`]: the software-in-the-loop stand-in for PX4, the RPLiDAR and the world.
 //! - [`config`]: the daemon's TOML configuration.
@@ -34,6 +35,7 @@ pub mod daemon;
 pub mod flight;
 pub mod frames;
 pub mod lidar;
+pub mod localization;
 pub mod mapping;
 pub mod mission;
 pub mod msg;

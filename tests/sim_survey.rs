@@ -50,3 +50,46 @@ fn arena_survey_builds_an_accurate_map() {
     assert!(score.precision > 0.5, "{score:?}");
     assert!(score.recall > 0.6, "{score:?}");
 }
+
+#[test]
+fn arena_localization_in_the_survey_map_tracks_truth() {
+    let mut sc = Scenario::builtin("arena").unwrap();
+    sc.time_limit_s = 240.0;
+    sc.target.x = 0.0;
+    sc.target.y = -14.0;
+    let mut cfg = Config::default();
+    cfg.localization.enabled = true;
+    cfg.planning.map_origin_in_local_m = [-sc.start.x, -sc.start.y];
+    cfg.mission.waypoints_m = vec![[14.0, -14.0], [14.0, 14.0], [-14.0, 14.0], [-14.0, -14.0]];
+    let opts = LockstepOptions {
+        localization_map: Some(relax::sim::survey::survey_map(&sc, 0.05)),
+        ..Default::default()
+    };
+    let policy = Flight::policy_from_config(&cfg);
+    let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
+    assert!(run.report.landed, "{}", run.report.summary());
+    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    assert!(!notes.iter().any(|n| n.contains("refused")), "{notes:?}");
+    // Only scans in the air (after the climb, before the landing): on the ground the scan plane
+    // grazes the ground.
+    let airborne: Vec<_> = run
+        .loc_trajectory
+        .iter()
+        .filter(|(t, _)| t.as_secs_f64() > 10.0 && t.as_secs_f64() < run.report.time_s - 15.0)
+        .copied()
+        .collect();
+    let ate = ate_rms(&run.truth, &airborne, 91_000).expect("overlap");
+    println!(
+        "arena localization: {} scans matched in the air, ATE RMS {:.3} m; notes: {:?}",
+        airborne.len(),
+        ate,
+        notes
+            .iter()
+            .filter(|n| n.contains("localization"))
+            .collect::<Vec<_>>()
+    );
+    assert!(airborne.len() > 300);
+    // Today's figure: 0.14 m (the matcher pulls points into wall cells at 0.05 m cells; see the
+    // localizer's notes). Regression bound:
+    assert!(ate < 0.2, "ATE {ate:.3} m");
+}

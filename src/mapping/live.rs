@@ -11,7 +11,8 @@
 use super::map_file::MapImage;
 use super::slam::{Slam, SlamOptions};
 use crate::msg::{Pose2, Scan, VehicleState};
-use crate::perception::{LevelOptions, LevelSample, ScanMotion, level_into};
+use crate::perception::level::horizontal_points;
+use crate::perception::{LevelOptions, LevelSample};
 use crate::time::Timestamp;
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
@@ -132,13 +133,7 @@ impl LiveMapper {
         if v.position.z < self.cfg.min_height_m {
             return None;
         }
-        let motion = ScanMotion::from_state(scan, v);
-        level_into(&scan.samples, &motion, &self.level, &mut self.buf);
-        self.points.clear();
-        self.points.extend(self.buf.iter().map(|s| {
-            let (sn, cs) = (s.bearing_rad as f64).sin_cos();
-            Vector2::new(s.range_m as f64 * cs, s.range_m as f64 * sn)
-        }));
+        horizontal_points(scan, v, &self.level, &mut self.buf, &mut self.points);
         let odom = Pose2 {
             x: v.position.x,
             y: v.position.y,

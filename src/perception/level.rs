@@ -114,6 +114,29 @@ impl ScanMotion {
     }
 }
 
+/// A scan levelled with the vehicle's attitude and deskewed with its yaw rate, as horizontal
+/// points in the heading frame (x forward, y left, metres): what the mapper and the localizer
+/// match. `buf` is scratch space reused between calls.
+pub fn horizontal_points(
+    scan: &Scan,
+    state: &VehicleState,
+    opts: &LevelOptions,
+    buf: &mut Vec<LevelSample>,
+    out: &mut Vec<nalgebra::Vector2<f64>>,
+) {
+    level_into(
+        &scan.samples,
+        &ScanMotion::from_state(scan, state),
+        opts,
+        buf,
+    );
+    out.clear();
+    out.extend(buf.iter().map(|s| {
+        let (sn, cs) = (s.bearing_rad as f64).sin_cos();
+        nalgebra::Vector2::new(s.range_m as f64 * cs, s.range_m as f64 * sn)
+    }));
+}
+
 /// One return after levelling.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct LevelSample {

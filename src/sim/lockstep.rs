@@ -69,6 +69,9 @@ pub struct LockstepOptions {
     pub time_decisions: bool,
     /// Faults to inject.
     pub faults: Vec<Fault>,
+    /// Localization mode: the saved map to localize in (its origin at
+    /// `config.planning.map_origin_in_local_m`), with `config.localization`.
+    pub localization_map: Option<MapImage>,
 }
 
 impl Default for LockstepOptions {
@@ -78,6 +81,7 @@ impl Default for LockstepOptions {
             landing_grace: Duration::from_secs(30),
             time_decisions: false,
             faults: Vec::new(),
+            localization_map: None,
         }
     }
 }
@@ -99,6 +103,8 @@ pub struct LockstepRun {
     pub map: Option<MapImage>,
     /// Mapping mode: the mapper's pose per scan, in PX4's local frame.
     pub map_trajectory: Vec<(Timestamp, Pose2)>,
+    /// Localization mode: the matched pose per scan, in the map frame.
+    pub loc_trajectory: Vec<(Timestamp, Pose2)>,
 }
 
 /// Flies one mission of `scenario` with seed `seed` and returns the verdict.
@@ -117,16 +123,26 @@ pub fn run_mission(
     config.mission.target_m = Some(sitl.target_local());
     config.mission.altitude_m = sitl.scenario().altitude;
     config.mission.time_limit_s = sitl.scenario().time_limit_s;
+    let mut notes: Vec<(f64, String)> = Vec::new();
     let deadline =
         Timestamp::from_secs_f64(sitl.scenario().time_limit_s + 30.0) + opts.landing_grace;
     let mut flight = Flight::new(&config, policy, planner)
         .expect("navigator options are validated with the config");
+    if let Some(map) = &opts.localization_map {
+        match crate::localization::LiveLocalizer::new(
+            map,
+            config.localization.clone(),
+            config.planning.map_origin_in_local_m,
+        ) {
+            Ok(loc) => flight = flight.with_localizer(loc),
+            Err(e) => notes.push((0.0, format!("localization map refused: {e}"))),
+        }
+    }
     let mut lidar = LidarSession::new(config.lidar.clone());
     let mut to_daemon = Deframer::default();
     let mut to_px4 = Deframer::default();
     let mut bytes = Vec::with_capacity(512);
     let mut decision_ns = Vec::new();
-    let mut notes = Vec::new();
     let px4_header = |seq: u8| MavHeader {
         system_id: 1,
         component_id: 1,
@@ -252,6 +268,10 @@ pub fn run_mission(
         map_trajectory: flight
             .mapper()
             .map(|m| m.trajectory().to_vec())
+            .unwrap_or_default(),
+        loc_trajectory: flight
+            .localizer()
+            .map(|l| l.trajectory().to_vec())
             .unwrap_or_default(),
     }
 }

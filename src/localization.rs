@@ -1,0 +1,160 @@
+//! Localization mode: the drone's pose in the saved survey map from each scan, sent to PX4 as
+//! ODOMETRY (external vision) at a fixed rate. Pure: the daemon loads the map; this decides
+//! what to send and when.
+//!
+//! Between scans (5.5 per second on the A1) the last matched pose is propagated with the
+//! autopilot's own motion since that scan (`localizer::propagate`), so PX4 gets a smooth stream
+//! at `rate_hz`. Each scan's match is checked (score, fit, covariance, jump, see
+//! [`crate::mapping::localizer`]); a status change is reported as a STATUSTEXT, and
+//! [`LiveLocalizer::status`] is the hook a failsafe can read.
+
+use crate::autopilot::OdometryInput;
+use crate::mapping::localizer::{
+    LocStatus, Localization, Localizer, LocalizerError, LocalizerOptions, propagate, relative,
+};
+use crate::mapping::map_file::MapImage;
+use crate::msg::{Pose2, Scan, VehicleState};
+use crate::perception::LevelOptions;
+use crate::perception::level::horizontal_points;
+use crate::time::Timestamp;
+use nalgebra::{Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+use std::time::Duration;
+
+/// The `[localization]` section of the daemon config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LocalizationConfig {
+    /// Localize in the survey map (`planning.map`) and send ODOMETRY to PX4.
+    pub enabled: bool,
+    /// ODOMETRY rate, Hz (PX4 wants 30-50).
+    pub rate_hz: f64,
+    /// The localizer (matching, divergence rules, global search).
+    pub localizer: LocalizerOptions,
+}
+
+impl Default for LocalizationConfig {
+    fn default() -> Self {
+        LocalizationConfig {
+            enabled: false,
+            rate_hz: 30.0,
+            localizer: LocalizerOptions::default(),
+        }
+    }
+}
+
+impl LocalizationConfig {
+    /// Problems with the values, each naming its key.
+    pub fn problems(&self) -> Vec<String> {
+        let mut p = Vec::new();
+        if !(1.0..=100.0).contains(&self.rate_hz) {
+            p.push("localization.rate_hz must be within 1..=100".into());
+        }
+        p
+    }
+}
+
+/// The localizer in flight. See the module doc.
+pub struct LiveLocalizer {
+    loc: Localizer,
+    cfg: LocalizationConfig,
+    map_origin_in_local: [f64; 2],
+    level: LevelOptions,
+    buf: Vec<crate::perception::LevelSample>,
+    points: Vec<Vector2<f64>>,
+    /// The last match and the autopilot's pose (map frame) at that scan.
+    last: Option<(Localization, Pose2)>,
+    next_send: Timestamp,
+    status: Option<LocStatus>,
+    trajectory: Vec<(Timestamp, Pose2)>,
+}
+
+impl LiveLocalizer {
+    /// A localizer in `map`, whose origin is at `map_origin_in_local` in PX4's local frame.
+    pub fn new(
+        map: &MapImage,
+        cfg: LocalizationConfig,
+        map_origin_in_local: [f64; 2],
+    ) -> Result<Self, LocalizerError> {
+        Ok(LiveLocalizer {
+            loc: Localizer::from_map(map, cfg.localizer)?,
+            cfg,
+            map_origin_in_local,
+            level: LevelOptions::default(),
+            buf: Vec::with_capacity(1024),
+            points: Vec::with_capacity(1024),
+            last: None,
+            next_send: Timestamp::ZERO,
+            status: None,
+            trajectory: Vec::new(),
+        })
+    }
+
+    fn autopilot_pose_in_map(&self, v: &VehicleState) -> Pose2 {
+        Pose2 {
+            x: v.position.x - self.map_origin_in_local[0],
+            y: v.position.y - self.map_origin_in_local[1],
+            yaw: v.yaw,
+        }
+    }
+
+    /// Matches one scan. The first one starts at the autopilot's pose (the takeoff point).
+    /// Returns the match and, when the status changed, a line for the ground station.
+    pub fn on_scan(&mut self, scan: &Scan, v: &VehicleState) -> (Localization, Option<String>) {
+        let ap = self.autopilot_pose_in_map(v);
+        if self.last.is_none() && self.loc.pose().is_none() {
+            self.loc.set_pose(ap);
+        }
+        let hint = self
+            .last
+            .as_ref()
+            .map(|(l, ap_then)| propagate(l.pose, relative(*ap_then, ap)));
+        horizontal_points(scan, v, &self.level, &mut self.buf, &mut self.points);
+        let l = self.loc.update(scan.stamp, &self.points, hint);
+        let changed = self.status != Some(l.status);
+        self.status = Some(l.status);
+        self.trajectory.push((scan.stamp, l.pose));
+        self.last = Some((l.clone(), ap));
+        let note =
+            changed.then(|| format!("relax: localization {:?} (quality {})", l.status, l.quality));
+        (l, note)
+    }
+
+    /// The ODOMETRY to send now, if one is due: the last match moved by the autopilot's motion
+    /// since that scan, in PX4's local frame.
+    pub fn poll_odometry(&mut self, now: Timestamp, v: &VehicleState) -> Option<OdometryInput> {
+        if now < self.next_send {
+            return None;
+        }
+        let (l, ap_then) = self.last.as_ref()?;
+        self.next_send = now + Duration::from_secs_f64(1.0 / self.cfg.rate_hz);
+        let p = propagate(l.pose, relative(*ap_then, self.autopilot_pose_in_map(v)));
+        let o = self.map_origin_in_local;
+        Some(OdometryInput {
+            position: Vector3::new(p.x + o[0], p.y + o[1], v.position.z),
+            roll: v.roll,
+            pitch: v.pitch,
+            yaw: p.yaw,
+            var_xy_m2: (l.covariance[0][0].max(l.covariance[1][1])) as f32,
+            var_z_m2: f32::NAN,
+            var_yaw_rad2: l.covariance[2][2] as f32,
+            reset_counter: l.reset_counter,
+            quality: if l.status == LocStatus::Diverged {
+                -1
+            } else {
+                l.quality.min(100) as i8
+            },
+            local_frd: false,
+        })
+    }
+
+    /// The latest status: the hook for failsafes (None before the first scan).
+    pub fn status(&self) -> Option<LocStatus> {
+        self.status
+    }
+
+    /// Matched poses per scan, in the map frame.
+    pub fn trajectory(&self) -> &[(Timestamp, Pose2)] {
+        &self.trajectory
+    }
+}
