@@ -114,7 +114,7 @@ impl LiveLocalizer {
         let changed = self.status != Some(l.status);
         self.status = Some(l.status);
         self.trajectory.push((scan.stamp, l.pose));
-        self.last = Some((l.clone(), ap));
+        self.last = Some((l, ap));
         let note =
             changed.then(|| format!("relax: localization {:?} (quality {})", l.status, l.quality));
         (l, note)
