@@ -147,7 +147,8 @@ struct MapArgs {
 #[derive(Subcommand, Debug)]
 enum BenchCmd {
     /// The mission planners on generated maps (1000 x 1000 cells: rectangles at ~24% and ~41%,
-    /// a maze) and the shared benchmark maps, beside OMPL's published native timings.
+    /// a maze), the shared benchmark maps and the farm's survey map, beside OMPL's published
+    /// native timings.
     Plan {
         /// Runs per sampling planner (median reported).
         #[arg(long, default_value_t = 20)]
@@ -737,6 +738,16 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             } else {
                 eprintln!("note: {} not found; shared maps skipped", shared.display());
             }
+            // The farm's survey map (fences, house, trees; 0.1 m cells), house to tower.
+            let farm = Scenario::builtin("farm")?;
+            extra.push(relax::planning::bench::BenchMap {
+                name: "farm".into(),
+                grid: relax::planning::OccGrid::try_from_map(&relax::sim::survey::survey_map(
+                    &farm, 0.1,
+                ))?,
+                start: [farm.start.x, farm.start.y],
+                goal: [farm.target.x, farm.target.y],
+            });
             let opts = BenchOptions {
                 maps: kinds,
                 extra_maps: extra,
