@@ -101,6 +101,18 @@ impl Flight {
                 self.link.status_text(sev, &text);
                 self.notes.push((sev, text));
             }
+            // The failsafe on the hook: without a position source the only safe thing is down.
+            if l.status() == Some(LocStatus::Diverged)
+                && l.land_on_divergence()
+                && self.mission.flying()
+            {
+                self.mission.land(
+                    now,
+                    &mut self.link,
+                    Outcome::Aborted("localization diverged".into()),
+                    "localization diverged: landing",
+                );
+            }
         }
         let d = self
             .mission

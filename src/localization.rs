@@ -29,6 +29,8 @@ pub struct LocalizationConfig {
     pub enabled: bool,
     /// ODOMETRY rate, Hz (PX4 wants 30-50).
     pub rate_hz: f64,
+    /// Land when the localization diverges in flight (the position source is gone).
+    pub land_on_divergence: bool,
     /// The localizer (matching, divergence rules, global search).
     pub localizer: LocalizerOptions,
 }
@@ -38,6 +40,7 @@ impl Default for LocalizationConfig {
         LocalizationConfig {
             enabled: false,
             rate_hz: 30.0,
+            land_on_divergence: true,
             localizer: LocalizerOptions::default(),
         }
     }
@@ -146,6 +149,11 @@ impl LiveLocalizer {
             },
             local_frd: false,
         })
+    }
+
+    /// Whether a divergence should land the vehicle.
+    pub fn land_on_divergence(&self) -> bool {
+        self.cfg.land_on_divergence
     }
 
     /// The latest status: the hook for failsafes (None before the first scan).

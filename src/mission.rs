@@ -370,6 +370,11 @@ impl Mission {
         at.is_some_and(|t| now.secs_since(t) <= limit_s)
     }
 
+    /// Whether relax is flying the vehicle (climb, cruise or hold).
+    pub fn flying(&self) -> bool {
+        self.in_offboard_phase()
+    }
+
     fn in_offboard_phase(&self) -> bool {
         matches!(
             self.phase,

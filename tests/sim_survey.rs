@@ -93,3 +93,32 @@ fn arena_localization_in_the_survey_map_tracks_truth() {
     // localizer's notes). Regression bound:
     assert!(ate < 0.2, "ATE {ate:.3} m");
 }
+
+#[test]
+fn localization_divergence_in_flight_lands() {
+    // GIVEN localization in the wrong map: the arena's walls while flying the empty field
+    let arena = Scenario::builtin("arena").unwrap();
+    let sc = Scenario::builtin("empty").unwrap();
+    let mut cfg = Config::default();
+    cfg.localization.enabled = true;
+    let opts = LockstepOptions {
+        localization_map: Some(relax::sim::survey::survey_map(&arena, 0.05)),
+        ..Default::default()
+    };
+    let policy = Flight::policy_from_config(&cfg);
+    let run = run_mission(sc, 1, cfg, policy, None, &opts);
+    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    // THEN the divergence is reported and the vehicle lands, short of the target
+    assert!(
+        notes.iter().any(|n| n.contains("localization Diverged")),
+        "{notes:?}"
+    );
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("localization diverged: landing")),
+        "{notes:?}"
+    );
+    assert!(run.report.landed, "{notes:?}");
+    assert!(run.report.collisions.is_empty());
+}
