@@ -10,8 +10,16 @@ if ! command -v "$PY" >/dev/null; then
 fi
 if [ ! -x .venv/bin/python ]; then
   if ! "$PY" -m venv .venv 2>/dev/null; then
-    echo "setup-venv: '$PY -m venv' failed; on Debian install python3-venv (apt-get install -y python3-venv)" >&2
-    exit 1
+    rm -rf .venv
+    # Debian splits venv out of python3; install it when we may (root, apt available).
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+      echo "setup-venv: installing python3-venv" >&2
+      apt-get update -qq && apt-get install -y -qq python3-venv >/dev/null
+    fi
+    if ! "$PY" -m venv .venv; then
+      echo "setup-venv: '$PY -m venv' failed; on Debian install python3-venv (apt-get install -y python3-venv)" >&2
+      exit 1
+    fi
   fi
 fi
 stamp=.venv/.requirements.sha
