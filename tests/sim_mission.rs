@@ -28,6 +28,13 @@ fn fly(sc: &Scenario, seed: u64, plan: bool, faults: Vec<Fault>) -> LockstepRun 
     run_mission(sc.clone(), seed, cfg, policy, planner, &opts)
 }
 
+/// The empty field, seed 1, planned, with one fault; the run and its status lines.
+fn empty_with_fault(fault: Fault) -> (LockstepRun, String) {
+    let run = fly(&Scenario::builtin("empty").unwrap(), 1, true, vec![fault]);
+    let text = notes(&run);
+    (run, text)
+}
+
 fn notes(run: &LockstepRun) -> String {
     run.notes
         .iter()
@@ -87,17 +94,10 @@ fn no_path_means_no_takeoff() {
 
 #[test]
 fn lidar_loss_in_flight_holds_then_lands() {
-    let sc = Scenario::builtin("empty").unwrap();
-    let run = fly(
-        &sc,
-        1,
-        true,
-        vec![Fault::LidarSilent {
-            from_s: 20.0,
-            until_s: 1e9,
-        }],
-    );
-    let text = notes(&run);
+    let (run, text) = empty_with_fault(Fault::LidarSilent {
+        from_s: 20.0,
+        until_s: 1e9,
+    });
     assert!(text.contains("holding (lidar stale)"), "{text}");
     assert!(text.contains("lidar lost: landing"), "{text}");
     assert!(run.report.collisions.is_empty());
@@ -107,17 +107,10 @@ fn lidar_loss_in_flight_holds_then_lands() {
 
 #[test]
 fn short_lidar_glitch_is_ridden_out() {
-    let sc = Scenario::builtin("empty").unwrap();
-    let run = fly(
-        &sc,
-        1,
-        true,
-        vec![Fault::LidarSilent {
-            from_s: 20.0,
-            until_s: 21.5,
-        }],
-    );
-    let text = notes(&run);
+    let (run, text) = empty_with_fault(Fault::LidarSilent {
+        from_s: 20.0,
+        until_s: 21.5,
+    });
     assert!(text.contains("holding (lidar stale)"), "{text}");
     assert!(text.contains("lidar back"), "{text}");
     assert_eq!(run.report.outcome, SimOutcome::Reached, "{text}");
@@ -126,17 +119,10 @@ fn short_lidar_glitch_is_ridden_out() {
 
 #[test]
 fn telemetry_loss_stops_the_stream_and_px4_lands() {
-    let sc = Scenario::builtin("empty").unwrap();
-    let run = fly(
-        &sc,
-        1,
-        true,
-        vec![Fault::Px4ToCompanionLost {
-            from_s: 20.0,
-            until_s: 1e9,
-        }],
-    );
-    let text = notes(&run);
+    let (run, text) = empty_with_fault(Fault::Px4ToCompanionLost {
+        from_s: 20.0,
+        until_s: 1e9,
+    });
     assert!(text.contains("autopilot link lost"), "{text}");
     assert!(run.report.collisions.is_empty());
     assert!(run.report.landed, "PX4's failsafe should land:\n{text}");
@@ -144,17 +130,10 @@ fn telemetry_loss_stops_the_stream_and_px4_lands() {
 
 #[test]
 fn uplink_loss_triggers_px4_failsafe_and_relax_hands_back() {
-    let sc = Scenario::builtin("empty").unwrap();
-    let run = fly(
-        &sc,
-        1,
-        true,
-        vec![Fault::CompanionToPx4Lost {
-            from_s: 20.0,
-            until_s: 1e9,
-        }],
-    );
-    let text = notes(&run);
+    let (run, text) = empty_with_fault(Fault::CompanionToPx4Lost {
+        from_s: 20.0,
+        until_s: 1e9,
+    });
     assert!(text.contains("left Offboard"), "{text}");
     assert!(run.report.collisions.is_empty());
     assert!(run.report.landed, "{text}");
