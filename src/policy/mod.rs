@@ -9,10 +9,12 @@
 pub mod action;
 pub mod baseline;
 pub mod observation;
+pub mod qnet;
 
 pub use action::{ACTIONS, Action};
 pub use baseline::{ReactiveBaseline, ReactiveBaselineOptions, ScriptedPolicy};
 pub use observation::{OBS_LEN, Observation};
+pub use qnet::{DenseLayer, QNetError, QNetwork};
 
 /// Version of the observation/action layout: observation `[x_d, y_d, z_d, d_0..d_7]` in the map
 /// frame (metres), sectors and actions as in [`crate::perception::sectors`] and [`Action`].
@@ -27,6 +29,15 @@ pub trait Policy: Send {
     fn name(&self) -> &str;
     /// Chooses a move for this observation.
     fn act(&mut self, obs: &Observation) -> Action;
+    /// A score per action, higher is better (Q-values for a learned policy), for the
+    /// navigator's safety shield to pick the best action it allows. The default scores
+    /// [`Policy::act`]'s choice 1 and every other action 0. Called instead of `act`, never both
+    /// in one step.
+    fn preferences(&mut self, obs: &Observation) -> [f32; ACTIONS] {
+        let mut p = [0.0; ACTIONS];
+        p[self.act(obs).index()] = 1.0;
+        p
+    }
     /// Forgets any per-episode state. The default does nothing.
     fn reset(&mut self) {}
 }
