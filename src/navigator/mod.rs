@@ -11,7 +11,10 @@
 //! 2. Eq. 3 min-pooling into eight map-frame sectors ([`crate::perception::sectors`]).
 //! 3. The paper's Algorithm 2 noise filter, then the `trust_raw_below_m` guard (below).
 //! 4. The observation `[target - position, d_0..d_7]` goes to the [`Policy`].
-//! 5. The action becomes a position setpoint: `position + step_m · delta` horizontally, at the
+//! 5. With the safety shield on (`shield_m > 0`), the policy ranks all eight moves
+//!    ([`Policy::preferences`]); moves into sectors closer than `shield_m` are excluded and the
+//!    best remaining one is flown; if none remains, the setpoint holds position.
+//! 6. The action becomes a position setpoint: `position + step_m · delta` horizontally, at the
 //!    target's altitude, yaw held at the current yaw.
 //!
 //! # Choices *(ours)*
@@ -43,7 +46,7 @@ use crate::perception::{
     LevelOptions, LevelSample, LevelStats, NoiseFilter, PerceptionError, SECTORS, ScanMotion,
     level_into, min_pool, sector_of,
 };
-use crate::policy::{Action, Observation, Policy};
+use crate::policy::{ACTIONS, Action, Observation, Policy};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
@@ -92,6 +95,12 @@ pub struct NavigatorOptions {
     /// After the filter, raw sector distances below this are trusted (see the module doc),
     /// metres, `>= 0`; 0 disables. Default 1.5 (the filter's own jump threshold).
     pub trust_raw_below_m: f64,
+    /// Safety shield: a move into a sector whose distance (the smaller of raw and filtered) is
+    /// below this is excluded, and the policy's best remaining move is flown; when every move
+    /// is excluded the vehicle holds position. Metres, `>= 0`; 0 turns the shield off.
+    /// Default 1.0: one axis step, four times the airframe radius (the paper's Fig. 3 "choose
+    /// or exclude an action based on the distance").
+    pub shield_m: f64,
     /// Deskew bearings by the yaw rate over the revolution. Default `true`.
     pub deskew: bool,
     /// Drop returns that are the ground seen by a tilted scan plane. Default `true`.
@@ -115,6 +124,7 @@ impl Default for NavigatorOptions {
             arrive_margin_m: 0.5,
             noise_filter: true,
             trust_raw_below_m: 1.5,
+            shield_m: 1.0,
             deskew: true,
             ground_reject: level.ground_reject,
             ground_min_depression_deg: level.ground_min_depression_deg,
@@ -168,6 +178,8 @@ impl NavigatorOptions {
         check("arrive_margin_m", m, m >= 0.0, "must be >= 0")?;
         let t = self.trust_raw_below_m;
         check("trust_raw_below_m", t, t >= 0.0, "must be >= 0")?;
+        let sh = self.shield_m;
+        check("shield_m", sh, sh >= 0.0 && sh < det, "must be in [0, det_range_m)")?;
         self.level_options().validate()?;
         Ok(())
     }
@@ -181,8 +193,11 @@ pub struct NavDecision {
     pub observation: Observation,
     /// The sectors straight from min-pooling, before the filter.
     pub raw_sectors: [f32; SECTORS],
-    /// The policy's action.
+    /// The action flown: the policy's, or the shield's replacement; when the shield holds, the
+    /// policy's first choice (not flown).
     pub action: Action,
+    /// What the safety shield did.
+    pub shield: ShieldVerdict,
     /// The position setpoint to send (always [`Setpoint::Position`]).
     pub setpoint: Setpoint,
     /// Horizontal distance from the vehicle to the target, metres.
@@ -193,6 +208,60 @@ pub struct NavDecision {
     pub final_approach: bool,
     /// What levelling kept and dropped.
     pub level_stats: LevelStats,
+}
+
+/// What the safety shield did to the policy's choice.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum ShieldVerdict {
+    /// The shield is off (`shield_m = 0`), or the step was the final approach.
+    Off,
+    /// The policy's first choice was allowed.
+    Passed,
+    /// The first choice was excluded; the best allowed action was flown instead.
+    Replaced,
+    /// Every move was excluded: the setpoint holds the current position.
+    Held,
+}
+
+/// The perceived part of a step: what the policy is asked about.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct Percept {
+    /// Direction to the target and the filtered sectors.
+    pub observation: Observation,
+    /// The sectors straight from min-pooling, before the filter.
+    pub raw_sectors: [f32; SECTORS],
+    /// What levelling kept and dropped.
+    pub level_stats: LevelStats,
+}
+
+impl Percept {
+    /// The distance the shield judges sector `i` by: the smaller of raw and filtered, because
+    /// the filter may hold back a real sudden obstacle for a step or two.
+    pub fn guarded_distance(&self, i: usize) -> f32 {
+        self.raw_sectors[i].min(self.observation.sectors[i])
+    }
+}
+
+/// The shield's choice from the policy's preferences: the highest-scoring action whose sector is
+/// at least `shield_m` away (ties: the lower index), or `None` when every move is excluded.
+/// Returns the policy's own first choice as the second value.
+pub fn shield_choice(
+    prefs: &[f32; ACTIONS],
+    percept: &Percept,
+    shield_m: f32,
+) -> (Option<Action>, Action) {
+    let mut order: [usize; ACTIONS] = std::array::from_fn(|i| i);
+    // Stable sort, NaN scores last: ties keep the lower index.
+    order.sort_by(|&a, &b| {
+        let (x, y) = (prefs[a], prefs[b]);
+        y.partial_cmp(&x).unwrap_or_else(|| x.is_nan().cmp(&y.is_nan()))
+    });
+    let first = Action::ALL[order[0]];
+    let allowed = order
+        .into_iter()
+        .find(|&i| percept.guarded_distance(i) >= shield_m)
+        .map(|i| Action::ALL[i]);
+    (allowed, first)
 }
 
 /// The per-scan decision chain with its state (the noise filter, the target, the policy).
@@ -258,8 +327,28 @@ impl Navigator {
         self.policy.name()
     }
 
-    /// One decision for one revolution and the vehicle state that goes with it.
+    /// One decision for one revolution and the vehicle state that goes with it:
+    /// [`Navigator::perceive`], the policy (through the shield when `shield_m > 0`), then
+    /// [`Navigator::command`].
     pub fn step(&mut self, scan: &Scan, state: &VehicleState) -> NavDecision {
+        let percept = self.perceive(scan, state);
+        let shield_m = self.opts.shield_m as f32;
+        let (action, verdict) = if shield_m > 0.0 {
+            let prefs = self.policy.preferences(&percept.observation);
+            match shield_choice(&prefs, &percept, shield_m) {
+                (Some(a), first) if a == first => (a, ShieldVerdict::Passed),
+                (Some(a), _) => (a, ShieldVerdict::Replaced),
+                (None, first) => (first, ShieldVerdict::Held),
+            }
+        } else {
+            (self.policy.act(&percept.observation), ShieldVerdict::Off)
+        };
+        self.command(&percept, action, verdict, state)
+    }
+
+    /// Steps 1-4 of the chain: levelling, min-pooling, the filter and the observation. The RL
+    /// environment calls this and [`Navigator::command`] around the trainer's own action choice.
+    pub fn perceive(&mut self, scan: &Scan, state: &VehicleState) -> Percept {
         let o = &self.opts;
         let mut motion = ScanMotion::from_state(scan, state);
         if !o.deskew {
@@ -279,16 +368,34 @@ impl Navigator {
                 *s = r;
             }
         }
-
         let pos = state.position;
         let target = self.target.unwrap_or(pos);
         let dir = target - pos;
-        let observation = Observation {
-            direction: [dir.x as f32, dir.y as f32, dir.z as f32],
-            sectors,
-        };
-        let action = self.policy.act(&observation);
+        Percept {
+            observation: Observation {
+                direction: [dir.x as f32, dir.y as f32, dir.z as f32],
+                sectors,
+            },
+            raw_sectors: raw,
+            level_stats,
+        }
+    }
 
+    /// Step 5: the action becomes a position setpoint (or the target itself on the final
+    /// approach, or a hold when the shield excluded every move).
+    pub fn command(
+        &self,
+        percept: &Percept,
+        action: Action,
+        verdict: ShieldVerdict,
+        state: &VehicleState,
+    ) -> NavDecision {
+        let o = &self.opts;
+        let pos = state.position;
+        let target = self.target.unwrap_or(pos);
+        let dir = target - pos;
+        let raw = &percept.raw_sectors;
+        let sectors = &percept.observation.sectors;
         let distance_to_target = dir.x.hypot(dir.y);
         let reached = distance_to_target <= o.reach_radius_m;
         let ts = sector_of(dir.y.atan2(dir.x));
@@ -296,16 +403,22 @@ impl Navigator {
         // Within a millimetre there is no line to check: hold (this is also the no-target case).
         let final_approach = distance_to_target <= o.step_m
             && (distance_to_target < 1e-3 || direct_free > distance_to_target + o.arrive_margin_m);
-        let position = if final_approach {
-            target
+        let (position, shield) = if final_approach {
+            (target, ShieldVerdict::Off)
+        } else if verdict == ShieldVerdict::Held {
+            (Vector3::new(pos.x, pos.y, target.z), verdict)
         } else {
             let (dx, dy) = action.delta();
-            Vector3::new(pos.x + o.step_m * dx, pos.y + o.step_m * dy, target.z)
+            (
+                Vector3::new(pos.x + o.step_m * dx, pos.y + o.step_m * dy, target.z),
+                verdict,
+            )
         };
         NavDecision {
-            observation,
-            raw_sectors: raw,
+            observation: percept.observation,
+            raw_sectors: *raw,
             action,
+            shield,
             setpoint: Setpoint::Position {
                 position,
                 yaw: state.yaw,
@@ -313,7 +426,7 @@ impl Navigator {
             distance_to_target,
             reached,
             final_approach,
-            level_stats,
+            level_stats: percept.level_stats,
         }
     }
 }

@@ -456,3 +456,105 @@ fn deskew_puts_a_pole_in_its_sector_while_yawing() {
     assert!(d.raw_sectors[4] < 2.1, "{:?}", d.raw_sectors);
     assert_eq!(d.raw_sectors[3], 5.0);
 }
+
+/// A policy whose preferences are fixed scores (to drive the shield).
+struct Scores([f32; ACTIONS]);
+impl Policy for Scores {
+    fn name(&self) -> &str {
+        "scores"
+    }
+    fn act(&mut self, _obs: &Observation) -> Action {
+        panic!("the shield must ask for preferences, not act")
+    }
+    fn preferences(&mut self, _obs: &Observation) -> [f32; ACTIONS] {
+        self.0
+    }
+}
+
+#[test]
+fn shield_replaces_a_move_into_a_close_pole_and_holds_when_boxed_in() {
+    // GIVEN a policy that prefers east (action 1), then north-east (2), and a pole 0.8 m east
+    let pole = [Circle {
+        x: 0.8 + 0.1,
+        y: 0.0,
+        r: 0.1,
+    }];
+    let mut prefs = [0.0; ACTIONS];
+    prefs[1] = 3.0;
+    prefs[2] = 2.0;
+    let mut nav = Navigator::new(NavigatorOptions::default(), Box::new(Scores(prefs))).unwrap();
+    nav.set_target(Vector3::new(10.0, 0.0, 2.0));
+    // WHEN it steps
+    let d = nav.step(&scan_of(&pole, 0.0, 0.0, 0.0, 12.0), &state_at(0.0, 0.0, 2.0, 0.0));
+    // THEN east is excluded and the next preference is flown
+    assert_eq!(d.shield, ShieldVerdict::Replaced);
+    assert_eq!(d.action.index(), 2);
+    let (p, _) = setpoint_pos(&d);
+    assert!((p - Vector3::new(1.0, 1.0, 2.0)).norm() < 1e-9);
+
+    // GIVEN a ring of poles 0.6 m away in every sector
+    let ring: Vec<Circle> = (0..16)
+        .map(|k| {
+            let a = k as f64 * TAU / 16.0;
+            Circle {
+                x: 0.7 * a.cos(),
+                y: 0.7 * a.sin(),
+                r: 0.1,
+            }
+        })
+        .collect();
+    let mut nav = Navigator::new(NavigatorOptions::default(), Box::new(Scores(prefs))).unwrap();
+    nav.set_target(Vector3::new(10.0, 0.0, 2.0));
+    let d = nav.step(&scan_of(&ring, 0.0, 0.0, 0.0, 12.0), &state_at(0.0, 0.0, 2.0, 0.0));
+    // THEN every move is excluded and the setpoint holds position
+    assert_eq!(d.shield, ShieldVerdict::Held);
+    let (p, _) = setpoint_pos(&d);
+    assert!((p - Vector3::new(0.0, 0.0, 2.0)).norm() < 1e-9);
+
+    // AND with the shield off the policy's act() is used (Scores panics on act: use the baseline)
+    let opts = NavigatorOptions {
+        shield_m: 0.0,
+        ..Default::default()
+    };
+    let mut nav = baseline_nav(opts);
+    nav.set_target(Vector3::new(10.0, 0.0, 2.0));
+    let d = nav.step(&scan_of(&[], 0.0, 0.0, 0.0, 12.0), &state_at(0.0, 0.0, 2.0, 0.0));
+    assert_eq!(d.shield, ShieldVerdict::Off);
+}
+
+proptest::proptest! {
+    /// The shield never picks a move into a sector below its threshold, and holds only when
+    /// every sector is below it.
+    #[test]
+    fn shield_never_moves_into_a_close_sector(
+        prefs in proptest::array::uniform8(-10.0f32..10.0),
+        raw in proptest::array::uniform8(0.0f32..5.0),
+        filtered in proptest::array::uniform8(0.0f32..5.0),
+        shield in 0.1f32..4.0,
+    ) {
+        let percept = Percept {
+            observation: Observation { direction: [5.0, 0.0, 0.0], sectors: filtered },
+            raw_sectors: raw,
+            level_stats: LevelStats::default(),
+        };
+        let (allowed, first) = shield_choice(&prefs, &percept, shield);
+        let best = (0..ACTIONS).fold(0, |b, i| if prefs[i] > prefs[b] { i } else { b });
+        proptest::prop_assert_eq!(first.index(), best);
+        match allowed {
+            Some(a) => {
+                proptest::prop_assert!(raw[a.index()].min(filtered[a.index()]) >= shield);
+                // the best allowed: no allowed action scores higher
+                for i in 0..ACTIONS {
+                    if raw[i].min(filtered[i]) >= shield {
+                        proptest::prop_assert!(prefs[i] <= prefs[a.index()]);
+                    }
+                }
+            }
+            None => {
+                for i in 0..ACTIONS {
+                    proptest::prop_assert!(raw[i].min(filtered[i]) < shield);
+                }
+            }
+        }
+    }
+}
