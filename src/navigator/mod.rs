@@ -230,6 +230,9 @@ pub struct Percept {
     pub observation: Observation,
     /// The sectors straight from min-pooling, before the filter.
     pub raw_sectors: [f32; SECTORS],
+    /// The Algorithm 2 filter's output, before the `trust_raw_below_m` guard (the paper's own
+    /// state; equal to `raw_sectors` when the filter is off).
+    pub filtered_sectors: [f32; SECTORS],
     /// What levelling kept and dropped.
     pub level_stats: LevelStats,
 }
@@ -357,11 +360,12 @@ impl Navigator {
         let level_stats = level_into(&scan.samples, &motion, &self.level_opts, &mut self.levelled);
         let det = o.det_range_m as f32;
         let raw = min_pool(&self.levelled, state.yaw, det, o.min_range_m as f32);
-        let mut sectors = if o.noise_filter {
+        let filtered = if o.noise_filter {
             self.filter.apply(raw)
         } else {
             raw
         };
+        let mut sectors = filtered;
         let trust = o.trust_raw_below_m as f32;
         for (s, &r) in sectors.iter_mut().zip(&raw) {
             if r < trust && r < *s {
@@ -377,6 +381,7 @@ impl Navigator {
                 sectors,
             },
             raw_sectors: raw,
+            filtered_sectors: filtered,
             level_stats,
         }
     }

@@ -535,6 +535,7 @@ proptest::proptest! {
         let percept = Percept {
             observation: Observation { direction: [5.0, 0.0, 0.0], sectors: filtered },
             raw_sectors: raw,
+            filtered_sectors: filtered,
             level_stats: LevelStats::default(),
         };
         let (allowed, first) = shield_choice(&prefs, &percept, shield);

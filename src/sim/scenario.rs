@@ -22,7 +22,7 @@ use std::collections::VecDeque;
 use std::path::Path;
 
 /// The scenarios compiled into the binary: (name, file name, text).
-const BUILTINS: [(&str, &str, &str); 3] = [
+const BUILTINS: [(&str, &str, &str); 5] = [
     (
         "empty",
         "sitl/empty.toml",
@@ -37,6 +37,16 @@ const BUILTINS: [(&str, &str, &str); 3] = [
         "farm",
         "sitl/farm.toml",
         include_str!("../../sitl/farm.toml"),
+    ),
+    (
+        "train",
+        "sitl/train.toml",
+        include_str!("../../sitl/train.toml"),
+    ),
+    (
+        "finetune",
+        "sitl/finetune.toml",
+        include_str!("../../sitl/finetune.toml"),
     ),
 ];
 
@@ -591,7 +601,7 @@ impl Scenario {
         })
     }
 
-    /// A scenario shipped in `sitl/`: `empty`, `arena` or `farm`.
+    /// A scenario shipped in `sitl/`: `empty`, `arena`, `farm`, `train` or `finetune`.
     pub fn builtin(name: &str) -> Result<Scenario, ScenarioError> {
         let Some((_, file, text)) = BUILTINS.iter().find(|(n, _, _)| *n == name) else {
             return Err(ScenarioError::UnknownBuiltin {

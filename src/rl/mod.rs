@@ -1,0 +1,4 @@
+//! Reinforcement learning: the trainer of the re-planner's Q-network.
+
+pub mod env;
+pub mod replay;
