@@ -43,6 +43,7 @@ pub mod navigator;
 pub mod perception;
 pub mod planning;
 pub mod policy;
+pub mod rl;
 pub mod route;
 pub mod sim;
 pub mod time;
