@@ -147,9 +147,9 @@ fn init_layer(
 pub struct Activations {
     /// Batch size of the last forward pass.
     b: usize,
-    /// Copy of the input, `b x OBS_LEN` (the first layer's weight gradient needs it).
+    /// The input, feature-major `OBS_LEN x b` (the first layer's weight gradient needs it).
     x: Vec<f32>,
-    /// Output of each layer (post-ReLU in the trunk, raw head), `b x outputs`.
+    /// Output of each layer (post-ReLU in the trunk, raw head), feature-major `outputs x b`.
     outs: Vec<Vec<f32>>,
     /// Q-values, `b x ACTIONS`.
     q: Vec<f32>,
@@ -181,7 +181,7 @@ pub struct LayerGrads {
 pub struct Grads {
     /// One per layer of the net, trunk first, head last.
     pub layers: Vec<LayerGrads>,
-    /// Backward scratch: gradient w.r.t. the current layer's output.
+    /// Backward scratch: gradient w.r.t. the current layer's output (feature-major).
     #[serde(skip)]
     dy: Vec<f32>,
     /// Backward scratch: gradient w.r.t. the current layer's input.
@@ -220,23 +220,98 @@ impl Grads {
     }
 }
 
-/// `y += a * x` (element-wise, so it vectorises and its result does not depend on SIMD width).
-#[inline]
-fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
-    for (y, x) in y.iter_mut().zip(x) {
-        *y += a * x;
+/// One `R x S` tile of [`gemm_fm`]. Every output is summed as
+/// `0 + a(r, 0) m[0][s] + a(r, 1) m[1][s] + ...` whatever the tile shape, so a batch gives
+/// bit-identical results to its samples one at a time; the `S` lanes are element-wise, so LLVM
+/// vectorises them without reordering any sum.
+#[inline(always)]
+fn tile<const R: usize, const S: usize>(
+    a: impl Fn(usize, usize) -> f32,
+    r0: usize,
+    s0: usize,
+    k_len: usize,
+    m: &[f32],
+    b: usize,
+    c: &mut [f32],
+) {
+    let mut acc = [[0.0f32; S]; R];
+    for k in 0..k_len {
+        let row = &m[k * b + s0..k * b + s0 + S];
+        for (rr, acc) in acc.iter_mut().enumerate() {
+            let w = a(r0 + rr, k);
+            for (acc, x) in acc.iter_mut().zip(row) {
+                *acc += w * x;
+            }
+        }
+    }
+    for (rr, acc) in acc.iter().enumerate() {
+        c[(r0 + rr) * b + s0..(r0 + rr) * b + s0 + S].copy_from_slice(acc);
     }
 }
 
-/// Batched `Y = X W^T + b` (and ReLU): `x` is `b x inputs`, `y` is `b x outputs`.
-fn dense_forward(l: &DenseLayer, x: &[f32], b: usize, y: &mut [f32]) {
-    let (ni, no) = (l.inputs, l.outputs);
-    for s in 0..b {
-        let xs = &x[s * ni..(s + 1) * ni];
-        let ys = &mut y[s * no..(s + 1) * no];
-        for (o, (yo, bo)) in ys.iter_mut().zip(&l.bias).enumerate() {
-            let v = dot(&l.weights[o * ni..(o + 1) * ni], xs) + bo;
-            *yo = if l.relu { v.max(0.0) } else { v };
+/// Feature-major matrix product `C[r][s] = sum_k a(r, k) M[k][s]`: `m` is `k_len x b`, `c` is
+/// `rows x b`, `a` reads the weights (plain or transposed), register-blocked 4 x 8.
+fn gemm_fm(
+    a: impl Fn(usize, usize) -> f32 + Copy,
+    rows: usize,
+    k_len: usize,
+    m: &[f32],
+    b: usize,
+    c: &mut [f32],
+) {
+    const R: usize = 4;
+    const S: usize = 8;
+    debug_assert_eq!(m.len(), k_len * b);
+    debug_assert_eq!(c.len(), rows * b);
+    let mut r = 0;
+    while r + R <= rows {
+        let mut s = 0;
+        while s + S <= b {
+            tile::<R, S>(a, r, s, k_len, m, b, c);
+            s += S;
+        }
+        while s < b {
+            tile::<R, 1>(a, r, s, k_len, m, b, c);
+            s += 1;
+        }
+        r += R;
+    }
+    while r < rows {
+        let mut s = 0;
+        while s + S <= b {
+            tile::<1, S>(a, r, s, k_len, m, b, c);
+            s += S;
+        }
+        while s < b {
+            tile::<1, 1>(a, r, s, k_len, m, b, c);
+            s += 1;
+        }
+        r += 1;
+    }
+}
+
+/// Batched dense layer, feature-major: `yt = W xt + b` (and ReLU); `xt` is `inputs x b`,
+/// `yt` is `outputs x b`.
+fn dense_forward(l: &DenseLayer, xt: &[f32], b: usize, yt: &mut [f32]) {
+    let ni = l.inputs;
+    let w = &l.weights;
+    gemm_fm(|o, i| w[o * ni + i], l.outputs, ni, xt, b, yt);
+    for (row, &bias) in yt.chunks_exact_mut(b.max(1)).zip(&l.bias) {
+        for y in row {
+            let v = *y + bias;
+            *y = if l.relu { v.max(0.0) } else { v };
+        }
+    }
+}
+
+/// `out = in^T` for a row-major `rows x cols` matrix (`out` is resized to `cols x rows`).
+fn transpose(m: &[f32], rows: usize, cols: usize, out: &mut Vec<f32>) {
+    debug_assert_eq!(m.len(), rows * cols);
+    out.clear();
+    out.resize(rows * cols, 0.0);
+    for (r, row) in m.chunks_exact(cols.max(1)).take(rows).enumerate() {
+        for (c, &v) in row.iter().enumerate() {
+            out[c * rows + r] = v;
         }
     }
 }
@@ -289,8 +364,8 @@ impl QNet {
         );
         let nl = self.layers.len();
         acts.b = b;
-        acts.x.clear();
-        acts.x.extend_from_slice(x);
+        // Feature-major inside: every inner loop then runs along the batch.
+        transpose(x, b, OBS_LEN, &mut acts.x);
         acts.outs.resize_with(nl, Vec::new);
         for (li, l) in self.layers.iter().enumerate() {
             let (done, rest) = acts.outs.split_at_mut(li);
@@ -302,14 +377,21 @@ impl QNet {
         }
         let head = &acts.outs[nl - 1];
         acts.q.clear();
+        acts.q.resize(b * ACTIONS, 0.0);
         if self.dueling {
-            for h in head.chunks_exact(ACTIONS + 1) {
-                let (v, a) = (h[0], &h[1..]);
-                let mean = a.iter().sum::<f32>() / ACTIONS as f32;
-                acts.q.extend(a.iter().map(|a| v + a - mean));
+            let (v, adv) = head.split_at(b);
+            for (s, q) in acts.q.chunks_exact_mut(ACTIONS).enumerate() {
+                let mut sum = 0.0;
+                for a in 0..ACTIONS {
+                    sum += adv[a * b + s];
+                }
+                let mean = sum / ACTIONS as f32;
+                for (a, q) in q.iter_mut().enumerate() {
+                    *q = v[s] + adv[a * b + s] - mean;
+                }
             }
         } else {
-            acts.q.extend_from_slice(head);
+            transpose(head, ACTIONS, b, &mut acts.q);
         }
         &acts.q
     }
@@ -345,17 +427,21 @@ impl QNet {
         );
         grads.reset(self);
         let Grads { layers, dy, dx } = grads;
-        // dLoss/d(head output).
-        dy.clear();
+        // dLoss/d(head output), feature-major like everything inside.
         if self.dueling {
-            for d in dq.chunks_exact(ACTIONS) {
+            dy.clear();
+            dy.resize(b * (ACTIONS + 1), 0.0);
+            let (dv, da) = dy.split_at_mut(b);
+            for (s, d) in dq.chunks_exact(ACTIONS).enumerate() {
                 let sum = d.iter().sum::<f32>();
                 let mean = sum / ACTIONS as f32;
-                dy.push(sum);
-                dy.extend(d.iter().map(|d| d - mean));
+                dv[s] = sum;
+                for (a, d) in d.iter().enumerate() {
+                    da[a * b + s] = d - mean;
+                }
             }
         } else {
-            dy.extend_from_slice(dq);
+            transpose(dq, b, ACTIONS, dy);
         }
         for li in (0..self.layers.len()).rev() {
             let l = &self.layers[li];
@@ -369,32 +455,24 @@ impl QNet {
                 }
             }
             let input: &[f32] = if li == 0 { &acts.x } else { &acts.outs[li - 1] };
-            let need_dx = li > 0;
-            dx.clear();
-            if need_dx {
-                dx.resize(b * ni, 0.0);
-            }
             let g = &mut layers[li];
-            for s in 0..b {
-                let xs = &input[s * ni..(s + 1) * ni];
-                for o in 0..no {
-                    let d = dy[s * no + o];
-                    // Skipping exact zeros (ReLU-off units) changes no sum.
-                    if d == 0.0 {
-                        continue;
-                    }
-                    g.bias[o] += d;
-                    axpy(&mut g.weights[o * ni..(o + 1) * ni], d, xs);
-                    if need_dx {
-                        axpy(
-                            &mut dx[s * ni..(s + 1) * ni],
-                            d,
-                            &l.weights[o * ni..(o + 1) * ni],
-                        );
-                    }
+            for (o, d) in dy.chunks_exact(b.max(1)).take(no).enumerate() {
+                g.bias[o] = d.iter().sum();
+                if d.iter().all(|&d| d == 0.0) {
+                    // A unit off for the whole batch: its row stays zero.
+                    continue;
+                }
+                for (i, gw) in g.weights[o * ni..(o + 1) * ni].iter_mut().enumerate() {
+                    *gw = dot(d, &input[i * b..(i + 1) * b]);
                 }
             }
-            std::mem::swap(dy, dx);
+            if li > 0 {
+                dx.clear();
+                dx.resize(b * ni, 0.0);
+                let w = &l.weights;
+                gemm_fm(|i, o| w[o * ni + i], ni, no, dy, b, dx);
+                std::mem::swap(dy, dx);
+            }
         }
     }
 
@@ -899,6 +977,19 @@ mod tests {
         assert!(net.layers.iter().all(|l| l.bias.iter().all(|&b| b == 0.0)));
     }
 
+    /// This thread's CPU time in seconds (Linux), so a loaded machine inflates the figure less.
+    fn thread_cpu_s() -> f64 {
+        let stat = std::fs::read_to_string("/proc/thread-self/stat").unwrap_or_default();
+        let after = stat.rsplit(')').next().unwrap_or("");
+        let f: Vec<f64> = after
+            .split_whitespace()
+            .skip(11)
+            .take(2)
+            .filter_map(|v| v.parse().ok())
+            .collect();
+        f.iter().sum::<f64>() / 100.0
+    }
+
     /// One double-DQN training update at batch 96 on the default net: three forwards (online on
     /// s, online and target on s'), backward, Adam. Prints the time; run with
     /// `cargo test --release --lib rl::net -- --ignored --nocapture`.
@@ -939,14 +1030,33 @@ mod tests {
             update(&mut net, &target);
         }
         let n = 2000;
-        let t0 = std::time::Instant::now();
+        let (w0, c0) = (std::time::Instant::now(), thread_cpu_s());
         for _ in 0..n {
             update(&mut net, &target);
         }
-        let us = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
+        let per = |t: f64| t * 1e6 / n as f64;
+        let (wall, cpu) = (per(w0.elapsed().as_secs_f64()), per(thread_cpu_s() - c0));
         target.copy_from(&net);
+        // The parts, one at a time.
+        let c0 = thread_cpu_s();
+        for _ in 0..n {
+            let _ = net.forward(&s, b, &mut a0)[0];
+        }
+        let fwd = per(thread_cpu_s() - c0);
+        let c0 = thread_cpu_s();
+        for _ in 0..n {
+            net.backward(&a0, &dq, &mut grads);
+        }
+        let bwd = per(thread_cpu_s() - c0);
+        let c0 = thread_cpu_s();
+        for _ in 0..n {
+            adam.step(&mut net, &grads);
+        }
+        let step = per(thread_cpu_s() - c0);
         println!(
-            "rl::net update (batch {b}, 11-64-64 dueling, 3 forwards + backward + Adam): {us:.1} us"
+            "rl::net update (batch {b}, 11-64-64 dueling, 3 forwards + backward + Adam): \
+             {wall:.1} us wall, {cpu:.1} us thread CPU; forward {fwd:.1}, backward {bwd:.1}, \
+             Adam {step:.1} us CPU"
         );
     }
 }
