@@ -187,6 +187,12 @@ pub struct Grads {
     /// Backward scratch: gradient w.r.t. the current layer's input.
     #[serde(skip)]
     dx: Vec<f32>,
+    /// Backward scratch: the current layer's weights transposed.
+    #[serde(skip)]
+    wt: Vec<f32>,
+    /// Backward scratch: the current layer's input, batch-major.
+    #[serde(skip)]
+    xr: Vec<f32>,
 }
 
 impl Grads {
@@ -220,82 +226,110 @@ impl Grads {
     }
 }
 
-/// One `R x S` tile of [`gemm_fm`]. Every output is summed as
-/// `0 + a(r, 0) m[0][s] + a(r, 1) m[1][s] + ...` whatever the tile shape, so a batch gives
-/// bit-identical results to its samples one at a time; the `S` lanes are element-wise, so LLVM
-/// vectorises them without reordering any sum.
+/// One `R x S` tile of [`gemm`]. Every output is summed as
+/// `0 + a[r][0] m[0][s] + a[r][1] m[1][s] + ...` whatever the tile shape or SIMD width, so a
+/// batch gives bit-identical results to its samples one at a time and on every x86-64; the `S`
+/// lanes are element-wise, so LLVM vectorises them without reordering any sum.
 #[inline(always)]
 fn tile<const R: usize, const S: usize>(
-    a: impl Fn(usize, usize) -> f32,
+    a: &[f32],
     r0: usize,
     s0: usize,
     k_len: usize,
     m: &[f32],
-    b: usize,
+    cols: usize,
     c: &mut [f32],
 ) {
+    let rows: [&[f32]; R] = std::array::from_fn(|rr| &a[(r0 + rr) * k_len..(r0 + rr + 1) * k_len]);
     let mut acc = [[0.0f32; S]; R];
     for k in 0..k_len {
-        let row = &m[k * b + s0..k * b + s0 + S];
-        for (rr, acc) in acc.iter_mut().enumerate() {
-            let w = a(r0 + rr, k);
+        let row = &m[k * cols + s0..k * cols + s0 + S];
+        for (acc, arow) in acc.iter_mut().zip(&rows) {
+            let w = arow[k];
             for (acc, x) in acc.iter_mut().zip(row) {
                 *acc += w * x;
             }
         }
     }
     for (rr, acc) in acc.iter().enumerate() {
-        c[(r0 + rr) * b + s0..(r0 + rr) * b + s0 + S].copy_from_slice(acc);
+        c[(r0 + rr) * cols + s0..(r0 + rr) * cols + s0 + S].copy_from_slice(acc);
     }
 }
 
-/// Feature-major matrix product `C[r][s] = sum_k a(r, k) M[k][s]`: `m` is `k_len x b`, `c` is
-/// `rows x b`, `a` reads the weights (plain or transposed), register-blocked 4 x 8.
-fn gemm_fm(
-    a: impl Fn(usize, usize) -> f32 + Copy,
+/// One band of `R` rows of [`gemm`]: `S`-wide tiles, then 8-wide, then single columns.
+#[inline(always)]
+fn band<const R: usize, const S: usize>(
+    a: &[f32],
+    r0: usize,
+    k_len: usize,
+    m: &[f32],
+    cols: usize,
+    c: &mut [f32],
+) {
+    let mut s = 0;
+    while s + S <= cols {
+        tile::<R, S>(a, r0, s, k_len, m, cols, c);
+        s += S;
+    }
+    while s + 8 <= cols {
+        tile::<R, 8>(a, r0, s, k_len, m, cols, c);
+        s += 8;
+    }
+    while s < cols {
+        tile::<R, 1>(a, r0, s, k_len, m, cols, c);
+        s += 1;
+    }
+}
+
+/// [`gemm`], register-blocked 4 x `S`.
+#[inline(always)]
+fn gemm_blocked<const S: usize>(
+    a: &[f32],
     rows: usize,
     k_len: usize,
     m: &[f32],
-    b: usize,
+    cols: usize,
     c: &mut [f32],
 ) {
-    const R: usize = 4;
-    const S: usize = 8;
-    debug_assert_eq!(m.len(), k_len * b);
-    debug_assert_eq!(c.len(), rows * b);
     let mut r = 0;
-    while r + R <= rows {
-        let mut s = 0;
-        while s + S <= b {
-            tile::<R, S>(a, r, s, k_len, m, b, c);
-            s += S;
-        }
-        while s < b {
-            tile::<R, 1>(a, r, s, k_len, m, b, c);
-            s += 1;
-        }
-        r += R;
+    while r + 4 <= rows {
+        band::<4, S>(a, r, k_len, m, cols, c);
+        r += 4;
     }
     while r < rows {
-        let mut s = 0;
-        while s + S <= b {
-            tile::<1, S>(a, r, s, k_len, m, b, c);
-            s += S;
-        }
-        while s < b {
-            tile::<1, 1>(a, r, s, k_len, m, b, c);
-            s += 1;
-        }
+        band::<1, S>(a, r, k_len, m, cols, c);
         r += 1;
     }
+}
+
+/// [`gemm`] compiled for AVX: twice the lanes, and (no FMA) the very same roundings.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn gemm_avx(a: &[f32], rows: usize, k_len: usize, m: &[f32], cols: usize, c: &mut [f32]) {
+    gemm_blocked::<16>(a, rows, k_len, m, cols, c);
+}
+
+/// Row-major matrix product `C = A M`: `a` is `rows x k_len`, `m` is `k_len x cols`, `c`
+/// (overwritten) is `rows x cols`. Uses AVX when the CPU has it; the result is bit-identical
+/// either way.
+fn gemm(a: &[f32], rows: usize, k_len: usize, m: &[f32], cols: usize, c: &mut [f32]) {
+    assert!(
+        a.len() == rows * k_len && m.len() == k_len * cols && c.len() == rows * cols,
+        "gemm: shapes"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU supports AVX, checked just above.
+        unsafe { gemm_avx(a, rows, k_len, m, cols, c) };
+        return;
+    }
+    gemm_blocked::<8>(a, rows, k_len, m, cols, c);
 }
 
 /// Batched dense layer, feature-major: `yt = W xt + b` (and ReLU); `xt` is `inputs x b`,
 /// `yt` is `outputs x b`.
 fn dense_forward(l: &DenseLayer, xt: &[f32], b: usize, yt: &mut [f32]) {
-    let ni = l.inputs;
-    let w = &l.weights;
-    gemm_fm(|o, i| w[o * ni + i], l.outputs, ni, xt, b, yt);
+    gemm(&l.weights, l.outputs, l.inputs, xt, b, yt);
     for (row, &bias) in yt.chunks_exact_mut(b.max(1)).zip(&l.bias) {
         for y in row {
             let v = *y + bias;
@@ -426,7 +460,13 @@ impl QNet {
             "QNet::backward: foreign acts"
         );
         grads.reset(self);
-        let Grads { layers, dy, dx } = grads;
+        let Grads {
+            layers,
+            dy,
+            dx,
+            wt,
+            xr,
+        } = grads;
         // dLoss/d(head output), feature-major like everything inside.
         if self.dueling {
             dy.clear();
@@ -456,21 +496,18 @@ impl QNet {
             }
             let input: &[f32] = if li == 0 { &acts.x } else { &acts.outs[li - 1] };
             let g = &mut layers[li];
-            for (o, d) in dy.chunks_exact(b.max(1)).take(no).enumerate() {
-                g.bias[o] = d.iter().sum();
-                if d.iter().all(|&d| d == 0.0) {
-                    // A unit off for the whole batch: its row stays zero.
-                    continue;
-                }
-                for (i, gw) in g.weights[o * ni..(o + 1) * ni].iter_mut().enumerate() {
-                    *gw = dot(d, &input[i * b..(i + 1) * b]);
-                }
+            for (gb, d) in g.bias.iter_mut().zip(dy.chunks_exact(b.max(1))) {
+                *gb = d.iter().sum();
             }
+            // dW = dY X^T, with X^T row-major (batch-major) for the kernel.
+            transpose(input, ni, b, xr);
+            gemm(dy, no, b, xr, ni, &mut g.weights);
             if li > 0 {
+                // dX = W^T dY.
+                transpose(&l.weights, no, ni, wt);
                 dx.clear();
                 dx.resize(b * ni, 0.0);
-                let w = &l.weights;
-                gemm_fm(|i, o| w[o * ni + i], ni, no, dy, b, dx);
+                gemm(wt, ni, no, dy, b, dx);
                 std::mem::swap(dy, dx);
             }
         }
@@ -740,6 +777,35 @@ mod tests {
     #[test]
     fn backward_matches_finite_differences_dueling() {
         grad_check(true);
+    }
+
+    #[test]
+    fn gemm_is_exact_and_path_independent() {
+        // GIVEN awkward shapes (tails in rows and columns)
+        let mut r = rng(15);
+        for (rows, k, cols) in [(9, 64, 96), (64, 11, 37), (5, 96, 64), (1, 3, 1)] {
+            let a = random_vec(&mut r, rows * k, 1.0);
+            let m = random_vec(&mut r, k * cols, 1.0);
+            let mut c = vec![f32::NAN; rows * cols];
+            gemm(&a, rows, k, &m, cols, &mut c);
+            let mut c8 = vec![f32::NAN; rows * cols];
+            gemm_blocked::<8>(&a, rows, k, &m, cols, &mut c8);
+            for i in 0..rows {
+                for j in 0..cols {
+                    // THEN each entry is the in-order sum, bit for bit, on every path
+                    let mut want = 0.0f32;
+                    for kk in 0..k {
+                        want += a[i * k + kk] * m[kk * cols + j];
+                    }
+                    assert_eq!(
+                        c[i * cols + j].to_bits(),
+                        want.to_bits(),
+                        "{rows}x{k}x{cols}"
+                    );
+                    assert_eq!(c8[i * cols + j].to_bits(), want.to_bits());
+                }
+            }
+        }
     }
 
     #[test]
