@@ -1,4 +1,5 @@
 //! Reinforcement learning: the trainer of the re-planner's Q-network.
 
 pub mod env;
+pub mod net;
 pub mod replay;
