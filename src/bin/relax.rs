@@ -17,6 +17,9 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
+#[path = "relax/train.rs"]
+mod train;
+
 #[derive(Parser, Debug)]
 #[command(
     version,
@@ -40,6 +43,8 @@ enum Cmd {
     /// Build a map from a recorded laser log (CARMEN .clf or .clf.bz2): PGM + YAML, PNG and the
     /// trajectory (one pose per scan).
     Map(MapArgs),
+    /// Train the re-planner's Q-network (D3QN or DQN) in the lockstep environment.
+    Train(train::TrainArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -901,6 +906,7 @@ fn main() -> ExitCode {
         Cmd::Eval(a) => eval(a),
         Cmd::Plan(a) => plan(a),
         Cmd::Map(a) => map(a),
+        Cmd::Train(a) => train::train(a),
         Cmd::Bench { what } => bench(what),
     };
     match r {

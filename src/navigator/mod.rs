@@ -8,7 +8,8 @@
 //! # Per step
 //! 1. Level the scan with roll/pitch, drop ground hits, deskew by the yaw rate to the attitude's
 //!    time ([`crate::perception::level`]).
-//! 2. Eq. 3 min-pooling into eight map-frame sectors ([`crate::perception::sectors`]).
+//! 2. Lone close returns are dropped as speckle ([`crate::perception::drop_speckle`]), then
+//!    Eq. 3 min-pooling into eight map-frame sectors ([`crate::perception::sectors`]).
 //! 3. The paper's Algorithm 2 noise filter, then the `trust_raw_below_m` guard (below).
 //! 4. The observation `[target - position, d_0..d_7]` goes to the [`Policy`].
 //! 5. With the safety shield on (`shield_m > 0`), the policy ranks all eight moves
@@ -44,7 +45,7 @@
 use crate::msg::{Scan, Setpoint, VehicleState};
 use crate::perception::{
     LevelOptions, LevelSample, LevelStats, NoiseFilter, PerceptionError, SECTORS, ScanMotion,
-    level_into, min_pool, sector_of,
+    drop_speckle, level_into, min_pool, sector_of,
 };
 use crate::policy::{ACTIONS, Action, Observation, Policy};
 use nalgebra::Vector3;
@@ -95,6 +96,12 @@ pub struct NavigatorOptions {
     /// After the filter, raw sector distances below this are trusted (see the module doc),
     /// metres, `>= 0`; 0 disables. Default 1.5 (the filter's own jump threshold).
     pub trust_raw_below_m: f64,
+    /// Returns closer than this with no neighbouring return within `speckle_tolerance_m` are
+    /// dropped as speckle before min-pooling ([`crate::perception::drop_speckle`]), metres,
+    /// `>= 0`; 0 disables. Default 1.5.
+    pub speckle_below_m: f64,
+    /// Neighbour agreement for the speckle test, metres, `> 0`. Default 0.2.
+    pub speckle_tolerance_m: f64,
     /// Safety shield: a move into a sector whose distance (the smaller of raw and filtered) is
     /// below this is excluded, and the policy's best remaining move is flown; when every move
     /// is excluded the vehicle holds position. Metres, `>= 0`; 0 turns the shield off.
@@ -124,6 +131,8 @@ impl Default for NavigatorOptions {
             arrive_margin_m: 0.5,
             noise_filter: true,
             trust_raw_below_m: 1.5,
+            speckle_below_m: 1.5,
+            speckle_tolerance_m: 0.2,
             shield_m: 1.0,
             deskew: true,
             ground_reject: level.ground_reject,
@@ -178,6 +187,10 @@ impl NavigatorOptions {
         check("arrive_margin_m", m, m >= 0.0, "must be >= 0")?;
         let t = self.trust_raw_below_m;
         check("trust_raw_below_m", t, t >= 0.0, "must be >= 0")?;
+        let sp = self.speckle_below_m;
+        check("speckle_below_m", sp, sp >= 0.0, "must be >= 0")?;
+        let st = self.speckle_tolerance_m;
+        check("speckle_tolerance_m", st, st > 0.0, "must be > 0")?;
         let sh = self.shield_m;
         check("shield_m", sh, sh >= 0.0 && sh < det, "must be in [0, det_range_m)")?;
         self.level_options().validate()?;
@@ -358,6 +371,11 @@ impl Navigator {
             motion.yaw_rate = 0.0;
         }
         let level_stats = level_into(&scan.samples, &motion, &self.level_opts, &mut self.levelled);
+        drop_speckle(
+            &mut self.levelled,
+            o.speckle_below_m as f32,
+            o.speckle_tolerance_m as f32,
+        );
         let det = o.det_range_m as f32;
         let raw = min_pool(&self.levelled, state.yaw, det, o.min_range_m as f32);
         let filtered = if o.noise_filter {

@@ -17,7 +17,7 @@ pub mod sectors;
 
 pub use filter::NoiseFilter;
 pub use level::{LevelOptions, LevelSample, LevelStats, ScanMotion, level_into};
-pub use sectors::{SECTORS, min_pool, sector_centre_rad, sector_of};
+pub use sectors::{SECTORS, drop_speckle, min_pool, sector_centre_rad, sector_of};
 
 /// Errors of the perception options.
 #[derive(Debug, thiserror::Error, PartialEq)]

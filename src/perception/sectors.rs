@@ -38,6 +38,41 @@ pub fn sector_centre_rad(i: usize) -> f64 {
     crate::frames::wrap_pi(((i % SECTORS) as f64 - 1.0) * std::f64::consts::FRAC_PI_4)
 }
 
+/// Drops *speckle*: returns closer than `below_m` with no neighbouring return (the sample
+/// before or after it in scan order) within `tol_m` of their range. *(ours)* Within 1.5 m a
+/// real object of 5 cm or more spans at least two beams of a 1° scan, while a spurious return
+/// (dust, a prop, a multipath glint) is usually alone; one such return in a 45° sector would
+/// otherwise become that sector's distance. `below_m = 0` disables it.
+pub fn drop_speckle(samples: &mut Vec<LevelSample>, below_m: f32, tol_m: f32) {
+    let n = samples.len();
+    if below_m <= 0.0 || n < 2 {
+        return;
+    }
+    // Neighbours must be adjacent in bearing too: dropouts are not in `samples`, so the next
+    // entry may be far round the scan.
+    const MAX_GAP_RAD: f32 = 3.0 * std::f32::consts::PI / 180.0;
+    let near = |a: &LevelSample, b: &LevelSample| {
+        let mut gap = (a.bearing_rad - b.bearing_rad).abs();
+        if gap > std::f32::consts::PI {
+            gap = std::f32::consts::TAU - gap;
+        }
+        gap <= MAX_GAP_RAD && (a.range_m - b.range_m).abs() <= tol_m
+    };
+    let keep: Vec<bool> = (0..n)
+        .map(|k| {
+            let s = &samples[k];
+            !(s.range_m < below_m)
+                || near(s, &samples[(k + n - 1) % n])
+                || near(s, &samples[(k + 1) % n])
+        })
+        .collect();
+    let mut k = 0;
+    samples.retain(|_| {
+        k += 1;
+        keep[k - 1]
+    });
+}
+
 /// Eq. 3: `d_i = min(all ranges in sector i, det_range)`.
 ///
 /// `samples` are levelled ([`super::level_into`]), bearings in the heading frame; `heading_rad` is
@@ -98,6 +133,31 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn speckle_is_dropped_and_real_close_objects_are_kept() {
+        // GIVEN far returns every degree, one lone close return, a close two-beam object, and a
+        // lone far return (a thin bar at 4 m)
+        let mut s: Vec<LevelSample> = (0..360).map(|k| ls((k as f64).to_radians(), 4.5)).collect();
+        s[10].range_m = 0.4;
+        s[100].range_m = 0.8;
+        s[101].range_m = 0.82;
+        s[200].range_m = 3.9;
+        drop_speckle(&mut s, 1.5, 0.2);
+        // THEN only the lone close return is gone
+        assert_eq!(s.len(), 359);
+        assert!(s.iter().all(|x| x.range_m != 0.4));
+        assert!(s.iter().any(|x| x.range_m == 0.8) && s.iter().any(|x| x.range_m == 0.82));
+        assert!(s.iter().any(|x| x.range_m == 3.9));
+        // AND two close returns far apart in bearing (dropouts between them) are both speckle
+        let mut u = vec![ls(0.0, 0.5), ls(1.0, 0.55), ls(2.0, 4.0)];
+        drop_speckle(&mut u, 1.5, 0.2);
+        assert_eq!(u.len(), 1);
+        // AND disabled, nothing is dropped
+        let mut t = vec![ls(0.0, 0.3), ls(0.1, 4.0), ls(0.2, 4.0)];
+        drop_speckle(&mut t, 0.0, 0.2);
+        assert_eq!(t.len(), 3);
     }
 
     #[test]

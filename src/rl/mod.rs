@@ -3,3 +3,4 @@
 pub mod env;
 pub mod net;
 pub mod replay;
+pub mod trainer;

@@ -1,0 +1,224 @@
+//! `relax train`: the D3QN/DQN trainer with a progress bar, checkpoints and a model card.
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use relax::policy::QNetwork;
+use relax::rl::env::EnvConfig;
+use relax::rl::trainer::{Algorithm, Stage, TrainConfig, Trained, Trainer, evaluate_in_env};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// `d3qn` (the paper's dueling double DQN) or `dqn` (its plain DQN baseline).
+    #[arg(long, default_value = "d3qn")]
+    algorithm: String,
+    /// Seed of the run (network init, exploration, episodes).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Episodes in the training scenario (Table III: 500).
+    #[arg(long, default_value_t = 500)]
+    episodes: u64,
+    /// Training scenario.
+    #[arg(long, default_value = "train")]
+    scenario: String,
+    /// Episodes of fine-tuning after training (0: none).
+    #[arg(long, default_value_t = 0)]
+    finetune_episodes: u64,
+    /// Fine-tuning scenario.
+    #[arg(long, default_value = "finetune")]
+    finetune_scenario: String,
+    /// A TOML file with a full `TrainConfig` (the flags above override its stages, seed and
+    /// algorithm).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Where the model goes: `NAME.onnx`, with the model card `NAME.md` beside it.
+    #[arg(long, default_value = "out/model.onnx")]
+    out: PathBuf,
+    /// Checkpoint directory (default: `<out>.train/`).
+    #[arg(long)]
+    checkpoint_dir: Option<PathBuf>,
+    /// Resume the run checkpointed in this directory (ignores the other training flags).
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Greedy evaluation episodes in the fine-tuning (or training) scenario after training.
+    #[arg(long, default_value_t = 200)]
+    eval_episodes: u64,
+}
+
+fn load_train_config(path: &Option<PathBuf>) -> Result<TrainConfig> {
+    match path {
+        None => Ok(TrainConfig::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading training config {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("in training config {}", p.display()))
+        }
+    }
+}
+
+pub fn train(args: TrainArgs) -> Result<ExitCode> {
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let ck_dir = args
+        .checkpoint_dir
+        .clone()
+        .unwrap_or_else(|| args.out.with_extension("train"));
+    let mut trainer = if let Some(dir) = &args.resume {
+        Trainer::resume(dir).with_context(|| format!("resuming from {}", dir.display()))?
+    } else {
+        let mut cfg = load_train_config(&args.config)?;
+        cfg.algorithm = match args.algorithm.as_str() {
+            "d3qn" => Algorithm::D3qn,
+            "dqn" => Algorithm::Dqn,
+            other => bail!("--algorithm {other:?} is not known (known: d3qn, dqn)"),
+        };
+        cfg.seed = args.seed;
+        cfg.stages = vec![Stage {
+            scenario: args.scenario.clone(),
+            episodes: args.episodes,
+        }];
+        if args.finetune_episodes > 0 {
+            cfg.stages.push(Stage {
+                scenario: args.finetune_scenario.clone(),
+                episodes: args.finetune_episodes,
+            });
+        }
+        Trainer::new(cfg, Some(ck_dir.clone()))?
+    };
+    let cfg = trainer.config().clone();
+    let total: u64 = cfg.stages.iter().map(|s| s.episodes).sum();
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} ep  {msg}",
+        )
+        .expect("a valid template")
+        .progress_chars("=> "),
+    );
+    let mut last_log = 0;
+    let trained = trainer.run(|p| {
+        bar.set_position(p.episodes);
+        let msg = format!(
+            "stage {} step {} eps {:.2} return {:.0} success {:.0}% collision {:.0}% loss {:.4}",
+            p.stage,
+            p.steps,
+            p.epsilon,
+            p.recent.mean_return,
+            100.0 * p.recent.success_rate(),
+            100.0 * p.recent.collisions as f64 / p.recent.episodes.max(1) as f64,
+            p.loss
+        );
+        bar.set_message(msg.clone());
+        // Plain lines too, every 100 episodes, for logs and non-terminals.
+        if bar.is_hidden() && p.episodes >= last_log + 100 {
+            last_log = p.episodes;
+            eprintln!("{}/{} ep  {msg}", p.episodes, p.total_episodes);
+        }
+    })?;
+    bar.finish();
+    let eval_scenario = cfg
+        .stages
+        .last()
+        .map(|s| s.scenario.clone())
+        .unwrap_or_default();
+    let eval_cfg = EnvConfig {
+        scenario: eval_scenario.clone(),
+        ..cfg.env.clone()
+    };
+    let greedy = evaluate_in_env(&trained.network, &eval_cfg, args.eval_episodes, 1_000_003)?;
+    println!(
+        "trained {} in {:.0} s: {} episodes, {} steps, {} updates; greedy in {}: {:.1}% reached, {:.1}% collisions over {} episodes",
+        cfg.algorithm.name(),
+        trained.elapsed_s,
+        trained.episodes,
+        trained.steps,
+        trained.updates,
+        eval_scenario,
+        100.0 * greedy.success_rate(),
+        100.0 * greedy.collisions as f64 / greedy.episodes.max(1) as f64,
+        greedy.episodes
+    );
+    write_model(&args.out, &trained, &cfg, &command, &greedy_line(&greedy, &eval_scenario))?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn greedy_line(g: &relax::rl::trainer::EpisodeStats, scenario: &str) -> String {
+    format!(
+        "{:.1}% reached, {:.1}% collisions, {:.1}% timeouts over {} greedy episodes of `{scenario}` in the training environment (no shield)",
+        100.0 * g.success_rate(),
+        100.0 * g.collisions as f64 / g.episodes.max(1) as f64,
+        100.0 * g.timeouts as f64 / g.episodes.max(1) as f64,
+        g.episodes
+    )
+}
+
+/// Writes the network (JSON beside the ONNX) and its model card.
+fn write_model(
+    out: &Path,
+    trained: &Trained,
+    cfg: &TrainConfig,
+    command: &str,
+    greedy: &str,
+) -> Result<()> {
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let json = out.with_extension("qnet.json");
+    write_atomic(&json, serde_json::to_string(&trained.network)?.as_bytes())?;
+    let card = out.with_extension("md");
+    write_atomic(&card, model_card(out, &trained.network, trained, cfg, command, greedy).as_bytes())?;
+    eprintln!("wrote {} and {}", json.display(), card.display());
+    Ok(())
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+}
+
+fn model_card(
+    out: &Path,
+    net: &QNetwork,
+    t: &Trained,
+    cfg: &TrainConfig,
+    command: &str,
+    greedy: &str,
+) -> String {
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let shape: Vec<String> = std::iter::once(relax::policy::OBS_LEN.to_string())
+        .chain(net.layers.iter().map(|l| l.outputs.to_string()))
+        .collect();
+    let stages: Vec<String> = cfg
+        .stages
+        .iter()
+        .map(|s| format!("{} episodes in `{}`", s.episodes, s.scenario))
+        .collect();
+    format!(
+        "# {name}\n\n\
+         - algorithm: {alg}\n\
+         - layout version: {lv} (observation `[x_d, y_d, z_d, d_0..d_7]`, 8 actions; see `src/policy`)\n\
+         - network: {shape} (dense + ReLU; dueling combine and input scale folded into the layers)\n\
+         - training command: `{command}`\n\
+         - seed: {seed}\n\
+         - stages: {stages}\n\
+         - training: {steps} environment steps, {updates} updates, {eps} episodes, {time:.0} s wall clock\n\
+         - last 100 training episodes (with exploration): {succ:.0}% reached\n\
+         - measured after training: {greedy}\n\n\
+         Hyperparameters (the trainer's `TrainConfig`, TOML):\n\n```toml\n{toml}```\n",
+        alg = cfg.algorithm.name(),
+        lv = net.layout_version,
+        shape = shape.join("-"),
+        seed = cfg.seed,
+        stages = stages.join(", then "),
+        steps = t.steps,
+        updates = t.updates,
+        eps = t.episodes,
+        time = t.elapsed_s,
+        succ = 100.0 * t.recent.success_rate(),
+        toml = toml::to_string(cfg).unwrap_or_default(),
+    )
+}
