@@ -618,15 +618,43 @@ impl Adam {
         }
     }
 
+    /// Checks that this optimiser (e.g. loaded from a checkpoint) has moments shaped for `net`,
+    /// so [`Adam::step`] will not panic.
+    pub fn check(&self, net: &QNet) -> Result<(), NetError> {
+        for (what, g) in [("first", &self.m), ("second", &self.v)] {
+            if g.layers.len() != net.layers.len() {
+                return Err(NetError::Shape {
+                    layer: g.layers.len().min(net.layers.len()),
+                    why: format!(
+                        "Adam {what} moments have {} layers, the net {}",
+                        g.layers.len(),
+                        net.layers.len()
+                    ),
+                });
+            }
+            for (i, (g, l)) in g.layers.iter().zip(&net.layers).enumerate() {
+                if g.weights.len() != l.weights.len() || g.bias.len() != l.bias.len() {
+                    return Err(NetError::Shape {
+                        layer: i,
+                        why: format!("Adam {what} moments do not match the layer's shape"),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The global gradient norm seen by the last [`Adam::step`], before clipping (for logs).
     pub fn last_grad_norm(&self) -> f32 {
         self.last_norm
     }
 
-    /// One update of `net` along `grads`.
+    /// One update of `net` along `grads`. A non-finite gradient is not caught here (it makes
+    /// the parameters non-finite, which [`QNet::to_qnetwork`] refuses): watch
+    /// [`Adam::last_grad_norm`].
     ///
     /// # Panics
-    /// If `grads` or the optimiser were shaped for another network.
+    /// If `grads` or the optimiser were shaped for another network (see [`Adam::check`]).
     pub fn step(&mut self, net: &mut QNet, grads: &Grads) {
         assert_eq!(grads.layers.len(), net.layers.len(), "Adam: foreign grads");
         assert_eq!(self.m.layers.len(), net.layers.len(), "Adam: foreign net");
@@ -1015,6 +1043,15 @@ mod tests {
         let adam = Adam::new(&net, 1e-3, Some(10.0));
         let adam2: Adam = serde_json::from_str(&serde_json::to_string(&adam).unwrap()).unwrap();
         assert_eq!(adam2.m.layers, adam.m.layers);
+        adam2.check(&net).unwrap();
+        let small = QNet::new(
+            &NetConfig {
+                hidden: vec![3],
+                dueling: true,
+            },
+            &mut r,
+        );
+        assert!(adam2.check(&small).is_err());
         // A corrupted checkpoint is an error naming the layer, not a panic later
         let mut bad: serde_json::Value = serde_json::from_str(&json).unwrap();
         bad["layers"][1]["weights"].as_array_mut().unwrap().pop();
