@@ -3,8 +3,9 @@
 //!
 //! Our own code rather than a tensor crate so a training run is bit-deterministic from its seed
 //! whatever the machine's thread count: everything runs on one thread and every sum is taken in
-//! a fixed order (the vectorised [`dot`] keeps eight accumulators in a fixed pattern; the other
-//! loops are element-wise, so SIMD width does not change their results).
+//! a fixed order. The one matrix kernel vectorises across independent outputs (never inside a
+//! sum) and uses no FMA, so its AVX and SSE builds give the same bits. Inside, activations are
+//! feature-major (`[unit][sample]`) so every inner loop runs along the batch.
 //!
 //! Layout: trunk layers `OBS_LEN -> hidden[0] -> ... -> hidden[n-1]`, each dense + ReLU, then one
 //! linear head. For a dueling net the head has `1 + ACTIONS` outputs, row 0 the value `V` and
