@@ -17,6 +17,8 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
+#[path = "relax/eval.rs"]
+mod eval;
 #[path = "relax/train.rs"]
 mod train;
 
@@ -35,8 +37,8 @@ enum Cmd {
     /// Fly a mission in the SITL: the simulator plus `relaxd` as a child process, over a
     /// pseudo-terminal (lidar) and UDP (MAVLink), in real time.
     Sim(SimArgs),
-    /// Lockstep episodes (simulated time, no sockets) with the baseline policy, as a table.
-    Eval(EvalArgs),
+    /// Lockstep episodes (simulated time, no sockets), one row per policy, as a table.
+    Eval(eval::EvalArgs),
     /// Plan a path on a saved map (ROS map_server YAML + PGM): waypoints as JSON and CSV, and a
     /// PNG of the map, its inflation and the path.
     Plan(PlanArgs),
@@ -87,28 +89,6 @@ struct SimArgs {
     /// With --serve: also create this symlink to the lidar's pseudo-terminal.
     #[arg(long)]
     lidar_link: Option<PathBuf>,
-}
-
-#[derive(clap::Args, Debug)]
-struct EvalArgs {
-    /// Scenario name or path.
-    #[arg(long, default_value = "farm")]
-    scenario: String,
-    /// Number of episodes (seeds seed..seed+episodes).
-    #[arg(long, default_value_t = 20)]
-    episodes: u64,
-    /// First seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Config file for the daemon core.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// JSON output (one object on the last line).
-    #[arg(long)]
-    json: bool,
-    /// Fly straight for the target instead of along the path planned on the survey map.
-    #[arg(long)]
-    no_plan: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -638,81 +618,6 @@ fn percentile(sorted: &[u64], q: f64) -> f64 {
     sorted[i] as f64
 }
 
-fn eval(args: EvalArgs) -> Result<ExitCode> {
-    let scenario = load_scenario(&args.scenario)?;
-    let cfg = load_config(&args.config)?;
-    let mut rows = Vec::new();
-    for seed in args.seed..args.seed + args.episodes {
-        let policy = Flight::policy_from_config(&cfg);
-        let planner = if args.no_plan {
-            None
-        } else {
-            Some(survey_planner(&scenario, &cfg)?)
-        };
-        let run = run_mission(
-            scenario.clone(),
-            seed,
-            cfg.clone(),
-            policy,
-            planner,
-            &LockstepOptions::default(),
-        );
-        println!("  {}", run.report.summary());
-        rows.push(run.report);
-    }
-    let n = rows.len().max(1) as f64;
-    let count = |o: SimOutcome| rows.iter().filter(|r| r.outcome == o).count() as f64 / n;
-    let reached: Vec<&MissionReport> = rows
-        .iter()
-        .filter(|r| r.outcome == SimOutcome::Reached)
-        .collect();
-    let path_ratio = if reached.is_empty() {
-        f64::NAN
-    } else {
-        reached
-            .iter()
-            .map(|r| r.path_m / r.direct_m.max(1e-9))
-            .sum::<f64>()
-            / reached.len() as f64
-    };
-    let mean_time = if reached.is_empty() {
-        f64::NAN
-    } else {
-        reached.iter().map(|r| r.time_s).sum::<f64>() / reached.len() as f64
-    };
-    println!();
-    println!(
-        "| policy | episodes | success | collision | timeout | mean time (s) | path / direct |"
-    );
-    println!("|---|---|---|---|---|---|---|");
-    let name = if args.no_plan {
-        "baseline (no plan)"
-    } else {
-        "planned path + baseline"
-    };
-    println!(
-        "| {name} | {} | {:.0}% | {:.0}% | {:.0}% | {:.1} | {:.2} |",
-        rows.len(),
-        100.0 * count(SimOutcome::Reached),
-        100.0 * count(SimOutcome::Collided),
-        100.0 * count(SimOutcome::Timeout),
-        mean_time,
-        path_ratio
-    );
-    if args.json {
-        let v = serde_json::json!([{
-            "name": name,
-            "episodes": rows.len(),
-            "success_rate": count(SimOutcome::Reached),
-            "collision_rate": count(SimOutcome::Collided),
-            "timeout_rate": count(SimOutcome::Timeout),
-            "path_ratio": path_ratio,
-        }]);
-        println!("{v}");
-    }
-    Ok(ExitCode::SUCCESS)
-}
-
 fn bench(what: BenchCmd) -> Result<ExitCode> {
     match what {
         BenchCmd::Plan {
@@ -903,7 +808,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
         Cmd::Sim(a) => sim(a),
-        Cmd::Eval(a) => eval(a),
+        Cmd::Eval(a) => eval::eval(a),
         Cmd::Plan(a) => plan(a),
         Cmd::Map(a) => map(a),
         Cmd::Train(a) => train::train(a),

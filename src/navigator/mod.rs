@@ -192,7 +192,12 @@ impl NavigatorOptions {
         let st = self.speckle_tolerance_m;
         check("speckle_tolerance_m", st, st > 0.0, "must be > 0")?;
         let sh = self.shield_m;
-        check("shield_m", sh, sh >= 0.0 && sh < det, "must be in [0, det_range_m)")?;
+        check(
+            "shield_m",
+            sh,
+            sh >= 0.0 && sh < det,
+            "must be in [0, det_range_m)",
+        )?;
         self.level_options().validate()?;
         Ok(())
     }
@@ -270,7 +275,8 @@ pub fn shield_choice(
     // Stable sort, NaN scores last: ties keep the lower index.
     order.sort_by(|&a, &b| {
         let (x, y) = (prefs[a], prefs[b]);
-        y.partial_cmp(&x).unwrap_or_else(|| x.is_nan().cmp(&y.is_nan()))
+        y.partial_cmp(&x)
+            .unwrap_or_else(|| x.is_nan().cmp(&y.is_nan()))
     });
     let first = Action::ALL[order[0]];
     let allowed = order

@@ -485,7 +485,10 @@ fn shield_replaces_a_move_into_a_close_pole_and_holds_when_boxed_in() {
     let mut nav = Navigator::new(NavigatorOptions::default(), Box::new(Scores(prefs))).unwrap();
     nav.set_target(Vector3::new(10.0, 0.0, 2.0));
     // WHEN it steps
-    let d = nav.step(&scan_of(&pole, 0.0, 0.0, 0.0, 12.0), &state_at(0.0, 0.0, 2.0, 0.0));
+    let d = nav.step(
+        &scan_of(&pole, 0.0, 0.0, 0.0, 12.0),
+        &state_at(0.0, 0.0, 2.0, 0.0),
+    );
     // THEN east is excluded and the next preference is flown
     assert_eq!(d.shield, ShieldVerdict::Replaced);
     assert_eq!(d.action.index(), 2);
@@ -505,7 +508,10 @@ fn shield_replaces_a_move_into_a_close_pole_and_holds_when_boxed_in() {
         .collect();
     let mut nav = Navigator::new(NavigatorOptions::default(), Box::new(Scores(prefs))).unwrap();
     nav.set_target(Vector3::new(10.0, 0.0, 2.0));
-    let d = nav.step(&scan_of(&ring, 0.0, 0.0, 0.0, 12.0), &state_at(0.0, 0.0, 2.0, 0.0));
+    let d = nav.step(
+        &scan_of(&ring, 0.0, 0.0, 0.0, 12.0),
+        &state_at(0.0, 0.0, 2.0, 0.0),
+    );
     // THEN every move is excluded and the setpoint holds position
     assert_eq!(d.shield, ShieldVerdict::Held);
     let (p, _) = setpoint_pos(&d);
@@ -518,7 +524,10 @@ fn shield_replaces_a_move_into_a_close_pole_and_holds_when_boxed_in() {
     };
     let mut nav = baseline_nav(opts);
     nav.set_target(Vector3::new(10.0, 0.0, 2.0));
-    let d = nav.step(&scan_of(&[], 0.0, 0.0, 0.0, 12.0), &state_at(0.0, 0.0, 2.0, 0.0));
+    let d = nav.step(
+        &scan_of(&[], 0.0, 0.0, 0.0, 12.0),
+        &state_at(0.0, 0.0, 2.0, 0.0),
+    );
     assert_eq!(d.shield, ShieldVerdict::Off);
 }
 

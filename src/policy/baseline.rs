@@ -107,6 +107,20 @@ impl Policy for ReactiveBaseline {
     }
 }
 
+/// The planned path alone, no re-planning: always the move nearest the target's bearing,
+/// whatever the lidar sees (the evaluation's "no re-planner" row).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct DirectPolicy;
+
+impl Policy for DirectPolicy {
+    fn name(&self) -> &str {
+        "planned-path-only"
+    }
+    fn act(&mut self, obs: &Observation) -> Action {
+        Action::nearest(obs.target_bearing())
+    }
+}
+
 /// Plays a fixed sequence of actions, cycling; [`Policy::reset`] restarts it. For tests.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ScriptedPolicy {

@@ -13,9 +13,9 @@ pub mod qnet;
 pub mod reward;
 
 pub use action::{ACTIONS, Action};
-pub use baseline::{ReactiveBaseline, ReactiveBaselineOptions, ScriptedPolicy};
+pub use baseline::{DirectPolicy, ReactiveBaseline, ReactiveBaselineOptions, ScriptedPolicy};
 pub use observation::{OBS_LEN, Observation};
-pub use qnet::{DenseLayer, QNetError, QNetwork};
+pub use qnet::{DenseLayer, QNetError, QNetwork, QNetworkPolicy};
 pub use reward::{Done, RewardConfig, StepFacts};
 
 /// Version of the observation/action layout: observation `[x_d, y_d, z_d, d_0..d_7]` in the map

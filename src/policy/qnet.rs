@@ -207,10 +207,8 @@ impl QNetwork {
             }
             let off = if split { vi } else { 0 };
             for i in 0..ai {
-                let mean_w = (0..na)
-                    .map(|r| advantage.weights[r * ai + i])
-                    .sum::<f32>()
-                    / na as f32;
+                let mean_w =
+                    (0..na).map(|r| advantage.weights[r * ai + i]).sum::<f32>() / na as f32;
                 w[o * inputs + off + i] += advantage.weights[o * ai + i] - mean_w;
             }
             bias[o] = value.bias[0] + advantage.bias[o] - mean_b;
@@ -328,12 +326,62 @@ mod tests {
         // A broken chain is named by layer
         let mut bad = net.clone();
         bad.layers[1].inputs = 7;
-        assert!(matches!(bad.validate(), Err(QNetError::Shape { layer: 1, .. })));
+        assert!(matches!(
+            bad.validate(),
+            Err(QNetError::Shape { layer: 1, .. })
+        ));
         let mut relu_out = net.clone();
         relu_out.layers[1].relu = true;
         assert!(relu_out.validate().is_err());
         let mut nan = net;
         nan.layers[0].bias[0] = f32::NAN;
-        assert!(nan.validate().unwrap_err().to_string().contains("non-finite"));
+        assert!(
+            nan.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("non-finite")
+        );
+    }
+}
+
+/// A [`QNetwork`] as a [`Policy`], in pure Rust (the reference the ONNX/tract policy is checked
+/// against, and the trainer's greedy evaluator). Preferences are the Q-values.
+#[derive(Clone, Debug)]
+pub struct QNetworkPolicy {
+    net: QNetwork,
+    name: String,
+}
+
+impl QNetworkPolicy {
+    /// Wraps a network after checking its shape and layout version.
+    pub fn new(net: QNetwork, name: impl Into<String>) -> Result<Self, QNetError> {
+        net.validate()?;
+        if net.layout_version != LAYOUT_VERSION {
+            return Err(QNetError::Shape {
+                layer: 0,
+                why: format!(
+                    "trained on observation layout {}, this build uses {LAYOUT_VERSION}",
+                    net.layout_version
+                ),
+            });
+        }
+        Ok(QNetworkPolicy {
+            net,
+            name: name.into(),
+        })
+    }
+}
+
+impl super::Policy for QNetworkPolicy {
+    fn name(&self) -> &str {
+        &self.name
+    }
+    fn act(&mut self, obs: &super::Observation) -> super::Action {
+        let q = self.net.q_values(&obs.to_array());
+        let best = (0..ACTIONS).fold(0, |b, i| if q[i] > q[b] { i } else { b });
+        super::Action::ALL[best]
+    }
+    fn preferences(&mut self, obs: &super::Observation) -> [f32; ACTIONS] {
+        self.net.q_values(&obs.to_array())
     }
 }

@@ -44,7 +44,9 @@ pub enum EnvError {
     #[error("env option `{0}`")]
     Option(String),
     /// No free start/target pair was found.
-    #[error("scenario {scenario}: no free start and target {min}-{max} m apart after {tries} tries")]
+    #[error(
+        "scenario {scenario}: no free start and target {min}-{max} m apart after {tries} tries"
+    )]
     NoEpisode {
         /// Scenario name.
         scenario: String,
@@ -281,7 +283,9 @@ impl Env {
         noise.max_range_m = noise.max_range_m.min(self.cfg.navigator.det_range_m + 1.0);
         self.lidar = LidarModel::new(noise, self.rng.random());
         let alt = pool.scenario.altitude;
-        let yaw = self.rng.random_range(-std::f64::consts::PI..std::f64::consts::PI);
+        let yaw = self
+            .rng
+            .random_range(-std::f64::consts::PI..std::f64::consts::PI);
         let mut v = Vehicle::new(
             self.vehicle.params.clone(),
             Vector3::new(start[0], start[1], alt),
@@ -397,11 +401,15 @@ impl Env {
 
     /// Flies `action` for one step and returns what happened.
     pub fn step(&mut self, action: Action) -> Transition {
+        self.step_shielded(action, ShieldVerdict::Off)
+    }
+
+    /// As [`Env::step`], with the shield's verdict on the action ([`ShieldVerdict::Held`]
+    /// holds position instead of moving).
+    pub fn step_shielded(&mut self, action: Action, verdict: ShieldVerdict) -> Transition {
         let d_last = self.distance_to_target() as f32;
         let state = self.state();
-        let decision = self
-            .nav
-            .command(&self.percept, action, ShieldVerdict::Off, &state);
+        let decision = self.nav.command(&self.percept, action, verdict, &state);
         let target = match decision.setpoint {
             crate::msg::Setpoint::Position { position, yaw } => ControlTarget::Position {
                 position,
@@ -567,7 +575,10 @@ mod speed {
             }
         }
         let s = t0.elapsed().as_secs_f64();
-        println!("{n} steps, {seed} episodes in {s:.2} s: {:.0} steps/s", n as f64 / s);
+        println!(
+            "{n} steps, {seed} episodes in {s:.2} s: {:.0} steps/s",
+            n as f64 / s
+        );
     }
 }
 

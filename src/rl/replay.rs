@@ -196,8 +196,7 @@ impl Replay {
                 "observation length {obs_len}, this build uses {OBS_LEN}"
             )));
         }
-        if capacity == 0 || len > capacity || next >= capacity || (len < capacity && next != len)
-        {
+        if capacity == 0 || len > capacity || next >= capacity || (len < capacity && next != len) {
             return Err(bad(format!(
                 "inconsistent header (capacity {capacity}, len {len}, next {next})"
             )));
@@ -217,7 +216,10 @@ impl Replay {
             .collect();
         let n = len * OBS_LEN;
         let action = body[floats * 4..floats * 4 + len].to_vec();
-        if let Some(a) = action.iter().find(|&&a| a as usize >= crate::policy::ACTIONS) {
+        if let Some(a) = action
+            .iter()
+            .find(|&&a| a as usize >= crate::policy::ACTIONS)
+        {
             return Err(bad(format!("action {a} out of range")));
         }
         Ok(Replay {
@@ -247,7 +249,13 @@ mod tests {
     fn ring_overwrites_the_oldest_and_samples_what_it_holds() {
         let mut r = Replay::new(3);
         for k in 0..5 {
-            r.push(&o(k as f32), k % 8, k as f32 * 10.0, &o(k as f32 + 0.5), k == 4);
+            r.push(
+                &o(k as f32),
+                k % 8,
+                k as f32 * 10.0,
+                &o(k as f32 + 0.5),
+                k == 4,
+            );
         }
         assert_eq!(r.len(), 3);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -280,9 +288,17 @@ mod tests {
         let bytes = std::fs::read(&path).unwrap();
         std::fs::write(&path, &bytes[..bytes.len() - 3]).unwrap();
         let e = Replay::load(&path).unwrap_err().to_string();
-        assert!(e.contains("replay.bin") && e.contains("bytes of data"), "{e}");
+        assert!(
+            e.contains("replay.bin") && e.contains("bytes of data"),
+            "{e}"
+        );
         std::fs::write(&path, b"hello").unwrap();
-        assert!(Replay::load(&path).unwrap_err().to_string().contains("header"));
+        assert!(
+            Replay::load(&path)
+                .unwrap_err()
+                .to_string()
+                .contains("header")
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 }

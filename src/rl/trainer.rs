@@ -26,6 +26,7 @@
 use super::env::{Env, EnvConfig, EnvError, WorldPool};
 use super::net::{Activations, Adam, Grads, NetConfig, QNet, huber};
 use super::replay::{Minibatch, Replay, ReplayError};
+use crate::navigator::{ShieldVerdict, shield_choice};
 use crate::policy::{ACTIONS, Action, Done, OBS_LEN, Observation, QNetwork};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -145,6 +146,12 @@ pub struct TrainConfig {
     pub updates_per_step: f32,
     /// Write a checkpoint every this many episodes (0: only at the end). Default 500.
     pub checkpoint_every_episodes: u64,
+    /// Train behind the navigator's safety shield (`env.navigator.shield_m`): an explored or
+    /// greedy action into a sector closer than the shield is replaced by the best allowed
+    /// action by the online network's Q-values, and the executed action is what the memory
+    /// stores; a step where every move is excluded holds position and is not stored. *(ours:
+    /// shielded RL; the flown policy is the shielded one.)* Default true.
+    pub shield_in_training: bool,
 }
 
 impl Default for TrainConfig {
@@ -174,6 +181,7 @@ impl Default for TrainConfig {
             envs: 8,
             updates_per_step: 1.0,
             checkpoint_every_episodes: 500,
+            shield_in_training: true,
         }
     }
 }
@@ -524,21 +532,40 @@ impl Trainer {
                 x.extend_from_slice(&scaled(o, &scale));
             }
             let q = self.s.online.forward(&x, cfg.envs, &mut acts).to_vec();
+            let shield_m = cfg.env.navigator.shield_m as f32;
             for i in 0..cfg.envs {
-                let a = if self.rng.random::<f32>() < self.s.epsilon {
+                let qi = &q[i * ACTIONS..(i + 1) * ACTIONS];
+                let mut a = if self.rng.random::<f32>() < self.s.epsilon {
                     self.rng.random_range(0..ACTIONS)
                 } else {
-                    argmax(&q[i * ACTIONS..(i + 1) * ACTIONS])
+                    argmax(qi)
                 };
-                let t = envs[i].step(Action::ALL[a]);
+                let mut verdict = ShieldVerdict::Off;
+                if cfg.shield_in_training && shield_m > 0.0 {
+                    let p = envs[i].percept();
+                    if p.guarded_distance(a) < shield_m {
+                        let mut prefs = [0.0; ACTIONS];
+                        prefs.copy_from_slice(qi);
+                        match shield_choice(&prefs, p, shield_m) {
+                            (Some(b), _) => {
+                                a = b.index();
+                                verdict = ShieldVerdict::Replaced;
+                            }
+                            (None, _) => verdict = ShieldVerdict::Held,
+                        }
+                    }
+                }
+                let t = envs[i].step_shielded(Action::ALL[a], verdict);
                 returns[i] += t.reward as f64;
-                self.replay.push(
-                    &scaled(&obs[i], &scale),
-                    a,
-                    t.reward * cfg.reward_scale,
-                    &scaled(&t.observation, &scale),
-                    t.done.is_done(),
-                );
+                if verdict != ShieldVerdict::Held {
+                    self.replay.push(
+                        &scaled(&obs[i], &scale),
+                        a,
+                        t.reward * cfg.reward_scale,
+                        &scaled(&t.observation, &scale),
+                        t.done.is_done(),
+                    );
+                }
                 self.s.steps += 1;
                 self.s.epsilon = (self.s.epsilon - cfg.epsilon_decay).max(cfg.epsilon_min);
                 if self.replay.len() >= cfg.batch {
@@ -660,12 +687,14 @@ struct UpdateBuffers {
 }
 
 /// Greedy evaluation in the environment: `episodes` episodes of `cfg`'s scenario with the
-/// network's argmax (no exploration, no shield), seeds from `seed`.
+/// network's argmax (no exploration), behind the shield when `shield` (at
+/// `cfg.navigator.shield_m`), seeds from `seed`.
 pub fn evaluate_in_env(
     net: &QNetwork,
     cfg: &EnvConfig,
     episodes: u64,
     seed: u64,
+    shield: bool,
 ) -> Result<EpisodeStats, EnvError> {
     let pool = WorldPool::new(cfg)?;
     let mut env = Env::new(cfg, pool)?;
@@ -675,7 +704,15 @@ pub fn evaluate_in_env(
         let mut ret = 0.0;
         loop {
             let q = net.q_values(&obs.to_array());
-            let t = env.step(Action::ALL[argmax(&q)]);
+            let shield_m = cfg.navigator.shield_m as f32;
+            let t = if shield && shield_m > 0.0 {
+                match shield_choice(&q, env.percept(), shield_m) {
+                    (Some(a), _) => env.step_shielded(a, ShieldVerdict::Passed),
+                    (None, first) => env.step_shielded(first, ShieldVerdict::Held),
+                }
+            } else {
+                env.step(Action::ALL[argmax(&q)])
+            };
             ret += t.reward as f64;
             obs = t.observation;
             if t.done.is_done() {
@@ -754,11 +791,21 @@ mod tests {
     fn bad_options_are_named() {
         let mut c = TrainConfig::default();
         c.batch = 0;
-        assert!(Trainer::new(c, None).unwrap_err().to_string().contains("batch"));
+        assert!(
+            Trainer::new(c, None)
+                .unwrap_err()
+                .to_string()
+                .contains("batch")
+        );
         let c = TrainConfig {
             gamma: 1.5,
             ..Default::default()
         };
-        assert!(Trainer::new(c, None).unwrap_err().to_string().contains("gamma"));
+        assert!(
+            Trainer::new(c, None)
+                .unwrap_err()
+                .to_string()
+                .contains("gamma")
+        );
     }
 }

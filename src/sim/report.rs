@@ -43,6 +43,10 @@ pub struct MissionReport {
     pub path_m: f64,
     /// Straight-line distance from start to target, metres.
     pub direct_m: f64,
+    /// Near-shortest collision-free path length in the true world (bars included), metres,
+    /// keeping the vehicle radius plus the path margin ([`super::scenario::shortest_path_m`]);
+    /// the direct distance if none is found.
+    pub optimal_m: f64,
     /// Closest approach to the target, metres.
     pub final_distance_m: f64,
     /// Whether the vehicle ended landed and disarmed.
@@ -72,6 +76,13 @@ impl MissionReport {
             time_s: sitl.now().as_secs_f64(),
             path_m: sitl.path_m(),
             direct_m: (sc.target.x - sc.start.x).hypot(sc.target.y - sc.start.y),
+            optimal_m: super::scenario::shortest_path_m(
+                sitl.world(),
+                sc.start_xy(),
+                sc.target_xy(),
+                sc.vehicle.radius + super::scenario::PATH_MARGIN_M,
+            )
+            .unwrap_or((sc.target.x - sc.start.x).hypot(sc.target.y - sc.start.y)),
             final_distance_m: sitl.distance_to_target(),
             landed: sitl.flight_over(),
             armed: sitl.was_armed(),

@@ -19,6 +19,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
+use std::f64::consts::SQRT_2;
 use std::path::Path;
 
 /// The scenarios compiled into the binary: (name, file name, text).
@@ -881,6 +882,90 @@ pub fn path_exists(world: &World, from: [f64; 2], to: [f64; 2], radius: f64) -> 
     FloodGrid::new(world, world.bounds_min(), world.bounds_max(), radius).connected(from, to)
 }
 
+/// Length of a near-shortest collision-free path from `from` to `to` for a disc of `radius`
+/// (metres), or `None` when there is none: 8-connected Dijkstra on the 0.25 m flood raster,
+/// then greedy line-of-sight shortcutting checked against the world itself. The evaluation's
+/// "optimal" path (within a few percent of the true shortest path; never shorter than it).
+pub fn shortest_path_m(world: &World, from: [f64; 2], to: [f64; 2], radius: f64) -> Option<f64> {
+    let g = FloodGrid::new(world, world.bounds_min(), world.bounds_max(), radius);
+    let (s, t) = (g.cell_of(from)?, g.cell_of(to)?);
+    if g.blocked[s] || g.blocked[t] {
+        return None;
+    }
+    let n = g.nx * g.ny;
+    let mut dist = vec![f64::INFINITY; n];
+    let mut parent = vec![u32::MAX; n];
+    let mut heap = std::collections::BinaryHeap::new();
+    dist[s] = 0.0;
+    heap.push((std::cmp::Reverse(0u64), s));
+    let (nx, ny) = (g.nx as i64, g.ny as i64);
+    while let Some((std::cmp::Reverse(dk), k)) = heap.pop() {
+        let d = dk as f64 * 1e-6;
+        if d > dist[k] + 1e-9 {
+            continue;
+        }
+        if k == t {
+            break;
+        }
+        let (x, y) = ((k % g.nx) as i64, (k / g.nx) as i64);
+        for (dx, dy) in [
+            (1, 0),
+            (-1, 0),
+            (0, 1),
+            (0, -1),
+            (1, 1),
+            (1, -1),
+            (-1, 1),
+            (-1, -1),
+        ] {
+            let (x2, y2) = (x + dx, y + dy);
+            if x2 < 0 || y2 < 0 || x2 >= nx || y2 >= ny {
+                continue;
+            }
+            let k2 = (y2 * nx + x2) as usize;
+            if g.blocked[k2] {
+                continue;
+            }
+            let nd = d + PATH_CELL_M * if dx != 0 && dy != 0 { SQRT_2 } else { 1.0 };
+            if nd < dist[k2] - 1e-9 {
+                dist[k2] = nd;
+                parent[k2] = k as u32;
+                heap.push((std::cmp::Reverse((nd * 1e6) as u64), k2));
+            }
+        }
+    }
+    if !dist[t].is_finite() {
+        return None;
+    }
+    let centre = |k: usize| {
+        [
+            g.origin[0] + ((k % g.nx) as f64 + 0.5) * PATH_CELL_M,
+            g.origin[1] + ((k / g.nx) as f64 + 0.5) * PATH_CELL_M,
+        ]
+    };
+    let mut pts = vec![to];
+    let mut k = t;
+    while k != s {
+        k = parent[k] as usize;
+        pts.push(centre(k));
+    }
+    pts.pop();
+    pts.push(from);
+    pts.reverse();
+    // Greedy shortcut: from each anchor, the farthest consecutive point still in sight.
+    let mut len = 0.0;
+    let mut a = 0;
+    while a + 1 < pts.len() {
+        let mut b = a + 1;
+        while b + 1 < pts.len() && world.segment_clear(pts[a], pts[b + 1], radius) {
+            b += 1;
+        }
+        len += (pts[b][0] - pts[a][0]).hypot(pts[b][1] - pts[a][1]);
+        a = b;
+    }
+    Some(len)
+}
+
 /// A coarse free/blocked raster of the bounds for the path-existence check.
 struct FloodGrid {
     origin: [f64; 2],
@@ -1190,6 +1275,32 @@ mod tests {
             blocked_direct >= 35,
             "bars block the direct line in only {blocked_direct}/50"
         );
+    }
+
+    #[test]
+    fn shortest_path_goes_round_a_wall_and_is_near_the_true_length() {
+        // GIVEN an empty 20 m square, the straight line is the answer
+        let w = World::new([-10.0, -10.0], [10.0, 10.0], vec![]);
+        let d = shortest_path_m(&w, [-5.0, 0.0], [5.0, 0.0], 0.3).unwrap();
+        assert!((d - 10.0).abs() < 0.3, "{d}");
+        // GIVEN a wall from y=-3 to y=10 at x=0: around its end at (0, -3)
+        let wall = Obstacle {
+            name: "w".into(),
+            kind: ObstacleKind::Wall,
+            shape: Shape::Wall {
+                a: [0.0, -3.0],
+                b: [0.0, 10.0],
+                thickness: 0.1,
+            },
+            top: 5.0,
+            surveyed: true,
+        };
+        let w = World::new([-10.0, -10.0], [10.0, 10.0], vec![wall]);
+        let d = shortest_path_m(&w, [-5.0, 0.0], [5.0, 0.0], 0.3).unwrap();
+        let ideal = 2.0 * (5.0f64.powi(2) + 3.35f64.powi(2)).sqrt();
+        assert!(d >= ideal - 0.05 && d < ideal * 1.05, "{d} vs {ideal}");
+        // AND a point inside the wall has no path
+        assert!(shortest_path_m(&w, [0.0, 5.0], [5.0, 0.0], 0.3).is_none());
     }
 
     #[test]

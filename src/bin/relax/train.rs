@@ -89,11 +89,9 @@ pub fn train(args: TrainArgs) -> Result<ExitCode> {
     let total: u64 = cfg.stages.iter().map(|s| s.episodes).sum();
     let bar = ProgressBar::new(total);
     bar.set_style(
-        ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} ep  {msg}",
-        )
-        .expect("a valid template")
-        .progress_chars("=> "),
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} ep  {msg}")
+            .expect("a valid template")
+            .progress_chars("=> "),
     );
     let mut last_log = 0;
     let trained = trainer.run(|p| {
@@ -125,7 +123,13 @@ pub fn train(args: TrainArgs) -> Result<ExitCode> {
         scenario: eval_scenario.clone(),
         ..cfg.env.clone()
     };
-    let greedy = evaluate_in_env(&trained.network, &eval_cfg, args.eval_episodes, 1_000_003)?;
+    let greedy = evaluate_in_env(
+        &trained.network,
+        &eval_cfg,
+        args.eval_episodes,
+        1_000_003,
+        cfg.shield_in_training,
+    )?;
     println!(
         "trained {} in {:.0} s: {} episodes, {} steps, {} updates; greedy in {}: {:.1}% reached, {:.1}% collisions over {} episodes",
         cfg.algorithm.name(),
@@ -138,17 +142,24 @@ pub fn train(args: TrainArgs) -> Result<ExitCode> {
         100.0 * greedy.collisions as f64 / greedy.episodes.max(1) as f64,
         greedy.episodes
     );
-    write_model(&args.out, &trained, &cfg, &command, &greedy_line(&greedy, &eval_scenario))?;
+    write_model(
+        &args.out,
+        &trained,
+        &cfg,
+        &command,
+        &greedy_line(&greedy, &eval_scenario, cfg.shield_in_training),
+    )?;
     Ok(ExitCode::SUCCESS)
 }
 
-fn greedy_line(g: &relax::rl::trainer::EpisodeStats, scenario: &str) -> String {
+fn greedy_line(g: &relax::rl::trainer::EpisodeStats, scenario: &str, shield: bool) -> String {
     format!(
-        "{:.1}% reached, {:.1}% collisions, {:.1}% timeouts over {} greedy episodes of `{scenario}` in the training environment (no shield)",
+        "{:.1}% reached, {:.1}% collisions, {:.1}% timeouts over {} greedy episodes of `{scenario}` in the training environment ({})",
         100.0 * g.success_rate(),
         100.0 * g.collisions as f64 / g.episodes.max(1) as f64,
         100.0 * g.timeouts as f64 / g.episodes.max(1) as f64,
-        g.episodes
+        g.episodes,
+        if shield { "behind the shield" } else { "no shield" }
     )
 }
 
@@ -166,7 +177,10 @@ fn write_model(
     let json = out.with_extension("qnet.json");
     write_atomic(&json, serde_json::to_string(&trained.network)?.as_bytes())?;
     let card = out.with_extension("md");
-    write_atomic(&card, model_card(out, &trained.network, trained, cfg, command, greedy).as_bytes())?;
+    write_atomic(
+        &card,
+        model_card(out, &trained.network, trained, cfg, command, greedy).as_bytes(),
+    )?;
     eprintln!("wrote {} and {}", json.display(), card.display());
     Ok(())
 }

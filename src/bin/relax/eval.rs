@@ -1,0 +1,286 @@
+//! `relax eval`: lockstep SITL episodes per policy row, as a table (and JSON).
+
+use anyhow::{Context, Result, bail};
+use relax::config::Config;
+use relax::policy::{
+    ACTIONS, Action, DirectPolicy, Observation, Policy, QNetwork, QNetworkPolicy, ReactiveBaseline,
+};
+use relax::sim::lockstep::{LockstepOptions, run_mission};
+use relax::sim::report::{MissionReport, SimOutcome};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// Scenario name or path.
+    #[arg(long, default_value = "farm")]
+    scenario: String,
+    /// Number of episodes per row (seeds seed..seed+episodes).
+    #[arg(long, default_value_t = 20)]
+    episodes: u64,
+    /// First seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Config file for the daemon core.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// JSON output (one array on the last line).
+    #[arg(long)]
+    json: bool,
+    /// Fly straight for the target instead of along the path planned on the survey map.
+    #[arg(long)]
+    no_plan: bool,
+    /// A row: `POLICY[+shield]`, POLICY one of `direct` (the planned path alone), `baseline`,
+    /// `config` (the config's `[policy]`), `onnx:PATH`, `qnet:PATH` (the trainer's JSON).
+    /// Without `+shield` the shield is off. Repeatable; default: the config's policy as
+    /// configured. `--rows paper` gives the five rows of the issue.
+    #[arg(long = "policy")]
+    policies: Vec<String>,
+    /// A preset of rows: `paper` = direct, baseline, onnx:models/dqn.onnx,
+    /// onnx:models/d3qn.onnx, onnx:models/d3qn.onnx+shield.
+    #[arg(long)]
+    rows: Option<String>,
+    /// Episodes run in parallel (results do not depend on it).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+/// A policy that times every call.
+struct Timed {
+    inner: Box<dyn Policy>,
+    ns: Arc<Mutex<Vec<u64>>>,
+}
+
+impl Policy for Timed {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn act(&mut self, obs: &Observation) -> Action {
+        let t = Instant::now();
+        let a = self.inner.act(obs);
+        self.push(t);
+        a
+    }
+    fn preferences(&mut self, obs: &Observation) -> [f32; ACTIONS] {
+        let t = Instant::now();
+        let p = self.inner.preferences(obs);
+        self.push(t);
+        p
+    }
+    fn reset(&mut self) {
+        self.inner.reset()
+    }
+}
+
+impl Timed {
+    fn push(&self, t: Instant) {
+        let ns = t.elapsed().as_nanos() as u64;
+        if let Ok(mut v) = self.ns.lock() {
+            v.push(ns);
+        }
+    }
+}
+
+/// Builds a row's policy from its spec; `cfg` supplies `config` and the baseline's options.
+pub fn policy_from_spec(spec: &str, cfg: &Config) -> Result<Box<dyn Policy>> {
+    Ok(match spec {
+        "direct" => Box::new(DirectPolicy),
+        "baseline" => Box::new(ReactiveBaseline::new(cfg.policy.baseline.clone())),
+        "config" => relax::flight::Flight::policy_from_config(cfg),
+        s if s.starts_with("qnet:") => {
+            let path = &s[5..];
+            let text =
+                std::fs::read_to_string(path).with_context(|| format!("reading {path}"))?;
+            let net: QNetwork =
+                serde_json::from_str(&text).with_context(|| format!("in {path}"))?;
+            Box::new(QNetworkPolicy::new(net, format!("qnet:{path}")).with_context(|| path.to_string())?)
+        }
+        s if s.starts_with("onnx:") => bail!("{s}: ONNX policies are not wired in yet"),
+        other => bail!(
+            "--policy {other:?} is not known (known: direct, baseline, config, onnx:PATH, qnet:PATH)"
+        ),
+    })
+}
+
+struct Row {
+    name: String,
+    reports: Vec<MissionReport>,
+    infer_ns: Vec<u64>,
+}
+
+fn percentile_us(sorted: &[u64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i] as f64 / 1000.0
+}
+
+pub fn eval(args: EvalArgs) -> Result<ExitCode> {
+    let scenario = super::load_scenario(&args.scenario)?;
+    let cfg = super::load_config(&args.config)?;
+    let mut specs = args.policies.clone();
+    match args.rows.as_deref() {
+        None => {}
+        Some("paper") => specs.extend(
+            [
+                "direct",
+                "baseline",
+                "onnx:models/dqn.onnx",
+                "onnx:models/d3qn.onnx",
+                "onnx:models/d3qn.onnx+shield",
+            ]
+            .map(String::from),
+        ),
+        Some(other) => bail!("--rows {other:?} is not known (known: paper)"),
+    }
+    if specs.is_empty() {
+        specs.push(if cfg.navigator.shield_m > 0.0 {
+            "config+shield".into()
+        } else {
+            "config".into()
+        });
+    }
+    let planner = if args.no_plan {
+        None
+    } else {
+        Some(super::survey_planner(&scenario, &cfg)?)
+    };
+    let mut rows = Vec::new();
+    for spec in &specs {
+        let (pspec, shield) = match spec.strip_suffix("+shield") {
+            Some(p) => (p, true),
+            None => (spec.as_str(), false),
+        };
+        let mut row_cfg = cfg.clone();
+        if !shield {
+            row_cfg.navigator.shield_m = 0.0;
+        } else if row_cfg.navigator.shield_m <= 0.0 {
+            row_cfg.navigator.shield_m = relax::navigator::NavigatorOptions::default().shield_m;
+        }
+        // Fail before any episode if the policy cannot be built.
+        let probe = policy_from_spec(pspec, &row_cfg)?;
+        let name = format!("{}{}", probe.name(), if shield { " + shield" } else { "" });
+        drop(probe);
+        eprintln!("== {name}: {} episodes", args.episodes);
+        let ns = Arc::new(Mutex::new(Vec::new()));
+        let seeds: Vec<u64> = (args.seed..args.seed + args.episodes).collect();
+        let threads = args.threads.max(1);
+        let results: Vec<Result<(u64, MissionReport)>> = std::thread::scope(|sc| {
+            let handles: Vec<_> = (0..threads)
+                .map(|t| {
+                    let seeds = &seeds;
+                    let row_cfg = &row_cfg;
+                    let scenario = &scenario;
+                    let planner = &planner;
+                    let ns = ns.clone();
+                    sc.spawn(move || -> Vec<Result<(u64, MissionReport)>> {
+                        seeds
+                            .iter()
+                            .skip(t)
+                            .step_by(threads)
+                            .map(|&seed| {
+                                let policy = Timed {
+                                    inner: policy_from_spec(pspec, row_cfg)?,
+                                    ns: ns.clone(),
+                                };
+                                let run = run_mission(
+                                    scenario.clone(),
+                                    seed,
+                                    row_cfg.clone(),
+                                    Box::new(policy),
+                                    planner.clone(),
+                                    &LockstepOptions::default(),
+                                );
+                                Ok((seed, run.report))
+                            })
+                            .collect()
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .flat_map(|h| h.join().unwrap_or_else(|_| vec![Err(anyhow::anyhow!("an evaluation thread panicked"))]))
+                .collect()
+        });
+        let mut reports = Vec::new();
+        for r in results {
+            reports.push(r?);
+        }
+        reports.sort_by_key(|(s, _)| *s);
+        for (_, r) in &reports {
+            if r.outcome != SimOutcome::Reached {
+                eprintln!("  {}", r.summary());
+            }
+        }
+        let mut infer_ns = ns.lock().map(|v| v.clone()).unwrap_or_default();
+        infer_ns.sort_unstable();
+        rows.push(Row {
+            name,
+            reports: reports.into_iter().map(|(_, r)| r).collect(),
+            infer_ns,
+        });
+    }
+    print_rows(&rows, args.json);
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_rows(rows: &[Row], json: bool) {
+    println!();
+    println!(
+        "| policy | episodes | success | collision | timeout | mean time (s) | path / optimal | infer p50 (us) | infer p99 (us) |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let mut out = Vec::new();
+    for row in rows {
+        let n = row.reports.len().max(1) as f64;
+        let count =
+            |o: SimOutcome| row.reports.iter().filter(|r| r.outcome == o).count() as f64 / n;
+        let reached: Vec<&MissionReport> = row
+            .reports
+            .iter()
+            .filter(|r| r.outcome == SimOutcome::Reached)
+            .collect();
+        let mean = |f: &dyn Fn(&MissionReport) -> f64| {
+            if reached.is_empty() {
+                f64::NAN
+            } else {
+                reached.iter().map(|r| f(r)).sum::<f64>() / reached.len() as f64
+            }
+        };
+        let path_ratio = mean(&|r| r.path_m / r.optimal_m.max(1e-9));
+        let mean_time = mean(&|r| r.time_s);
+        let (p50, p99) = (
+            percentile_us(&row.infer_ns, 0.5),
+            percentile_us(&row.infer_ns, 0.99),
+        );
+        println!(
+            "| {} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1} | {:.2} | {:.2} | {:.2} |",
+            row.name,
+            row.reports.len(),
+            100.0 * count(SimOutcome::Reached),
+            100.0 * count(SimOutcome::Collided),
+            100.0 * count(SimOutcome::Timeout),
+            mean_time,
+            path_ratio,
+            p50,
+            p99
+        );
+        out.push(serde_json::json!({
+            "name": row.name,
+            "episodes": row.reports.len(),
+            "success_rate": count(SimOutcome::Reached),
+            "collision_rate": count(SimOutcome::Collided),
+            "timeout_rate": count(SimOutcome::Timeout),
+            "path_ratio": path_ratio,
+            "mean_time_s": mean_time,
+            "infer_p50_us": p50,
+            "infer_p99_us": p99,
+        }));
+    }
+    if json {
+        println!("{}", serde_json::Value::Array(out));
+    }
+}
