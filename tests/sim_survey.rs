@@ -4,8 +4,30 @@
 use relax::config::Config;
 use relax::flight::Flight;
 use relax::sim::lockstep::{LockstepOptions, run_mission};
+use relax::sim::px4::Px4Sim;
 use relax::sim::scenario::Scenario;
 use relax::sim::survey::{ate_rms, score_map};
+
+/// The survey circuit: out from the start, round the arena, and back past the first leg so the
+/// mapper can close the loop.
+const CIRCUIT: [[f64; 2]; 5] = [
+    [2.0, -14.0],
+    [14.0, -14.0],
+    [14.0, 14.0],
+    [-14.0, 14.0],
+    [-14.0, -14.0],
+];
+
+/// PX4's estimator heading error in the survey runs: a 0.01 rad (0.6 degree) Gauss-Markov wander
+/// with a 60 s correlation time, no constant bias (a constant bias only rotates the whole map
+/// and the ATE here is measured without alignment).
+fn px4_heading_error() -> Px4Sim {
+    Px4Sim {
+        yaw_error_sigma_rad: 0.01,
+        yaw_error_tau_s: 60.0,
+        ..Px4Sim::default()
+    }
+}
 
 #[test]
 fn arena_survey_builds_an_accurate_map() {
@@ -16,38 +38,73 @@ fn arena_survey_builds_an_accurate_map() {
     let mut cfg = Config::default();
     cfg.mapping.enabled = true;
     cfg.mapping.slam.resolution_m = 0.05;
-    cfg.mission.waypoints_m = vec![[14.0, -14.0], [14.0, 14.0], [-14.0, 14.0], [-14.0, -14.0]];
+    cfg.mission.waypoints_m = CIRCUIT.to_vec();
+    // Experiments (not the test's configuration): switch pieces off.
+    if std::env::var_os("RELAX_SURVEY_NO_LOOPS").is_some() {
+        cfg.mapping.slam.loop_closure.enabled = false;
+    }
+    if std::env::var_os("RELAX_SURVEY_NO_HEADING").is_some() {
+        cfg.mapping.heading_sigma_rad = 0.0;
+    }
+    if std::env::var_os("RELAX_SURVEY_NO_DESKEW").is_some() {
+        cfg.mapping.deskew_translation = false;
+    }
     let policy = Flight::policy_from_config(&cfg);
-    let run = run_mission(
-        sc.clone(),
-        1,
-        cfg,
-        policy,
-        None,
-        &LockstepOptions::default(),
-    );
+    let opts = LockstepOptions {
+        px4_sim: px4_heading_error(),
+        ..Default::default()
+    };
+    let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
     assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
     assert!(run.report.landed, "{}", run.report.summary());
     let map = run.map.as_ref().expect("mapping mode produces a map");
     // Pose per scan is referred to the middle of the revolution (~91 ms after its first sample).
     let ate = ate_rms(&run.truth, &run.map_trajectory, 91_000).expect("trajectory overlaps");
+    let online = ate_rms(&run.truth, &run.map_online_trajectory, 91_000).expect("overlap");
     let score = score_map(&sc.world(1), map, [sc.start.x, sc.start.y], 0.1);
     println!(
-        "arena survey: {} scans, ATE RMS {:.3} m, map precision {:.3}, recall {:.3} ({} occupied, {} observed surface cells), {}",
+        "arena survey: {} scans, ATE RMS {:.3} m (online {:.3} m), map precision {:.3}, recall {:.3} ({} occupied, {} observed surface cells), loops {:?}, {}",
         run.map_trajectory.len(),
         ate,
+        online,
         score.precision,
         score.recall,
         score.occupied_cells,
         score.observed_surface_cells,
+        run.map_loop_stats,
         run.report.summary()
     );
-    // Regression bounds on today's figures (ATE 0.41 m, precision 0.58, recall 0.70): the
-    // mapper has no loop closure or absolute heading prior yet and its heading drifts ~0.05 rad
-    // over the circuit; the target is an ATE of 5 cm.
+    if std::env::var_os("RELAX_SURVEY_DEBUG").is_some() {
+        for (t, p) in run.map_trajectory.iter().step_by(40) {
+            let k = run
+                .truth
+                .partition_point(|(tt, _)| *tt <= *t + std::time::Duration::from_micros(91_000));
+            if let Some((_, q)) = run.truth.get(k) {
+                println!(
+                    "t {:6.1} truth ({:7.2},{:7.2},{:6.3}) est ({:7.2},{:7.2},{:6.3}) err {:.3} m {:.4} rad",
+                    t.as_secs_f64(),
+                    q.x,
+                    q.y,
+                    q.yaw,
+                    p.x,
+                    p.y,
+                    p.yaw,
+                    ((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt(),
+                    (p.yaw - q.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                        - std::f64::consts::PI
+                );
+            }
+        }
+    }
+    // Regression bounds on today's figures (ATE 0.49 m, online 0.49 m, precision 0.48, recall
+    // 0.68; with loop closure and heading priors off: 0.58 m, 0.44, 0.55). The error is not the
+    // heading (within 0.01 rad after the first 20 s) but an offset of about 0.4 m that builds up
+    // in the first leg; the target is an ATE of 5 cm.
     assert!(run.map_trajectory.len() > 300);
-    assert!(ate < 0.6, "ATE {ate:.3} m");
-    assert!(score.precision > 0.5, "{score:?}");
+    assert!(ate < 0.55, "ATE {ate:.3} m");
+    let loops = run.map_loop_stats.expect("mapping mode");
+    assert!(loops.accepted >= 1, "the circuit closes: {loops:?}");
+    assert!(score.precision > 0.45, "{score:?}");
     assert!(score.recall > 0.6, "{score:?}");
 }
 

@@ -93,7 +93,8 @@ pub fn reading_points(r: &LaserReading, range_max: f64) -> Vec<Vector2<f64>> {
 }
 
 /// Replays the first `max_scans` readings (all if None) through a new mapper; returns it and
-/// the robot pose per reading as (stamp in µs, stamp in s, pose).
+/// the robot pose per reading as (stamp in µs, stamp in s, pose), each pose as the final
+/// (loop-closed) map has it.
 pub fn run_log(
     log: &ClfLog,
     opts: &SlamOptions,
@@ -105,8 +106,13 @@ pub fn run_log(
     for r in &log.lasers[..n] {
         let pts = reading_points(r, opts.range_max_m);
         let pose = slam.add_scan(Timestamp::from_secs_f64(r.stamp), &pts, Some(r.odom));
-        traj.push((r.stamp_us, r.stamp, pose));
+        traj.push((r.stamp_us, r.stamp, pose, slam.anchor()));
     }
+    // Each pose as the final map has it: it follows its keyframe through the optimisations.
+    let traj = traj
+        .into_iter()
+        .map(|(us, s, p, a)| (us, s, a.and_then(|a| slam.resolve(a)).unwrap_or(p)))
+        .collect();
     (slam, traj)
 }
 

@@ -9,7 +9,7 @@
 //! the autopilot's local position and heading as the motion prior.
 
 use super::map_file::MapImage;
-use super::slam::{Slam, SlamOptions};
+use super::slam::{Anchor, LoopStats, Slam, SlamOptions};
 use crate::msg::{Pose2, Scan, VehicleState};
 use crate::perception::level::horizontal_points;
 use crate::perception::{LevelOptions, LevelSample};
@@ -33,6 +33,16 @@ pub struct MappingConfig {
     /// Scans are mapped only above this height over the local origin, metres: on the ground the
     /// scan plane grazes the ground itself.
     pub min_height_m: f64,
+    /// Standard deviation of the autopilot's heading (PX4's EKF yaw from gyro and
+    /// magnetometer), radians; each keyframe gets a heading prior with it, which holds the map's
+    /// heading to the autopilot's over a long circuit. 0 = no heading prior. Default 0.02
+    /// (about 1 degree, a calibrated magnetometer away from steel), >= 0.
+    pub heading_sigma_rad: f64,
+    /// Deskew each scan for the vehicle's translation during the revolution (the autopilot's
+    /// velocity), to the middle of the revolution: at 2 m/s a 5.5 Hz revolution smears the scan
+    /// over 0.36 m. Off by default: in the SITL arena survey it made the ATE worse (0.56 m
+    /// against 0.49 m), which is not understood yet.
+    pub deskew_translation: bool,
     /// The mapper; the default here is 0.1 m cells over 204.8 m (about 45 MB with 3 levels).
     pub slam: SlamOptions,
 }
@@ -45,6 +55,8 @@ impl Default for MappingConfig {
             name: "survey".into(),
             checkpoint_s: 30.0,
             min_height_m: 0.5,
+            heading_sigma_rad: 0.02,
+            deskew_translation: false,
             slam: SlamOptions {
                 resolution_m: 0.1,
                 cells: 2048,
@@ -63,6 +75,9 @@ impl MappingConfig {
         }
         if self.name.is_empty() || self.name.contains('/') {
             p.push("mapping.name must be a plain file stem".into());
+        }
+        if !(self.heading_sigma_rad >= 0.0 && self.heading_sigma_rad.is_finite()) {
+            p.push("mapping.heading_sigma_rad must be a finite number >= 0".into());
         }
         if self.slam.resolution_m.is_nan() || self.slam.resolution_m <= 0.0 {
             p.push("mapping.slam.resolution_m must be > 0".into());
@@ -95,11 +110,13 @@ pub struct LiveMapper {
     level: LevelOptions,
     buf: Vec<LevelSample>,
     points: Vec<Vector2<f64>>,
+    deskewed: Scan,
     last_save: Option<Timestamp>,
     dirty: bool,
     was_armed: bool,
     save_due: Option<SaveReason>,
-    trajectory: Vec<(Timestamp, Pose2)>,
+    /// Per scan: its time, the pose estimated then, and the same pose tied to its keyframe.
+    trajectory: Vec<(Timestamp, Pose2, Option<Anchor>)>,
 }
 
 impl LiveMapper {
@@ -111,6 +128,10 @@ impl LiveMapper {
             level: LevelOptions::default(),
             buf: Vec::with_capacity(1024),
             points: Vec::with_capacity(1024),
+            deskewed: Scan {
+                stamp: Timestamp::ZERO,
+                samples: Vec::with_capacity(1024),
+            },
             last_save: None,
             dirty: false,
             was_armed: false,
@@ -133,19 +154,35 @@ impl LiveMapper {
         if v.position.z < self.cfg.min_height_m {
             return None;
         }
-        horizontal_points(scan, v, &self.level, &mut self.buf, &mut self.points);
+        // The middle of the revolution: the instant the pose refers to.
+        let mid_us = match (scan.samples.first(), scan.samples.last()) {
+            (Some(a), Some(b)) => (a.offset_us as u64 + b.offset_us as u64) / 2,
+            _ => 0,
+        };
+        let t_mid = scan.stamp.as_micros() + mid_us;
+        let pos_at = v.position_at.unwrap_or(v.stamp).as_micros();
+        let dt_pos = (t_mid as f64 - pos_at as f64) * 1e-6;
+        let input = if self.cfg.deskew_translation {
+            deskew_translation(scan, v, mid_us, &mut self.deskewed);
+            &self.deskewed
+        } else {
+            scan
+        };
+        horizontal_points(input, v, &self.level, &mut self.buf, &mut self.points);
         let odom = Pose2 {
-            x: v.position.x,
-            y: v.position.y,
+            x: v.position.x + v.velocity.x * dt_pos,
+            y: v.position.y + v.velocity.y * dt_pos,
             yaw: v.yaw,
         };
         let opts = self.cfg.slam;
         let slam = self
             .slam
             .get_or_insert_with(|| Slam::starting_at(opts, odom));
-        let local = slam.add_scan(scan.stamp, &self.points, Some(odom));
+        let heading =
+            (self.cfg.heading_sigma_rad > 0.0).then_some((v.yaw, self.cfg.heading_sigma_rad));
+        let local = slam.add_scan_with_heading(scan.stamp, &self.points, Some(odom), heading);
         self.dirty = true;
-        self.trajectory.push((scan.stamp, local));
+        self.trajectory.push((scan.stamp, local, slam.anchor()));
         self.last_save.get_or_insert(now);
         Some(local)
     }
@@ -186,10 +223,60 @@ impl LiveMapper {
         }
     }
 
-    /// Poses per scan in the autopilot's local frame.
-    pub fn trajectory(&self) -> &[(Timestamp, Pose2)] {
-        &self.trajectory
+    /// Poses per scan in the autopilot's local frame, as the map has them now: each scan's pose
+    /// follows its keyframe through the pose graph's optimisations (loop closures).
+    pub fn trajectory(&self) -> Vec<(Timestamp, Pose2)> {
+        self.trajectory
+            .iter()
+            .map(|&(t, p, a)| {
+                let now = a
+                    .and_then(|a| self.slam.as_ref().and_then(|s| s.resolve(a)))
+                    .unwrap_or(p);
+                (t, now)
+            })
+            .collect()
     }
+
+    /// Poses per scan in the autopilot's local frame as estimated at the time (online).
+    pub fn online_trajectory(&self) -> Vec<(Timestamp, Pose2)> {
+        self.trajectory.iter().map(|&(t, p, _)| (t, p)).collect()
+    }
+
+    /// The mapper's loop-closure counters (all zero before the first scan).
+    pub fn loop_stats(&self) -> LoopStats {
+        self.slam.as_ref().map(Slam::loop_stats).unwrap_or_default()
+    }
+}
+
+/// Moves every return of `scan` to where it would have been seen from the vehicle's position
+/// at `ref_us` after the scan's stamp, with the vehicle's horizontal velocity in `v`: a sample
+/// taken `dt` later than the reference is shifted by the body-frame displacement `v dt`.
+/// Dropouts stay dropouts.
+fn deskew_translation(scan: &Scan, v: &VehicleState, ref_us: u64, out: &mut Scan) {
+    let (s, c) = v.yaw.sin_cos();
+    // World velocity into the heading frame (x forward, y left).
+    let (vx, vy) = (
+        c * v.velocity.x + s * v.velocity.y,
+        -s * v.velocity.x + c * v.velocity.y,
+    );
+    out.stamp = scan.stamp;
+    out.samples.clear();
+    out.samples.extend(scan.samples.iter().map(|smp| {
+        if !smp.is_valid() {
+            return *smp;
+        }
+        let dt = (smp.offset_us as f64 - ref_us as f64) * 1e-6;
+        let a = smp.angle_rad as f64;
+        let r = smp.range_m as f64;
+        let (x, y) = (r * a.cos() + vx * dt, r * a.sin() + vy * dt);
+        let mut moved = *smp;
+        moved.angle_rad = y.atan2(x).rem_euclid(std::f64::consts::TAU) as f32;
+        if moved.angle_rad >= std::f32::consts::TAU {
+            moved.angle_rad = 0.0;
+        }
+        moved.range_m = (x * x + y * y).sqrt() as f32;
+        moved
+    }));
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@
 pub mod bench;
 pub mod clf;
 pub mod eval;
+pub mod graph;
 pub mod grid;
 pub mod live;
 pub mod localizer;
@@ -18,4 +19,4 @@ pub mod slam;
 
 pub use bench::{BenchOptions, MappingError, SlamBenchResult, bench_dataset, build_map_from_log};
 pub use map_file::{Cell, MapFileError, MapImage, load_map, save_map};
-pub use slam::{Slam, SlamOptions};
+pub use slam::{LoopClosureOptions, Slam, SlamOptions};

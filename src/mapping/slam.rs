@@ -1,9 +1,20 @@
-//! The mapper: Hector-style SLAM without loop closure. Each scan is matched against the map
-//! pyramid from a prediction (odometry if given, else the last pose); the map takes the scan
-//! only after the robot moved enough since the last map update, which keeps the map from
-//! smearing while the robot stands still. Every map update also stores a keyframe (pose and
-//! scan points) so a pose graph can be built on top later.
+//! The mapper: Hector-style SLAM with keyframes, a pose graph and loop closure. Each scan is
+//! matched against the map pyramid from a prediction (odometry if given, else the last pose);
+//! the map takes the scan only after the robot moved enough since the last map update, which
+//! keeps the map from smearing while the robot stands still. Every map update stores a keyframe
+//! (pose and scan points) and a node of a [`PoseGraph`], tied to the previous keyframe by the
+//! scan-matched motion.
+//!
+//! Loop closure: when a new keyframe comes within `search_radius_m` of a keyframe at least
+//! `min_keyframe_gap` keyframes older, the new scan is matched against a local map rendered from
+//! that old keyframe and its neighbours only (a brute-force search on the coarsest level, then
+//! Gauss-Newton coarse to fine). A good enough match becomes a graph edge. An absolute heading
+//! (the autopilot's EKF yaw) can be given per scan; it becomes a heading prior on the keyframe's
+//! node. After a new loop edge, or every `optimise_every_keyframes` heading priors, the graph is
+//! optimised and the whole map is re-rendered from the keyframes' stored scans at their
+//! optimised poses; the current pose moves with its keyframe.
 
+use super::graph::{Edge, HeadingPrior, PoseGraph, between, information};
 use super::grid::UpdateOptions;
 use super::map_file::MapImage;
 use super::matcher::{MatchResult, MatcherOptions, match_scan};
@@ -11,6 +22,66 @@ use super::pyramid::MapPyramid;
 use crate::msg::{Pose2, Scan};
 use crate::time::Timestamp;
 use nalgebra::Vector2;
+
+/// Loop closure and pose-graph settings.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoopClosureOptions {
+    /// Look for loop closures (needs `keep_keyframes`).
+    pub enabled: bool,
+    /// Only keyframes at least this many keyframes older than the new one are candidates, >= 1.
+    pub min_keyframe_gap: usize,
+    /// Candidates lie within this distance of the new keyframe's estimated pose, metres, > 0.
+    pub search_radius_m: f64,
+    /// Try a loop closure at most once every this many keyframes, >= 1.
+    pub attempt_every_keyframes: usize,
+    /// The local map of a candidate holds this many keyframes on each side of it, >= 0.
+    pub local_map_keyframes: usize,
+    /// Brute-force search half-width in x and y around the estimated pose, metres, >= 0.
+    pub window_m: f64,
+    /// Brute-force search half-width in yaw, radians, >= 0.
+    pub window_rad: f64,
+    /// Yaw step of the brute-force search, radians, > 0.
+    pub step_rad: f64,
+    /// A match is accepted when this fraction of the scan points lands on cells the local map
+    /// holds as occupied (interpolated probability above 0.6), 0..1.
+    pub min_score: f64,
+    /// Standard deviation of a sequential (keyframe to keyframe) constraint, metres, > 0.
+    pub odometry_sigma_m: f64,
+    /// Standard deviation of a sequential constraint's yaw, radians, > 0.
+    pub odometry_sigma_rad: f64,
+    /// Standard deviation of a loop-closure constraint, metres, > 0.
+    pub loop_sigma_m: f64,
+    /// Standard deviation of a loop-closure constraint's yaw, radians, > 0.
+    pub loop_sigma_rad: f64,
+    /// With heading priors: optimise (and re-render the map) after this many new keyframes even
+    /// without a loop closure; 0 = only after loop closures.
+    pub optimise_every_keyframes: usize,
+    /// Gauss-Newton iterations per optimisation, 1-100.
+    pub iterations: u32,
+}
+
+impl Default for LoopClosureOptions {
+    fn default() -> Self {
+        LoopClosureOptions {
+            enabled: true,
+            min_keyframe_gap: 40,
+            search_radius_m: 5.0,
+            attempt_every_keyframes: 2,
+            local_map_keyframes: 10,
+            window_m: 1.0,
+            window_rad: 0.2,
+            step_rad: 0.01,
+            min_score: 0.5,
+            odometry_sigma_m: 0.02,
+            odometry_sigma_rad: 0.005,
+            loop_sigma_m: 0.05,
+            loop_sigma_rad: 0.01,
+            optimise_every_keyframes: 10,
+            iterations: 10,
+        }
+    }
+}
 
 /// Mapper settings (Hector's defaults unless noted).
 #[derive(Copy, Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
@@ -37,8 +108,11 @@ pub struct SlamOptions {
     pub range_min_m: f64,
     /// Returns at or beyond this are dropped (no free-space update either), metres.
     pub range_max_m: f64,
-    /// Whether to keep keyframes (pose + scan points at every map update).
+    /// Whether to keep keyframes (pose + scan points at every map update); loop closure needs
+    /// them.
     pub keep_keyframes: bool,
+    /// Loop closure and the pose graph.
+    pub loop_closure: LoopClosureOptions,
 }
 
 impl Default for SlamOptions {
@@ -54,20 +128,25 @@ impl Default for SlamOptions {
             range_min_m: 0.1,
             range_max_m: 30.0,
             keep_keyframes: true,
+            loop_closure: LoopClosureOptions::default(),
         }
     }
 }
 
-/// A scan that went into the map, kept for a later pose graph.
+/// A scan that went into the map, kept for the pose graph and for re-rendering the map.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Keyframe {
     /// When the scan was taken.
     pub stamp: Timestamp,
-    /// Matched robot pose in the map frame.
+    /// Robot pose in the map frame (optimised when the graph was).
     pub pose: Pose2,
     /// Scan end points in the robot frame, metres.
     pub points: Vec<Vector2<f64>>,
 }
+
+/// A pose tied to a keyframe: the keyframe's index and the pose in that keyframe's frame. It
+/// follows the keyframe when the graph moves it ([`Slam::resolve`]).
+pub type Anchor = (usize, Pose2);
 
 /// Composes `a` then `b` (b expressed in a's frame).
 pub fn compose(a: Pose2, b: Pose2) -> Pose2 {
@@ -96,16 +175,41 @@ pub fn wrap(a: f64) -> f64 {
     if r > std::f64::consts::PI { r - t } else { r }
 }
 
-/// Hector-style online mapper.
+fn to_world(pose: Pose2, pts: &[Vector2<f64>]) -> Vec<Vector2<f64>> {
+    let (s, c) = pose.yaw.sin_cos();
+    pts.iter()
+        .map(|p| Vector2::new(pose.x + c * p.x - s * p.y, pose.y + s * p.x + c * p.y))
+        .collect()
+}
+
+/// Loop-closure and optimisation counters.
+#[derive(Copy, Clone, Debug, Default, PartialEq)]
+pub struct LoopStats {
+    /// Hit fraction of the last loop-closure match (see `LoopClosureOptions::min_score`).
+    pub last_score: f64,
+    /// Loop-closure matches tried.
+    pub attempts: u32,
+    /// Matches accepted as graph edges.
+    pub accepted: u32,
+    /// Graph optimisations (each followed by a map re-render).
+    pub optimisations: u32,
+}
+
+/// Hector-style online mapper with a pose graph. See the module doc.
 #[derive(Clone, Debug)]
 pub struct Slam {
     opts: SlamOptions,
+    center: Vector2<f64>,
     pyramid: MapPyramid,
     pose: Pose2,
     last_map_update: Option<Pose2>,
     last_odom: Option<Pose2>,
     last_match: Option<MatchResult>,
     keyframes: Vec<Keyframe>,
+    graph: PoseGraph,
+    last_attempt: Option<usize>,
+    headings_pending: usize,
+    stats: LoopStats,
     scans: u64,
     map_updates: u64,
 }
@@ -121,12 +225,17 @@ impl Slam {
                 opts.levels,
                 opts.update,
             ),
+            center: Vector2::zeros(),
             opts,
             pose: Pose2::default(),
             last_map_update: None,
             last_odom: None,
             last_match: None,
             keyframes: Vec::new(),
+            graph: PoseGraph::new(),
+            last_attempt: None,
+            headings_pending: 0,
+            stats: LoopStats::default(),
             scans: 0,
             map_updates: 0,
         }
@@ -136,10 +245,11 @@ impl Slam {
     /// centred on `first`, and the first scan is placed at `first`.
     pub fn starting_at(opts: SlamOptions, first: Pose2) -> Self {
         let mut slam = Slam::new(opts);
+        slam.center = Vector2::new(first.x, first.y);
         slam.pyramid = MapPyramid::new(
             opts.cells,
             opts.resolution_m,
-            Vector2::new(first.x, first.y),
+            slam.center,
             opts.levels,
             opts.update,
         );
@@ -167,6 +277,16 @@ impl Slam {
         &self.keyframes
     }
 
+    /// The pose graph over the keyframes (node `k` is keyframe `k`).
+    pub fn graph(&self) -> &PoseGraph {
+        &self.graph
+    }
+
+    /// Loop-closure counters.
+    pub fn loop_stats(&self) -> LoopStats {
+        self.stats
+    }
+
     /// The last scan-match result (None before the second scan).
     pub fn last_match(&self) -> Option<&MatchResult> {
         self.last_match.as_ref()
@@ -177,6 +297,19 @@ impl Slam {
         (self.scans, self.map_updates)
     }
 
+    /// The current pose tied to the newest keyframe (None before the first keyframe).
+    pub fn anchor(&self) -> Option<Anchor> {
+        let k = self.keyframes.len().checked_sub(1)?;
+        Some((k, between(self.keyframes[k].pose, self.pose)))
+    }
+
+    /// Where an anchored pose is now (after any optimisation since); None for a keyframe index
+    /// this mapper does not have.
+    pub fn resolve(&self, anchor: Anchor) -> Option<Pose2> {
+        let kf = self.keyframes.get(anchor.0)?;
+        Some(compose(kf.pose, anchor.1))
+    }
+
     /// Processes one scan: `points` are beam end points in the robot frame (metres), `odometry`
     /// the robot's odometry pose at the scan (any fixed frame), used only as a motion prior.
     /// Returns the robot pose in the map frame.
@@ -185,6 +318,19 @@ impl Slam {
         stamp: Timestamp,
         points: &[Vector2<f64>],
         odometry: Option<Pose2>,
+    ) -> Pose2 {
+        self.add_scan_with_heading(stamp, points, odometry, None)
+    }
+
+    /// [`Slam::add_scan`] with an absolute heading in the map frame, `(yaw, sigma)` in radians
+    /// (the autopilot's EKF yaw when the map frame is the autopilot's local frame): it becomes a
+    /// heading prior on the keyframe this scan may create.
+    pub fn add_scan_with_heading(
+        &mut self,
+        stamp: Timestamp,
+        points: &[Vector2<f64>],
+        odometry: Option<Pose2>,
+        heading: Option<(f64, f64)>,
     ) -> Pose2 {
         let r2min = self.opts.range_min_m * self.opts.range_min_m;
         let r2max = self.opts.range_max_m * self.opts.range_max_m;
@@ -220,16 +366,7 @@ impl Slam {
             }
         };
         if due && !pts.is_empty() {
-            let (s, c) = self.pose.yaw.sin_cos();
-            let world: Vec<Vector2<f64>> = pts
-                .iter()
-                .map(|p| {
-                    Vector2::new(
-                        self.pose.x + c * p.x - s * p.y,
-                        self.pose.y + s * p.x + c * p.y,
-                    )
-                })
-                .collect();
+            let world = to_world(self.pose, &pts);
             self.pyramid
                 .insert_scan(Vector2::new(self.pose.x, self.pose.y), &world);
             self.last_map_update = Some(self.pose);
@@ -240,9 +377,153 @@ impl Slam {
                     pose: self.pose,
                     points: pts,
                 });
+                self.on_keyframe(heading);
             }
         }
         self.pose
+    }
+
+    /// Graph bookkeeping for the keyframe just pushed: its node, its sequential edge, its heading
+    /// prior, a loop-closure attempt and, when due, an optimisation.
+    fn on_keyframe(&mut self, heading: Option<(f64, f64)>) {
+        let lc = self.opts.loop_closure;
+        let k = self.keyframes.len() - 1;
+        let node = self.graph.add_node(self.keyframes[k].pose);
+        debug_assert_eq!(node, k);
+        if k > 0 {
+            self.graph.add_edge(Edge {
+                from: k - 1,
+                to: k,
+                measurement: between(self.keyframes[k - 1].pose, self.keyframes[k].pose),
+                information: information(lc.odometry_sigma_m, lc.odometry_sigma_rad),
+            });
+        }
+        if let Some((yaw, sigma)) = heading
+            && sigma.is_finite()
+            && sigma > 0.0
+            && self.graph.add_heading(HeadingPrior {
+                node: k,
+                yaw,
+                information: 1.0 / (sigma * sigma),
+            })
+        {
+            self.headings_pending += 1;
+        }
+        if !lc.enabled {
+            return;
+        }
+        let mut closed = false;
+        let attempt_due = self
+            .last_attempt
+            .is_none_or(|a| k >= a + lc.attempt_every_keyframes.max(1));
+        if attempt_due && let Some((j, z)) = self.try_loop_closure(k) {
+            closed = self.graph.add_edge(Edge {
+                from: j,
+                to: k,
+                measurement: z,
+                information: information(lc.loop_sigma_m, lc.loop_sigma_rad),
+            });
+            if closed {
+                self.stats.accepted += 1;
+            }
+        }
+        let heading_due =
+            lc.optimise_every_keyframes > 0 && self.headings_pending >= lc.optimise_every_keyframes;
+        if closed || heading_due {
+            self.optimise();
+        }
+    }
+
+    /// Matches keyframe `k`'s scan against the local map of the nearest old enough keyframe;
+    /// returns that keyframe and the measured pose of `k` in its frame.
+    fn try_loop_closure(&mut self, k: usize) -> Option<(usize, Pose2)> {
+        let lc = self.opts.loop_closure;
+        let newest_candidate = k.checked_sub(lc.min_keyframe_gap.max(1))?;
+        let here = self.keyframes[k].pose;
+        let dist = |p: Pose2| ((p.x - here.x).powi(2) + (p.y - here.y).powi(2)).sqrt();
+        let (j, d) = self.keyframes[..=newest_candidate]
+            .iter()
+            .enumerate()
+            .map(|(i, kf)| (i, dist(kf.pose)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))?;
+        if d > lc.search_radius_m {
+            return None;
+        }
+        self.last_attempt = Some(k);
+        self.stats.attempts += 1;
+        let lo = j.saturating_sub(lc.local_map_keyframes);
+        let hi = (j + lc.local_map_keyframes).min(newest_candidate);
+        let centre = Vector2::new(self.keyframes[j].pose.x, self.keyframes[j].pose.y);
+        let reach = self.opts.range_max_m.min(40.0) + lc.search_radius_m + lc.window_m;
+        let cells = ((2.0 * reach / self.opts.resolution_m).ceil() as u32)
+            .next_power_of_two()
+            .clamp(64, 2048);
+        let mut local = MapPyramid::new(
+            cells,
+            self.opts.resolution_m,
+            centre,
+            self.opts.levels,
+            self.opts.update,
+        );
+        for kf in &self.keyframes[lo..=hi] {
+            local.insert_scan(
+                Vector2::new(kf.pose.x, kf.pose.y),
+                &to_world(kf.pose, &kf.points),
+            );
+        }
+        let pts = &self.keyframes[k].points;
+        let guess = brute_force(&local, pts, here, &lc);
+        let matcher = MatcherOptions {
+            prior_weight_translation: 0.05 * self.opts.matcher.prior_weight_translation,
+            prior_weight_rotation: 0.05 * self.opts.matcher.prior_weight_rotation,
+            ..self.opts.matcher
+        };
+        let m = match_scan(&local, pts, guess, &matcher);
+        // Unknown cells read 0.5, so the mean probability says little; count the points that
+        // land on cells the local map holds as occupied.
+        let world = to_world(m.pose, pts);
+        let hits = world
+            .iter()
+            .filter(|p| local.finest().sample(**p).value > 0.6)
+            .count();
+        let score = hits as f64 / pts.len().max(1) as f64;
+        self.stats.last_score = score;
+        if !(score >= lc.min_score) {
+            return None;
+        }
+        Some((j, between(self.keyframes[j].pose, m.pose)))
+    }
+
+    /// Optimises the graph, moves the keyframes and the current pose, and re-renders the map.
+    fn optimise(&mut self) {
+        let Some(anchor) = self.anchor() else {
+            return;
+        };
+        self.graph
+            .optimise(self.opts.loop_closure.iterations.max(1));
+        self.headings_pending = 0;
+        self.stats.optimisations += 1;
+        for (kf, p) in self.keyframes.iter_mut().zip(self.graph.nodes()) {
+            kf.pose = *p;
+        }
+        if let Some(p) = self.resolve(anchor) {
+            self.pose = p;
+        }
+        self.last_map_update = self.keyframes.last().map(|kf| kf.pose);
+        let mut pyramid = MapPyramid::new(
+            self.opts.cells,
+            self.opts.resolution_m,
+            self.center,
+            self.opts.levels,
+            self.opts.update,
+        );
+        for kf in &self.keyframes {
+            pyramid.insert_scan(
+                Vector2::new(kf.pose.x, kf.pose.y),
+                &to_world(kf.pose, &kf.points),
+            );
+        }
+        self.pyramid = pyramid;
     }
 
     /// Processes one lidar revolution: `laser_offset` is the sensor's pose in the robot frame.
@@ -273,6 +554,53 @@ impl Slam {
             .collect();
         self.add_scan(scan.stamp, &pts, odometry)
     }
+}
+
+/// The best pose on the coarsest level of `map` over a grid of poses around `around`: x and y
+/// within `window_m` in steps of half a coarse cell, yaw within `window_rad` in `step_rad`.
+/// Scores are sums of interpolated occupancy at (at most 180 of) the scan points.
+fn brute_force(
+    map: &MapPyramid,
+    pts: &[Vector2<f64>],
+    around: Pose2,
+    lc: &LoopClosureOptions,
+) -> Pose2 {
+    let Some(grid) = map.levels().last() else {
+        return around;
+    };
+    let stride = pts.len().div_ceil(180).max(1);
+    let sub: Vec<Vector2<f64>> = pts.iter().step_by(stride).copied().collect();
+    let step = grid.resolution() / 2.0;
+    let nt = (lc.window_m / step).floor() as i64;
+    let nr = (lc.window_rad / lc.step_rad.max(1e-4)).floor() as i64;
+    let mut best = (f64::NEG_INFINITY, around);
+    let mut rotated = Vec::with_capacity(sub.len());
+    for ir in -nr..=nr {
+        let yaw = around.yaw + ir as f64 * lc.step_rad;
+        let (s, c) = yaw.sin_cos();
+        rotated.clear();
+        rotated.extend(
+            sub.iter()
+                .map(|p| Vector2::new(c * p.x - s * p.y, s * p.x + c * p.y)),
+        );
+        for iy in -nt..=nt {
+            for ix in -nt..=nt {
+                let t = Vector2::new(around.x + ix as f64 * step, around.y + iy as f64 * step);
+                let score: f64 = rotated.iter().map(|p| grid.sample(p + t).value).sum();
+                if score > best.0 {
+                    best = (
+                        score,
+                        Pose2 {
+                            x: t.x,
+                            y: t.y,
+                            yaw: wrap(yaw),
+                        },
+                    );
+                }
+            }
+        }
+    }
+    best.1
 }
 
 #[cfg(test)]

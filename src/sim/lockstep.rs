@@ -5,7 +5,7 @@
 //! daemon's sockets use, and the lidar as real RPLiDAR bytes at the A1's baud rate. Only the
 //! transports (UDP, the pseudo-terminal) and the wall clock are replaced.
 
-use super::px4::LinkId;
+use super::px4::{LinkId, Px4Sim};
 use super::report::MissionReport;
 use super::scenario::Scenario;
 use super::sitl::{Sitl, SitlOptions};
@@ -72,6 +72,8 @@ pub struct LockstepOptions {
     /// Localization mode: the saved map to localize in (its origin at
     /// `config.planning.map_origin_in_local_m`), with `config.localization`.
     pub localization_map: Option<MapImage>,
+    /// PX4 stand-in settings (estimator errors and the like); the default is PX4's.
+    pub px4_sim: Px4Sim,
 }
 
 impl Default for LockstepOptions {
@@ -82,6 +84,7 @@ impl Default for LockstepOptions {
             time_decisions: false,
             faults: Vec::new(),
             localization_map: None,
+            px4_sim: Px4Sim::default(),
         }
     }
 }
@@ -101,8 +104,13 @@ pub struct LockstepRun {
     pub truth: Vec<(Timestamp, Pose2)>,
     /// Mapping mode: the map the daemon core built, in PX4's local frame.
     pub map: Option<MapImage>,
-    /// Mapping mode: the mapper's pose per scan, in PX4's local frame.
+    /// Mapping mode: the mapper's pose per scan, in PX4's local frame, as the final map has it
+    /// (after the pose graph's optimisations).
     pub map_trajectory: Vec<(Timestamp, Pose2)>,
+    /// Mapping mode: the mapper's pose per scan as estimated at the time (online).
+    pub map_online_trajectory: Vec<(Timestamp, Pose2)>,
+    /// Mapping mode: the mapper's loop-closure counters.
+    pub map_loop_stats: Option<crate::mapping::slam::LoopStats>,
     /// Localization mode: the matched pose per scan, in the map frame.
     pub loc_trajectory: Vec<(Timestamp, Pose2)>,
 }
@@ -119,7 +127,11 @@ pub fn run_mission(
     planner: Option<RoutePlanner>,
     opts: &LockstepOptions,
 ) -> LockstepRun {
-    let mut sitl = Sitl::new(scenario, seed, SitlOptions::default());
+    let sitl_opts = SitlOptions {
+        px4_sim: opts.px4_sim.clone(),
+        ..SitlOptions::default()
+    };
+    let mut sitl = Sitl::new(scenario, seed, sitl_opts);
     config.mission.target_m = Some(sitl.target_local());
     config.mission.altitude_m = sitl.scenario().altitude;
     config.mission.time_limit_s = sitl.scenario().time_limit_s;
@@ -265,10 +277,12 @@ pub fn run_mission(
         notes,
         truth,
         map: flight.mapper().map(|m| m.map_image()),
-        map_trajectory: flight
+        map_trajectory: flight.mapper().map(|m| m.trajectory()).unwrap_or_default(),
+        map_online_trajectory: flight
             .mapper()
-            .map(|m| m.trajectory().to_vec())
+            .map(|m| m.online_trajectory())
             .unwrap_or_default(),
+        map_loop_stats: flight.mapper().map(|m| m.loop_stats()),
         loc_trajectory: flight
             .localizer()
             .map(|l| l.trajectory().to_vec())

@@ -283,6 +283,18 @@ pub struct Px4Sim {
     pub boot_unix_us: u64,
     /// Rate of the ground-truth NAMED_VALUE_FLOATs on the Gcs link, Hz (0 = off).
     pub ground_truth_hz: f64,
+    /// Heading error of the estimator (EKF2's yaw from gyro and magnetometer): the stationary
+    /// standard deviation of a first-order Gauss-Markov wander, radians, >= 0. 0 (the default)
+    /// reports the true yaw; a real PX4 outdoors is within about 0.01-0.03 rad of the truth
+    /// after a good magnetometer calibration.
+    pub yaw_error_sigma_rad: f64,
+    /// Correlation time of that wander, seconds (> 0; 60: magnetic disturbances and gyro bias
+    /// change over tens of seconds).
+    pub yaw_error_tau_s: f64,
+    /// Constant heading bias on top, radians (a residual magnetometer calibration error).
+    pub yaw_error_bias_rad: f64,
+    /// Seed of the heading error's random numbers (deterministic runs).
+    pub yaw_error_seed: u64,
 }
 
 impl Default for Px4Sim {
@@ -294,6 +306,10 @@ impl Default for Px4Sim {
             ekf_align_time_s: 2.0,
             boot_unix_us: 1_767_225_600_000_000, // 2026-01-01T00:00:00Z
             ground_truth_hz: 2.0,
+            yaw_error_sigma_rad: 0.0,
+            yaw_error_tau_s: 60.0,
+            yaw_error_bias_rad: 0.0,
+            yaw_error_seed: 1,
         }
     }
 }
@@ -700,6 +716,9 @@ pub struct Px4 {
     gcs_hb_at: Option<Timestamp>,
     gcs_lost: bool,
     unix_offset_us: i64,
+    /// Heading error state: (wander, time of the last update), and its random numbers.
+    yaw_err: Option<(f64, Timestamp)>,
+    yaw_rng: rand_chacha::ChaCha8Rng,
 }
 
 impl Px4 {
@@ -714,6 +733,7 @@ impl Px4 {
         let sysid = params.MAV_SYS_ID.clamp(1, 255) as u8;
         let compid = params.MAV_COMP_ID.clamp(1, 255) as u8;
         let unix_offset_us = sim.boot_unix_us as i64;
+        let yaw_seed = sim.yaw_error_seed;
         Px4 {
             p: params,
             sim,
@@ -759,6 +779,8 @@ impl Px4 {
             onboard_lost: false,
             gcs_hb_at: None,
             gcs_lost: false,
+            yaw_err: None,
+            yaw_rng: rand::SeedableRng::seed_from_u64(yaw_seed),
             unix_offset_us,
         }
     }
@@ -1566,12 +1588,36 @@ impl Px4 {
         self.est.vel = v.velocity;
         self.est.roll = v.roll;
         self.est.pitch = v.pitch;
-        self.est.yaw = v.yaw;
+        self.est.yaw = wrap_pi(v.yaw + self.yaw_error(now));
         self.est.on_ground = v.on_ground;
         self.have_vehicle = true;
         if v.crashed && !self.crashed {
             self.crash(now, "hard touchdown");
         }
+    }
+
+    /// The estimator's heading error now (see [`Px4Sim::yaw_error_sigma_rad`]).
+    fn yaw_error(&mut self, now: Timestamp) -> f64 {
+        let sigma = self.sim.yaw_error_sigma_rad;
+        if !(sigma > 0.0) {
+            return self.sim.yaw_error_bias_rad;
+        }
+        let mut normal = || {
+            // Box-Muller from two uniforms in (0, 1].
+            use rand::Rng;
+            let u1: f64 = 1.0 - self.yaw_rng.random::<f64>();
+            let u2: f64 = self.yaw_rng.random::<f64>();
+            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        };
+        let e = match self.yaw_err {
+            None => sigma * normal(),
+            Some((e, t)) => {
+                let a = (-now.secs_since(t).max(0.0) / self.sim.yaw_error_tau_s.max(1e-3)).exp();
+                a * e + sigma * (1.0 - a * a).sqrt() * normal()
+            }
+        };
+        self.yaw_err = Some((e, now));
+        e + self.sim.yaw_error_bias_rad
     }
 
     fn links_health(&mut self, now: Timestamp) {

@@ -7,7 +7,7 @@
 //! `world = local + start`.
 
 use super::lidar_model::{LidarModel, LidarPose};
-use super::px4::{LinkId, Px4, Px4Params};
+use super::px4::{LinkId, Px4, Px4Params, Px4Sim};
 use super::rplidar::{DeviceOptions, RangeSource, RplidarDevice};
 use super::scenario::Scenario;
 use super::vehicle::{Vehicle, VehicleParams};
@@ -39,6 +39,8 @@ pub struct SitlOptions {
     pub physics_dt: Duration,
     /// PX4 parameters.
     pub px4: Px4Params,
+    /// PX4 stand-in settings that are not parameters (estimator errors, origin, ...).
+    pub px4_sim: Px4Sim,
     /// The lidar device.
     pub lidar: DeviceOptions,
 }
@@ -48,6 +50,7 @@ impl Default for SitlOptions {
         SitlOptions {
             physics_dt: Duration::from_millis(4),
             px4: Px4Params::default(),
+            px4_sim: Px4Sim::default(),
             lidar: DeviceOptions::default(),
         }
     }
@@ -97,7 +100,7 @@ impl Sitl {
         let vehicle = Vehicle::new(vehicle_params, Vector3::zeros(), scenario.start.yaw);
         let model = LidarModel::new(scenario.lidar.clone(), seed ^ 0x5eed_1da2);
         Sitl {
-            px4: Px4::new(opts.px4.clone()),
+            px4: Px4::with_sim(opts.px4.clone(), opts.px4_sim.clone()),
             lidar: RplidarDevice::new(opts.lidar.clone()),
             model,
             world,
