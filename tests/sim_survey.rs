@@ -49,11 +49,18 @@ fn arena_survey_builds_an_accurate_map() {
     if std::env::var_os("RELAX_SURVEY_NO_DESKEW").is_some() {
         cfg.mapping.deskew_translation = false;
     }
+    // RELAX_SURVEY_MAPPING: a whole `[mapping]` section as JSON (tuning experiments).
+    if let Ok(j) = std::env::var("RELAX_SURVEY_MAPPING") {
+        cfg.mapping = serde_json::from_str(&j).expect("RELAX_SURVEY_MAPPING is [mapping] JSON");
+    }
     let policy = Flight::policy_from_config(&cfg);
-    let opts = LockstepOptions {
+    let mut opts = LockstepOptions {
         px4_sim: px4_heading_error(),
         ..Default::default()
     };
+    if let Ok(j) = std::env::var("RELAX_SURVEY_PX4SIM") {
+        opts.px4_sim = serde_json::from_str(&j).expect("RELAX_SURVEY_PX4SIM is Px4Sim JSON");
+    }
     let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
     assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
     assert!(run.report.landed, "{}", run.report.summary());
@@ -75,6 +82,10 @@ fn arena_survey_builds_an_accurate_map() {
         run.report.summary()
     );
     if std::env::var_os("RELAX_SURVEY_DEBUG").is_some() {
+        for off in (-300_000..=300_000).step_by(50_000) {
+            let a = ate_rms(&run.truth, &run.map_trajectory, off).unwrap_or(f64::NAN);
+            println!("offset {off} us: ATE {a:.3} m");
+        }
         for (t, p) in run.map_trajectory.iter().step_by(40) {
             let k = run
                 .truth

@@ -488,7 +488,7 @@ impl Slam {
             .count();
         let score = hits as f64 / pts.len().max(1) as f64;
         self.stats.last_score = score;
-        if !(score >= lc.min_score) {
+        if score.is_nan() || score < lc.min_score {
             return None;
         }
         Some((j, between(self.keyframes[j].pose, m.pose)))

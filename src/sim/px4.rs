@@ -1599,7 +1599,7 @@ impl Px4 {
     /// The estimator's heading error now (see [`Px4Sim::yaw_error_sigma_rad`]).
     fn yaw_error(&mut self, now: Timestamp) -> f64 {
         let sigma = self.sim.yaw_error_sigma_rad;
-        if !(sigma > 0.0) {
+        if sigma.is_nan() || sigma <= 0.0 {
             return self.sim.yaw_error_bias_rad;
         }
         let mut normal = || {
