@@ -75,8 +75,12 @@ impl Default for AutopilotConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PolicyConfig {
-    /// `baseline`: the classical reactive rule (steer to the free sector closest to the target).
+    /// `baseline`: the classical reactive rule (steer to the free sector closest to the target);
+    /// `onnx`: a trained Q-network (`model`), run with tract.
     pub kind: String,
+    /// `onnx`: the model file (relative paths are relative to the working directory, which
+    /// systemd sets to `/var/lib/relaxd`). Default `/usr/share/relaxd/models/d3qn.onnx`.
+    pub model: PathBuf,
     /// `[policy.baseline]`: the baseline's clearances.
     pub baseline: ReactiveBaselineOptions,
 }
@@ -85,6 +89,7 @@ impl Default for PolicyConfig {
     fn default() -> Self {
         PolicyConfig {
             kind: "baseline".into(),
+            model: PathBuf::from("/usr/share/relaxd/models/d3qn.onnx"),
             baseline: ReactiveBaselineOptions::default(),
         }
     }
@@ -176,9 +181,9 @@ impl Config {
         if self.autopilot.heartbeat_wait_s <= 0.0 {
             problems.push("autopilot.heartbeat_wait_s must be > 0".into());
         }
-        if self.policy.kind != "baseline" {
+        if !["baseline", "onnx"].contains(&self.policy.kind.as_str()) {
             problems.push(format!(
-                "policy.kind = {:?} is not known (known: \"baseline\")",
+                "policy.kind = {:?} is not known (known: \"baseline\", \"onnx\")",
                 self.policy.kind
             ));
         }

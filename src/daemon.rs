@@ -31,6 +31,9 @@ pub enum DaemonError {
     /// The lidar's serial port failed.
     #[error(transparent)]
     Lidar(#[from] LidarError),
+    /// The configured policy (an ONNX model) could not be loaded.
+    #[error(transparent)]
+    Policy(#[from] crate::policy::onnx::OnnxError),
     /// The survey map could not be loaded: relaxd refuses to fly on a map it cannot read.
     #[error(transparent)]
     Route(#[from] crate::route::RouteError),
@@ -121,7 +124,7 @@ pub async fn run(
         },
     ));
 
-    let policy = Flight::policy_from_config(&config);
+    let policy = Flight::policy_from_config(&config)?;
     let mut flight = Flight::new(&config, policy, planner)?;
     if config.localization.enabled {
         let path = config

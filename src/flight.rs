@@ -71,11 +71,19 @@ impl Flight {
         self.localizer.as_ref()
     }
 
-    /// The policy the configuration names.
-    pub fn policy_from_config(config: &Config) -> Box<dyn Policy> {
-        Box::new(crate::policy::ReactiveBaseline::new(
-            config.policy.baseline.clone(),
-        ))
+    /// The policy the configuration names; an ONNX model is loaded and its shapes and layout
+    /// version checked here, so a bad model stops the daemon before it flies.
+    pub fn policy_from_config(
+        config: &Config,
+    ) -> Result<Box<dyn Policy>, crate::policy::onnx::OnnxError> {
+        Ok(match config.policy.kind.as_str() {
+            "onnx" => Box::new(crate::policy::onnx::OnnxPolicy::load(
+                &config.policy.model,
+            )?),
+            _ => Box::new(crate::policy::ReactiveBaseline::new(
+                config.policy.baseline.clone(),
+            )),
+        })
     }
 
     /// A MAVLink message from the autopilot.

@@ -408,7 +408,7 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
     let scenario = load_scenario(&args.scenario)?;
     if args.lockstep {
         let cfg = load_config(&args.config)?;
-        let policy = Flight::policy_from_config(&cfg);
+        let policy = Flight::policy_from_config(&cfg)?;
         let planner = if args.no_plan {
             None
         } else {
@@ -774,7 +774,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             };
             let mut all = Vec::new();
             for seed in 0..episodes {
-                let policy = Flight::policy_from_config(&cfg);
+                let policy = Flight::policy_from_config(&cfg)?;
                 let planner = Some(survey_planner(&sc, &cfg)?);
                 let run = run_mission(sc.clone(), seed, cfg.clone(), policy, planner, &opts);
                 all.extend(run.decision_ns);

@@ -88,7 +88,7 @@ pub fn policy_from_spec(spec: &str, cfg: &Config) -> Result<Box<dyn Policy>> {
     Ok(match spec {
         "direct" => Box::new(DirectPolicy),
         "baseline" => Box::new(ReactiveBaseline::new(cfg.policy.baseline.clone())),
-        "config" => relax::flight::Flight::policy_from_config(cfg),
+        "config" => relax::flight::Flight::policy_from_config(cfg)?,
         s if s.starts_with("qnet:") => {
             let path = &s[5..];
             let text =
@@ -97,7 +97,9 @@ pub fn policy_from_spec(spec: &str, cfg: &Config) -> Result<Box<dyn Policy>> {
                 serde_json::from_str(&text).with_context(|| format!("in {path}"))?;
             Box::new(QNetworkPolicy::new(net, format!("qnet:{path}")).with_context(|| path.to_string())?)
         }
-        s if s.starts_with("onnx:") => bail!("{s}: ONNX policies are not wired in yet"),
+        s if s.starts_with("onnx:") => Box::new(relax::policy::onnx::OnnxPolicy::load(
+            std::path::Path::new(&s[5..]),
+        )?),
         other => bail!(
             "--policy {other:?} is not known (known: direct, baseline, config, onnx:PATH, qnet:PATH)"
         ),
