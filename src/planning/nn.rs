@@ -1,30 +1,52 @@
-//! Nearest-neighbour and radius queries over tree nodes (cell coordinates): a forest of static
-//! 2-d trees with sizes decreasing along the list (the Bentley-Saxe logarithmic method), so an
-//! insertion costs amortised O(log^2 n) and a query O(log^2 n) whatever the points' layout
-//! (a bucket grid degrades when a small tree is queried from far away, the usual RRT case).
-//! Ties go to the lowest id, so results do not depend on the forest's shape.
+//! Nearest-neighbour and radius queries over tree nodes (cell coordinates): one bucket k-d tree
+//! over the map (PR style: a full leaf splits at the midpoint of the longer side of its cell), so
+//! an insertion walks one root-to-leaf path and never rebuilds, and a query descends nearest child
+//! first and prunes every subtree whose cell is farther than the best point so far (the exact
+//! box distance, Arya and Mount's incremental offsets). Midpoint splits adapt to the tree's
+//! layout without rebalancing; a query far from every point (the usual RRT case in a maze) still
+//! visits only the cells along the point set's near boundary. Ties go to the lowest id, so
+//! results do not depend on the tree's shape.
+
+/// Points per leaf before it splits.
+const LEAF: u32 = 16;
+/// Depth below which leaves stop splitting and grow instead (cells 2^-20 of the map wide; only
+/// reached with many coincident points).
+const MAX_DEPTH: u32 = 40;
+
+#[derive(Debug, Clone, Copy)]
+enum Node {
+    /// Entries `start..start + len` of `PointIndex::slots`, room for `cap`.
+    Leaf { start: u32, len: u32, cap: u32 },
+    /// Points with `p[axis] < split` go to `kids[0]`, the rest to `kids[1]`.
+    Inner { axis: u8, split: f64, kids: [u32; 2] },
+}
 
 /// Points with ids in insertion order.
 #[derive(Debug, Clone)]
 pub(crate) struct PointIndex {
     pts: Vec<[f64; 2]>,
-    /// Each tree is a slice of ids in implicit k-d order: the middle element splits on axis
-    /// `depth % 2`.
-    trees: Vec<Vec<u32>>,
-    /// Recent ids not yet in a tree (scanned linearly).
-    buf: Vec<u32>,
+    nodes: Vec<Node>,
+    /// Leaf contents (point, id), each leaf a contiguous run.
+    slots: Vec<([f64; 2], u32)>,
+    /// The root cell: the hinted bounds grown to hold every point.
+    lo: [f64; 2],
+    hi: [f64; 2],
 }
 
-/// Buffer size before the buffer becomes a tree.
-const BUF: usize = 24;
-
 impl PointIndex {
-    /// An index over `[0, width) x [0, height)` (cell units; the bounds are only a hint).
-    pub(crate) fn new(_width: f64, _height: f64) -> Self {
+    /// An index over `[0, width) x [0, height)` (cell units; points outside are fine, the bounds
+    /// only place the first splits).
+    pub(crate) fn new(width: f64, height: f64) -> Self {
         PointIndex {
             pts: Vec::new(),
-            trees: Vec::new(),
-            buf: Vec::with_capacity(BUF),
+            nodes: vec![Node::Leaf {
+                start: 0,
+                len: 0,
+                cap: LEAF,
+            }],
+            slots: vec![([0.0; 2], 0); LEAF as usize],
+            lo: [0.0; 2],
+            hi: [width.max(1.0), height.max(1.0)],
         }
     }
 
@@ -32,19 +54,85 @@ impl PointIndex {
     pub(crate) fn insert(&mut self, p: [f64; 2]) -> u32 {
         let id = self.pts.len() as u32;
         self.pts.push(p);
-        self.buf.push(id);
-        if self.buf.len() >= BUF {
-            let mut t = std::mem::take(&mut self.buf);
-            while self.trees.last().is_some_and(|l| l.len() <= t.len()) {
-                if let Some(l) = self.trees.pop() {
-                    t.extend(l);
+        for a in 0..2 {
+            self.lo[a] = self.lo[a].min(p[a]);
+            self.hi[a] = self.hi[a].max(p[a]);
+        }
+        let (mut lo, mut hi) = (self.lo, self.hi);
+        let mut n = 0usize;
+        let mut depth = 0u32;
+        loop {
+            match self.nodes[n] {
+                Node::Inner { axis, split, kids } => {
+                    let a = axis as usize;
+                    if p[a] < split {
+                        hi[a] = split;
+                        n = kids[0] as usize;
+                    } else {
+                        lo[a] = split;
+                        n = kids[1] as usize;
+                    }
+                    depth += 1;
+                }
+                Node::Leaf { start, len, cap } if len < cap => {
+                    self.slots[(start + len) as usize] = (p, id);
+                    self.nodes[n] = Node::Leaf {
+                        start,
+                        len: len + 1,
+                        cap,
+                    };
+                    return id;
+                }
+                Node::Leaf { start, len, cap } if depth >= MAX_DEPTH => {
+                    // Coincident points: move the run to the end with twice the room.
+                    let s = self.slots.len() as u32;
+                    self.slots.extend_from_within(start as usize..(start + len) as usize);
+                    self.slots
+                        .resize(self.slots.len() + cap as usize, ([0.0; 2], 0));
+                    self.nodes[n] = Node::Leaf {
+                        start: s,
+                        len,
+                        cap: 2 * cap,
+                    };
+                }
+                Node::Leaf { start, len, cap } => {
+                    // Split at the midpoint of the cell's longer side; the run stays with the
+                    // low child and the high child gets a fresh one.
+                    let a = usize::from(hi[1] - lo[1] > hi[0] - lo[0]);
+                    let split = 0.5 * (lo[a] + hi[a]);
+                    let s1 = self.slots.len() as u32;
+                    self.slots
+                        .resize(self.slots.len() + cap as usize, ([0.0; 2], 0));
+                    let (mut l0, mut l1) = (0u32, 0u32);
+                    for k in 0..len {
+                        let e = self.slots[(start + k) as usize];
+                        if e.0[a] < split {
+                            self.slots[(start + l0) as usize] = e;
+                            l0 += 1;
+                        } else {
+                            self.slots[(s1 + l1) as usize] = e;
+                            l1 += 1;
+                        }
+                    }
+                    let k0 = self.nodes.len() as u32;
+                    self.nodes.push(Node::Leaf {
+                        start,
+                        len: l0,
+                        cap,
+                    });
+                    self.nodes.push(Node::Leaf {
+                        start: s1,
+                        len: l1,
+                        cap,
+                    });
+                    self.nodes[n] = Node::Inner {
+                        axis: a as u8,
+                        split,
+                        kids: [k0, k0 + 1],
+                    };
                 }
             }
-            build(&self.pts, &mut t, 0);
-            self.trees.push(t);
-            self.buf = Vec::with_capacity(BUF);
         }
-        id
     }
 
     pub(crate) fn len(&self) -> usize {
@@ -55,31 +143,97 @@ impl PointIndex {
         self.pts[id as usize]
     }
 
+    /// Offset of `q` from the root cell along each axis (0 inside).
+    fn root_offset(&self, q: [f64; 2]) -> [f64; 2] {
+        let mut off = [0.0; 2];
+        for a in 0..2 {
+            if q[a] < self.lo[a] {
+                off[a] = q[a] - self.lo[a];
+            } else if q[a] > self.hi[a] {
+                off[a] = q[a] - self.hi[a];
+            }
+        }
+        off
+    }
+
     /// The nearest stored point to `q` (lowest id on ties) and its squared distance.
     pub(crate) fn nearest(&self, q: [f64; 2]) -> Option<(u32, f64)> {
         if self.pts.is_empty() {
             return None;
         }
         let mut best = (u32::MAX, f64::INFINITY);
-        for &id in &self.buf {
-            consider(&self.pts, id, q, &mut best);
-        }
-        for t in &self.trees {
-            nn(&self.pts, t, 0, q, &mut best);
-        }
+        self.nn(0, q, self.root_offset(q), &mut best);
         Some(best)
     }
 
-    /// Ids of all points within `r` of `q` (appended to `out`).
-    pub(crate) fn within(&self, q: [f64; 2], r: f64, out: &mut Vec<u32>) {
-        let r2 = r * r;
-        for &id in &self.buf {
-            if d2(self.pts[id as usize], q) <= r2 {
-                out.push(id);
+    /// Nearest-child-first descent. `off[a]` is the offset of `q` from node `n`'s cell along
+    /// axis `a`; the squared box distance is summed from the offsets (not updated
+    /// incrementally): rounding is monotone, so it never exceeds a point's computed distance,
+    /// and `<=` keeps equal-distance candidates reachable for the lowest-id tie rule.
+    fn nn(&self, n: usize, q: [f64; 2], mut off: [f64; 2], best: &mut (u32, f64)) {
+        match self.nodes[n] {
+            Node::Leaf { start, len, .. } => {
+                for &(p, id) in &self.slots[start as usize..(start + len) as usize] {
+                    let d = d2(p, q);
+                    if d < best.1 || (d == best.1 && id < best.0) {
+                        *best = (id, d);
+                    }
+                }
+            }
+            Node::Inner { axis, split, kids } => {
+                let a = axis as usize;
+                let diff = q[a] - split;
+                let (near, far) = if diff < 0.0 {
+                    (kids[0], kids[1])
+                } else {
+                    (kids[1], kids[0])
+                };
+                self.nn(near as usize, q, off, best);
+                // The far cell begins at the split: at least |diff| away along `a` (when `q`
+                // is already outside this cell along `a`, |diff| is the larger offset).
+                off[a] = diff;
+                if off[0] * off[0] + off[1] * off[1] <= best.1 {
+                    self.nn(far as usize, q, off, best);
+                }
             }
         }
-        for t in &self.trees {
-            range(&self.pts, t, 0, q, r, r2, out);
+    }
+
+    /// Ids of all points within `r` of `q`, appended to `out` in increasing id order (so
+    /// callers that act on them in turn do not depend on the tree's shape).
+    pub(crate) fn within(&self, q: [f64; 2], r: f64, out: &mut Vec<u32>) {
+        if self.pts.is_empty() {
+            return;
+        }
+        let first = out.len();
+        self.range(0, q, r * r, self.root_offset(q), out);
+        out[first..].sort_unstable();
+    }
+
+    fn range(&self, n: usize, q: [f64; 2], r2: f64, mut off: [f64; 2], out: &mut Vec<u32>) {
+        if off[0] * off[0] + off[1] * off[1] > r2 {
+            return;
+        }
+        match self.nodes[n] {
+            Node::Leaf { start, len, .. } => {
+                for &(p, id) in &self.slots[start as usize..(start + len) as usize] {
+                    if d2(p, q) <= r2 {
+                        out.push(id);
+                    }
+                }
+            }
+            Node::Inner { axis, split, kids } => {
+                let a = axis as usize;
+                let diff = q[a] - split;
+                let (near, far) = if diff < 0.0 {
+                    (kids[0], kids[1])
+                } else {
+                    (kids[1], kids[0])
+                };
+                self.range(near as usize, q, r2, off, out);
+                off[a] = diff;
+                self.range(far as usize, q, r2, off, out);
+            }
         }
     }
 }
@@ -87,79 +241,6 @@ impl PointIndex {
 #[inline]
 fn d2(p: [f64; 2], q: [f64; 2]) -> f64 {
     (p[0] - q[0]) * (p[0] - q[0]) + (p[1] - q[1]) * (p[1] - q[1])
-}
-
-#[inline]
-fn consider(pts: &[[f64; 2]], id: u32, q: [f64; 2], best: &mut (u32, f64)) {
-    let d = d2(pts[id as usize], q);
-    if d < best.1 || (d == best.1 && id < best.0) {
-        *best = (id, d);
-    }
-}
-
-fn build(pts: &[[f64; 2]], ids: &mut [u32], depth: usize) {
-    if ids.len() <= 1 {
-        return;
-    }
-    let mid = ids.len() / 2;
-    let axis = depth & 1;
-    ids.select_nth_unstable_by(mid, |&a, &b| {
-        pts[a as usize][axis]
-            .total_cmp(&pts[b as usize][axis])
-            .then(a.cmp(&b))
-    });
-    let (lo, hi) = ids.split_at_mut(mid);
-    build(pts, lo, depth + 1);
-    build(pts, &mut hi[1..], depth + 1);
-}
-
-fn nn(pts: &[[f64; 2]], ids: &[u32], depth: usize, q: [f64; 2], best: &mut (u32, f64)) {
-    if ids.is_empty() {
-        return;
-    }
-    let mid = ids.len() / 2;
-    let id = ids[mid];
-    consider(pts, id, q, best);
-    let axis = depth & 1;
-    let diff = q[axis] - pts[id as usize][axis];
-    let (near, far) = if diff < 0.0 {
-        (&ids[..mid], &ids[mid + 1..])
-    } else {
-        (&ids[mid + 1..], &ids[..mid])
-    };
-    nn(pts, near, depth + 1, q, best);
-    // `<=` keeps equal-distance candidates reachable for the lowest-id tie rule.
-    if diff * diff <= best.1 {
-        nn(pts, far, depth + 1, q, best);
-    }
-}
-
-fn range(
-    pts: &[[f64; 2]],
-    ids: &[u32],
-    depth: usize,
-    q: [f64; 2],
-    r: f64,
-    r2: f64,
-    out: &mut Vec<u32>,
-) {
-    if ids.is_empty() {
-        return;
-    }
-    let mid = ids.len() / 2;
-    let id = ids[mid];
-    let p = pts[id as usize];
-    if d2(p, q) <= r2 {
-        out.push(id);
-    }
-    let axis = depth & 1;
-    let diff = q[axis] - p[axis];
-    if diff <= r {
-        range(pts, &ids[..mid], depth + 1, q, r, r2, out);
-    }
-    if diff >= -r {
-        range(pts, &ids[mid + 1..], depth + 1, q, r, r2, out);
-    }
 }
 
 #[cfg(test)]
@@ -174,7 +255,7 @@ mod tests {
         let mut idx = PointIndex::new(500.0, 300.0);
         let mut pts = Vec::new();
         for n in 0..600 {
-            // Clustered points stress the ring search.
+            // Clustered points make deep leaves next to empty cells.
             let p = if n % 3 == 0 {
                 [rng.random_range(0.0..500.0), rng.random_range(0.0..300.0)]
             } else {
@@ -197,12 +278,35 @@ mod tests {
             assert_eq!(idx.point(id), pts[id as usize]);
             let mut got = Vec::new();
             idx.within(q, 30.0, &mut got);
-            let want = pts
-                .iter()
-                .filter(|p| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) <= 900.0)
-                .count();
-            assert_eq!(got.len(), want);
+            let want: Vec<u32> = (0..pts.len() as u32)
+                .filter(|&i| {
+                    let p = pts[i as usize];
+                    (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) <= 900.0
+                })
+                .collect();
+            assert_eq!(got, want);
         }
         assert_eq!(idx.len(), 600);
+    }
+
+    #[test]
+    fn coincident_and_out_of_bounds_points() {
+        let mut idx = PointIndex::new(10.0, 10.0);
+        // 200 copies of one point force leaves past the depth limit to grow instead of split.
+        for _ in 0..200 {
+            idx.insert([3.25, 4.5]);
+        }
+        idx.insert([-5.0, 20.0]);
+        idx.insert([3.25, 4.75]);
+        // Lowest id among the coincident points.
+        assert_eq!(idx.nearest([3.0, 4.0]), Some((0, 0.25f64.powi(2) + 0.25)));
+        assert_eq!(idx.nearest([-6.0, 21.0]).map(|x| x.0), Some(200));
+        assert_eq!(idx.nearest([3.25, 4.7]).map(|x| x.0), Some(201));
+        let mut got = Vec::new();
+        idx.within([3.25, 4.5], 0.3, &mut got);
+        assert_eq!(got, (0..200).chain([201]).collect::<Vec<u32>>());
+        got.clear();
+        idx.within([-5.0, 19.0], 1.0, &mut got);
+        assert_eq!(got, vec![200]);
     }
 }
