@@ -8,8 +8,9 @@
 //! A segment is free iff every cell it touches is free (a supercover walk: a segment through a
 //! cell corner touches all four cells), so no thin obstacle or corner is ever skipped. To keep long
 //! segments cheap the walk jumps ahead by the clearance: a second distance transform gives, for
-//! each cell, the distance to the nearest blocked cell, and no point of the segment within
-//! `clearance - sqrt(2)` cells of the current one can lie in a blocked cell.
+//! each cell, the distance to the nearest blocked cell, and no point within
+//! `clearance - sqrt(2)/2` cells of the current cell's centre can lie in a blocked cell, so the
+//! walk jumps to where the segment leaves that disk (sphere tracing on the distance field).
 
 use super::distance::squared_edt;
 use super::grid::{self, CellClass, OccGrid};
@@ -85,8 +86,10 @@ pub struct CostGrid {
     /// Distance from each cell centre to the nearest occupied cell centre, m (inf if none).
     obstacle_m: Vec<f32>,
     why: Vec<Blocked>,
-    /// Distance from each cell centre to the nearest blocked cell centre, cells.
-    clearance: Vec<f32>,
+    /// Distance from each cell centre to the nearest blocked cell centre as a code into
+    /// [`CLEARANCE_CELLS`] (rounded down; 0 = blocked). One byte per cell keeps the array the
+    /// segment walk reads (1 MB for 1000 x 1000) in cache.
+    clearance: Vec<u8>,
 }
 
 impl CostGrid {
@@ -159,7 +162,8 @@ impl CostGrid {
         let blocked: Vec<bool> = why.iter().map(|&b| b != Blocked::No).collect();
         let clearance = squared_edt(&blocked, w, h)
             .into_iter()
-            .map(|d2| d2.sqrt().min(f32::MAX as f64) as f32)
+            .zip(&blocked)
+            .map(|(d2, &b)| if b { 0 } else { clearance_code(d2.sqrt()) })
             .collect();
         Ok(CostGrid {
             width: w,
@@ -249,7 +253,7 @@ impl CostGrid {
         if col < 0 || row < 0 || col >= self.width as i64 || row >= self.height as i64 {
             return true;
         }
-        self.why[row as usize * self.width + col as usize] != Blocked::No
+        self.clearance[row as usize * self.width + col as usize] == 0
     }
 
     /// Free-space mask (true = free), row-major.
@@ -261,17 +265,17 @@ impl CostGrid {
     #[inline]
     pub fn free_c(&self, c: [f64; 2], checks: &mut u64) -> bool {
         *checks += 1;
-        !self.cell_blocked(c[0].floor() as i64, c[1].floor() as i64)
+        !self.cell_blocked(floor_i64(c[0]), floor_i64(c[1]))
     }
 
     /// Clearance of cell (col, row) in cells: distance between its centre and the nearest blocked
-    /// cell centre (0 if blocked or outside).
+    /// cell centre, rounded down to a value of [`CLEARANCE_CELLS`] (0 if blocked or outside).
     #[inline]
     pub fn clearance_cells(&self, col: i64, row: i64) -> f64 {
         if self.cell_blocked(col, row) {
             return 0.0;
         }
-        self.clearance[row as usize * self.width + col as usize] as f64
+        CLEARANCE_CELLS[self.clearance[row as usize * self.width + col as usize] as usize] as f64
     }
 
     /// Segment check in continuous cell coordinates; adds the number of cell look-ups to
@@ -282,10 +286,12 @@ impl CostGrid {
         }
         let dx = b[0] - a[0];
         let dy = b[1] - a[1];
-        let len = dx.hypot(dy);
+        let len = (dx * dx + dy * dy).sqrt();
         if len == 0.0 {
             return true;
         }
+        // Unit direction, for the jumps (in cells per unit of arc length).
+        let (ux, uy) = (dx / len, dy / len);
         let sx: i64 = if dx > 0.0 {
             1
         } else if dx < 0.0 {
@@ -313,12 +319,13 @@ impl CostGrid {
         // Corner crossings within this parameter distance are treated as exact corners
         // (conservative: the two side cells are checked too).
         const CORNER_EPS: f64 = 1e-9;
+        let w = self.width;
         let mut t = 0.0f64;
         loop {
             let px = a[0] + dx * t;
             let py = a[1] + dy * t;
-            let mut cx = px.floor() as i64;
-            let mut cy = py.floor() as i64;
+            let mut cx = floor_i64(px);
+            let mut cy = floor_i64(py);
             let mut tmx = match sx {
                 1 => t + ((cx + 1) as f64 - px) / dx,
                 -1 => t + (cx as f64 - px) / dx,
@@ -333,17 +340,35 @@ impl CostGrid {
             let mut t_cur = t;
             let jumped = loop {
                 *checks += 1;
-                if self.cell_blocked(cx, cy) {
+                // The segment lies inside the map (both ends do and the map is convex), so
+                // the cell is in range; a blocked cell has clearance 0, so one look-up answers
+                // both questions.
+                let code = if cx < 0 || cy < 0 || cx >= w as i64 || cy >= self.height as i64 {
+                    0
+                } else {
+                    self.clearance[cy as usize * w + cx as usize]
+                };
+                if code == 0 {
                     return false;
                 }
-                let clear = self.clearance[cy as usize * self.width + cx as usize] as f64;
-                // Every point of this (closed) cell is within sqrt(2)/2 of its centre, and every
-                // blocked cell within sqrt(2)/2 of its own: points closer than clear - sqrt(2) to
-                // the entry point are free.
-                let skip = clear - std::f64::consts::SQRT_2 - 1e-6;
-                if skip > 2.0 {
-                    t = t_cur + skip / len;
-                    break true;
+                let clear = CLEARANCE_CELLS[code as usize] as f64;
+                // Every point of a blocked cell is within sqrt(2)/2 of its centre, so the open
+                // disk of radius clear - sqrt(2)/2 around this cell's centre holds no point of
+                // a blocked cell. The segment is free from the entry point to where it leaves
+                // that disk (the entry point is inside it: within sqrt(2)/2 of the centre).
+                let r = clear - std::f64::consts::FRAC_1_SQRT_2 - 1e-6;
+                if r > 2.0 {
+                    let vx = a[0] + dx * t_cur - (cx as f64 + 0.5);
+                    let vy = a[1] + dy * t_cur - (cy as f64 + 0.5);
+                    let bq = vx * ux + vy * uy;
+                    let cq = vx * vx + vy * vy - r * r;
+                    // cq < 0 (inside), so the root is real and positive.
+                    let exit = -bq + (bq * bq - cq).sqrt();
+                    let skip = exit - 1e-6;
+                    if skip > 1.5 {
+                        t = t_cur + skip / len;
+                        break true;
+                    }
                 }
                 if tmx >= 1.0 && tmy >= 1.0 {
                     break false;
@@ -373,6 +398,45 @@ impl CostGrid {
             }
         }
     }
+}
+
+/// Clearance, cells, of each one-byte code: 1/8 cell steps up to 16 cells, then 4 cell steps up
+/// to 524 (farther clearance only shortens a jump). Code 0 is a blocked cell.
+pub const CLEARANCE_CELLS: [f32; 256] = {
+    let mut t = [0.0f32; 256];
+    let mut k = 0;
+    while k < 256 {
+        t[k] = if k < 128 {
+            k as f32 / 8.0
+        } else {
+            16.0 + (k - 128) as f32 * 4.0
+        };
+        k += 1;
+    }
+    t
+};
+
+/// The largest code whose [`CLEARANCE_CELLS`] value is <= `c` (c >= 1 for a free cell, so the
+/// code is >= 8 and never 0).
+fn clearance_code(c: f64) -> u8 {
+    let k = if c < 16.0 {
+        (c * 8.0).floor()
+    } else {
+        (128.0 + ((c - 16.0) / 4.0).floor()).min(255.0)
+    };
+    let mut k = k.clamp(1.0, 255.0) as usize;
+    // Guard against rounding: the value must never exceed the true clearance.
+    while k > 1 && CLEARANCE_CELLS[k] as f64 > c {
+        k -= 1;
+    }
+    k as u8
+}
+
+/// `x.floor() as i64` without a libm call (baseline x86-64 has no rounding instruction).
+#[inline]
+fn floor_i64(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x { i - 1 } else { i }
 }
 
 #[cfg(test)]
@@ -503,6 +567,23 @@ mod tests {
         let mut n = 0;
         assert!(c.segment_free_c([0.5, 0.5], [999.5, 999.5], &mut n));
         assert!(n < 100, "{n}");
+    }
+
+    #[test]
+    fn clearance_codes_round_down() {
+        assert_eq!(CLEARANCE_CELLS[0], 0.0);
+        assert!(CLEARANCE_CELLS.windows(2).all(|w| w[0] < w[1]));
+        for c in [1.0, 2f64.sqrt(), 2.0, 5f64.sqrt(), 15.99, 16.0, 17.5, 100.3, 523.9, 1e9] {
+            let k = clearance_code(c) as usize;
+            assert!(k >= 8 && CLEARANCE_CELLS[k] as f64 <= c, "{c} {k}");
+            assert!(k == 255 || CLEARANCE_CELLS[k + 1] as f64 > c, "{c} {k}");
+        }
+        let g = grid_from(&["#....", ".....", "....."], 1.0);
+        let c = CostGrid::new(&g, &no_inflation(), None).unwrap();
+        assert_eq!(c.clearance_cells(0, 2), 0.0);
+        assert_eq!(c.clearance_cells(-1, 0), 0.0);
+        // Cell (3, 0) is sqrt(9 + 4) = 3.606 cells from the obstacle: rounded down to 3.5.
+        assert_eq!(c.clearance_cells(3, 0), 3.5);
     }
 
     #[test]

@@ -110,7 +110,8 @@ pub(crate) fn sample_uniform(problem: &Problem, rng: &mut ChaCha8Rng) -> [f64; 2
 pub(crate) fn steer(from: [f64; 2], to: [f64; 2], step: f64) -> [f64; 2] {
     let dx = to[0] - from[0];
     let dy = to[1] - from[1];
-    let d = dx.hypot(dy);
+    // sqrt, not hypot: hypot is a libm call and the values here are small.
+    let d = (dx * dx + dy * dy).sqrt();
     if d <= step {
         to
     } else {
@@ -119,7 +120,7 @@ pub(crate) fn steer(from: [f64; 2], to: [f64; 2], step: f64) -> [f64; 2] {
 }
 
 pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
-    (a[0] - b[0]).hypot(a[1] - b[1])
+    ((a[0] - b[0]) * (a[0] - b[0]) + (a[1] - b[1]) * (a[1] - b[1])).sqrt()
 }
 
 /// Converts a cell-coordinate path to a [`Plan`], pinning the exact world start and goal.
