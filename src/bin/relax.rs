@@ -160,8 +160,15 @@ enum BenchCmd {
         #[arg(long, default_value = "../shared/data/maps")]
         shared: PathBuf,
         /// OMPL wheel results (JSON from bench/ompl/run.py) to print beside ours.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "ompl")]
         ompl_json: Option<PathBuf>,
+        /// Run the OMPL side too (bench/ompl/run.py on the shared maps; runs
+        /// bench/ompl/setup.sh first if .venv-bench is missing) and print it beside ours.
+        #[arg(long)]
+        ompl: bool,
+        /// Runs per OMPL planner and map (default: --seeds).
+        #[arg(long)]
+        ompl_runs: Option<u64>,
         /// JSON output.
         #[arg(long)]
         json: bool,
@@ -715,9 +722,13 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             maps,
             shared,
             ompl_json,
+            ompl,
+            ompl_runs,
             json,
         } => {
-            use relax::planning::bench::{BenchOptions, MapKind, load_bench_map, run_bench};
+            use relax::planning::bench::{
+                BenchOptions, MapKind, load_bench_map, ompl_options_for, run_bench, run_ompl,
+            };
             let mut kinds = Vec::new();
             for m in maps.split(',').map(str::trim).filter(|m| !m.is_empty()) {
                 kinds.push(match m {
@@ -761,6 +772,16 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                 report = report
                     .with_ompl(&text)
                     .with_context(|| format!("{}: not OMPL bench JSON", p.display()))?;
+            }
+            if ompl {
+                let mut o = ompl_options_for(&report, &opts, &shared);
+                if o.only.is_empty() {
+                    bail!("--ompl: no shared map YAML in {}", shared.display());
+                }
+                o.maps_dir = std::fs::canonicalize(&shared)
+                    .with_context(|| format!("cannot resolve {}", shared.display()))?;
+                o.runs = ompl_runs.unwrap_or(seeds);
+                report = report.with_ompl_entries(&run_ompl(&o)?);
             }
             println!("{}", report.table());
             if json {

@@ -2,13 +2,17 @@
 //!
 //! This is the one module of `planning` that reads a clock: [`run_bench`] times each
 //! [`Planner::plan`] call with `std::time::Instant` (wall time around the call only, the grid is
-//! inflated once per map beforehand). Everything else here is deterministic.
+//! inflated once per map beforehand). Everything else here is deterministic. [`run_ompl`] is
+//! the one place that spawns a process: the OMPL side (bench/ompl/run.py in the repository's
+//! `.venv-bench`, created by bench/ompl/setup.sh when missing).
 //!
 //! Maps follow /work/shared/data/maps/README.md: square grids at 0.1 m (1000 x 1000 = 100 m by
 //! default), random axis-aligned rectangles at about 24% or 41% occupancy, or a perfect maze with
 //! 2 m passages and 0.5 m walls; start and goal are the centres of cells (5, 5) and
 //! (n-6, n-6), with the corner squares around them kept free.
 
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
@@ -316,6 +320,12 @@ pub struct BenchRow {
     pub ns_per_check: f64,
     /// OMPL Python-wheel median from bench/ompl/run.py, ms, if merged.
     pub ompl_ms: Option<f64>,
+    /// OMPL's median state validity checks, if merged.
+    #[serde(default)]
+    pub ompl_checks: Option<f64>,
+    /// OMPL's total time / total checks, us (includes the Python callback), if merged.
+    #[serde(default)]
+    pub ompl_us_per_check: Option<f64>,
     /// Native OMPL median from the maps README, ms, if listed.
     pub native_ompl_ms: Option<f64>,
 }
@@ -423,6 +433,8 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
                     f64::NAN
                 },
                 ompl_ms: None,
+                ompl_checks: None,
+                ompl_us_per_check: None,
                 native_ompl_ms: NATIVE_OMPL_MS
                     .iter()
                     .find(|(mm, r, p, _)| {
@@ -447,12 +459,28 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
 }
 
 /// One entry of bench/ompl/run.py's JSON `results` list.
-#[derive(Debug, Clone, serde::Deserialize)]
-struct OmplEntry {
-    map: String,
-    planner: String,
-    radius_m: f64,
-    median_ms: Option<f64>,
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub struct OmplEntry {
+    /// Map name (the YAML file stem).
+    pub map: String,
+    /// Planner name as in [`super::api::PLANNER_NAMES`] ("rrt", "rrt-connect", "rrt-star").
+    pub planner: String,
+    /// Inflation radius, m.
+    pub radius_m: f64,
+    /// Runs attempted.
+    #[serde(default)]
+    pub runs: u64,
+    /// Runs with an exact solution.
+    #[serde(default)]
+    pub successes: u64,
+    /// Median time to the first exact solution, ms (None if no run succeeded).
+    pub median_ms: Option<f64>,
+    /// Median state validity checks.
+    #[serde(default)]
+    pub checks: Option<f64>,
+    /// Total time / total checks, us.
+    #[serde(default)]
+    pub us_per_check: Option<f64>,
 }
 
 #[derive(Debug, Clone, serde::Deserialize)]
@@ -460,24 +488,241 @@ struct OmplFile {
     results: Vec<OmplEntry>,
 }
 
+/// Parses bench/ompl/run.py's JSON (its stdout).
+pub fn parse_ompl_json(json: &str) -> Result<Vec<OmplEntry>, serde_json::Error> {
+    serde_json::from_str::<OmplFile>(json).map(|f| f.results)
+}
+
+/// Why the OMPL side could not run; each message names the command.
+#[derive(Debug, thiserror::Error)]
+pub enum OmplError {
+    /// A command could not be started (no bash or python, or a missing file).
+    #[error("cannot run `{cmd}`: {source} (is python3 installed?)")]
+    Spawn {
+        /// The command line.
+        cmd: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// bench/ompl/setup.sh failed (no python3-venv, no network for pip, no `ompl` wheel).
+    #[error(
+        "`{cmd}` failed ({status}); it needs python3 with venv and pip access to the `ompl` wheel:\n{stderr}"
+    )]
+    Setup {
+        /// The command line.
+        cmd: String,
+        /// Exit status.
+        status: std::process::ExitStatus,
+        /// The end of its stderr.
+        stderr: String,
+    },
+    /// bench/ompl/run.py failed.
+    #[error("`{cmd}` failed ({status}):\n{stderr}")]
+    Run {
+        /// The command line.
+        cmd: String,
+        /// Exit status.
+        status: std::process::ExitStatus,
+        /// The end of its stderr.
+        stderr: String,
+    },
+    /// run.py's output is not its JSON.
+    #[error("`{cmd}` printed no OMPL bench JSON: {source}")]
+    Parse {
+        /// The command line.
+        cmd: String,
+        /// The parse error.
+        source: serde_json::Error,
+    },
+}
+
+/// Settings of the OMPL side.
+#[derive(Debug, Clone)]
+pub struct OmplOptions {
+    /// Repository root: holds bench/ompl/ and (after setup) .venv-bench/.
+    pub repo_root: PathBuf,
+    /// Folder of map YAML files (the shared maps).
+    pub maps_dir: PathBuf,
+    /// Map names (file stems) to run; empty = every YAML in `maps_dir`.
+    pub only: Vec<String>,
+    /// Planners: "rrt", "rrt-connect", "rrt-star".
+    pub planners: Vec<String>,
+    /// Runs per (map, planner).
+    pub runs: u64,
+    /// Inflation radius, m.
+    pub radius_m: f64,
+    /// Time limit per run, s.
+    pub timeout_s: f64,
+}
+
+impl Default for OmplOptions {
+    fn default() -> Self {
+        OmplOptions {
+            repo_root: PathBuf::from(env!("CARGO_MANIFEST_DIR")),
+            maps_dir: PathBuf::from("/work/shared/data/maps"),
+            only: Vec::new(),
+            planners: ["rrt", "rrt-connect", "rrt-star"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            runs: 20,
+            radius_m: 0.3,
+            timeout_s: 60.0,
+        }
+    }
+}
+
+fn command_line(c: &Command) -> String {
+    std::iter::once(c.get_program())
+        .chain(c.get_args())
+        .map(|a| a.to_string_lossy().into_owned())
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// The last 2000 bytes of a process's stderr, lossily decoded.
+fn tail(bytes: &[u8]) -> String {
+    let s = String::from_utf8_lossy(bytes);
+    let cut = s.len().saturating_sub(2000);
+    let cut = (cut..s.len()).find(|&i| s.is_char_boundary(i)).unwrap_or(s.len());
+    s[cut..].trim_end().to_string()
+}
+
+/// Runs the OMPL side: bench/ompl/setup.sh first if `.venv-bench/bin/python` is missing, then
+/// bench/ompl/run.py on `opts.maps_dir` (its progress lines go to our stderr). Returns its JSON
+/// entries. Blocks until run.py ends (minutes on the maze).
+pub fn run_ompl(opts: &OmplOptions) -> Result<Vec<OmplEntry>, OmplError> {
+    let root = &opts.repo_root;
+    let python = root.join(".venv-bench/bin/python");
+    if !python.exists() {
+        let mut c = Command::new("bash");
+        c.arg(root.join("bench/ompl/setup.sh"));
+        let cmd = command_line(&c);
+        eprintln!("{} missing: running `{cmd}`", python.display());
+        let out = c
+            .stdin(Stdio::null())
+            .stdout(Stdio::inherit())
+            .stderr(Stdio::piped())
+            .output()
+            .map_err(|source| OmplError::Spawn {
+                cmd: cmd.clone(),
+                source,
+            })?;
+        if !out.status.success() || !python.exists() {
+            return Err(OmplError::Setup {
+                cmd,
+                status: out.status,
+                stderr: tail(&out.stderr),
+            });
+        }
+    }
+    let mut c = Command::new(&python);
+    c.arg(root.join("bench/ompl/run.py"))
+        .arg("--maps")
+        .arg(&opts.maps_dir)
+        .arg("--radius")
+        .arg(opts.radius_m.to_string())
+        .arg("--runs")
+        .arg(opts.runs.to_string())
+        .arg("--timeout")
+        .arg(opts.timeout_s.to_string())
+        .arg("--planners")
+        .arg(opts.planners.join(","));
+    if !opts.only.is_empty() {
+        c.arg("--only").arg(opts.only.join(","));
+    }
+    let cmd = command_line(&c);
+    eprintln!("running `{cmd}`");
+    // stderr is both shown (progress) and kept for the error message: pipe it and echo.
+    let mut child = c
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|source| OmplError::Spawn {
+            cmd: cmd.clone(),
+            source,
+        })?;
+    let echo = child.stderr.take().map(|mut err| {
+        std::thread::spawn(move || {
+            use std::io::{Read, Write};
+            let mut kept = Vec::new();
+            let mut buf = [0u8; 4096];
+            while let Ok(n) = err.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                let _ = std::io::stderr().write_all(&buf[..n]);
+                kept.extend_from_slice(&buf[..n]);
+            }
+            kept
+        })
+    });
+    let out = child.wait_with_output().map_err(|source| OmplError::Spawn {
+        cmd: cmd.clone(),
+        source,
+    })?;
+    let stderr = echo.and_then(|h| h.join().ok()).unwrap_or_default();
+    if !out.status.success() {
+        return Err(OmplError::Run {
+            cmd,
+            status: out.status,
+            stderr: tail(&stderr),
+        });
+    }
+    parse_ompl_json(&String::from_utf8_lossy(&out.stdout))
+        .map_err(|source| OmplError::Parse { cmd, source })
+}
+
+/// The OMPL options matching `opts` for the maps of `report` found as YAML files in `maps_dir`.
+pub fn ompl_options_for(report: &BenchReport, opts: &BenchOptions, maps_dir: &Path) -> OmplOptions {
+    let mut only: Vec<String> = Vec::new();
+    for r in &report.rows {
+        if maps_dir.join(format!("{}.yaml", r.map)).exists() && !only.contains(&r.map) {
+            only.push(r.map.clone());
+        }
+    }
+    OmplOptions {
+        maps_dir: maps_dir.to_path_buf(),
+        only,
+        planners: opts
+            .planners
+            .iter()
+            .filter(|p| matches!(p.as_str(), "rrt" | "rrt-connect" | "rrt-star"))
+            .cloned()
+            .collect(),
+        runs: opts.seeds,
+        radius_m: opts.radius_m,
+        ..OmplOptions::default()
+    }
+}
+
 impl BenchReport {
     /// Merges bench/ompl/run.py's JSON: rows with the same map, planner and radius get `ompl_ms`.
-    pub fn with_ompl(mut self, json: &str) -> Result<Self, serde_json::Error> {
-        let f: OmplFile = serde_json::from_str(json)?;
+    pub fn with_ompl(self, json: &str) -> Result<Self, serde_json::Error> {
+        Ok(self.with_ompl_entries(&parse_ompl_json(json)?))
+    }
+
+    /// Merges parsed OMPL entries (see [`BenchReport::with_ompl`]).
+    pub fn with_ompl_entries(mut self, entries: &[OmplEntry]) -> Self {
         for r in &mut self.rows {
-            if let Some(e) = f.results.iter().find(|e| {
+            if let Some(e) = entries.iter().find(|e| {
                 e.map == r.map && e.planner == r.planner && (e.radius_m - r.radius_m).abs() < 1e-9
             }) {
                 r.ompl_ms = e.median_ms;
+                r.ompl_checks = e.checks;
+                r.ompl_us_per_check = e.us_per_check;
             }
         }
-        Ok(self)
+        self
     }
 
-    /// A fixed-width text table.
+    /// A fixed-width text table. With OMPL results merged, five more columns: OMPL's checks and
+    /// us per check, and our time and checks over OMPL's (`t_rat`, `c_rat`; < 1 = ours less).
     pub fn table(&self) -> String {
+        let with_ompl = self.rows.iter().any(|r| r.ompl_ms.is_some());
         let mut s = format!(
-            "{:<14} {:<11} {:>5} {:>5} {:>10} {:>9} {:>9} {:>6} {:>6} {:>10} {:>7} {:>9} {:>9}\n",
+            "{:<14} {:<11} {:>5} {:>5} {:>10} {:>9} {:>9} {:>6} {:>6} {:>10} {:>7} {:>9} {:>9}",
             "map",
             "planner",
             "r_m",
@@ -492,10 +737,21 @@ impl BenchReport {
             "ompl_py",
             "ompl_nat"
         );
+        if with_ompl {
+            s += &format!(
+                " {:>10} {:>8} {:>7} {:>7} {:>7}",
+                "ompl_chk", "us/chk_o", "t_rat", "t_rat_n", "c_rat"
+            );
+        }
+        s += "\n";
         let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.2}"));
+        let ratio = |a: f64, b: Option<f64>| {
+            b.filter(|b| *b > 0.0 && a.is_finite())
+                .map_or("-".to_string(), |b| format!("{:.3}", a / b))
+        };
         for r in &self.rows {
             s += &format!(
-                "{:<14} {:<11} {:>5.2} {:>2}/{:<2} {:>10.3} {:>9.2} {:>9.2} {:>6.3} {:>6.3} {:>10.0} {:>7.1} {:>9} {:>9}\n",
+                "{:<14} {:<11} {:>5.2} {:>2}/{:<2} {:>10.3} {:>9.2} {:>9.2} {:>6.3} {:>6.3} {:>10.0} {:>7.1} {:>9} {:>9}",
                 r.map,
                 r.planner,
                 r.radius_m,
@@ -511,6 +767,17 @@ impl BenchReport {
                 opt(r.ompl_ms),
                 opt(r.native_ompl_ms)
             );
+            if with_ompl {
+                s += &format!(
+                    " {:>10} {:>8} {:>7} {:>7} {:>7}",
+                    r.ompl_checks.map_or("-".to_string(), |c| format!("{c:.0}")),
+                    opt(r.ompl_us_per_check),
+                    ratio(r.first_solution_ms, r.ompl_ms),
+                    ratio(r.first_solution_ms, r.native_ompl_ms),
+                    ratio(r.checks, r.ompl_checks)
+                );
+            }
+            s += "\n";
         }
         for (m, ms) in &self.inflate_ms {
             s += &format!("inflate {m}: {ms:.1} ms\n");
@@ -555,6 +822,68 @@ mod tests {
             generate_map_sized(MapKind::Maze, 9, 100).grid,
             generate_map_sized(MapKind::Maze, 9, 100).grid
         );
+    }
+
+    #[test]
+    fn parses_run_py_output_and_merges_it() {
+        // Verbatim shape of bench/ompl/run.py's stdout (one entry with no success).
+        let out = r#"{
+ "ompl": "PyPI wheel (Python validity callback)",
+ "radius_m": 0.3,
+ "runs": 3,
+ "results": [
+  {"map": "rects24_s1", "planner": "rrt-connect", "radius_m": 0.3, "runs": 3, "successes": 3,
+   "median_ms": 11.56, "checks": 3107, "us_per_check": 3.71, "length_m": 203.2},
+  {"map": "maze_s3", "planner": "rrt-star", "radius_m": 0.3, "runs": 3, "successes": 0,
+   "median_ms": null, "checks": null, "us_per_check": null, "length_m": null}
+ ]
+}"#;
+        let e = parse_ompl_json(out).unwrap();
+        assert_eq!(e.len(), 2);
+        assert_eq!(e[0].map, "rects24_s1");
+        assert_eq!(e[0].checks, Some(3107.0));
+        assert_eq!(e[0].us_per_check, Some(3.71));
+        assert_eq!((e[1].successes, e[1].median_ms), (0, None));
+        assert!(parse_ompl_json("Traceback (most recent call last):").is_err());
+        let row = |map: &str, planner: &str| BenchRow {
+            map: map.into(),
+            planner: planner.into(),
+            radius_m: 0.3,
+            runs: 3,
+            successes: 3,
+            first_solution_ms: 0.5,
+            length_m: 200.0,
+            shortcut_length_m: 190.0,
+            length_ratio: 1.3,
+            shortcut_ratio: 1.2,
+            checks: 1000.0,
+            ns_per_check: 500.0,
+            ompl_ms: None,
+            ompl_checks: None,
+            ompl_us_per_check: None,
+            native_ompl_ms: Some(0.73),
+        };
+        let rep = BenchReport {
+            rows: vec![row("rects24_s1", "rrt-connect"), row("rects24_s1", "rrt")],
+            inflate_ms: vec![],
+        };
+        let rep = rep.with_ompl_entries(&e);
+        assert_eq!(rep.rows[0].ompl_ms, Some(11.56));
+        assert_eq!(rep.rows[1].ompl_ms, None);
+        let t = rep.table();
+        let line = t.lines().nth(1).unwrap();
+        // ratios: time 0.5 / 11.56, vs native 0.5 / 0.73, checks 1000 / 3107.
+        for want in ["3107", "3.71", "0.043", "0.685", "0.322"] {
+            assert!(line.contains(want), "{want} in {line}");
+        }
+        assert!(t.lines().next().unwrap().contains("t_rat"));
+        // A bad repository root names the command that failed.
+        let err = run_ompl(&OmplOptions {
+            repo_root: PathBuf::from("/nonexistent/relax"),
+            ..OmplOptions::default()
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("setup.sh"), "{err}");
     }
 
     #[test]
