@@ -38,6 +38,18 @@ fn extend(
     let Some((near, _)) = tree.index.nearest(target) else {
         return Extend::Trapped;
     };
+    extend_from(problem, tree, near, target, step, checks)
+}
+
+/// [`extend`] from a known nearest node `near`.
+fn extend_from(
+    problem: &Problem,
+    tree: &mut Tree,
+    near: u32,
+    target: [f64; 2],
+    step: f64,
+    checks: &mut u64,
+) -> Extend {
     let near_p = tree.index.point(near);
     if near_p == target {
         return Extend::Reached(near);
@@ -94,10 +106,16 @@ impl Planner for RrtConnect {
                 Extend::Advanced(id) | Extend::Reached(id) => id,
             };
             let new_p = ta.index.point(new_id);
+            // After an advance the node just added is the nearest to new_p: it is one step
+            // closer than the previous nearest, which was no farther than any other node. So the
+            // connect loop needs one nearest-neighbour query, not one per step.
+            let mut grown = extend(problem, tb, new_p, step, &mut checks);
             let joined = loop {
-                match extend(problem, tb, new_p, step, &mut checks) {
+                match grown {
                     Extend::Trapped => break None,
-                    Extend::Advanced(_) => {}
+                    Extend::Advanced(id) => {
+                        grown = extend_from(problem, tb, id, new_p, step, &mut checks);
+                    }
                     Extend::Reached(id) => break Some(id),
                 }
             };

@@ -107,7 +107,8 @@ impl Planner for RrtStar {
                 near.iter()
                     .map(|&i| (cost[i as usize] + dist(tree.index.point(i), new), i)),
             );
-            cand.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+            // Ids are unique, so the order is total and an unstable sort gives the same result.
+            cand.sort_unstable_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
             let mut parent = (cost[nearest as usize] + dist(near_p, new), nearest);
             for &(c, i) in &cand {
                 if c >= parent.0 {
