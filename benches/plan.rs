@@ -2,14 +2,15 @@
 //!
 //! Runs `planning::bench::run_bench` on the generated 1000 x 1000 maps and on the shared maps in
 //! `$RELAX_MAPS` (default /work/shared/data/maps) when present, prints the table and then the
-//! JSON report. `OMPL_JSON=path` merges bench/ompl/run.py's output as the `ompl_py` column.
+//! JSON report. `OMPL_JSON=path` merges bench/ompl/run.py's output as the `ompl_py` column;
+//! `PLAN_OMPL=1` runs run.py itself on the shared maps (bench/ompl/setup.sh first if needed).
 //! `PLAN_SEEDS` overrides the 20 runs per sampling planner; `PLAN_ONLY_SHARED=1` skips the
 //! generated maps; `PLAN_MAPS=rects24,rects41` keeps only maps whose name starts with one of
 //! the prefixes.
 
 use std::path::Path;
 
-use relax::planning::bench::{BenchOptions, load_bench_map, run_bench};
+use relax::planning::bench::{BenchOptions, load_bench_map, ompl_options_for, run_bench, run_ompl};
 
 fn main() {
     // `cargo bench` passes `--bench`; nothing else is parsed.
@@ -53,6 +54,12 @@ fn main() {
             Ok(Ok(r)) => report = r,
             Ok(Err(e)) => eprintln!("{path}: {e}"),
             Err(e) => eprintln!("{path}: {e}"),
+        }
+    }
+    if std::env::var("PLAN_OMPL").is_ok() {
+        match run_ompl(&ompl_options_for(&report, &opts, Path::new(&dir))) {
+            Ok(e) => report = report.with_ompl_entries(&e),
+            Err(e) => eprintln!("OMPL side: {e}"),
         }
     }
     println!("{}", report.table());

@@ -231,6 +231,37 @@ pub fn load_bench_map(yaml: &std::path::Path) -> Result<BenchMap, PlanError> {
     })
 }
 
+/// CPU time of the calling thread, s (`clock_gettime(CLOCK_THREAD_CPUTIME_ID)`), or None where
+/// unavailable. On a shared machine wall time also counts the time other processes held the
+/// core; thread CPU time does not, so the bench reports both.
+#[cfg(target_os = "linux")]
+pub fn thread_cpu_s() -> Option<f64> {
+    use std::os::raw::{c_int, c_long};
+    // struct timespec on Linux (glibc and musl, 32 and 64 bit): time_t is a C long here.
+    #[repr(C)]
+    struct Timespec {
+        tv_sec: c_long,
+        tv_nsec: c_long,
+    }
+    unsafe extern "C" {
+        fn clock_gettime(clk: c_int, ts: *mut Timespec) -> c_int;
+    }
+    const CLOCK_THREAD_CPUTIME_ID: c_int = 3;
+    let mut ts = Timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec to a valid, exclusively borrowed pointer.
+    let rc = unsafe { clock_gettime(CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    (rc == 0).then_some(ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
+}
+
+/// CPU time of the calling thread: not available off Linux.
+#[cfg(not(target_os = "linux"))]
+pub fn thread_cpu_s() -> Option<f64> {
+    None
+}
+
 /// Native OMPL medians from /work/shared/data/maps/README.md: (map, radius m, planner, ms).
 pub const NATIVE_OMPL_MS: &[(&str, f64, &str, f64)] = &[
     ("rects24_s1", 0.0, "rrt", 1.33),
@@ -306,6 +337,9 @@ pub struct BenchRow {
     pub successes: u64,
     /// Median wall time to the first solution, ms.
     pub first_solution_ms: f64,
+    /// Median thread CPU time to the first solution, ms (NaN where not measurable).
+    #[serde(default)]
+    pub cpu_ms: f64,
     /// Median raw path length, m.
     pub length_m: f64,
     /// Median length after shortcutting, m.
@@ -394,16 +428,20 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
                 ..opts.plan.budget()
             };
             let (mut ms, mut len, mut slen, mut chk) = (vec![], vec![], vec![], vec![]);
+            let mut cpu = vec![];
             let (mut total_s, mut total_checks) = (0.0, 0u64);
             for seed in 0..runs {
                 if !reachable {
                     break;
                 }
                 let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let c0 = thread_cpu_s();
                 let t = Instant::now();
                 let r = planner.plan(&problem, &mut rng, &budget);
                 let dt = t.elapsed().as_secs_f64();
+                let dc = c0.zip(thread_cpu_s()).map(|(a, b)| (b - a) * 1e3);
                 if let Ok(p) = r {
+                    cpu.extend(dc);
                     let mut n = 0;
                     let s = shortcut(&grid, &p.waypoints, &mut n);
                     ms.push(dt * 1e3);
@@ -422,6 +460,7 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
                 runs,
                 successes,
                 first_solution_ms: median(&mut ms),
+                cpu_ms: median(&mut cpu),
                 length_m: median(&mut len),
                 shortcut_length_m: median(&mut slen),
                 length_ratio: 0.0,
@@ -584,7 +623,9 @@ fn command_line(c: &Command) -> String {
 fn tail(bytes: &[u8]) -> String {
     let s = String::from_utf8_lossy(bytes);
     let cut = s.len().saturating_sub(2000);
-    let cut = (cut..s.len()).find(|&i| s.is_char_boundary(i)).unwrap_or(s.len());
+    let cut = (cut..s.len())
+        .find(|&i| s.is_char_boundary(i))
+        .unwrap_or(s.len());
     s[cut..].trim_end().to_string()
 }
 
@@ -599,9 +640,10 @@ pub fn run_ompl(opts: &OmplOptions) -> Result<Vec<OmplEntry>, OmplError> {
         c.arg(root.join("bench/ompl/setup.sh"));
         let cmd = command_line(&c);
         eprintln!("{} missing: running `{cmd}`", python.display());
+        // setup.sh's own output goes to our stderr: stdout carries the table and JSON.
         let out = c
             .stdin(Stdio::null())
-            .stdout(Stdio::inherit())
+            .stdout(Stdio::from(std::io::stderr()))
             .stderr(Stdio::piped())
             .output()
             .map_err(|source| OmplError::Spawn {
@@ -658,10 +700,12 @@ pub fn run_ompl(opts: &OmplOptions) -> Result<Vec<OmplEntry>, OmplError> {
             kept
         })
     });
-    let out = child.wait_with_output().map_err(|source| OmplError::Spawn {
-        cmd: cmd.clone(),
-        source,
-    })?;
+    let out = child
+        .wait_with_output()
+        .map_err(|source| OmplError::Spawn {
+            cmd: cmd.clone(),
+            source,
+        })?;
     let stderr = echo.and_then(|h| h.join().ok()).unwrap_or_default();
     if !out.status.success() {
         return Err(OmplError::Run {
@@ -718,16 +762,18 @@ impl BenchReport {
     }
 
     /// A fixed-width text table. With OMPL results merged, five more columns: OMPL's checks and
-    /// us per check, and our time and checks over OMPL's (`t_rat`, `c_rat`; < 1 = ours less).
+    /// us per check, our wall time over the wheel's (`t_rat`), our CPU time over native OMPL's
+    /// published time (`cpu_rat_n`) and our checks over the wheel's (`c_rat`); < 1 = ours less.
     pub fn table(&self) -> String {
         let with_ompl = self.rows.iter().any(|r| r.ompl_ms.is_some());
         let mut s = format!(
-            "{:<14} {:<11} {:>5} {:>5} {:>10} {:>9} {:>9} {:>6} {:>6} {:>10} {:>7} {:>9} {:>9}",
+            "{:<14} {:<11} {:>5} {:>5} {:>10} {:>10} {:>9} {:>9} {:>6} {:>6} {:>10} {:>7} {:>9} {:>9}",
             "map",
             "planner",
             "r_m",
             "ok",
             "first_ms",
+            "cpu_ms",
             "len_m",
             "short_m",
             "ratio",
@@ -740,7 +786,7 @@ impl BenchReport {
         if with_ompl {
             s += &format!(
                 " {:>10} {:>8} {:>7} {:>7} {:>7}",
-                "ompl_chk", "us/chk_o", "t_rat", "t_rat_n", "c_rat"
+                "ompl_chk", "us/chk_o", "t_rat", "cpu_rat_n", "c_rat"
             );
         }
         s += "\n";
@@ -751,13 +797,14 @@ impl BenchReport {
         };
         for r in &self.rows {
             s += &format!(
-                "{:<14} {:<11} {:>5.2} {:>2}/{:<2} {:>10.3} {:>9.2} {:>9.2} {:>6.3} {:>6.3} {:>10.0} {:>7.1} {:>9} {:>9}",
+                "{:<14} {:<11} {:>5.2} {:>2}/{:<2} {:>10.3} {:>10.3} {:>9.2} {:>9.2} {:>6.3} {:>6.3} {:>10.0} {:>7.1} {:>9} {:>9}",
                 r.map,
                 r.planner,
                 r.radius_m,
                 r.successes,
                 r.runs,
                 r.first_solution_ms,
+                r.cpu_ms,
                 r.length_m,
                 r.shortcut_length_m,
                 r.length_ratio,
@@ -773,7 +820,7 @@ impl BenchReport {
                     r.ompl_checks.map_or("-".to_string(), |c| format!("{c:.0}")),
                     opt(r.ompl_us_per_check),
                     ratio(r.first_solution_ms, r.ompl_ms),
-                    ratio(r.first_solution_ms, r.native_ompl_ms),
+                    ratio(r.cpu_ms, r.native_ompl_ms),
                     ratio(r.checks, r.ompl_checks)
                 );
             }
@@ -852,6 +899,7 @@ mod tests {
             runs: 3,
             successes: 3,
             first_solution_ms: 0.5,
+            cpu_ms: 0.4,
             length_m: 200.0,
             shortcut_length_m: 190.0,
             length_ratio: 1.3,
@@ -872,8 +920,8 @@ mod tests {
         assert_eq!(rep.rows[1].ompl_ms, None);
         let t = rep.table();
         let line = t.lines().nth(1).unwrap();
-        // ratios: time 0.5 / 11.56, vs native 0.5 / 0.73, checks 1000 / 3107.
-        for want in ["3107", "3.71", "0.043", "0.685", "0.322"] {
+        // ratios: time 0.5 / 11.56, CPU vs native 0.4 / 0.73, checks 1000 / 3107.
+        for want in ["3107", "3.71", "0.043", "0.548", "0.322"] {
             assert!(line.contains(want), "{want} in {line}");
         }
         assert!(t.lines().next().unwrap().contains("t_rat"));
@@ -910,7 +958,13 @@ mod tests {
         assert!(rep.rows.iter().any(|r| r.ompl_ms == Some(12.5)));
         assert!(rep.table().contains("rrt-connect"));
         let v = serde_json::to_value(&rep).unwrap();
-        for k in ["first_solution_ms", "length_m", "length_ratio", "checks"] {
+        for k in [
+            "first_solution_ms",
+            "cpu_ms",
+            "length_m",
+            "length_ratio",
+            "checks",
+        ] {
             assert!(v["rows"][0].get(k).is_some(), "{k}");
         }
     }

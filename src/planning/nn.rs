@@ -18,7 +18,11 @@ enum Node {
     /// Entries `start..start + len` of `PointIndex::slots`, room for `cap`.
     Leaf { start: u32, len: u32, cap: u32 },
     /// Points with `p[axis] < split` go to `kids[0]`, the rest to `kids[1]`.
-    Inner { axis: u8, split: f64, kids: [u32; 2] },
+    Inner {
+        axis: u8,
+        split: f64,
+        kids: [u32; 2],
+    },
 }
 
 /// Points with ids in insertion order.
@@ -54,9 +58,9 @@ impl PointIndex {
     pub(crate) fn insert(&mut self, p: [f64; 2]) -> u32 {
         let id = self.pts.len() as u32;
         self.pts.push(p);
-        for a in 0..2 {
-            self.lo[a] = self.lo[a].min(p[a]);
-            self.hi[a] = self.hi[a].max(p[a]);
+        for (a, &v) in p.iter().enumerate() {
+            self.lo[a] = self.lo[a].min(v);
+            self.hi[a] = self.hi[a].max(v);
         }
         let (mut lo, mut hi) = (self.lo, self.hi);
         let mut n = 0usize;
@@ -86,7 +90,8 @@ impl PointIndex {
                 Node::Leaf { start, len, cap } if depth >= MAX_DEPTH => {
                     // Coincident points: move the run to the end with twice the room.
                     let s = self.slots.len() as u32;
-                    self.slots.extend_from_within(start as usize..(start + len) as usize);
+                    self.slots
+                        .extend_from_within(start as usize..(start + len) as usize);
                     self.slots
                         .resize(self.slots.len() + cap as usize, ([0.0; 2], 0));
                     self.nodes[n] = Node::Leaf {
