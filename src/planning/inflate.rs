@@ -573,7 +573,18 @@ mod tests {
     fn clearance_codes_round_down() {
         assert_eq!(CLEARANCE_CELLS[0], 0.0);
         assert!(CLEARANCE_CELLS.windows(2).all(|w| w[0] < w[1]));
-        for c in [1.0, 2f64.sqrt(), 2.0, 5f64.sqrt(), 15.99, 16.0, 17.5, 100.3, 523.9, 1e9] {
+        for c in [
+            1.0,
+            2f64.sqrt(),
+            2.0,
+            5f64.sqrt(),
+            15.99,
+            16.0,
+            17.5,
+            100.3,
+            523.9,
+            1e9,
+        ] {
             let k = clearance_code(c) as usize;
             assert!(k >= 8 && CLEARANCE_CELLS[k] as f64 <= c, "{c} {k}");
             assert!(k == 255 || CLEARANCE_CELLS[k + 1] as f64 > c, "{c} {k}");
