@@ -281,14 +281,17 @@ impl CostGrid {
     /// Segment check in continuous cell coordinates; adds the number of cell look-ups to
     /// `checks`. Exact for the supercover of the segment (see the module doc).
     pub fn segment_free_c(&self, a: [f64; 2], b: [f64; 2], checks: &mut u64) -> bool {
-        if !self.free_c(a, checks) || !self.free_c(b, checks) {
+        // The far end first: a blocked end fails the segment at once. The walk's first look-up
+        // is the cell holding `a`, so `a` needs no separate check.
+        if !self.free_c(b, checks) {
             return false;
         }
         let dx = b[0] - a[0];
         let dy = b[1] - a[1];
         let len = (dx * dx + dy * dy).sqrt();
         if len == 0.0 {
-            return true;
+            // (Also when a and b differ by less than the square root of the smallest double.)
+            return self.free_c(a, checks);
         }
         // Unit direction, for the jumps (in cells per unit of arc length).
         let (ux, uy) = (dx / len, dy / len);
