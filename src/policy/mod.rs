@@ -9,11 +9,13 @@
 pub mod action;
 pub mod baseline;
 pub mod observation;
+pub mod onnx;
 pub mod qnet;
 
 pub use action::{ACTIONS, Action};
 pub use baseline::{ReactiveBaseline, ReactiveBaselineOptions, ScriptedPolicy};
 pub use observation::{OBS_LEN, Observation};
+pub use onnx::{ModelMeta, OnnxError, OnnxPolicy, export_onnx, write_onnx};
 pub use qnet::{DenseLayer, QNetError, QNetwork};
 
 /// Version of the observation/action layout: observation `[x_d, y_d, z_d, d_0..d_7]` in the map
