@@ -9,9 +9,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use relax::policy::onnx::{DenseOp, ModelMeta, OnnxPolicy, export_onnx_with};
-use relax::policy::{
-    ACTIONS, DenseLayer, LAYOUT_VERSION, OBS_LEN, Observation, Policy, QNetwork,
-};
+use relax::policy::{ACTIONS, DenseLayer, LAYOUT_VERSION, OBS_LEN, Observation, Policy, QNetwork};
 use std::hint::black_box;
 
 fn layer(rng: &mut ChaCha8Rng, inputs: usize, outputs: usize, relu: bool) -> DenseLayer {

@@ -23,8 +23,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use tract_onnx::pb;
 use tract_onnx::prelude::{
-    DatumExt, DatumType, Framework, InferenceModelExt, IntoRunnable, Tensor, TypedFact, TypedSimpleState,
-    TValue, tvec,
+    DatumExt, DatumType, Framework, InferenceModelExt, IntoRunnable, TValue, Tensor, TypedFact,
+    TypedSimpleState, tvec,
 };
 
 /// Metadata key holding the observation/action layout version ([`LAYOUT_VERSION`]).
@@ -148,7 +148,10 @@ impl ModelMeta {
         put("algorithm", self.algorithm.clone());
         put("command", self.command.clone());
         put("seed", opt(self.seed.map(|v| v.to_string())));
-        put("train_seconds", opt(self.train_seconds.map(|v| v.to_string())));
+        put(
+            "train_seconds",
+            opt(self.train_seconds.map(|v| v.to_string())),
+        );
         put("train_steps", opt(self.train_steps.map(|v| v.to_string())));
         put("episodes", opt(self.episodes.map(|v| v.to_string())));
         put("git_revision", self.git_revision.clone());
@@ -249,7 +252,10 @@ pub fn write_onnx(path: &Path, net: &QNetwork, meta: &ModelMeta) -> Result<(), O
     })
 }
 
-fn value_info(name: &str, dims: [pb::tensor_shape_proto::dimension::Value; 2]) -> pb::ValueInfoProto {
+fn value_info(
+    name: &str,
+    dims: [pb::tensor_shape_proto::dimension::Value; 2],
+) -> pb::ValueInfoProto {
     pb::ValueInfoProto {
         name: name.into(),
         r#type: Some(pb::TypeProto {
@@ -316,10 +322,12 @@ fn model_proto(net: &QNetwork, meta: &ModelMeta, op: DenseOp) -> Result<pb::Mode
         } else {
             format!("l{i}.affine")
         };
-        g.initializer.push(float_tensor(b.clone(), vec![o], l.bias.clone()));
+        g.initializer
+            .push(float_tensor(b.clone(), vec![o], l.bias.clone()));
         match op {
             DenseOp::Gemm => {
-                g.initializer.push(float_tensor(w.clone(), vec![o, n], l.weights.clone()));
+                g.initializer
+                    .push(float_tensor(w.clone(), vec![o, n], l.weights.clone()));
                 let mut gemm = node("Gemm", format!("l{i}.gemm"), vec![x, w, b], affine.clone());
                 gemm.attribute.push(pb::AttributeProto {
                     name: "transB".into(),
@@ -339,8 +347,14 @@ fn model_proto(net: &QNetwork, meta: &ModelMeta, op: DenseOp) -> Result<pb::Mode
                 }
                 g.initializer.push(float_tensor(w.clone(), vec![n, o], wt));
                 let mm = format!("l{i}.matmul");
-                g.node.push(node("MatMul", mm.clone(), vec![x, w], mm.clone()));
-                g.node.push(node("Add", format!("l{i}.add"), vec![mm, b], affine.clone()));
+                g.node
+                    .push(node("MatMul", mm.clone(), vec![x, w], mm.clone()));
+                g.node.push(node(
+                    "Add",
+                    format!("l{i}.add"),
+                    vec![mm, b],
+                    affine.clone(),
+                ));
             }
         }
         x = affine;
@@ -350,7 +364,8 @@ fn model_proto(net: &QNetwork, meta: &ModelMeta, op: DenseOp) -> Result<pb::Mode
             } else {
                 format!("l{i}.relu")
             };
-            g.node.push(node("Relu", format!("l{i}.relu"), vec![x], y.clone()));
+            g.node
+                .push(node("Relu", format!("l{i}.relu"), vec![x], y.clone()));
             x = y;
         }
     }
@@ -611,14 +626,23 @@ fn check_io(graph: &pb::GraphProto, file: &str) -> Result<(), OnnxError> {
     if inputs.len() != 1 {
         return Err(err(
             "input",
-            &inputs.iter().map(|i| i.name.as_str()).collect::<Vec<_>>().join(","),
+            &inputs
+                .iter()
+                .map(|i| i.name.as_str())
+                .collect::<Vec<_>>()
+                .join(","),
             format!("the graph has {} inputs, expected 1", inputs.len()),
         ));
     }
     if graph.output.len() != 1 {
         return Err(err(
             "output",
-            &graph.output.iter().map(|o| o.name.as_str()).collect::<Vec<_>>().join(","),
+            &graph
+                .output
+                .iter()
+                .map(|o| o.name.as_str())
+                .collect::<Vec<_>>()
+                .join(","),
             format!("the graph has {} outputs, expected 1", graph.output.len()),
         ));
     }
@@ -656,11 +680,19 @@ fn check_io(graph: &pb::GraphProto, file: &str) -> Result<(), OnnxError> {
         };
         let expected = format!("expected float [N or 1, {width}]");
         if ty != float {
-            return Err(err(which, &v.name, format!("element type {ty}, {expected}")));
+            return Err(err(
+                which,
+                &v.name,
+                format!("element type {ty}, {expected}"),
+            ));
         }
         let batch_ok = which == "output" || matches!(dims.first(), Some(None | Some(1)));
         if dims.len() != 2 || dims[1] != Some(width) || !batch_ok {
-            return Err(err(which, &v.name, format!("shape {}, {expected}", show(&dims))));
+            return Err(err(
+                which,
+                &v.name,
+                format!("shape {}, {expected}", show(&dims)),
+            ));
         }
     }
     Ok(())
@@ -735,9 +767,14 @@ mod tests {
                 let x = random_obs(&mut rng);
                 let want = n.q_values(&x);
                 let got = p.preferences(&Observation::from_array(x));
-                // THEN the Q-values agree and act is their argmax
+                // THEN the Q-values agree to float rounding (1e-5 relative: |Q| reaches ~50
+                // here and tract sums in another order) and act is their argmax
                 for k in 0..ACTIONS {
-                    assert!((got[k] - want[k]).abs() < 1e-5, "{op:?} {k}: {got:?} vs {want:?}");
+                    let tol = 1e-5 * want[k].abs().max(1.0);
+                    assert!(
+                        (got[k] - want[k]).abs() <= tol,
+                        "{op:?} {k}: {got:?} vs {want:?}"
+                    );
                 }
                 assert_eq!(p.act(&Observation::from_array(x)).index(), argmax(&want));
             }
@@ -760,17 +797,32 @@ mod tests {
         let mut n = net(1, 16);
         n.layout_version = LAYOUT_VERSION + 1;
         let e = OnnxPolicy::from_bytes(&export_onnx(&n, &meta()).unwrap()).unwrap_err();
-        assert!(matches!(&e, OnnxError::BadMeta { key, .. } if key == LAYOUT_KEY), "{e}");
+        assert!(
+            matches!(&e, OnnxError::BadMeta { key, .. } if key == LAYOUT_KEY),
+            "{e}"
+        );
         let text = e.to_string();
-        assert!(text.contains("<bytes>") && text.contains(LAYOUT_KEY), "{text}");
-        assert!(text.contains(&format!("`{}`", LAYOUT_VERSION + 1)), "{text}");
-        assert!(text.contains(&format!("expected {LAYOUT_VERSION}")), "{text}");
+        assert!(
+            text.contains("<bytes>") && text.contains(LAYOUT_KEY),
+            "{text}"
+        );
+        assert!(
+            text.contains(&format!("`{}`", LAYOUT_VERSION + 1)),
+            "{text}"
+        );
+        assert!(
+            text.contains(&format!("expected {LAYOUT_VERSION}")),
+            "{text}"
+        );
 
         // Without the key at all
         let mut proto = model_proto(&net(1, 16), &meta(), DenseOp::Gemm).unwrap();
         proto.metadata_props.retain(|e| e.key != LAYOUT_KEY);
         let e = OnnxPolicy::from_bytes(&proto.encode_to_vec()).unwrap_err();
-        assert!(matches!(&e, OnnxError::MissingMeta { key, .. } if key == LAYOUT_KEY), "{e}");
+        assert!(
+            matches!(&e, OnnxError::MissingMeta { key, .. } if key == LAYOUT_KEY),
+            "{e}"
+        );
     }
 
     #[test]
@@ -810,10 +862,18 @@ mod tests {
         // The last layer really has 7 outputs while the declared output says 8.
         let mut proto = model_proto(&net(3, 16), &meta(), DenseOp::Gemm).unwrap();
         let g = proto.graph.as_mut().unwrap();
-        let w = g.initializer.iter_mut().find(|t| t.name == "l2.weight").unwrap();
+        let w = g
+            .initializer
+            .iter_mut()
+            .find(|t| t.name == "l2.weight")
+            .unwrap();
         w.dims = vec![7, 16];
         w.float_data.truncate(7 * 16);
-        let b = g.initializer.iter_mut().find(|t| t.name == "l2.bias").unwrap();
+        let b = g
+            .initializer
+            .iter_mut()
+            .find(|t| t.name == "l2.bias")
+            .unwrap();
         b.dims = vec![7];
         b.float_data.truncate(7);
         assert!(OnnxPolicy::from_bytes(&proto.encode_to_vec()).is_err());
@@ -846,7 +906,7 @@ mod tests {
         let x = [1.0; OBS_LEN];
         let (a, b) = (p.q_values(&x).unwrap(), n.q_values(&x));
         for k in 0..ACTIONS {
-            assert!((a[k] - b[k]).abs() < 1e-5);
+            assert!((a[k] - b[k]).abs() <= 1e-5 * b[k].abs().max(1.0));
         }
         // A bad number in the card names its key
         let mut proto = model_proto(&n, &meta(), DenseOp::Gemm).unwrap();
@@ -865,7 +925,10 @@ mod tests {
     fn an_invalid_network_is_not_exported_and_the_policy_is_send() {
         let mut n = net(5, 16);
         n.layers[1].inputs = 15;
-        assert!(matches!(export_onnx(&n, &meta()), Err(OnnxError::Network(_))));
+        assert!(matches!(
+            export_onnx(&n, &meta()),
+            Err(OnnxError::Network(_))
+        ));
         fn send<T: Send>() {}
         send::<OnnxPolicy>();
     }
