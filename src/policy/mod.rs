@@ -9,12 +9,14 @@
 pub mod action;
 pub mod baseline;
 pub mod observation;
+pub mod onnx;
 pub mod qnet;
 pub mod reward;
 
 pub use action::{ACTIONS, Action};
 pub use baseline::{DirectPolicy, ReactiveBaseline, ReactiveBaselineOptions, ScriptedPolicy};
 pub use observation::{OBS_LEN, Observation};
+pub use onnx::{ModelMeta, OnnxError, OnnxPolicy, export_onnx, write_onnx};
 pub use qnet::{DenseLayer, QNetError, QNetwork, QNetworkPolicy};
 pub use reward::{Done, RewardConfig, StepFacts};
 
