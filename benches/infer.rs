@@ -13,15 +13,7 @@ use relax::policy::{ACTIONS, DenseLayer, LAYOUT_VERSION, OBS_LEN, Observation, P
 use std::hint::black_box;
 
 fn layer(rng: &mut ChaCha8Rng, inputs: usize, outputs: usize, relu: bool) -> DenseLayer {
-    DenseLayer {
-        inputs,
-        outputs,
-        weights: (0..inputs * outputs)
-            .map(|_| rng.random_range(-0.3..0.3))
-            .collect(),
-        bias: (0..outputs).map(|_| rng.random_range(-0.1..0.1)).collect(),
-        relu,
-    }
+    DenseLayer::random(rng, inputs, outputs, relu, (0.3, 0.1))
 }
 
 fn net(hidden: usize) -> QNetwork {

@@ -1,4 +1,5 @@
-"""A whole mission watched from the ground-station port.
+"""A whole mission watched from the ground-station port, flown by the classical baseline and by
+the trained D3QN (models/d3qn.onnx, run with tract inside relaxd, behind the safety shield).
 
 `relax sim --scenario empty` runs the SITL and relaxd as a child process (lidar over a pty,
 MAVLink over UDP, real time). This script is the ground station: it sends GCS heartbeats (PX4
@@ -7,18 +8,27 @@ ground truth, that the vehicle armed, entered Offboard, never collided, reached 
 and disarmed.
 """
 import json
+import os
 import time
+
+import pytest
 
 from conftest import PX4_MAIN_OFFBOARD, gcs_heartbeat, is_armed, main_mode, mavutil
 
-INSTANCE = 5
-GCS_PORT = 14650
+MODELS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "models")
 
 
-def test_empty_mission_end_to_end(sim_factory):
-    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{GCS_PORT}", source_system=255, source_component=190)
-    sim = sim_factory(["sim", "--scenario", "empty", "--seed", "1", "--instance", str(INSTANCE),
-                       "--gcs-port", str(GCS_PORT), "--json", "--out", "out"])
+@pytest.mark.parametrize("policy,instance,gcs_port", [("baseline", 5, 14650), ("onnx", 6, 14660)])
+def test_empty_mission_end_to_end(sim_factory, tmp_path, policy, instance, gcs_port):
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255, source_component=190)
+    args = ["sim", "--scenario", "empty", "--seed", "1", "--instance", str(instance),
+            "--gcs-port", str(gcs_port), "--json", "--out", "out"]
+    if policy == "onnx":
+        model = os.path.join(MODELS, "d3qn.onnx")
+        cfg = tmp_path / "relaxd.toml"
+        cfg.write_text(f'[policy]\nkind = "onnx"\nmodel = "{model}"\n')
+        args += ["--config", str(cfg)]
+    sim = sim_factory(args)
     seen_armed = seen_offboard = False
     landed_states = []
     texts = []
@@ -63,3 +73,6 @@ def test_empty_mission_end_to_end(sim_factory):
     assert landed_states[-1] == mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND, landed_states
     assert last_hb is not None and not is_armed(last_hb), "vehicle still armed at the end"
     assert any("relax:" in x for x in texts), f"no relaxd STATUSTEXT forwarded: {texts}"
+    if policy == "onnx":
+        logs = "".join(p.read_text() for p in (tmp_path / "out").glob("relaxd-*.log"))
+        assert "onnx:d3qn" in logs, f"relaxd did not report flying the ONNX policy:\n{logs[-2000:]}"

@@ -125,6 +125,11 @@ pub async fn run(
     ));
 
     let policy = Flight::policy_from_config(&config)?;
+    info!(
+        policy = policy.name(),
+        shield_m = config.navigator.shield_m,
+        "re-planner policy"
+    );
     let mut flight = Flight::new(&config, policy, planner)?;
     if config.localization.enabled {
         let path = config

@@ -77,9 +77,7 @@ impl Flight {
         config: &Config,
     ) -> Result<Box<dyn Policy>, crate::policy::onnx::OnnxError> {
         Ok(match config.policy.kind.as_str() {
-            "onnx" => Box::new(crate::policy::onnx::OnnxPolicy::load(
-                &config.policy.model,
-            )?),
+            "onnx" => Box::new(crate::policy::onnx::OnnxPolicy::load(&config.policy.model)?),
             _ => Box::new(crate::policy::ReactiveBaseline::new(
                 config.policy.baseline.clone(),
             )),

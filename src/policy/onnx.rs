@@ -706,15 +706,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     fn layer(rng: &mut ChaCha8Rng, inputs: usize, outputs: usize, relu: bool) -> DenseLayer {
-        DenseLayer {
-            inputs,
-            outputs,
-            weights: (0..inputs * outputs)
-                .map(|_| rng.random_range(-0.5..0.5))
-                .collect(),
-            bias: (0..outputs).map(|_| rng.random_range(-0.5..0.5)).collect(),
-            relu,
-        }
+        DenseLayer::random(rng, inputs, outputs, relu, (0.5, 0.5))
     }
 
     /// A folded-style 11-h-h-8 network, as the trainer hands over.

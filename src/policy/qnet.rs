@@ -40,6 +40,25 @@ pub struct DenseLayer {
 }
 
 impl DenseLayer {
+    /// A layer with weights uniform in `±w` and biases uniform in `±b` (tests and benches).
+    pub fn random(
+        rng: &mut impl rand::Rng,
+        inputs: usize,
+        outputs: usize,
+        relu: bool,
+        (w, b): (f32, f32),
+    ) -> DenseLayer {
+        DenseLayer {
+            inputs,
+            outputs,
+            weights: (0..inputs * outputs)
+                .map(|_| rng.random_range(-w..w))
+                .collect(),
+            bias: (0..outputs).map(|_| rng.random_range(-b..b)).collect(),
+            relu,
+        }
+    }
+
     /// `y = W x + b` (and ReLU) into `out` (length `outputs`).
     pub fn forward(&self, x: &[f32], out: &mut [f32]) {
         debug_assert_eq!(x.len(), self.inputs);
@@ -236,15 +255,7 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     fn layer(rng: &mut ChaCha8Rng, inputs: usize, outputs: usize, relu: bool) -> DenseLayer {
-        DenseLayer {
-            inputs,
-            outputs,
-            weights: (0..inputs * outputs)
-                .map(|_| rng.random_range(-0.5..0.5))
-                .collect(),
-            bias: (0..outputs).map(|_| rng.random_range(-0.5..0.5)).collect(),
-            relu,
-        }
+        DenseLayer::random(rng, inputs, outputs, relu, (0.5, 0.5))
     }
 
     fn run(layers: &[DenseLayer], x: &[f32]) -> Vec<f32> {

@@ -788,6 +788,50 @@ mod tests {
     }
 
     #[test]
+    fn a_short_seeded_run_beats_a_random_policy() {
+        // GIVEN the open field (no obstacles: learning to steer for the target is the point)
+        let env = EnvConfig {
+            scenario: "empty".into(),
+            worlds: 1,
+            ..EnvConfig::default()
+        };
+        let cfg = TrainConfig {
+            seed: 3,
+            stages: vec![Stage {
+                scenario: "empty".into(),
+                episodes: 250,
+            }],
+            env: env.clone(),
+            replay_capacity: 50_000,
+            checkpoint_every_episodes: 0,
+            ..TrainConfig::default()
+        };
+        let trained = Trainer::new(cfg, None).unwrap().run(|_| {}).unwrap();
+        let learned = evaluate_in_env(&trained.network, &env, 40, 99, true).unwrap();
+        // WHEN a uniformly random policy flies the same episodes
+        let pool = WorldPool::new(&env).unwrap();
+        let mut e = Env::new(&env, pool).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut random_reached = 0;
+        for k in 0..40 {
+            e.reset(episode_seed(99, usize::MAX, k)).unwrap();
+            loop {
+                let t = e.step(Action::ALL[rng.random_range(0..ACTIONS)]);
+                if t.done.is_done() {
+                    random_reached += (t.done == Done::Reached) as u64;
+                    break;
+                }
+            }
+        }
+        // THEN the trained network reaches the target far more often
+        assert!(
+            learned.reached >= random_reached + 10,
+            "trained {} vs random {random_reached} of 40",
+            learned.reached
+        );
+    }
+
+    #[test]
     fn bad_options_are_named() {
         let mut c = TrainConfig::default();
         c.batch = 0;

@@ -91,11 +91,13 @@ pub fn policy_from_spec(spec: &str, cfg: &Config) -> Result<Box<dyn Policy>> {
         "config" => relax::flight::Flight::policy_from_config(cfg)?,
         s if s.starts_with("qnet:") => {
             let path = &s[5..];
-            let text =
-                std::fs::read_to_string(path).with_context(|| format!("reading {path}"))?;
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {path}"))?;
             let net: QNetwork =
                 serde_json::from_str(&text).with_context(|| format!("in {path}"))?;
-            Box::new(QNetworkPolicy::new(net, format!("qnet:{path}")).with_context(|| path.to_string())?)
+            Box::new(
+                QNetworkPolicy::new(net, format!("qnet:{path}"))
+                    .with_context(|| path.to_string())?,
+            )
         }
         s if s.starts_with("onnx:") => Box::new(relax::policy::onnx::OnnxPolicy::load(
             std::path::Path::new(&s[5..]),
@@ -204,7 +206,11 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
                 .collect();
             handles
                 .into_iter()
-                .flat_map(|h| h.join().unwrap_or_else(|_| vec![Err(anyhow::anyhow!("an evaluation thread panicked"))]))
+                .flat_map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        vec![Err(anyhow::anyhow!("an evaluation thread panicked"))]
+                    })
+                })
                 .collect()
         });
         let mut reports = Vec::new();

@@ -58,7 +58,18 @@ fn load_train_config(path: &Option<PathBuf>) -> Result<TrainConfig> {
 }
 
 pub fn train(args: TrainArgs) -> Result<ExitCode> {
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let mut command = std::env::args().collect::<Vec<_>>().join(" ");
+    if args.resume.is_some() {
+        // A resumed run keeps the command that started it (from the card of the first run).
+        let card = std::fs::read_to_string(args.out.with_extension("md")).unwrap_or_default();
+        if let Some(first) = card
+            .lines()
+            .find_map(|l| l.strip_prefix("- training command: `"))
+            .and_then(|l| l.split('`').next())
+        {
+            command = format!("{first}` (resumed with `{command}");
+        }
+    }
     let ck_dir = args
         .checkpoint_dir
         .clone()
@@ -159,7 +170,11 @@ fn greedy_line(g: &relax::rl::trainer::EpisodeStats, scenario: &str, shield: boo
         100.0 * g.collisions as f64 / g.episodes.max(1) as f64,
         100.0 * g.timeouts as f64 / g.episodes.max(1) as f64,
         g.episodes,
-        if shield { "behind the shield" } else { "no shield" }
+        if shield {
+            "behind the shield"
+        } else {
+            "no shield"
+        }
     )
 }
 
@@ -176,12 +191,32 @@ fn write_model(
     }
     let json = out.with_extension("qnet.json");
     write_atomic(&json, serde_json::to_string(&trained.network)?.as_bytes())?;
+    let mut extra = std::collections::BTreeMap::new();
+    extra.insert("measured".to_string(), greedy.to_string());
+    let meta = relax::policy::ModelMeta {
+        algorithm: cfg.algorithm.name().into(),
+        command: command.into(),
+        seed: Some(cfg.seed),
+        train_seconds: Some(trained.elapsed_s),
+        train_steps: Some(trained.steps),
+        episodes: Some(trained.episodes),
+        git_revision: option_env!("RELAX_GIT_REV").unwrap_or_default().into(),
+        created: String::new(),
+        extra,
+    };
+    relax::policy::write_onnx(out, &trained.network, &meta)
+        .with_context(|| format!("writing {}", out.display()))?;
     let card = out.with_extension("md");
     write_atomic(
         &card,
         model_card(out, &trained.network, trained, cfg, command, greedy).as_bytes(),
     )?;
-    eprintln!("wrote {} and {}", json.display(), card.display());
+    eprintln!(
+        "wrote {}, {} and {}",
+        out.display(),
+        json.display(),
+        card.display()
+    );
     Ok(())
 }
 
