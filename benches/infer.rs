@@ -6,7 +6,7 @@
 //! Run: `cargo bench --bench infer`. Criterion prints the time per inference.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use relax::policy::onnx::{DenseOp, ModelMeta, OnnxPolicy, export_onnx_with};
 use relax::policy::{ACTIONS, DenseLayer, LAYOUT_VERSION, OBS_LEN, Observation, Policy, QNetwork};

@@ -19,7 +19,7 @@ fn planner(sc: &Scenario, cfg: &Config) -> RoutePlanner {
 
 fn fly(sc: &Scenario, seed: u64, plan: bool, faults: Vec<Fault>) -> LockstepRun {
     let cfg = Config::default();
-    let policy = Flight::policy_from_config(&cfg);
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let planner = plan.then(|| planner(sc, &cfg));
     let opts = LockstepOptions {
         faults,

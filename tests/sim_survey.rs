@@ -36,6 +36,10 @@ fn arena_survey_builds_an_accurate_map() {
     sc.target.x = 0.0;
     sc.target.y = -14.0;
     let mut cfg = Config::default();
+    // The circuit the figures below were measured on: flown without the session-2 speckle
+    // filter and shield, which change the flown path (and with it the map's error).
+    cfg.navigator.shield_m = 0.0;
+    cfg.navigator.speckle_below_m = 0.0;
     cfg.mapping.enabled = true;
     cfg.mapping.slam.resolution_m = 0.05;
     cfg.mission.waypoints_m = CIRCUIT.to_vec();
@@ -53,7 +57,7 @@ fn arena_survey_builds_an_accurate_map() {
     if let Ok(j) = std::env::var("RELAX_SURVEY_MAPPING") {
         cfg.mapping = serde_json::from_str(&j).expect("RELAX_SURVEY_MAPPING is [mapping] JSON");
     }
-    let policy = Flight::policy_from_config(&cfg);
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let mut opts = LockstepOptions {
         px4_sim: px4_heading_error(),
         ..Default::default()
@@ -133,7 +137,7 @@ fn arena_localization_in_the_survey_map_tracks_truth() {
         localization_map: Some(relax::sim::survey::survey_map(&sc, 0.05)),
         ..Default::default()
     };
-    let policy = Flight::policy_from_config(&cfg);
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
     assert!(run.report.landed, "{}", run.report.summary());
     let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
@@ -173,7 +177,7 @@ fn localization_divergence_in_flight_lands() {
         localization_map: Some(relax::sim::survey::survey_map(&arena, 0.05)),
         ..Default::default()
     };
-    let policy = Flight::policy_from_config(&cfg);
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let run = run_mission(sc, 1, cfg, policy, None, &opts);
     let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
     // THEN the divergence is reported and the vehicle lands, short of the target

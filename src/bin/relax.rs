@@ -56,7 +56,7 @@ enum Cmd {
 
 #[derive(clap::Args, Debug)]
 struct SimArgs {
-    /// Scenario: a built-in name (empty, arena, farm) or a path to a scenario TOML.
+    /// Scenario: a built-in name (empty, arena, farm, train, finetune) or a path to a scenario TOML.
     #[arg(long, default_value = "farm")]
     scenario: String,
     /// Seed for the random obstacles and the sensor noise.

@@ -61,7 +61,8 @@ pub fn drop_speckle(samples: &mut Vec<LevelSample>, below_m: f32, tol_m: f32) {
     let keep: Vec<bool> = (0..n)
         .map(|k| {
             let s = &samples[k];
-            !(s.range_m < below_m)
+            s.range_m >= below_m
+                || s.range_m.is_nan()
                 || near(s, &samples[(k + n - 1) % n])
                 || near(s, &samples[(k + 1) % n])
         })

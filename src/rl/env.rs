@@ -19,7 +19,7 @@
 use crate::msg::{Scan, ScanSample, VehicleState};
 use crate::navigator::{Navigator, NavigatorError, NavigatorOptions, Percept, ShieldVerdict};
 use crate::policy::{Action, Done, Observation, ReactiveBaseline, RewardConfig, StepFacts};
-use crate::sim::lidar_model::{LidarModel, LidarNoise, LidarPose, QUALITY_VALID};
+use crate::sim::lidar_model::{LidarModel, LidarNoise, LidarPose};
 use crate::sim::scenario::{Scenario, ScenarioError};
 use crate::sim::vehicle::{ControlTarget, Vehicle, VehicleParams};
 use crate::sim::world::World;
@@ -124,7 +124,7 @@ impl EnvConfig {
         if self.worlds == 0 {
             return bad("worlds must be >= 1");
         }
-        if !(self.free_clearance_m > 0.0) {
+        if self.free_clearance_m.is_nan() || self.free_clearance_m <= 0.0 {
             return bad("free_clearance_m must be > 0");
         }
         if !(self.step_period_s > 0.0 && self.step_period_s <= 1.0) {
@@ -373,7 +373,6 @@ impl Env {
                 offset_us: (k as u64 * period_us as u64 / n as u64) as u32,
             });
         }
-        debug_assert!(QUALITY_VALID > 0);
         let state = self.state();
         self.percept = self.nav.perceive(&self.scan, &state);
     }

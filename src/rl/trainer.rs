@@ -216,7 +216,7 @@ impl TrainConfig {
         if !(self.reward_scale > 0.0 && self.reward_scale.is_finite()) {
             return bad("reward_scale must be > 0");
         }
-        if !(self.huber_delta > 0.0) {
+        if self.huber_delta.is_nan() || self.huber_delta <= 0.0 {
             return bad("huber_delta must be > 0");
         }
         if self.envs == 0 {
@@ -833,8 +833,10 @@ mod tests {
 
     #[test]
     fn bad_options_are_named() {
-        let mut c = TrainConfig::default();
-        c.batch = 0;
+        let c = TrainConfig {
+            batch: 0,
+            ..Default::default()
+        };
         assert!(
             Trainer::new(c, None)
                 .unwrap_err()
