@@ -580,39 +580,3 @@ mod speed {
         );
     }
 }
-
-#[cfg(test)]
-mod debug_collisions {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn why() {
-        let cfg = EnvConfig {
-            scenario: "empty".into(),
-            worlds: 1,
-            ..EnvConfig::default()
-        };
-        let pool = WorldPool::new(&cfg).unwrap();
-        let mut env = Env::new(&cfg, pool).unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        for seed in 0..200 {
-            env.reset(seed).unwrap();
-            for _ in 0..150 {
-                let t = env.step(Action::ALL[rng.random_range(0..8)]);
-                if t.done.is_done() {
-                    if t.done == Done::Collision {
-                        println!(
-                            "seed {seed} contact {} raw {:?} filt {:?} obs {:?} pos {:?}",
-                            t.contact,
-                            env.percept.raw_sectors,
-                            env.percept.filtered_sectors,
-                            env.percept.observation.sectors,
-                            env.vehicle.position
-                        );
-                    }
-                    break;
-                }
-            }
-        }
-    }
-}
