@@ -90,6 +90,35 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
+/// Checks that `layers` chain from `OBS_LEN` inputs with consistent weight and bias sizes;
+/// returns the last layer's width, or the offending layer and why. Shared by the exchange
+/// format and the trainer's checkpoint loader.
+pub fn check_chain(layers: &[DenseLayer]) -> Result<usize, (usize, String)> {
+    if layers.is_empty() {
+        return Err((0, "the network has no layers".into()));
+    }
+    let mut width = OBS_LEN;
+    for (i, l) in layers.iter().enumerate() {
+        if l.inputs != width {
+            return Err((i, format!("takes {} inputs, expected {width}", l.inputs)));
+        }
+        if l.weights.len() != l.inputs * l.outputs || l.bias.len() != l.outputs {
+            return Err((
+                i,
+                format!(
+                    "{} weights and {} biases for {}x{}",
+                    l.weights.len(),
+                    l.bias.len(),
+                    l.outputs,
+                    l.inputs
+                ),
+            ));
+        }
+        width = l.outputs;
+    }
+    Ok(width)
+}
+
 /// A Q-network: raw observation in, one Q-value per action out.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct QNetwork {
@@ -103,30 +132,14 @@ impl QNetwork {
     /// Checks that the layers chain from `OBS_LEN` inputs to `ACTIONS` outputs.
     pub fn validate(&self) -> Result<(), QNetError> {
         let shape = |layer: usize, why: String| Err(QNetError::Shape { layer, why });
-        if self.layers.is_empty() {
-            return shape(0, "the network has no layers".into());
-        }
-        let mut width = OBS_LEN;
-        for (i, l) in self.layers.iter().enumerate() {
-            if l.inputs != width {
-                return shape(i, format!("takes {} inputs, expected {width}", l.inputs));
-            }
-            if l.weights.len() != l.inputs * l.outputs || l.bias.len() != l.outputs {
-                return shape(
-                    i,
-                    format!(
-                        "{} weights and {} biases for {}x{}",
-                        l.weights.len(),
-                        l.bias.len(),
-                        l.outputs,
-                        l.inputs
-                    ),
-                );
-            }
-            if l.weights.iter().chain(&l.bias).any(|v| !v.is_finite()) {
-                return shape(i, "has a non-finite parameter".into());
-            }
-            width = l.outputs;
+        let width =
+            check_chain(&self.layers).map_err(|(layer, why)| QNetError::Shape { layer, why })?;
+        if let Some(i) = self
+            .layers
+            .iter()
+            .position(|l| l.weights.iter().chain(&l.bias).any(|v| !v.is_finite()))
+        {
+            return shape(i, "has a non-finite parameter".into());
         }
         let last = self.layers.len() - 1;
         if width != ACTIONS || self.layers[last].relu {

@@ -80,31 +80,11 @@ impl TryFrom<QNetParts> for QNet {
 
     fn try_from(p: QNetParts) -> Result<QNet, NetError> {
         let shape = |layer: usize, why: String| Err(NetError::Shape { layer, why });
-        if p.layers.is_empty() {
-            return shape(0, "no layers".into());
-        }
+        let width = crate::policy::qnet::check_chain(&p.layers)
+            .map_err(|(layer, why)| NetError::Shape { layer, why })?;
         let last = p.layers.len() - 1;
-        let mut width = OBS_LEN;
-        for (i, l) in p.layers.iter().enumerate() {
-            if l.inputs != width {
-                return shape(i, format!("takes {} inputs, expected {width}", l.inputs));
-            }
-            if l.weights.len() != l.inputs * l.outputs || l.bias.len() != l.outputs {
-                return shape(
-                    i,
-                    format!(
-                        "{} weights and {} biases for {}x{}",
-                        l.weights.len(),
-                        l.bias.len(),
-                        l.outputs,
-                        l.inputs
-                    ),
-                );
-            }
-            if l.relu != (i != last) {
-                return shape(i, "ReLU on the head or missing in the trunk".into());
-            }
-            width = l.outputs;
+        if let Some(i) = (0..=last).find(|&i| p.layers[i].relu != (i != last)) {
+            return shape(i, "ReLU on the head or missing in the trunk".into());
         }
         let want = head_outputs(p.dueling);
         if width != want {
