@@ -9,11 +9,14 @@
 //! - [`autopilot`]: the MAVLink session with PX4 (heartbeat, telemetry into
 //!   [`msg::VehicleState`], commands with acknowledgement, the offboard setpoint stream) and its
 //!   transports.
-//! - [`perception`]: the paper's lidar noise filter (Algorithm 2) and 8-sector min-pooling (Eq. 3).
-//! - [`policy`]: observations and actions shared by the daemon and the trainer, and the policies
-//!   (the classical reactive baseline now, the learned D3QN later).
+//! - [`perception`]: the paper's lidar noise filter (Algorithm 2), 8-sector min-pooling (Eq. 3)
+//!   and the flight's obstacle memory.
+//! - [`policy`]: observations, actions, reward shared by the daemon and the trainer, and the
+//!   policies (the classical reactive baseline, the learned D3QN/DQN run with tract).
+//! - [`rl`]: the lockstep training environment and the trainer.
 //! - [`navigator`]: one decision per scan: observation -> policy -> position setpoint.
 //! - [`route`]: the mission planner's part of a mission: survey map, planner, map-to-local shift.
+//! - [`replan`]: when to plan the route again in flight (obstacles seen on it, no progress).
 //! - [`mission`]: the mission executive (preflight, arm, offboard, climb, cruise, land, failsafes).
 //! - [`flight`]: the daemon's whole pure core (lidar session + autopilot link + mission), the one
 //!   thing the tokio daemon and the lockstep simulator both drive.
@@ -43,6 +46,7 @@ pub mod navigator;
 pub mod perception;
 pub mod planning;
 pub mod policy;
+pub mod replan;
 pub mod rl;
 pub mod route;
 pub mod sim;

@@ -13,7 +13,9 @@
 use crate::autopilot::{Command, CommandOutcome, Link, LinkEvent};
 use crate::msg::{FlightMode, LandedState, Scan, Setpoint, Severity, VehicleState};
 use crate::navigator::{NavDecision, Navigator};
-use crate::route::RoutePlanner;
+use crate::planning::CostGrid;
+use crate::replan::{ReplanOptions, Replanner};
+use crate::route::{RouteError, RoutePlanner};
 use crate::time::Timestamp;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -52,6 +54,8 @@ pub struct MissionOptions {
     /// How long the vehicle may report a mode other than Offboard before relax accepts that the
     /// pilot or PX4 took over, seconds (covers the heartbeat's 1 Hz lag).
     pub mode_change_grace_s: f64,
+    /// In-flight re-planning around obstacles the survey map lacks (`[mission.replan]`).
+    pub replan: ReplanOptions,
 }
 
 impl Default for MissionOptions {
@@ -69,6 +73,7 @@ impl Default for MissionOptions {
             telemetry_timeout_s: 1.0,
             command_attempts: 3,
             mode_change_grace_s: 1.5,
+            replan: ReplanOptions::default(),
         }
     }
 }
@@ -116,6 +121,7 @@ impl MissionOptions {
                 "target_m must be two finite numbers",
             );
         }
+        p.extend(self.replan.problems());
         p
     }
 }
@@ -214,6 +220,11 @@ pub struct Mission {
     route_index: usize,
     /// Status lines for the ground station and the log (drained by the caller).
     notes: Vec<(Severity, String)>,
+    /// In-flight re-planning state (obstacle memory, progress).
+    replanner: Replanner,
+    /// The survey map plus the remembered obstacles, and how many of them each has: at the
+    /// full clearance, and at the vehicle radius alone (built on first need).
+    flight_grids: [Option<(CostGrid, usize)>; 2],
 }
 
 /// Period of the executive's own tick (setpoint refresh, staleness checks).
@@ -224,6 +235,8 @@ impl Mission {
     /// before takeoff and the vehicle does not take off when there is no path.
     pub fn new(opts: MissionOptions, planner: Option<RoutePlanner>) -> Self {
         Mission {
+            replanner: Replanner::new(opts.replan.clone()),
+            flight_grids: [None, None],
             planner,
             opts,
             phase: Phase::WaitAutopilot,
@@ -679,7 +692,101 @@ impl Mission {
         } else {
             self.setpoint = Some(decision.setpoint);
             link.set_setpoint(now, decision.setpoint);
+            self.replan_if_needed(now, link, nav, &v, &route);
         }
         Some(decision)
     }
+
+    /// After a cruise decision: record the scan in the obstacle memory and plan the route again
+    /// from here when it is blocked or the vehicle is stuck ([`crate::replan`]).
+    fn replan_if_needed(
+        &mut self,
+        now: Timestamp,
+        link: &mut Link,
+        nav: &Navigator,
+        v: &VehicleState,
+        route: &[Vector3<f64>],
+    ) {
+        let Some(planner) = &self.planner else {
+            return;
+        };
+        let rest: Vec<[f64; 2]> = route[self.route_index..]
+            .iter()
+            .map(|p| [p.x, p.y])
+            .collect();
+        let here = [v.position.x, v.position.y];
+        let Some(why) = self.replanner.observe(
+            now,
+            here,
+            v.yaw,
+            nav.returns(),
+            nav.options().min_range_m,
+            &rest,
+            self.route_index,
+            planner.radius_m(),
+        ) else {
+            return;
+        };
+        let memory = self.replanner.memory();
+        let rejoin = self.replanner.options().rejoin_for(why);
+        // Full clearance first; a pocket of bars may only open at the vehicle radius alone.
+        let mut result = Err(None);
+        for (k, slot) in self.flight_grids.iter_mut().enumerate() {
+            let tight = k == 1;
+            let grid = match with_memory(planner, slot, memory, here, tight) {
+                Ok(g) => g,
+                Err(e) => {
+                    result = Err(Some(e));
+                    break;
+                }
+            };
+            match planner.replan(grid, here, &rest, rejoin) {
+                Ok(r) => {
+                    result = Ok((r, tight));
+                    break;
+                }
+                Err(e) => result = Err(Some(e)),
+            }
+        }
+        let (text, severity) = match result {
+            Ok(((mut route, path), tight)) => {
+                let text = format!(
+                    "relax: re-planned ({why}{}): {} path, {:.1} m, {} waypoints",
+                    if tight { ", vehicle radius only" } else { "" },
+                    path.planner,
+                    path.length_m,
+                    route.len()
+                );
+                route.pop(); // the target itself is the route's last point
+                self.set_waypoints(route);
+                (text, Severity::Info)
+            }
+            Err(e) => (
+                format!(
+                    "relax: re-plan failed ({why}): {}; keeping the route",
+                    e.map_or_else(|| "no grid".to_string(), |e| e.to_string())
+                ),
+                Severity::Warning,
+            ),
+        };
+        link.status_text(severity, &text);
+        self.notes.push((severity, text));
+    }
+}
+
+/// The flight grid in `slot` (built on first use) with every remembered obstacle added once.
+fn with_memory<'a>(
+    planner: &RoutePlanner,
+    slot: &'a mut Option<(CostGrid, usize)>,
+    memory: &crate::perception::memory::ObstacleMemory,
+    here: [f64; 2],
+    tight: bool,
+) -> Result<&'a CostGrid, RouteError> {
+    let (grid, applied) = match slot {
+        Some(s) => s,
+        None => slot.insert((planner.flight_grid(here, tight)?, 0)),
+    };
+    planner.add_obstacles(grid, &memory.confirmed()[*applied..], memory.cell_m());
+    *applied = memory.confirmed().len();
+    Ok(grid)
 }

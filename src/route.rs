@@ -4,9 +4,11 @@
 
 use crate::mapping::map_file::{MapFileError, MapImage, load_map};
 use crate::planning::api::PLANNER_NAMES;
-use crate::planning::{InflateOptions, OccGrid, PlanOptions, PlannedPath, plan_on_map};
+use crate::planning::api::plan_on_grid;
+use crate::planning::{CostGrid, InflateOptions, OccGrid, PlanOptions, PlannedPath, UnknownPolicy};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// The `[planning]` section of the daemon config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -79,10 +81,16 @@ pub enum RouteError {
     Plan(#[from] crate::planning::PlanError),
 }
 
+/// Node expansions (or samples) a local re-plan may spend.
+const LOCAL_BUDGET: u64 = 200_000;
+
 /// A loaded survey map ready to plan on.
 #[derive(Clone, Debug)]
 pub struct RoutePlanner {
     grid: OccGrid,
+    /// The survey map inflated once (shared by clones); `None` when the unknown-cell policy
+    /// depends on the start point, so every plan inflates afresh.
+    cost: Option<Arc<CostGrid>>,
     cfg: PlanningConfig,
 }
 
@@ -107,25 +115,150 @@ impl RoutePlanner {
                 msg: e.to_string(),
             })
         })?;
+        let cost = if cfg.inflate.unknown == UnknownPolicy::OccupiedFreeStart {
+            None
+        } else {
+            Some(Arc::new(CostGrid::new(&grid, &cfg.inflate, None)?))
+        };
         Ok(RoutePlanner {
             grid,
+            cost,
             cfg: cfg.clone(),
+        })
+    }
+
+    /// The planner's obstacle clearance: the vehicle radius plus the margin, metres.
+    pub fn radius_m(&self) -> f64 {
+        self.cfg.inflate.radius_m()
+    }
+
+    fn to_map(&self, p: [f64; 2]) -> [f64; 2] {
+        let o = self.cfg.map_origin_in_local_m;
+        [p[0] - o[0], p[1] - o[1]]
+    }
+
+    fn survey_cost(&self, from_map: [f64; 2]) -> Result<Arc<CostGrid>, RouteError> {
+        Ok(match &self.cost {
+            Some(c) => c.clone(),
+            None => Arc::new(CostGrid::new(
+                &self.grid,
+                &self.cfg.inflate,
+                Some(from_map),
+            )?),
         })
     }
 
     /// Plans from `from` to `to` (PX4 local frame, metres); returns the path in the local frame.
     pub fn plan(&self, from: [f64; 2], to: [f64; 2]) -> Result<PlannedPath, RouteError> {
+        let grid = self.survey_cost(self.to_map(from))?;
+        self.plan_on(&grid, from, to, true)
+    }
+
+    /// The survey map as the in-flight re-planner's grid (obstacles are added to it with
+    /// [`RoutePlanner::add_obstacles`]), inflated by the vehicle radius plus the margin, or with
+    /// `tight` by the vehicle radius alone (the fallback when a pocket of bars leaves no way
+    /// out at the full clearance); `from` (local frame) is only used by the
+    /// `occupied-free-start` unknown-cell policy.
+    pub fn flight_grid(&self, from: [f64; 2], tight: bool) -> Result<CostGrid, RouteError> {
+        let mut g = if tight {
+            let inflate = InflateOptions {
+                margin_m: 0.0,
+                ..self.cfg.inflate
+            };
+            CostGrid::new(&self.grid, &inflate, Some(self.to_map(from)))?
+        } else {
+            (*self.survey_cost(self.to_map(from))?).clone()
+        };
+        g.cap_clearance();
+        Ok(g)
+    }
+
+    /// Adds obstacles the lidar saw (local frame: centres of square cells of side `cell_m`,
+    /// the flight's [`crate::perception::memory::ObstacleMemory`]) to a [`RoutePlanner::flight_grid`].
+    pub fn add_obstacles(&self, grid: &mut CostGrid, obstacles: &[[f64; 2]], cell_m: f64) {
+        let centres: Vec<[f64; 2]> = obstacles.iter().map(|&c| self.to_map(c)).collect();
+        grid.add_obstacles(&centres, cell_m * std::f64::consts::FRAC_1_SQRT_2);
+    }
+
+    /// Plans the route again in flight on `grid` (a [`RoutePlanner::flight_grid`] with the
+    /// obstacles seen so far). `rest` is the route still to fly (its last point the target).
+    ///
+    /// With `rejoin_m > 0` the plan is local: from `from` to the first point of `rest` at least
+    /// `rejoin_m` along it that is free now, then the old route on (a short search with a small
+    /// budget); when that fails, or with `rejoin_m = 0`, to the target over the whole map. A
+    /// `from` inside the inflation (next to a bar it is passing, or in a gate) plans from the
+    /// nearest free point within one clearance radius plus two cells; the navigator's shield
+    /// guards those metres.
+    ///
+    /// Returns the new route still to fly (its last point the target) and the plan that made it.
+    pub fn replan(
+        &self,
+        grid: &CostGrid,
+        from: [f64; 2],
+        rest: &[[f64; 2]],
+        rejoin_m: f64,
+    ) -> Result<(Vec<[f64; 2]>, PlannedPath), RouteError> {
+        let Some(&target) = rest.last() else {
+            return Err(RouteError::Plan(crate::planning::PlanError::BadParameter {
+                name: "route",
+                why: "no route left to re-plan".into(),
+            }));
+        };
         let o = self.cfg.map_origin_in_local_m;
-        let to_map = |p: [f64; 2]| [p[0] - o[0], p[1] - o[1]];
-        let opts = PlanOptions {
+        let escape = grid.radius_m() + 2.0 * grid.resolution();
+        let start = match grid.nearest_free(self.to_map(from), escape) {
+            Some(p) => [p[0] + o[0], p[1] + o[1]],
+            None => from,
+        };
+        // The rejoin point: far enough along the old route, and free now.
+        let mut rejoin = None;
+        if rejoin_m > 0.0 {
+            let mut along = 0.0;
+            let mut prev = from;
+            for (j, &p) in rest.iter().enumerate() {
+                along += ((p[0] - prev[0]).powi(2) + (p[1] - prev[1]).powi(2)).sqrt();
+                prev = p;
+                if j + 1 < rest.len() && along >= rejoin_m && grid.is_free(self.to_map(p)) {
+                    rejoin = Some(j);
+                    break;
+                }
+            }
+        }
+        if let Some(j) = rejoin
+            && let Ok(path) = self.plan_on(grid, start, rest[j], false)
+        {
+            let mut route = path.waypoints.clone();
+            route.extend_from_slice(&rest[j + 1..]);
+            return Ok((route, path));
+        }
+        let path = self.plan_on(grid, start, target, true)?;
+        Ok((path.waypoints.clone(), path))
+    }
+
+    fn plan_on(
+        &self,
+        grid: &CostGrid,
+        from: [f64; 2],
+        to: [f64; 2],
+        whole_map: bool,
+    ) -> Result<PlannedPath, RouteError> {
+        let o = self.cfg.map_origin_in_local_m;
+        let mut opts = PlanOptions {
             inflate: self.cfg.inflate,
             seed: self.cfg.seed,
             ..PlanOptions::default()
         };
-        let mut path = plan_on_map(
-            &self.grid,
-            to_map(from),
-            to_map(to),
+        if !whole_map {
+            // A local detour: no whole-map flood fill first, and a budget that gives up in
+            // milliseconds when the rejoin point is cut off (the whole-map plan follows).
+            opts.precheck_connectivity = false;
+            opts.max_expansions = LOCAL_BUDGET;
+            opts.max_iterations = LOCAL_BUDGET;
+        }
+        let mut path = plan_on_grid(
+            grid,
+            self.to_map(from),
+            self.to_map(to),
             &self.cfg.planner,
             &opts,
         )?;
@@ -135,5 +268,77 @@ impl RoutePlanner {
             }
         }
         Ok(path)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mapping::map_file::Cell;
+
+    /// A 20 x 10 m free field at 0.1 m with a wall across x = 10 m, open for 2 m at y = 1..3.
+    fn field() -> RoutePlanner {
+        let mut m = MapImage::new(200, 100, 0.1, [0.0, 0.0, 0.0], Cell::Free);
+        for iy in 0..100 {
+            if !(10..30).contains(&iy) {
+                m.set(100, iy, Cell::Occupied);
+            }
+        }
+        let cfg = PlanningConfig::default();
+        RoutePlanner::from_image(&m, &cfg, Path::new("<field>")).unwrap()
+    }
+
+    fn min_distance(route: &[[f64; 2]], p: [f64; 2]) -> f64 {
+        route
+            .windows(2)
+            .map(|w| crate::replan::point_segment_m(p, w[0], w[1]))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn a_blocked_route_is_replanned_around_the_seen_obstacle_and_rejoins() {
+        let rp = field();
+        let from = [3.0, 2.0];
+        let target = [18.0, 2.0];
+        let route = rp.plan(from, target).unwrap().waypoints;
+        // GIVEN a bar seen lying across the old route at x = 6, y = 0.5..3.5
+        let bar: Vec<[f64; 2]> = (5..35).map(|k| [6.05, f64::from(k) * 0.1 + 0.05]).collect();
+        assert!(min_distance(&route, [6.05, 2.05]) < 0.1);
+        let mut grid = rp.flight_grid(from, false).unwrap();
+        rp.add_obstacles(&mut grid, &bar, 0.1);
+        // WHEN the route is re-planned locally (rejoin 8 m ahead)
+        let (new, _) = rp.replan(&grid, from, &route[1..], 8.0).unwrap();
+        // THEN it keeps the clearance from every bar cell, still ends at the target, and passes
+        // the gate
+        for &c in &bar {
+            assert!(
+                min_distance(&new, c) >= rp.radius_m() - 1e-6,
+                "{c:?}: {new:?}"
+            );
+        }
+        assert_eq!(*new.last().unwrap(), target);
+        assert!(
+            new.iter()
+                .any(|p| (p[0] - 10.0).abs() < 0.6 && (1.0..3.0).contains(&p[1]))
+        );
+        // AND from inside the inflation (0.4 m from the wall, in the gate) it still plans
+        let (out, _) = rp.replan(&grid, [9.6, 3.3], &[target], 0.0).unwrap();
+        assert_eq!(*out.last().unwrap(), target);
+    }
+
+    #[test]
+    fn a_route_cut_off_by_seen_obstacles_fails_with_a_reason() {
+        let rp = field();
+        // GIVEN the gate itself seen blocked
+        let plug: Vec<[f64; 2]> = (10..30)
+            .map(|k| [10.05, f64::from(k) * 0.1 + 0.05])
+            .collect();
+        let mut grid = rp.flight_grid([3.0, 2.0], false).unwrap();
+        rp.add_obstacles(&mut grid, &plug, 0.1);
+        // THEN re-planning fails and says why
+        let e = rp
+            .replan(&grid, [3.0, 2.0], &[[18.0, 2.0]], 15.0)
+            .unwrap_err();
+        assert!(e.to_string().contains("no path"), "{e}");
     }
 }

@@ -13,7 +13,8 @@
 //! 3. The paper's Algorithm 2 noise filter, then the `trust_raw_below_m` guard (below).
 //! 4. The observation `[target - position, d_0..d_7]` goes to the [`Policy`].
 //! 5. With the safety shield on (`shield_m > 0`), the policy ranks all eight moves
-//!    ([`Policy::preferences`]); moves into sectors closer than `shield_m` are excluded and the
+//!    ([`Policy::preferences`]); moves into sectors closer than `shield_m`, and moves along which
+//!    a disc of `shield_corridor_m` would touch a return within `shield_m`, are excluded and the
 //!    best remaining one is flown; if none remains, the setpoint holds position.
 //! 6. The action becomes a position setpoint: `position + step_m · delta` horizontally, at the
 //!    target's altitude, yaw held at the current yaw.
@@ -25,9 +26,9 @@
 //! - **Altitude.** The paper has no vertical moves; the setpoint's `z` is the target's `z`, so a
 //!   target at another height is approached by PX4's own altitude control.
 //! - **Arrival.** Eq. 6 moves are grid steps, which cannot land on an arbitrary target. When the
-//!   target is within one step (`step_m`) horizontally and its sector is clear beyond it
-//!   (both raw and filtered distance > distance + `arrive_margin_m`), the setpoint is the target
-//!   itself. The policy is still asked (so stateful policies and the trainer see every step) and
+//!   target is within `approach_m` (at least one step) horizontally and the line to it is clear
+//!   beyond it (raw and filtered sector distance, and the shield's swept disc, all > distance +
+//!   `arrive_margin_m`), the setpoint is the target itself. The policy is still asked (so stateful policies and the trainer see every step) and
 //!   its action is reported in [`NavDecision::action`].
 //! - **`trust_raw_below_m`.** Algorithm 2, as written, never reports a sudden persistent drop to
 //!   1.5 m or less at its value (see [`crate::perception::filter`]). After the filter, any sector
@@ -91,6 +92,11 @@ pub struct NavigatorOptions {
     /// When the target is within one step, fly straight to it only if its sector is clear for at
     /// least this beyond it, metres, `>= 0`. Default 0.5.
     pub arrive_margin_m: f64,
+    /// The final approach starts this far from the target (or one step, whichever is more),
+    /// metres, `>= 0`. Default 2.0: the learned policy's grid moves cannot land on an arbitrary
+    /// point and tend to dither around it, so the last metres are flown straight once the line
+    /// to the target is clear (sector, and the shield's swept disc when the corridor is on).
+    pub approach_m: f64,
     /// Apply the paper's Algorithm 2 noise filter. Default `true`.
     pub noise_filter: bool,
     /// After the filter, raw sector distances below this are trusted (see the module doc),
@@ -108,6 +114,12 @@ pub struct NavigatorOptions {
     /// Default 1.0: one axis step, four times the airframe radius (the paper's Fig. 3 "choose
     /// or exclude an action based on the distance").
     pub shield_m: f64,
+    /// The shield also sweeps a disc of this radius along each move through the levelled
+    /// returns (not only the move's own 45° sector): a move is excluded when the disc would
+    /// touch a return within `shield_m`. Metres, `>= 0`; 0 judges by the sector alone.
+    /// Default 0.4: the airframe radius (0.25 m) plus 0.15 m, so a bar just outside the move's
+    /// sector, or a fence the drone flies along, still counts.
+    pub shield_corridor_m: f64,
     /// Deskew bearings by the yaw rate over the revolution. Default `true`.
     pub deskew: bool,
     /// Drop returns that are the ground seen by a tilted scan plane. Default `true`.
@@ -129,11 +141,13 @@ impl Default for NavigatorOptions {
             min_range_m: 0.15,
             reach_radius_m: 1.0,
             arrive_margin_m: 0.5,
+            approach_m: 2.0,
             noise_filter: true,
             trust_raw_below_m: 1.5,
             speckle_below_m: 1.5,
             speckle_tolerance_m: 0.2,
             shield_m: 1.0,
+            shield_corridor_m: 0.4,
             deskew: true,
             ground_reject: level.ground_reject,
             ground_min_depression_deg: level.ground_min_depression_deg,
@@ -185,6 +199,8 @@ impl NavigatorOptions {
         check("reach_radius_m", r, r >= 0.0, "must be >= 0")?;
         let m = self.arrive_margin_m;
         check("arrive_margin_m", m, m >= 0.0, "must be >= 0")?;
+        let ap = self.approach_m;
+        check("approach_m", ap, ap >= 0.0, "must be >= 0")?;
         let t = self.trust_raw_below_m;
         check("trust_raw_below_m", t, t >= 0.0, "must be >= 0")?;
         let sp = self.speckle_below_m;
@@ -197,6 +213,13 @@ impl NavigatorOptions {
             sh,
             sh >= 0.0 && sh < det,
             "must be in [0, det_range_m)",
+        )?;
+        let sc = self.shield_corridor_m;
+        check(
+            "shield_corridor_m",
+            sc,
+            (0.0..=2.0).contains(&sc),
+            "must be in [0, 2]",
         )?;
         self.level_options().validate()?;
         Ok(())
@@ -253,18 +276,86 @@ pub struct Percept {
     pub filtered_sectors: [f32; SECTORS],
     /// What levelling kept and dropped.
     pub level_stats: LevelStats,
+    /// Per action: how far a disc of `shield_corridor_m` can move along it before touching a
+    /// levelled return, metres, capped at `det_range_m` ([`corridor_clearance`]); `det_range_m`
+    /// everywhere when the corridor check is off.
+    pub corridor_m: [f32; ACTIONS],
 }
 
 impl Percept {
-    /// The distance the shield judges sector `i` by: the smaller of raw and filtered, because
-    /// the filter may hold back a real sudden obstacle for a step or two.
+    /// The distance the shield judges move `i` by: the smallest of raw and filtered sector
+    /// distance (the filter may hold back a real sudden obstacle for a step or two) and the
+    /// move's swept-disc clearance.
     pub fn guarded_distance(&self, i: usize) -> f32 {
-        self.raw_sectors[i].min(self.observation.sectors[i])
+        self.raw_sectors[i]
+            .min(self.observation.sectors[i])
+            .min(self.corridor_m[i])
     }
 }
 
-/// The shield's choice from the policy's preferences: the highest-scoring action whose sector is
-/// at least `shield_m` away (ties: the lower index), or `None` when every move is excluded.
+/// Per action, how far a disc of radius `half_width_m` centred on the vehicle can travel along
+/// the move (map-frame bearing [`Action::bearing`]) before it touches one of `returns` (heading-
+/// frame bearings, vehicle at `yaw`), capped at `cap_m`. Returns closer than `min_range_m` are
+/// the airframe and ignored; returns behind the vehicle (relative to the move) never block it,
+/// so a move away from an obstacle is always allowed.
+pub fn corridor_clearance(
+    returns: &[LevelSample],
+    yaw: f64,
+    half_width_m: f32,
+    min_range_m: f32,
+    cap_m: f32,
+) -> [f32; ACTIONS] {
+    let bearings: [f64; ACTIONS] = std::array::from_fn(|a| Action::ALL[a].bearing());
+    sweep(returns, yaw, bearings, half_width_m, min_range_m, cap_m)
+}
+
+/// [`corridor_clearance`] for `N` arbitrary map-frame bearings (radians CCW from east).
+fn sweep<const N: usize>(
+    returns: &[LevelSample],
+    yaw: f64,
+    bearings: [f64; N],
+    half_width_m: f32,
+    min_range_m: f32,
+    cap_m: f32,
+) -> [f32; N] {
+    let mut out = [cap_m; N];
+    if half_width_m <= 0.0 {
+        return out;
+    }
+    // Each direction in the heading frame.
+    let dirs: [(f32, f32); N] = std::array::from_fn(|a| {
+        let rel = (bearings[a] - yaw) as f32;
+        (rel.cos(), rel.sin())
+    });
+    let hw2 = half_width_m * half_width_m;
+    let reach = cap_m + half_width_m;
+    for s in returns {
+        let r = s.range_m;
+        if r < min_range_m || r > reach {
+            continue;
+        }
+        let (px, py) = (r * s.bearing_rad.cos(), r * s.bearing_rad.sin());
+        for (o, &(c, sn)) in out.iter_mut().zip(&dirs) {
+            let along = px * c + py * sn;
+            if along <= 0.0 {
+                continue;
+            }
+            let lat = py * c - px * sn;
+            let lat2 = lat * lat;
+            if lat2 < hw2 {
+                // The disc's centre touches the return this far along the move.
+                let free = (along - (hw2 - lat2).sqrt()).max(0.0);
+                if free < *o {
+                    *o = free;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The shield's choice from the policy's preferences: the highest-scoring action whose
+/// [`Percept::guarded_distance`] is at least `shield_m` (ties: the lower index), or `None` when every move is excluded.
 /// Returns the policy's own first choice as the second value.
 pub fn shield_choice(
     prefs: &[f32; ACTIONS],
@@ -384,6 +475,13 @@ impl Navigator {
         );
         let det = o.det_range_m as f32;
         let raw = min_pool(&self.levelled, state.yaw, det, o.min_range_m as f32);
+        let corridor_m = corridor_clearance(
+            &self.levelled,
+            state.yaw,
+            o.shield_corridor_m as f32,
+            o.min_range_m as f32,
+            det,
+        );
         let filtered = if o.noise_filter {
             self.filter.apply(raw)
         } else {
@@ -407,7 +505,14 @@ impl Navigator {
             raw_sectors: raw,
             filtered_sectors: filtered,
             level_stats,
+            corridor_m,
         }
+    }
+
+    /// The returns of the latest scan after levelling and the speckle test (heading-frame
+    /// bearings, horizontal ranges): what the mission's obstacle memory records.
+    pub fn returns(&self) -> &[LevelSample] {
+        &self.levelled
     }
 
     /// Step 5: the action becomes a position setpoint (or the target itself on the final
@@ -430,8 +535,20 @@ impl Navigator {
         let ts = sector_of(dir.y.atan2(dir.x));
         let direct_free = f64::from(raw[ts].min(sectors[ts]));
         // Within a millimetre there is no line to check: hold (this is also the no-target case).
-        let final_approach = distance_to_target <= o.step_m
-            && (distance_to_target < 1e-3 || direct_free > distance_to_target + o.arrive_margin_m);
+        let needed = distance_to_target + o.arrive_margin_m;
+        let final_approach = distance_to_target <= o.step_m.max(o.approach_m)
+            && (distance_to_target < 1e-3
+                || (direct_free > needed && {
+                    let [swept] = sweep(
+                        &self.levelled,
+                        state.yaw,
+                        [dir.y.atan2(dir.x)],
+                        o.shield_corridor_m as f32,
+                        o.min_range_m as f32,
+                        o.det_range_m as f32,
+                    );
+                    f64::from(swept) > needed
+                }));
         let (position, shield) = if final_approach {
             (target, ShieldVerdict::Off)
         } else if verdict == ShieldVerdict::Held {

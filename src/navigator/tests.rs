@@ -539,6 +539,7 @@ proptest::proptest! {
         prefs in proptest::array::uniform8(-10.0f32..10.0),
         raw in proptest::array::uniform8(0.0f32..5.0),
         filtered in proptest::array::uniform8(0.0f32..5.0),
+        corridor in proptest::array::uniform8(0.0f32..5.0),
         shield in 0.1f32..4.0,
     ) {
         let percept = Percept {
@@ -546,7 +547,9 @@ proptest::proptest! {
             raw_sectors: raw,
             filtered_sectors: filtered,
             level_stats: LevelStats::default(),
+            corridor_m: corridor,
         };
+        let raw: [f32; ACTIONS] = std::array::from_fn(|i| raw[i].min(corridor[i]));
         let (allowed, first) = shield_choice(&prefs, &percept, shield);
         let best = (0..ACTIONS).fold(0, |b, i| if prefs[i] > prefs[b] { i } else { b });
         proptest::prop_assert_eq!(first.index(), best);
@@ -567,4 +570,41 @@ proptest::proptest! {
             }
         }
     }
+}
+
+#[test]
+fn corridor_clearance_sweeps_the_disc_in_the_map_frame() {
+    // GIVEN one return 0.5 m east and 0.3 m north of the vehicle (31° off east: outside the
+    // east sector), seen from a vehicle facing north (heading-frame bearing 31° - 90°)
+    let (x, y) = (0.5f64, 0.3f64);
+    let yaw = PI / 2.0;
+    let bearing = (y.atan2(x) - yaw).rem_euclid(TAU);
+    let returns = [LevelSample {
+        bearing_rad: bearing as f32,
+        range_m: x.hypot(y) as f32,
+    }];
+    // WHEN the corridor of radius 0.4 is swept along each move
+    let c = corridor_clearance(&returns, yaw, 0.4, 0.15, 5.0);
+    // THEN east is blocked where the disc touches: 0.5 - sqrt(0.4² - 0.3²)
+    let want = 0.5 - (0.16f64 - 0.09).sqrt();
+    assert!((f64::from(c[1]) - want).abs() < 1e-5, "{c:?}");
+    // AND north-east (the return's own sector) too, while west, south and north are free
+    // (north: the return is 0.5 m to the side, outside the disc)
+    assert!(c[2] < 0.3, "{c:?}");
+    for a in [3, 5, 6, 7] {
+        assert_eq!(c[a], 5.0, "action {a}: {c:?}");
+    }
+    // AND the airframe's own returns and a zero radius block nothing
+    let own = [LevelSample {
+        bearing_rad: 0.0,
+        range_m: 0.1,
+    }];
+    assert_eq!(
+        corridor_clearance(&own, 0.0, 0.4, 0.15, 5.0),
+        [5.0; ACTIONS]
+    );
+    assert_eq!(
+        corridor_clearance(&returns, yaw, 0.0, 0.15, 5.0),
+        [5.0; ACTIONS]
+    );
 }

@@ -8,11 +8,15 @@
 //!    45° sectors fixed in the MAP frame, sector `i` centred on action `i`'s direction.
 //! 3. [`filter`]: the paper's Algorithm 2 noise filter over successive sector vectors.
 //!
-//! [`crate::navigator::Navigator`] chains them; the RL trainer's environment calls the same
+//!
+//! [`memory`] keeps what the scans showed over the flight, for the mission's re-planning.
+//!
+//! [`crate::navigator::Navigator`] chains the first three; the RL trainer's environment calls the same
 //! navigator, so there is exactly one copy of this pipeline.
 
 pub mod filter;
 pub mod level;
+pub mod memory;
 pub mod sectors;
 
 pub use filter::NoiseFilter;

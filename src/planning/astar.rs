@@ -96,7 +96,7 @@ impl Planner for GridSearch {
             match self.kind {
                 GridSearchKind::AStar => dx.max(dy) + (SQRT2 - 1.0) * dx.min(dy),
                 GridSearchKind::Dijkstra => 0.0,
-                GridSearchKind::ThetaStar => dx.hypot(dy),
+                GridSearchKind::ThetaStar => (dx * dx + dy * dy).sqrt(),
             }
         };
         let mut gcost = vec![f64::INFINITY; w * h];

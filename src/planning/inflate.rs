@@ -181,6 +181,90 @@ impl CostGrid {
         })
     }
 
+    /// Caps every clearance at [`FLIGHT_CLEARANCE_CELLS`], so obstacles can be added later
+    /// with [`CostGrid::add_obstacles`] without redoing the distance transforms. Segment checks
+    /// stay exact; long free segments only take shorter jumps.
+    pub fn cap_clearance(&mut self) {
+        let cap = clearance_code(FLIGHT_CLEARANCE_CELLS);
+        for c in &mut self.clearance {
+            *c = (*c).min(cap);
+        }
+    }
+
+    /// Adds discs of radius `disc_m` around `centres` (world m) as obstacles, inflated by the
+    /// grid's radius: every cell whose centre lies within `disc_m + radius_m` of a centre is
+    /// blocked, and the clearances around it are lowered exactly (never above the true distance
+    /// to a blocked cell). The grid must have been capped with [`CostGrid::cap_clearance`]
+    /// first. A centre within two cells of a map obstacle (a surveyed wall seen again) is
+    /// skipped: its disc would add at most a cell's width to that obstacle's inflation.
+    pub fn add_obstacles(&mut self, centres: &[Point], disc_m: f64) {
+        let res = self.resolution;
+        let block = (disc_m.max(0.0) + self.radius_m) / res;
+        let reach = block + FLIGHT_CLEARANCE_CELLS + 1.0;
+        let (w, h) = (self.width as i64, self.height as i64);
+        for &p in centres {
+            if self.obstacle_distance_m(p).is_some_and(|d| d <= 2.0 * res) {
+                continue;
+            }
+            let cf = self.to_cellf(p);
+            let (c0, c1) = (
+                floor_i64(cf[0] - reach).max(0),
+                floor_i64(cf[0] + reach).min(w - 1),
+            );
+            let (r0, r1) = (
+                floor_i64(cf[1] - reach).max(0),
+                floor_i64(cf[1] + reach).min(h - 1),
+            );
+            for row in r0..=r1 {
+                let dy = row as f64 + 0.5 - cf[1];
+                for col in c0..=c1 {
+                    let i = row as usize * self.width + col as usize;
+                    if self.clearance[i] == 0 {
+                        continue;
+                    }
+                    let dx = col as f64 + 0.5 - cf[0];
+                    let d = (dx * dx + dy * dy).sqrt();
+                    if d <= block {
+                        self.clearance[i] = 0;
+                        self.why[i] = Blocked::Inflation;
+                        let om = (d * res - disc_m).max(0.0) as f32;
+                        self.obstacle_m[i] = self.obstacle_m[i].min(om);
+                    } else if d - block < FLIGHT_CLEARANCE_CELLS {
+                        // Every newly blocked centre is within `block` of the disc's centre.
+                        self.clearance[i] = self.clearance[i].min(clearance_code(d - block));
+                    }
+                }
+            }
+        }
+    }
+
+    /// The free cell centre nearest to `p` within `within_m` (world m), `p` itself when it is
+    /// free, `None` when there is none: where a vehicle inside the inflation (after a gust, or
+    /// passing a gate) re-plans from.
+    pub fn nearest_free(&self, p: Point, within_m: f64) -> Option<Point> {
+        if self.is_free(p) {
+            return Some(p);
+        }
+        let cf = self.to_cellf(p);
+        let n = (within_m / self.resolution).ceil() as i64;
+        let (col, row) = (floor_i64(cf[0]), floor_i64(cf[1]));
+        let mut best: Option<(f64, [f64; 2])> = None;
+        for r in (row - n)..=(row + n) {
+            for c in (col - n)..=(col + n) {
+                if self.cell_blocked(c, r) {
+                    continue;
+                }
+                let centre = [c as f64 + 0.5, r as f64 + 0.5];
+                let (ex, ey) = (centre[0] - cf[0], centre[1] - cf[1]);
+                let d = (ex * ex + ey * ey).sqrt() * self.resolution;
+                if d <= within_m && best.is_none_or(|(bd, _)| d < bd) {
+                    best = Some((d, centre));
+                }
+            }
+        }
+        best.map(|(_, c)| self.to_world(c))
+    }
+
     /// Columns.
     pub fn width(&self) -> usize {
         self.width
@@ -403,6 +487,10 @@ impl CostGrid {
     }
 }
 
+/// The clearance cap of a grid that takes obstacles in flight ([`CostGrid::cap_clearance`]),
+/// cells.
+pub const FLIGHT_CLEARANCE_CELLS: f64 = 16.0;
+
 /// Clearance, cells, of each one-byte code: 1/8 cell steps up to 16 cells, then 4 cell steps up
 /// to 524 (farther clearance only shortens a jump). Code 0 is a blocked cell.
 pub const CLEARANCE_CELLS: [f32; 256] = {
@@ -608,5 +696,60 @@ mod tests {
             ..no_inflation()
         };
         assert!(CostGrid::new(&g, &opts, None).is_err());
+    }
+
+    #[test]
+    fn added_obstacles_block_their_disc_and_keep_clearances_conservative() {
+        // GIVEN an empty 10 x 10 m grid at 0.1 m, inflated by 0.3 m and capped for flight
+        let map = OccGrid::new(100, 100, 0.1, [0.0; 3], vec![CellClass::Free; 10_000]).unwrap();
+        let opts = InflateOptions {
+            vehicle_radius_m: 0.3,
+            margin_m: 0.0,
+            unknown: UnknownPolicy::Occupied,
+        };
+        let mut g = CostGrid::new(&map, &opts, None).unwrap();
+        g.cap_clearance();
+        // WHEN two discs of 0.07 m are added
+        g.add_obstacles(&[[5.0, 5.0], [7.33, 2.71]], 0.07);
+        // THEN everything within 0.37 m of a centre is blocked, and just beyond is free
+        assert!(!g.is_free([5.0, 5.0]) && !g.is_free([5.3, 5.05]));
+        assert!(g.is_free([5.5, 5.0]) && g.is_free([7.33, 3.2]));
+        assert!(!g.segment_free([4.0, 5.0], [6.0, 5.0]));
+        assert!(g.segment_free([4.0, 6.0], [6.0, 6.0]));
+        // AND no free cell claims more clearance than its true distance to a blocked cell
+        let blocked: Vec<(i64, i64)> = (0..100)
+            .flat_map(|r| (0..100).map(move |c| (c, r)))
+            .filter(|&(c, r)| g.cell_blocked(c, r))
+            .collect();
+        assert!(!blocked.is_empty());
+        for r in 0..100i64 {
+            for c in 0..100i64 {
+                if g.cell_blocked(c, r) {
+                    continue;
+                }
+                let truth = blocked
+                    .iter()
+                    .map(|&(bc, br)| (((bc - c).pow(2) + (br - r).pow(2)) as f64).sqrt())
+                    .fold(f64::INFINITY, f64::min);
+                assert!(g.clearance_cells(c, r) <= truth + 1e-9, "cell {c},{r}");
+            }
+        }
+    }
+
+    #[test]
+    fn nearest_free_leaves_the_inflation_by_the_shortest_way() {
+        let mut cells = vec![CellClass::Free; 10_000];
+        cells[50 * 100 + 50] = CellClass::Occupied;
+        let map = OccGrid::new(100, 100, 0.1, [0.0; 3], cells).unwrap();
+        let g = CostGrid::new(&map, &InflateOptions::default(), None).unwrap();
+        // 0.2 m east of the occupied cell's centre, inside the 0.3 m inflation
+        let p = g.nearest_free([5.25, 5.05], 0.5).unwrap();
+        assert!(g.is_free(p));
+        assert!(
+            (p[1] - 5.05).abs() < 0.11 && p[0] > 5.25 && p[0] < 5.5,
+            "{p:?}"
+        );
+        assert_eq!(g.nearest_free([5.6, 5.6], 0.5), Some([5.6, 5.6]));
+        assert_eq!(g.nearest_free([5.05, 5.05], 0.05), None);
     }
 }

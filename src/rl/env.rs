@@ -241,6 +241,7 @@ impl Env {
             raw_sectors: [0.0; 8],
             filtered_sectors: [0.0; 8],
             level_stats: Default::default(),
+            corridor_m: [0.0; 8],
         };
         Ok(Env {
             lidar: LidarModel::new(cfg.noise.clone(), 0),
