@@ -35,6 +35,10 @@ fn arena_survey_builds_an_accurate_map() {
     sc.time_limit_s = 240.0;
     sc.target.x = 0.0;
     sc.target.y = -14.0;
+    // RELAX_SURVEY_LIDAR: the lidar's noise as LidarNoise JSON (experiments).
+    if let Ok(j) = std::env::var("RELAX_SURVEY_LIDAR") {
+        sc.lidar = serde_json::from_str(&j).expect("RELAX_SURVEY_LIDAR is LidarNoise JSON");
+    }
     let mut cfg = Config::default();
     // The circuit the figures below were measured on: flown without the session-2 speckle
     // filter and shield, which change the flown path (and with it the map's error).
@@ -86,9 +90,55 @@ fn arena_survey_builds_an_accurate_map() {
         run.report.summary()
     );
     if std::env::var_os("RELAX_SURVEY_DEBUG").is_some() {
+        // How much of the error is a rotation of the whole map about the start (PX4's heading
+        // error at the first scan): the best rotation and the ATE after it.
+        let (mut sc_, mut ss_) = (0.0, 0.0);
+        let mut rot = Vec::new();
+        for (t, p) in &run.map_trajectory {
+            let tq = *t + std::time::Duration::from_micros(91_000);
+            let k = run.truth.partition_point(|(tt, _)| *tt <= tq);
+            if let Some((_, q)) = run.truth.get(k) {
+                sc_ += p.x * q.x + p.y * q.y;
+                ss_ += q.x * p.y - q.y * p.x;
+                rot.push((*p, *q));
+            }
+        }
+        let a = ss_.atan2(sc_);
+        let (s_, c_) = (-a).sin_cos();
+        let e2: f64 = rot
+            .iter()
+            .map(|(p, q)| (c_ * p.x - s_ * p.y - q.x).powi(2) + (s_ * p.x + c_ * p.y - q.y).powi(2))
+            .sum();
+        println!(
+            "map rotated by {a:.4} rad against truth; ATE after undoing it {:.3} m",
+            (e2 / rot.len().max(1) as f64).sqrt()
+        );
         for off in (-300_000..=300_000).step_by(50_000) {
             let a = ate_rms(&run.truth, &run.map_trajectory, off).unwrap_or(f64::NAN);
             println!("offset {off} us: ATE {a:.3} m");
+        }
+        // Online pose against truth on the first minute (where the offset builds up).
+        for (t, p) in run.map_online_trajectory.iter().take(400).step_by(4) {
+            let tq = *t + std::time::Duration::from_micros(91_000);
+            let k = run.truth.partition_point(|(tt, _)| *tt <= tq);
+            if let (Some((_, q)), Some((_, q0))) =
+                (run.truth.get(k), run.truth.get(k.saturating_sub(5)))
+            {
+                let (vx, vy) = ((q.x - q0.x) / 0.1, (q.y - q0.y) / 0.1);
+                println!(
+                    "online t {:6.2} truth ({:7.2},{:7.2},{:6.3}) v ({:5.2},{:5.2}) err ({:6.3},{:6.3}) yaw err {:7.4}",
+                    t.as_secs_f64(),
+                    q.x,
+                    q.y,
+                    q.yaw,
+                    vx,
+                    vy,
+                    p.x - q.x,
+                    p.y - q.y,
+                    (p.yaw - q.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                        - std::f64::consts::PI
+                );
+            }
         }
         for (t, p) in run.map_trajectory.iter().step_by(40) {
             let k = run
@@ -111,16 +161,19 @@ fn arena_survey_builds_an_accurate_map() {
             }
         }
     }
-    // Regression bounds on today's figures (ATE 0.49 m, online 0.49 m, precision 0.48, recall
-    // 0.68; with loop closure and heading priors off: 0.58 m, 0.44, 0.55). The error is not the
-    // heading (within 0.01 rad after the first 20 s) but an offset of about 0.4 m that builds up
-    // in the first leg; the target is an ATE of 5 cm.
+    // Regression bounds on today's figures: ATE 0.36 m (online 0.41 m), precision 0.46, recall
+    // 0.85. Before free passes stopped short of the returns and translation deskew was on: ATE
+    // 0.49 m, precision 0.48, recall 0.68. The offset that built up on the first leg was the
+    // walls receding under range noise (an overshooting beam cleared the wall's cells), which
+    // walked the pose towards the walls it saw; with a noiseless lidar (RELAX_SURVEY_LIDAR) the
+    // ATE is 0.04 m. Most of what is left comes with PX4's heading error (0.18 m without it,
+    // RELAX_SURVEY_PX4SIM='{"yaw_error_sigma_rad":0.0}'); the target is 5 cm.
     assert!(run.map_trajectory.len() > 300);
-    assert!(ate < 0.55, "ATE {ate:.3} m");
+    assert!(ate < 0.42, "ATE {ate:.3} m");
     let loops = run.map_loop_stats.expect("mapping mode");
     assert!(loops.accepted >= 1, "the circuit closes: {loops:?}");
     assert!(score.precision > 0.45, "{score:?}");
-    assert!(score.recall > 0.6, "{score:?}");
+    assert!(score.recall > 0.8, "{score:?}");
 }
 
 #[test]

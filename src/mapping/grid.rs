@@ -34,6 +34,14 @@ pub struct UpdateOptions {
     pub log_odds_min: f32,
     /// Highest log-odds a cell can reach (positive).
     pub log_odds_max: f32,
+    /// A beam's free pass stops this far short of its end point, metres, >= 0 (0: Hector, the
+    /// pass runs up to the end cell). With range noise a beam that overshoots a wall clears the
+    /// wall's own cells, which pushes the mapped wall away from the sensor; repeated map updates
+    /// then walk the pose towards the walls it sees.
+    pub free_stop_m: f64,
+    /// The same margin in proportion to the range, >= 0 (a lidar's range noise grows with the
+    /// range: the RPLiDAR A1 is specified at 1-2.5 % of the range).
+    pub free_stop_per_m: f64,
 }
 
 impl Default for UpdateOptions {
@@ -43,6 +51,8 @@ impl Default for UpdateOptions {
             update_factor_occupied: 0.9,
             log_odds_min: -20.0,
             log_odds_max: 20.0,
+            free_stop_m: 0.0,
+            free_stop_per_m: 0.0,
         }
     }
 }
@@ -188,9 +198,20 @@ impl OccupancyGrid {
         let mark_occ = self.update_index + 2;
         self.update_index += 3;
         let start = self.world_to_cell(origin);
+        let (stop_m, stop_per_m) = (self.opts.free_stop_m, self.opts.free_stop_per_m);
         for &e in endpoints {
             let end = self.world_to_cell(e);
-            self.trace_free(start, end, mark_free);
+            if stop_m > 0.0 || stop_per_m > 0.0 {
+                let d = e - origin;
+                let r = d.norm();
+                let keep = r - (stop_m + stop_per_m * r);
+                if keep > 0.0 {
+                    let free_end = self.world_to_cell(origin + d * (keep / r));
+                    self.trace_free(start, free_end, mark_free);
+                }
+            } else {
+                self.trace_free(start, end, mark_free);
+            }
             if let Some(i) = self.index(end.0, end.1) {
                 let mk = self.marks[i];
                 if mk < mark_occ {
@@ -283,6 +304,40 @@ mod tests {
         assert!((log_odds(0.9) - 9f32.ln()).abs() < 1e-6);
         assert!((probability(log_odds(0.9)) - 0.9).abs() < 1e-6);
         assert_eq!(probability(0.0), 0.5);
+    }
+
+    #[test]
+    fn free_stop_keeps_an_overshooting_beam_off_the_wall() {
+        // GIVEN a wall cell hit once from 1 m, then a beam whose range overshoots it by 7 cm
+        let wall = Vector2::new(1.05, 0.05);
+        let long = Vector2::new(1.12, 0.05);
+        let origin = Vector2::new(0.05, 0.05);
+        let (wx, wy) = grid().world_to_cell(wall);
+        let mut hector = grid();
+        let mut stop = OccupancyGrid::new(
+            100,
+            100,
+            0.1,
+            Vector2::new(-5.0, -5.0),
+            UpdateOptions {
+                free_stop_m: 0.05,
+                free_stop_per_m: 0.05,
+                ..UpdateOptions::default()
+            },
+        );
+        for g in [&mut hector, &mut stop] {
+            g.insert_scan(origin, &[wall]);
+            g.insert_scan(origin, &[long]);
+        }
+        // THEN Hector's pass clears the wall cell by a free step, the stopped pass leaves it
+        let hit = log_odds(0.9);
+        let free = log_odds(0.4);
+        assert!((hector.log_odds_at(wx, wy).unwrap() - (hit + free)).abs() < 1e-6);
+        assert!((stop.log_odds_at(wx, wy).unwrap() - hit).abs() < 1e-6);
+        // AND the passes still clear the cells short of the wall: both beams the far ones, only
+        // the longer beam the cell just in front (the margin is 5 cm + 5 % of the range)
+        assert!((stop.log_odds_at(53, 50).unwrap() - 2.0 * free).abs() < 1e-6);
+        assert!((stop.log_odds_at(59, 50).unwrap() - free).abs() < 1e-6);
     }
 
     #[test]

@@ -8,6 +8,7 @@
 //! (the same `perception::level` the navigator uses), then matched and inserted by [`Slam`], with
 //! the autopilot's local position and heading as the motion prior.
 
+use super::grid::UpdateOptions;
 use super::map_file::MapImage;
 use super::slam::{Anchor, LoopStats, Slam, SlamOptions};
 use crate::msg::{Pose2, Scan, VehicleState};
@@ -40,10 +41,13 @@ pub struct MappingConfig {
     pub heading_sigma_rad: f64,
     /// Deskew each scan for the vehicle's translation during the revolution (the autopilot's
     /// velocity), to the middle of the revolution: at 2 m/s a 5.5 Hz revolution smears the scan
-    /// over 0.36 m. Off by default: in the SITL arena survey it made the ATE worse (0.56 m
-    /// against 0.49 m), which is not understood yet.
+    /// over 0.36 m. On by default. (It looked harmful in the SITL arena survey only while the
+    /// map's walls were being pushed back by range noise, see `slam.update.free_stop_per_m`;
+    /// with a noiseless lidar it takes the survey's ATE from 0.21 m to 0.04 m.)
     pub deskew_translation: bool,
-    /// The mapper; the default here is 0.1 m cells over 204.8 m (about 45 MB with 3 levels).
+    /// The mapper; the default here is 0.1 m cells over 204.8 m (about 45 MB with 3 levels),
+    /// and free passes that stop 5 cm + 5 % of the range short of each return (the RPLiDAR A1's
+    /// range noise is 1-2.5 % of the range).
     pub slam: SlamOptions,
 }
 
@@ -56,10 +60,15 @@ impl Default for MappingConfig {
             checkpoint_s: 30.0,
             min_height_m: 0.5,
             heading_sigma_rad: 0.02,
-            deskew_translation: false,
+            deskew_translation: true,
             slam: SlamOptions {
                 resolution_m: 0.1,
                 cells: 2048,
+                update: UpdateOptions {
+                    free_stop_m: 0.05,
+                    free_stop_per_m: 0.05,
+                    ..UpdateOptions::default()
+                },
                 ..SlamOptions::default()
             },
         }
@@ -78,6 +87,13 @@ impl MappingConfig {
         }
         if !(self.heading_sigma_rad >= 0.0 && self.heading_sigma_rad.is_finite()) {
             p.push("mapping.heading_sigma_rad must be a finite number >= 0".into());
+        }
+        let u = &self.slam.update;
+        if !(u.free_stop_m >= 0.0 && u.free_stop_m.is_finite()) {
+            p.push("mapping.slam.update.free_stop_m must be a finite number >= 0".into());
+        }
+        if !(u.free_stop_per_m >= 0.0 && u.free_stop_per_m.is_finite()) {
+            p.push("mapping.slam.update.free_stop_per_m must be a finite number >= 0".into());
         }
         if self.slam.resolution_m.is_nan() || self.slam.resolution_m <= 0.0 {
             p.push("mapping.slam.resolution_m must be > 0".into());
