@@ -167,6 +167,10 @@ enum BenchCmd {
         /// Replay only this many scans per log.
         #[arg(long)]
         max_scans: Option<usize>,
+        /// Mapper settings as `SlamOptions` JSON, unset fields at their defaults (tuning
+        /// experiments), e.g. '{"loop_closure":{"min_constraint_ratio":0.1}}'.
+        #[arg(long)]
+        slam: Option<String>,
         /// JSON output.
         #[arg(long)]
         json: bool,
@@ -702,6 +706,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
         BenchCmd::Slam {
             data,
             max_scans,
+            slam,
             json,
         } => {
             use relax::mapping::bench::{BenchOptions, bench_dataset};
@@ -722,10 +727,13 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                     62.0,
                 ),
             ];
-            let opts = BenchOptions {
+            let mut opts = BenchOptions {
                 max_scans,
                 ..Default::default()
             };
+            if let Some(j) = slam {
+                opts.slam = serde_json::from_str(&j).context("--slam is SlamOptions JSON")?;
+            }
             let mut out = serde_json::Map::new();
             println!(
                 "| dataset | system | trans mean +- std (m) | rot mean +- std (deg) | local trans (m, <=10 s apart) | scans/s | real-time factor |"
