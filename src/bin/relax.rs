@@ -171,6 +171,25 @@ enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Steps per second of the lockstep RL environment (`relax::rl::env`), one core, against
+    /// the 100k steps/s target (issue 5): a table per beam count.
+    Env {
+        /// Beams per revolution, comma-separated (8 shows the cost of everything but the lidar).
+        #[arg(long, default_value = "360,36,8")]
+        beams: String,
+        /// Scenario name or path (the training default).
+        #[arg(long, default_value = "train")]
+        scenario: String,
+        /// Steps per timed run.
+        #[arg(long, default_value_t = 50_000)]
+        steps: u64,
+        /// Timed runs per beam count (best and median reported: the machine may be shared).
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+        /// JSON output.
+        #[arg(long)]
+        json: bool,
+    },
     /// Per-scan decision time of the daemon core (navigator + policy) over lockstep missions:
     /// p50/p99 table.
     Decision {
@@ -625,6 +644,61 @@ fn percentile(sorted: &[u64], q: f64) -> f64 {
     sorted[i] as f64
 }
 
+/// The issue-5 target for the RL environment, steps per second on one core.
+const ENV_TARGET_STEPS_PER_S: f64 = 100_000.0;
+
+fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -> Result<ExitCode> {
+    use relax::rl::env::{Env, EnvConfig, WorldPool, drive};
+    if steps == 0 || runs == 0 {
+        bail!("--steps and --runs must be >= 1");
+    }
+    let mut rows = Vec::new();
+    println!(
+        "| beams | steps/run | runs | best steps/s | median steps/s | us/step (best) | vs {:.0}k target |",
+        ENV_TARGET_STEPS_PER_S / 1e3
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for b in beams.split(',').map(str::trim).filter(|b| !b.is_empty()) {
+        let beams: usize = b.parse().with_context(|| format!("--beams: `{b}`"))?;
+        let cfg = EnvConfig {
+            scenario: scenario.into(),
+            beams,
+            ..EnvConfig::default()
+        };
+        let pool = WorldPool::new(&cfg)?;
+        let mut env = Env::new(&cfg, pool)?;
+        // Warm-up: caches, allocations, CPU frequency.
+        drive(&mut env, steps.min(5_000), 1_000_000)?;
+        let mut rates = Vec::with_capacity(runs);
+        for run in 0..runs {
+            let t0 = std::time::Instant::now();
+            drive(&mut env, steps, run as u64 * 100_000)?;
+            rates.push(steps as f64 / t0.elapsed().as_secs_f64());
+        }
+        rates.sort_by(f64::total_cmp);
+        let best = rates[rates.len() - 1];
+        let median = rates[rates.len() / 2];
+        let verdict = if best >= ENV_TARGET_STEPS_PER_S {
+            "met".to_string()
+        } else {
+            format!("missed: {:.1}x too slow", ENV_TARGET_STEPS_PER_S / best)
+        };
+        println!(
+            "| {beams} | {steps} | {runs} | {best:.0} | {median:.0} | {:.2} | {verdict} |",
+            1e6 / best
+        );
+        rows.push(serde_json::json!({
+            "beams": beams, "steps": steps, "runs": runs, "best_steps_per_s": best,
+            "median_steps_per_s": median, "target_steps_per_s": ENV_TARGET_STEPS_PER_S,
+            "met": best >= ENV_TARGET_STEPS_PER_S,
+        }));
+    }
+    if json {
+        println!("{}", serde_json::Value::Array(rows));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 fn bench(what: BenchCmd) -> Result<ExitCode> {
     match what {
         BenchCmd::Plan {
@@ -782,6 +856,13 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        BenchCmd::Env {
+            beams,
+            scenario,
+            steps,
+            runs,
+            json,
+        } => bench_env(&beams, &scenario, steps, runs, json),
         BenchCmd::Decision {
             scenario,
             episodes,

@@ -206,6 +206,10 @@ pub struct Env {
     steps: u32,
     percept: Percept,
     scan: Scan,
+    /// Beam bearings of a revolution, sensor frame (fixed by `cfg.beams`).
+    angles: Vec<f64>,
+    /// The lidar model's readings for the last revolution.
+    readings: Vec<(f32, u8)>,
 }
 
 impl std::fmt::Debug for Env {
@@ -258,6 +262,10 @@ impl Env {
                 stamp: Timestamp::ZERO,
                 samples: Vec::with_capacity(cfg.beams),
             },
+            angles: (0..cfg.beams)
+                .map(|k| k as f64 * TAU / cfg.beams as f64)
+                .collect(),
+            readings: Vec::with_capacity(cfg.beams),
             pool,
         })
     }
@@ -363,9 +371,10 @@ impl Env {
         let period_us = (self.cfg.step_period_s * 1e6) as u32;
         self.scan.stamp = Timestamp(self.now.0.saturating_sub(period_us as u64));
         self.scan.samples.clear();
-        for k in 0..n {
-            let angle = k as f64 * TAU / n as f64;
-            let (range_m, quality) = self.lidar.measure(world, &pose, angle);
+        self.lidar
+            .measure_revolution(world, &pose, &self.angles, &mut self.readings);
+        for (k, (&angle, &(range_m, quality))) in self.angles.iter().zip(&self.readings).enumerate()
+        {
             self.scan.samples.push(ScanSample {
                 angle_rad: angle as f32,
                 range_m,
@@ -455,6 +464,25 @@ impl Env {
             contact,
         }
     }
+}
+
+/// Drives `env` for `steps` steps with a fixed action cycle (action `k mod 8` at step `k`),
+/// resetting with seeds `first_seed`, `first_seed + 1`, ... whenever an episode ends; returns
+/// the episodes begun. The workload of `relax bench env` and the speed probe: every part of a
+/// step runs, resets included, as in training.
+pub fn drive(env: &mut Env, steps: u64, first_seed: u64) -> Result<u64, EnvError> {
+    let mut seed = first_seed;
+    env.reset(seed)?;
+    let mut episodes = 1;
+    for k in 0..steps {
+        let t = env.step(Action::ALL[(k % 8) as usize]);
+        if t.done.is_done() {
+            seed += 1;
+            env.reset(seed)?;
+            episodes += 1;
+        }
+    }
+    Ok(episodes)
 }
 
 #[cfg(test)]
@@ -562,17 +590,8 @@ mod speed {
         let pool = WorldPool::new(&cfg).unwrap();
         let mut env = Env::new(&cfg, pool).unwrap();
         let t0 = std::time::Instant::now();
-        let mut n = 0u64;
-        let mut seed = 0;
-        env.reset(0).unwrap();
-        while n < 200_000 {
-            let t = env.step(Action::ALL[(n % 8) as usize]);
-            n += 1;
-            if t.done.is_done() {
-                seed += 1;
-                env.reset(seed).unwrap();
-            }
-        }
+        let n = 200_000;
+        let seed = drive(&mut env, n, 0).unwrap();
         let s = t0.elapsed().as_secs_f64();
         println!(
             "{n} steps, {seed} episodes in {s:.2} s: {:.0} steps/s",

@@ -229,6 +229,12 @@ impl BeamFrame {
     /// The beam's map-frame direction for a bearing CCW from the body's forward axis.
     fn direction(&self, angle_ccw_rad: f64) -> [f64; 3] {
         let (sa, ca) = angle_ccw_rad.sin_cos();
+        self.direction_sc(sa, ca)
+    }
+
+    /// [`BeamFrame::direction`] from the bearing's sine and cosine.
+    #[inline]
+    fn direction_sc(&self, sa: f64, ca: f64) -> [f64; 3] {
         [
             ca * self.forward[0] + sa * self.left[0],
             ca * self.forward[1] + sa * self.left[1],
@@ -246,27 +252,39 @@ pub fn trace_beam(
     ground_hits: bool,
 ) -> Option<BeamHit> {
     let frame = BeamFrame::new(pose);
-    trace_in_frame(
+    trace_dir(
         world,
         pose,
-        &frame,
-        angle_ccw_rad,
+        frame.direction(angle_ccw_rad),
         max_range_m,
         ground_hits,
-        None,
+        Candidates::Grid,
     )
 }
 
-fn trace_in_frame(
+/// Which obstacles a beam tests; all give the same hit (see [`World::ray_cast_with`]).
+#[derive(Copy, Clone, Debug)]
+enum Candidates<'a> {
+    /// The world's grid.
+    Grid,
+    /// Every obstacle within max range of the sensor (see [`NearCache`]).
+    Near(&'a [u32]),
+    /// The bearing bins of one revolution at this pose (see [`ScanBins`]).
+    Bins(&'a ScanBins),
+    /// Every obstacle, no pruning: the reference the others are tested against.
+    #[cfg(test)]
+    Brute,
+}
+
+/// The first hit of a beam with map-frame direction `d` (unit vector).
+fn trace_dir(
     world: &World,
     pose: &LidarPose,
-    frame: &BeamFrame,
-    angle_ccw_rad: f64,
+    d: [f64; 3],
     max_range_m: f64,
     ground_hits: bool,
-    near: Option<&[u32]>,
+    candidates: Candidates<'_>,
 ) -> Option<BeamHit> {
-    let d = frame.direction(angle_ccw_rad);
     let h = d[0].hypot(d[1]);
     let ground = if ground_hits && d[2] < 0.0 {
         let s = pose.z.max(0.0) / -d[2];
@@ -301,10 +319,15 @@ fn trace_in_frame(
             None
         }
     };
-    // `near` holds every obstacle within max range of the sensor (see NearCache).
-    let hit = match near {
-        Some(items) => world.ray_cast_among(items, [pose.x, pose.y], dir, t_max, accept),
-        None => world.ray_cast_with([pose.x, pose.y], dir, t_max, accept),
+    let origin = [pose.x, pose.y];
+    let hit = match candidates {
+        Candidates::Grid => world.ray_cast_with(origin, dir, t_max, accept),
+        Candidates::Near(items) => world.ray_cast_among(items, origin, dir, t_max, accept),
+        Candidates::Bins(bins) => {
+            world.ray_cast_sorted(bins.for_direction(dir), origin, dir, t_max, accept)
+        }
+        #[cfg(test)]
+        Candidates::Brute => world.ray_cast_brute(origin, dir, t_max, accept),
     };
     match hit {
         Some((t, index)) => {
@@ -326,6 +349,114 @@ fn trace_in_frame(
     }
 }
 
+/// A monotone stand-in for the bearing of `v` (not necessarily unit), in `[0, 4)` over
+/// `[0, 2π)`: one division instead of an `atan2`. Opposite vectors differ by exactly 2.
+#[inline]
+fn pseudo_angle(v: [f64; 2]) -> f64 {
+    let [x, y] = v;
+    if y >= 0.0 {
+        if x >= 0.0 {
+            y / (x + y)
+        } else {
+            1.0 - x / (y - x)
+        }
+    } else if x < 0.0 {
+        2.0 - y / (-x - y)
+    } else {
+        3.0 + x / (x - y)
+    }
+}
+
+/// Bearing bins of one revolution (over [`pseudo_angle`]).
+const SCAN_BINS: usize = 256;
+/// Widening of each obstacle's bearing interval, pseudo-angle units (~1e-7 rad): rounding in
+/// the interval and in a beam's direction cannot push a beam out of a bin it belongs in. The
+/// bounding circles' own 0.1 mm margin is much wider still.
+const BIN_WIDEN: f64 = 1e-7;
+
+/// For one sensor position, the obstacles a horizontal ray in each bearing bin may hit, each
+/// with a lower bound on its hit distance (its distance from the sensor, see
+/// [`World::view_from`]), nearest first: a beam tests only its bin, and stops once the nearest
+/// hit beats the next bound.
+#[derive(Clone, Debug, Default)]
+struct ScanBins {
+    /// `starts[k]..starts[k + 1]` indexes `entries` for bin `k`.
+    starts: Vec<u32>,
+    entries: Vec<(f64, u32)>,
+    /// Scratch: `(bound, index, first bin, last bin)` per obstacle in range.
+    spans: Vec<(f64, u32, i64, i64)>,
+}
+
+impl ScanBins {
+    /// Rebuilds the bins for a sensor at `p` from `items` (every obstacle within `max_range_m`
+    /// of `p`, and maybe more); obstacles whose bound lies beyond `max_range_m` are left out
+    /// (a beam's horizontal reach is at most its 3D range).
+    fn rebuild(&mut self, world: &World, p: [f64; 2], items: &[u32], max_range_m: f64) {
+        let scale = SCAN_BINS as f64 / 4.0;
+        self.spans.clear();
+        for &i in items {
+            let Some(view) = world.view_from(i as usize, p) else {
+                continue;
+            };
+            let bound = view.bound;
+            // NaN geometry is left out too.
+            if bound.is_nan() || bound > max_range_m {
+                continue;
+            }
+            let (k0, k1) = match view.span {
+                // At or inside the footprint: every bearing.
+                None => (0, SCAN_BINS as i64 - 1),
+                Some((lo, hi)) => {
+                    let lo = pseudo_angle(lo) - BIN_WIDEN;
+                    let mut hi = pseudo_angle(hi) + BIN_WIDEN;
+                    if hi < lo {
+                        // The interval wraps through bearing 0.
+                        hi += 4.0;
+                    }
+                    let k0 = (lo * scale).floor() as i64;
+                    let k1 = ((hi * scale).floor() as i64).min(k0 + SCAN_BINS as i64 - 1);
+                    (k0, k1)
+                }
+            };
+            self.spans.push((bound, i, k0, k1));
+        }
+        // Nearest bound first; filling the bins in this order keeps every bin sorted.
+        self.spans
+            .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let bin = |k: i64| k.rem_euclid(SCAN_BINS as i64) as usize;
+        self.starts.clear();
+        self.starts.resize(SCAN_BINS + 1, 0);
+        for &(_, _, k0, k1) in &self.spans {
+            for k in k0..=k1 {
+                self.starts[bin(k) + 1] += 1;
+            }
+        }
+        for k in 0..SCAN_BINS {
+            self.starts[k + 1] += self.starts[k];
+        }
+        let total = self.starts[SCAN_BINS] as usize;
+        self.entries.clear();
+        self.entries.resize(total, (0.0, 0));
+        // `next[k]` = where bin k's next entry goes; reuse `starts` shifted by one bin.
+        let mut next: [u32; SCAN_BINS] = [0; SCAN_BINS];
+        next.copy_from_slice(&self.starts[..SCAN_BINS]);
+        for &(bound, i, k0, k1) in &self.spans {
+            for k in k0..=k1 {
+                let b = bin(k);
+                self.entries[next[b] as usize] = (bound, i);
+                next[b] += 1;
+            }
+        }
+    }
+
+    /// The candidates of the bin holding horizontal direction `dir`, nearest bound first.
+    #[inline]
+    fn for_direction(&self, dir: [f64; 2]) -> &[(f64, u32)] {
+        let k = ((pseudo_angle(dir) * (SCAN_BINS as f64 / 4.0)) as usize).min(SCAN_BINS - 1);
+        &self.entries[self.starts[k] as usize..self.starts[k + 1] as usize]
+    }
+}
+
 /// A simulated lidar: noise parameters and its own random stream.
 #[derive(Clone, Debug)]
 pub struct LidarModel {
@@ -335,6 +466,10 @@ pub struct LidarModel {
     frame: Option<((f64, f64, f64), BeamFrame)>,
     /// Obstacles near where the sensor was: reused while it stays within [`NEAR_SLACK_M`].
     near: Option<NearCache>,
+    /// Bearing bins of the last [`LidarModel::measure_revolution`].
+    bins: ScanBins,
+    /// `(angle, sin, cos)` of the last revolution's bearings: they rarely change.
+    trig: Vec<(f64, f64, f64)>,
 }
 
 /// How far the sensor may move before [`LidarModel`] recollects the nearby obstacles, metres.
@@ -348,6 +483,17 @@ struct NearCache {
     items: Vec<u32>,
 }
 
+/// The uniforms one measurement draws, always all of them, in this order.
+#[derive(Copy, Clone, Debug)]
+struct Draws {
+    spurious: f64,
+    spurious_range: f64,
+    drop: f64,
+    graze: f64,
+    u1: f64,
+    u2: f64,
+}
+
 impl LidarModel {
     /// A lidar with these noise parameters and a seeded random stream.
     pub fn new(noise: LidarNoise, seed: u64) -> LidarModel {
@@ -356,6 +502,8 @@ impl LidarModel {
             rng: ChaCha8Rng::seed_from_u64(seed),
             frame: None,
             near: None,
+            bins: ScanBins::default(),
+            trig: Vec::new(),
         }
     }
 
@@ -364,42 +512,61 @@ impl LidarModel {
         &self.noise
     }
 
-    /// One measurement at bearing `angle_ccw_rad` (sensor frame, CCW from forward): the range in
-    /// metres (0 = no return) and the quality (0-63, see the module docs).
-    pub fn measure(&mut self, world: &World, pose: &LidarPose, angle_ccw_rad: f64) -> (f32, u8) {
-        let n = &self.noise;
-        // A fixed number of draws per call keeps the stream aligned whatever the geometry.
-        // Six 32-bit uniforms in [0, 1) from three 64-bit draws: plenty for noise.
+    /// A fixed number of draws per call keeps the stream aligned whatever the geometry.
+    /// Six 32-bit uniforms in [0, 1) from three 64-bit draws: plenty for noise.
+    #[inline]
+    fn draw(&mut self) -> Draws {
         let split = |v: u64| {
             const SCALE: f64 = 1.0 / 4_294_967_296.0;
             ((v >> 32) as f64 * SCALE, (v & 0xffff_ffff) as f64 * SCALE)
         };
-        let (u_spurious, u_spurious_range) = split(self.rng.next_u64());
-        let (u_drop, u_graze) = split(self.rng.next_u64());
+        let (spurious, spurious_range) = split(self.rng.next_u64());
+        let (drop, graze) = split(self.rng.next_u64());
         let (u1, u2) = split(self.rng.next_u64());
-        if u_spurious < n.spurious_prob {
-            let r = n.spurious_min_m + (n.spurious_max_m - n.spurious_min_m) * u_spurious_range;
-            return (r as f32, QUALITY_VALID);
+        Draws {
+            spurious,
+            spurious_range,
+            drop,
+            graze,
+            u1,
+            u2,
         }
+    }
+
+    /// The spurious short reading these draws make, if they make one.
+    #[inline]
+    fn spurious(&self, u: &Draws) -> Option<(f32, u8)> {
+        let n = &self.noise;
+        (u.spurious < n.spurious_prob).then(|| {
+            let r = n.spurious_min_m + (n.spurious_max_m - n.spurious_min_m) * u.spurious_range;
+            (r as f32, QUALITY_VALID)
+        })
+    }
+
+    /// The rotation for `pose`'s attitude, cached.
+    fn frame_for(&mut self, pose: &LidarPose) -> BeamFrame {
         let attitude = (pose.roll, pose.pitch, pose.yaw);
-        let frame = match self.frame {
+        match self.frame {
             Some((a, f)) if a == attitude => f,
             _ => {
                 let f = BeamFrame::new(pose);
                 self.frame = Some((attitude, f));
                 f
             }
-        };
-        let p = [pose.x, pose.y];
+        }
+    }
+
+    /// Makes the near-obstacle cache cover the sensor at `p` in `world`.
+    fn refresh_near(&mut self, world: &World, p: [f64; 2]) {
+        let reach = self.noise.max_range_m + NEAR_SLACK_M;
         let fresh = self.near.as_ref().is_some_and(|c| {
             c.world_id == world.id()
-                && c.reach >= n.max_range_m + NEAR_SLACK_M
+                && c.reach >= reach
                 && (c.centre[0] - p[0]).hypot(c.centre[1] - p[1]) <= NEAR_SLACK_M
         });
         if !fresh {
             let mut items = self.near.take().map(|c| c.items).unwrap_or_default();
             items.clear();
-            let reach = n.max_range_m + NEAR_SLACK_M;
             world.obstacles_near(p, reach, &mut items);
             self.near = Some(NearCache {
                 world_id: world.id(),
@@ -408,20 +575,87 @@ impl LidarModel {
                 items,
             });
         }
-        let near = self.near.as_ref().map(|c| c.items.as_slice());
-        let hit = trace_in_frame(
+    }
+
+    /// One measurement at bearing `angle_ccw_rad` (sensor frame, CCW from forward): the range in
+    /// metres (0 = no return) and the quality (0-63, see the module docs).
+    pub fn measure(&mut self, world: &World, pose: &LidarPose, angle_ccw_rad: f64) -> (f32, u8) {
+        let u = self.draw();
+        if let Some(reading) = self.spurious(&u) {
+            return reading;
+        }
+        let frame = self.frame_for(pose);
+        self.refresh_near(world, [pose.x, pose.y]);
+        let near = self.near.as_ref().map_or(&[][..], |c| c.items.as_slice());
+        let hit = trace_dir(
             world,
             pose,
-            &frame,
-            angle_ccw_rad,
-            n.max_range_m,
-            n.ground_hits,
-            near,
+            frame.direction(angle_ccw_rad),
+            self.noise.max_range_m,
+            self.noise.ground_hits,
+            Candidates::Near(near),
         );
+        self.apply_noise(hit, &u)
+    }
+
+    /// A whole revolution at one pose: `out[k]` is what [`LidarModel::measure`] would return for
+    /// `angles[k]`, called in order (the same readings and the same random stream), but the
+    /// obstacles are sorted into bearing bins once for the pose, so each beam tests only the
+    /// few in its bin. `out` is cleared first.
+    pub fn measure_revolution(
+        &mut self,
+        world: &World,
+        pose: &LidarPose,
+        angles: &[f64],
+        out: &mut Vec<(f32, u8)>,
+    ) {
+        out.clear();
+        let frame = self.frame_for(pose);
+        let p = [pose.x, pose.y];
+        self.refresh_near(world, p);
+        let near = self.near.as_ref().map_or(&[][..], |c| c.items.as_slice());
+        self.bins.rebuild(world, p, near, self.noise.max_range_m);
+        // Same bits as sin_cos per beam; bitwise so that a NaN angle cannot stick.
+        let same = self.trig.len() == angles.len()
+            && self
+                .trig
+                .iter()
+                .zip(angles)
+                .all(|(t, a)| t.0.to_bits() == a.to_bits());
+        if !same {
+            self.trig.clear();
+            self.trig.extend(angles.iter().map(|&a| {
+                let (s, c) = a.sin_cos();
+                (a, s, c)
+            }));
+        }
+        for k in 0..angles.len() {
+            let u = self.draw();
+            if let Some(reading) = self.spurious(&u) {
+                out.push(reading);
+                continue;
+            }
+            let (_, sa, ca) = self.trig[k];
+            let hit = trace_dir(
+                world,
+                pose,
+                frame.direction_sc(sa, ca),
+                self.noise.max_range_m,
+                self.noise.ground_hits,
+                Candidates::Bins(&self.bins),
+            );
+            out.push(self.apply_noise(hit, &u));
+        }
+    }
+
+    /// Dropouts, grazing loss, range noise and range limits applied to a noiseless hit.
+    #[inline]
+    fn apply_noise(&self, hit: Option<BeamHit>, u: &Draws) -> (f32, u8) {
+        let n = &self.noise;
         let Some(hit) = hit else {
             return (0.0, 0);
         };
-        if u_drop < n.dropout_prob {
+        if u.drop < n.dropout_prob {
             return (0.0, 0);
         }
         let cos_inc = hit.cos_incidence();
@@ -429,14 +663,14 @@ impl LidarModel {
         if n.grazing_start_deg < 90.0 && cos_inc < n.grazing_start_deg.to_radians().cos() {
             let inc_deg = cos_inc.acos().to_degrees();
             let p = (inc_deg - n.grazing_start_deg) / (90.0 - n.grazing_start_deg);
-            if u_graze < p {
+            if u.graze < p {
                 return (0.0, 0);
             }
         }
         let r = hit.range_m();
         let sigma = (n.range_sigma_rel * r).max(n.range_sigma_min_m);
         // Box-Muller; 1 - u1 lies in (0, 1], so the logarithm is finite.
-        let gauss = (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        let gauss = (-2.0 * (1.0 - u.u1).ln()).sqrt() * (std::f64::consts::TAU * u.u2).cos();
         let noisy = r + sigma * gauss;
         if noisy < n.min_range_m || noisy > n.max_range_m {
             return (0.0, 0);
@@ -622,6 +856,168 @@ mod tests {
             returns > 400,
             "only {returns} returns: the test sees too little"
         );
+    }
+
+    /// Random obstacles of every shape, low and tall (beams pass over, land on roofs).
+    fn random_world(rng: &mut ChaCha8Rng, count: usize) -> World {
+        use rand::Rng;
+        let mut obstacles = Vec::new();
+        for k in 0..count {
+            let c = [rng.random_range(-18.0..18.0), rng.random_range(-18.0..18.0)];
+            let shape = match k % 4 {
+                0 => Shape::Pole {
+                    center: c,
+                    radius: rng.random_range(0.01..1.0),
+                },
+                1 => Shape::Box {
+                    center: c,
+                    half_extents: [rng.random_range(0.1..3.0), rng.random_range(0.1..3.0)],
+                    yaw: rng.random_range(-3.0..3.0),
+                },
+                2 => Shape::Wall {
+                    a: c,
+                    b: [
+                        c[0] + rng.random_range(-8.0..8.0),
+                        c[1] + rng.random_range(-8.0..8.0),
+                    ],
+                    thickness: rng.random_range(0.02..0.3),
+                },
+                _ => Shape::Bar {
+                    a: c,
+                    b: [
+                        c[0] + rng.random_range(-4.0..4.0),
+                        c[1] + rng.random_range(-4.0..4.0),
+                    ],
+                    radius: rng.random_range(0.005..0.05),
+                },
+            };
+            let top = if rng.random_bool(0.5) {
+                rng.random_range(0.3..4.0)
+            } else {
+                crate::sim::world::DEFAULT_TOP_M
+            };
+            obstacles.push(Obstacle {
+                name: format!("o{k}"),
+                kind: ObstacleKind::Other,
+                shape,
+                top,
+                surveyed: true,
+            });
+        }
+        World::new([-20.0, -20.0], [20.0, 20.0], obstacles)
+    }
+
+    #[test]
+    fn revolution_bins_match_the_brute_force_cast() {
+        use rand::Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let (mut obstacle_hits, mut ground_hits, mut roof_hits, mut beams) = (0, 0, 0, 0);
+        let mut bins = ScanBins::default();
+        for case in 0..60 {
+            let w = random_world(&mut rng, 10 + case);
+            let all: Vec<u32> = (0..w.obstacles().len() as u32).collect();
+            for _ in 0..20 {
+                let pose = LidarPose {
+                    x: rng.random_range(-22.0..22.0),
+                    y: rng.random_range(-22.0..22.0),
+                    z: rng.random_range(0.2..4.0),
+                    roll: rng.random_range(-0.3..0.3),
+                    pitch: rng.random_range(-0.3..0.3),
+                    yaw: rng.random_range(-PI..PI),
+                };
+                // Short and long ranges: the bound-based pruning and the early exit both act.
+                let max_range = if rng.random_bool(0.5) { 4.0 } else { 12.0 };
+                let ground = rng.random_bool(0.8);
+                bins.rebuild(&w, [pose.x, pose.y], &all, max_range);
+                let frame = BeamFrame::new(&pose);
+                // Evenly spaced beams (bearing 0 included) and random ones.
+                let n = 360;
+                let angles = (0..n)
+                    .map(|k| k as f64 * std::f64::consts::TAU / n as f64)
+                    .chain((0..40).map(|_| rng.random_range(0.0..std::f64::consts::TAU)));
+                for a in angles {
+                    let d = frame.direction(a);
+                    let fast = trace_dir(&w, &pose, d, max_range, ground, Candidates::Bins(&bins));
+                    let brute = trace_dir(&w, &pose, d, max_range, ground, Candidates::Brute);
+                    beams += 1;
+                    match (fast, brute) {
+                        (None, None) => {}
+                        (
+                            Some(BeamHit::Obstacle {
+                                range_m: r1,
+                                index: i1,
+                                cos_incidence: c1,
+                            }),
+                            Some(BeamHit::Obstacle {
+                                range_m: r2,
+                                index: i2,
+                                cos_incidence: c2,
+                            }),
+                        ) => {
+                            assert_eq!(i1, i2, "case {case} {pose:?} at {a}");
+                            assert!((r1 - r2).abs() <= 1e-9, "{r1} vs {r2}");
+                            assert!((c1 - c2).abs() <= 1e-9, "{c1} vs {c2}");
+                            obstacle_hits += 1;
+                            // Landed on the roof: the incidence is the beam's own slope.
+                            roof_hits += (c1 == d[2].abs()) as usize;
+                        }
+                        (
+                            Some(BeamHit::Ground { range_m: r1, .. }),
+                            Some(BeamHit::Ground { range_m: r2, .. }),
+                        ) => {
+                            assert!((r1 - r2).abs() <= 1e-9, "{r1} vs {r2}");
+                            ground_hits += 1;
+                        }
+                        other => panic!("case {case} {pose:?} at {a}: {other:?}"),
+                    }
+                }
+            }
+        }
+        // The test must see every kind of answer often.
+        assert!(obstacle_hits > beams / 10, "{obstacle_hits} of {beams}");
+        assert!(ground_hits > beams / 20, "{ground_hits} of {beams}");
+        assert!(roof_hits > 100, "{roof_hits} roof hits");
+    }
+
+    #[test]
+    fn measure_revolution_equals_measure_in_order() {
+        use crate::sim::scenario::Scenario;
+        let farm = Scenario::builtin("farm").unwrap();
+        let w = farm.world(3);
+        let angles: Vec<f64> = (0..360)
+            .map(|k| k as f64 * std::f64::consts::TAU / 360.0)
+            .collect();
+        // Noisier than default so that every noise branch fires within a few revolutions.
+        let noise = LidarNoise {
+            dropout_prob: 0.05,
+            spurious_prob: 0.02,
+            ..LidarNoise::default()
+        };
+        let mut a = LidarModel::new(noise.clone(), 8);
+        let mut b = LidarModel::new(noise, 8);
+        let mut out = Vec::new();
+        let (mut valid, mut zeros) = (0, 0);
+        for step in 0..60 {
+            let t = step as f64;
+            let pose = LidarPose {
+                x: -2.0 + 1.3 * t,
+                y: 6.0 * (0.1 * t).sin(),
+                z: 2.5,
+                roll: 0.05 * (0.7 * t).sin(),
+                pitch: 0.08 * (0.3 * t).cos(),
+                yaw: 0.4 * t,
+            };
+            a.measure_revolution(&w, &pose, &angles, &mut out);
+            assert_eq!(out.len(), angles.len());
+            for (k, &ang) in angles.iter().enumerate() {
+                let one = b.measure(&w, &pose, ang);
+                assert_eq!(out[k].0.to_bits(), one.0.to_bits(), "step {step} beam {k}");
+                assert_eq!(out[k].1, one.1);
+                valid += (one.0 > 2.0) as usize;
+                zeros += (one.0 == 0.0) as usize;
+            }
+        }
+        assert!(valid > 1000 && zeros > 1000, "{valid} valid, {zeros} zeros");
     }
 
     #[test]

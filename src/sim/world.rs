@@ -131,6 +131,21 @@ pub struct Obstacle {
     pub surveyed: bool,
 }
 
+/// How an obstacle looks from a point, conservatively ([`World::view_from`]): what a fan of
+/// rays from there needs to skip it.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct ObstacleView {
+    /// A lower bound on the distance from the point to the footprint, metres (negative or 0
+    /// when the point is inside or within 0.1 mm of it): no ray from the point meets the
+    /// obstacle nearer than this.
+    pub bound: f64,
+    /// Two directions (not unit) such that every ray from the point that meets the obstacle
+    /// points between them, counter-clockwise from the first to the second, less than π
+    /// apart; `None` when rays in every direction may meet it (the point is inside or within
+    /// 0.1 mm). The footprint is grown by 0.1 mm for this, so rounding cannot lose a ray.
+    pub span: Option<([f64; 2], [f64; 2])>,
+}
+
 /// A ray hit: distance along the ray and the index into [`World::obstacles`].
 pub type Hit = (f64, usize);
 
@@ -222,6 +237,76 @@ impl World {
             {
                 best = Some((t, i));
                 best_t = t;
+            }
+        }
+        best
+    }
+
+    /// [`World::ray_cast_among`] over `candidates` sorted by a lower bound on the distance along
+    /// any ray from `origin` at which each can be hit (`(bound, index)`, bound ascending): the
+    /// walk stops at the first bound beyond the nearest hit so far. Same result as the grid
+    /// version whenever `candidates` holds every obstacle this ray can hit within `max_range`
+    /// and every bound is at most the obstacle's `t_in.max(0)` (the hit `accept` returns is
+    /// never nearer than that).
+    pub fn ray_cast_sorted(
+        &self,
+        candidates: &[(f64, u32)],
+        origin: [f64; 2],
+        dir: [f64; 2],
+        max_range: f64,
+        mut accept: impl FnMut(usize, f64, f64) -> Option<f64>,
+    ) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        let mut best_t = max_range;
+        for &(bound, i) in candidates {
+            // `>`, not `>=`: an obstacle at exactly best_t may still win the tie on index.
+            if bound > best_t {
+                break;
+            }
+            let i = i as usize;
+            let Some(&[cx, cy, r]) = self.circles.get(i) else {
+                continue;
+            };
+            let oc = [cx - origin[0], cy - origin[1]];
+            let along = dot(oc, dir);
+            if along < -r || along - r > best_t || cross(dir, oc).abs() > r {
+                continue;
+            }
+            if let Some((t_in, t_out)) = self.prims[i].ray_interval(origin, dir)
+                && t_in.max(0.0) <= best_t
+                && let Some(t) = accept(i, t_in, t_out)
+                && t <= best_t
+                && best.is_none_or(|(bt, bi)| t < bt || (t == bt && i < bi))
+            {
+                best = Some((t, i));
+                best_t = t;
+            }
+        }
+        best
+    }
+
+    /// How obstacle `i` looks from `p` (see [`ObstacleView`]); `None` for an unknown index.
+    pub fn view_from(&self, i: usize, p: [f64; 2]) -> Option<ObstacleView> {
+        self.prims.get(i).map(|prim| prim.view_from(p))
+    }
+
+    /// The reference ray cast: every obstacle tested, no grid, no reject (tests only).
+    #[cfg(test)]
+    pub(crate) fn ray_cast_brute(
+        &self,
+        origin: [f64; 2],
+        dir: [f64; 2],
+        max_range: f64,
+        mut accept: impl FnMut(usize, f64, f64) -> Option<f64>,
+    ) -> Option<Hit> {
+        let mut best: Option<Hit> = None;
+        for (i, prim) in self.prims.iter().enumerate() {
+            if let Some((t_in, t_out)) = prim.ray_interval(origin, dir)
+                && let Some(t) = accept(i, t_in, t_out)
+                && t <= max_range
+                && best.is_none_or(|(bt, bi)| t < bt || (t == bt && i < bi))
+            {
+                best = Some((t, i));
             }
         }
         best
@@ -652,6 +737,73 @@ impl Prim {
         }
     }
 
+    /// See [`World::view_from`].
+    fn view_from(&self, p: [f64; 2]) -> ObstacleView {
+        const M: f64 = BIN_MARGIN_M;
+        let inside = ObstacleView {
+            bound: self.signed_distance(p).min(0.0) - M,
+            span: None,
+        };
+        match *self {
+            Prim::Obb { c, ax, h } => {
+                let d = self.signed_distance(p);
+                // Beyond 2M the point is outside the grown box too (its corners are square).
+                if d <= 2.0 * M {
+                    return inside;
+                }
+                // The four corners of the box grown by M; a convex polygon seen from outside
+                // spans the directions of its vertices.
+                let (hx, hy) = (h[0] + M, h[1] + M);
+                let corner = |sx: f64, sy: f64| {
+                    let (lx, ly) = (sx * hx, sy * hy);
+                    [
+                        c[0] + lx * ax[0] - ly * ax[1] - p[0],
+                        c[1] + lx * ax[1] + ly * ax[0] - p[1],
+                    ]
+                };
+                let vs = [
+                    corner(1.0, 1.0),
+                    corner(-1.0, 1.0),
+                    corner(-1.0, -1.0),
+                    corner(1.0, -1.0),
+                ];
+                ObstacleView {
+                    bound: d - M,
+                    span: Some(extreme_directions(&vs)),
+                }
+            }
+            Prim::Circle { c, r } => {
+                let d = self.signed_distance(p);
+                if d <= M {
+                    return inside;
+                }
+                ObstacleView {
+                    bound: d - M,
+                    span: disc_tangents(sub(c, p), r + M),
+                }
+                .or_inside(inside)
+            }
+            Prim::Capsule { a, u, len, r } => {
+                let d = self.signed_distance(p);
+                if d <= M {
+                    return inside;
+                }
+                let b = [a[0] + u[0] * len, a[1] + u[1] * len];
+                // A capsule is the hull of its two end discs: its span is theirs together.
+                match (
+                    disc_tangents(sub(a, p), r + M),
+                    disc_tangents(sub(b, p), r + M),
+                ) {
+                    (Some((l1, h1)), Some((l2, h2))) => ObstacleView {
+                        bound: d - M,
+                        span: Some(extreme_directions(&[l1, h1, l2, h2])),
+                    },
+                    _ => inside,
+                }
+            }
+        }
+    }
+
     /// The interval of ray parameters inside the footprint, if the ray (t >= 0) enters it.
     fn ray_interval(&self, o: [f64; 2], d: [f64; 2]) -> Option<(f64, f64)> {
         let iv = match *self {
@@ -713,6 +865,44 @@ impl Prim {
             }
         }
     }
+}
+
+impl ObstacleView {
+    /// `inside` instead when no span could be found (the point is within the disc).
+    fn or_inside(self, inside: ObstacleView) -> ObstacleView {
+        if self.span.is_some() { self } else { inside }
+    }
+}
+
+/// The two tangent directions from the origin to the disc at `oc` of radius `r` (clockwise
+/// one first), or `None` when the origin is inside it.
+fn disc_tangents(oc: [f64; 2], r: f64) -> Option<([f64; 2], [f64; 2])> {
+    let dist = norm(oc);
+    if dist <= r || dist.is_nan() {
+        return None;
+    }
+    let (s, c) = (r / dist, (1.0 - (r / dist) * (r / dist)).max(0.0).sqrt());
+    let u = [oc[0] / dist, oc[1] / dist];
+    // u rotated clockwise and counter-clockwise by asin(r / dist).
+    Some((
+        [u[0] * c + u[1] * s, u[1] * c - u[0] * s],
+        [u[0] * c - u[1] * s, u[1] * c + u[0] * s],
+    ))
+}
+
+/// The most clockwise and the most counter-clockwise of directions that all lie within less
+/// than π of each other (then the sign of a cross product orders any two).
+fn extreme_directions(vs: &[[f64; 2]]) -> ([f64; 2], [f64; 2]) {
+    let (mut lo, mut hi) = (vs[0], vs[0]);
+    for &v in &vs[1..] {
+        if cross(v, lo) > 0.0 {
+            lo = v;
+        }
+        if cross(hi, v) > 0.0 {
+            hi = v;
+        }
+    }
+    (lo, hi)
 }
 
 fn aabb_distance(bb: &[f64; 4], p: [f64; 2]) -> f64 {
@@ -1124,6 +1314,55 @@ mod tests {
             // Collision agrees with clearance.
             assert_eq!(w.collision(o, 0.3).is_some(), c <= 0.3, "at {o:?}");
         }
+    }
+
+    #[test]
+    fn views_hold_every_ray_that_hits() {
+        // GIVEN random shapes and points, some inside or touching them
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let (mut hits, mut spans) = (0, 0);
+        for _ in 0..3000 {
+            let c = [rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0)];
+            let shape = match rng.random_range(0..3) {
+                0 => Shape::Pole {
+                    center: c,
+                    radius: rng.random_range(0.01..2.0),
+                },
+                1 => Shape::Box {
+                    center: c,
+                    half_extents: [rng.random_range(0.05..4.0), rng.random_range(0.05..4.0)],
+                    yaw: rng.random_range(-3.0..3.0),
+                },
+                _ => Shape::Bar {
+                    a: c,
+                    b: [
+                        c[0] + rng.random_range(-6.0..6.0),
+                        c[1] + rng.random_range(-6.0..6.0),
+                    ],
+                    radius: rng.random_range(0.005..0.5),
+                },
+            };
+            let w = world(vec![shape]);
+            let p = [rng.random_range(-9.0..9.0), rng.random_range(-9.0..9.0)];
+            let view = w.view_from(0, p).unwrap();
+            assert!(view.bound <= w.prims[0].signed_distance(p).max(0.0));
+            spans += view.span.is_some() as usize;
+            // WHEN rays fan out from the point, THEN every hit lies within the view
+            for k in 0..720 {
+                let a = k as f64 * std::f64::consts::TAU / 720.0;
+                let d = [a.cos(), a.sin()];
+                let Some((t_in, _)) = w.prims[0].ray_interval(p, d) else {
+                    continue;
+                };
+                hits += 1;
+                assert!(t_in.max(0.0) >= view.bound, "{t_in} < {}", view.bound);
+                if let Some((lo, hi)) = view.span {
+                    assert!(cross(lo, hi) > 0.0, "span not under π");
+                    assert!(cross(lo, d) >= 0.0 && cross(d, hi) >= 0.0, "{p:?} {a}");
+                }
+            }
+        }
+        assert!(hits > 50_000 && spans > 2000, "{hits} hits, {spans} spans");
     }
 
     #[test]
