@@ -172,7 +172,8 @@ enum BenchCmd {
         json: bool,
     },
     /// Steps per second of the lockstep RL environment (`relax::rl::env`), one core, against
-    /// the 100k steps/s target (issue 5): a table per beam count.
+    /// the 100k steps/s target (issue 5): a table per beam count, per CPU-second of the
+    /// benchmark thread (and wall-clock, for comparison on a busy machine).
     Env {
         /// Beams per revolution, comma-separated (8 shows the cost of everything but the lidar).
         #[arg(long, default_value = "360,36,8")]
@@ -647,6 +648,14 @@ fn percentile(sorted: &[u64], q: f64) -> f64 {
 /// The issue-5 target for the RL environment, steps per second on one core.
 const ENV_TARGET_STEPS_PER_S: f64 = 100_000.0;
 
+/// This thread's CPU time so far, seconds (Linux `schedstat`), if the kernel tells: on a
+/// shared machine steps per CPU-second is the per-core figure, wall-clock time is not.
+fn thread_cpu_s() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: u64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns as f64 * 1e-9)
+}
+
 fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -> Result<ExitCode> {
     use relax::rl::env::{Env, EnvConfig, WorldPool, drive};
     if steps == 0 || runs == 0 {
@@ -654,10 +663,10 @@ fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -
     }
     let mut rows = Vec::new();
     println!(
-        "| beams | steps/run | runs | best steps/s | median steps/s | us/step (best) | vs {:.0}k target |",
+        "| beams | steps/run | runs | best steps/CPU-s | median steps/CPU-s | median steps/s (wall) | us/step (best) | vs {:.0}k target |",
         ENV_TARGET_STEPS_PER_S / 1e3
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     for b in beams.split(',').map(str::trim).filter(|b| !b.is_empty()) {
         let beams: usize = b.parse().with_context(|| format!("--beams: `{b}`"))?;
         let cfg = EnvConfig {
@@ -669,27 +678,40 @@ fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -
         let mut env = Env::new(&cfg, pool)?;
         // Warm-up: caches, allocations, CPU frequency.
         drive(&mut env, steps.min(5_000), 1_000_000)?;
-        let mut rates = Vec::with_capacity(runs);
+        let (mut rates, mut walls) = (Vec::with_capacity(runs), Vec::with_capacity(runs));
         for run in 0..runs {
-            let t0 = std::time::Instant::now();
+            let (t0, c0) = (std::time::Instant::now(), thread_cpu_s());
             drive(&mut env, steps, run as u64 * 100_000)?;
-            rates.push(steps as f64 / t0.elapsed().as_secs_f64());
+            let wall = t0.elapsed().as_secs_f64();
+            let cpu = match (c0, thread_cpu_s()) {
+                (Some(a), Some(b)) if b > a => b - a,
+                _ => wall,
+            };
+            rates.push(steps as f64 / cpu);
+            walls.push(steps as f64 / wall);
         }
         rates.sort_by(f64::total_cmp);
+        walls.sort_by(f64::total_cmp);
         let best = rates[rates.len() - 1];
         let median = rates[rates.len() / 2];
+        let wall_median = walls[walls.len() / 2];
         let verdict = if best >= ENV_TARGET_STEPS_PER_S {
             "met".to_string()
         } else {
-            format!("missed: {:.1}x too slow", ENV_TARGET_STEPS_PER_S / best)
+            format!(
+                "missed by {:.0}% ({:.2}x short)",
+                100.0 * (1.0 - best / ENV_TARGET_STEPS_PER_S),
+                ENV_TARGET_STEPS_PER_S / best
+            )
         };
         println!(
-            "| {beams} | {steps} | {runs} | {best:.0} | {median:.0} | {:.2} | {verdict} |",
+            "| {beams} | {steps} | {runs} | {best:.0} | {median:.0} | {wall_median:.0} | {:.2} | {verdict} |",
             1e6 / best
         );
         rows.push(serde_json::json!({
-            "beams": beams, "steps": steps, "runs": runs, "best_steps_per_s": best,
-            "median_steps_per_s": median, "target_steps_per_s": ENV_TARGET_STEPS_PER_S,
+            "beams": beams, "steps": steps, "runs": runs, "best_steps_per_cpu_s": best,
+            "median_steps_per_cpu_s": median, "median_steps_per_wall_s": wall_median,
+            "target_steps_per_s": ENV_TARGET_STEPS_PER_S,
             "met": best >= ENV_TARGET_STEPS_PER_S,
         }));
     }

@@ -45,7 +45,8 @@ pub fn sector_centre_rad(i: usize) -> f64 {
 /// otherwise become that sector's distance. `below_m = 0` disables it.
 pub fn drop_speckle(samples: &mut Vec<LevelSample>, below_m: f32, tol_m: f32) {
     let n = samples.len();
-    if below_m <= 0.0 || n < 2 {
+    // Most scans have nothing that near: skip the pass and its allocation.
+    if below_m <= 0.0 || n < 2 || !samples.iter().any(|s| s.range_m < below_m) {
         return;
     }
     // Neighbours must be adjacent in bearing too: dropouts are not in `samples`, so the next

@@ -255,7 +255,7 @@ pub fn trace_beam(
     trace_dir(
         world,
         pose,
-        frame.direction(angle_ccw_rad),
+        with_h(frame.direction(angle_ccw_rad)),
         max_range_m,
         ground_hits,
         Candidates::Grid,
@@ -276,16 +276,16 @@ enum Candidates<'a> {
     Brute,
 }
 
-/// The first hit of a beam with map-frame direction `d` (unit vector).
+/// The first hit of a beam with map-frame direction `d` (unit vector); `h` must be
+/// `d[0].hypot(d[1])` (passed in so that a revolution computes them all in one tight loop).
 fn trace_dir(
     world: &World,
     pose: &LidarPose,
-    d: [f64; 3],
+    (d, h): ([f64; 3], f64),
     max_range_m: f64,
     ground_hits: bool,
     candidates: Candidates<'_>,
 ) -> Option<BeamHit> {
-    let h = d[0].hypot(d[1]);
     let ground = if ground_hits && d[2] < 0.0 {
         let s = pose.z.max(0.0) / -d[2];
         (s <= max_range_m).then_some(BeamHit::Ground {
@@ -347,6 +347,12 @@ fn trace_dir(
         }
         None => ground,
     }
+}
+
+/// A direction with its horizontal length, as [`trace_dir`] takes it.
+#[inline]
+fn with_h(d: [f64; 3]) -> ([f64; 3], f64) {
+    (d, d[0].hypot(d[1]))
 }
 
 /// A monotone stand-in for the bearing of `v` (not necessarily unit), in `[0, 4)` over
@@ -470,6 +476,8 @@ pub struct LidarModel {
     bins: ScanBins,
     /// `(angle, sin, cos)` of the last revolution's bearings: they rarely change.
     trig: Vec<(f64, f64, f64)>,
+    /// Scratch of a revolution: each beam's draws, direction and horizontal length.
+    beams: Vec<(Draws, ([f64; 3], f64))>,
 }
 
 /// How far the sensor may move before [`LidarModel`] recollects the nearby obstacles, metres.
@@ -504,6 +512,7 @@ impl LidarModel {
             near: None,
             bins: ScanBins::default(),
             trig: Vec::new(),
+            beams: Vec::new(),
         }
     }
 
@@ -590,7 +599,7 @@ impl LidarModel {
         let hit = trace_dir(
             world,
             pose,
-            frame.direction(angle_ccw_rad),
+            with_h(frame.direction(angle_ccw_rad)),
             self.noise.max_range_m,
             self.noise.ground_hits,
             Candidates::Near(near),
@@ -629,17 +638,24 @@ impl LidarModel {
                 (a, s, c)
             }));
         }
+        // Two passes: the draws and beam directions first, in a loop without branches whose
+        // libm calls overlap; the draws do not depend on the geometry, so the stream is the
+        // same as beam by beam.
+        self.beams.clear();
         for k in 0..angles.len() {
             let u = self.draw();
+            let (_, sa, ca) = self.trig[k];
+            self.beams.push((u, with_h(frame.direction_sc(sa, ca))));
+        }
+        for &(u, beam) in &self.beams {
             if let Some(reading) = self.spurious(&u) {
                 out.push(reading);
                 continue;
             }
-            let (_, sa, ca) = self.trig[k];
             let hit = trace_dir(
                 world,
                 pose,
-                frame.direction_sc(sa, ca),
+                beam,
                 self.noise.max_range_m,
                 self.noise.ground_hits,
                 Candidates::Bins(&self.bins),
@@ -937,8 +953,10 @@ mod tests {
                     .chain((0..40).map(|_| rng.random_range(0.0..std::f64::consts::TAU)));
                 for a in angles {
                     let d = frame.direction(a);
-                    let fast = trace_dir(&w, &pose, d, max_range, ground, Candidates::Bins(&bins));
-                    let brute = trace_dir(&w, &pose, d, max_range, ground, Candidates::Brute);
+                    let beam = with_h(d);
+                    let fast =
+                        trace_dir(&w, &pose, beam, max_range, ground, Candidates::Bins(&bins));
+                    let brute = trace_dir(&w, &pose, beam, max_range, ground, Candidates::Brute);
                     beams += 1;
                     match (fast, brute) {
                         (None, None) => {}
