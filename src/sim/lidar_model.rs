@@ -880,33 +880,7 @@ mod tests {
         let mut obstacles = Vec::new();
         for k in 0..count {
             let c = [rng.random_range(-18.0..18.0), rng.random_range(-18.0..18.0)];
-            let shape = match k % 4 {
-                0 => Shape::Pole {
-                    center: c,
-                    radius: rng.random_range(0.01..1.0),
-                },
-                1 => Shape::Box {
-                    center: c,
-                    half_extents: [rng.random_range(0.1..3.0), rng.random_range(0.1..3.0)],
-                    yaw: rng.random_range(-3.0..3.0),
-                },
-                2 => Shape::Wall {
-                    a: c,
-                    b: [
-                        c[0] + rng.random_range(-8.0..8.0),
-                        c[1] + rng.random_range(-8.0..8.0),
-                    ],
-                    thickness: rng.random_range(0.02..0.3),
-                },
-                _ => Shape::Bar {
-                    a: c,
-                    b: [
-                        c[0] + rng.random_range(-4.0..4.0),
-                        c[1] + rng.random_range(-4.0..4.0),
-                    ],
-                    radius: rng.random_range(0.005..0.05),
-                },
-            };
+            let shape = crate::sim::world::random_shape(rng, c, k);
             let top = if rng.random_bool(0.5) {
                 rng.random_range(0.3..4.0)
             } else {

@@ -220,24 +220,7 @@ impl World {
         let mut best: Option<Hit> = None;
         let mut best_t = max_range;
         for &i in candidates {
-            let i = i as usize;
-            let Some(&[cx, cy, r]) = self.circles.get(i) else {
-                continue;
-            };
-            let oc = [cx - origin[0], cy - origin[1]];
-            let along = dot(oc, dir);
-            if along < -r || along - r > best_t || cross(dir, oc).abs() > r {
-                continue;
-            }
-            if let Some((t_in, t_out)) = self.prims[i].ray_interval(origin, dir)
-                && t_in.max(0.0) <= best_t
-                && let Some(t) = accept(i, t_in, t_out)
-                && t <= best_t
-                && best.is_none_or(|(bt, bi)| t < bt || (t == bt && i < bi))
-            {
-                best = Some((t, i));
-                best_t = t;
-            }
+            self.consider(i as usize, origin, dir, &mut best, &mut best_t, &mut accept);
         }
         best
     }
@@ -263,26 +246,40 @@ impl World {
             if bound > best_t {
                 break;
             }
-            let i = i as usize;
-            let Some(&[cx, cy, r]) = self.circles.get(i) else {
-                continue;
-            };
-            let oc = [cx - origin[0], cy - origin[1]];
-            let along = dot(oc, dir);
-            if along < -r || along - r > best_t || cross(dir, oc).abs() > r {
-                continue;
-            }
-            if let Some((t_in, t_out)) = self.prims[i].ray_interval(origin, dir)
-                && t_in.max(0.0) <= best_t
-                && let Some(t) = accept(i, t_in, t_out)
-                && t <= best_t
-                && best.is_none_or(|(bt, bi)| t < bt || (t == bt && i < bi))
-            {
-                best = Some((t, i));
-                best_t = t;
-            }
+            self.consider(i as usize, origin, dir, &mut best, &mut best_t, &mut accept);
         }
         best
+    }
+
+    /// One candidate of a ray cast: `best` and `best_t` become obstacle `i`'s hit when it is
+    /// nearer (ties: the lower index). The bounding circle rejects most candidates first.
+    #[inline]
+    fn consider(
+        &self,
+        i: usize,
+        origin: [f64; 2],
+        dir: [f64; 2],
+        best: &mut Option<Hit>,
+        best_t: &mut f64,
+        accept: &mut impl FnMut(usize, f64, f64) -> Option<f64>,
+    ) {
+        let Some(&[cx, cy, r]) = self.circles.get(i) else {
+            return;
+        };
+        let oc = [cx - origin[0], cy - origin[1]];
+        let along = dot(oc, dir);
+        if along < -r || along - r > *best_t || cross(dir, oc).abs() > r {
+            return;
+        }
+        if let Some((t_in, t_out)) = self.prims[i].ray_interval(origin, dir)
+            && t_in.max(0.0) <= *best_t
+            && let Some(t) = accept(i, t_in, t_out)
+            && t <= *best_t
+            && best.is_none_or(|(bt, bi)| t < bt || (t == bt && i < bi))
+        {
+            *best = Some((t, i));
+            *best_t = t;
+        }
     }
 
     /// How obstacle `i` looks from `p` (see [`ObstacleView`]); `None` for an unknown index.
@@ -1119,6 +1116,40 @@ impl Grid {
     }
 }
 
+/// A random shape at `c` of kind `kind % 4` (pole, box, wall, bar), for the ray-cast tests here
+/// and in the lidar model.
+#[cfg(test)]
+pub(crate) fn random_shape(rng: &mut rand_chacha::ChaCha8Rng, c: [f64; 2], kind: usize) -> Shape {
+    use rand::Rng;
+    match kind % 4 {
+        0 => Shape::Pole {
+            center: c,
+            radius: rng.random_range(0.01..1.0),
+        },
+        1 => Shape::Box {
+            center: c,
+            half_extents: [rng.random_range(0.1..3.0), rng.random_range(0.1..3.0)],
+            yaw: rng.random_range(-3.0..3.0),
+        },
+        2 => Shape::Wall {
+            a: c,
+            b: [
+                c[0] + rng.random_range(-8.0..8.0),
+                c[1] + rng.random_range(-8.0..8.0),
+            ],
+            thickness: rng.random_range(0.02..0.3),
+        },
+        _ => Shape::Bar {
+            a: c,
+            b: [
+                c[0] + rng.random_range(-4.0..4.0),
+                c[1] + rng.random_range(-4.0..4.0),
+            ],
+            radius: rng.random_range(0.005..0.05),
+        },
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1247,33 +1278,8 @@ mod tests {
         let mut shapes = Vec::new();
         for _ in 0..60 {
             let c = [rng.random_range(-18.0..18.0), rng.random_range(-18.0..18.0)];
-            shapes.push(match rng.random_range(0..4) {
-                0 => Shape::Pole {
-                    center: c,
-                    radius: rng.random_range(0.01..1.0),
-                },
-                1 => Shape::Box {
-                    center: c,
-                    half_extents: [rng.random_range(0.1..3.0), rng.random_range(0.1..3.0)],
-                    yaw: rng.random_range(-3.0..3.0),
-                },
-                2 => Shape::Wall {
-                    a: c,
-                    b: [
-                        c[0] + rng.random_range(-8.0..8.0),
-                        c[1] + rng.random_range(-8.0..8.0),
-                    ],
-                    thickness: rng.random_range(0.02..0.3),
-                },
-                _ => Shape::Bar {
-                    a: c,
-                    b: [
-                        c[0] + rng.random_range(-4.0..4.0),
-                        c[1] + rng.random_range(-4.0..4.0),
-                    ],
-                    radius: rng.random_range(0.005..0.05),
-                },
-            });
+            let kind = rng.random_range(0..4);
+            shapes.push(random_shape(&mut rng, c, kind));
         }
         let w = world(shapes);
         for _ in 0..20_000 {
