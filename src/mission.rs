@@ -225,6 +225,9 @@ pub struct Mission {
     /// The survey map plus the remembered obstacles, and how many of them each has: at the
     /// full clearance, and at the vehicle radius alone (built on first need).
     flight_grids: [Option<(CostGrid, usize)>; 2],
+    /// Which flight grid the current route was re-planned on (`Some(true)`: the tight one);
+    /// `None` while it is the survey map's route.
+    replanned_tight: Option<bool>,
 }
 
 /// Period of the executive's own tick (setpoint refresh, staleness checks).
@@ -237,6 +240,7 @@ impl Mission {
         Mission {
             replanner: Replanner::new(opts.replan.clone()),
             flight_grids: [None, None],
+            replanned_tight: None,
             planner,
             opts,
             phase: Phase::WaitAutopilot,
@@ -294,6 +298,7 @@ impl Mission {
     pub fn set_waypoints(&mut self, waypoints_m: Vec<[f64; 2]>) {
         self.opts.waypoints_m = waypoints_m;
         self.route_index = 0;
+        self.replanned_tight = None;
     }
 
     /// Status lines produced since the last call (phase changes, failsafes), for the log.
@@ -674,19 +679,48 @@ impl Mission {
         }
         let route = self.route();
         let v = link.vehicle().clone();
-        // Look ahead along the route: skip waypoints already within `lookahead_m`.
+        // Look ahead along the route: skip waypoints already within `lookahead_m`, but never
+        // past one the vehicle cannot see straight from here in the grid of the latest
+        // re-plan (a route bending round a bar it is pressed against would otherwise put the
+        // look-ahead point behind that bar).
         let here = v.position.xy();
-        while self.route_index + 1 < route.len()
-            && (route[self.route_index].xy() - here).norm() < self.opts.lookahead_m
+        let sight = self.steer_grid();
+        let mut idx = self.route_index;
+        while idx + 1 < route.len()
+            && (route[idx].xy() - here).norm() < self.opts.lookahead_m
+            && sight.is_none_or(|(planner, grid)| {
+                let next = route[idx + 1];
+                planner.line_clear(
+                    grid,
+                    [here.x, here.y],
+                    [next.x, next.y],
+                    planner.vehicle_radius_m().min(grid.radius_m()),
+                )
+            })
         {
-            self.route_index += 1;
+            idx += 1;
         }
+        self.route_index = idx;
         let goal = *route.get(self.route_index)?;
         if nav.target() != Some(goal) {
             nav.set_target(goal);
         }
         let last = self.route_index + 1 == route.len();
         let decision = nav.step(scan, &v);
+        tracing::trace!(
+            t = now.as_secs_f64(),
+            x = here.x,
+            y = here.y,
+            goal_x = goal.x,
+            goal_y = goal.y,
+            route_index = self.route_index,
+            route_len = route.len(),
+            action = decision.action.index(),
+            shield = ?decision.shield,
+            final_approach = decision.final_approach,
+            sectors = ?decision.observation.sectors,
+            "decision"
+        );
         if decision.reached && last {
             self.land(now, link, Outcome::Reached, "");
         } else {
@@ -695,6 +729,13 @@ impl Mission {
             self.replan_if_needed(now, link, nav, &v, &route);
         }
         Some(decision)
+    }
+
+    /// The planner and the flight grid the current route was re-planned on, if it was.
+    fn steer_grid(&self) -> Option<(&RoutePlanner, &CostGrid)> {
+        let planner = self.planner.as_ref()?;
+        let k = usize::from(self.replanned_tight?);
+        self.flight_grids[k].as_ref().map(|(g, _)| (planner, g))
     }
 
     /// After a cruise decision: record the scan in the obstacle memory and plan the route again
@@ -729,23 +770,45 @@ impl Mission {
         };
         let memory = self.replanner.memory();
         let rejoin = self.replanner.options().rejoin_for(why);
-        // Full clearance first; a pocket of bars may only open at the vehicle radius alone.
-        let mut result = Err(None);
+        // Full clearance first; a pocket of bars may only open at the vehicle radius alone,
+        // and a bar in a gate can turn the full-clearance route into a long detour round
+        // the farm that the gap beside the bar would save: then the tight route is tried as
+        // well and the shorter one flown.
+        let detour_m = DETOUR_FACTOR * polyline_m(here, &rest) + DETOUR_SLACK_M;
+        type Replanned = ((Vec<[f64; 2]>, crate::planning::PlannedPath), bool);
+        let mut result: Result<Replanned, Option<RouteError>> = Err(None);
         for (k, slot) in self.flight_grids.iter_mut().enumerate() {
             let tight = k == 1;
             let grid = match with_memory(planner, slot, memory, here, tight) {
                 Ok(g) => g,
                 Err(e) => {
-                    result = Err(Some(e));
+                    if result.is_err() {
+                        result = Err(Some(e));
+                    }
                     break;
                 }
             };
             match planner.replan(grid, here, &rest, rejoin) {
                 Ok(r) => {
-                    result = Ok((r, tight));
-                    break;
+                    let shorter = match &result {
+                        Ok(((best, _), _)) => polyline_m(here, &r.0) < polyline_m(here, best),
+                        Err(_) => true,
+                    };
+                    if shorter {
+                        result = Ok((r, tight));
+                    }
+                    let Ok(((best, _), _)) = &result else {
+                        unreachable!("just set")
+                    };
+                    if polyline_m(here, best) <= detour_m {
+                        break;
+                    }
                 }
-                Err(e) => result = Err(Some(e)),
+                Err(e) => {
+                    if result.is_err() {
+                        result = Err(Some(e));
+                    }
+                }
             }
         }
         let (text, severity) = match result {
@@ -759,6 +822,7 @@ impl Mission {
                 );
                 route.pop(); // the target itself is the route's last point
                 self.set_waypoints(route);
+                self.replanned_tight = Some(tight);
                 (text, Severity::Info)
             }
             Err(e) => (
@@ -772,6 +836,25 @@ impl Mission {
         link.status_text(severity, &text);
         self.notes.push((severity, text));
     }
+}
+
+/// A re-planned route longer than this times the old route still to fly (plus
+/// [`DETOUR_SLACK_M`]) is a detour: the tight grid is tried too.
+const DETOUR_FACTOR: f64 = 1.5;
+/// See [`DETOUR_FACTOR`], metres.
+const DETOUR_SLACK_M: f64 = 10.0;
+
+/// Length of the polyline from `from` through `points`, metres.
+fn polyline_m(from: [f64; 2], points: &[[f64; 2]]) -> f64 {
+    let mut prev = from;
+    points
+        .iter()
+        .map(|&p| {
+            let d = (p[0] - prev[0]).hypot(p[1] - prev[1]);
+            prev = p;
+            d
+        })
+        .sum()
 }
 
 /// The flight grid in `slot` (built on first use) with every remembered obstacle added once.

@@ -180,6 +180,27 @@ impl RoutePlanner {
         grid.add_obstacles(&centres, cell_m * std::f64::consts::FRAC_1_SQRT_2);
     }
 
+    /// The vehicle's own radius (without the planner's margin), metres.
+    pub fn vehicle_radius_m(&self) -> f64 {
+        self.cfg.inflate.vehicle_radius_m
+    }
+
+    /// Whether the straight line `a`-`b` (local frame) keeps at least `clearance_m` from every
+    /// obstacle of `grid` (a [`RoutePlanner::flight_grid`] with the seen obstacles added),
+    /// sampled every half cell. Only clearances up to the grid's inflation radius are exact
+    /// there, so `clearance_m` should not exceed [`CostGrid::radius_m`]. Points off the map
+    /// count as clear: the survey map says nothing about them.
+    pub fn line_clear(&self, grid: &CostGrid, a: [f64; 2], b: [f64; 2], clearance_m: f64) -> bool {
+        let (a, b) = (self.to_map(a), self.to_map(b));
+        let len = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+        let n = (len / (0.5 * grid.resolution())).ceil().max(1.0) as usize;
+        (0..=n).all(|k| {
+            let t = k as f64 / n as f64;
+            let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+            grid.obstacle_distance_m(p).is_none_or(|d| d >= clearance_m)
+        })
+    }
+
     /// Plans the route again in flight on `grid` (a [`RoutePlanner::flight_grid`] with the
     /// obstacles seen so far). `rest` is the route still to fly (its last point the target).
     ///
@@ -324,6 +345,24 @@ mod tests {
         // AND from inside the inflation (0.4 m from the wall, in the gate) it still plans
         let (out, _) = rp.replan(&grid, [9.6, 3.3], &[target], 0.0).unwrap();
         assert_eq!(*out.last().unwrap(), target);
+    }
+
+    #[test]
+    fn line_of_sight_sees_walls_and_seen_bars_but_not_the_inflation() {
+        let rp = field();
+        let mut grid = rp.flight_grid([3.0, 2.0], false).unwrap();
+        let r = rp.vehicle_radius_m();
+        // Through the gate and along the field: clear; through the wall: not.
+        assert!(rp.line_clear(&grid, [8.0, 2.0], [12.0, 2.0], r));
+        assert!(!rp.line_clear(&grid, [8.0, 6.0], [12.0, 6.0], r));
+        // 0.45 m from a seen bar: inside the inflation, but farther than the vehicle radius.
+        let bar: Vec<[f64; 2]> = (5..35).map(|k| [6.05, f64::from(k) * 0.1 + 0.05]).collect();
+        rp.add_obstacles(&mut grid, &bar, 0.1);
+        assert!(!grid.is_free([5.55, 2.0]));
+        assert!(rp.line_clear(&grid, [5.55, 0.0], [5.55, 4.0], r));
+        // Across the bar, or grazing it: not clear.
+        assert!(!rp.line_clear(&grid, [4.0, 2.0], [8.0, 2.0], r));
+        assert!(!rp.line_clear(&grid, [5.85, 0.0], [5.85, 4.0], r));
     }
 
     #[test]

@@ -938,6 +938,15 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // The in-process cores (lockstep sims, eval, train) log through tracing too; quiet unless
+    // asked for (`RUST_LOG=relax::mission=trace` shows every navigator decision).
+    if let Ok(filter) = tracing_subscriber::EnvFilter::try_from_default_env() {
+        tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+            .init();
+    }
     let r = match cli.cmd {
         Cmd::Sim(a) => sim(a),
         Cmd::Eval(a) => eval::eval(a),

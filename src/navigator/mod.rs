@@ -117,8 +117,10 @@ pub struct NavigatorOptions {
     /// The shield also sweeps a disc of this radius along each move through the levelled
     /// returns (not only the move's own 45° sector): a move is excluded when the disc would
     /// touch a return within `shield_m`. Metres, `>= 0`; 0 judges by the sector alone.
-    /// Default 0.4: the airframe radius (0.25 m) plus 0.15 m, so a bar just outside the move's
-    /// sector, or a fence the drone flies along, still counts.
+    /// Default 0.5: the airframe radius (0.25 m) plus 0.25 m, so a bar just outside the move's
+    /// sector, or a fence the drone flies along, still counts, with room for the vehicle's
+    /// momentum past a bar end (farm seeds 0-99 with D3QN: 3 collisions at 0.4 m, none at
+    /// 0.5 m, which also had none over seeds 100-299).
     pub shield_corridor_m: f64,
     /// Deskew bearings by the yaw rate over the revolution. Default `true`.
     pub deskew: bool,
@@ -147,7 +149,7 @@ impl Default for NavigatorOptions {
             speckle_below_m: 1.5,
             speckle_tolerance_m: 0.2,
             shield_m: 1.0,
-            shield_corridor_m: 0.4,
+            shield_corridor_m: 0.5,
             deskew: true,
             ground_reject: level.ground_reject,
             ground_min_depression_deg: level.ground_min_depression_deg,

@@ -203,10 +203,10 @@ impl CostGrid {
         let reach = block + FLIGHT_CLEARANCE_CELLS + 1.0;
         let (w, h) = (self.width as i64, self.height as i64);
         for &p in centres {
-            if self.obstacle_distance_m(p).is_some_and(|d| d <= 2.0 * res) {
+            let cf = self.to_cellf(p);
+            if self.near_map_obstacle(floor_i64(cf[0]), floor_i64(cf[1]), 2) {
                 continue;
             }
-            let cf = self.to_cellf(p);
             let (c0, c1) = (
                 floor_i64(cf[0] - reach).max(0),
                 floor_i64(cf[0] + reach).min(w - 1),
@@ -219,23 +219,34 @@ impl CostGrid {
                 let dy = row as f64 + 0.5 - cf[1];
                 for col in c0..=c1 {
                     let i = row as usize * self.width + col as usize;
-                    if self.clearance[i] == 0 {
-                        continue;
-                    }
                     let dx = col as f64 + 0.5 - cf[0];
                     let d = (dx * dx + dy * dy).sqrt();
                     if d <= block {
-                        self.clearance[i] = 0;
-                        self.why[i] = Blocked::Inflation;
+                        // Also where an earlier disc already blocked the cell: the obstacle
+                        // distance is the nearest disc's.
                         let om = (d * res - disc_m).max(0.0) as f32;
                         self.obstacle_m[i] = self.obstacle_m[i].min(om);
-                    } else if d - block < FLIGHT_CLEARANCE_CELLS {
+                        if self.clearance[i] != 0 {
+                            self.clearance[i] = 0;
+                            self.why[i] = Blocked::Inflation;
+                        }
+                    } else if self.clearance[i] != 0 && d - block < FLIGHT_CLEARANCE_CELLS {
                         // Every newly blocked centre is within `block` of the disc's centre.
                         self.clearance[i] = self.clearance[i].min(clearance_code(d - block));
                     }
                 }
             }
         }
+    }
+
+    /// Whether the survey map has an occupied cell within `cells` (Chebyshev) of (col, row).
+    /// The map's classes, not the distance field, which seen obstacles lower too.
+    fn near_map_obstacle(&self, col: i64, row: i64, cells: i64) -> bool {
+        let (w, h) = (self.width as i64, self.height as i64);
+        ((row - cells).max(0)..=(row + cells).min(h - 1)).any(|r| {
+            ((col - cells).max(0)..=(col + cells).min(w - 1))
+                .any(|c| self.classes[(r * w + c) as usize] == CellClass::Occupied)
+        })
     }
 
     /// The free cell centre nearest to `p` within `within_m` (world m), `p` itself when it is
