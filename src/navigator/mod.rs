@@ -122,6 +122,12 @@ pub struct NavigatorOptions {
     /// momentum past a bar end (farm seeds 0-99 with D3QN: 3 collisions at 0.4 m, none at
     /// 0.5 m, which also had none over seeds 100-299).
     pub shield_corridor_m: f64,
+    /// The swept disc starts where the vehicle's current horizontal velocity carries it in
+    /// this time, not where it is: a setpoint cannot stop a drone sliding past a bar end at
+    /// once (PX4's position loop takes about a second to turn 0.8 m/s round), so a move is
+    /// judged from where the vehicle will be. The final approach is judged the same way.
+    /// Seconds, `[0, 3]`; 0 sweeps from the current position. Default 0.5.
+    pub shield_lead_s: f64,
     /// Deskew bearings by the yaw rate over the revolution. Default `true`.
     pub deskew: bool,
     /// Drop returns that are the ground seen by a tilted scan plane. Default `true`.
@@ -150,6 +156,7 @@ impl Default for NavigatorOptions {
             speckle_tolerance_m: 0.2,
             shield_m: 1.0,
             shield_corridor_m: 0.5,
+            shield_lead_s: 0.5,
             deskew: true,
             ground_reject: level.ground_reject,
             ground_min_depression_deg: level.ground_min_depression_deg,
@@ -222,6 +229,13 @@ impl NavigatorOptions {
             sc,
             (0.0..=2.0).contains(&sc),
             "must be in [0, 2]",
+        )?;
+        let sl = self.shield_lead_s;
+        check(
+            "shield_lead_s",
+            sl,
+            (0.0..=3.0).contains(&sl),
+            "must be in [0, 3]",
         )?;
         self.level_options().validate()?;
         Ok(())
@@ -297,24 +311,36 @@ impl Percept {
 
 /// Per action, how far a disc of radius `half_width_m` centred on the vehicle can travel along
 /// the move (map-frame bearing [`Action::bearing`]) before it touches one of `returns` (heading-
-/// frame bearings, vehicle at `yaw`), capped at `cap_m`. Returns closer than `min_range_m` are
-/// the airframe and ignored; returns behind the vehicle (relative to the move) never block it,
-/// so a move away from an obstacle is always allowed.
+/// frame bearings, vehicle at `yaw`), capped at `cap_m`. The disc starts at `lead_m` from the
+/// vehicle (map-frame east/north offset: where its velocity carries it, see
+/// [`NavigatorOptions::shield_lead_s`]; zero for its current position). Returns closer than
+/// `min_range_m` to the vehicle are the airframe and ignored; returns behind the disc's start
+/// (relative to the move) never block it, so a move away from an obstacle is always allowed.
 pub fn corridor_clearance(
     returns: &[LevelSample],
     yaw: f64,
+    lead_m: [f64; 2],
     half_width_m: f32,
     min_range_m: f32,
     cap_m: f32,
 ) -> [f32; ACTIONS] {
     let bearings: [f64; ACTIONS] = std::array::from_fn(|a| Action::ALL[a].bearing());
-    sweep(returns, yaw, bearings, half_width_m, min_range_m, cap_m)
+    sweep(
+        returns,
+        yaw,
+        lead_m,
+        bearings,
+        half_width_m,
+        min_range_m,
+        cap_m,
+    )
 }
 
 /// [`corridor_clearance`] for `N` arbitrary map-frame bearings (radians CCW from east).
 fn sweep<const N: usize>(
     returns: &[LevelSample],
     yaw: f64,
+    lead_m: [f64; 2],
     bearings: [f64; N],
     half_width_m: f32,
     min_range_m: f32,
@@ -329,14 +355,20 @@ fn sweep<const N: usize>(
         let rel = (bearings[a] - yaw) as f32;
         (rel.cos(), rel.sin())
     });
+    // The disc's start in the heading frame.
+    let (cy, sy) = (yaw.cos(), yaw.sin());
+    let (ox, oy) = (
+        (cy * lead_m[0] + sy * lead_m[1]) as f32,
+        (-sy * lead_m[0] + cy * lead_m[1]) as f32,
+    );
     let hw2 = half_width_m * half_width_m;
-    let reach = cap_m + half_width_m;
+    let reach = cap_m + half_width_m + ox.hypot(oy);
     for s in returns {
         let r = s.range_m;
         if r < min_range_m || r > reach {
             continue;
         }
-        let (px, py) = (r * s.bearing_rad.cos(), r * s.bearing_rad.sin());
+        let (px, py) = (r * s.bearing_rad.cos() - ox, r * s.bearing_rad.sin() - oy);
         for (o, &(c, sn)) in out.iter_mut().zip(&dirs) {
             let along = px * c + py * sn;
             if along <= 0.0 {
@@ -480,6 +512,7 @@ impl Navigator {
         let corridor_m = corridor_clearance(
             &self.levelled,
             state.yaw,
+            self.lead_m(state),
             o.shield_corridor_m as f32,
             o.min_range_m as f32,
             det,
@@ -509,6 +542,13 @@ impl Navigator {
             level_stats,
             corridor_m,
         }
+    }
+
+    /// Where the vehicle's horizontal velocity carries it in `shield_lead_s` (map frame
+    /// east/north offset, metres): the start of the shield's swept disc.
+    fn lead_m(&self, state: &VehicleState) -> [f64; 2] {
+        let t = self.opts.shield_lead_s;
+        [state.velocity.x * t, state.velocity.y * t]
     }
 
     /// The returns of the latest scan after levelling and the speckle test (heading-frame
@@ -544,6 +584,7 @@ impl Navigator {
                     let [swept] = sweep(
                         &self.levelled,
                         state.yaw,
+                        self.lead_m(state),
                         [dir.y.atan2(dir.x)],
                         o.shield_corridor_m as f32,
                         o.min_range_m as f32,

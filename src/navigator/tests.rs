@@ -584,7 +584,7 @@ fn corridor_clearance_sweeps_the_disc_in_the_map_frame() {
         range_m: x.hypot(y) as f32,
     }];
     // WHEN the corridor of radius 0.4 is swept along each move
-    let c = corridor_clearance(&returns, yaw, 0.4, 0.15, 5.0);
+    let c = corridor_clearance(&returns, yaw, [0.0, 0.0], 0.4, 0.15, 5.0);
     // THEN east is blocked where the disc touches: 0.5 - sqrt(0.4² - 0.3²)
     let want = 0.5 - (0.16f64 - 0.09).sqrt();
     assert!((f64::from(c[1]) - want).abs() < 1e-5, "{c:?}");
@@ -600,11 +600,44 @@ fn corridor_clearance_sweeps_the_disc_in_the_map_frame() {
         range_m: 0.1,
     }];
     assert_eq!(
-        corridor_clearance(&own, 0.0, 0.4, 0.15, 5.0),
+        corridor_clearance(&own, 0.0, [0.0, 0.0], 0.4, 0.15, 5.0),
         [5.0; ACTIONS]
     );
     assert_eq!(
-        corridor_clearance(&returns, yaw, 0.0, 0.15, 5.0),
+        corridor_clearance(&returns, yaw, [0.0, 0.0], 0.0, 0.15, 5.0),
         [5.0; ACTIONS]
     );
+}
+
+#[test]
+fn the_corridor_is_swept_from_where_the_velocity_carries_the_vehicle() {
+    // GIVEN a return 0.8 m east and 0.5 m north of a vehicle facing east
+    let (x, y) = (0.8f64, 0.5f64);
+    let returns = [LevelSample {
+        bearing_rad: y.atan2(x) as f32,
+        range_m: x.hypot(y) as f32,
+    }];
+    let north = Action::ALL
+        .iter()
+        .position(|a| (a.bearing() - PI / 2.0).abs() < 1e-9)
+        .unwrap();
+    // WHEN the vehicle hovers, a northward move passes 0.8 m from it: free
+    let still = corridor_clearance(&returns, 0.0, [0.0, 0.0], 0.4, 0.15, 5.0);
+    assert_eq!(still[north], 5.0, "{still:?}");
+    // WHEN it slides east so that it will be 0.5 m further on, the same move passes 0.3 m
+    // from the return: the disc touches it after 0.5 - sqrt(0.4² - 0.3²)
+    let sliding = corridor_clearance(&returns, 0.0, [0.5, 0.0], 0.4, 0.15, 5.0);
+    let want = 0.5 - (0.16f64 - 0.09).sqrt();
+    assert!(
+        (f64::from(sliding[north]) - want).abs() < 1e-5,
+        "{sliding:?}"
+    );
+    // AND the same holds for a vehicle facing north (the lead is map-frame)
+    let yaw = PI / 2.0;
+    let facing_north = [LevelSample {
+        bearing_rad: (y.atan2(x) - yaw) as f32,
+        range_m: x.hypot(y) as f32,
+    }];
+    let turned = corridor_clearance(&facing_north, yaw, [0.5, 0.0], 0.4, 0.15, 5.0);
+    assert!((turned[north] - sliding[north]).abs() < 1e-5, "{turned:?}");
 }
