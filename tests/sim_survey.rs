@@ -3,7 +3,9 @@
 
 use relax::config::Config;
 use relax::flight::Flight;
+use relax::mapping::live::SaveReason;
 use relax::sim::lockstep::{LockstepOptions, run_mission};
+use relax::sim::pilot::{PilotEyes, PilotPhase, PilotPlan};
 use relax::sim::px4::Px4Sim;
 use relax::sim::scenario::Scenario;
 use relax::sim::survey::{ate_rms, score_map};
@@ -16,6 +18,19 @@ const CIRCUIT: [[f64; 2]; 5] = [
     [14.0, 14.0],
     [-14.0, 14.0],
     [-14.0, -14.0],
+];
+
+/// The circuit as a pilot flies it by stick: [`CIRCUIT`]'s square, but with the legs 1.5 m
+/// further out where a pole, the tree or the container stands on them (relax's navigator flies
+/// round those by itself; a pilot's straight legs would hit them), first south past the
+/// container, and back to the first leg's start to close the loop.
+const PILOT_CIRCUIT: [[f64; 2]; 6] = [
+    [0.0, -14.0],
+    [15.5, -14.0],
+    [15.5, 15.5],
+    [-15.5, 15.5],
+    [-15.5, -15.5],
+    [0.0, -14.0],
 ];
 
 /// PX4's estimator heading error in the survey runs: a 0.01 rad (0.6 degree) Gauss-Markov wander
@@ -173,6 +188,80 @@ fn arena_survey_builds_an_accurate_map() {
     let loops = run.map_loop_stats.expect("mapping mode");
     assert!(loops.accepted >= 1, "the circuit closes: {loops:?}");
     assert!(score.precision > 0.45, "{score:?}");
+    assert!(score.recall > 0.8, "{score:?}");
+}
+
+#[test]
+fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
+    // GIVEN relax in pure mapping mode: no mission target, so it flies nothing
+    let mut sc = Scenario::builtin("arena").unwrap();
+    sc.time_limit_s = 240.0;
+    let mut cfg = Config::default();
+    cfg.mission.target_m = None;
+    cfg.mapping.enabled = true;
+    cfg.mapping.slam.resolution_m = 0.05;
+    // AND a pilot with a joystick flying the circuit in Position mode, by stick
+    let plan = PilotPlan {
+        waypoints: PILOT_CIRCUIT.to_vec(),
+        altitude_m: sc.altitude,
+        eyes: PilotEyes::Telemetry,
+        ..PilotPlan::default()
+    };
+    let opts = LockstepOptions {
+        px4_sim: px4_heading_error(),
+        pilot: Some(plan),
+        ..Default::default()
+    };
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+    let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
+    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    // THEN the pilot flew the whole circuit and disarmed; relax never took control
+    assert_eq!(run.pilot_phase, Some(PilotPhase::Done), "{notes:?}");
+    assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
+    assert!(
+        !notes
+            .iter()
+            .any(|n| n.contains("Offboard") || n.contains("arming")),
+        "{notes:?}"
+    );
+    assert!(
+        notes.iter().any(|n| n.contains("no mission target")),
+        "{notes:?}"
+    );
+    // AND the map was handed out for saving on the disarm, and it is the final map
+    assert_eq!(
+        run.map_saves.last().map(|s| s.1),
+        Some(SaveReason::Disarmed),
+        "{:?}",
+        run.map_saves
+    );
+    let saved = run.saved_map.as_ref().expect("a map was saved");
+    let map = run.map.as_ref().expect("mapping mode produces a map");
+    assert_eq!(saved, map);
+    let ate = ate_rms(&run.truth, &run.map_trajectory, 91_000).expect("trajectory overlaps");
+    let online = ate_rms(&run.truth, &run.map_online_trajectory, 91_000).expect("overlap");
+    let score = score_map(&sc.world(1), saved, [sc.start.x, sc.start.y], 0.1);
+    println!(
+        "arena manual survey: {} scans, ATE RMS {:.3} m (online {:.3} m), map precision {:.3}, recall {:.3} ({} occupied, {} observed surface cells), loops {:?}, saves {:?}, {:.1} s, path {:.1} m",
+        run.map_trajectory.len(),
+        ate,
+        online,
+        score.precision,
+        score.recall,
+        score.occupied_cells,
+        score.observed_surface_cells,
+        run.map_loop_stats,
+        run.map_saves,
+        run.report.time_s,
+        run.report.path_m,
+    );
+    // Measured (seed 1, PX4 heading error as in the Offboard survey): 792 scans, ATE 0.328 m
+    // (online 0.321 m), precision 0.538, recall 0.854, 5 loop closures, saves at 34, 64, 94,
+    // 124 s (checkpoints) and 152 s (disarm), 155 s and 135 m flown. Regression bounds:
+    assert!(run.map_trajectory.len() > 600);
+    assert!(ate < 0.40, "ATE {ate:.3} m");
+    assert!(run.map_loop_stats.expect("mapping mode").accepted >= 1);
+    assert!(score.precision > 0.48, "{score:?}");
     assert!(score.recall > 0.8, "{score:?}");
 }
 

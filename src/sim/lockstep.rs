@@ -5,6 +5,7 @@
 //! daemon's sockets use, and the lidar as real RPLiDAR bytes at the A1's baud rate. Only the
 //! transports (UDP, the pseudo-terminal) and the wall clock are replaced.
 
+use super::pilot::{Pilot, PilotPlan};
 use super::px4::{LinkId, Px4Sim};
 use super::report::MissionReport;
 use super::scenario::Scenario;
@@ -13,6 +14,7 @@ use crate::autopilot::wire::{Deframer, encode};
 use crate::config::Config;
 use crate::flight::Flight;
 use crate::lidar::LidarSession;
+use crate::mapping::live::SaveReason;
 use crate::mapping::map_file::MapImage;
 use crate::msg::Pose2;
 use crate::policy::Policy;
@@ -74,6 +76,11 @@ pub struct LockstepOptions {
     pub localization_map: Option<MapImage>,
     /// PX4 stand-in settings (estimator errors and the like); the default is PX4's.
     pub px4_sim: Px4Sim,
+    /// A scripted manual-mode pilot on PX4's GCS link (see [`super::pilot`]). With one, relax
+    /// is not given a mission target (`config.mission.target_m` is left as it is: `None` makes
+    /// relax a passenger that only maps or localizes), and the run ends once the pilot has
+    /// flown the circuit and the vehicle is disarmed.
+    pub pilot: Option<PilotPlan>,
 }
 
 impl Default for LockstepOptions {
@@ -85,6 +92,7 @@ impl Default for LockstepOptions {
             faults: Vec::new(),
             localization_map: None,
             px4_sim: Px4Sim::default(),
+            pilot: None,
         }
     }
 }
@@ -113,12 +121,19 @@ pub struct LockstepRun {
     pub map_loop_stats: Option<crate::mapping::slam::LoopStats>,
     /// Localization mode: the matched pose per scan, in the map frame.
     pub loc_trajectory: Vec<(Timestamp, Pose2)>,
+    /// Mapping mode: every map the daemon core handed out for saving (as the daemon's
+    /// `save_map_if_due` would write it), with simulated time and reason.
+    pub map_saves: Vec<(f64, SaveReason)>,
+    /// Mapping mode: the last map handed out for saving.
+    pub saved_map: Option<MapImage>,
+    /// With a pilot: the phase it ended in.
+    pub pilot_phase: Option<super::pilot::PilotPhase>,
 }
 
 /// Flies one mission of `scenario` with seed `seed` and returns the verdict.
 ///
-/// `config.mission.target_m` is overwritten with the scenario's target in PX4's local frame, and
-/// the altitude with the scenario's.
+/// `config.mission.target_m` is overwritten with the scenario's target in PX4's local frame
+/// (unless a pilot flies, see [`LockstepOptions::pilot`]), and the altitude with the scenario's.
 pub fn run_mission(
     scenario: Scenario,
     seed: u64,
@@ -132,7 +147,15 @@ pub fn run_mission(
         ..SitlOptions::default()
     };
     let mut sitl = Sitl::new(scenario, seed, sitl_opts);
-    config.mission.target_m = Some(sitl.target_local());
+    if opts.pilot.is_none() {
+        config.mission.target_m = Some(sitl.target_local());
+    }
+    let mut pilot = opts.pilot.clone().map(Pilot::new);
+    let mut to_pilot = Deframer::default();
+    let mut from_pilot = Deframer::default();
+    let mut pilot_seq = 0u8;
+    let mut map_saves = Vec::new();
+    let mut saved_map = None;
     config.mission.altitude_m = sitl.scenario().altitude;
     config.mission.time_limit_s = sitl.scenario().time_limit_s;
     let mut notes: Vec<(f64, String)> = Vec::new();
@@ -200,6 +223,20 @@ pub fn run_mission(
 
         // PX4 -> companion, through real MAVLink 2 frames.
         while let Some((link, msg)) = sitl.px4_poll_transmit() {
+            if link == LinkId::Gcs
+                && let Some(p) = &mut pilot
+            {
+                bytes.clear();
+                encode(px4_header(px4_seq), &msg, &mut bytes);
+                px4_seq = px4_seq.wrapping_add(1);
+                to_pilot.push(&bytes);
+                while let Some(frame) = to_pilot.next() {
+                    if let Ok((h, m)) = frame {
+                        p.handle_message(now, h, &m);
+                    }
+                }
+                continue;
+            }
             if link != LinkId::Onboard || down_lost {
                 continue;
             }
@@ -238,6 +275,33 @@ pub fn run_mission(
         }
         lidar_due = lidar.poll_timeout();
 
+        // The pilot's sticks and commands -> PX4's GCS link.
+        if let Some(p) = &mut pilot {
+            let v = sitl.vehicle();
+            p.observe(v.position, v.yaw);
+            if p.poll_timeout().is_some_and(|t| t <= now) {
+                p.handle_timeout(now);
+            }
+            bytes.clear();
+            while let Some(m) = p.poll_transmit() {
+                let mut h = p.header();
+                h.sequence = pilot_seq;
+                pilot_seq = pilot_seq.wrapping_add(1);
+                encode(h, &m, &mut bytes);
+            }
+            if !bytes.is_empty() {
+                from_pilot.push(&bytes);
+                while let Some(frame) = from_pilot.next() {
+                    if let Ok((h, m)) = frame {
+                        sitl.px4_receive(LinkId::Gcs, h, &m);
+                    }
+                }
+            }
+            for (t, text) in p.drain_notes() {
+                notes.push((t.as_secs_f64(), text));
+            }
+        }
+
         // Companion timers and companion -> PX4.
         if flight_due.is_some_and(|t| t <= now) {
             flight.handle_timeout(now);
@@ -256,13 +320,19 @@ pub fn run_mission(
         for (_, text) in flight.drain_notes() {
             notes.push((now.as_secs_f64(), text));
         }
+        if let Some((reason, image)) = flight.poll_map_save(now) {
+            map_saves.push((now.as_secs_f64(), reason));
+            saved_map = Some(image);
+        }
 
         // The run ends a little after the daemon's mission is over and the vehicle is down and
         // disarmed (PX4 may still be landing by itself after a failsafe), or after a crash.
         let down = !sitl.px4().armed();
-        if end_at.is_none()
-            && ((flight.outcome().is_some() && down) || !sitl.collisions().is_empty())
-        {
+        let over = match &pilot {
+            Some(p) => p.finished() && down,
+            None => flight.outcome().is_some() && down,
+        };
+        if end_at.is_none() && (over || !sitl.collisions().is_empty()) {
             end_at = Some(now + Duration::from_secs(3));
         }
         if end_at.is_some_and(|t| now >= t) || now >= deadline {
@@ -287,5 +357,8 @@ pub fn run_mission(
             .localizer()
             .map(|l| l.trajectory().to_vec())
             .unwrap_or_default(),
+        map_saves,
+        saved_map,
+        pilot_phase: pilot.map(|p| p.phase().clone()),
     }
 }

@@ -5,6 +5,7 @@
 //! - [`rplidar`]: the RPLiDAR device side of the serial protocol.
 //! - [`vehicle`]: multicopter dynamics behind a PX4-like position controller.
 //! - [`px4`]: the PX4 stand-in (commander, navigator, offboard rules, MAVLink streams).
+//! - [`pilot`]: a scripted manual-mode pilot (a ground station flying by stick).
 //! - [`render`]: PNG pictures of the world and the flown track.
 //! - [`sitl`]: all of the above stepped together (pure).
 //! - [`lockstep`]: the daemon core against the SITL core in simulated time.
@@ -14,6 +15,7 @@
 
 pub mod lidar_model;
 pub mod lockstep;
+pub mod pilot;
 pub mod px4;
 pub mod render;
 pub mod report;

@@ -133,7 +133,8 @@ px4_params! {
     /// Offboard signal timeout, seconds (0-60).
     COM_OF_LOSS_T: f32 = 1.0;
     /// Offboard loss action: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold,
-    /// 6 Terminate, 7 Disarm. 0-2 need manual control, which SITL lacks, so NAV_RCL_ACT applies.
+    /// 6 Terminate, 7 Disarm. 0-2 need manual control; without it (SITL with no joystick)
+    /// NAV_RCL_ACT applies.
     /// Default 4 (Land) as relax's firmware-config sets; PX4's own default is 0.
     COM_OBL_RC_ACT: i32 = 4;
     /// Manual-control loss action: 0 disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm.
@@ -217,6 +218,28 @@ px4_params! {
     CP_DIST: f32 = -1.0;
     /// External vision fusion control bits (informational).
     EKF2_EV_CTRL: i32 = 0;
+    /// Manual control source: 0 RC only, 1 MAVLink joystick only (SITL's setting), 2 RC and
+    /// MAVLink with fallback, 3 RC or MAVLink (the first kept), 4 none. The stand-in has no RC
+    /// receiver: MANUAL_CONTROL is taken for 1-3 and ignored for 0 and 4.
+    COM_RC_IN_MODE: i32 = 1;
+    /// Manual control loss time, seconds: no MANUAL_CONTROL for this long is a loss.
+    COM_RC_LOSS_T: f32 = 0.5;
+    /// Stick deadzone of the manual position and altitude modes (fraction of full deflection).
+    MAN_DEADZONE: f32 = 0.1;
+    /// Horizontal speed at full stick in Position mode, m/s (capped by MPC_XY_VEL_MAX).
+    MPC_VEL_MANUAL: f32 = 10.0;
+    /// Yaw rate at full yaw stick in the manual modes, degrees/s.
+    MPC_MAN_Y_MAX: f32 = 150.0;
+    /// Horizontal stick expo (0 linear, 1 cubic).
+    MPC_XY_MAN_EXPO: f32 = 0.6;
+    /// Throttle stick expo in the climb-rate modes.
+    MPC_Z_MAN_EXPO: f32 = 0.6;
+    /// Yaw stick expo.
+    MPC_YAW_EXPO: f32 = 0.6;
+    /// Horizontal speed below which centred sticks lock the position, m/s.
+    MPC_HOLD_MAX_XY: f32 = 0.8;
+    /// Vertical speed below which a centred throttle locks the altitude, m/s.
+    MPC_HOLD_MAX_Z: f32 = 0.6;
 }
 
 impl Px4Params {
@@ -336,15 +359,17 @@ impl LinkId {
 /// PX4 navigation states the stand-in models (`vehicle_status.nav_state`).
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum NavMode {
-    /// MANUAL (needs manual control: never armable in SITL without a joystick).
+    /// MANUAL (needs manual control; flown as Altitude, see [`Px4`]).
     Manual,
-    /// ALTCTL (needs manual control).
+    /// ALTCTL (needs manual control): throttle is a climb rate, sticks a horizontal velocity
+    /// without position lock.
     Altitude,
-    /// POSCTL (needs manual control).
+    /// POSCTL (needs manual control and a local position): sticks are horizontal velocity,
+    /// throttle a climb rate, centred sticks hold the position.
     Position,
-    /// STABILIZED (needs manual control).
+    /// STABILIZED (needs manual control; flown as Altitude).
     Stabilized,
-    /// ACRO (needs manual control).
+    /// ACRO (needs manual control; flown as Altitude).
     Acro,
     /// AUTO.LOITER, the boot mode.
     Hold,
@@ -616,6 +641,66 @@ impl OffboardSetpoint {
     }
 }
 
+/// The last MANUAL_CONTROL, as PX4's `manual_control_setpoint` (each axis in -1..1).
+#[derive(Copy, Clone, Debug, Default)]
+struct ManualInput {
+    at: Timestamp,
+    /// x / 1000: forward (positive) and back.
+    pitch: f64,
+    /// y / 1000: right (positive) and left.
+    roll: f64,
+    /// z / 1000 * 2 - 1: PX4 reads MANUAL_CONTROL.z as 0..1000 with 500 at the centre.
+    throttle: f64,
+    /// r / 1000: yaw right (clockwise, positive) and left.
+    yaw: f64,
+}
+
+impl ManualInput {
+    fn from_message(now: Timestamp, m: &MANUAL_CONTROL_DATA) -> Self {
+        // INT16_MAX marks an axis invalid: it reads as centred.
+        let axis = |v: i16, centre: f64| {
+            if v == i16::MAX {
+                centre
+            } else {
+                (v as f64 / 1000.0).clamp(-1.0, 1.0)
+            }
+        };
+        ManualInput {
+            at: now,
+            pitch: axis(m.x, 0.0),
+            roll: axis(m.y, 0.0),
+            throttle: (axis(m.z, 0.5).clamp(0.0, 1.0)) * 2.0 - 1.0,
+            yaw: axis(m.r, 0.0),
+        }
+    }
+}
+
+/// PX4's stick shaping (`math::expo_deadzone`): a deadzone, rescaled to full range, then expo
+/// (`(1 - e)·v + e·v³`). `v` in -1..1, `expo` in 0..1, `deadzone` in 0..1.
+pub fn stick_expo_deadzone(v: f64, expo: f64, deadzone: f64) -> f64 {
+    let v = v.clamp(-1.0, 1.0);
+    let dz = deadzone.clamp(0.0, 0.99);
+    let d = if v.abs() <= dz {
+        0.0
+    } else {
+        (v - dz * v.signum()) / (1.0 - dz)
+    };
+    let e = expo.clamp(0.0, 1.0);
+    (1.0 - e) * d + e * d * d * d
+}
+
+/// State of the manual position/altitude controller (FlightTaskManualPosition, simplified).
+#[derive(Copy, Clone, Debug, Default)]
+struct ManualCtl {
+    /// Locked horizontal position (estimate frame), once sticks are centred and slow.
+    hold_xy: Option<(f64, f64)>,
+    /// Locked altitude, once the throttle is centred and the climb rate small.
+    hold_z: Option<f64>,
+    /// Heading setpoint (ENU), moved by the yaw stick.
+    yaw_sp: Option<f64>,
+    last: Option<Timestamp>,
+}
+
 #[derive(Copy, Clone, Debug, PartialEq)]
 enum RtlPhase {
     Climb,
@@ -719,6 +804,13 @@ pub struct Px4 {
     /// Heading error state: (wander, time of the last update), and its random numbers.
     yaw_err: Option<(f64, Timestamp)>,
     yaw_rng: rand_chacha::ChaCha8Rng,
+    /// The last MANUAL_CONTROL, and whether its loss has been reported.
+    manual: Option<ManualInput>,
+    manual_lost: bool,
+    /// Whether a user mode change happened since boot (the first manual control then no longer
+    /// switches Hold to Position).
+    intent_changed: bool,
+    man_ctl: ManualCtl,
 }
 
 impl Px4 {
@@ -782,6 +874,10 @@ impl Px4 {
             yaw_err: None,
             yaw_rng: rand::SeedableRng::seed_from_u64(yaw_seed),
             unix_offset_us,
+            manual: None,
+            manual_lost: false,
+            intent_changed: false,
+            man_ctl: ManualCtl::default(),
         }
     }
 
@@ -844,6 +940,12 @@ impl Px4 {
             MavLandedState::MAV_LANDED_STATE_LANDING => LandedState::Landing,
             _ => LandedState::Undefined,
         }
+    }
+
+    /// Whether manual control is present: a MANUAL_CONTROL younger than COM_RC_LOSS_T.
+    pub fn manual_control_present(&self, now: Timestamp) -> bool {
+        self.manual
+            .is_some_and(|m| now.secs_since(m.at) < self.p.COM_RC_LOSS_T as f64)
     }
 
     /// Whether the offboard signal is present (a setpoint younger than COM_OF_LOSS_T).
@@ -948,6 +1050,21 @@ impl Px4 {
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => {
                 self.handle_setpoint(now, sp);
+            }
+            MavMessage::MANUAL_CONTROL(m) => {
+                if (m.target != 0 && m.target != self.sysid)
+                    || !(1..=3).contains(&self.p.COM_RC_IN_MODE)
+                {
+                    return;
+                }
+                let first = self.manual.is_none();
+                self.manual = Some(ManualInput::from_message(now, m));
+                // Commander: manual control before any mode change turns the boot Hold into
+                // Position.
+                if first && !self.armed && !self.intent_changed && self.nav == NavMode::Hold {
+                    self.intent = NavMode::Position;
+                    self.set_nav(now, NavMode::Position);
+                }
             }
             MavMessage::TIMESYNC(ts) => {
                 if ts.tc1 == 0 {
@@ -1210,6 +1327,10 @@ impl Px4 {
                 );
                 return Some(MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
             }
+            if let Some(text) = self.throttle_arming_check(now) {
+                self.statustext(now, MavSeverity::MAV_SEVERITY_CRITICAL, text);
+                return Some(MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
+            }
             self.arm(now);
             self.statustext(
                 now,
@@ -1377,7 +1498,8 @@ impl Px4 {
             NavMode::Land | NavMode::Termination => true,
             NavMode::Offboard => self.offboard_signal(self.now),
             NavMode::Mission => false,
-            m if m.needs_manual_control() => false,
+            NavMode::Position => self.manual_control_present(self.now) && self.aligned,
+            m if m.needs_manual_control() => self.manual_control_present(self.now),
             _ => false,
         }
     }
@@ -1391,7 +1513,23 @@ impl Px4 {
         self.aligned && !self.crashed && mode_ok
     }
 
+    /// The manual-control arming check: the throttle must be low (a climb-rate mode: at most a
+    /// little above centre) when manual control is present in a manual mode.
+    fn throttle_arming_check(&self, now: Timestamp) -> Option<&'static str> {
+        let m = self.manual.filter(|_| self.manual_control_present(now))?;
+        match self.nav {
+            NavMode::Position | NavMode::Altitude if m.throttle > 0.2 => {
+                Some("Arming denied: throttle above center\t")
+            }
+            NavMode::Manual | NavMode::Stabilized | NavMode::Acro if m.throttle > -0.6 => {
+                Some("Arming denied: high throttle\t")
+            }
+            _ => None,
+        }
+    }
+
     fn arm(&mut self, now: Timestamp) {
+        self.man_ctl = ManualCtl::default();
         self.armed = true;
         self.armed_at = now;
         self.takeoff_since_arming = false;
@@ -1417,6 +1555,7 @@ impl Px4 {
     /// A user-requested mode change (already judged allowed).
     fn user_mode_change(&mut self, now: Timestamp, mode: NavMode) {
         self.failsafe = false;
+        self.intent_changed = true;
         if !mode.prevents_arming() && mode != NavMode::Takeoff {
             self.intent = mode;
         }
@@ -1436,6 +1575,7 @@ impl Px4 {
             }
             NavMode::Return => self.enter_rtl(now),
             NavMode::Offboard => self.tko_ramp_start = None,
+            m if m.needs_manual_control() && m != prev => self.man_ctl = ManualCtl::default(),
             _ => {}
         }
     }
@@ -1551,6 +1691,28 @@ impl Px4 {
 
         self.links_health(now);
         self.land_detector(now);
+
+        // Manual control: loss and regain reports, and the loss failsafe.
+        let manual = self.manual_control_present(now);
+        if self.manual.is_some() && manual == self.manual_lost {
+            self.manual_lost = !manual;
+            if manual {
+                self.statustext(
+                    now,
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    "Manual control regained\t",
+                );
+            } else {
+                self.statustext(
+                    now,
+                    MavSeverity::MAV_SEVERITY_CRITICAL,
+                    "Manual control lost\t",
+                );
+            }
+        }
+        if self.armed && self.nav.needs_manual_control() && !self.failsafe && !manual {
+            self.manual_loss_failsafe(now);
+        }
 
         // Offboard loss failsafe.
         if self.armed
@@ -1688,17 +1850,25 @@ impl Px4 {
         }
     }
 
-    fn offboard_failsafe(&mut self, now: Timestamp) {
-        let rc_action = |a: i32| match a {
+    /// NAV_RCL_ACT as a mode (`None`: disarm).
+    fn rc_loss_action(&self) -> Option<NavMode> {
+        match self.p.NAV_RCL_ACT {
             1 => Some(NavMode::Hold),
             2 => Some(NavMode::Return),
             3 => Some(NavMode::Land),
             5 => Some(NavMode::Termination),
             6 => None, // disarm
             _ => Some(NavMode::Hold),
-        };
+        }
+    }
+
+    fn offboard_failsafe(&mut self, now: Timestamp) {
+        let manual = self.manual_control_present(now);
         let action = match self.p.COM_OBL_RC_ACT {
-            0..=2 => rc_action(self.p.NAV_RCL_ACT),
+            0 if manual => Some(NavMode::Position),
+            1 if manual => Some(NavMode::Altitude),
+            2 if manual => Some(NavMode::Stabilized),
+            0..=2 => self.rc_loss_action(),
             3 => Some(NavMode::Return),
             4 => Some(NavMode::Land),
             5 => Some(NavMode::Hold),
@@ -1706,6 +1876,20 @@ impl Px4 {
             7 => None,
             _ => Some(NavMode::Land),
         };
+        self.apply_failsafe(now, action);
+    }
+
+    /// Manual control lost in a mode that needs it: NAV_RCL_ACT (0 = no action).
+    fn manual_loss_failsafe(&mut self, now: Timestamp) {
+        if self.p.NAV_RCL_ACT == 0 {
+            return;
+        }
+        let action = self.rc_loss_action();
+        self.apply_failsafe(now, action);
+    }
+
+    /// Enters a failsafe action: a mode, or `None` to disarm.
+    fn apply_failsafe(&mut self, now: Timestamp, action: Option<NavMode>) {
         self.failsafe = true;
         self.statustext(
             now,
@@ -1807,11 +1991,122 @@ impl Px4 {
             NavMode::Return => self.rtl_target(now),
             NavMode::Offboard => self.offboard_target(now),
             NavMode::Termination => ControlTarget::Idle,
-            // Manual-control modes cannot be armed here; hold if it ever happens.
-            _ => ControlTarget::Position {
+            NavMode::Position => self.manual_target(now, true),
+            NavMode::Altitude | NavMode::Manual | NavMode::Stabilized | NavMode::Acro => {
+                self.manual_target(now, false)
+            }
+            NavMode::Mission => ControlTarget::Position {
                 position: self.est.pos,
                 yaw: Some(self.est.yaw),
             },
+        }
+    }
+
+    /// The manual modes (FlightTaskManualPosition / ManualAltitude, simplified): sticks in the
+    /// body frame give a horizontal velocity (up to min(MPC_VEL_MANUAL, MPC_XY_VEL_MAX)), the
+    /// throttle a climb rate (MPC_Z_VEL_MAX_UP/DN), the yaw stick a yaw rate (MPC_MAN_Y_MAX),
+    /// each shaped by the deadzone and expo. Centred sticks lock the altitude and, with
+    /// `position_lock` (Position mode), the position once slower than MPC_HOLD_MAX_XY/Z.
+    /// On the ground a throttle above centre takes off through the spool-up and the ramp.
+    fn manual_target(&mut self, now: Timestamp, position_lock: bool) -> ControlTarget {
+        let p = &self.p;
+        let dt = self
+            .man_ctl
+            .last
+            .map_or(0.0, |t| now.secs_since(t).clamp(0.0, 0.1));
+        self.man_ctl.last = Some(now);
+        // Lost sticks read as centred (the loss failsafe takes over).
+        let m = self
+            .manual
+            .filter(|_| self.manual_control_present(now))
+            .unwrap_or(ManualInput {
+                throttle: 0.0,
+                ..ManualInput::default()
+            });
+        let dz = p.MAN_DEADZONE as f64;
+        let fwd = stick_expo_deadzone(m.pitch, p.MPC_XY_MAN_EXPO as f64, dz);
+        let right = stick_expo_deadzone(m.roll, p.MPC_XY_MAN_EXPO as f64, dz);
+        let climb = stick_expo_deadzone(m.throttle, p.MPC_Z_MAN_EXPO as f64, dz);
+        let yaw_stick = stick_expo_deadzone(m.yaw, p.MPC_YAW_EXPO as f64, dz);
+        let (up, down) = (p.MPC_Z_VEL_MAX_UP as f64, p.MPC_Z_VEL_MAX_DN as f64);
+        let vz_sp = if climb >= 0.0 {
+            climb * up
+        } else {
+            climb * down
+        };
+        let vmax = (p.MPC_VEL_MANUAL as f64).min(p.MPC_XY_VEL_MAX as f64);
+        let (hold_xy_max, hold_z_max) = (p.MPC_HOLD_MAX_XY as f64, p.MPC_HOLD_MAX_Z as f64);
+        let ramp_t = p.MPC_TKO_RAMP_T as f64;
+        // Yaw stick right = clockwise = ENU heading decreasing; the setpoint stays within
+        // MANUAL_YAW_LEAD_RAD of the heading.
+        let max_rate = (p.MPC_MAN_Y_MAX as f64).to_radians();
+        let ysp = self.man_ctl.yaw_sp.unwrap_or(self.est.yaw) - yaw_stick * max_rate * dt;
+        let lead = wrap_pi(ysp - self.est.yaw).clamp(-MANUAL_YAW_LEAD_RAD, MANUAL_YAW_LEAD_RAD);
+        let ysp = wrap_pi(self.est.yaw + lead);
+        self.man_ctl.yaw_sp = Some(ysp);
+
+        if self.ld.landed && vz_sp <= 0.0 {
+            // On the ground with the throttle low: idle, and the next takeoff ramps again.
+            self.tko_ramp_start = None;
+            self.man_ctl = ManualCtl {
+                last: Some(now),
+                ..ManualCtl::default()
+            };
+            return ControlTarget::Idle;
+        }
+        if self.ld.landed
+            || self
+                .tko_ramp_start
+                .is_some_and(|t| now.secs_since(t) < ramp_t)
+        {
+            let Some(cap) = self.takeoff_ramp(now, up) else {
+                return ControlTarget::Idle;
+            };
+            let (hx, hy) = *self
+                .man_ctl
+                .hold_xy
+                .get_or_insert((self.est.pos.x, self.est.pos.y));
+            self.man_ctl.hold_z = None;
+            return ControlTarget::PositionVelocity {
+                position: Vector3::new(hx, hy, f64::NAN),
+                velocity: Vector3::new(f64::NAN, f64::NAN, vz_sp.min(cap)),
+                yaw: Some(ysp),
+            };
+        }
+
+        let nan = f64::NAN;
+        let (s, c) = self.est.yaw.sin_cos();
+        let (mut pos, mut vel) = (Vector3::repeat(nan), Vector3::repeat(nan));
+        if fwd != 0.0 || right != 0.0 || !position_lock {
+            // Body FLU: forward (cos, sin), right (sin, -cos).
+            self.man_ctl.hold_xy = None;
+            vel.x = vmax * (fwd * c + right * s);
+            vel.y = vmax * (fwd * s - right * c);
+        } else {
+            if self.man_ctl.hold_xy.is_none() && self.est.vel.xy().norm() < hold_xy_max {
+                self.man_ctl.hold_xy = Some((self.est.pos.x, self.est.pos.y));
+            }
+            match self.man_ctl.hold_xy {
+                Some((hx, hy)) => (pos.x, pos.y) = (hx, hy),
+                None => (vel.x, vel.y) = (0.0, 0.0),
+            }
+        }
+        if climb != 0.0 {
+            self.man_ctl.hold_z = None;
+            vel.z = vz_sp;
+        } else {
+            if self.man_ctl.hold_z.is_none() && self.est.vel.z.abs() < hold_z_max {
+                self.man_ctl.hold_z = Some(self.est.pos.z);
+            }
+            match self.man_ctl.hold_z {
+                Some(hz) => pos.z = hz,
+                None => vel.z = 0.0,
+            }
+        }
+        ControlTarget::PositionVelocity {
+            position: pos,
+            velocity: vel,
+            yaw: Some(ysp),
         }
     }
 
@@ -2429,6 +2724,8 @@ const EARTH_RADIUS_M: f64 = 6_371_000.0;
 const BATTERY_CURRENT_A: f64 = 10.0;
 const BATTERY_IDLE_CURRENT_A: f64 = 0.5;
 const TAKEOFF_Z_GAIN: f64 = 1.0;
+/// How far the manual modes' heading setpoint may run ahead of the heading, radians.
+const MANUAL_YAW_LEAD_RAD: f64 = 0.5;
 const RTL_ALT_ACCEPT_M: f64 = 0.3;
 const RTL_XY_ACCEPT_M: f64 = 0.5;
 
@@ -2530,6 +2827,8 @@ mod tests {
         gcs_heartbeat: bool,
         companion_heartbeat: bool,
         setpoint: Option<SET_POSITION_TARGET_LOCAL_NED_DATA>,
+        /// MANUAL_CONTROL sent on the GCS link at 25 Hz while set.
+        sticks: Option<MANUAL_CONTROL_DATA>,
         steps: u64,
     }
 
@@ -2543,6 +2842,7 @@ mod tests {
                 gcs_heartbeat: true,
                 companion_heartbeat: true,
                 setpoint: None,
+                sticks: None,
                 steps: 0,
             }
         }
@@ -2588,6 +2888,12 @@ mod tests {
                     COMPANION,
                     &MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp),
                 );
+            }
+            if self.steps.is_multiple_of(10)
+                && let Some(m) = self.sticks.clone()
+            {
+                self.px4
+                    .handle_message(self.now, LinkId::Gcs, GCS, &MavMessage::MANUAL_CONTROL(m));
             }
             self.px4.update(self.now, &self.veh);
             let target = self.px4.control_target();
@@ -2728,6 +3034,246 @@ mod tests {
             coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
             ..Default::default()
         }
+    }
+
+    /// MANUAL_CONTROL with PX4's axes: x forward, y right, z throttle 0..1000, r yaw right.
+    fn sticks(x: i16, y: i16, z: i16, r: i16) -> MANUAL_CONTROL_DATA {
+        MANUAL_CONTROL_DATA {
+            x,
+            y,
+            z,
+            r,
+            target: 1,
+            ..Default::default()
+        }
+    }
+
+    const POSCTL: u32 = 0x0003_0000;
+    const RTL: u32 = 84_148_224;
+    const SET_POSCTL: [f32; 7] = [1.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+
+    #[test]
+    fn stick_shaping_is_px4s_deadzone_then_expo() {
+        assert_eq!(stick_expo_deadzone(0.05, 0.6, 0.1), 0.0);
+        assert_eq!(stick_expo_deadzone(1.0, 0.6, 0.1), 1.0);
+        assert_eq!(stick_expo_deadzone(-1.0, 0.6, 0.1), -1.0);
+        // 0.5: (0.5 - 0.1) / 0.9 = 0.444, then 0.4 * 0.444 + 0.6 * 0.444^3 = 0.2305.
+        assert!((stick_expo_deadzone(0.5, 0.6, 0.1) - 0.2305).abs() < 1e-3);
+        assert!((stick_expo_deadzone(0.5, 0.0, 0.0) - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn manual_control_selects_position_and_arming_needs_it_and_low_throttle() {
+        // GIVEN no manual control: Position can be selected while disarmed but not armed
+        let mut sim = Sim::new(Px4Params::default());
+        sim.run(2.5);
+        let i = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_DO_SET_MODE, SET_POSCTL);
+        assert_eq!(
+            sim.acks(i, LinkId::Gcs),
+            vec![(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED)]
+        );
+        let i = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        assert_eq!(
+            sim.acks(i, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        );
+        assert_eq!(
+            sim.texts(i, LinkId::Gcs),
+            vec!["Arming denied: Resolve system health failures first\t"]
+        );
+
+        // GIVEN a fresh boot with a joystick: its first input turns the boot Hold into Position
+        let mut sim = Sim::new(Px4Params::default());
+        sim.sticks = Some(sticks(0, 0, 1000, 0));
+        sim.run(2.5);
+        let hb = sim.last_heartbeat(LinkId::Gcs);
+        assert_eq!((hb.custom_mode, hb.base_mode.bits()), (POSCTL, 81));
+        // WHEN arming with the throttle up THEN PX4 refuses
+        let i = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        assert_eq!(
+            sim.acks(i, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        );
+        assert_eq!(
+            sim.texts(i, LinkId::Gcs),
+            vec!["Arming denied: throttle above center\t"]
+        );
+        // WHEN the throttle is down THEN it arms, in Position, motors idle on the ground
+        sim.sticks = Some(sticks(0, 0, 0, 0));
+        sim.run(0.1);
+        let i = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        assert_eq!(
+            sim.acks(i, LinkId::Gcs)[0].1,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        sim.run(1.5);
+        assert!(sim.px4.armed());
+        assert_eq!(sim.px4.control_target(), ControlTarget::Idle);
+        assert_eq!(sim.last_heartbeat(LinkId::Gcs).base_mode.bits(), 209);
+    }
+
+    #[test]
+    fn position_mode_flies_by_stick_holds_turns_and_lands() {
+        let mut sim = Sim::new(Px4Params::default());
+        sim.sticks = Some(sticks(0, 0, 0, 0));
+        sim.run(2.5);
+        sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        let i = sim.log.len();
+        // Full throttle: takeoff through spool-up and ramp, then climb at MPC_Z_VEL_MAX_UP.
+        sim.sticks = Some(sticks(0, 0, 1000, 0));
+        assert!(sim.run_until(10.0, |s| s.veh.position.z > 2.0));
+        assert!(
+            sim.texts(i, LinkId::Gcs)
+                .contains(&"Takeoff detected\t".to_string())
+        );
+        sim.run(1.5);
+        assert!(
+            (sim.veh.velocity.z - 3.0).abs() < 0.1,
+            "{:?}",
+            sim.veh.velocity
+        );
+        // Centred throttle: the altitude is locked.
+        sim.sticks = Some(sticks(0, 0, 500, 0));
+        sim.run(3.0);
+        let z = sim.veh.position.z;
+        sim.run(3.0);
+        assert!(
+            (sim.veh.position.z - z).abs() < 0.02,
+            "{} {z}",
+            sim.veh.position.z
+        );
+        // Half forward stick, nose east: 0.2305 * min(MPC_VEL_MANUAL, MPC_XY_VEL_MAX) east.
+        sim.sticks = Some(sticks(500, 0, 500, 0));
+        sim.run(6.0);
+        let v = sim.veh.velocity;
+        assert!(
+            (v.x - 0.2305 * 5.0).abs() < 0.03 && v.y.abs() < 0.01,
+            "{v:?}"
+        );
+        // Full right stick with the nose east: south at the speed limit.
+        sim.sticks = Some(sticks(0, 1000, 500, 0));
+        sim.run(6.0);
+        let v = sim.veh.velocity;
+        assert!(v.x.abs() < 0.05 && (v.y + 5.0).abs() < 0.05, "{v:?}");
+        // Centred sticks: brake, then hold the position.
+        sim.sticks = Some(sticks(0, 0, 500, 0));
+        sim.run(6.0);
+        let p = sim.veh.position;
+        sim.run(3.0);
+        assert!(
+            (sim.veh.position - p).norm() < 0.02,
+            "{:?} {p:?}",
+            sim.veh.position
+        );
+        // Yaw stick 0.3 right: clockwise at 0.0955 * MPC_MAN_Y_MAX = 14.3 deg/s.
+        sim.sticks = Some(sticks(0, 0, 500, 300));
+        sim.run(1.0);
+        let y0 = sim.veh.yaw;
+        sim.run(2.0);
+        let rate = wrap_pi(sim.veh.yaw - y0).to_degrees() / 2.0;
+        assert!((rate + 14.33).abs() < 0.3, "{rate}");
+        assert!((sim.veh.position - p).norm() < 0.05);
+        // Throttle down: descend at MPC_Z_VEL_MAX_DN, land, disarm by landing.
+        let i = sim.log.len();
+        sim.sticks = Some(sticks(0, 0, 0, 0));
+        sim.run(1.0);
+        assert!(
+            (sim.veh.velocity.z + 1.5).abs() < 0.05,
+            "{:?}",
+            sim.veh.velocity
+        );
+        assert!(sim.run_until(15.0, |s| !s.px4.armed()));
+        assert!(!sim.veh.crashed);
+        let texts = sim.texts(i, LinkId::Gcs);
+        assert!(
+            texts.contains(&"Landing detected\t".to_string()),
+            "{texts:?}"
+        );
+        assert!(
+            texts.contains(&"Disarmed by landing\t".to_string()),
+            "{texts:?}"
+        );
+        assert_eq!(sim.px4.nav_mode(), NavMode::Position);
+    }
+
+    #[test]
+    fn manual_control_loss_fails_safe_by_nav_rcl_act() {
+        for (act, mode) in [(2, RTL), (3, LAND)] {
+            let mut sim = Sim::new(Px4Params {
+                NAV_RCL_ACT: act,
+                ..Px4Params::default()
+            });
+            sim.sticks = Some(sticks(0, 0, 0, 0));
+            sim.run(2.5);
+            sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+            sim.sticks = Some(sticks(0, 0, 1000, 0));
+            assert!(sim.run_until(10.0, |s| s.veh.position.z > 2.0));
+            sim.sticks = Some(sticks(0, 0, 500, 0));
+            sim.run(2.0);
+            // WHEN the joystick goes quiet for COM_RC_LOSS_T
+            let i = sim.log.len();
+            sim.sticks = None;
+            sim.run(0.45);
+            assert_eq!(sim.px4.nav_mode(), NavMode::Position);
+            sim.run(0.2);
+            // THEN PX4 says so and takes the NAV_RCL_ACT action
+            let texts = sim.texts(i, LinkId::Gcs);
+            assert_eq!(
+                texts[..2],
+                ["Manual control lost\t", "Failsafe activated\t"],
+                "act {act}"
+            );
+            sim.run(1.0);
+            let hb = sim.last_heartbeat(LinkId::Gcs);
+            assert_eq!(hb.custom_mode, mode, "act {act}");
+            assert_eq!(hb.system_status, MavState::MAV_STATE_CRITICAL);
+            // AND the joystick coming back is reported, the failsafe stays until a mode change
+            let i = sim.log.len();
+            sim.sticks = Some(sticks(0, 0, 500, 0));
+            sim.run(0.5);
+            assert!(
+                sim.texts(i, LinkId::Gcs)
+                    .contains(&"Manual control regained\t".to_string())
+            );
+            assert!(sim.px4.failsafe());
+            let i = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_DO_SET_MODE, SET_POSCTL);
+            assert_eq!(
+                sim.acks(i, LinkId::Gcs)[0].1,
+                MavResult::MAV_RESULT_ACCEPTED
+            );
+            assert!(!sim.px4.failsafe());
+        }
+    }
+
+    #[test]
+    fn offboard_loss_with_manual_control_falls_back_to_position() {
+        let mut sim = Sim::new(Px4Params {
+            COM_OBL_RC_ACT: 0,
+            ..Px4Params::default()
+        });
+        sim.sticks = Some(sticks(0, 0, 500, 0));
+        sim.setpoint = Some(position_setpoint(0.0, 0.0, -2.5));
+        sim.run(2.5);
+        sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            SET_OFFBOARD,
+        );
+        sim.command(
+            LinkId::Onboard,
+            COMPANION,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            ARM,
+        );
+        assert!(sim.run_until(15.0, |s| s.veh.position.z > 2.3));
+        sim.setpoint = None;
+        sim.run(2.5);
+        assert_eq!(sim.px4.nav_mode(), NavMode::Position);
+        assert_eq!(sim.last_heartbeat(LinkId::Gcs).custom_mode, POSCTL);
+        // Centred sticks hold it in the air.
+        sim.run(3.0);
+        assert!((sim.veh.position.z - 2.5).abs() < 0.3);
     }
 
     const NAN: f32 = f32::NAN;
