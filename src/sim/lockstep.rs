@@ -6,7 +6,7 @@
 //! transports (UDP, the pseudo-terminal) and the wall clock are replaced.
 
 use super::pilot::{Pilot, PilotPlan};
-use super::px4::{LinkId, Px4Sim};
+use super::px4::{LinkId, Px4Params, Px4Sim};
 use super::report::MissionReport;
 use super::scenario::Scenario;
 use super::sitl::{Sitl, SitlOptions};
@@ -47,6 +47,13 @@ pub enum Fault {
         /// End, s.
         until_s: f64,
     },
+    /// Only the companion's ODOMETRY to PX4 is lost (its external vision stops).
+    OdometryLost {
+        /// Start, s.
+        from_s: f64,
+        /// End, s.
+        until_s: f64,
+    },
 }
 
 impl Fault {
@@ -54,7 +61,8 @@ impl Fault {
         let (a, b) = match *self {
             Fault::LidarSilent { from_s, until_s }
             | Fault::CompanionToPx4Lost { from_s, until_s }
-            | Fault::Px4ToCompanionLost { from_s, until_s } => (from_s, until_s),
+            | Fault::Px4ToCompanionLost { from_s, until_s }
+            | Fault::OdometryLost { from_s, until_s } => (from_s, until_s),
         };
         t >= a && t < b
     }
@@ -76,6 +84,9 @@ pub struct LockstepOptions {
     pub localization_map: Option<MapImage>,
     /// PX4 stand-in settings (estimator errors and the like); the default is PX4's.
     pub px4_sim: Px4Sim,
+    /// PX4 parameters (e.g. EKF2_GPS_CTRL and EKF2_EV_CTRL for a GPS-denied flight on relax's
+    /// ODOMETRY); the default is the stand-in's.
+    pub px4: Px4Params,
     /// A scripted manual-mode pilot on PX4's GCS link (see [`super::pilot`]). With one, relax
     /// is not given a mission target (`config.mission.target_m` is left as it is: `None` makes
     /// relax a passenger that only maps or localizes), and the run ends once the pilot has
@@ -92,6 +103,7 @@ impl Default for LockstepOptions {
             faults: Vec::new(),
             localization_map: None,
             px4_sim: Px4Sim::default(),
+            px4: Px4Params::default(),
             pilot: None,
         }
     }
@@ -128,6 +140,12 @@ pub struct LockstepRun {
     pub saved_map: Option<MapImage>,
     /// With a pilot: the phase it ended in.
     pub pilot_phase: Option<super::pilot::PilotPhase>,
+    /// PX4's position estimate at the times of `truth` (local frame, its heading as reported).
+    pub px4_estimate: Vec<(Timestamp, Pose2)>,
+    /// PX4's mode, failsafe flag and local-position validity whenever one of them changed.
+    pub px4_states: Vec<(f64, super::px4::NavMode, bool, bool)>,
+    /// GPS off: PX4's vision fusion counters at the end.
+    pub px4_vision: Option<crate::sim::estimator::EvStats>,
 }
 
 /// Flies one mission of `scenario` with seed `seed` and returns the verdict.
@@ -144,6 +162,7 @@ pub fn run_mission(
 ) -> LockstepRun {
     let sitl_opts = SitlOptions {
         px4_sim: opts.px4_sim.clone(),
+        px4: opts.px4.clone(),
         ..SitlOptions::default()
     };
     let mut sitl = Sitl::new(scenario, seed, sitl_opts);
@@ -197,6 +216,8 @@ pub fn run_mission(
     };
     let mut lidar_silent = false;
     let mut truth = Vec::new();
+    let mut px4_estimate = Vec::new();
+    let mut px4_states: Vec<(f64, super::px4::NavMode, bool, bool)> = Vec::new();
     let mut next_truth = Timestamp::ZERO;
     loop {
         now += opts.io_dt;
@@ -217,9 +238,26 @@ pub fn run_mission(
                     yaw: v.yaw,
                 },
             ));
+            let e = sitl.px4().estimated_position();
+            px4_estimate.push((
+                now,
+                Pose2 {
+                    x: e.x,
+                    y: e.y,
+                    yaw: v.yaw,
+                },
+            ));
+        }
+        {
+            let px4 = sitl.px4();
+            let state = (px4.nav_mode(), px4.failsafe(), px4.local_position_valid());
+            if px4_states.last().map(|s| (s.1, s.2, s.3)) != Some(state) {
+                px4_states.push((now.as_secs_f64(), state.0, state.1, state.2));
+            }
         }
         let down_lost = active(now, |f| matches!(f, Fault::Px4ToCompanionLost { .. }));
         let up_lost = active(now, |f| matches!(f, Fault::CompanionToPx4Lost { .. }));
+        let odometry_lost = active(now, |f| matches!(f, Fault::OdometryLost { .. }));
 
         // PX4 -> companion, through real MAVLink 2 frames.
         while let Some((link, msg)) = sitl.px4_poll_transmit() {
@@ -312,6 +350,11 @@ pub fn run_mission(
             to_px4.push(&bytes);
             while let Some(frame) = to_px4.next() {
                 if let Ok((h, m)) = frame {
+                    if odometry_lost
+                        && matches!(m, mavlink::dialects::common::MavMessage::ODOMETRY(_))
+                    {
+                        continue;
+                    }
                     sitl.px4_receive(LinkId::Onboard, h, &m);
                 }
             }
@@ -360,5 +403,8 @@ pub fn run_mission(
         map_saves,
         saved_map,
         pilot_phase: pilot.map(|p| p.phase().clone()),
+        px4_vision: sitl.px4().vision_stats(),
+        px4_estimate,
+        px4_states,
     }
 }

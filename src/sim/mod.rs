@@ -4,6 +4,7 @@
 //! - [`lidar_model`]: ray casting with the A1's noise model.
 //! - [`rplidar`]: the RPLiDAR device side of the serial protocol.
 //! - [`vehicle`]: multicopter dynamics behind a PX4-like position controller.
+//! - [`estimator`]: the stand-in's horizontal estimate without GPS (dead reckoning + vision).
 //! - [`px4`]: the PX4 stand-in (commander, navigator, offboard rules, MAVLink streams).
 //! - [`pilot`]: a scripted manual-mode pilot (a ground station flying by stick).
 //! - [`render`]: PNG pictures of the world and the flown track.
@@ -13,6 +14,7 @@
 //! - [`report`]: the ground truth's verdict on a mission.
 //! - [`survey`]: the survey map (surveyed obstacles only) as a ROS map.
 
+pub mod estimator;
 pub mod lidar_model;
 pub mod lockstep;
 pub mod pilot;

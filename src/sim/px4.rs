@@ -22,11 +22,12 @@ use crate::frames::{
     yaw_ned_to_enu,
 };
 use crate::msg::{FlightMode, LandedState};
+use crate::sim::estimator::{DeadReckoning, EvFusion, EvStats, HorizontalEstimator};
 use crate::sim::vehicle::{ControlTarget, Vehicle};
 use crate::time::Timestamp;
 use mavlink::dialects::common::*;
 use mavlink::{MavHeader, Message, MessageData};
-use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Rotation3, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
@@ -216,8 +217,28 @@ px4_params! {
     SENS_BOARD_ROT: i32 = 0;
     /// Collision prevention distance, metres (-1 off). Not enforced by the stand-in.
     CP_DIST: f32 = -1.0;
-    /// External vision fusion control bits (informational).
+    /// GPS fusion control bits (bit 0 horizontal position, 1 altitude, 2 velocity, 3 heading).
+    /// Without bit 0 the horizontal position is dead reckoning corrected by external vision
+    /// (see [`crate::sim::estimator`]); with it the estimate is the truth (GPS is not modelled
+    /// further). PX4's default 7.
+    EKF2_GPS_CTRL: i32 = 7;
+    /// External vision fusion control bits (bit 0 horizontal position, 1 vertical position,
+    /// 2 velocity, 3 yaw). The stand-in fuses ODOMETRY's horizontal position with bit 0 when GPS
+    /// is off (EKF2_GPS_CTRL bit 0 clear); the other bits are not modelled. Default 0, as
+    /// relax's firmware-config sets.
     EKF2_EV_CTRL: i32 = 0;
+    /// Vision innovation gate, standard deviations.
+    EKF2_EV_GATE: f32 = 5.0;
+    /// Vision position noise floor, metres (the variance used is at least its square).
+    EKF2_EVP_NOISE: f32 = 0.1;
+    /// Vision noise source: 0 the message's covariance (floored by EKF2_EVP_NOISE), 1 the
+    /// parameters only.
+    EKF2_EV_NOISE_MD: i32 = 0;
+    /// Vision messages with a lower quality are dropped (-1 = failed, 0 = unknown).
+    EKF2_EV_QMIN: i32 = 0;
+    /// Dead-reckoning time limit, microseconds: with no aiding fused for this long the local
+    /// position is invalid.
+    EKF2_NOAID_TOUT: i32 = 5_000_000;
     /// Manual control source: 0 RC only, 1 MAVLink joystick only (SITL's setting), 2 RC and
     /// MAVLink with fallback, 3 RC or MAVLink (the first kept), 4 none. The stand-in has no RC
     /// receiver: MANUAL_CONTROL is taken for 1-3 and ignored for 0 and 4.
@@ -318,6 +339,8 @@ pub struct Px4Sim {
     pub yaw_error_bias_rad: f64,
     /// Seed of the heading error's random numbers (deterministic runs).
     pub yaw_error_seed: u64,
+    /// The accelerometer error behind the dead reckoning when GPS is off (EKF2_GPS_CTRL).
+    pub dead_reckoning: DeadReckoning,
 }
 
 impl Default for Px4Sim {
@@ -333,6 +356,7 @@ impl Default for Px4Sim {
             yaw_error_tau_s: 60.0,
             yaw_error_bias_rad: 0.0,
             yaw_error_seed: 1,
+            dead_reckoning: DeadReckoning::default(),
         }
     }
 }
@@ -811,6 +835,13 @@ pub struct Px4 {
     /// switches Hold to Position).
     intent_changed: bool,
     man_ctl: ManualCtl,
+    /// GPS off: the horizontal estimator (None with GPS), the true horizontal position and
+    /// velocity last observed, and the velocity before it (for the true acceleration).
+    hekf: Option<HorizontalEstimator>,
+    truth_xy: (Vector2<f64>, Vector2<f64>),
+    prev_vel: Option<(Timestamp, Vector2<f64>)>,
+    /// What the vehicle's controller flies: the target moved from the estimate to the truth.
+    target_truth: ControlTarget,
 }
 
 impl Px4 {
@@ -878,6 +909,10 @@ impl Px4 {
             manual_lost: false,
             intent_changed: false,
             man_ctl: ManualCtl::default(),
+            hekf: None,
+            truth_xy: (Vector2::zeros(), Vector2::zeros()),
+            prev_vel: None,
+            target_truth: ControlTarget::Idle,
         }
     }
 
@@ -926,9 +961,37 @@ impl Px4 {
         &self.p
     }
 
-    /// What the vehicle's position controller should fly, as of the last [`Px4::update`].
+    /// What the vehicle's position controller should fly, as of the last [`Px4::update`], in
+    /// the true frame: PX4's controller flies on its estimate, so with GPS off a target is
+    /// moved by the estimate's error (the vehicle goes where PX4 believes the target is).
     pub fn control_target(&self) -> ControlTarget {
-        self.target
+        self.target_truth
+    }
+
+    /// PX4's position estimate (ENU metres), what LOCAL_POSITION_NED reports.
+    pub fn estimated_position(&self) -> Vector3<f64> {
+        self.est.pos
+    }
+
+    /// Whether the local position estimate is valid: with GPS, once aligned; without, while
+    /// external vision was fused within EKF2_NOAID_TOUT.
+    pub fn local_position_valid(&self) -> bool {
+        match &self.hekf {
+            None => self.aligned,
+            Some(e) => {
+                self.aligned
+                    && e.valid(self.now.as_secs_f64(), self.p.EKF2_NOAID_TOUT as f64 * 1e-6)
+            }
+        }
+    }
+
+    /// GPS off: the vision fusion counters.
+    pub fn vision_stats(&self) -> Option<EvStats> {
+        self.hekf.as_ref().map(|e| e.stats())
+    }
+
+    fn gps(&self) -> bool {
+        self.p.EKF2_GPS_CTRL & 1 != 0
     }
 
     /// The landed state as EXTENDED_SYS_STATE reports it.
@@ -953,6 +1016,7 @@ impl Px4 {
         self.offboard.is_some_and(|sp| {
             now.secs_since(sp.at) < self.p.COM_OF_LOSS_T as f64
                 && (sp.any_pos() || sp.any_vel() || sp.any_acc())
+                && (self.local_position_valid() || !(sp.any_pos() || sp.any_vel()))
         })
     }
 
@@ -1051,6 +1115,7 @@ impl Px4 {
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(sp) => {
                 self.handle_setpoint(now, sp);
             }
+            MavMessage::ODOMETRY(o) => self.handle_odometry(now, o),
             MavMessage::MANUAL_CONTROL(m) => {
                 if (m.target != 0 && m.target != self.sysid)
                     || !(1..=3).contains(&self.p.COM_RC_IN_MODE)
@@ -1480,6 +1545,36 @@ impl Px4 {
         self.offboard = Some(set);
     }
 
+    /// External vision (EKF2 with EKF2_EV_CTRL bit 0): ODOMETRY's horizontal position, in
+    /// MAV_FRAME_LOCAL_NED, fused when GPS is off. Position variance from the message
+    /// (EKF2_EV_NOISE_MD 0) floored by EKF2_EVP_NOISE², or the parameter alone.
+    fn handle_odometry(&mut self, now: Timestamp, o: &ODOMETRY_DATA) {
+        if self.p.EKF2_EV_CTRL & 1 == 0
+            || o.frame_id != MavFrame::MAV_FRAME_LOCAL_NED
+            || (o.quality as i32) < self.p.EKF2_EV_QMIN
+            || !(o.x.is_finite() && o.y.is_finite())
+        {
+            return;
+        }
+        let floor = (self.p.EKF2_EVP_NOISE as f64).powi(2);
+        let msg_var = (o.pose_covariance[0] as f64).max(o.pose_covariance[6] as f64);
+        let var = if self.p.EKF2_EV_NOISE_MD == 0 && msg_var.is_finite() {
+            msg_var.max(floor)
+        } else {
+            floor
+        };
+        let z = ned_to_enu(Vector3::new(o.x as f64, o.y as f64, 0.0)).xy();
+        let gate = self.p.EKF2_EV_GATE as f64;
+        let Some(e) = &mut self.hekf else {
+            return;
+        };
+        let r = e.fuse_position(now.as_secs_f64(), z, var, gate, o.reset_counter);
+        if r != EvFusion::Rejected {
+            self.est.pos.x = e.position().x;
+            self.est.pos.y = e.position().y;
+        }
+    }
+
     fn body_to_ned_rotation(&self) -> Rotation3<f64> {
         let (r, p) = attitude_flu_to_frd(self.est.roll, self.est.pitch);
         Rotation3::from_euler_angles(r, p, yaw_enu_to_ned(self.est.yaw))
@@ -1493,12 +1588,14 @@ impl Px4 {
             return false;
         }
         match mode {
-            NavMode::Hold | NavMode::Takeoff => self.aligned,
-            NavMode::Return => self.aligned && self.home.is_some(),
+            NavMode::Hold | NavMode::Takeoff => self.local_position_valid(),
+            NavMode::Return => self.local_position_valid() && self.home.is_some(),
             NavMode::Land | NavMode::Termination => true,
             NavMode::Offboard => self.offboard_signal(self.now),
             NavMode::Mission => false,
-            NavMode::Position => self.manual_control_present(self.now) && self.aligned,
+            NavMode::Position => {
+                self.manual_control_present(self.now) && self.local_position_valid()
+            }
             m if m.needs_manual_control() => self.manual_control_present(self.now),
             _ => false,
         }
@@ -1714,6 +1811,26 @@ impl Px4 {
             self.manual_loss_failsafe(now);
         }
 
+        // Position loss (GPS off, vision gone for EKF2_NOAID_TOUT) in a mode that needs it:
+        // Position falls back to Altitude with manual control, the auto modes to Land (which
+        // then descends without horizontal position control). Offboard goes through its own
+        // signal loss: position and velocity setpoints need a valid local position.
+        if self.armed
+            && !self.failsafe
+            && !self.local_position_valid()
+            && matches!(
+                self.nav,
+                NavMode::Hold | NavMode::Takeoff | NavMode::Return | NavMode::Position
+            )
+        {
+            let action = if self.nav == NavMode::Position && manual {
+                NavMode::Altitude
+            } else {
+                NavMode::Land
+            };
+            self.apply_failsafe(now, Some(action));
+        }
+
         // Offboard loss failsafe.
         if self.armed
             && self.nav == NavMode::Offboard
@@ -1727,6 +1844,38 @@ impl Px4 {
         self.auto_disarm(now);
         if !self.armed {
             self.target = ControlTarget::Idle;
+        }
+        self.target_truth = self.to_truth(self.target);
+    }
+
+    /// Moves a target from the estimate's frame to the truth's: positions by the position
+    /// error, velocities by the velocity error (horizontal only; the altitude is the truth).
+    fn to_truth(&self, t: ControlTarget) -> ControlTarget {
+        if self.hekf.is_none() {
+            return t;
+        }
+        let dp = self.est.pos.xy() - self.truth_xy.0;
+        let dv = self.est.vel.xy() - self.truth_xy.1;
+        let shift = |v: Vector3<f64>, d: Vector2<f64>| Vector3::new(v.x - d.x, v.y - d.y, v.z);
+        match t {
+            ControlTarget::Idle => t,
+            ControlTarget::Position { position, yaw } => ControlTarget::Position {
+                position: shift(position, dp),
+                yaw,
+            },
+            ControlTarget::Velocity { velocity, yaw } => ControlTarget::Velocity {
+                velocity: shift(velocity, dv),
+                yaw,
+            },
+            ControlTarget::PositionVelocity {
+                position,
+                velocity,
+                yaw,
+            } => ControlTarget::PositionVelocity {
+                position: shift(position, dp),
+                velocity: shift(velocity, dv),
+                yaw,
+            },
         }
     }
 
@@ -1748,6 +1897,29 @@ impl Px4 {
         }
         self.est.pos = v.position;
         self.est.vel = v.velocity;
+        self.truth_xy = (v.position.xy(), v.velocity.xy());
+        if !self.gps() {
+            let true_accel = match self.prev_vel {
+                Some((t, v0)) if now > t => (v.velocity.xy() - v0) / now.secs_since(t),
+                _ => Vector2::zeros(),
+            };
+            let dt = self
+                .prev_vel
+                .map_or(0.0, |(t, _)| now.secs_since(t).max(0.0));
+            self.prev_vel = Some((now, v.velocity.xy()));
+            let cfg = self.sim.dead_reckoning.clone();
+            let e = self
+                .hekf
+                .get_or_insert_with(|| HorizontalEstimator::new(cfg, v.position.xy()));
+            e.predict(dt, true_accel);
+            if v.on_ground && self.ld.landed {
+                e.fuse_zero_velocity();
+            }
+            self.est.pos.x = e.position().x;
+            self.est.pos.y = e.position().y;
+            self.est.vel.x = e.velocity().x;
+            self.est.vel.y = e.velocity().y;
+        }
         self.est.roll = v.roll;
         self.est.pitch = v.pitch;
         self.est.yaw = wrap_pi(v.yaw + self.yaw_error(now));
@@ -1926,6 +2098,14 @@ impl Px4 {
         }
         let home_z = self.home.map_or(0.0, |h| h.0.z);
         let vz = -self.land_speed(self.est.pos.z - home_z);
+        if !self.local_position_valid() {
+            // Descend: no horizontal position, only the (dead-reckoned) velocity held at zero.
+            return ControlTarget::PositionVelocity {
+                position: Vector3::repeat(f64::NAN),
+                velocity: Vector3::new(0.0, 0.0, vz),
+                yaw: Some(yaw),
+            };
+        }
         ControlTarget::PositionVelocity {
             position: Vector3::new(x, y, f64::NAN),
             velocity: Vector3::new(f64::NAN, f64::NAN, vz),
@@ -2515,11 +2695,18 @@ impl Px4 {
                     | S::MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
                     | S::MAV_SYS_STATUS_LOGGING
                     | S::MAV_SYS_STATUS_SENSOR_BATTERY;
+                let mut present = present;
+                if !self.gps() {
+                    present.remove(S::MAV_SYS_STATUS_SENSOR_GPS);
+                }
                 let mut health = present;
                 if !self.aligned {
                     health.remove(
                         S::MAV_SYS_STATUS_AHRS | S::MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL,
                     );
+                }
+                if !self.local_position_valid() {
+                    health.remove(S::MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL);
                 }
                 if self.can_arm(now) {
                     health |= S::MAV_SYS_STATUS_PREARM_CHECK;
@@ -2615,7 +2802,8 @@ impl Px4 {
                 })
             }
             GLOBAL_POSITION_INT_DATA::ID => {
-                if !self.aligned {
+                // Without GPS there is no global position (no origin is set by vision here).
+                if !self.aligned || !self.gps() {
                     return None;
                 }
                 let (lat, lon, alt) = self.geodetic(self.est.pos);

@@ -1,0 +1,157 @@
+//! PX4 without GPS, on relax's ODOMETRY: the stand-in's horizontal position is dead reckoning
+//! (a seeded accelerometer error, see `relax::sim::estimator`) corrected by the external vision
+//! relax sends in localization mode, as EKF2 does with EKF2_GPS_CTRL 0 and EKF2_EV_CTRL 1.
+
+use relax::config::Config;
+use relax::flight::Flight;
+use relax::sim::lockstep::{Fault, LockstepOptions, LockstepRun, run_mission};
+use relax::sim::px4::{NavMode, Px4Params};
+use relax::sim::scenario::Scenario;
+
+/// PX4's parameters for an indoor flight on external vision: no GPS, vision position fused.
+fn gps_denied() -> Px4Params {
+    Px4Params {
+        EKF2_GPS_CTRL: 0,
+        EKF2_EV_CTRL: 1,
+        ..Px4Params::default()
+    }
+}
+
+/// relax localizing in the arena's survey map and flying its circuit, PX4 without GPS.
+fn localization_flight(faults: Vec<Fault>) -> (Scenario, LockstepRun) {
+    let mut sc = Scenario::builtin("arena").unwrap();
+    sc.time_limit_s = 240.0;
+    sc.target.x = 0.0;
+    sc.target.y = -14.0;
+    let mut cfg = Config::default();
+    cfg.localization.enabled = true;
+    cfg.planning.map_origin_in_local_m = [-sc.start.x, -sc.start.y];
+    cfg.mission.waypoints_m = vec![[14.0, -14.0], [14.0, 14.0], [-14.0, 14.0], [-14.0, -14.0]];
+    let opts = LockstepOptions {
+        localization_map: Some(relax::sim::survey::survey_map(&sc, 0.05)),
+        px4: gps_denied(),
+        faults,
+        ..Default::default()
+    };
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+    let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
+    (sc, run)
+}
+
+/// PX4's horizontal estimate error against the truth at each logged instant in `[from, to)` s.
+fn estimate_errors(run: &LockstepRun, from: f64, to: f64) -> Vec<(f64, f64)> {
+    run.truth
+        .iter()
+        .zip(&run.px4_estimate)
+        .filter(|((t, _), _)| (from..to).contains(&t.as_secs_f64()))
+        .map(|((t, q), (_, e))| (t.as_secs_f64(), (e.x - q.x).hypot(e.y - q.y)))
+        .collect()
+}
+
+fn rms(e: &[(f64, f64)]) -> f64 {
+    (e.iter().map(|(_, v)| v * v).sum::<f64>() / e.len().max(1) as f64).sqrt()
+}
+
+fn max(e: &[(f64, f64)]) -> f64 {
+    e.iter().map(|(_, v)| *v).fold(0.0, f64::max)
+}
+
+#[test]
+fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
+    let (_, run) = localization_flight(Vec::new());
+    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    assert!(run.report.landed, "{} {notes:?}", run.report.summary());
+    assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
+    assert!(
+        run.report.final_distance_m < 1.0,
+        "{} {notes:?}",
+        run.report.summary()
+    );
+    // PX4 never lost its position on the way.
+    assert!(
+        !run.px4_states.iter().any(|s| s.2),
+        "no failsafe: {:?}",
+        run.px4_states
+    );
+    let vision = run.px4_vision.expect("GPS off");
+    let airborne = estimate_errors(&run, 10.0, run.report.time_s - 15.0);
+    let all = estimate_errors(&run, 0.0, f64::INFINITY);
+    println!(
+        "GPS-denied circuit: PX4 estimate error RMS {:.3} m, max {:.3} m in the air ({} samples; max {:.3} m overall); vision {:?}; {:.1} s; states {:?}",
+        rms(&airborne),
+        max(&airborne),
+        airborne.len(),
+        max(&all),
+        vision,
+        run.report.time_s,
+        run.px4_states
+    );
+    // Measured (seed 1): error RMS 0.185 m, max 0.609 m over 5750 airborne samples (every
+    // 20 ms); 2570 vision positions fused, none rejected, one reset (the first fusion). The
+    // estimate follows relax's localization (0.13 m ATE, with brief Degraded spells) rather
+    // than drifting. Regression bounds:
+    assert!(airborne.len() > 5000);
+    assert!(vision.fused > 2000, "{vision:?}");
+    assert!(rms(&airborne) < 0.25, "{:.3}", rms(&airborne));
+    assert!(max(&airborne) < 0.8, "{:.3}", max(&airborne));
+}
+
+#[test]
+fn odometry_cut_in_flight_drifts_and_px4_descends_not_silently() {
+    // GIVEN the same flight, with relax's ODOMETRY lost from 40 s on
+    let cut = 40.0;
+    let (_, run) = localization_flight(vec![Fault::OdometryLost {
+        from_s: cut,
+        until_s: f64::INFINITY,
+    }]);
+    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    // THEN PX4 flags its local position invalid EKF2_NOAID_TOUT after the cut and fails safe
+    // into Land (a descent without horizontal position control)
+    let invalid = run
+        .px4_states
+        .iter()
+        .find(|s| s.0 > cut && !s.3)
+        .expect("the position goes invalid");
+    let failsafe = run
+        .px4_states
+        .iter()
+        .find(|s| s.0 > cut && s.2)
+        .expect("a failsafe");
+    assert!(
+        (invalid.0 - cut - 5.0).abs() < 0.1,
+        "invalid at {:.2} s",
+        invalid.0
+    );
+    assert_eq!(failsafe.1, NavMode::Land, "{:?}", run.px4_states);
+    assert!(failsafe.0 - invalid.0 < 0.1, "{:?}", run.px4_states);
+    // AND relax sees it (PX4 left Offboard) and hands back; the vehicle lands, unharmed
+    assert!(
+        notes.iter().any(|n| n.contains("left Offboard")),
+        "{notes:?}"
+    );
+    assert!(run.report.landed, "{}", run.report.summary());
+    assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
+    assert!(run.report.final_distance_m > 1.0);
+    // AND the estimate drifted from the truth once the vision stopped
+    let before = estimate_errors(&run, cut - 10.0, cut);
+    let after = estimate_errors(&run, cut, invalid.0);
+    let descent = estimate_errors(&run, invalid.0, run.report.time_s);
+    println!(
+        "odometry cut at {cut} s: invalid at {:.2} s, failsafe {:?}; estimate error before the cut max {:.3} m, at invalidation {:.3} m, at the end {:.3} m; {}",
+        invalid.0,
+        failsafe,
+        max(&before),
+        after.last().map_or(f64::NAN, |e| e.1),
+        descent.last().map_or(f64::NAN, |e| e.1),
+        run.report.summary()
+    );
+    // Measured (seed 1): 0.235 m at most in the 10 s before the cut, 0.018 m when the position
+    // went invalid (the filter had learnt the accelerometer bias, so 5 s of dead reckoning stay
+    // close), 0.326 m at touchdown after the descent on dead reckoning alone.
+    let at_invalid = after.last().map_or(f64::NAN, |e| e.1);
+    let at_end = descent.last().map_or(0.0, |e| e.1);
+    assert!(
+        at_end > 0.2 && at_end > 5.0 * at_invalid,
+        "the estimate drifts without vision: {at_invalid:.3} -> {at_end:.3} m"
+    );
+}
