@@ -1,7 +1,8 @@
 """A whole mission watched from the ground-station port, flown by the classical baseline and by
-the trained D3QN (models/d3qn.onnx, run with tract inside relaxd, behind the safety shield).
+the trained D3QN (models/d3qn.onnx, run with tract inside relaxd, behind the safety shield): the
+empty field with both, and the farm (20 random bars the survey map lacks, seed 1) with the D3QN.
 
-`relax sim --scenario empty` runs the SITL and relaxd as a child process (lidar over a pty,
+`relax sim --scenario SCENARIO` runs the SITL and relaxd as a child process (lidar over a pty,
 MAVLink over UDP, real time). This script is the ground station: it sends GCS heartbeats (PX4
 sends STATUSTEXT only to links with a GCS) and checks, from PX4's own telemetry and the SITL's
 ground truth, that the vehicle armed, entered Offboard, never collided, reached the target, landed
@@ -18,10 +19,13 @@ from conftest import PX4_MAIN_OFFBOARD, gcs_heartbeat, is_armed, main_mode, mavu
 MODELS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "models")
 
 
-@pytest.mark.parametrize("policy,instance,gcs_port", [("baseline", 5, 14650), ("onnx", 6, 14660)])
-def test_empty_mission_end_to_end(sim_factory, tmp_path, policy, instance, gcs_port):
+@pytest.mark.parametrize(
+    "scenario,policy,instance,gcs_port,budget_s",
+    [("empty", "baseline", 5, 14650, 150), ("empty", "onnx", 6, 14660, 150), ("farm", "onnx", 7, 14670, 280)],
+)
+def test_mission_end_to_end(sim_factory, tmp_path, scenario, policy, instance, gcs_port, budget_s):
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255, source_component=190)
-    args = ["sim", "--scenario", "empty", "--seed", "1", "--instance", str(instance),
+    args = ["sim", "--scenario", scenario, "--seed", "1", "--instance", str(instance),
             "--gcs-port", str(gcs_port), "--json", "--out", "out"]
     if policy == "onnx":
         model = os.path.join(MODELS, "d3qn.onnx")
@@ -36,7 +40,7 @@ def test_empty_mission_end_to_end(sim_factory, tmp_path, policy, instance, gcs_p
     max_coll = 0
     last_hb = None
     next_hb = 0.0
-    deadline = time.time() + 150
+    deadline = time.time() + budget_s
     while time.time() < deadline and sim.proc.poll() is None:
         if time.time() >= next_hb:
             gcs_heartbeat(gcs)

@@ -565,6 +565,17 @@ mod tests {
         std::iter::from_fn(|| p.poll_transmit()).collect()
     }
 
+    /// The first MANUAL_CONTROL the pilot has queued.
+    fn sticks_sent(p: &mut Pilot) -> MANUAL_CONTROL_DATA {
+        drain(p)
+            .into_iter()
+            .find_map(|m| match m {
+                MavMessage::MANUAL_CONTROL(s) => Some(s),
+                _ => None,
+            })
+            .expect("the pilot sent MANUAL_CONTROL")
+    }
+
     #[test]
     fn sequence_mode_arm_climb_circuit_descend_disarm() {
         let h = MavHeader {
@@ -613,13 +624,7 @@ mod tests {
         p.handle_timeout(t(1.3));
         assert_eq!(p.phase(), &PilotPhase::Climb);
         p.handle_timeout(t(1.4));
-        let climb = drain(&mut p)
-            .into_iter()
-            .find_map(|m| match m {
-                MavMessage::MANUAL_CONTROL(s) => Some(s),
-                _ => None,
-            })
-            .unwrap();
+        let climb = sticks_sent(&mut p);
         assert!(
             climb.z > 600,
             "throttle above centre to take off: {climb:?}"
@@ -629,36 +634,18 @@ mod tests {
         p.handle_timeout(t(2.0));
         assert_eq!(p.phase(), &PilotPhase::Circuit { leg: 0 });
         p.handle_timeout(t(2.1));
-        let fly = drain(&mut p)
-            .into_iter()
-            .find_map(|m| match m {
-                MavMessage::MANUAL_CONTROL(s) => Some(s),
-                _ => None,
-            })
-            .unwrap();
+        let fly = sticks_sent(&mut p);
         assert!(fly.x > 100 && fly.y == 0 && fly.z == 500, "{fly:?}");
         // The same leg with the nose north: the east velocity is a right stick.
         p.observe(Vector3::new(0.0, 0.0, 2.5), std::f64::consts::FRAC_PI_2);
         p.handle_timeout(t(2.2));
-        let fly = drain(&mut p)
-            .into_iter()
-            .find_map(|m| match m {
-                MavMessage::MANUAL_CONTROL(s) => Some(s),
-                _ => None,
-            })
-            .unwrap();
+        let fly = sticks_sent(&mut p);
         assert!(fly.y > 100 && fly.x.abs() <= 1, "{fly:?}");
         p.observe(Vector3::new(3.8, 0.0, 2.5), 0.0);
         p.handle_timeout(t(3.0));
         assert_eq!(p.phase(), &PilotPhase::Descend);
         p.handle_timeout(t(3.1));
-        let down = drain(&mut p)
-            .into_iter()
-            .find_map(|m| match m {
-                MavMessage::MANUAL_CONTROL(s) => Some(s),
-                _ => None,
-            })
-            .unwrap();
+        let down = sticks_sent(&mut p);
         assert!(down.z < 400 && down.x == 0 && down.y == 0, "{down:?}");
         let landed = MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
             vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,

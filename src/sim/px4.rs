@@ -3021,6 +3021,22 @@ mod tests {
     }
 
     impl Sim {
+        /// The companion asks for Offboard, then arms.
+        fn offboard_and_arm(&mut self) {
+            self.command(
+                LinkId::Onboard,
+                COMPANION,
+                MavCmd::MAV_CMD_DO_SET_MODE,
+                SET_OFFBOARD,
+            );
+            self.command(
+                LinkId::Onboard,
+                COMPANION,
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                ARM,
+            );
+        }
+
         fn new(params: Px4Params) -> Self {
             Sim {
                 px4: Px4::new(params),
@@ -3442,18 +3458,7 @@ mod tests {
         sim.sticks = Some(sticks(0, 0, 500, 0));
         sim.setpoint = Some(position_setpoint(0.0, 0.0, -2.5));
         sim.run(2.5);
-        sim.command(
-            LinkId::Onboard,
-            COMPANION,
-            MavCmd::MAV_CMD_DO_SET_MODE,
-            SET_OFFBOARD,
-        );
-        sim.command(
-            LinkId::Onboard,
-            COMPANION,
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            ARM,
-        );
+        sim.offboard_and_arm();
         assert!(sim.run_until(15.0, |s| s.veh.position.z > 2.3));
         sim.setpoint = None;
         sim.run(2.5);
@@ -3731,18 +3736,7 @@ mod tests {
         sim.run(3.0);
         sim.setpoint = Some(position_setpoint(1.0, 0.0, -2.0));
         sim.run(0.5);
-        sim.command(
-            LinkId::Onboard,
-            COMPANION,
-            MavCmd::MAV_CMD_DO_SET_MODE,
-            SET_OFFBOARD,
-        );
-        sim.command(
-            LinkId::Onboard,
-            COMPANION,
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            ARM,
-        );
+        sim.offboard_and_arm();
         sim.run(8.0);
         sim.setpoint = None;
         assert!(sim.run_until(2.0, |s| s.px4.failsafe()));
@@ -4104,18 +4098,7 @@ mod tests {
         sim.run(3.0);
         sim.setpoint = Some(position_setpoint(0.0, 0.0, -2.0));
         sim.run(0.5);
-        sim.command(
-            LinkId::Onboard,
-            COMPANION,
-            MavCmd::MAV_CMD_DO_SET_MODE,
-            SET_OFFBOARD,
-        );
-        sim.command(
-            LinkId::Onboard,
-            COMPANION,
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            ARM,
-        );
+        sim.offboard_and_arm();
         sim.run(8.0);
         // Facing north (yaw 0 NED); turn clockwise at 0.3 rad/s for 3 s while hovering.
         let mut sp = velocity_setpoint(0.0, 0.0, 0.0);
