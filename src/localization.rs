@@ -130,7 +130,15 @@ impl LiveLocalizer {
             return None;
         }
         let (l, ap_then) = self.last.as_ref()?;
-        self.next_send = now + Duration::from_secs_f64(1.0 / self.cfg.rate_hz);
+        // Scheduled from the last due time, not from `now`: the caller's timer is coarser than
+        // the period, and restarting from `now` would lose the remainder every time (30 Hz
+        // came out as about 19 Hz in the SITL).
+        let period = Duration::from_secs_f64(1.0 / self.cfg.rate_hz);
+        self.next_send = if now >= self.next_send + period {
+            now + period
+        } else {
+            self.next_send + period
+        };
         let p = propagate(l.pose, relative(*ap_then, self.autopilot_pose_in_map(v)));
         let o = self.map_origin_in_local;
         Some(OdometryInput {
