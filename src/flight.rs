@@ -183,10 +183,12 @@ impl Flight {
 
     /// The next time [`Flight::handle_timeout`] must be called.
     pub fn poll_timeout(&self, now: Timestamp) -> Option<Timestamp> {
+        // The localizer's own schedule; never in the past, so a loop that is late does not spin.
         let odometry = self
             .localizer
             .as_ref()
-            .map(|_| now + std::time::Duration::from_millis(10));
+            .and_then(|l| l.next_odometry_due())
+            .map(|t| t.max(now));
         earliest(
             earliest(self.link.poll_timeout(), self.mission.poll_timeout(now)),
             odometry,

@@ -159,6 +159,11 @@ impl LiveLocalizer {
         })
     }
 
+    /// When the next ODOMETRY falls due; None before the first match (a scan comes first).
+    pub fn next_odometry_due(&self) -> Option<Timestamp> {
+        self.last.as_ref().map(|_| self.next_send)
+    }
+
     /// Whether a divergence should land the vehicle.
     pub fn land_on_divergence(&self) -> bool {
         self.cfg.land_on_divergence

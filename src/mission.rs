@@ -775,42 +775,29 @@ impl Mission {
         // the farm that the gap beside the bar would save: then the tight route is tried as
         // well and the shorter one flown.
         let detour_m = DETOUR_FACTOR * polyline_m(here, &rest) + DETOUR_SLACK_M;
-        type Replanned = ((Vec<[f64; 2]>, crate::planning::PlannedPath), bool);
-        let mut result: Result<Replanned, Option<RouteError>> = Err(None);
+        // (length, route, path, tight) of the shortest plan so far; the last error if none.
+        let mut best: Option<(f64, Vec<[f64; 2]>, crate::planning::PlannedPath, bool)> = None;
+        let mut error: Option<RouteError> = None;
         for (k, slot) in self.flight_grids.iter_mut().enumerate() {
             let tight = k == 1;
-            let grid = match with_memory(planner, slot, memory, here, tight) {
-                Ok(g) => g,
-                Err(e) => {
-                    if result.is_err() {
-                        result = Err(Some(e));
-                    }
-                    break;
-                }
-            };
-            match planner.replan(grid, here, &rest, rejoin) {
-                Ok(r) => {
-                    let shorter = match &result {
-                        Ok(((best, _), _)) => polyline_m(here, &r.0) < polyline_m(here, best),
-                        Err(_) => true,
-                    };
-                    if shorter {
-                        result = Ok((r, tight));
-                    }
-                    let Ok(((best, _), _)) = &result else {
-                        unreachable!("just set")
-                    };
-                    if polyline_m(here, best) <= detour_m {
-                        break;
+            let planned = with_memory(planner, slot, memory, here, tight)
+                .and_then(|grid| planner.replan(grid, here, &rest, rejoin));
+            match planned {
+                Ok((route, path)) => {
+                    let len = polyline_m(here, &route);
+                    if best.as_ref().is_none_or(|b| len < b.0) {
+                        best = Some((len, route, path, tight));
                     }
                 }
-                Err(e) => {
-                    if result.is_err() {
-                        result = Err(Some(e));
-                    }
-                }
+                Err(e) => error = Some(e),
+            }
+            if best.as_ref().is_some_and(|b| b.0 <= detour_m) {
+                break;
             }
         }
+        let result = best
+            .map(|(_, route, path, tight)| ((route, path), tight))
+            .ok_or(error);
         let (text, severity) = match result {
             Ok(((mut route, path), tight)) => {
                 let text = format!(

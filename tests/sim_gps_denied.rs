@@ -2,9 +2,9 @@
 //! (a seeded accelerometer error, see `relax::sim::estimator`) corrected by the external vision
 //! relax sends in localization mode, as EKF2 does with EKF2_GPS_CTRL 0 and EKF2_EV_CTRL 1.
 
-use relax::config::Config;
-use relax::flight::Flight;
-use relax::sim::lockstep::{Fault, LockstepOptions, LockstepRun, run_mission};
+mod common;
+
+use relax::sim::lockstep::{Fault, LockstepRun};
 use relax::sim::px4::{NavMode, Px4Params};
 use relax::sim::scenario::Scenario;
 
@@ -19,23 +19,7 @@ fn gps_denied() -> Px4Params {
 
 /// relax localizing in the arena's survey map and flying its circuit, PX4 without GPS.
 fn localization_flight(faults: Vec<Fault>) -> (Scenario, LockstepRun) {
-    let mut sc = Scenario::builtin("arena").unwrap();
-    sc.time_limit_s = 240.0;
-    sc.target.x = 0.0;
-    sc.target.y = -14.0;
-    let mut cfg = Config::default();
-    cfg.localization.enabled = true;
-    cfg.planning.map_origin_in_local_m = [-sc.start.x, -sc.start.y];
-    cfg.mission.waypoints_m = vec![[14.0, -14.0], [14.0, 14.0], [-14.0, 14.0], [-14.0, -14.0]];
-    let opts = LockstepOptions {
-        localization_map: Some(relax::sim::survey::survey_map(&sc, 0.05)),
-        px4: gps_denied(),
-        faults,
-        ..Default::default()
-    };
-    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
-    let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
-    (sc, run)
+    common::arena_localization_flight(gps_denied(), faults)
 }
 
 /// PX4's horizontal estimate error against the truth at each logged instant in `[from, to)` s.

@@ -1,6 +1,8 @@
 //! The SITL survey: relax flies a circuit of the arena in mapping mode; the SITL's ground truth
 //! scores the map (precision and recall of occupied cells) and the mapper's trajectory (ATE).
 
+mod common;
+
 use relax::config::Config;
 use relax::flight::Flight;
 use relax::mapping::live::SaveReason;
@@ -267,20 +269,7 @@ fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
 
 #[test]
 fn arena_localization_in_the_survey_map_tracks_truth() {
-    let mut sc = Scenario::builtin("arena").unwrap();
-    sc.time_limit_s = 240.0;
-    sc.target.x = 0.0;
-    sc.target.y = -14.0;
-    let mut cfg = Config::default();
-    cfg.localization.enabled = true;
-    cfg.planning.map_origin_in_local_m = [-sc.start.x, -sc.start.y];
-    cfg.mission.waypoints_m = vec![[14.0, -14.0], [14.0, 14.0], [-14.0, 14.0], [-14.0, -14.0]];
-    let opts = LockstepOptions {
-        localization_map: Some(relax::sim::survey::survey_map(&sc, 0.05)),
-        ..Default::default()
-    };
-    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
-    let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
+    let (_, run) = common::arena_localization_flight(Default::default(), Vec::new());
     assert!(run.report.landed, "{}", run.report.summary());
     let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
     assert!(!notes.iter().any(|n| n.contains("refused")), "{notes:?}");

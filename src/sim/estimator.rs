@@ -14,7 +14,7 @@
 //!   noise with vibration).
 //!
 //! A vision position is fused with its own variance floored at EKF2_EVP_NOISE², after an
-//! innovation gate (EKF2_EV_GATE standard deviations); a changed `reset_counter`, or rejections
+//! innovation gate (EKF2_EVP_GATE standard deviations); a changed `reset_counter`, or rejections
 //! for longer than [`EV_RESET_TIMEOUT_S`], reset the position to the measurement. The estimate is
 //! valid while the last fusion is younger than EKF2_NOAID_TOUT. On the ground the filter fuses a
 //! zero velocity (EKF2's stationary constraint), so it does not drift at rest.

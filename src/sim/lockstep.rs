@@ -148,6 +148,21 @@ pub struct LockstepRun {
     pub px4_vision: Option<crate::sim::estimator::EvStats>,
 }
 
+/// Pushes `bytes` through `deframer` and hands each whole frame to `to`; a corrupt frame is
+/// dropped, as a real link drops it.
+fn relay(
+    deframer: &mut Deframer,
+    bytes: &[u8],
+    mut to: impl FnMut(MavHeader, &mavlink::dialects::common::MavMessage),
+) {
+    deframer.push(bytes);
+    while let Some(frame) = deframer.next() {
+        if let Ok((h, m)) = frame {
+            to(h, &m);
+        }
+    }
+}
+
 /// Flies one mission of `scenario` with seed `seed` and returns the verdict.
 ///
 /// `config.mission.target_m` is overwritten with the scenario's target in PX4's local frame
@@ -267,12 +282,7 @@ pub fn run_mission(
                 bytes.clear();
                 encode(px4_header(px4_seq), &msg, &mut bytes);
                 px4_seq = px4_seq.wrapping_add(1);
-                to_pilot.push(&bytes);
-                while let Some(frame) = to_pilot.next() {
-                    if let Ok((h, m)) = frame {
-                        p.handle_message(now, h, &m);
-                    }
-                }
+                relay(&mut to_pilot, &bytes, |h, m| p.handle_message(now, h, m));
                 continue;
             }
             if link != LinkId::Onboard || down_lost {
@@ -281,12 +291,9 @@ pub fn run_mission(
             bytes.clear();
             encode(px4_header(px4_seq), &msg, &mut bytes);
             px4_seq = px4_seq.wrapping_add(1);
-            to_daemon.push(&bytes);
-            while let Some(frame) = to_daemon.next() {
-                if let Ok((h, m)) = frame {
-                    flight.handle_mavlink(now, h, &m);
-                }
-            }
+            relay(&mut to_daemon, &bytes, |h, m| {
+                flight.handle_mavlink(now, h, m)
+            });
         }
 
         // Lidar -> companion, as RPLiDAR bytes at the A1's baud rate.
@@ -328,12 +335,9 @@ pub fn run_mission(
                 encode(h, &m, &mut bytes);
             }
             if !bytes.is_empty() {
-                from_pilot.push(&bytes);
-                while let Some(frame) = from_pilot.next() {
-                    if let Ok((h, m)) = frame {
-                        sitl.px4_receive(LinkId::Gcs, h, &m);
-                    }
-                }
+                relay(&mut from_pilot, &bytes, |h, m| {
+                    sitl.px4_receive(LinkId::Gcs, h, m)
+                });
             }
             for (t, text) in p.drain_notes() {
                 notes.push((t.as_secs_f64(), text));
@@ -347,17 +351,13 @@ pub fn run_mission(
         bytes.clear();
         while flight.poll_transmit(&mut bytes) {}
         if !bytes.is_empty() && !up_lost {
-            to_px4.push(&bytes);
-            while let Some(frame) = to_px4.next() {
-                if let Ok((h, m)) = frame {
-                    if odometry_lost
-                        && matches!(m, mavlink::dialects::common::MavMessage::ODOMETRY(_))
-                    {
-                        continue;
-                    }
-                    sitl.px4_receive(LinkId::Onboard, h, &m);
+            relay(&mut to_px4, &bytes, |h, m| {
+                if !(odometry_lost
+                    && matches!(m, mavlink::dialects::common::MavMessage::ODOMETRY(_)))
+                {
+                    sitl.px4_receive(LinkId::Onboard, h, m);
                 }
-            }
+            });
         }
         flight_due = flight.poll_timeout(now);
         for (_, text) in flight.drain_notes() {

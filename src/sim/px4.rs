@@ -227,8 +227,10 @@ px4_params! {
     /// is off (EKF2_GPS_CTRL bit 0 clear); the other bits are not modelled. Default 0, as
     /// relax's firmware-config sets.
     EKF2_EV_CTRL: i32 = 0;
-    /// Vision innovation gate, standard deviations.
-    EKF2_EV_GATE: f32 = 5.0;
+    /// Vision position innovation gate, standard deviations (PX4 1.14 on; EKF2_EV_GATE
+    /// before). Name, default 5 and the EVP_NOISE/EV_NOISE_MD/EV_QMIN defaults below are as in
+    /// PX4's `src/modules/ekf2/params_external_vision.yaml`.
+    EKF2_EVP_GATE: f32 = 5.0;
     /// Vision position noise floor, metres (the variance used is at least its square).
     EKF2_EVP_NOISE: f32 = 0.1;
     /// Vision noise source: 0 the message's covariance (floored by EKF2_EVP_NOISE), 1 the
@@ -1564,7 +1566,7 @@ impl Px4 {
             floor
         };
         let z = ned_to_enu(Vector3::new(o.x as f64, o.y as f64, 0.0)).xy();
-        let gate = self.p.EKF2_EV_GATE as f64;
+        let gate = self.p.EKF2_EVP_GATE as f64;
         let Some(e) = &mut self.hekf else {
             return;
         };
@@ -2756,7 +2758,10 @@ impl Px4 {
                 })
             }
             LOCAL_POSITION_NED_DATA::ID => {
-                if !self.have_vehicle {
+                // PX4 streams it only while the horizontal position and velocity are valid
+                // (LOCAL_POSITION_NED.hpp: `lpos.xy_valid && lpos.v_xy_valid`): before the
+                // estimator aligns, and without GPS before vision is fused, nothing is sent.
+                if !self.have_vehicle || !self.local_position_valid() {
                     return None;
                 }
                 MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
@@ -3484,6 +3489,13 @@ mod tests {
         assert_eq!(hb.autopilot, MavAutopilot::MAV_AUTOPILOT_PX4);
         assert_eq!(hb.mavlink_version, 3);
         assert_eq!(hb.system_status, MavState::MAV_STATE_UNINIT);
+        // No local position before the estimator is aligned (PX4 sends it only while valid).
+        assert_eq!(
+            sim.count(0, LinkId::Onboard, LOCAL_POSITION_NED_DATA::ID),
+            0
+        );
+        sim.run(2.0);
+        assert!(sim.px4.local_position_valid());
         let start = sim.log.len();
         sim.run(10.0);
         assert_eq!(
