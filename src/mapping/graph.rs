@@ -6,12 +6,15 @@
 //! sequential scan-match or a loop closure), with an information matrix; a heading prior pulls
 //! one node's yaw toward an absolute heading (the autopilot's). Node 0 is held fixed: it anchors
 //! the frame. The normal equations are block-sparse (one 3 x 3 block per node and per edge), so
-//! each Gauss-Newton step is solved with block-Jacobi preconditioned conjugate gradients, which
-//! touches only those blocks: a few hundred to a few thousand nodes take milliseconds.
+//! each Gauss-Newton step is solved by sparse block elimination (a block LDL^T factorisation)
+//! in a minimum-degree order, computed once per optimisation: a trajectory's graph is a chain
+//! with a few loop edges, whose elimination creates little fill, so a few thousand nodes take
+//! milliseconds (conjugate gradients, used before, needed thousands of iterations on long loops).
 
 use super::slam::{compose, inverse, wrap};
 use crate::msg::Pose2;
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+use std::collections::{BTreeMap, BTreeSet};
 
 /// A relative-pose constraint between two nodes.
 #[derive(Copy, Clone, Debug, PartialEq)]
@@ -171,9 +174,10 @@ impl PoseGraph {
         let mut done = 0;
         let n = self.nodes.len();
         if n >= 2 {
+            let order = self.elimination_order();
             for _ in 0..iterations {
                 done += 1;
-                let step = self.gauss_newton_step();
+                let step = self.gauss_newton_step(&order);
                 let mut largest: f64 = 0.0;
                 for (k, p) in self.nodes.iter_mut().enumerate().skip(1) {
                     let d = Vector3::new(step[3 * k], step[3 * k + 1], step[3 * k + 2]);
@@ -197,118 +201,142 @@ impl PoseGraph {
         }
     }
 
+    /// The nodes but node 0 in a minimum-degree elimination order of the graph's structure
+    /// (ties to the lowest index, so the order is deterministic).
+    fn elimination_order(&self) -> Vec<usize> {
+        let n = self.nodes.len();
+        let mut adj: Vec<BTreeSet<usize>> = vec![BTreeSet::new(); n];
+        for e in &self.edges {
+            if e.from != 0 && e.to != 0 {
+                adj[e.from].insert(e.to);
+                adj[e.to].insert(e.from);
+            }
+        }
+        let mut queue: BTreeSet<(usize, usize)> = (1..n).map(|k| (adj[k].len(), k)).collect();
+        let mut order = Vec::with_capacity(n.saturating_sub(1));
+        while let Some((_, v)) = queue.pop_first() {
+            order.push(v);
+            let nb: Vec<usize> = std::mem::take(&mut adj[v]).into_iter().collect();
+            for &a in &nb {
+                queue.remove(&(adj[a].len(), a));
+                adj[a].remove(&v);
+                for &b in &nb {
+                    if b != a {
+                        adj[a].insert(b);
+                    }
+                }
+                queue.insert((adj[a].len(), a));
+            }
+        }
+        order
+    }
+
     /// Builds the normal equations at the current poses and solves `H dx = -b` for all nodes
-    /// but node 0 (whose entries stay zero).
-    fn gauss_newton_step(&self) -> Vec<f64> {
+    /// but node 0 (whose entries stay zero), eliminating the nodes in `order`.
+    fn gauss_newton_step(&self, order: &[usize]) -> Vec<f64> {
         let n = self.nodes.len();
         let mut diag = vec![Matrix3::<f64>::zeros(); n];
-        let mut off = Vec::with_capacity(self.edges.len());
-        let mut b = vec![0.0; 3 * n];
+        let mut off: Blocks = BTreeMap::new();
+        let mut b = vec![Vector3::<f64>::zeros(); n];
         for e in &self.edges {
             let (r, a, bj) = linearise_edge(self.nodes[e.from], self.nodes[e.to], e.measurement);
             let o = e.information;
             diag[e.from] += a.transpose() * o * a;
             diag[e.to] += bj.transpose() * o * bj;
-            off.push((e.from, e.to, a.transpose() * o * bj));
-            let gi = a.transpose() * o * r;
-            let gj = bj.transpose() * o * r;
-            for k in 0..3 {
-                b[3 * e.from + k] += gi[k];
-                b[3 * e.to + k] += gj[k];
+            let hij = a.transpose() * o * bj;
+            if e.from < e.to {
+                *off.entry((e.from, e.to)).or_insert_with(Matrix3::zeros) += hij;
+            } else {
+                *off.entry((e.to, e.from)).or_insert_with(Matrix3::zeros) += hij.transpose();
             }
+            b[e.from] += a.transpose() * o * r;
+            b[e.to] += bj.transpose() * o * r;
         }
         for h in &self.headings {
             let r = wrap(self.nodes[h.node].yaw - h.yaw);
             diag[h.node][(2, 2)] += h.information;
-            b[3 * h.node + 2] += h.information * r;
+            b[h.node].z += h.information * r;
         }
         // Node 0 is fixed: its row and column drop out of the system.
-        let rhs: Vec<f64> = b
-            .iter()
-            .enumerate()
-            .map(|(i, v)| if i < 3 { 0.0 } else { -v })
-            .collect();
-        let precond: Vec<Matrix3<f64>> = diag
-            .iter()
-            .enumerate()
-            .map(|(k, d)| {
-                if k == 0 {
-                    Matrix3::zeros()
-                } else {
-                    // A node with no constraint on some axis keeps a zero step there.
-                    (d + Matrix3::identity() * 1e-9)
-                        .try_inverse()
-                        .unwrap_or_else(Matrix3::zeros)
-                }
-            })
-            .collect();
-        let matvec = |x: &[f64], y: &mut [f64]| {
-            for (k, d) in diag.iter().enumerate() {
-                let v = d * Vector3::new(x[3 * k], x[3 * k + 1], x[3 * k + 2]);
-                y[3 * k..3 * k + 3].copy_from_slice(v.as_slice());
-            }
-            for &(i, j, hij) in &off {
-                let xi = Vector3::new(x[3 * i], x[3 * i + 1], x[3 * i + 2]);
-                let xj = Vector3::new(x[3 * j], x[3 * j + 1], x[3 * j + 2]);
-                let yi = hij * xj;
-                let yj = hij.transpose() * xi;
-                for k in 0..3 {
-                    y[3 * i + k] += yi[k];
-                    y[3 * j + k] += yj[k];
-                }
-            }
-            y[..3].fill(0.0);
-        };
-        let apply_precond = |r: &[f64], z: &mut [f64]| {
-            for (k, m) in precond.iter().enumerate() {
-                let v = m * Vector3::new(r[3 * k], r[3 * k + 1], r[3 * k + 2]);
-                z[3 * k..3 * k + 3].copy_from_slice(v.as_slice());
-            }
-        };
-        conjugate_gradients(&matvec, &apply_precond, &rhs, 10 * n + 50, 1e-12)
+        off.retain(|&(i, _), _| i != 0);
+        let rhs: Vec<Vector3<f64>> = b.iter().map(|v| -v).collect();
+        let x = solve_block_sparse(diag, off, rhs, order);
+        x.iter().flat_map(|v| [v.x, v.y, v.z]).collect()
     }
 }
 
-/// Preconditioned conjugate gradients for a symmetric positive (semi)definite operator; stops
-/// when the residual norm falls below `tol` times the right-hand side's, or after `max_iter`.
-fn conjugate_gradients(
-    a: &dyn Fn(&[f64], &mut [f64]),
-    m_inv: &dyn Fn(&[f64], &mut [f64]),
-    rhs: &[f64],
-    max_iter: usize,
-    tol: f64,
-) -> Vec<f64> {
-    let len = rhs.len();
-    let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
-    let mut x = vec![0.0; len];
-    let mut r = rhs.to_vec();
-    let mut z = vec![0.0; len];
-    m_inv(&r, &mut z);
-    let mut p = z.clone();
-    let mut ap = vec![0.0; len];
-    let mut rz = dot(&r, &z);
-    let stop = tol * dot(rhs, rhs).max(1e-300);
-    for _ in 0..max_iter {
-        if dot(&r, &r) <= stop {
-            break;
+/// Upper off-diagonal blocks of a symmetric block matrix: `(i, j)` with `i < j` holds `H_ij`.
+type Blocks = BTreeMap<(usize, usize), Matrix3<f64>>;
+
+/// Solves the symmetric block system with diagonal blocks `diag`, off-diagonal blocks `off` and
+/// right-hand side `rhs` for the unknowns in `order` (the others stay zero and must not be
+/// coupled to them), by block Gaussian elimination in that order. A pivot block that cannot be
+/// inverted (a node with no constraint on some axis) gets a zero step, as the block-Jacobi
+/// preconditioner of the iterative solver this replaces did.
+fn solve_block_sparse(
+    mut diag: Vec<Matrix3<f64>>,
+    mut off: Blocks,
+    mut rhs: Vec<Vector3<f64>>,
+    order: &[usize],
+) -> Vec<Vector3<f64>> {
+    let n = diag.len();
+    let key = |i: usize, j: usize| if i < j { (i, j) } else { (j, i) };
+    let mut nbrs: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for &(i, j) in off.keys() {
+        nbrs[i].push(j);
+        nbrs[j].push(i);
+    }
+    let mut done = vec![false; n];
+    // Per eliminated node: its inverse pivot and (neighbour u, H_uv) at its elimination.
+    type Factor = (usize, Matrix3<f64>, Vec<(usize, Matrix3<f64>)>);
+    let mut factors: Vec<Factor> = Vec::with_capacity(order.len());
+    for &v in order {
+        done[v] = true;
+        let dinv = (diag[v] + Matrix3::identity() * 1e-9)
+            .try_inverse()
+            .filter(|m| m.iter().all(|x| x.is_finite()))
+            .unwrap_or_else(Matrix3::zeros);
+        let mut adjacent = std::mem::take(&mut nbrs[v]);
+        adjacent.sort_unstable();
+        adjacent.dedup();
+        let mut col: Vec<(usize, Matrix3<f64>)> = Vec::with_capacity(adjacent.len());
+        for u in adjacent {
+            if done[u] {
+                continue;
+            }
+            if let Some(m) = off.remove(&key(u, v)) {
+                col.push((u, if u < v { m } else { m.transpose() }));
+            }
         }
-        a(&p, &mut ap);
-        let pap = dot(&p, &ap);
-        if pap.is_nan() || pap <= 0.0 {
-            break;
+        // The Schur complement onto the remaining neighbours: H_ac -= H_av D^-1 H_vc.
+        let rv = rhs[v];
+        for (ai, &(a, h_av)) in col.iter().enumerate() {
+            let t = h_av * dinv;
+            diag[a] -= t * h_av.transpose();
+            rhs[a] -= t * rv;
+            for &(c, h_cv) in &col[ai + 1..] {
+                let fill = t * h_cv.transpose();
+                let entry = off.entry(key(a, c)).or_insert_with(|| {
+                    nbrs[a].push(c);
+                    nbrs[c].push(a);
+                    Matrix3::zeros()
+                });
+                if a < c {
+                    *entry -= fill;
+                } else {
+                    *entry -= fill.transpose();
+                }
+            }
         }
-        let alpha = rz / pap;
-        for i in 0..len {
-            x[i] += alpha * p[i];
-            r[i] -= alpha * ap[i];
+        factors.push((v, dinv, col));
+    }
+    let mut x = vec![Vector3::zeros(); n];
+    for (v, dinv, col) in factors.iter().rev() {
+        let mut r = rhs[*v];
+        for (u, h_uv) in col {
+            r -= h_uv.transpose() * x[*u];
         }
-        m_inv(&r, &mut z);
-        let rz_new = dot(&r, &z);
-        let beta = rz_new / rz.max(1e-300);
-        rz = rz_new;
-        for i in 0..len {
-            p[i] = z[i] + beta * p[i];
-        }
+        x[*v] = dinv * r;
     }
     x
 }
@@ -425,5 +453,76 @@ mod tests {
         g.optimise(10);
         let after = g.nodes()[49];
         assert!(after.yaw.abs() < 0.01 && after.y.abs() < 0.6, "{after:?}");
+    }
+
+    /// The sparse elimination solves a random coupled block system like a dense solve does.
+    #[test]
+    fn block_elimination_matches_a_dense_solve() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut g = PoseGraph::new();
+        let n = 30;
+        for k in 0..n {
+            g.add_node(p(k as f64 * 0.5, rng.random_range(-0.1..0.1), 0.0));
+        }
+        let mut pairs: Vec<(usize, usize)> = (1..n).map(|k| (k - 1, k)).collect();
+        pairs.extend([(0, 20), (5, 27), (12, 29), (3, 14), (17, 8)]);
+        for (i, j) in pairs {
+            let z = p(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-0.3..0.3),
+            );
+            g.add_edge(Edge {
+                from: i,
+                to: j,
+                measurement: z,
+                information: information(0.05, 0.02),
+            });
+        }
+        g.add_heading(HeadingPrior {
+            node: 9,
+            yaw: 0.2,
+            information: 100.0,
+        });
+        let order = g.elimination_order();
+        assert_eq!(order.len(), n - 1);
+        let step = g.gauss_newton_step(&order);
+        // The same normal equations, dense, node 0 dropped.
+        let m = 3 * n;
+        let mut h = nalgebra::DMatrix::<f64>::zeros(m, m);
+        let mut b = nalgebra::DVector::<f64>::zeros(m);
+        for e in g.edges() {
+            let (r, a, bj) = linearise_edge(g.nodes()[e.from], g.nodes()[e.to], e.measurement);
+            let o = e.information;
+            let (i, j) = (3 * e.from, 3 * e.to);
+            let blocks = [
+                (i, i, a.transpose() * o * a),
+                (j, j, bj.transpose() * o * bj),
+                (i, j, a.transpose() * o * bj),
+                (j, i, bj.transpose() * o * a),
+            ];
+            for (r0, c0, blk) in blocks {
+                let mut view = h.view_mut((r0, c0), (3, 3));
+                view += blk;
+            }
+            let mut bi = b.rows_mut(i, 3);
+            bi += a.transpose() * o * r;
+            let mut bjv = b.rows_mut(j, 3);
+            bjv += bj.transpose() * o * r;
+        }
+        h[(27 + 2, 27 + 2)] += 100.0;
+        b[27 + 2] += 100.0 * wrap(g.nodes()[9].yaw - 0.2);
+        let hr = h.view((3, 3), (m - 3, m - 3)).into_owned();
+        let br = -b.rows(3, m - 3).into_owned();
+        let x = hr.lu().solve(&br).expect("solvable");
+        assert!(step[..3].iter().all(|v| *v == 0.0));
+        for k in 0..m - 3 {
+            assert!(
+                (step[k + 3] - x[k]).abs() < 1e-6 * (1.0 + x[k].abs()),
+                "{k}: {} vs {}",
+                step[k + 3],
+                x[k]
+            );
+        }
     }
 }

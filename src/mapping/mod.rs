@@ -7,6 +7,7 @@
 
 pub mod bench;
 pub mod clf;
+pub mod correlative;
 pub mod eval;
 pub mod graph;
 pub mod grid;

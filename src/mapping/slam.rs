@@ -7,13 +7,14 @@
 //!
 //! Loop closure: when a new keyframe comes within `search_radius_m` of a keyframe at least
 //! `min_keyframe_gap` keyframes older, the new scan is matched against a local map rendered from
-//! that old keyframe and its neighbours only (a brute-force search on the coarsest level, then
-//! Gauss-Newton coarse to fine). A good enough match becomes a graph edge. An absolute heading
+//! that old keyframe and its neighbours only (a correlative search on the coarsest level by
+//! branch and bound, then Gauss-Newton coarse to fine). A good enough match becomes a graph edge. An absolute heading
 //! (the autopilot's EKF yaw) can be given per scan; it becomes a heading prior on the keyframe's
 //! node. After a new loop edge, or every `optimise_every_keyframes` heading priors, the graph is
 //! optimised and the whole map is re-rendered from the keyframes' stored scans at their
 //! optimised poses; the current pose moves with its keyframe.
 
+use super::correlative::{SearchWindow, branch_and_bound};
 use super::graph::{Edge, HeadingPrior, PoseGraph, between, information};
 use super::grid::UpdateOptions;
 use super::map_file::MapImage;
@@ -472,7 +473,7 @@ impl Slam {
             );
         }
         let pts = &self.keyframes[k].points;
-        let guess = brute_force(&local, pts, here, &lc);
+        let guess = correlative_search(&local, pts, here, &lc);
         let matcher = MatcherOptions {
             prior_weight_translation: 0.05 * self.opts.matcher.prior_weight_translation,
             prior_weight_rotation: 0.05 * self.opts.matcher.prior_weight_rotation,
@@ -558,8 +559,10 @@ impl Slam {
 
 /// The best pose on the coarsest level of `map` over a grid of poses around `around`: x and y
 /// within `window_m` in steps of half a coarse cell, yaw within `window_rad` in `step_rad`.
-/// Scores are sums of interpolated occupancy at (at most 180 of) the scan points.
-fn brute_force(
+/// Scores are sums, over (at most 180 of) the scan points, of the coarse level's interpolated
+/// occupancy at the centre of the half-cell each point lands in; the search is branch and bound
+/// ([`branch_and_bound`]), which finds the same pose as scoring every one.
+fn correlative_search(
     map: &MapPyramid,
     pts: &[Vector2<f64>],
     around: Pose2,
@@ -570,37 +573,13 @@ fn brute_force(
     };
     let stride = pts.len().div_ceil(180).max(1);
     let sub: Vec<Vector2<f64>> = pts.iter().step_by(stride).copied().collect();
-    let step = grid.resolution() / 2.0;
-    let nt = (lc.window_m / step).floor() as i64;
-    let nr = (lc.window_rad / lc.step_rad.max(1e-4)).floor() as i64;
-    let mut best = (f64::NEG_INFINITY, around);
-    let mut rotated = Vec::with_capacity(sub.len());
-    for ir in -nr..=nr {
-        let yaw = around.yaw + ir as f64 * lc.step_rad;
-        let (s, c) = yaw.sin_cos();
-        rotated.clear();
-        rotated.extend(
-            sub.iter()
-                .map(|p| Vector2::new(c * p.x - s * p.y, s * p.x + c * p.y)),
-        );
-        for iy in -nt..=nt {
-            for ix in -nt..=nt {
-                let t = Vector2::new(around.x + ix as f64 * step, around.y + iy as f64 * step);
-                let score: f64 = rotated.iter().map(|p| grid.sample(p + t).value).sum();
-                if score > best.0 {
-                    best = (
-                        score,
-                        Pose2 {
-                            x: t.x,
-                            y: t.y,
-                            yaw: wrap(yaw),
-                        },
-                    );
-                }
-            }
-        }
-    }
-    best.1
+    let window = SearchWindow {
+        linear_m: lc.window_m,
+        angular_rad: lc.window_rad,
+        angular_step_rad: lc.step_rad,
+        lattice_m: grid.resolution() / 2.0,
+    };
+    branch_and_bound(grid, &sub, around, &window).pose
 }
 
 #[cfg(test)]
