@@ -64,13 +64,33 @@ pub struct OccupancyGrid {
     height: u32,
     resolution: f64,
     origin: Vector2<f64>,
-    cells: Vec<f32>,
-    /// Per cell: the update index it was last touched with (Hector's trick).
-    marks: Vec<u32>,
+    /// Per cell: its log-odds and the update index it was last touched with (Hector's trick),
+    /// side by side so a beam's walk touches one cache line per cell.
+    cells: Vec<(f32, u32)>,
     update_index: u32,
     free_inc: f32,
     occ_inc: f32,
     opts: UpdateOptions,
+}
+
+/// A rectangle of cells: columns `x0..x1`, rows `y0..y1` (half-open).
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct CellRect {
+    /// First column.
+    pub x0: i64,
+    /// First row.
+    pub y0: i64,
+    /// One past the last column.
+    pub x1: i64,
+    /// One past the last row.
+    pub y1: i64,
+}
+
+impl CellRect {
+    /// Whether cell `(x, y)` is inside.
+    pub fn contains(&self, x: i64, y: i64) -> bool {
+        x >= self.x0 && y >= self.y0 && x < self.x1 && y < self.y1
+    }
 }
 
 /// Occupancy probability and its gradient (per metre, world axes) at a point.
@@ -98,8 +118,7 @@ impl OccupancyGrid {
             height,
             resolution,
             origin,
-            cells: vec![0.0; n],
-            marks: vec![0; n],
+            cells: vec![(0.0, 0); n],
             update_index: 0,
             free_inc: log_odds(opts.update_factor_free),
             occ_inc: log_odds(opts.update_factor_occupied),
@@ -129,7 +148,7 @@ impl OccupancyGrid {
 
     /// Log-odds of cell `(ix, iy)`; `None` outside the grid.
     pub fn log_odds_at(&self, ix: i64, iy: i64) -> Option<f32> {
-        self.index(ix, iy).map(|i| self.cells[i])
+        self.index(ix, iy).map(|i| self.cells[i].0)
     }
 
     /// Sets the log-odds of cell `(ix, iy)` directly (static maps loaded from a file, which are
@@ -137,7 +156,7 @@ impl OccupancyGrid {
     pub fn set_log_odds(&mut self, ix: i64, iy: i64, l: f32) -> bool {
         match self.index(ix, iy) {
             Some(i) => {
-                self.cells[i] = l;
+                self.cells[i].0 = l;
                 true
             }
             None => false,
@@ -161,7 +180,7 @@ impl OccupancyGrid {
     /// Probability of the cell at `(ix, iy)`, 0.5 outside the grid (unknown).
     fn prob_cell(&self, ix: i64, iy: i64) -> f64 {
         self.index(ix, iy)
-            .map_or(0.5, |i| probability(self.cells[i]) as f64)
+            .map_or(0.5, |i| probability(self.cells[i].0) as f64)
     }
 
     /// Bilinearly interpolated occupancy probability and gradient at world point `p`
@@ -189,9 +208,53 @@ impl OccupancyGrid {
     /// Integrates one scan: `origin` is the sensor position and `endpoints` the beam end points,
     /// both in world metres. Beams whose ends leave the grid are clipped (free cells only).
     pub fn insert_scan(&mut self, origin: Vector2<f64>, endpoints: &[Vector2<f64>]) {
+        let all = CellRect {
+            x0: 0,
+            y0: 0,
+            x1: self.width as i64,
+            y1: self.height as i64,
+        };
+        self.insert_scan_within(origin, endpoints, all);
+    }
+
+    /// The cells of the grid that cover the world box `lo..=hi` (clamped to the grid).
+    pub fn cells_covering(&self, lo: Vector2<f64>, hi: Vector2<f64>) -> CellRect {
+        let (ax, ay) = self.world_to_cell(lo);
+        let (bx, by) = self.world_to_cell(hi);
+        CellRect {
+            x0: ax.clamp(0, self.width as i64),
+            y0: ay.clamp(0, self.height as i64),
+            x1: (bx + 1).clamp(0, self.width as i64),
+            y1: (by + 1).clamp(0, self.height as i64),
+        }
+    }
+
+    /// Resets the cells of `rect` to never seen (log-odds 0).
+    pub fn clear(&mut self, rect: CellRect) {
+        let w = self.width as usize;
+        for y in rect.y0.max(0)..rect.y1.min(self.height as i64) {
+            let row = y as usize * w;
+            let (a, b) = (rect.x0.max(0) as usize, rect.x1.min(self.width as i64));
+            if (a as i64) < b {
+                self.cells[row + a..row + b as usize]
+                    .iter_mut()
+                    .for_each(|c| c.0 = 0.0);
+            }
+        }
+    }
+
+    /// [`OccupancyGrid::insert_scan`] that changes only the cells inside `rect`: the cells it
+    /// changes get exactly the values the whole-grid update gives them (re-rendering part of a
+    /// map after some keyframes moved).
+    pub fn insert_scan_within(
+        &mut self,
+        origin: Vector2<f64>,
+        endpoints: &[Vector2<f64>],
+        rect: CellRect,
+    ) {
         // Fresh marks for this scan: free = base + 1, occupied = base + 2.
         if self.update_index > u32::MAX - 4 {
-            self.marks.iter_mut().for_each(|m| *m = 0);
+            self.cells.iter_mut().for_each(|c| c.1 = 0);
             self.update_index = 0;
         }
         let mark_free = self.update_index + 1;
@@ -207,42 +270,53 @@ impl OccupancyGrid {
                 let keep = r - (stop_m + stop_per_m * r);
                 if keep > 0.0 {
                     let free_end = self.world_to_cell(origin + d * (keep / r));
-                    self.trace_free(start, free_end, mark_free);
+                    self.trace_free(start, free_end, mark_free, rect);
                 }
             } else {
-                self.trace_free(start, end, mark_free);
+                self.trace_free(start, end, mark_free, rect);
             }
-            if let Some(i) = self.index(end.0, end.1) {
-                let mk = self.marks[i];
+            if rect.contains(end.0, end.1)
+                && let Some(i) = self.index(end.0, end.1)
+            {
+                let (l, mk) = self.cells[i];
                 if mk < mark_occ {
-                    if mk == mark_free {
-                        // Undo this scan's free pass: the hit wins.
-                        self.cells[i] -= self.free_inc;
-                    }
-                    self.cells[i] = (self.cells[i] + self.occ_inc).min(self.opts.log_odds_max);
-                    self.marks[i] = mark_occ;
+                    // Undo this scan's free pass, if any: the hit wins.
+                    let l = if mk == mark_free {
+                        l - self.free_inc
+                    } else {
+                        l
+                    };
+                    self.cells[i] = ((l + self.occ_inc).min(self.opts.log_odds_max), mark_occ);
                 }
             }
         }
     }
 
-    /// Marks the cells from `a` up to (not including) `b` free.
-    fn trace_free(&mut self, a: (i64, i64), b: (i64, i64), mark_free: u32) {
+    /// Marks the cells from `a` up to (not including) `b` free, inside `rect` (which lies in
+    /// the grid).
+    fn trace_free(&mut self, a: (i64, i64), b: (i64, i64), mark_free: u32, rect: CellRect) {
         let (mut x, mut y) = a;
         let dx = (b.0 - a.0).abs();
         let dy = -(b.1 - a.1).abs();
         let sx = if a.0 < b.0 { 1 } else { -1 };
         let sy = if a.1 < b.1 { 1 } else { -1 };
         let mut err = dx + dy;
-        let w = self.width as i64;
-        let h = self.height as i64;
+        let (x0, y0) = (rect.x0.max(0), rect.y0.max(0));
+        let (x1, y1) = (
+            rect.x1.min(self.width as i64),
+            rect.y1.min(self.height as i64),
+        );
+        // The line stays in the box of its end cells: skip it when that misses the rectangle.
+        if a.0.max(b.0) < x0 || a.0.min(b.0) >= x1 || a.1.max(b.1) < y0 || a.1.min(b.1) >= y1 {
+            return;
+        }
         while (x, y) != b {
-            if x >= 0 && y >= 0 && x < w && y < h {
+            if x >= x0 && y >= y0 && x < x1 && y < y1 {
                 let i = y as usize * self.width as usize + x as usize;
                 // Marks of earlier scans are all below this scan's free mark.
-                if self.marks[i] < mark_free {
-                    self.cells[i] = (self.cells[i] + self.free_inc).max(self.opts.log_odds_min);
-                    self.marks[i] = mark_free;
+                let c = &mut self.cells[i];
+                if c.1 < mark_free {
+                    *c = ((c.0 + self.free_inc).max(self.opts.log_odds_min), mark_free);
                 }
             }
             let e2 = 2 * err;
@@ -270,7 +344,7 @@ impl OccupancyGrid {
             cells: self
                 .cells
                 .iter()
-                .map(|&l| {
+                .map(|&(l, _)| {
                     if l > occ {
                         Cell::Occupied
                     } else if l < free {

@@ -59,6 +59,25 @@ impl MapPyramid {
         }
     }
 
+    /// Re-renders the world box `lo..=hi` on every level: clears its cells, then integrates
+    /// `scans` (sensor position and beam end points, in order) changing only those cells. With
+    /// every scan whose beams reach the box, the box ends up as if the map had been rebuilt from
+    /// these scans.
+    pub fn rerender_box<'a>(
+        &mut self,
+        lo: Vector2<f64>,
+        hi: Vector2<f64>,
+        scans: impl Iterator<Item = (Vector2<f64>, &'a [Vector2<f64>])> + Clone,
+    ) {
+        for g in &mut self.levels {
+            let rect = g.cells_covering(lo, hi);
+            g.clear(rect);
+            for (origin, ends) in scans.clone() {
+                g.insert_scan_within(origin, ends, rect);
+            }
+        }
+    }
+
     /// The finest level as a three-state map.
     pub fn to_map_image(&self) -> MapImage {
         self.finest().to_map_image()
@@ -107,5 +126,62 @@ mod tests {
             let (fx, fy) = g.world_to_cell(Vector2::new(0.5, 0.01));
             assert!(g.log_odds_at(fx, fy).unwrap() < 0.0);
         }
+    }
+
+    /// Moving one scan and re-rendering the box it covers (old and new place) gives the map a
+    /// rebuild from scratch gives, cell for cell, on every level.
+    #[test]
+    fn rerendering_a_box_equals_a_rebuild() {
+        let opts = UpdateOptions::default();
+        let fan = |o: Vector2<f64>, r: f64| -> Vec<Vector2<f64>> {
+            (0..90)
+                .map(|k| {
+                    let a = k as f64 * 0.07;
+                    o + Vector2::new(a.cos(), a.sin()) * (r + 0.3 * (k as f64 * 0.4).sin())
+                })
+                .collect()
+        };
+        let origins = [
+            Vector2::new(0.0, 0.0),
+            Vector2::new(1.2, 0.4),
+            Vector2::new(-0.8, 1.0),
+        ];
+        let scans: Vec<(Vector2<f64>, Vec<Vector2<f64>>)> = origins
+            .iter()
+            .enumerate()
+            .map(|(i, o)| (*o, fan(*o, 1.5 + i as f64 * 0.5)))
+            .collect();
+        let mut map = MapPyramid::new(128, 0.05, Vector2::zeros(), 3, opts);
+        for (o, e) in &scans {
+            map.insert_scan(*o, e);
+        }
+        // Scan 1 moves by 0.3 m: the box covering it before and after is re-rendered.
+        let mut moved = scans.clone();
+        let d = Vector2::new(0.3, -0.2);
+        moved[1] = (scans[1].0 + d, scans[1].1.iter().map(|p| p + d).collect());
+        let boxed = |(o, e): &(Vector2<f64>, Vec<Vector2<f64>>)| {
+            e.iter().fold((*o, *o), |(a, b), p| (a.inf(p), b.sup(p)))
+        };
+        let (a0, b0) = boxed(&scans[1]);
+        let (a1, b1) = boxed(&moved[1]);
+        map.rerender_box(
+            a0.inf(&a1),
+            b0.sup(&b1),
+            moved.iter().map(|(o, e)| (*o, e.as_slice())),
+        );
+        let mut fresh = MapPyramid::new(128, 0.05, Vector2::zeros(), 3, opts);
+        for (o, e) in &moved {
+            fresh.insert_scan(*o, e);
+        }
+        let mut changed = 0;
+        for (g, f) in map.levels().iter().zip(fresh.levels()) {
+            for y in 0..g.height() as i64 {
+                for x in 0..g.width() as i64 {
+                    assert_eq!(g.log_odds_at(x, y), f.log_odds_at(x, y), "({x}, {y})");
+                    changed += usize::from(g.log_odds_at(x, y) != Some(0.0));
+                }
+            }
+        }
+        assert!(changed > 1000, "{changed}");
     }
 }

@@ -11,8 +11,9 @@
 //! branch and bound, then Gauss-Newton coarse to fine). A good enough match becomes a graph edge. An absolute heading
 //! (the autopilot's EKF yaw) can be given per scan; it becomes a heading prior on the keyframe's
 //! node. After a new loop edge, or every `optimise_every_keyframes` heading priors, the graph is
-//! optimised and the whole map is re-rendered from the keyframes' stored scans at their
-//! optimised poses; the current pose moves with its keyframe.
+//! optimised and the map is re-rendered from the keyframes' stored scans at their optimised
+//! poses (only the part covered by keyframes that moved by more than a tolerance, see
+//! `LoopClosureOptions::rerender_tolerance_m`); the current pose moves with its keyframe.
 
 use super::correlative::{SearchWindow, branch_and_bound};
 use super::graph::{Edge, HeadingPrior, PoseGraph, between, information};
@@ -60,6 +61,12 @@ pub struct LoopClosureOptions {
     pub optimise_every_keyframes: usize,
     /// Gauss-Newton iterations per optimisation, 1-100.
     pub iterations: u32,
+    /// After an optimisation, a keyframe is drawn again only when it moved by more than this
+    /// since it was last drawn, metres (its shift plus its turn times its longest beam), >= 0;
+    /// only the part of the map those keyframes cover, old and new, is re-rendered. 0 redraws
+    /// every keyframe that moved at all (the whole-map rebuild's result); the default is one
+    /// finest cell.
+    pub rerender_tolerance_m: f64,
 }
 
 impl Default for LoopClosureOptions {
@@ -80,6 +87,7 @@ impl Default for LoopClosureOptions {
             loop_sigma_rad: 0.01,
             optimise_every_keyframes: 10,
             iterations: 10,
+            rerender_tolerance_m: 0.05,
         }
     }
 }
@@ -183,6 +191,18 @@ fn to_world(pose: Pose2, pts: &[Vector2<f64>]) -> Vec<Vector2<f64>> {
         .collect()
 }
 
+/// The box around a sensor position and its beam end points (world metres).
+fn bounds(origin: Vector2<f64>, world: &[Vector2<f64>]) -> (Vector2<f64>, Vector2<f64>) {
+    world
+        .iter()
+        .fold((origin, origin), |(a, b), p| (a.inf(p), b.sup(p)))
+}
+
+/// The box a keyframe's beams cover when drawn at `pose`.
+fn footprint(pose: Pose2, pts: &[Vector2<f64>]) -> (Vector2<f64>, Vector2<f64>) {
+    bounds(Vector2::new(pose.x, pose.y), &to_world(pose, pts))
+}
+
 /// Loop-closure and optimisation counters.
 #[derive(Copy, Clone, Debug, Default, PartialEq)]
 pub struct LoopStats {
@@ -194,6 +214,8 @@ pub struct LoopStats {
     pub accepted: u32,
     /// Graph optimisations (each followed by a map re-render).
     pub optimisations: u32,
+    /// Keyframes drawn again by the re-renders (see `LoopClosureOptions::rerender_tolerance_m`).
+    pub keyframes_redrawn: u64,
 }
 
 /// Hector-style online mapper with a pose graph. See the module doc.
@@ -207,6 +229,8 @@ pub struct Slam {
     last_odom: Option<Pose2>,
     last_match: Option<MatchResult>,
     keyframes: Vec<Keyframe>,
+    /// Per keyframe: the pose it is drawn at in the map and its longest beam, metres.
+    drawn: Vec<(Pose2, f64)>,
     graph: PoseGraph,
     last_attempt: Option<usize>,
     headings_pending: usize,
@@ -233,6 +257,7 @@ impl Slam {
             last_odom: None,
             last_match: None,
             keyframes: Vec::new(),
+            drawn: Vec::new(),
             graph: PoseGraph::new(),
             last_attempt: None,
             headings_pending: 0,
@@ -373,6 +398,8 @@ impl Slam {
             self.last_map_update = Some(self.pose);
             self.map_updates += 1;
             if self.opts.keep_keyframes {
+                let reach = pts.iter().map(|p| p.norm()).fold(0.0, f64::max);
+                self.drawn.push((self.pose, reach));
                 self.keyframes.push(Keyframe {
                     stamp,
                     pose: self.pose,
@@ -454,15 +481,35 @@ impl Slam {
         self.stats.attempts += 1;
         let lo = j.saturating_sub(lc.local_map_keyframes);
         let hi = (j + lc.local_map_keyframes).min(newest_candidate);
-        let centre = Vector2::new(self.keyframes[j].pose.x, self.keyframes[j].pose.y);
-        let reach = self.opts.range_max_m.min(40.0) + lc.search_radius_m + lc.window_m;
-        let cells = ((2.0 * reach / self.opts.resolution_m).ceil() as u32)
-            .next_power_of_two()
+        // The local map covers where the new scan's points can land within the search window,
+        // cut to where the local keyframes' beams reach (elsewhere it stays unknown anyway).
+        let (reach_k, pts_k) = (self.drawn[k].1, &self.keyframes[k].points);
+        let (mut a, mut b) = footprint(here, pts_k);
+        let slack = lc.window_m + lc.window_rad * reach_k + 4.0 * self.coarsest_resolution();
+        a -= Vector2::repeat(slack);
+        b += Vector2::repeat(slack);
+        let (c, d) = self.keyframes[lo..=hi]
+            .iter()
+            .map(|kf| footprint(kf.pose, &kf.points))
+            .fold(
+                (
+                    Vector2::repeat(f64::INFINITY),
+                    Vector2::repeat(f64::NEG_INFINITY),
+                ),
+                |(c, d), (p, q)| (c.inf(&p), d.sup(&q)),
+            );
+        let (a, b) = (a.sup(&c), b.inf(&d));
+        if a.x >= b.x || a.y >= b.y {
+            return None;
+        }
+        let block = 1u32 << (self.opts.levels.max(1) - 1);
+        let side = (b - a).max();
+        let cells = (((side / self.opts.resolution_m).ceil() as u32).div_ceil(block) * block)
             .clamp(64, 2048);
         let mut local = MapPyramid::new(
             cells,
             self.opts.resolution_m,
-            centre,
+            (a + b) / 2.0,
             self.opts.levels,
             self.opts.update,
         );
@@ -495,6 +542,14 @@ impl Slam {
         Some((j, between(self.keyframes[j].pose, m.pose)))
     }
 
+    /// Cell size of the coarsest pyramid level, metres.
+    fn coarsest_resolution(&self) -> f64 {
+        self.pyramid
+            .levels()
+            .last()
+            .map_or(self.opts.resolution_m, |g| g.resolution())
+    }
+
     /// Optimises the graph, moves the keyframes and the current pose, and re-renders the map.
     fn optimise(&mut self) {
         let Some(anchor) = self.anchor() else {
@@ -511,20 +566,49 @@ impl Slam {
             self.pose = p;
         }
         self.last_map_update = self.keyframes.last().map(|kf| kf.pose);
-        let mut pyramid = MapPyramid::new(
-            self.opts.cells,
-            self.opts.resolution_m,
-            self.center,
-            self.opts.levels,
-            self.opts.update,
-        );
-        for kf in &self.keyframes {
-            pyramid.insert_scan(
-                Vector2::new(kf.pose.x, kf.pose.y),
-                &to_world(kf.pose, &kf.points),
-            );
+        self.redraw_moved();
+    }
+
+    /// Re-renders the part of the map covered by the keyframes that moved by more than
+    /// `rerender_tolerance_m` since they were drawn (at their old and their new poses), from
+    /// every keyframe whose beams reach that part, each at the pose it is drawn at.
+    fn redraw_moved(&mut self) {
+        let tol = self.opts.loop_closure.rerender_tolerance_m.max(0.0);
+        let mut lo = Vector2::repeat(f64::INFINITY);
+        let mut hi = Vector2::repeat(f64::NEG_INFINITY);
+        let mut grow = |(a, b): (Vector2<f64>, Vector2<f64>)| {
+            lo = lo.inf(&a);
+            hi = hi.sup(&b);
+        };
+        let mut moved = false;
+        for (kf, (drawn, reach)) in self.keyframes.iter().zip(self.drawn.iter_mut()) {
+            let shift = ((kf.pose.x - drawn.x).powi(2) + (kf.pose.y - drawn.y).powi(2)).sqrt()
+                + wrap(kf.pose.yaw - drawn.yaw).abs() * *reach;
+            if shift > tol {
+                grow(footprint(*drawn, &kf.points));
+                grow(footprint(kf.pose, &kf.points));
+                *drawn = kf.pose;
+                moved = true;
+            }
         }
-        self.pyramid = pyramid;
+        if !moved {
+            return;
+        }
+        let scans: Vec<(Vector2<f64>, Vec<Vector2<f64>>)> = self
+            .keyframes
+            .iter()
+            .zip(&self.drawn)
+            .filter_map(|(kf, (pose, _))| {
+                let world = to_world(*pose, &kf.points);
+                let origin = Vector2::new(pose.x, pose.y);
+                let (a, b) = bounds(origin, &world);
+                (a.x <= hi.x && a.y <= hi.y && b.x >= lo.x && b.y >= lo.y)
+                    .then_some((origin, world))
+            })
+            .collect();
+        self.stats.keyframes_redrawn += scans.len() as u64;
+        self.pyramid
+            .rerender_box(lo, hi, scans.iter().map(|(o, w)| (*o, w.as_slice())));
     }
 
     /// Processes one lidar revolution: `laser_offset` is the sensor's pose in the robot frame.
