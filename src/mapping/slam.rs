@@ -64,8 +64,10 @@ pub struct LoopClosureOptions {
     /// After an optimisation, a keyframe is drawn again only when it moved by more than this
     /// since it was last drawn, metres (its shift plus its turn times its longest beam), >= 0;
     /// only the part of the map those keyframes cover, old and new, is re-rendered. 0 redraws
-    /// every keyframe that moved at all (the whole-map rebuild's result); the default is one
-    /// finest cell.
+    /// every keyframe that moved at all (the whole-map rebuild's result). The newest
+    /// `local_map_keyframes + 1` keyframes are always drawn exactly. Default 0: with 5 mm or
+    /// more a slightly stale map sent ACES or fr079 into false loop closures, and 2 mm took the
+    /// simulated manual survey's ATE just past its 0.40 m bound.
     pub rerender_tolerance_m: f64,
 }
 
@@ -87,7 +89,7 @@ impl Default for LoopClosureOptions {
             loop_sigma_rad: 0.01,
             optimise_every_keyframes: 10,
             iterations: 10,
-            rerender_tolerance_m: 0.05,
+            rerender_tolerance_m: 0.0,
         }
     }
 }
@@ -581,10 +583,19 @@ impl Slam {
             hi = hi.sup(&b);
         };
         let mut moved = false;
-        for (kf, (drawn, reach)) in self.keyframes.iter().zip(self.drawn.iter_mut()) {
+        // The newest keyframes, which the robot matches against now, are drawn exactly: drawn
+        // a little off, they would pull the robot off its optimised pose and bias its next
+        // sequential edge.
+        let exact_from = self
+            .keyframes
+            .len()
+            .saturating_sub(self.opts.loop_closure.local_map_keyframes + 1);
+        for (k, (kf, (drawn, reach))) in
+            self.keyframes.iter().zip(self.drawn.iter_mut()).enumerate()
+        {
             let shift = ((kf.pose.x - drawn.x).powi(2) + (kf.pose.y - drawn.y).powi(2)).sqrt()
                 + wrap(kf.pose.yaw - drawn.yaw).abs() * *reach;
-            if shift > tol {
+            if shift > if k >= exact_from { 0.0 } else { tol } {
                 grow(footprint(*drawn, &kf.points));
                 grow(footprint(kf.pose, &kf.points));
                 *drawn = kf.pose;
