@@ -5,7 +5,7 @@ import time
 from conftest import (PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LAND, is_armed, main_mode, mavutil,
                       sub_mode, wait_heartbeat)
 
-INSTANCE = 6
+INSTANCE = 8  # its own PX4 instance: the flights run side by side
 ACCEPTED = mavutil.mavlink.MAV_RESULT_ACCEPTED
 TEMP_REJECTED = mavutil.mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 POSITION_MASK = 2552  # position + yaw, as MAVSDK sends
@@ -44,7 +44,7 @@ def latest(conn, mtype, timeout=1.0):
 
 def test_offboard_needs_stream_and_loss_lands(sim_factory):
     sim = sim_factory(["sim", "--scenario", "empty", "--serve", "--instance", str(INSTANCE),
-                       "--gcs-port", "14660"])
+                       "--gcs-port", "14680"])
     comp = mavutil.mavlink_connection(f"udpin:127.0.0.1:{14540 + INSTANCE}", source_system=1, source_component=191)
     wait_heartbeat(comp, timeout=20)
     # Latch PX4's onboard link onto us and announce ourselves.
