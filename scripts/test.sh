@@ -5,31 +5,23 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TERM_COLOR=never
-echo "== cargo fmt --check"
+# Each phase prints the seconds since the start, so a slow CI run shows where its time went.
+phase() { echo "== [$SECONDS s] $*"; }
+phase "cargo fmt --check"
 cargo fmt --all -- --check
-# Clippy runs beside the release build, in its own target dir (cargo locks one dir per
-# process): the build's critical path is one big crate at a time (tract-core), which leaves
-# the second core mostly idle. Its output is shown once both are done.
-mkdir -p target
-echo "== cargo clippy --all-targets -- -D warnings (beside the release build)"
-CARGO_TARGET_DIR=target/clippy cargo clippy --all-targets --quiet -- -D warnings \
-  > target/clippy.log 2>&1 &
-clippy_pid=$!
-trap 'kill "$clippy_pid" 2>/dev/null || true' EXIT
-echo "== cargo build --release (bins, tests)"
+phase "cargo build --release (bins, tests)"
 cargo build --release --bins --tests --quiet
-clippy_ok=0
-wait "$clippy_pid" || clippy_ok=$?
-trap - EXIT
-cat target/clippy.log
-if [ "$clippy_ok" != 0 ]; then
-  echo "clippy failed (exit $clippy_ok)" >&2
-  exit 1
-fi
-echo "== cargo test --release"
+# Clippy after the build, on the release profile in the same target dir: it reuses the build's
+# proc macros and build-script outputs and only type-checks the dependencies (about 2 min here).
+# Measured on this 2-core machine: clippy beside the build in its own dir (dev profile, whose
+# `package."*"` opt-level 3 also optimises every proc macro) cost about 8 min of wall time.
+phase "cargo clippy --release --all-targets -- -D warnings"
+cargo clippy --release --all-targets --quiet -- -D warnings
+phase "cargo test --release"
 cargo test --release --quiet 2>&1 | tee target/cargo-test.log
-echo "== python venv"
+phase "python venv"
 scripts/setup-venv.sh
-echo "== pymavlink SITL regression (real time)"
+phase "pymavlink SITL regression (real time)"
 # One worker per flight (pytest-xdist): each flight has its own PX4 instance's UDP ports.
 RELAX_BIN="$PWD/target/release" .venv/bin/python -m pytest -q -n 4 sitl/
+phase "done"

@@ -706,6 +706,7 @@ impl Mission {
             nav.set_target(goal);
         }
         let last = self.route_index + 1 == route.len();
+        nav.set_squeeze(self.replanned_tight == Some(true));
         let decision = nav.step(scan, &v);
         tracing::trace!(
             t = now.as_secs_f64(),
@@ -717,6 +718,7 @@ impl Mission {
             route_len = route.len(),
             action = decision.action.index(),
             shield = ?decision.shield,
+            squeeze = nav.squeeze(),
             final_approach = decision.final_approach,
             sectors = ?decision.observation.sectors,
             "decision"

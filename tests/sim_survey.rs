@@ -8,21 +8,12 @@ use relax::flight::Flight;
 use relax::mapping::live::SaveReason;
 use relax::sim::lockstep::{LockstepOptions, run_mission};
 use relax::sim::pilot::{PilotEyes, PilotPhase, PilotPlan};
-use relax::sim::px4::Px4Sim;
 use relax::sim::scenario::Scenario;
-use relax::sim::survey::{ate_rms, score_map};
+use relax::sim::survey::{
+    SCAN_MIDDLE_US, arena_survey, ate_rms, score_map, score_survey, survey_heading_error,
+};
 
-/// The survey circuit: out from the start, round the arena, and back past the first leg so the
-/// mapper can close the loop.
-const CIRCUIT: [[f64; 2]; 5] = [
-    [2.0, -14.0],
-    [14.0, -14.0],
-    [14.0, 14.0],
-    [-14.0, 14.0],
-    [-14.0, -14.0],
-];
-
-/// The circuit as a pilot flies it by stick: [`CIRCUIT`]'s square, but with the legs 1.5 m
+/// The circuit as a pilot flies it by stick: `relax::sim::survey::ARENA_CIRCUIT`'s square, but with the legs 1.5 m
 /// further out where a pole, the tree or the container stands on them (relax's navigator flies
 /// round those by itself; a pilot's straight legs would hit them), first south past the
 /// container, and back to the first leg's start to close the loop.
@@ -35,35 +26,14 @@ const PILOT_CIRCUIT: [[f64; 2]; 6] = [
     [0.0, -14.0],
 ];
 
-/// PX4's estimator heading error in the survey runs: a 0.01 rad (0.6 degree) Gauss-Markov wander
-/// with a 60 s correlation time, no constant bias (a constant bias only rotates the whole map
-/// and the ATE here is measured without alignment).
-fn px4_heading_error() -> Px4Sim {
-    Px4Sim {
-        yaw_error_sigma_rad: 0.01,
-        yaw_error_tau_s: 60.0,
-        ..Px4Sim::default()
-    }
-}
-
 #[test]
 fn arena_survey_builds_an_accurate_map() {
-    let mut sc = Scenario::builtin("arena").unwrap();
-    sc.time_limit_s = 240.0;
-    sc.target.x = 0.0;
-    sc.target.y = -14.0;
+    // The survey `relax bench slam` scores, with switches for experiments.
+    let (mut sc, mut cfg, mut opts) = arena_survey();
     // RELAX_SURVEY_LIDAR: the lidar's noise as LidarNoise JSON (experiments).
     if let Ok(j) = std::env::var("RELAX_SURVEY_LIDAR") {
         sc.lidar = serde_json::from_str(&j).expect("RELAX_SURVEY_LIDAR is LidarNoise JSON");
     }
-    let mut cfg = Config::default();
-    // The circuit the figures below were measured on: flown without the session-2 speckle
-    // filter and shield, which change the flown path (and with it the map's error).
-    cfg.navigator.shield_m = 0.0;
-    cfg.navigator.speckle_below_m = 0.0;
-    cfg.mapping.enabled = true;
-    cfg.mapping.slam.resolution_m = 0.05;
-    cfg.mission.waypoints_m = CIRCUIT.to_vec();
     // Experiments (not the test's configuration): switch pieces off.
     if std::env::var_os("RELAX_SURVEY_NO_LOOPS").is_some() {
         cfg.mapping.slam.loop_closure.enabled = false;
@@ -79,21 +49,14 @@ fn arena_survey_builds_an_accurate_map() {
         cfg.mapping = serde_json::from_str(&j).expect("RELAX_SURVEY_MAPPING is [mapping] JSON");
     }
     let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
-    let mut opts = LockstepOptions {
-        px4_sim: px4_heading_error(),
-        ..Default::default()
-    };
     if let Ok(j) = std::env::var("RELAX_SURVEY_PX4SIM") {
         opts.px4_sim = serde_json::from_str(&j).expect("RELAX_SURVEY_PX4SIM is Px4Sim JSON");
     }
     let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
     assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
     assert!(run.report.landed, "{}", run.report.summary());
-    let map = run.map.as_ref().expect("mapping mode produces a map");
-    // Pose per scan is referred to the middle of the revolution (~91 ms after its first sample).
-    let ate = ate_rms(&run.truth, &run.map_trajectory, 91_000).expect("trajectory overlaps");
-    let online = ate_rms(&run.truth, &run.map_online_trajectory, 91_000).expect("overlap");
-    let score = score_map(&sc.world(1), map, [sc.start.x, sc.start.y], 0.1);
+    let survey = score_survey(&sc, 1, &run).expect("mapping mode produces a map and a track");
+    let (ate, online, score) = (survey.ate_m, survey.online_ate_m, survey.map);
     println!(
         "arena survey: {} scans, ATE RMS {:.3} m (online {:.3} m), map precision {:.3}, recall {:.3} ({} occupied, {} observed surface cells), loops {:?}, {}",
         run.map_trajectory.len(),
@@ -112,7 +75,7 @@ fn arena_survey_builds_an_accurate_map() {
         let (mut sc_, mut ss_) = (0.0, 0.0);
         let mut rot = Vec::new();
         for (t, p) in &run.map_trajectory {
-            let tq = *t + std::time::Duration::from_micros(91_000);
+            let tq = *t + std::time::Duration::from_micros(SCAN_MIDDLE_US as u64);
             let k = run.truth.partition_point(|(tt, _)| *tt <= tq);
             if let Some((_, q)) = run.truth.get(k) {
                 sc_ += p.x * q.x + p.y * q.y;
@@ -136,7 +99,7 @@ fn arena_survey_builds_an_accurate_map() {
         }
         // Online pose against truth on the first minute (where the offset builds up).
         for (t, p) in run.map_online_trajectory.iter().take(400).step_by(4) {
-            let tq = *t + std::time::Duration::from_micros(91_000);
+            let tq = *t + std::time::Duration::from_micros(SCAN_MIDDLE_US as u64);
             let k = run.truth.partition_point(|(tt, _)| *tt <= tq);
             if let (Some((_, q)), Some((_, q0))) =
                 (run.truth.get(k), run.truth.get(k.saturating_sub(5)))
@@ -158,9 +121,9 @@ fn arena_survey_builds_an_accurate_map() {
             }
         }
         for (t, p) in run.map_trajectory.iter().step_by(40) {
-            let k = run
-                .truth
-                .partition_point(|(tt, _)| *tt <= *t + std::time::Duration::from_micros(91_000));
+            let k = run.truth.partition_point(|(tt, _)| {
+                *tt <= *t + std::time::Duration::from_micros(SCAN_MIDDLE_US as u64)
+            });
             if let Some((_, q)) = run.truth.get(k) {
                 println!(
                     "t {:6.1} truth ({:7.2},{:7.2},{:6.3}) est ({:7.2},{:7.2},{:6.3}) err {:.3} m {:.4} rad",
@@ -210,7 +173,7 @@ fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
         ..PilotPlan::default()
     };
     let opts = LockstepOptions {
-        px4_sim: px4_heading_error(),
+        px4_sim: survey_heading_error(),
         pilot: Some(plan),
         ..Default::default()
     };
@@ -240,8 +203,9 @@ fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
     let saved = run.saved_map.as_ref().expect("a map was saved");
     let map = run.map.as_ref().expect("mapping mode produces a map");
     assert_eq!(saved, map);
-    let ate = ate_rms(&run.truth, &run.map_trajectory, 91_000).expect("trajectory overlaps");
-    let online = ate_rms(&run.truth, &run.map_online_trajectory, 91_000).expect("overlap");
+    let ate =
+        ate_rms(&run.truth, &run.map_trajectory, SCAN_MIDDLE_US).expect("trajectory overlaps");
+    let online = ate_rms(&run.truth, &run.map_online_trajectory, SCAN_MIDDLE_US).expect("overlap");
     let score = score_map(&sc.world(1), saved, [sc.start.x, sc.start.y], 0.1);
     println!(
         "arena manual survey: {} scans, ATE RMS {:.3} m (online {:.3} m), map precision {:.3}, recall {:.3} ({} occupied, {} observed surface cells), loops {:?}, saves {:?}, {:.1} s, path {:.1} m",
@@ -281,7 +245,7 @@ fn arena_localization_in_the_survey_map_tracks_truth() {
         .filter(|(t, _)| t.as_secs_f64() > 10.0 && t.as_secs_f64() < run.report.time_s - 15.0)
         .copied()
         .collect();
-    let ate = ate_rms(&run.truth, &airborne, 91_000).expect("overlap");
+    let ate = ate_rms(&run.truth, &airborne, SCAN_MIDDLE_US).expect("overlap");
     println!(
         "arena localization: {} scans matched in the air, ATE RMS {:.3} m; notes: {:?}",
         airborne.len(),

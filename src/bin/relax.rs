@@ -831,10 +831,16 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                 opts.slam = serde_json::from_str(&j).context("--slam is SlamOptions JSON")?;
             }
             let mut out = serde_json::Map::new();
+            let mut aces_rt = None;
             println!(
-                "| dataset | system | trans mean +- std (m) | rot mean +- std (deg) | local trans (m, <=10 s apart) | scans/s | real-time factor |"
+                "| dataset | system | trans mean +- std (m) | rot mean +- std (deg) | local trans (m, <=10 s apart) | scans/s | real-time factor | peak memory (MiB) |"
             );
-            println!("|---|---|---|---|---|---|---|");
+            println!("|---|---|---|---|---|---|---|---|");
+            let system = if opts.slam.loop_closure.enabled {
+                "relax (loop closure)"
+            } else {
+                "relax (no loop closure)"
+            };
             for (name, carto, graph, data_s, carto_s) in published {
                 let clf = ["clf", "clf.bz2"]
                     .iter()
@@ -842,23 +848,26 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                     .find(|p| p.exists())
                     .with_context(|| format!("{name}.clf(.bz2) not found in {}", data.display()))?;
                 let (log, _guard) = plain_log(&clf)?;
+                peak_rss_reset();
                 let r = bench_dataset(&log, &data.join(format!("{name}.relations")), &opts)?;
+                let peak_mib = peak_rss_mib();
                 let local = r
                     .local
                     .as_ref()
                     .map(|l| format!("{:.4} +- {:.4}", l.trans_mean_m, l.trans_std_m))
                     .unwrap_or_else(|| "-".into());
                 println!(
-                    "| {name} | relax (no loop closure) | {:.4} +- {:.4} | {:.3} +- {:.3} | {local} | {:.0} | {:.0}x |",
+                    "| {name} | {system} | {:.4} +- {:.4} | {:.3} +- {:.3} | {local} | {:.0} | {:.0}x | {} |",
                     r.trans_mean_m,
                     r.trans_std_m,
                     r.rot_mean_deg,
                     r.rot_std_deg,
                     r.scans_per_s,
-                    r.realtime_factor
+                    r.realtime_factor,
+                    peak_mib.map_or_else(|| "-".to_string(), |m| format!("{m:.1}"))
                 );
                 println!(
-                    "| {name} | Cartographer (published) | {:.4} +- {:.4} | {:.3} +- {:.3} | | | {:.0}x |",
+                    "| {name} | Cartographer (published) | {:.4} +- {:.4} | {:.3} +- {:.3} | | | {:.0}x | |",
                     carto.0,
                     carto.1,
                     carto.2,
@@ -866,7 +875,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                     data_s / carto_s
                 );
                 println!(
-                    "| {name} | Graph Mapping (published) | {:.3} +- {:.3} | {:.1} +- {:.1} | | | |",
+                    "| {name} | Graph Mapping (published) | {:.3} +- {:.3} | {:.1} +- {:.1} | | | | |",
                     graph.0, graph.1, graph.2, graph.3
                 );
                 out.insert(
@@ -878,9 +887,48 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                         "rot_std_deg": r.rot_std_deg,
                         "scans_per_s": r.scans_per_s,
                         "realtime_factor": r.realtime_factor,
+                        "peak_rss_mib": peak_mib,
                     }),
                 );
+                if name == "aces" {
+                    aces_rt = Some(r.realtime_factor);
+                }
             }
+            // The SITL survey (issue 3): relax maps the arena in lockstep; ground truth scores it.
+            let (sc, cfg, lopts) = relax::sim::survey::arena_survey();
+            let policy = Flight::policy_from_config(&cfg).context("survey policy")?;
+            let run = run_mission(sc.clone(), 1, cfg, policy, None, &lopts);
+            let survey = relax::sim::survey::score_survey(&sc, 1, &run).with_context(|| {
+                format!(
+                    "the SITL survey produced no map or track: {}",
+                    run.report.summary()
+                )
+            })?;
+            println!();
+            println!(
+                "| SITL survey (arena, seed 1, lockstep) | scans | ATE RMS (m) | online ATE RMS (m) | map precision | map recall |"
+            );
+            println!("|---|---|---|---|---|---|");
+            println!(
+                "| relax mapping mode, PX4 heading wander 0.01 rad | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                survey.scans,
+                survey.ate_m,
+                survey.online_ate_m,
+                survey.map.precision,
+                survey.map.recall
+            );
+            out.insert("sitl_survey".into(), serde_json::to_value(survey)?);
+            println!();
+            if let Some(rt) = aces_rt {
+                println!(
+                    "{}",
+                    target_line("ACES real-time factor on one core", rt, 100.0, true, "x")
+                );
+            }
+            println!(
+                "{}",
+                target_line("SITL survey ATE RMS", survey.ate_m, 0.05, false, " m")
+            );
             if json {
                 println!("{}", serde_json::Value::Object(out));
             }
@@ -962,4 +1010,43 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
+}
+
+/// Resets the process's peak resident set size (Linux: `5` to `/proc/self/clear_refs`), so
+/// [`peak_rss_mib`] measures from here. Elsewhere, or without the file, the peak stays the
+/// process's whole-life peak.
+fn peak_rss_reset() {
+    if let Err(e) = std::fs::write("/proc/self/clear_refs", "5") {
+        tracing::debug!("cannot reset the peak RSS (/proc/self/clear_refs): {e}");
+    }
+}
+
+/// The process's peak resident set size (`VmHWM` in `/proc/self/status`), MiB; `None` where
+/// the file is not there.
+fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+/// One target line of a benchmark: the measured value, the target, and met or missed by how
+/// many times (`higher_is_better`: at least the target; otherwise at most).
+fn target_line(what: &str, value: f64, target: f64, higher_is_better: bool, unit: &str) -> String {
+    let (met, ratio) = if higher_is_better {
+        (value >= target, target / value)
+    } else {
+        (value <= target, value / target)
+    };
+    let bound = if higher_is_better {
+        "at least"
+    } else {
+        "at most"
+    };
+    let verdict = if met {
+        "met".to_string()
+    } else {
+        format!("missed by {ratio:.1}x")
+    };
+    format!("target: {what} {bound} {target}{unit}: {value:.3}{unit}, {verdict}")
 }

@@ -205,6 +205,18 @@ struct Node {
     bound: f64,
 }
 
+/// The rotated, discretised scans and the score lattice both searches start from.
+fn prepare(
+    grid: &OccupancyGrid,
+    points: &[Vector2<f64>],
+    around: Pose2,
+    window: &SearchWindow,
+) -> (Discretised, Lattice) {
+    let d = discretise(points, around, window);
+    let lat = Lattice::build(grid, around, window.lattice_m, &d);
+    (d, lat)
+}
+
 /// The best pose around `around` in `window` for `points` (robot frame, metres) on `grid`: the
 /// same pose as [`exhaustive`] on the same score, found by branch and bound.
 pub fn branch_and_bound(
@@ -213,8 +225,7 @@ pub fn branch_and_bound(
     around: Pose2,
     window: &SearchWindow,
 ) -> SearchResult {
-    let d = discretise(points, around, window);
-    let lat = Lattice::build(grid, around, window.lattice_m, &d);
+    let (d, lat) = prepare(grid, points, around, window);
     let mut nodes = 0u64;
     let mut roots: Vec<Node> = d
         .scans
@@ -300,8 +311,7 @@ pub fn exhaustive(
     around: Pose2,
     window: &SearchWindow,
 ) -> SearchResult {
-    let d = discretise(points, around, window);
-    let lat = Lattice::build(grid, around, window.lattice_m, &d);
+    let (d, lat) = prepare(grid, points, around, window);
     let mut best = (f64::NEG_INFINITY, around);
     let mut nodes = 0;
     for (ir, cells) in &d.scans {
@@ -326,29 +336,11 @@ pub fn exhaustive(
 mod tests {
     use super::*;
     use crate::mapping::grid::UpdateOptions;
-    use crate::mapping::matcher::tests::{cast, room, to_world};
+    use crate::mapping::matcher::tests::{ROOM_POSES, cast, room, room_map_from};
     use crate::mapping::pyramid::MapPyramid;
 
     fn room_map() -> MapPyramid {
-        let world = room();
-        let mut pyr = MapPyramid::new(256, 0.05, Vector2::zeros(), 3, UpdateOptions::default());
-        for pose in [
-            Pose2::default(),
-            Pose2 {
-                x: -2.0,
-                y: -1.5,
-                yaw: 0.5,
-            },
-            Pose2 {
-                x: 2.5,
-                y: -1.0,
-                yaw: -0.3,
-            },
-        ] {
-            let pts = cast(&world, pose, 360, 20.0);
-            pyr.insert_scan(Vector2::new(pose.x, pose.y), &to_world(pose, &pts));
-        }
-        pyr
+        room_map_from(&ROOM_POSES[..3], 1)
     }
 
     const WINDOW: SearchWindow = SearchWindow {

@@ -230,6 +230,10 @@ impl OccupancyGrid {
     }
 
     /// Resets the cells of `rect` to never seen (log-odds 0).
+    ///
+    /// The per-cell update marks are left as they are: a mark only stops one scan from updating
+    /// a cell twice, and every earlier mark is below the next scan's, so a cleared cell takes
+    /// the next update as a fresh one.
     pub fn clear(&mut self, rect: CellRect) {
         let w = self.width as usize;
         for y in rect.y0.max(0)..rect.y1.min(self.height as i64) {

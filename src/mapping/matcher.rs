@@ -260,37 +260,46 @@ pub(crate) mod tests {
             .collect()
     }
 
-    fn room_map() -> MapPyramid {
+    /// Where the test maps of [`room`] are surveyed from.
+    pub(crate) const ROOM_POSES: [Pose2; 4] = [
+        Pose2 {
+            x: 0.0,
+            y: 0.0,
+            yaw: 0.0,
+        },
+        Pose2 {
+            x: -2.0,
+            y: -1.5,
+            yaw: 0.5,
+        },
+        Pose2 {
+            x: 2.5,
+            y: -1.0,
+            yaw: -0.3,
+        },
+        Pose2 {
+            x: 0.5,
+            y: 2.0,
+            yaw: 1.0,
+        },
+    ];
+
+    /// A 3-level map of [`room`] at 0.05 m: 360-beam scans from `poses`, each inserted
+    /// `repeats` times.
+    pub(crate) fn room_map_from(poses: &[Pose2], repeats: usize) -> MapPyramid {
         let world = room();
         let mut pyr = MapPyramid::new(256, 0.05, Vector2::zeros(), 3, UpdateOptions::default());
-        for pose in [
-            Pose2 {
-                x: 0.0,
-                y: 0.0,
-                yaw: 0.0,
-            },
-            Pose2 {
-                x: -2.0,
-                y: -1.5,
-                yaw: 0.5,
-            },
-            Pose2 {
-                x: 2.5,
-                y: -1.0,
-                yaw: -0.3,
-            },
-            Pose2 {
-                x: 0.5,
-                y: 2.0,
-                yaw: 1.0,
-            },
-        ] {
+        for &pose in poses {
             let pts = cast(&world, pose, 360, 20.0);
-            for _ in 0..3 {
+            for _ in 0..repeats {
                 pyr.insert_scan(Vector2::new(pose.x, pose.y), &to_world(pose, &pts));
             }
         }
         pyr
+    }
+
+    fn room_map() -> MapPyramid {
+        room_map_from(&ROOM_POSES, 3)
     }
 
     #[test]

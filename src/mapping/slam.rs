@@ -205,6 +205,17 @@ fn footprint(pose: Pose2, pts: &[Vector2<f64>]) -> (Vector2<f64>, Vector2<f64>) 
     bounds(Vector2::new(pose.x, pose.y), &to_world(pose, pts))
 }
 
+/// Where a keyframe is drawn in the map: its pose there, its longest beam (metres) and the box
+/// its beams cover at that pose (world metres), kept so a re-render finds the keyframes that
+/// reach a box without transforming every scan.
+#[derive(Copy, Clone, Debug)]
+struct Drawn {
+    pose: Pose2,
+    reach: f64,
+    lo: Vector2<f64>,
+    hi: Vector2<f64>,
+}
+
 /// Loop-closure and optimisation counters.
 #[derive(Copy, Clone, Debug, Default, PartialEq)]
 pub struct LoopStats {
@@ -231,8 +242,8 @@ pub struct Slam {
     last_odom: Option<Pose2>,
     last_match: Option<MatchResult>,
     keyframes: Vec<Keyframe>,
-    /// Per keyframe: the pose it is drawn at in the map and its longest beam, metres.
-    drawn: Vec<(Pose2, f64)>,
+    /// Per keyframe: where it is drawn in the map.
+    drawn: Vec<Drawn>,
     graph: PoseGraph,
     last_attempt: Option<usize>,
     headings_pending: usize,
@@ -401,7 +412,13 @@ impl Slam {
             self.map_updates += 1;
             if self.opts.keep_keyframes {
                 let reach = pts.iter().map(|p| p.norm()).fold(0.0, f64::max);
-                self.drawn.push((self.pose, reach));
+                let (lo, hi) = bounds(Vector2::new(self.pose.x, self.pose.y), &world);
+                self.drawn.push(Drawn {
+                    pose: self.pose,
+                    reach,
+                    lo,
+                    hi,
+                });
                 self.keyframes.push(Keyframe {
                     stamp,
                     pose: self.pose,
@@ -485,14 +502,24 @@ impl Slam {
         let hi = (j + lc.local_map_keyframes).min(newest_candidate);
         // The local map covers where the new scan's points can land within the search window,
         // cut to where the local keyframes' beams reach (elsewhere it stays unknown anyway).
-        let (reach_k, pts_k) = (self.drawn[k].1, &self.keyframes[k].points);
+        let (reach_k, pts_k) = (self.drawn[k].reach, &self.keyframes[k].points);
         let (mut a, mut b) = footprint(here, pts_k);
         let slack = lc.window_m + lc.window_rad * reach_k + 4.0 * self.coarsest_resolution();
         a -= Vector2::repeat(slack);
         b += Vector2::repeat(slack);
-        let (c, d) = self.keyframes[lo..=hi]
+        // Each local keyframe is transformed once, for its box and for the local map.
+        let local_scans: Vec<(Vector2<f64>, Vec<Vector2<f64>>)> = self.keyframes[lo..=hi]
             .iter()
-            .map(|kf| footprint(kf.pose, &kf.points))
+            .map(|kf| {
+                (
+                    Vector2::new(kf.pose.x, kf.pose.y),
+                    to_world(kf.pose, &kf.points),
+                )
+            })
+            .collect();
+        let (c, d) = local_scans
+            .iter()
+            .map(|(origin, world)| bounds(*origin, world))
             .fold(
                 (
                     Vector2::repeat(f64::INFINITY),
@@ -515,11 +542,8 @@ impl Slam {
             self.opts.levels,
             self.opts.update,
         );
-        for kf in &self.keyframes[lo..=hi] {
-            local.insert_scan(
-                Vector2::new(kf.pose.x, kf.pose.y),
-                &to_world(kf.pose, &kf.points),
-            );
+        for (origin, world) in &local_scans {
+            local.insert_scan(*origin, world);
         }
         let pts = &self.keyframes[k].points;
         let guess = correlative_search(&local, pts, here, &lc);
@@ -582,7 +606,6 @@ impl Slam {
             lo = lo.inf(&a);
             hi = hi.sup(&b);
         };
-        let mut moved = false;
         // The newest keyframes, which the robot matches against now, are drawn exactly: drawn
         // a little off, they would pull the robot off its optimised pose and bias its next
         // sequential edge.
@@ -590,31 +613,44 @@ impl Slam {
             .keyframes
             .len()
             .saturating_sub(self.opts.loop_closure.local_map_keyframes + 1);
-        for (k, (kf, (drawn, reach))) in
-            self.keyframes.iter().zip(self.drawn.iter_mut()).enumerate()
-        {
-            let shift = ((kf.pose.x - drawn.x).powi(2) + (kf.pose.y - drawn.y).powi(2)).sqrt()
-                + wrap(kf.pose.yaw - drawn.yaw).abs() * *reach;
+        // The moved keyframes at their new poses (index, origin, beam ends), transformed once.
+        let mut fresh: Vec<(usize, Vector2<f64>, Vec<Vector2<f64>>)> = Vec::new();
+        for (k, (kf, d)) in self.keyframes.iter().zip(self.drawn.iter_mut()).enumerate() {
+            let p = d.pose;
+            let shift = ((kf.pose.x - p.x).powi(2) + (kf.pose.y - p.y).powi(2)).sqrt()
+                + wrap(kf.pose.yaw - p.yaw).abs() * d.reach;
             if shift > if k >= exact_from { 0.0 } else { tol } {
-                grow(footprint(*drawn, &kf.points));
-                grow(footprint(kf.pose, &kf.points));
-                *drawn = kf.pose;
-                moved = true;
+                grow((d.lo, d.hi));
+                let origin = Vector2::new(kf.pose.x, kf.pose.y);
+                let world = to_world(kf.pose, &kf.points);
+                (d.lo, d.hi) = bounds(origin, &world);
+                grow((d.lo, d.hi));
+                d.pose = kf.pose;
+                fresh.push((k, origin, world));
             }
         }
-        if !moved {
+        if fresh.is_empty() {
             return;
         }
+        // Every keyframe whose drawn box meets the box to redraw, at the pose it is drawn at.
+        let mut fresh = fresh.into_iter().peekable();
         let scans: Vec<(Vector2<f64>, Vec<Vector2<f64>>)> = self
             .keyframes
             .iter()
             .zip(&self.drawn)
-            .filter_map(|(kf, (pose, _))| {
-                let world = to_world(*pose, &kf.points);
-                let origin = Vector2::new(pose.x, pose.y);
-                let (a, b) = bounds(origin, &world);
-                (a.x <= hi.x && a.y <= hi.y && b.x >= lo.x && b.y >= lo.y)
-                    .then_some((origin, world))
+            .enumerate()
+            .filter_map(|(k, (kf, d))| {
+                let moved = fresh.next_if(|f| f.0 == k).map(|(_, o, w)| (o, w));
+                let meets = d.lo.x <= hi.x && d.lo.y <= hi.y && d.hi.x >= lo.x && d.hi.y >= lo.y;
+                if !meets {
+                    return None;
+                }
+                Some(moved.unwrap_or_else(|| {
+                    (
+                        Vector2::new(d.pose.x, d.pose.y),
+                        to_world(d.pose, &kf.points),
+                    )
+                }))
             })
             .collect();
         self.stats.keyframes_redrawn += scans.len() as u64;

@@ -15,7 +15,10 @@
 //! 5. With the safety shield on (`shield_m > 0`), the policy ranks all eight moves
 //!    ([`Policy::preferences`]); moves into sectors closer than `shield_m`, and moves along which
 //!    a disc of `shield_corridor_m` would touch a return within `shield_m`, are excluded and the
-//!    best remaining one is flown; if none remains, the setpoint holds position.
+//!    best remaining one is flown; if none remains, the setpoint holds position. In squeeze
+//!    mode ([`Navigator::set_squeeze`], while the mission's route goes through a gap only the
+//!    vehicle-radius grid opens) the disc shrinks to `squeeze_corridor_m` (and the threshold
+//!    to `squeeze_shield_m` when that is set).
 //! 6. The action becomes a position setpoint: `position + step_m · delta` horizontally, at the
 //!    target's altitude, yaw held at the current yaw.
 //!
@@ -122,6 +125,17 @@ pub struct NavigatorOptions {
     /// momentum past a bar end (farm seeds 0-99 with D3QN: 3 collisions at 0.4 m, none at
     /// 0.5 m, which also had none over seeds 100-299).
     pub shield_corridor_m: f64,
+    /// The swept disc's radius while the mission squeezes through a gap that only the
+    /// vehicle-radius re-plan grid opens ([`Navigator::set_squeeze`]), metres,
+    /// `[0, shield_corridor_m]`. Default 0.35: the airframe radius (0.25 m) plus 0.1 m. A
+    /// gap the full corridor cannot pass (under twice its radius) would otherwise hold the
+    /// drone in front of it until the time limit, however often the route is planned through
+    /// it.
+    pub squeeze_corridor_m: f64,
+    /// The shield's distance threshold (`shield_m`) in squeeze mode, metres,
+    /// `[0, shield_m]`; 0 keeps `shield_m`. Default 0: 0.7 m gave the same 98.9% over 1000
+    /// farm episodes (two timeouts fewer, two others more), so the larger margin stays.
+    pub squeeze_shield_m: f64,
     /// The swept disc starts where the vehicle's current horizontal velocity carries it in
     /// this time, not where it is: a setpoint cannot stop a drone sliding past a bar end at
     /// once (PX4's position loop takes about a second to turn 0.8 m/s round), so a move is
@@ -156,6 +170,8 @@ impl Default for NavigatorOptions {
             speckle_tolerance_m: 0.2,
             shield_m: 1.0,
             shield_corridor_m: 0.5,
+            squeeze_corridor_m: 0.35,
+            squeeze_shield_m: 0.0,
             shield_lead_s: 0.5,
             deskew: true,
             ground_reject: level.ground_reject,
@@ -229,6 +245,20 @@ impl NavigatorOptions {
             sc,
             (0.0..=2.0).contains(&sc),
             "must be in [0, 2]",
+        )?;
+        let sq = self.squeeze_corridor_m;
+        check(
+            "squeeze_corridor_m",
+            sq,
+            (0.0..=sc).contains(&sq),
+            "must be in [0, shield_corridor_m]",
+        )?;
+        let ss = self.squeeze_shield_m;
+        check(
+            "squeeze_shield_m",
+            ss,
+            (0.0..=sh).contains(&ss),
+            "must be in [0, shield_m]",
         )?;
         let sl = self.shield_lead_s;
         check(
@@ -419,6 +449,7 @@ pub struct Navigator {
     filter: NoiseFilter,
     target: Option<Vector3<f64>>,
     levelled: Vec<LevelSample>,
+    squeeze: bool,
 }
 
 impl std::fmt::Debug for Navigator {
@@ -443,6 +474,7 @@ impl Navigator {
             policy,
             target: None,
             levelled: Vec::with_capacity(1024),
+            squeeze: false,
         })
     }
 
@@ -450,6 +482,27 @@ impl Navigator {
     /// change because the goal did.
     pub fn set_target(&mut self, target: Vector3<f64>) {
         self.target = Some(target);
+    }
+
+    /// Squeeze mode: the shield's swept disc shrinks to
+    /// [`NavigatorOptions::squeeze_corridor_m`] (the mission sets it while its route goes
+    /// through a gap planned at the vehicle radius alone).
+    pub fn set_squeeze(&mut self, on: bool) {
+        self.squeeze = on;
+    }
+
+    /// Whether squeeze mode is on ([`Navigator::set_squeeze`]).
+    pub fn squeeze(&self) -> bool {
+        self.squeeze
+    }
+
+    /// The swept disc's radius now, metres.
+    fn corridor_radius_m(&self) -> f32 {
+        if self.squeeze {
+            self.opts.squeeze_corridor_m as f32
+        } else {
+            self.opts.shield_corridor_m as f32
+        }
     }
 
     /// The current target (`None` before [`Navigator::set_target`]).
@@ -479,7 +532,11 @@ impl Navigator {
     /// [`Navigator::command`].
     pub fn step(&mut self, scan: &Scan, state: &VehicleState) -> NavDecision {
         let percept = self.perceive(scan, state);
-        let shield_m = self.opts.shield_m as f32;
+        let shield_m = if self.squeeze && self.opts.squeeze_shield_m > 0.0 {
+            self.opts.squeeze_shield_m as f32
+        } else {
+            self.opts.shield_m as f32
+        };
         let (action, verdict) = if shield_m > 0.0 {
             let prefs = self.policy.preferences(&percept.observation);
             match shield_choice(&prefs, &percept, shield_m) {
@@ -513,7 +570,7 @@ impl Navigator {
             &self.levelled,
             state.yaw,
             self.lead_m(state),
-            o.shield_corridor_m as f32,
+            self.corridor_radius_m(),
             o.min_range_m as f32,
             det,
         );
@@ -586,7 +643,7 @@ impl Navigator {
                         state.yaw,
                         self.lead_m(state),
                         [dir.y.atan2(dir.x)],
-                        o.shield_corridor_m as f32,
+                        self.corridor_radius_m(),
                         o.min_range_m as f32,
                         o.det_range_m as f32,
                     );

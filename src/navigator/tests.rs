@@ -531,6 +531,76 @@ fn shield_replaces_a_move_into_a_close_pole_and_holds_when_boxed_in() {
     assert_eq!(d.shield, ShieldVerdict::Off);
 }
 
+#[test]
+fn squeeze_mode_passes_a_gap_the_full_corridor_excludes() {
+    // GIVEN a policy that prefers east and a 0.9 m gap between two poles 0.7 m east
+    // (pole centres 0.55 m either side of the move, radius 0.1)
+    let gap = [
+        Circle {
+            x: 0.7,
+            y: 0.55,
+            r: 0.1,
+        },
+        Circle {
+            x: 0.7,
+            y: -0.55,
+            r: 0.1,
+        },
+    ];
+    let mut prefs = [0.0; ACTIONS];
+    prefs[1] = 3.0;
+    let scan = scan_of(&gap, 0.0, 0.0, 0.0, 12.0);
+    let st = state_at(0.0, 0.0, 2.0, 0.0);
+    let mut nav = Navigator::new(NavigatorOptions::default(), Box::new(Scores(prefs))).unwrap();
+    nav.set_target(Vector3::new(10.0, 0.0, 2.0));
+    // WHEN it steps with the full 0.5 m corridor THEN east is excluded
+    let d = nav.step(&scan, &st);
+    assert_ne!(d.action.index(), 1, "{:?}", d.shield);
+    // WHEN squeeze mode is on (0.35 m disc) THEN east is flown
+    nav.set_squeeze(true);
+    assert!(nav.squeeze());
+    let d = nav.step(&scan, &st);
+    assert_eq!((d.action.index(), d.shield), (1, ShieldVerdict::Passed));
+    // AND off again, the full corridor is back
+    nav.set_squeeze(false);
+    assert_ne!(nav.step(&scan, &st).action.index(), 1);
+    // GIVEN a pole 0.8 m east and squeeze mode with the sector threshold at 0.7 m (the disc
+    // off, to judge by the sector alone)
+    let pole = [Circle {
+        x: 0.9,
+        y: 0.0,
+        r: 0.1,
+    }];
+    let opts = NavigatorOptions {
+        squeeze_corridor_m: 0.0,
+        squeeze_shield_m: 0.7,
+        ..Default::default()
+    };
+    let mut nav = Navigator::new(opts, Box::new(Scores(prefs))).unwrap();
+    nav.set_target(Vector3::new(10.0, 0.0, 2.0));
+    let scan = scan_of(&pole, 0.0, 0.0, 0.0, 12.0);
+    // THEN east is excluded normally and flown in squeeze mode
+    assert_ne!(nav.step(&scan, &st).action.index(), 1);
+    nav.set_squeeze(true);
+    assert_eq!(nav.step(&scan, &st).action.index(), 1);
+    // AND a squeeze disc wider than the corridor, or a squeeze threshold above the shield's,
+    // is refused by name
+    let wide = NavigatorOptions {
+        squeeze_corridor_m: 0.6,
+        ..Default::default()
+    };
+    let high = NavigatorOptions {
+        squeeze_shield_m: 1.5,
+        ..Default::default()
+    };
+    for (bad, name) in [(wide, "squeeze_corridor_m"), (high, "squeeze_shield_m")] {
+        match bad.validate() {
+            Err(NavigatorError::OutOfRange { field, .. }) => assert_eq!(field, name),
+            other => panic!("{name}: {other:?}"),
+        }
+    }
+}
+
 proptest::proptest! {
     /// The shield never picks a move into a sector below its threshold, and holds only when
     /// every sector is below it.

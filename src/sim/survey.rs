@@ -1,9 +1,15 @@
 //! The survey map a pilot's circuit would have produced: the scenario's surveyed obstacles (not
 //! the random bars) rasterised into a ROS map at a given resolution. It stands in for the map
 //! constructor's output when a mission is flown in the SITL without a mapping flight first.
+//!
+//! Also the SITL survey itself ([`arena_survey`]): a mapping flight whose map and trajectory
+//! the ground truth scores ([`score_survey`]).
 
+use super::lockstep::{LockstepOptions, LockstepRun};
+use super::px4::Px4Sim;
 use super::scenario::Scenario;
 use super::world::World;
+use crate::config::Config;
 use crate::mapping::map_file::{Cell, MapImage};
 use crate::msg::Pose2;
 use crate::time::Timestamp;
@@ -95,6 +101,83 @@ pub fn ate_rms(
         n += 1;
     }
     (n > 0).then(|| (sum / n as f64).sqrt())
+}
+
+/// The survey circuit relax's navigator flies in mapping mode over the `arena` scenario: out
+/// from the start, round the arena, and back past the first leg so the mapper can close the loop.
+pub const ARENA_CIRCUIT: [[f64; 2]; 5] = [
+    [2.0, -14.0],
+    [14.0, -14.0],
+    [14.0, 14.0],
+    [-14.0, 14.0],
+    [-14.0, -14.0],
+];
+
+/// Mapping poses are referred to the middle of their revolution, about this long after its
+/// first sample (an A1 revolution takes about 182 ms), microseconds.
+pub const SCAN_MIDDLE_US: i64 = 91_000;
+
+/// PX4's estimator heading error in the survey runs: a 0.01 rad (0.6 degree) Gauss-Markov wander
+/// with a 60 s correlation time, no constant bias (a constant bias only rotates the whole map,
+/// and the ATE is measured without alignment).
+pub fn survey_heading_error() -> Px4Sim {
+    Px4Sim {
+        yaw_error_sigma_rad: 0.01,
+        yaw_error_tau_s: 60.0,
+        ..Px4Sim::default()
+    }
+}
+
+/// The SITL survey of `relax bench slam` and `tests/sim_survey.rs`: the arena with its target
+/// at the circuit's start, relax in mapping mode at 0.05 m cells flying [`ARENA_CIRCUIT`] (with
+/// the session-2 speckle filter and shield off, the configuration its figures were measured
+/// on), and PX4's heading wander ([`survey_heading_error`]).
+pub fn arena_survey() -> (Scenario, Config, LockstepOptions) {
+    let mut sc = Scenario::builtin("arena").expect("the arena is built in");
+    sc.time_limit_s = 240.0;
+    sc.target.x = 0.0;
+    sc.target.y = -14.0;
+    let mut cfg = Config::default();
+    cfg.navigator.shield_m = 0.0;
+    cfg.navigator.speckle_below_m = 0.0;
+    cfg.mapping.enabled = true;
+    cfg.mapping.slam.resolution_m = 0.05;
+    cfg.mission.waypoints_m = ARENA_CIRCUIT.to_vec();
+    let opts = LockstepOptions {
+        px4_sim: survey_heading_error(),
+        ..Default::default()
+    };
+    (sc, cfg, opts)
+}
+
+/// A mapping flight scored against the SITL's ground truth.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Serialize)]
+pub struct SurveyScore {
+    /// Poses in the mapper's final (optimised) trajectory.
+    pub scans: usize,
+    /// ATE RMS of the final trajectory, metres ([`ate_rms`], poses at [`SCAN_MIDDLE_US`]).
+    pub ate_m: f64,
+    /// ATE RMS of the poses as the mapper first estimated them, metres.
+    pub online_ate_m: f64,
+    /// The final map against the true world (0.1 m tolerance).
+    pub map: MapScore,
+}
+
+/// Scores the mapping flight `run` over `scenario` (world seed `seed`); `None` without a map or
+/// when the trajectories do not overlap the truth.
+pub fn score_survey(scenario: &Scenario, seed: u64, run: &LockstepRun) -> Option<SurveyScore> {
+    let map = run.map.as_ref()?;
+    Some(SurveyScore {
+        scans: run.map_trajectory.len(),
+        ate_m: ate_rms(&run.truth, &run.map_trajectory, SCAN_MIDDLE_US)?,
+        online_ate_m: ate_rms(&run.truth, &run.map_online_trajectory, SCAN_MIDDLE_US)?,
+        map: score_map(
+            &scenario.world(seed),
+            map,
+            [scenario.start.x, scenario.start.y],
+            0.1,
+        ),
+    })
 }
 
 /// Rasterises `scenario.survey_world()`: a cell is occupied when an obstacle's surface is within
