@@ -109,3 +109,66 @@ fn full_logs_figures() {
         );
     }
 }
+
+/// `relax bench slam --json` reports the issue's fields for both logs (plus the peak memory),
+/// the SITL survey, and the target lines in its table.
+#[test]
+fn bench_slam_reports_the_issue_fields() {
+    let Some(dir) = shared_slam() else {
+        println!("skipping: shared/data/slam not found beside the checkout");
+        return;
+    };
+    if std::process::Command::new("bzip2")
+        .arg("--help")
+        .output()
+        .is_err()
+    {
+        println!("skipping: bzip2 is not installed");
+        return;
+    }
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_relax"))
+        .args(["bench", "slam", "--max-scans", "300", "--json", "--data"])
+        .arg(&dir)
+        .output()
+        .expect("relax runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let last = stdout.lines().last().expect("output");
+    let v: serde_json::Value = serde_json::from_str(last).expect("the last line is JSON");
+    for ds in ["aces", "fr079"] {
+        for field in [
+            "trans_mean_m",
+            "trans_std_m",
+            "rot_mean_deg",
+            "rot_std_deg",
+            "scans_per_s",
+            "realtime_factor",
+            "peak_rss_mib",
+        ] {
+            assert!(v[ds].get(field).is_some(), "{ds}.{field} missing: {last}");
+        }
+    }
+    assert!(
+        v["aces"]["trans_mean_m"].as_f64().is_some_and(|t| t < 0.2),
+        "{last}"
+    );
+    let survey = &v["sitl_survey"];
+    assert!(survey["ate_m"].as_f64().is_some_and(|a| a < 0.42), "{last}");
+    assert!(
+        survey["map"]["recall"].as_f64().is_some_and(|r| r > 0.8),
+        "{last}"
+    );
+    assert!(
+        stdout.contains("| aces | relax (loop closure) |"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("target: ACES real-time factor"), "{stdout}");
+    assert!(
+        stdout.contains("target: SITL survey ATE RMS at most 0.05 m"),
+        "{stdout}"
+    );
+}
