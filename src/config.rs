@@ -81,6 +81,9 @@ pub struct PolicyConfig {
     /// `onnx`: the model file (relative paths are relative to the working directory, which
     /// systemd sets to `/var/lib/relaxd`). Default `/usr/share/relaxd/models/d3qn.onnx`.
     pub model: PathBuf,
+    /// `onnx`: `"auto"` (default) flies a plain dense/ReLU model with relax's own kernel once
+    /// it matched tract's answers at load, and any other graph with tract; `"tract"`: tract always.
+    pub engine: crate::policy::OnnxEngine,
     /// `[policy.baseline]`: the baseline's clearances.
     pub baseline: ReactiveBaselineOptions,
 }
@@ -90,6 +93,7 @@ impl Default for PolicyConfig {
         PolicyConfig {
             kind: "baseline".into(),
             model: PathBuf::from("/usr/share/relaxd/models/d3qn.onnx"),
+            engine: crate::policy::OnnxEngine::Auto,
             baseline: ReactiveBaselineOptions::default(),
         }
     }

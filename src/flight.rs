@@ -77,7 +77,14 @@ impl Flight {
         config: &Config,
     ) -> Result<Box<dyn Policy>, crate::policy::onnx::OnnxError> {
         Ok(match config.policy.kind.as_str() {
-            "onnx" => Box::new(crate::policy::onnx::OnnxPolicy::load(&config.policy.model)?),
+            "onnx" => {
+                let p = crate::policy::onnx::OnnxPolicy::load_with(
+                    &config.policy.model,
+                    config.policy.engine,
+                )?;
+                tracing::info!(model = %p.file(), engine = p.engine(), "onnx policy loaded");
+                Box::new(p)
+            }
             _ => Box::new(crate::policy::ReactiveBaseline::new(
                 config.policy.baseline.clone(),
             )),

@@ -8,6 +8,7 @@
 
 pub mod action;
 pub mod baseline;
+pub mod dense;
 pub mod observation;
 pub mod onnx;
 pub mod qnet;
@@ -15,8 +16,9 @@ pub mod reward;
 
 pub use action::{ACTIONS, Action};
 pub use baseline::{DirectPolicy, ReactiveBaseline, ReactiveBaselineOptions, ScriptedPolicy};
+pub use dense::DenseKernel;
 pub use observation::{OBS_LEN, Observation};
-pub use onnx::{ModelMeta, OnnxError, OnnxPolicy, export_onnx, write_onnx};
+pub use onnx::{ModelMeta, OnnxEngine, OnnxError, OnnxPolicy, export_onnx, write_onnx};
 pub use qnet::{DenseLayer, QNetError, QNetwork, QNetworkPolicy};
 pub use reward::{Done, RewardConfig, StepFacts};
 

@@ -15,7 +15,10 @@
 //!
 //! [`DenseLayer`]: super::DenseLayer
 
-use super::{ACTIONS, Action, LAYOUT_VERSION, OBS_LEN, Observation, Policy, QNetError, QNetwork};
+use super::dense::DenseKernel;
+use super::{
+    ACTIONS, Action, DenseLayer, LAYOUT_VERSION, OBS_LEN, Observation, Policy, QNetError, QNetwork,
+};
 use prost::Message;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -393,14 +396,220 @@ fn model_proto(net: &QNetwork, meta: &ModelMeta, op: DenseOp) -> Result<pb::Mode
     })
 }
 
-/// A learned policy flown with tract: the ONNX Q-network runs once per decision, batch 1.
+/// How [`OnnxPolicy`] evaluates its network.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OnnxEngine {
+    /// The [`DenseKernel`] when the graph reads as a dense/ReLU chain and the kernel's answers
+    /// match tract's on [`PROBES`] inputs; tract otherwise.
+    #[default]
+    Auto,
+    /// tract for every decision.
+    Tract,
+}
+
+impl std::str::FromStr for OnnxEngine {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(OnnxEngine::Auto),
+            "tract" => Ok(OnnxEngine::Tract),
+            other => Err(format!(
+                "onnx engine {other:?} is not known (known: \"auto\", \"tract\")"
+            )),
+        }
+    }
+}
+
+/// Probe observations on which the [`DenseKernel`] must agree with tract before it flies.
+pub const PROBES: usize = 64;
+
+/// Largest difference allowed between the kernel's and tract's Q-values, relative to the
+/// observation's largest `|q|` (at least 1): a Q-value near 0 is often a difference of large
+/// terms, whose rounding follows their size, not its own.
+pub const PROBE_TOLERANCE: f32 = 1e-5;
+
+/// A float initializer's dims and values (`float_data` or little-endian `raw_data`).
+fn initializer<'a>(
+    inits: &'a BTreeMap<&str, &pb::TensorProto>,
+    name: &str,
+) -> Option<(&'a [i64], Vec<f32>)> {
+    let t = inits.get(name)?;
+    if t.data_type != pb::tensor_proto::DataType::Float as i32 {
+        return None;
+    }
+    let data = if !t.float_data.is_empty() {
+        t.float_data.clone()
+    } else {
+        if t.raw_data.len() % 4 != 0 {
+            return None;
+        }
+        t.raw_data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect()
+    };
+    let n: i64 = t.dims.iter().product();
+    (usize::try_from(n).ok()? == data.len()).then_some((&t.dims[..], data))
+}
+
+/// Reads `graph` as a chain `input -> (Gemm | MatMul [+ Add]) [-> Relu] ... -> output` with
+/// constant weights, as [`export_onnx_with`] writes it either way; `None` for anything else
+/// (another operator, an attribute other than `transB`, a branch), which tract then runs.
+fn dense_chain(graph: &pb::GraphProto) -> Option<QNetwork> {
+    let inits: BTreeMap<&str, &pb::TensorProto> = graph
+        .initializer
+        .iter()
+        .map(|t| (t.name.as_str(), t))
+        .collect();
+    let [output] = &graph.output[..] else {
+        return None;
+    };
+    let mut cur = graph
+        .input
+        .iter()
+        .find(|i| !inits.contains_key(i.name.as_str()))?
+        .name
+        .clone();
+    let mut layers: Vec<DenseLayer> = Vec::new();
+    // A MatMul's layer waits for its Add.
+    let mut bias_pending = false;
+    for n in &graph.node {
+        let [out] = &n.output[..] else {
+            return None;
+        };
+        if n.input.first() != Some(&cur) {
+            return None;
+        }
+        match (n.op_type.as_str(), &n.input[..]) {
+            ("Gemm", [_, w, rest @ ..]) if !bias_pending && rest.len() <= 1 => {
+                let mut trans_b = false;
+                for a in &n.attribute {
+                    match a.name.as_str() {
+                        "transB" => trans_b = a.i == 1,
+                        "transA" if a.i == 0 => {}
+                        "alpha" | "beta" if a.f == 1.0 => {}
+                        _ => return None,
+                    }
+                }
+                let (dims, data) = initializer(&inits, w)?;
+                let &[r, c] = dims else { return None };
+                let (outputs, inputs) = if trans_b { (r, c) } else { (c, r) };
+                let (outputs, inputs) = (
+                    usize::try_from(outputs).ok()?,
+                    usize::try_from(inputs).ok()?,
+                );
+                let weights = if trans_b {
+                    data
+                } else {
+                    transpose(&data, inputs, outputs)
+                };
+                let bias = match rest {
+                    [b] => bias_of(&inits, b, outputs)?,
+                    _ => vec![0.0; outputs],
+                };
+                layers.push(DenseLayer {
+                    inputs,
+                    outputs,
+                    weights,
+                    bias,
+                    relu: false,
+                });
+            }
+            ("MatMul", [_, w]) if !bias_pending => {
+                let (dims, data) = initializer(&inits, w)?;
+                let &[inputs, outputs] = dims else {
+                    return None;
+                };
+                let (inputs, outputs) = (
+                    usize::try_from(inputs).ok()?,
+                    usize::try_from(outputs).ok()?,
+                );
+                let weights = transpose(&data, inputs, outputs);
+                layers.push(DenseLayer {
+                    inputs,
+                    outputs,
+                    weights,
+                    bias: vec![0.0; outputs],
+                    relu: false,
+                });
+                bias_pending = true;
+            }
+            ("Add", [_, b]) if bias_pending => {
+                let l = layers.last_mut()?;
+                l.bias = bias_of(&inits, b, l.outputs)?;
+                bias_pending = false;
+            }
+            ("Relu", [_]) => {
+                let l = layers.last_mut()?;
+                if l.relu {
+                    return None;
+                }
+                l.relu = true;
+                bias_pending = false;
+            }
+            _ => return None,
+        }
+        cur = out.clone();
+    }
+    let net = QNetwork {
+        layout_version: LAYOUT_VERSION,
+        layers,
+    };
+    (cur == output.name && net.validate().is_ok()).then_some(net)
+}
+
+/// A `[r][c]` matrix as `[c][r]`.
+fn transpose(m: &[f32], r: usize, c: usize) -> Vec<f32> {
+    let mut t = vec![0.0; m.len()];
+    for i in 0..r {
+        for j in 0..c {
+            t[j * r + i] = m[i * c + j];
+        }
+    }
+    t
+}
+
+/// A bias initializer of shape `[n]` or `[1, n]`.
+fn bias_of(inits: &BTreeMap<&str, &pb::TensorProto>, name: &str, n: usize) -> Option<Vec<f32>> {
+    let (dims, data) = initializer(inits, name)?;
+    (matches!(dims, [d] | [1, d] if usize::try_from(*d).ok() == Some(n))).then_some(data)
+}
+
+/// The probe observations: all zeros, then seeded draws over the ranges a flight sees.
+fn probe_observations() -> Vec<[f32; OBS_LEN]> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
+    let mut v = vec![[0.0; OBS_LEN]];
+    while v.len() < PROBES {
+        let mut o = [0.0f32; OBS_LEN];
+        for (i, x) in o.iter_mut().enumerate() {
+            *x = match i {
+                0 | 1 => rng.random_range(-40.0..40.0),
+                2 => rng.random_range(-3.0..3.0),
+                _ => rng.random_range(0.0..12.0),
+            };
+        }
+        v.push(o);
+    }
+    v
+}
+
+/// A learned policy from an ONNX file: the Q-network runs once per decision, batch 1.
 ///
-/// The runnable plan, its state and the input tensor are built once in [`OnnxPolicy::load`]
-/// and reused, so a decision allocates only tract's intermediate activations.
+/// tract loads, checks and can run every model. The runnable plan, its state and the input
+/// tensor are built once in [`OnnxPolicy::load`] and reused, so a tract decision allocates only
+/// tract's intermediate activations. With [`OnnxEngine::Auto`] a graph that is a plain
+/// dense/ReLU chain (every relax model) is flown by the [`DenseKernel`] instead, once its
+/// Q-values matched tract's within [`PROBE_TOLERANCE`] on [`PROBES`] inputs: tract's per-node
+/// overhead is most of its time on a network this small.
 pub struct OnnxPolicy {
     name: String,
     file: String,
     meta: ModelMeta,
+    /// The fast path, when the graph allowed it and it matched tract.
+    kernel: Option<DenseKernel>,
     state: TypedSimpleState,
     /// The `[1, OBS_LEN]` input, written in place when tract holds no other reference to it.
     input: Arc<Tensor>,
@@ -413,21 +622,28 @@ impl std::fmt::Debug for OnnxPolicy {
             .field("name", &self.name)
             .field("file", &self.file)
             .field("meta", &self.meta)
+            .field("engine", &self.engine())
             .field("failures", &self.failures)
             .finish_non_exhaustive()
     }
 }
 
 impl OnnxPolicy {
-    /// Reads, checks and prepares the model at `path` (see [`OnnxPolicy::from_bytes`]).
+    /// Reads, checks and prepares the model at `path` (see [`OnnxPolicy::from_bytes`]), with
+    /// [`OnnxEngine::Auto`].
     pub fn load(path: &Path) -> Result<OnnxPolicy, OnnxError> {
+        Self::load_with(path, OnnxEngine::Auto)
+    }
+
+    /// [`OnnxPolicy::load`] with a choice of engine.
+    pub fn load_with(path: &Path, engine: OnnxEngine) -> Result<OnnxPolicy, OnnxError> {
         let file = path.display().to_string();
         let bytes = std::fs::read(path).map_err(|source| OnnxError::Io {
             file: file.clone(),
             what: "reading the model",
             source,
         })?;
-        Self::from_bytes_named(&bytes, &file)
+        Self::from_bytes_with(&bytes, &file, engine)
     }
 
     /// Checks and prepares a model given as bytes: an ONNX graph with one float input
@@ -439,6 +655,15 @@ impl OnnxPolicy {
 
     /// [`OnnxPolicy::from_bytes`] with `file` naming the model in errors.
     pub fn from_bytes_named(bytes: &[u8], file: &str) -> Result<OnnxPolicy, OnnxError> {
+        Self::from_bytes_with(bytes, file, OnnxEngine::Auto)
+    }
+
+    /// [`OnnxPolicy::from_bytes_named`] with a choice of engine.
+    pub fn from_bytes_with(
+        bytes: &[u8],
+        file: &str,
+        engine: OnnxEngine,
+    ) -> Result<OnnxPolicy, OnnxError> {
         let proto = pb::ModelProto::decode(bytes).map_err(|e| OnnxError::NotOnnx {
             file: file.into(),
             why: e.to_string(),
@@ -512,13 +737,64 @@ impl OnnxPolicy {
             name: format!("onnx:{algorithm}"),
             file: file.into(),
             meta,
+            kernel: None,
             state,
             input,
             failures: 0,
         };
         // One trial run, so a model that cannot run fails here and not in flight.
-        policy.q_values(&[0.0; OBS_LEN])?;
+        policy.tract_q_values(&[0.0; OBS_LEN])?;
+        if engine == OnnxEngine::Auto {
+            policy.kernel = policy.checked_kernel(graph)?;
+        }
         Ok(policy)
+    }
+
+    /// The [`DenseKernel`] for `graph` if it reads as a dense chain and agrees with tract on
+    /// every probe; a disagreement is logged and leaves tract in charge.
+    fn checked_kernel(&mut self, graph: &pb::GraphProto) -> Result<Option<DenseKernel>, OnnxError> {
+        // The caller checked the model's layout key against this build's.
+        let Some(net) = dense_chain(graph) else {
+            tracing::info!(file = %self.file, "onnx policy: graph is not a plain dense chain, tract runs it");
+            return Ok(None);
+        };
+        let Ok(mut kernel) = DenseKernel::new(&net) else {
+            return Ok(None);
+        };
+        let mut worst = 0.0f32;
+        for obs in probe_observations() {
+            let (t, k) = (self.tract_q_values(&obs)?, kernel.q_values(&obs));
+            let scale = t.iter().fold(1.0f32, |m, q| m.max(q.abs()));
+            for (a, b) in t.iter().zip(&k) {
+                let d = (a - b).abs() / scale;
+                // NaN differences count as failures.
+                worst = if d.is_nan() {
+                    f32::INFINITY
+                } else {
+                    worst.max(d)
+                };
+            }
+        }
+        if worst <= PROBE_TOLERANCE {
+            Ok(Some(kernel))
+        } else {
+            tracing::warn!(
+                file = %self.file,
+                worst,
+                "onnx policy: the dense kernel disagrees with tract, tract runs the model"
+            );
+            Ok(None)
+        }
+    }
+
+    /// Which engine flies the decisions: `"dense"` ([`DenseKernel`], checked against tract) or
+    /// `"tract"`.
+    pub fn engine(&self) -> &'static str {
+        if self.kernel.is_some() {
+            "dense"
+        } else {
+            "tract"
+        }
     }
 
     /// The model card read from the file.
@@ -536,8 +812,17 @@ impl OnnxPolicy {
         self.failures
     }
 
-    /// The network's Q-values for one raw observation (`[x_d, y_d, z_d, d_0..d_7]`).
+    /// The network's Q-values for one raw observation (`[x_d, y_d, z_d, d_0..d_7]`), from the
+    /// engine in charge ([`OnnxPolicy::engine`]).
     pub fn q_values(&mut self, obs: &[f32; OBS_LEN]) -> Result<[f32; ACTIONS], OnnxError> {
+        match &mut self.kernel {
+            Some(k) => Ok(k.q_values(obs)),
+            None => self.tract_q_values(obs),
+        }
+    }
+
+    /// The network's Q-values computed by tract, whichever engine is in charge.
+    pub fn tract_q_values(&mut self, obs: &[f32; OBS_LEN]) -> Result<[f32; ACTIONS], OnnxError> {
         let tract = |e: tract_onnx::prelude::TractError| OnnxError::Tract {
             file: self.file.clone(),
             why: format!("{e:#}"),
@@ -753,25 +1038,73 @@ mod tests {
             let mut p = OnnxPolicy::from_bytes(&bytes).unwrap();
             assert_eq!(p.name(), "onnx:d3qn");
             assert_eq!(p.meta(), &meta());
-            // WHEN both evaluate 100 random observations
+            // (either form reads as a dense chain, so the kernel flies it)
+            assert_eq!(p.engine(), "dense", "{op:?}");
+            // WHEN tract, the flying engine and the trainer's network evaluate 100 observations
             let mut rng = ChaCha8Rng::seed_from_u64(5);
             for _ in 0..100 {
                 let x = random_obs(&mut rng);
                 let want = n.q_values(&x);
+                let tract = p.tract_q_values(&x).unwrap();
                 let got = p.preferences(&Observation::from_array(x));
                 // THEN the Q-values agree to float rounding (1e-5 relative: |Q| reaches ~50
                 // here and tract sums in another order) and act is their argmax
                 for k in 0..ACTIONS {
                     let tol = 1e-5 * want[k].abs().max(1.0);
-                    assert!(
-                        (got[k] - want[k]).abs() <= tol,
-                        "{op:?} {k}: {got:?} vs {want:?}"
-                    );
+                    for (engine, q) in [("tract", tract), ("flying", got)] {
+                        assert!(
+                            (q[k] - want[k]).abs() <= tol,
+                            "{op:?} {engine} {k}: {q:?} vs {want:?}"
+                        );
+                    }
                 }
                 assert_eq!(p.act(&Observation::from_array(x)).index(), argmax(&want));
             }
             assert_eq!(p.failures(), 0);
         }
+    }
+
+    #[test]
+    fn tract_flies_when_asked_or_when_the_graph_is_not_a_plain_chain() {
+        let n = net(3, 16);
+        let bytes = export_onnx(&n, &meta()).unwrap();
+        let p = OnnxPolicy::from_bytes_with(&bytes, "m.onnx", OnnxEngine::Tract).unwrap();
+        assert_eq!(p.engine(), "tract");
+        assert_eq!("tract".parse::<OnnxEngine>(), Ok(OnnxEngine::Tract));
+        assert!(
+            "fast"
+                .parse::<OnnxEngine>()
+                .unwrap_err()
+                .contains("\"fast\"")
+        );
+        // A Gemm with alpha = 2 is still valid ONNX, but not the chain the kernel computes.
+        let mut proto = model_proto(&n, &meta(), DenseOp::Gemm).unwrap();
+        let graph = proto.graph.as_mut().unwrap();
+        graph.node[0].attribute.push(pb::AttributeProto {
+            name: "alpha".into(),
+            r#type: pb::attribute_proto::AttributeType::Float as i32,
+            f: 2.0,
+            ..Default::default()
+        });
+        assert!(dense_chain(graph).is_none());
+        let mut p = OnnxPolicy::from_bytes(&proto.encode_to_vec()).unwrap();
+        assert_eq!(p.engine(), "tract");
+        // ... and tract computes it with the doubled first layer.
+        let mut doubled = n.clone();
+        doubled.layers[0].weights.iter_mut().for_each(|w| *w *= 2.0);
+        let x = [1.0, -2.0, 0.5, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0];
+        let (want, got) = (doubled.q_values(&x), p.q_values(&x).unwrap());
+        for k in 0..ACTIONS {
+            assert!((want[k] - got[k]).abs() <= 1e-4 * want[k].abs().max(1.0));
+        }
+        // A raw_data initializer reads the same as float_data.
+        let mut proto = model_proto(&n, &meta(), DenseOp::MatMulAdd).unwrap();
+        let graph = proto.graph.as_mut().unwrap();
+        for t in &mut graph.initializer {
+            t.raw_data = t.float_data.iter().flat_map(|v| v.to_le_bytes()).collect();
+            t.float_data.clear();
+        }
+        assert_eq!(dense_chain(graph), Some(n));
     }
 
     #[test]

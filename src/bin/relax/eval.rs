@@ -3,7 +3,8 @@
 use anyhow::{Context, Result, bail};
 use relax::config::Config;
 use relax::policy::{
-    ACTIONS, Action, DirectPolicy, Observation, Policy, QNetwork, QNetworkPolicy, ReactiveBaseline,
+    ACTIONS, Action, DirectPolicy, Observation, OnnxEngine, Policy, QNetwork, QNetworkPolicy,
+    ReactiveBaseline,
 };
 use relax::sim::lockstep::{LockstepOptions, run_mission};
 use relax::sim::report::{MissionReport, SimOutcome};
@@ -33,7 +34,8 @@ pub struct EvalArgs {
     #[arg(long)]
     no_plan: bool,
     /// A row: `POLICY[+shield]`, POLICY one of `direct` (the planned path alone), `baseline`,
-    /// `config` (the config's `[policy]`), `onnx:PATH`, `qnet:PATH` (the trainer's JSON).
+    /// `config` (the config's `[policy]`), `onnx:PATH` (engine `auto`), `onnx-tract:PATH` (tract
+    /// for every decision), `qnet:PATH` (the trainer's JSON).
     /// Without `+shield` the shield is off. Repeatable; default: the config's policy as
     /// configured. `--rows paper` gives the five rows of the issue.
     #[arg(long = "policy")]
@@ -84,7 +86,8 @@ impl Timed {
 }
 
 /// Builds a row's policy from its spec; `cfg` supplies `config` and the baseline's options.
-pub fn policy_from_spec(spec: &str, cfg: &Config) -> Result<Box<dyn Policy>> {
+/// `announce` says on stderr which engine runs an ONNX model.
+pub fn policy_from_spec(spec: &str, cfg: &Config, announce: bool) -> Result<Box<dyn Policy>> {
     Ok(match spec {
         "direct" => Box::new(DirectPolicy),
         "baseline" => Box::new(ReactiveBaseline::new(cfg.policy.baseline.clone())),
@@ -99,11 +102,20 @@ pub fn policy_from_spec(spec: &str, cfg: &Config) -> Result<Box<dyn Policy>> {
                     .with_context(|| path.to_string())?,
             )
         }
-        s if s.starts_with("onnx:") => Box::new(relax::policy::onnx::OnnxPolicy::load(
-            std::path::Path::new(&s[5..]),
-        )?),
+        s if s.starts_with("onnx:") || s.starts_with("onnx-tract:") => {
+            let (path, engine) = match s.strip_prefix("onnx-tract:") {
+                Some(p) => (p, OnnxEngine::Tract),
+                None => (&s[5..], OnnxEngine::Auto),
+            };
+            let p = relax::policy::onnx::OnnxPolicy::load_with(std::path::Path::new(path), engine)?;
+            if announce {
+                eprintln!("note: {path} runs on the {} engine", p.engine());
+            }
+            Box::new(p)
+        }
         other => bail!(
-            "--policy {other:?} is not known (known: direct, baseline, config, onnx:PATH, qnet:PATH)"
+            "--policy {other:?} is not known (known: direct, baseline, config, onnx:PATH, \
+             onnx-tract:PATH, qnet:PATH)"
         ),
     })
 }
@@ -165,7 +177,7 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
             row_cfg.navigator.shield_m = relax::navigator::NavigatorOptions::default().shield_m;
         }
         // Fail before any episode if the policy cannot be built.
-        let probe = policy_from_spec(pspec, &row_cfg)?;
+        let probe = policy_from_spec(pspec, &row_cfg, true)?;
         let name = format!("{}{}", probe.name(), if shield { " + shield" } else { "" });
         drop(probe);
         eprintln!("== {name}: {} episodes", args.episodes);
@@ -187,7 +199,7 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
                             .step_by(threads)
                             .map(|&seed| {
                                 let policy = Timed {
-                                    inner: policy_from_spec(pspec, row_cfg)?,
+                                    inner: policy_from_spec(pspec, row_cfg, false)?,
                                     ns: ns.clone(),
                                 };
                                 let run = run_mission(
