@@ -102,6 +102,78 @@ pub struct MapSample {
     pub gradient: Vector2<f64>,
 }
 
+/// Asks Linux to back a large grid with transparent huge pages. A beam that steps in y moves
+/// a whole row (16 KiB at 2048 cells) per cell, so on 4 KiB pages the ray tracing that inserts
+/// scans misses the TLB at nearly every step. Only advice: the memory means the same either way,
+/// and a kernel that declines (or another OS) changes nothing.
+fn advise_huge_pages<T>(cells: &mut [T]) {
+    const PAGE: usize = 4096;
+    let bytes = std::mem::size_of_val(cells);
+    if bytes < 8 << 20 {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        let start = cells.as_mut_ptr() as usize;
+        let aligned = start.next_multiple_of(PAGE);
+        let len = (start + bytes - aligned) / PAGE * PAGE;
+        if let Some(p) = std::ptr::NonNull::new(aligned as *mut std::ffi::c_void) {
+            // SAFETY: the range is page-aligned and inside `cells`, which is alive; MADV_HUGEPAGE
+            // changes how the kernel backs the pages, never their contents.
+            let _ = unsafe {
+                nix::sys::mman::madvise(p, len, nix::sys::mman::MmapAdvise::MADV_HUGEPAGE)
+            };
+        }
+    }
+}
+
+/// Where a line that starts outside `rect` (`x0, y0, x1, y1`, half-open) may first be inside
+/// it: the (x, y) steps already taken there, or `None` if it never enters before its end cell.
+/// `d` is the line's length along each axis (both >= 0), `s` its step signs.
+///
+/// This is [`OccupancyGrid::trace_free`]'s line (Zingl's Bresenham): the major axis steps every
+/// cell and after `n` major steps the minor coordinate has moved
+/// `floor((2 n d_minor + d_major) / (2 d_major))` (checked against the plain walk in a test),
+/// so the cells before the rectangle need not be walked one by one.
+fn skip_to_rect(
+    p: (i64, i64),
+    d: (i64, i64),
+    s: (i64, i64),
+    (x0, y0, x1, y1): (i64, i64, i64, i64),
+) -> Option<(i64, i64)> {
+    // Steps along one axis until that coordinate is in [lo, hi); None if it never is.
+    let need = |p: i64, d: i64, s: i64, lo: i64, hi: i64| -> Option<i64> {
+        if (lo..hi).contains(&p) {
+            Some(0)
+        } else if d > 0 && s > 0 && p < lo {
+            Some(lo - p)
+        } else if d > 0 && s < 0 && p >= hi {
+            Some(p - (hi - 1))
+        } else {
+            None
+        }
+    };
+    let (qx, qy) = (need(p.0, d.0, s.0, x0, x1)?, need(p.1, d.1, s.1, y0, y1)?);
+    // (major length, minor length, major steps needed, minor steps needed)
+    let (dm, dn, qm, qn) = if d.0 >= d.1 {
+        (d.0, d.1, qx, qy)
+    } else {
+        (d.1, d.0, qy, qx)
+    };
+    // The first major step whose minor coordinate has moved qn: the formula above, inverted.
+    let km = if qn > 0 {
+        (2 * qn * dm - dm + 2 * dn - 1) / (2 * dn)
+    } else {
+        0
+    };
+    let k = qm.max(km);
+    if k >= dm {
+        return None;
+    }
+    let minor = (2 * k * dn + dm) / (2 * dm);
+    Some(if d.0 >= d.1 { (k, minor) } else { (minor, k) })
+}
+
 impl OccupancyGrid {
     /// A grid of `width` x `height` cells of `resolution` m; `origin` is the world position of
     /// the lower-left corner of cell (0, 0).
@@ -113,12 +185,14 @@ impl OccupancyGrid {
         opts: UpdateOptions,
     ) -> Self {
         let n = width as usize * height as usize;
+        let mut cells = vec![(0.0, 0); n];
+        advise_huge_pages(&mut cells);
         OccupancyGrid {
             width,
             height,
             resolution,
             origin,
-            cells: vec![(0.0, 0); n],
+            cells,
             update_index: 0,
             free_inc: log_odds(opts.update_factor_free),
             occ_inc: log_odds(opts.update_factor_occupied),
@@ -314,6 +388,39 @@ impl OccupancyGrid {
         if a.0.max(b.0) < x0 || a.0.min(b.0) >= x1 || a.1.max(b.1) < y0 || a.1.min(b.1) >= y1 {
             return;
         }
+        if a.0.min(b.0) >= x0 && a.0.max(b.0) < x1 && a.1.min(b.1) >= y0 && a.1.max(b.1) < y1 {
+            // The whole line is inside: the same steps on the flat index, with no bounds test
+            // per cell (most updates; this loop is most of the mapper's time).
+            let w = self.width as i64;
+            let (mut i, end) = (y * w + x, b.1 * w + b.0);
+            let (si, sj) = (sx, sy * w);
+            while i != end {
+                let c = &mut self.cells[i as usize];
+                if c.1 < mark_free {
+                    *c = ((c.0 + self.free_inc).max(self.opts.log_odds_min), mark_free);
+                }
+                let e2 = 2 * err;
+                if e2 >= dy {
+                    err += dy;
+                    i += si;
+                }
+                if e2 <= dx {
+                    err += dx;
+                    i += sj;
+                }
+            }
+            return;
+        }
+        if !(x >= x0 && y >= y0 && x < x1 && y < y1) {
+            match skip_to_rect((x, y), (dx, -dy), (sx, sy), (x0, y0, x1, y1)) {
+                Some((nx, ny)) => {
+                    (x, y) = (x + sx * nx, y + sy * ny);
+                    // Along this line the error term is a function of the steps taken.
+                    err = dx + dy + nx * dy + ny * dx;
+                }
+                None => return,
+            }
+        }
         while (x, y) != b {
             if x >= x0 && y >= y0 && x < x1 && y < y1 {
                 let i = y as usize * self.width as usize + x as usize;
@@ -322,6 +429,15 @@ impl OccupancyGrid {
                 if c.1 < mark_free {
                     *c = ((c.0 + self.free_inc).max(self.opts.log_odds_min), mark_free);
                 }
+            } else if (sx > 0 && x >= x1)
+                || (sx < 0 && x < x0)
+                || (sy > 0 && y >= y1)
+                || (sy < 0 && y < y0)
+            {
+                // Past the rectangle on a side the line moves away from (or along, when that
+                // coordinate stays put): it cannot come back. A re-render's rectangle is often a
+                // small part of a long beam.
+                return;
             }
             let e2 = 2 * err;
             if e2 >= dy {
@@ -365,6 +481,55 @@ impl OccupancyGrid {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    /// The plain walk: every cell of the line from `a` up to `b`, for comparison.
+    fn plain_walk(a: (i64, i64), b: (i64, i64)) -> Vec<(i64, i64)> {
+        let (dx, dy) = ((b.0 - a.0).abs(), -(b.1 - a.1).abs());
+        let (sx, sy) = (
+            if a.0 < b.0 { 1 } else { -1 },
+            if a.1 < b.1 { 1 } else { -1 },
+        );
+        let (mut p, mut err, mut out) = (a, dx + dy, Vec::new());
+        while p != b {
+            out.push(p);
+            let e2 = 2 * err;
+            if e2 >= dy {
+                err += dy;
+                p.0 += sx;
+            }
+            if e2 <= dx {
+                err += dx;
+                p.1 += sy;
+            }
+        }
+        out
+    }
+
+    proptest! {
+        /// The fast paths (whole line inside, skip to the rectangle, stop past it) free exactly
+        /// the cells of the plain walk that lie in the rectangle.
+        #[test]
+        fn trace_free_marks_the_plain_walk_inside_the_rectangle(
+            a in (-10i64..50, -10i64..50),
+            b in (-10i64..50, -10i64..50),
+            r in (-5i64..45, -5i64..45, 0i64..40, 0i64..40),
+        ) {
+            let mut g = OccupancyGrid::new(40, 40, 0.1, Vector2::zeros(), UpdateOptions::default());
+            let rect = CellRect { x0: r.0, y0: r.1, x1: r.0 + r.2, y1: r.1 + r.3 };
+            g.trace_free(a, b, 1, rect);
+            let want: std::collections::HashSet<(i64, i64)> = plain_walk(a, b)
+                .into_iter()
+                .filter(|&(x, y)| rect.contains(x, y) && g.index(x, y).is_some())
+                .collect();
+            for y in 0..40 {
+                for x in 0..40 {
+                    let marked = g.cells[g.index(x, y).unwrap()].1 == 1;
+                    prop_assert_eq!(marked, want.contains(&(x, y)), "cell ({}, {})", x, y);
+                }
+            }
+        }
+    }
 
     fn grid() -> OccupancyGrid {
         OccupancyGrid::new(
