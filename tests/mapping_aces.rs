@@ -158,6 +158,18 @@ fn bench_slam_reports_the_issue_fields() {
     );
     let survey = &v["sitl_survey"];
     assert!(survey["ate_m"].as_f64().is_some_and(|a| a < 0.42), "{last}");
+    // Aligned, the error can only shrink (measured: 0.150 m against 0.334 m unaligned).
+    let aligned = survey["ate_aligned_m"].as_f64().expect("ate_aligned_m");
+    assert!(
+        aligned <= survey["ate_m"].as_f64().unwrap() && aligned < 0.25,
+        "{last}"
+    );
+    assert!(
+        survey["frame_yaw_deg"]
+            .as_f64()
+            .is_some_and(|d| d.abs() < 3.0),
+        "{last}"
+    );
     assert!(
         survey["map"]["recall"].as_f64().is_some_and(|r| r > 0.8),
         "{last}"
@@ -168,7 +180,10 @@ fn bench_slam_reports_the_issue_fields() {
     );
     assert!(stdout.contains("target: ACES real-time factor"), "{stdout}");
     assert!(
-        stdout.contains("target: SITL survey ATE RMS at most 0.05 m"),
+        stdout.contains("target: SITL survey ATE RMS (aligned, the TUM definition) at most 0.05 m")
+            && stdout.contains(
+                "target: SITL survey ATE RMS in PX4's frame (no alignment) at most 0.05 m"
+            ),
         "{stdout}"
     );
 }

@@ -13,19 +13,6 @@ use relax::sim::survey::{
     SCAN_MIDDLE_US, arena_survey, ate_rms, score_map, score_survey, survey_heading_error,
 };
 
-/// The circuit as a pilot flies it by stick: `relax::sim::survey::ARENA_CIRCUIT`'s square, but with the legs 1.5 m
-/// further out where a pole, the tree or the container stands on them (relax's navigator flies
-/// round those by itself; a pilot's straight legs would hit them), first south past the
-/// container, and back to the first leg's start to close the loop.
-const PILOT_CIRCUIT: [[f64; 2]; 6] = [
-    [0.0, -14.0],
-    [15.5, -14.0],
-    [15.5, 15.5],
-    [-15.5, 15.5],
-    [-15.5, -15.5],
-    [0.0, -14.0],
-];
-
 #[test]
 fn arena_survey_builds_an_accurate_map() {
     // The survey `relax bench slam` scores, with switches for experiments.
@@ -167,7 +154,7 @@ fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
     cfg.mapping.slam.resolution_m = 0.05;
     // AND a pilot with a joystick flying the circuit in Position mode, by stick
     let plan = PilotPlan {
-        waypoints: PILOT_CIRCUIT.to_vec(),
+        waypoints: relax::sim::survey::ARENA_PILOT_CIRCUIT.to_vec(),
         altitude_m: sc.altitude,
         eyes: PilotEyes::Telemetry,
         ..PilotPlan::default()

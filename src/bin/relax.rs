@@ -89,6 +89,16 @@ struct SimArgs {
     /// With --serve: also create this symlink to the lidar's pseudo-terminal.
     #[arg(long)]
     lidar_link: Option<PathBuf>,
+    /// The SITL survey in real time: a scripted pilot flies a circuit by stick in Position mode
+    /// on the ground-station port (`--gcs-port`), relaxd maps it as a passenger (mapping mode,
+    /// 0.05 m cells, saved on disarm into `--out`), and the SITL's ground truth scores the saved
+    /// map. Not with `--config`, `--lockstep` or `--serve`.
+    #[arg(long)]
+    survey: bool,
+    /// The survey circuit, "X,Y;X,Y;..." in metres from the takeoff point (ENU); default: the
+    /// arena's circuit (other scenarios need one).
+    #[arg(long)]
+    circuit: Option<String>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -461,6 +471,9 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
         print_result(&run.report, &png, args.json);
         return Ok(exit_for(run.report.outcome));
     }
+    if args.survey {
+        return sim_survey(&args, scenario);
+    }
     let mut sitl = Sitl::new(scenario.clone(), args.seed, SitlOptions::default());
     let opts = ServeOptions {
         instance: args.instance,
@@ -499,25 +512,14 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
     let log_path = args
         .out
         .join(format!("relaxd-{}-seed{}.log", scenario.name, args.seed));
-    let log = std::fs::File::create(&log_path)
-        .with_context(|| format!("cannot create {}", log_path.display()))?;
     let t = sitl.target_local();
-    let mut cmd = Command::new(relaxd_path()?);
-    cmd.arg("--serial")
-        .arg(server.lidar_path())
-        .arg("--mavlink")
-        .arg(format!("udpin:127.0.0.1:{}", opts.companion_port()))
-        .arg("--target")
+    let mut cmd = relaxd_command(&server, &opts, &log_path)?;
+    cmd.arg("--target")
         .arg(format!("{:.3},{:.3}", t[0], t[1]))
         .arg("--altitude")
         .arg(format!("{}", scenario.altitude))
         .arg("--time-limit")
-        .arg(format!("{}", scenario.time_limit_s))
-        .arg("--log")
-        .arg("text")
-        .stdin(Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log);
+        .arg(format!("{}", scenario.time_limit_s));
     if let Some(c) = &args.config {
         cmd.arg("--config").arg(c);
     }
@@ -528,9 +530,6 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
             .arg(&yaml)
             .arg("--map-origin")
             .arg(format!("{},{}", -scenario.start.x, -scenario.start.y));
-    }
-    if std::env::var_os("RUST_LOG").is_none() {
-        cmd.env("RUST_LOG", "info,relax=debug");
     }
     let mut child = cmd.spawn().context("cannot start relaxd")?;
     println!(
@@ -583,21 +582,7 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
         },
     );
     if daemon_exit.is_none() {
-        let _ = nix::sys::signal::kill(
-            nix::unistd::Pid::from_raw(child.id() as i32),
-            nix::sys::signal::Signal::SIGTERM,
-        );
-        for _ in 0..50 {
-            if let Ok(Some(st)) = child.try_wait() {
-                daemon_exit = Some(st);
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-        if daemon_exit.is_none() {
-            let _ = child.kill();
-            daemon_exit = child.wait().ok();
-        }
+        daemon_exit = stop_child(&mut child, Duration::from_secs(5));
     }
     let report = MissionReport::from_sitl(
         &sitl,
@@ -607,6 +592,229 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
     let png = write_png(&args.out, sitl.world(), &scenario, sitl.track(), &report)?;
     print_result(&report, &png, args.json);
     Ok(exit_for(report.outcome))
+}
+
+/// relaxd as the SITL's child: lidar on the server's pty, MAVLink on its onboard link, text
+/// logs into `log_path`; the caller adds the mission's arguments.
+fn relaxd_command(server: &Server, opts: &ServeOptions, log_path: &Path) -> Result<Command> {
+    let log = std::fs::File::create(log_path)
+        .with_context(|| format!("cannot create {}", log_path.display()))?;
+    let mut cmd = Command::new(relaxd_path()?);
+    cmd.arg("--serial")
+        .arg(server.lidar_path())
+        .arg("--mavlink")
+        .arg(format!("udpin:127.0.0.1:{}", opts.companion_port()))
+        .arg("--log")
+        .arg("text")
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log);
+    if std::env::var_os("RUST_LOG").is_none() {
+        cmd.env("RUST_LOG", "info,relax=debug");
+    }
+    Ok(cmd)
+}
+
+/// SIGTERM to `child` (relaxd lands if airborne and saves its map), then SIGKILL after `grace`.
+fn stop_child(
+    child: &mut std::process::Child,
+    grace: Duration,
+) -> Option<std::process::ExitStatus> {
+    let _ = nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(child.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    );
+    let until = std::time::Instant::now() + grace;
+    while std::time::Instant::now() < until {
+        if let Ok(Some(st)) = child.try_wait() {
+            return Some(st);
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let _ = child.kill();
+    child.wait().ok()
+}
+
+/// `relax sim --survey`: see [`SimArgs::survey`].
+fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
+    use relax::sim::pilot::{PilotPhase, PilotPlan};
+    if args.config.is_some() || args.lockstep || args.serve {
+        bail!(
+            "--survey writes relaxd's configuration itself and runs in real time: drop --config, --lockstep and --serve"
+        );
+    }
+    let waypoints: Vec<[f64; 2]> = match (&args.circuit, scenario.name.as_str()) {
+        (Some(c), _) => c
+            .split(';')
+            .map(str::trim)
+            .filter(|w| !w.is_empty())
+            .map(|w| {
+                let v: Vec<f64> = w
+                    .split(',')
+                    .map(|x| x.trim().parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .with_context(|| format!("--circuit: waypoint `{w}` is not X,Y"))?;
+                match v[..] {
+                    [x, y] if x.is_finite() && y.is_finite() => Ok([x, y]),
+                    _ => bail!("--circuit: waypoint `{w}` is not X,Y"),
+                }
+            })
+            .collect::<Result<_>>()?,
+        (None, "arena") => relax::sim::survey::ARENA_PILOT_CIRCUIT.to_vec(),
+        (None, other) => {
+            bail!("--survey over {other:?}: give the circuit with --circuit \"X,Y;X,Y;...\"")
+        }
+    };
+    if waypoints.is_empty() {
+        bail!("--circuit: no waypoints");
+    }
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create output folder {}", args.out.display()))?;
+    let out = std::fs::canonicalize(&args.out)
+        .with_context(|| format!("cannot resolve {}", args.out.display()))?;
+    let cfg_path = out.join("relaxd-survey.toml");
+    let name = format!("survey-{}-seed{}", scenario.name, args.seed);
+    let maps_dir = out
+        .display()
+        .to_string()
+        .replace('\\', "\\\\")
+        .replace('"', "\\\"");
+    std::fs::write(
+        &cfg_path,
+        format!(
+            "# Written by `relax sim --survey`: mapping mode as a passenger, no mission.\n\
+             [mapping]\nenabled = true\nmaps_dir = \"{maps_dir}\"\nname = \"{name}\"\n\n\
+             [mapping.slam]\nresolution_m = 0.05\n"
+        ),
+    )
+    .with_context(|| format!("cannot write {}", cfg_path.display()))?;
+
+    let mut sitl = Sitl::new(scenario.clone(), args.seed, SitlOptions::default());
+    let opts = ServeOptions {
+        instance: args.instance,
+        gcs_port: args.gcs_port,
+        lidar_link: None,
+    };
+    let mut server = Server::bind(opts.clone())?;
+    let log_path = out.join(format!("relaxd-{name}.log"));
+    let mut cmd = relaxd_command(&server, &opts, &log_path)?;
+    cmd.arg("--config").arg(&cfg_path);
+    let mut child = cmd.spawn().context("cannot start relaxd")?;
+    println!(
+        "relax sim --survey: {} seed {}, {} waypoints, relaxd pid {} (log {})",
+        scenario.name,
+        args.seed,
+        waypoints.len(),
+        child.id(),
+        log_path.display()
+    );
+
+    // The pilot, on the ground-station link as a ground station would be.
+    let plan = PilotPlan {
+        waypoints,
+        altitude_m: scenario.altitude,
+        ..PilotPlan::default()
+    };
+    let limit = scenario.time_limit_s.max(60.0) + 120.0;
+    let pilot_stop = Arc::new(AtomicBool::new(false));
+    let pilot_done = Arc::new(AtomicBool::new(false));
+    let pilot = {
+        let (stop, done) = (pilot_stop.clone(), pilot_done.clone());
+        let bind: std::net::SocketAddr = ([127, 0, 0, 1], opts.gcs_port).into();
+        let to: std::net::SocketAddr = ([127, 0, 0, 1], opts.gcs_bind_port()).into();
+        std::thread::spawn(move || {
+            let r = relax::sim::pilot_udp::fly_over_udp(
+                plan,
+                bind,
+                to,
+                stop,
+                Duration::from_secs_f64(limit),
+            );
+            done.store(true, std::sync::atomic::Ordering::Relaxed);
+            r
+        })
+    };
+    let mut end_at: Option<f64> = None;
+    server.run(
+        &mut sitl,
+        Arc::new(AtomicBool::new(false)),
+        Duration::from_secs(10),
+        |ev| match ev {
+            ServeEvent::Progress(s) => {
+                let p = s.position_world();
+                println!(
+                    "[{:6.1}s] pos ({:6.1}, {:6.1}, {:4.1}){}",
+                    s.now().as_secs_f64(),
+                    p.x,
+                    p.y,
+                    p.z,
+                    if s.px4().armed() { ", armed" } else { "" }
+                );
+            }
+            ServeEvent::CompanionText(t) => println!("  relaxd: {t}"),
+        },
+        |s| {
+            let t = s.now().as_secs_f64();
+            let over = (pilot_done.load(std::sync::atomic::Ordering::Relaxed) && !s.px4().armed())
+                || !s.collisions().is_empty();
+            if end_at.is_none() && over {
+                // relaxd saves on the disarm it sees; give it time to write.
+                end_at = Some(t + 3.0);
+            }
+            end_at.is_some_and(|e| t >= e) || t >= limit
+        },
+    );
+    pilot_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let flown = pilot
+        .join()
+        .map_err(|_| anyhow::anyhow!("the pilot thread panicked"))?
+        .context("pilot")?;
+    for (t, n) in &flown.notes {
+        println!("  pilot [{t:6.1}s] {n}");
+    }
+    // SIGTERM: relaxd saves once more and exits.
+    let daemon_exit = stop_child(&mut child, Duration::from_secs(10));
+    let yaml = out.join(format!("{name}.yaml"));
+    let map = relax::mapping::map_file::load_map(&yaml)
+        .with_context(|| format!("relaxd's survey map (relaxd log: {})", log_path.display()))?;
+    let score = relax::sim::survey::score_map(
+        sitl.world(),
+        &map,
+        [scenario.start.x, scenario.start.y],
+        0.1,
+    );
+    let ok = flown.phase == PilotPhase::Done && sitl.collisions().is_empty();
+    println!(
+        "survey: pilot {:?}, {} collision(s), relaxd {}; map {} ({} x {} at {} m): precision {:.3}, recall {:.3} ({} occupied, {} observed surface cells)",
+        flown.phase,
+        sitl.collisions().len(),
+        daemon_exit.map_or("still running".to_string(), |s| s.to_string()),
+        yaml.display(),
+        map.width,
+        map.height,
+        map.resolution,
+        score.precision,
+        score.recall,
+        score.occupied_cells,
+        score.observed_surface_cells
+    );
+    if args.json {
+        let v = serde_json::json!({
+            "scenario": scenario.name,
+            "seed": args.seed,
+            "pilot": format!("{:?}", flown.phase),
+            "collisions": sitl.collisions().len(),
+            "relaxd_exit": daemon_exit.and_then(|s| s.code()),
+            "map": yaml.display().to_string(),
+            "map_score": score,
+        });
+        println!("{v}");
+    }
+    Ok(if ok {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
 }
 
 fn signal_flag(flag: Arc<AtomicBool>) -> Result<()> {
@@ -906,12 +1114,14 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             })?;
             println!();
             println!(
-                "| SITL survey (arena, seed 1, lockstep) | scans | ATE RMS (m) | online ATE RMS (m) | map precision | map recall |"
+                "| SITL survey (arena, seed 1, lockstep) | scans | ATE RMS, aligned (m) | map frame turned (deg) | ATE RMS, PX4 frame (m) | online ATE RMS, PX4 frame (m) | map precision | map recall |"
             );
-            println!("|---|---|---|---|---|---|");
+            println!("|---|---|---|---|---|---|---|---|");
             println!(
-                "| relax mapping mode, PX4 heading wander 0.01 rad | {} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                "| relax mapping mode, PX4 heading wander 0.01 rad | {} | {:.3} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} |",
                 survey.scans,
+                survey.ate_aligned_m,
+                survey.frame_yaw_deg,
                 survey.ate_m,
                 survey.online_ate_m,
                 survey.map.precision,
@@ -927,7 +1137,23 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             }
             println!(
                 "{}",
-                target_line("SITL survey ATE RMS", survey.ate_m, 0.05, false, " m")
+                target_line(
+                    "SITL survey ATE RMS (aligned, the TUM definition)",
+                    survey.ate_aligned_m,
+                    0.05,
+                    false,
+                    " m"
+                )
+            );
+            println!(
+                "{}",
+                target_line(
+                    "SITL survey ATE RMS in PX4's frame (no alignment)",
+                    survey.ate_m,
+                    0.05,
+                    false,
+                    " m"
+                )
             );
             if json {
                 println!("{}", serde_json::Value::Object(out));

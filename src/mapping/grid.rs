@@ -127,6 +127,21 @@ fn advise_huge_pages<T>(cells: &mut [T]) {
     }
 }
 
+/// One step of Zingl's Bresenham line (`dx >= 0`, `dy <= 0` its lengths): whether x and y
+/// move, with the error term updated.
+#[inline]
+fn bresenham_step(err: &mut i64, dx: i64, dy: i64) -> (bool, bool) {
+    let e2 = 2 * *err;
+    let (mx, my) = (e2 >= dy, e2 <= dx);
+    if mx {
+        *err += dy;
+    }
+    if my {
+        *err += dx;
+    }
+    (mx, my)
+}
+
 /// Where a line that starts outside `rect` (`x0, y0, x1, y1`, half-open) may first be inside
 /// it: the (x, y) steps already taken there, or `None` if it never enters before its end cell.
 /// `d` is the line's length along each axis (both >= 0), `s` its step signs.
@@ -395,19 +410,9 @@ impl OccupancyGrid {
             let (mut i, end) = (y * w + x, b.1 * w + b.0);
             let (si, sj) = (sx, sy * w);
             while i != end {
-                let c = &mut self.cells[i as usize];
-                if c.1 < mark_free {
-                    *c = ((c.0 + self.free_inc).max(self.opts.log_odds_min), mark_free);
-                }
-                let e2 = 2 * err;
-                if e2 >= dy {
-                    err += dy;
-                    i += si;
-                }
-                if e2 <= dx {
-                    err += dx;
-                    i += sj;
-                }
+                self.mark_free(i as usize, mark_free);
+                let (mx, my) = bresenham_step(&mut err, dx, dy);
+                i += if mx { si } else { 0 } + if my { sj } else { 0 };
             }
             return;
         }
@@ -423,12 +428,7 @@ impl OccupancyGrid {
         }
         while (x, y) != b {
             if x >= x0 && y >= y0 && x < x1 && y < y1 {
-                let i = y as usize * self.width as usize + x as usize;
-                // Marks of earlier scans are all below this scan's free mark.
-                let c = &mut self.cells[i];
-                if c.1 < mark_free {
-                    *c = ((c.0 + self.free_inc).max(self.opts.log_odds_min), mark_free);
-                }
+                self.mark_free(y as usize * self.width as usize + x as usize, mark_free);
             } else if (sx > 0 && x >= x1)
                 || (sx < 0 && x < x0)
                 || (sy > 0 && y >= y1)
@@ -439,15 +439,19 @@ impl OccupancyGrid {
                 // small part of a long beam.
                 return;
             }
-            let e2 = 2 * err;
-            if e2 >= dy {
-                err += dy;
-                x += sx;
-            }
-            if e2 <= dx {
-                err += dx;
-                y += sy;
-            }
+            let (mx, my) = bresenham_step(&mut err, dx, dy);
+            x += if mx { sx } else { 0 };
+            y += if my { sy } else { 0 };
+        }
+    }
+
+    /// Cell `i` takes this scan's free update, unless this scan already updated it (marks of
+    /// earlier scans are all below this scan's free mark).
+    #[inline]
+    fn mark_free(&mut self, i: usize, mark_free: u32) {
+        let c = &mut self.cells[i];
+        if c.1 < mark_free {
+            *c = ((c.0 + self.free_inc).max(self.opts.log_odds_min), mark_free);
         }
     }
 

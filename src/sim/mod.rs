@@ -18,6 +18,7 @@ pub mod estimator;
 pub mod lidar_model;
 pub mod lockstep;
 pub mod pilot;
+pub mod pilot_udp;
 pub mod px4;
 pub mod render;
 pub mod report;

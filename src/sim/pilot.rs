@@ -27,6 +27,10 @@ use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::time::Duration;
 
+/// The autopilot's component id (MAV_COMP_ID_AUTOPILOT1): the only one whose state the pilot
+/// flies by.
+pub const AUTOPILOT_COMPONENT: u8 = 1;
+
 /// Where the pilot gets the vehicle's position and heading from.
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum PilotEyes {
@@ -275,6 +279,16 @@ impl Pilot {
     /// A message from PX4 on the GCS link.
     pub fn handle_message(&mut self, now: Timestamp, header: MavHeader, msg: &MavMessage) {
         if header.system_id != self.plan.target_system as u32 {
+            return;
+        }
+        // PX4 forwards the companion's messages (same system, its own component) to the ground
+        // station: relaxd's heartbeat says "disarmed" and is not the autopilot's state.
+        if header.component_id != AUTOPILOT_COMPONENT {
+            if let MavMessage::STATUSTEXT(t) = msg {
+                let text = t.text.to_str().unwrap_or("").trim_end().to_string();
+                let from = header.component_id;
+                self.notes.push((now, format!("component {from}: {text}")));
+            }
             return;
         }
         let telemetry = self.plan.eyes == PilotEyes::Telemetry;
@@ -643,6 +657,15 @@ mod tests {
         assert!(fly.y > 100 && fly.x.abs() <= 1, "{fly:?}");
         p.observe(Vector3::new(3.8, 0.0, 2.5), 0.0);
         p.handle_timeout(t(3.0));
+        assert_eq!(p.phase(), &PilotPhase::Descend);
+        // The companion's heartbeat, forwarded by PX4 (same system, component 191, never
+        // armed), is not the autopilot's: still descending.
+        let companion = MavHeader {
+            component_id: 191,
+            ..h
+        };
+        p.handle_message(t(3.05), companion, &px4(t(3.05), false, NavMode::Position));
+        p.handle_timeout(t(3.05));
         assert_eq!(p.phase(), &PilotPhase::Descend);
         p.handle_timeout(t(3.1));
         let down = sticks_sent(&mut p);

@@ -74,19 +74,17 @@ pub fn score_map(
     }
 }
 
-/// Absolute trajectory error (RMS of position differences, metres) of `estimate` against
-/// `truth` (both in one frame, truth sampled densely and interpolated linearly at each
-/// estimate's time plus `offset_us`), with no alignment: both start in PX4's local frame.
-pub fn ate_rms(
+/// Each estimated position beside the true one at its time plus `offset_us` (truth sampled
+/// densely and interpolated linearly); estimates outside the truth's time span are left out.
+fn matched_positions(
     truth: &[(Timestamp, Pose2)],
     estimate: &[(Timestamp, Pose2)],
     offset_us: i64,
-) -> Option<f64> {
-    if truth.len() < 2 || estimate.is_empty() {
-        return None;
+) -> Vec<([f64; 2], [f64; 2])> {
+    if truth.len() < 2 {
+        return Vec::new();
     }
-    let mut sum = 0.0;
-    let mut n = 0usize;
+    let mut out = Vec::with_capacity(estimate.len());
     for (t, p) in estimate {
         let tq = (t.as_micros() as i64 + offset_us).max(0) as u64;
         let k = truth.partition_point(|(tt, _)| tt.as_micros() <= tq);
@@ -96,11 +94,68 @@ pub fn ate_rms(
         let (t0, a) = truth[k - 1];
         let (t1, b) = truth[k];
         let f = (tq - t0.as_micros()) as f64 / (t1.as_micros() - t0.as_micros()).max(1) as f64;
-        let (x, y) = (a.x + (b.x - a.x) * f, a.y + (b.y - a.y) * f);
-        sum += (p.x - x).powi(2) + (p.y - y).powi(2);
-        n += 1;
+        out.push(([p.x, p.y], [a.x + (b.x - a.x) * f, a.y + (b.y - a.y) * f]));
     }
+    out
+}
+
+/// Absolute trajectory error (RMS of position differences, metres) of `estimate` against
+/// `truth` (both in one frame, truth interpolated at each estimate's time plus `offset_us`),
+/// with no alignment: both start in PX4's local frame, so an error in the heading the mapper
+/// started from counts along the whole trajectory.
+pub fn ate_rms(
+    truth: &[(Timestamp, Pose2)],
+    estimate: &[(Timestamp, Pose2)],
+    offset_us: i64,
+) -> Option<f64> {
+    let pairs = matched_positions(truth, estimate, offset_us);
+    let n = pairs.len();
+    let sum: f64 = pairs
+        .iter()
+        .map(|(p, q)| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2))
+        .sum();
     (n > 0).then(|| (sum / n as f64).sqrt())
+}
+
+/// The ATE as the TUM RGB-D benchmark defines it: the RMS after the rigid motion (rotation and
+/// translation, no scale; Horn's closed form in 2D) that best lays `estimate` onto `truth`.
+/// Returns the RMS, metres, and that motion (applied to the estimate). This scores the
+/// trajectory's shape; [`ate_rms`] also scores the frame it was built in.
+pub fn ate_rms_aligned(
+    truth: &[(Timestamp, Pose2)],
+    estimate: &[(Timestamp, Pose2)],
+    offset_us: i64,
+) -> Option<(f64, Pose2)> {
+    let pairs = matched_positions(truth, estimate, offset_us);
+    if pairs.len() < 2 {
+        return None;
+    }
+    let n = pairs.len() as f64;
+    let mean = |f: fn(&([f64; 2], [f64; 2])) -> f64| pairs.iter().map(f).sum::<f64>() / n;
+    let (pcx, pcy, qcx, qcy) = (
+        mean(|(p, _)| p[0]),
+        mean(|(p, _)| p[1]),
+        mean(|(_, q)| q[0]),
+        mean(|(_, q)| q[1]),
+    );
+    // The rotation maximising sum q' . R p' over the centred points.
+    let (mut s_cos, mut s_sin) = (0.0, 0.0);
+    for (p, q) in &pairs {
+        let (px, py, qx, qy) = (p[0] - pcx, p[1] - pcy, q[0] - qcx, q[1] - qcy);
+        s_cos += px * qx + py * qy;
+        s_sin += px * qy - py * qx;
+    }
+    let yaw = s_sin.atan2(s_cos);
+    let (s, c) = yaw.sin_cos();
+    let (tx, ty) = (qcx - (c * pcx - s * pcy), qcy - (s * pcx + c * pcy));
+    let sum: f64 = pairs
+        .iter()
+        .map(|(p, q)| {
+            let (x, y) = (c * p[0] - s * p[1] + tx, s * p[0] + c * p[1] + ty);
+            (x - q[0]).powi(2) + (y - q[1]).powi(2)
+        })
+        .sum();
+    Some(((sum / n).sqrt(), Pose2 { x: tx, y: ty, yaw }))
 }
 
 /// The survey circuit relax's navigator flies in mapping mode over the `arena` scenario: out
@@ -111,6 +166,20 @@ pub const ARENA_CIRCUIT: [[f64; 2]; 5] = [
     [14.0, 14.0],
     [-14.0, 14.0],
     [-14.0, -14.0],
+];
+
+/// The circuit the scripted manual pilot flies over the `arena` scenario (PX4's local frame), by
+/// stick: [`ARENA_CIRCUIT`]'s square, but with the legs 1.5 m further out where a pole, the tree
+/// or the container stands on them (relax's navigator flies round those by itself; a pilot's
+/// straight legs would hit them), first south past the container, and back to the first leg's
+/// start to close the loop.
+pub const ARENA_PILOT_CIRCUIT: [[f64; 2]; 6] = [
+    [0.0, -14.0],
+    [15.5, -14.0],
+    [15.5, 15.5],
+    [-15.5, 15.5],
+    [-15.5, -15.5],
+    [0.0, -14.0],
 ];
 
 /// Mapping poses are referred to the middle of their revolution, about this long after its
@@ -155,8 +224,15 @@ pub fn arena_survey() -> (Scenario, Config, LockstepOptions) {
 pub struct SurveyScore {
     /// Poses in the mapper's final (optimised) trajectory.
     pub scans: usize,
-    /// ATE RMS of the final trajectory, metres ([`ate_rms`], poses at [`SCAN_MIDDLE_US`]).
+    /// ATE RMS of the final trajectory, metres ([`ate_rms`], poses at [`SCAN_MIDDLE_US`]):
+    /// no alignment, so PX4's heading error at the start counts.
     pub ate_m: f64,
+    /// ATE RMS of the final trajectory after the best rigid alignment, metres
+    /// ([`ate_rms_aligned`], the TUM benchmark's definition).
+    pub ate_aligned_m: f64,
+    /// The rotation of that alignment, degrees: how far the map's frame is turned from the
+    /// true one.
+    pub frame_yaw_deg: f64,
     /// ATE RMS of the poses as the mapper first estimated them, metres.
     pub online_ate_m: f64,
     /// The final map against the true world (0.1 m tolerance).
@@ -167,9 +243,12 @@ pub struct SurveyScore {
 /// when the trajectories do not overlap the truth.
 pub fn score_survey(scenario: &Scenario, seed: u64, run: &LockstepRun) -> Option<SurveyScore> {
     let map = run.map.as_ref()?;
+    let (ate_aligned_m, frame) = ate_rms_aligned(&run.truth, &run.map_trajectory, SCAN_MIDDLE_US)?;
     Some(SurveyScore {
         scans: run.map_trajectory.len(),
         ate_m: ate_rms(&run.truth, &run.map_trajectory, SCAN_MIDDLE_US)?,
+        ate_aligned_m,
+        frame_yaw_deg: frame.yaw.to_degrees(),
         online_ate_m: ate_rms(&run.truth, &run.map_online_trajectory, SCAN_MIDDLE_US)?,
         map: score_map(
             &scenario.world(seed),
@@ -203,6 +282,58 @@ pub fn survey_map(scenario: &Scenario, resolution: f64) -> MapImage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ate_of_a_turned_and_shifted_copy_is_its_offset_unaligned_and_zero_aligned() {
+        // GIVEN a true L-shaped path sampled every 0.1 s
+        let truth: Vec<(Timestamp, Pose2)> = (0..=200)
+            .map(|k| {
+                let (x, y) = if k <= 100 {
+                    (k as f64 * 0.1, 0.0)
+                } else {
+                    (10.0, (k - 100) as f64 * 0.1)
+                };
+                (
+                    Timestamp::from_micros(k * 100_000),
+                    Pose2 { x, y, yaw: 0.0 },
+                )
+            })
+            .collect();
+        // AND an estimate that is the truth moved by 0.3 m east
+        let shifted: Vec<(Timestamp, Pose2)> = truth
+            .iter()
+            .map(|&(t, p)| (t, Pose2 { x: p.x + 0.3, ..p }))
+            .collect();
+        // THEN unaligned the error is 0.3 m everywhere, aligned it is gone
+        assert!((ate_rms(&truth, &shifted, 0).unwrap() - 0.3).abs() < 1e-9);
+        let (rms, m) = ate_rms_aligned(&truth, &shifted, 0).unwrap();
+        assert!(rms < 1e-9 && (m.x + 0.3).abs() < 1e-9 && m.y.abs() < 1e-9 && m.yaw.abs() < 1e-12);
+        // AND an estimate turned by 2 degrees about the origin, then pushed 0.05 m north
+        // every other pose, keeps exactly that 0.05 m zig-zag after alignment
+        let a = 2f64.to_radians();
+        let turned: Vec<(Timestamp, Pose2)> = truth
+            .iter()
+            .enumerate()
+            .map(|(k, &(t, p))| {
+                let (s, c) = a.sin_cos();
+                let wiggle = if k % 2 == 0 { 0.05 } else { -0.05 };
+                (
+                    t,
+                    Pose2 {
+                        x: c * p.x - s * p.y,
+                        y: s * p.x + c * p.y + wiggle,
+                        yaw: 0.0,
+                    },
+                )
+            })
+            .collect();
+        let (rms, m) = ate_rms_aligned(&truth, &turned, 0).unwrap();
+        assert!((m.yaw + a).abs() < 1e-3, "{m:?}");
+        assert!((rms - 0.05).abs() < 2e-3, "{rms}");
+        assert!(ate_rms(&truth, &turned, 0).unwrap() > 0.15);
+        // AND too few matched poses give no answer
+        assert!(ate_rms_aligned(&truth, &turned[..1], 0).is_none());
+    }
 
     #[test]
     fn farm_survey_has_fences_but_no_bars() {

@@ -1,0 +1,34 @@
+"""The SITL survey in real time over the wire protocols: `relax sim --survey` starts the SITL and
+relaxd (mapping mode, no mission: a passenger), and flies the arena circuit with the scripted
+manual pilot on the ground-station port, by stick in Position mode, as a person with
+QGroundControl and a joystick would. relaxd must build the map from the lidar on its pty and save
+it on the disarm; the SITL's ground truth then scores the saved ROS map.
+
+This script checks what a user would: the pilot flew the whole circuit and the vehicle is down
+and disarmed, relaxd never took control (no Offboard), the map files exist and load, relaxd said
+it saved on the disarm, and the map matches the true world.
+"""
+import json
+
+from yaml_free_check import assert_map_files
+
+
+def test_realtime_survey_maps_the_arena_and_saves_on_disarm(sim_factory, tmp_path):
+    sim = sim_factory(["sim", "--scenario", "arena", "--seed", "1", "--survey", "--instance", "8",
+                       "--gcs-port", "14680", "--json", "--out", "out"])
+    code = sim.wait(420)
+    out = sim.output()
+    assert code == 0, f"relax sim --survey exited with {code}:\n{out[-4000:]}"
+    result = json.loads(out.strip().splitlines()[-1])
+    assert result["pilot"] == "Done", out[-4000:]
+    assert result["collisions"] == 0
+    score = result["map_score"]
+    # Measured on this machine (seed 1, real time): precision 0.66, recall 0.75 over about 6900
+    # observed surface cells. Regression bounds, loose for real-time jitter:
+    assert score["observed_surface_cells"] > 4000, score
+    assert score["precision"] > 0.5, score
+    assert score["recall"] > 0.6, score
+    assert_map_files(tmp_path / "out" / "survey-arena-seed1.yaml")
+    logs = "".join(p.read_text() for p in (tmp_path / "out").glob("relaxd-*.log"))
+    assert "reason=Disarmed" in logs, logs[-3000:]
+    assert "Offboard" not in out, "relaxd took control during a manual survey"
