@@ -14,8 +14,8 @@ from yaml_free_check import assert_map_files
 
 
 def test_realtime_survey_maps_the_arena_and_saves_on_disarm(sim_factory, tmp_path):
-    sim = sim_factory(["sim", "--scenario", "arena", "--seed", "1", "--survey", "--instance", "8",
-                       "--gcs-port", "14680", "--json", "--out", "out"])
+    sim = sim_factory(["sim", "--scenario", "arena", "--seed", "1", "--survey", "--instance", "9",
+                       "--gcs-port", "14690", "--json", "--out", "out"])
     code = sim.wait(420)
     out = sim.output()
     assert code == 0, f"relax sim --survey exited with {code}:\n{out[-4000:]}"

@@ -735,6 +735,7 @@ fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
         })
     };
     let mut end_at: Option<f64> = None;
+    let mut early_exit = None;
     server.run(
         &mut sitl,
         Arc::new(AtomicBool::new(false)),
@@ -755,8 +756,15 @@ fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
         },
         |s| {
             let t = s.now().as_secs_f64();
+            // relaxd gone before the flight is over: nothing will map it, stop now.
+            if early_exit.is_none()
+                && let Ok(Some(st)) = child.try_wait()
+            {
+                early_exit = Some(st);
+            }
             let over = (pilot_done.load(std::sync::atomic::Ordering::Relaxed) && !s.px4().armed())
-                || !s.collisions().is_empty();
+                || !s.collisions().is_empty()
+                || early_exit.is_some();
             if end_at.is_none() && over {
                 // relaxd saves on the disarm it sees; give it time to write.
                 end_at = Some(t + 3.0);
@@ -771,6 +779,15 @@ fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
         .context("pilot")?;
     for (t, n) in &flown.notes {
         println!("  pilot [{t:6.1}s] {n}");
+    }
+    if let Some(st) = early_exit {
+        let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+        let tail: Vec<&str> = log.lines().rev().take(5).collect();
+        bail!(
+            "relaxd exited during the survey ({st}); the last lines of {}:\n{}",
+            log_path.display(),
+            tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+        );
     }
     // SIGTERM: relaxd saves once more and exits.
     let daemon_exit = stop_child(&mut child, Duration::from_secs(10));
