@@ -6,7 +6,7 @@ it on the disarm; the SITL's ground truth then scores the saved ROS map.
 
 This script checks what a user would: the pilot flew the whole circuit and the vehicle is down
 and disarmed, relaxd never took control (no Offboard), the map files exist and load, relaxd said
-it saved on the disarm, and the map matches the true world.
+it saved on the disarm, and the map and relaxd's trajectory match the true world.
 """
 import json
 
@@ -23,11 +23,22 @@ def test_realtime_survey_maps_the_arena_and_saves_on_disarm(sim_factory, tmp_pat
     assert result["pilot"] == "Done", out[-4000:]
     assert result["collisions"] == 0
     score = result["map_score"]
-    # Measured on this machine (seed 1, real time): precision 0.66, recall 0.75 over about 6900
-    # observed surface cells. Regression bounds, loose for real-time jitter:
+    print("map score:", score, "ATE:", result["ate"])
+    # Measured on this machine (seed 1, real time), five runs: precision 0.47-0.66, recall
+    # 0.63-0.76 over 5900-6900 observed surface cells; the low ends with the CPU shared (four
+    # flights side by side in CI, or busy loops on both cores). Regression bounds, loose for
+    # that jitter: a map built in a turned or shifted frame, or from smeared scans, falls far
+    # below them.
     assert score["observed_surface_cells"] > 4000, score
-    assert score["precision"] > 0.5, score
-    assert score["recall"] > 0.6, score
+    assert score["precision"] > 0.35, score
+    assert score["recall"] > 0.45, score
+    # relaxd's trajectory (saved beside the map) against the truth, relaxd's clock offset
+    # searched, two runs: 0.11-0.14 m after rigid alignment, 0.36-0.40 m without, 793 poses.
+    ate = result["ate"]
+    assert ate is not None and ate["poses"] > 500, ate
+    assert ate["ate_aligned_m"] < 0.35, ate
+    assert ate["ate_m"] < 0.8, ate
+    assert (tmp_path / "out" / "survey-arena-seed1.trajectory.csv").exists()
     assert_map_files(tmp_path / "out" / "survey-arena-seed1.yaml")
     logs = "".join(p.read_text() for p in (tmp_path / "out").glob("relaxd-*.log"))
     assert "reason=Disarmed" in logs, logs[-3000:]

@@ -69,13 +69,19 @@ fn log_note(sev: Severity, text: &str) {
 /// Mapping mode: writes the map when the core says one is due. A failed write is logged and
 /// retried at the next checkpoint; it never stops the flight.
 fn save_map_if_due(flight: &mut Flight, now: crate::time::Timestamp, config: &Config) {
-    let Some((reason, image)) = flight.poll_map_save(now) else {
+    let Some(save) = flight.poll_map_save(now) else {
         return;
     };
+    let reason = save.reason;
     let path = config.mapping.yaml_path();
     let result = std::fs::create_dir_all(&config.mapping.maps_dir)
         .map_err(|e| format!("cannot create {}: {e}", config.mapping.maps_dir.display()))
-        .and_then(|_| crate::mapping::map_file::save_map(&path, &image).map_err(|e| e.to_string()));
+        .and_then(|_| {
+            use crate::mapping::map_file::{save_map, save_trajectory, trajectory_path};
+            save_map(&path, &save.image)
+                .and_then(|_| save_trajectory(trajectory_path(&path), save.trajectory))
+                .map_err(|e| e.to_string())
+        });
     match result {
         Ok(()) => info!(path = %path.display(), ?reason, "map saved"),
         Err(e) => error!("map not saved ({reason:?}): {e}"),

@@ -7,9 +7,8 @@
 use crate::autopilot::{Link, LinkEvent};
 use crate::config::Config;
 use crate::localization::LiveLocalizer;
-use crate::mapping::live::{LiveMapper, SaveReason};
+use crate::mapping::live::{LiveMapper, MapSave};
 use crate::mapping::localizer::LocStatus;
-use crate::mapping::map_file::MapImage;
 use crate::mission::{Mission, Outcome, Phase};
 use crate::msg::{Scan, Severity};
 use crate::navigator::{NavDecision, Navigator, NavigatorError};
@@ -166,7 +165,7 @@ impl Flight {
 
     /// Mapping mode: a map due for saving (checkpoint, disarm, shutdown) and why. The caller
     /// writes it (`map_file::save_map` is atomic).
-    pub fn poll_map_save(&mut self, now: Timestamp) -> Option<(SaveReason, MapImage)> {
+    pub fn poll_map_save(&mut self, now: Timestamp) -> Option<MapSave> {
         self.mapper.as_mut()?.poll_save(now)
     }
 

@@ -331,11 +331,7 @@ fn map(args: MapArgs) -> Result<ExitCode> {
     let yaml = args.out.join("map.yaml");
     relax::mapping::map_file::save_map(&yaml, &image)?;
     let traj = args.out.join("trajectory.csv");
-    let mut csv = String::from("stamp_s,x_m,y_m,yaw_rad\n");
-    for (t, p) in &trajectory {
-        csv.push_str(&format!("{t:.6},{:.4},{:.4},{:.5}\n", p.x, p.y, p.yaw));
-    }
-    std::fs::write(&traj, csv).with_context(|| format!("cannot write {}", traj.display()))?;
+    relax::mapping::map_file::save_trajectory(&traj, trajectory.iter().copied())?;
     let png = args.out.join("map.png");
     let grid = relax::planning::OccGrid::try_from_map(&image)?;
     let cost = relax::planning::CostGrid::new(
@@ -546,21 +542,7 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
         &mut sitl,
         stop,
         Duration::from_secs(5),
-        |ev| match ev {
-            ServeEvent::Progress(s) => {
-                let p = s.position_world();
-                println!(
-                    "[{:6.1}s] pos ({:6.1}, {:6.1}, {:4.1}) to target {:5.1} m{}",
-                    s.now().as_secs_f64(),
-                    p.x,
-                    p.y,
-                    p.z,
-                    s.distance_to_target(),
-                    if s.px4().armed() { ", armed" } else { "" }
-                );
-            }
-            ServeEvent::CompanionText(t) => println!("  relaxd: {t}"),
-        },
+        |ev| print_serve_event(ev, true),
         |s| {
             let t = s.now().as_secs_f64();
             if daemon_exit.is_none()
@@ -736,26 +718,27 @@ fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
     };
     let mut end_at: Option<f64> = None;
     let mut early_exit = None;
+    // Ground truth every 20 ms (PX4's local frame, as relaxd's trajectory is), for the ATE.
+    let mut truth: Vec<(relax::time::Timestamp, relax::msg::Pose2)> = Vec::new();
     server.run(
         &mut sitl,
         Arc::new(AtomicBool::new(false)),
         Duration::from_secs(10),
-        |ev| match ev {
-            ServeEvent::Progress(s) => {
-                let p = s.position_world();
-                println!(
-                    "[{:6.1}s] pos ({:6.1}, {:6.1}, {:4.1}){}",
-                    s.now().as_secs_f64(),
-                    p.x,
-                    p.y,
-                    p.z,
-                    if s.px4().armed() { ", armed" } else { "" }
-                );
-            }
-            ServeEvent::CompanionText(t) => println!("  relaxd: {t}"),
-        },
+        |ev| print_serve_event(ev, false),
         |s| {
             let t = s.now().as_secs_f64();
+            if truth
+                .last()
+                .is_none_or(|(at, _)| s.now().as_micros() >= at.as_micros() + 20_000)
+            {
+                let v = s.vehicle();
+                let p = relax::msg::Pose2 {
+                    x: v.position.x,
+                    y: v.position.y,
+                    yaw: v.yaw,
+                };
+                truth.push((s.now(), p));
+            }
             // relaxd gone before the flight is over: nothing will map it, stop now.
             if early_exit.is_none()
                 && let Ok(Some(st)) = child.try_wait()
@@ -800,7 +783,38 @@ fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
         [scenario.start.x, scenario.start.y],
         0.1,
     );
+    // relaxd stamps its trajectory on its own clock, which started before the SITL's: the
+    // offset is searched (both count wall time).
+    let traj_path = relax::mapping::map_file::trajectory_path(&yaml);
+    let estimate: Vec<(relax::time::Timestamp, relax::msg::Pose2)> =
+        relax::mapping::map_file::load_trajectory(&traj_path)?
+            .into_iter()
+            .map(|(t, p)| (relax::time::Timestamp::from_secs_f64(t.max(0.0)), p))
+            .collect();
+    let ate = relax::sim::survey::ate_unsynchronised(&truth, &estimate, (-10_000_000, 10_000_000));
+    // The truth beside it, in the same format (the SITL's clock), for the user's own analysis.
+    let truth_path = out.join(format!("{name}.truth.csv"));
+    relax::mapping::map_file::save_trajectory(
+        &truth_path,
+        truth.iter().map(|(t, p)| (t.as_secs_f64(), *p)),
+    )?;
     let ok = flown.phase == PilotPhase::Done && sitl.collisions().is_empty();
+    match &ate {
+        Some(a) => println!(
+            "survey: trajectory {} ({} poses): ATE {:.3} m, {:.3} m after rigid alignment (frame turned {:.2} deg; relaxd's clock {:.3} s behind the SITL's)",
+            traj_path.display(),
+            a.poses,
+            a.ate_m,
+            a.ate_aligned_m,
+            a.frame_yaw_deg,
+            a.offset_us as f64 * 1e-6
+        ),
+        None => println!(
+            "survey: trajectory {} ({} poses) does not overlap the flight: no ATE",
+            traj_path.display(),
+            estimate.len()
+        ),
+    }
     println!(
         "survey: pilot {:?}, {} collision(s), relaxd {}; map {} ({} x {} at {} m): precision {:.3}, recall {:.3} ({} occupied, {} observed surface cells)",
         flown.phase,
@@ -824,6 +838,8 @@ fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
             "relaxd_exit": daemon_exit.and_then(|s| s.code()),
             "map": yaml.display().to_string(),
             "map_score": score,
+            "trajectory": traj_path.display().to_string(),
+            "ate": ate,
         });
         println!("{v}");
     }
@@ -832,6 +848,30 @@ fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
     } else {
         ExitCode::from(1)
     })
+}
+
+/// The SITL's progress line (with the distance to the target when a mission flies) and
+/// relaxd's status texts, as `relax sim` prints them.
+fn print_serve_event(ev: ServeEvent<'_>, to_target: bool) {
+    match ev {
+        ServeEvent::Progress(s) => {
+            let p = s.position_world();
+            let target = if to_target {
+                format!(" to target {:5.1} m", s.distance_to_target())
+            } else {
+                String::new()
+            };
+            println!(
+                "[{:6.1}s] pos ({:6.1}, {:6.1}, {:4.1}){target}{}",
+                s.now().as_secs_f64(),
+                p.x,
+                p.y,
+                p.z,
+                if s.px4().armed() { ", armed" } else { "" }
+            );
+        }
+        ServeEvent::CompanionText(t) => println!("  relaxd: {t}"),
+    }
 }
 
 fn signal_flag(flag: Arc<AtomicBool>) -> Result<()> {

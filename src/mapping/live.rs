@@ -118,6 +118,19 @@ pub enum SaveReason {
     Shutdown,
 }
 
+/// A map due for saving ([`LiveMapper::poll_save`]).
+#[derive(Clone, Debug)]
+pub struct MapSave {
+    /// Why now.
+    pub reason: SaveReason,
+    /// The map so far.
+    pub image: MapImage,
+    /// One pose per mapped scan (its stamp in seconds on the daemon's clock, the pose in the
+    /// autopilot's local frame as the map has it now): saved beside the map
+    /// ([`super::map_file::trajectory_path`]).
+    pub trajectory: Vec<(f64, Pose2)>,
+}
+
 /// The live mapper. See the module doc.
 pub struct LiveMapper {
     cfg: MappingConfig,
@@ -218,8 +231,9 @@ impl LiveMapper {
         }
     }
 
-    /// A map to save now, and why; None when nothing is due. Clears the due flag.
-    pub fn poll_save(&mut self, now: Timestamp) -> Option<(SaveReason, MapImage)> {
+    /// A map to save now, why, and the trajectory; None when nothing is due. Clears the due
+    /// flag.
+    pub fn poll_save(&mut self, now: Timestamp) -> Option<MapSave> {
         let reason = self.save_due.take().or_else(|| {
             let last = self.last_save?;
             (self.dirty && now.secs_since(last) >= self.cfg.checkpoint_s)
@@ -227,7 +241,15 @@ impl LiveMapper {
         })?;
         self.last_save = Some(now);
         self.dirty = false;
-        Some((reason, self.map_image()))
+        Some(MapSave {
+            reason,
+            image: self.map_image(),
+            trajectory: self
+                .trajectory()
+                .into_iter()
+                .map(|(t, p)| (t.as_secs_f64(), p))
+                .collect(),
+        })
     }
 
     /// The map so far, in the autopilot's local frame (axes east and north); an all-unknown
@@ -346,17 +368,21 @@ mod tests {
             .unwrap();
         assert!((p.x - 1.0).abs() < 1e-9 && (p.y - 2.0).abs() < 1e-9);
         assert!(m.poll_save(t(5.0)).is_none());
-        let (why, img) = m.poll_save(t(11.5)).expect("checkpoint");
-        assert_eq!(why, SaveReason::Checkpoint);
+        let save = m.poll_save(t(11.5)).expect("checkpoint");
+        assert_eq!(save.reason, SaveReason::Checkpoint);
         assert!(
-            img.cells
+            save.image
+                .cells
                 .contains(&crate::mapping::map_file::Cell::Occupied)
         );
+        // AND the trajectory so far comes with it: the one mapped scan, at its stamp
+        assert_eq!(save.trajectory.len(), 1);
+        assert_eq!(save.trajectory[0].0, 1.0);
         // AND a disarm after more mapping makes it due at once
         m.on_scan(t(12.0), &ring(t(12.0)), &state(2.5, true, t(12.0)));
         m.on_armed(false);
         assert_eq!(
-            m.poll_save(t(12.1)).map(|s| s.0),
+            m.poll_save(t(12.1)).map(|s| s.reason),
             Some(SaveReason::Disarmed)
         );
         // AND nothing is due when nothing changed since

@@ -232,6 +232,16 @@ pub enum MapFileError {
         /// What is wrong.
         msg: String,
     },
+    /// A line of a trajectory file ([`load_trajectory`]) is malformed.
+    #[error("{path}:{line}: {msg}")]
+    Trajectory {
+        /// The CSV file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        msg: String,
+    },
     /// The map handed to [`save_map`] is inconsistent.
     #[error("cannot save {path}: {msg}")]
     InvalidMap {
@@ -763,6 +773,84 @@ pub fn save_map(yaml_path: impl AsRef<Path>, map: &MapImage) -> Result<(), MapFi
     write_atomic(yaml_path, yaml.as_bytes())
 }
 
+/// The trajectory file saved beside the map `yaml_path`: `<stem>.trajectory.csv`.
+pub fn trajectory_path(yaml_path: impl AsRef<Path>) -> PathBuf {
+    let yaml_path = yaml_path.as_ref();
+    let stem = yaml_path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    yaml_path.with_file_name(format!("{stem}.trajectory.csv"))
+}
+
+/// A trajectory as CSV: a `stamp_s,x_m,y_m,yaw_rad` header, then one pose per line (the time
+/// in seconds, the position in metres, the heading in radians, ENU).
+pub fn trajectory_csv(poses: impl IntoIterator<Item = (f64, crate::msg::Pose2)>) -> String {
+    let mut csv = String::from("stamp_s,x_m,y_m,yaw_rad\n");
+    for (t, p) in poses {
+        let _ = writeln!(csv, "{t:.6},{:.4},{:.4},{:.5}", p.x, p.y, p.yaw);
+    }
+    csv
+}
+
+/// Writes [`trajectory_csv`] to `path` the way maps are written: a temporary file renamed
+/// into place, so a crash leaves the old trajectory or the new one.
+pub fn save_trajectory(
+    path: impl AsRef<Path>,
+    poses: impl IntoIterator<Item = (f64, crate::msg::Pose2)>,
+) -> Result<(), MapFileError> {
+    write_atomic(path.as_ref(), trajectory_csv(poses).as_bytes())
+}
+
+/// Reads a [`trajectory_csv`] file; a malformed line is an error naming the file and line.
+pub fn load_trajectory(
+    path: impl AsRef<Path>,
+) -> Result<Vec<(f64, crate::msg::Pose2)>, MapFileError> {
+    let path = path.as_ref();
+    let text = fs::read_to_string(path).map_err(io_err(path))?;
+    let bad = |line: usize, msg: String| MapFileError::Trajectory {
+        path: path.to_path_buf(),
+        line,
+        msg,
+    };
+    let mut lines = text.lines().enumerate();
+    match lines.next() {
+        Some((_, "stamp_s,x_m,y_m,yaw_rad")) => {}
+        other => {
+            return Err(bad(
+                1,
+                format!(
+                    "expected the header stamp_s,x_m,y_m,yaw_rad, found {:?}",
+                    other.map_or("", |(_, l)| l)
+                ),
+            ));
+        }
+    }
+    let mut out = Vec::new();
+    for (i, line) in lines {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let v: Vec<f64> = line
+            .split(',')
+            .map(|f| f.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| bad(i + 1, format!("{e} in {line:?}")))?;
+        match v[..] {
+            [t, x, y, yaw] if v.iter().all(|f| f.is_finite()) => {
+                out.push((t, crate::msg::Pose2 { x, y, yaw }))
+            }
+            _ => {
+                return Err(bad(
+                    i + 1,
+                    format!("expected 4 finite numbers, found {line:?}"),
+                ));
+            }
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -774,6 +862,44 @@ mod tests {
         let _ = fs::remove_dir_all(&dir);
         fs::create_dir_all(&dir).expect("temp dir is writable");
         dir
+    }
+
+    #[test]
+    fn trajectory_round_trips_and_a_bad_line_is_named() {
+        let dir = scratch("trajectory");
+        let yaml = dir.join("site.yaml");
+        let path = trajectory_path(&yaml);
+        assert_eq!(path, dir.join("site.trajectory.csv"));
+        let poses = vec![
+            (
+                1.5,
+                crate::msg::Pose2 {
+                    x: 1.0,
+                    y: -2.25,
+                    yaw: 0.5,
+                },
+            ),
+            (
+                1.7,
+                crate::msg::Pose2 {
+                    x: 1.125,
+                    y: -2.0,
+                    yaw: -3.0,
+                },
+            ),
+        ];
+        save_trajectory(&path, poses.clone()).expect("written");
+        assert_eq!(load_trajectory(&path).expect("read back"), poses);
+        fs::write(
+            &path,
+            "stamp_s,x_m,y_m,yaw_rad\n1.0,2.0,3.0,0.1\n2.0,x,3.0,0.1\n",
+        )
+        .unwrap();
+        let e = load_trajectory(&path).unwrap_err().to_string();
+        assert!(e.contains("site.trajectory.csv:3:"), "{e}");
+        fs::write(&path, "t,x\n").unwrap();
+        let e = load_trajectory(&path).unwrap_err().to_string();
+        assert!(e.contains("site.trajectory.csv:1:"), "{e}");
     }
 
     fn sample_map() -> MapImage {

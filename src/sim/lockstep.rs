@@ -363,9 +363,9 @@ pub fn run_mission(
         for (_, text) in flight.drain_notes() {
             notes.push((now.as_secs_f64(), text));
         }
-        if let Some((reason, image)) = flight.poll_map_save(now) {
-            map_saves.push((now.as_secs_f64(), reason));
-            saved_map = Some(image);
+        if let Some(save) = flight.poll_map_save(now) {
+            map_saves.push((now.as_secs_f64(), save.reason));
+            saved_map = Some(save.image);
         }
 
         // The run ends a little after the daemon's mission is over and the vehicle is down and

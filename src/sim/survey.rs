@@ -158,6 +158,52 @@ pub fn ate_rms_aligned(
     Some(((sum / n).sqrt(), Pose2 { x: tx, y: ty, yaw }))
 }
 
+/// The ATE of a trajectory stamped on another clock than the truth (relaxd's own clock in a
+/// real-time SITL run: both count wall time, from different starts): the clock offset is the
+/// one within `window_us` (truth time = estimate stamp + offset) that minimises
+/// [`ate_rms_aligned`] (a search every 10 ms, then every 1 ms around the best), as the TUM
+/// benchmark's tools associate unsynchronised stamps.
+pub fn ate_unsynchronised(
+    truth: &[(Timestamp, Pose2)],
+    estimate: &[(Timestamp, Pose2)],
+    window_us: (i64, i64),
+) -> Option<ClockedAte> {
+    let best_in = |from: i64, to: i64, step: usize| {
+        (from..=to)
+            .step_by(step)
+            .filter_map(|off| ate_rms_aligned(truth, estimate, off).map(|(e, _)| (e, off)))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+    };
+    let (_, coarse) = best_in(window_us.0, window_us.1, 10_000)?;
+    let (aligned_m, offset_us) = best_in(coarse - 10_000, coarse + 10_000, 1_000)?;
+    let (_, frame) = ate_rms_aligned(truth, estimate, offset_us)?;
+    Some(ClockedAte {
+        ate_m: ate_rms(truth, estimate, offset_us)?,
+        ate_aligned_m: aligned_m,
+        frame_yaw_deg: frame.yaw.to_degrees(),
+        frame_shift_m: [frame.x, frame.y],
+        offset_us,
+        poses: matched_positions(truth, estimate, offset_us).len(),
+    })
+}
+
+/// [`ate_unsynchronised`]'s answer.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ClockedAte {
+    /// [`ate_rms`] at the offset found, metres.
+    pub ate_m: f64,
+    /// [`ate_rms_aligned`] at the offset found, metres.
+    pub ate_aligned_m: f64,
+    /// The alignment's rotation, degrees.
+    pub frame_yaw_deg: f64,
+    /// The alignment's translation (applied after the rotation), metres.
+    pub frame_shift_m: [f64; 2],
+    /// The clock offset found, microseconds (truth time = estimate stamp + offset).
+    pub offset_us: i64,
+    /// Estimated poses inside the truth's time span at that offset.
+    pub poses: usize,
+}
+
 /// The survey circuit relax's navigator flies in mapping mode over the `arena` scenario: out
 /// from the start, round the arena, and back past the first leg so the mapper can close the loop.
 pub const ARENA_CIRCUIT: [[f64; 2]; 5] = [
@@ -282,6 +328,39 @@ pub fn survey_map(scenario: &Scenario, resolution: f64) -> MapImage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unsynchronised_ate_finds_the_clock_offset() {
+        // GIVEN a true ellipse sampled every 20 ms (a circle would not do: turning it is the
+        // same as shifting its time) and an estimate of it stamped 2.345 s early on its own
+        // clock, shifted 0.1 m east
+        let at = |k: u64| {
+            let a = k as f64 * 0.002;
+            Pose2 {
+                x: 10.0 * a.cos(),
+                y: 4.0 * a.sin(),
+                yaw: 0.0,
+            }
+        };
+        let truth: Vec<(Timestamp, Pose2)> = (0..3000)
+            .map(|k| (Timestamp::from_micros(k * 20_000), at(k)))
+            .collect();
+        let estimate: Vec<(Timestamp, Pose2)> = (200..2800)
+            .step_by(9)
+            .map(|k| {
+                let p = at(k);
+                let stamp = Timestamp::from_micros(k * 20_000 - 2_345_000);
+                (stamp, Pose2 { x: p.x + 0.1, ..p })
+            })
+            .collect();
+        // WHEN the offset is searched within +-5 s
+        let a = ate_unsynchronised(&truth, &estimate, (-5_000_000, 5_000_000)).expect("overlap");
+        // THEN it is found to the millisecond; aligned the error is gone, unaligned it is 0.1 m
+        assert_eq!(a.offset_us, 2_345_000);
+        assert!(a.ate_aligned_m < 1e-6, "{a:?}");
+        assert!((a.ate_m - 0.1).abs() < 1e-6, "{a:?}");
+        assert_eq!(a.poses, estimate.len());
+    }
 
     #[test]
     fn ate_of_a_turned_and_shifted_copy_is_its_offset_unaligned_and_zero_aligned() {
