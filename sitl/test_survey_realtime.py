@@ -22,10 +22,12 @@ def test_realtime_survey_maps_the_arena_and_saves_on_disarm(sim_factory, tmp_pat
     result = json.loads(out.strip().splitlines()[-1])
     assert result["pilot"] == "Done", out[-4000:]
     assert result["collisions"] == 0
+    # relaxd, a passenger, stops cleanly on the SIGTERM after the flight
+    assert result["relaxd_exit"] == 0, out[-3000:]
     score = result["map_score"]
     print("map score:", score, "ATE:", result["ate"])
-    # Measured on this machine (seed 1, real time), five runs: precision 0.47-0.66, recall
-    # 0.63-0.76 over 5900-6900 observed surface cells; the low ends with the CPU shared (four
+    # Measured on this machine (seed 1, real time), six runs: precision 0.47-0.66, recall
+    # 0.63-0.76 over 5600-6900 observed surface cells; the low ends with the CPU shared (four
     # flights side by side in CI, or busy loops on both cores). Regression bounds, loose for
     # that jitter: a map built in a turned or shifted frame, or from smeared scans, falls far
     # below them.
@@ -33,7 +35,7 @@ def test_realtime_survey_maps_the_arena_and_saves_on_disarm(sim_factory, tmp_pat
     assert score["precision"] > 0.35, score
     assert score["recall"] > 0.45, score
     # relaxd's trajectory (saved beside the map) against the truth, relaxd's clock offset
-    # searched, two runs: 0.11-0.14 m after rigid alignment, 0.36-0.40 m without, 793 poses.
+    # searched, three runs: 0.11-0.17 m after rigid alignment, 0.36-0.41 m without, ~790 poses.
     ate = result["ate"]
     assert ate is not None and ate["poses"] > 500, ate
     assert ate["ate_aligned_m"] < 0.35, ate

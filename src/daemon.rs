@@ -211,7 +211,11 @@ pub async fn run(
             }
             _ = &mut shutdown, if !shutdown_seen => {
                 shutdown_seen = true;
-                warn!("shutdown requested: landing if airborne");
+                if flight.passenger() {
+                    info!("shutdown requested: stopping (a passenger: the pilot keeps the vehicle)");
+                } else {
+                    warn!("shutdown requested: landing if airborne");
+                }
                 flight.abort(clock.now(), "shutdown requested (SIGTERM)");
                 abort_deadline = Some(Instant::now() + Duration::from_secs(60));
             }
@@ -248,7 +252,10 @@ pub async fn run(
         if flight.outcome().is_some() || abort_deadline.is_some_and(|d| Instant::now() >= d) {
             break;
         }
-        if shutdown_seen && !flight.link().vehicle().armed && flight.outcome().is_none() {
+        if shutdown_seen
+            && (flight.passenger() || !flight.link().vehicle().armed)
+            && flight.outcome().is_none()
+        {
             break;
         }
     }

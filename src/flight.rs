@@ -147,9 +147,15 @@ impl Flight {
         }
     }
 
-    /// Ends the mission safely from outside (SIGTERM): lands if flying.
+    /// Ends the mission safely from outside (SIGTERM): lands if flying; a passenger leaves
+    /// the vehicle to its pilot.
     pub fn abort(&mut self, now: Timestamp, why: &str) {
         self.mission.abort(now, &mut self.link, why);
+    }
+
+    /// Whether relax flies no mission here (no target): a passenger that maps or localizes.
+    pub fn passenger(&self) -> bool {
+        self.mission.passenger()
     }
 
     fn drain_link_events(&mut self, now: Timestamp) {

@@ -374,8 +374,15 @@ impl Mission {
     }
 
     /// A request from outside (SIGTERM, operator) to end the mission safely: land if flying,
-    /// otherwise stop.
+    /// otherwise stop. A passenger ([`Mission::passenger`]) leaves the vehicle alone: the
+    /// pilot flying the survey keeps it, and relaxd stops without an outcome.
     pub fn abort(&mut self, now: Timestamp, link: &mut Link, why: &str) {
+        if self.passenger() {
+            let text = format!("relax: stopping ({why}); the pilot keeps the vehicle");
+            link.status_text(Severity::Info, &text);
+            self.notes.push((Severity::Info, text));
+            return;
+        }
         let v = link.vehicle().clone();
         if v.armed {
             self.land(now, link, Outcome::Aborted(why.to_string()), why);
@@ -386,6 +393,12 @@ impl Mission {
 
     fn fresh(&self, now: Timestamp, at: Option<Timestamp>, limit_s: f64) -> bool {
         at.is_some_and(|t| now.secs_since(t) <= limit_s)
+    }
+
+    /// Whether relax has no mission target: it never arms, takes control or lands the vehicle
+    /// (a pilot flies; relax maps or localizes).
+    pub fn passenger(&self) -> bool {
+        self.opts.target_m.is_none()
     }
 
     /// Whether relax is flying the vehicle (climb, cruise or hold).

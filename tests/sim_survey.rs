@@ -6,8 +6,9 @@ mod common;
 use relax::config::Config;
 use relax::flight::Flight;
 use relax::mapping::live::SaveReason;
-use relax::sim::lockstep::{LockstepOptions, run_mission};
+use relax::sim::lockstep::{Fault, LockstepOptions, run_mission};
 use relax::sim::pilot::{PilotEyes, PilotPhase, PilotPlan};
+use relax::sim::px4::NavMode;
 use relax::sim::scenario::Scenario;
 use relax::sim::survey::{
     SCAN_MIDDLE_US, arena_survey, ate_rms, score_map, score_survey, survey_heading_error,
@@ -216,6 +217,51 @@ fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
     assert!(run.map_loop_stats.expect("mapping mode").accepted >= 1);
     assert!(score.precision > 0.48, "{score:?}");
     assert!(score.recall > 0.8, "{score:?}");
+}
+
+#[test]
+fn sigterm_to_a_passenger_in_flight_leaves_the_vehicle_to_its_pilot() {
+    // GIVEN relax in mapping mode with no mission target, and a pilot flying two legs by stick
+    let mut sc = Scenario::builtin("arena").unwrap();
+    sc.time_limit_s = 120.0;
+    let mut cfg = Config::default();
+    cfg.mission.target_m = None;
+    cfg.mapping.enabled = true;
+    let plan = PilotPlan {
+        waypoints: relax::sim::survey::ARENA_PILOT_CIRCUIT[..2].to_vec(),
+        altitude_m: sc.altitude,
+        eyes: PilotEyes::Telemetry,
+        ..PilotPlan::default()
+    };
+    // WHEN relaxd is told to stop (systemctl stop) 20 s into the flight
+    let opts = LockstepOptions {
+        pilot: Some(plan),
+        faults: vec![Fault::Shutdown {
+            from_s: 20.0,
+            until_s: 20.0,
+        }],
+        ..Default::default()
+    };
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+    let run = run_mission(sc, 1, cfg, policy, None, &opts);
+    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    // THEN relax says so and does not land the vehicle: the pilot flies on and lands it
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("the pilot keeps the vehicle")),
+        "{notes:?}"
+    );
+    assert!(!notes.iter().any(|n| n.contains("landing")), "{notes:?}");
+    assert!(
+        !run.px4_states
+            .iter()
+            .any(|s| matches!(s.1, NavMode::Land | NavMode::Offboard)),
+        "{:?}",
+        run.px4_states
+    );
+    assert_eq!(run.pilot_phase, Some(PilotPhase::Done), "{notes:?}");
+    assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
 }
 
 #[test]

@@ -54,6 +54,14 @@ pub enum Fault {
         /// End, s.
         until_s: f64,
     },
+    /// relaxd is asked to stop (SIGTERM: `systemctl stop`) at `from_s`, as the daemon asks
+    /// the flight core ([`Flight::abort`]); `until_s` is not used.
+    Shutdown {
+        /// When, s.
+        from_s: f64,
+        /// Not used.
+        until_s: f64,
+    },
 }
 
 impl Fault {
@@ -63,6 +71,7 @@ impl Fault {
             | Fault::CompanionToPx4Lost { from_s, until_s }
             | Fault::Px4ToCompanionLost { from_s, until_s }
             | Fault::OdometryLost { from_s, until_s } => (from_s, until_s),
+            Fault::Shutdown { from_s, .. } => (from_s, f64::INFINITY),
         };
         t >= a && t < b
     }
@@ -230,6 +239,7 @@ pub fn run_mission(
             .any(|f| pick(f) && f.active(t.as_secs_f64()))
     };
     let mut lidar_silent = false;
+    let mut shutdown_sent = false;
     let mut truth = Vec::new();
     let mut px4_estimate = Vec::new();
     let mut px4_states: Vec<(f64, super::px4::NavMode, bool, bool)> = Vec::new();
@@ -345,6 +355,10 @@ pub fn run_mission(
         }
 
         // Companion timers and companion -> PX4.
+        if !shutdown_sent && active(now, |f| matches!(f, Fault::Shutdown { .. })) {
+            shutdown_sent = true;
+            flight.abort(now, "shutdown requested (SIGTERM)");
+        }
         if flight_due.is_some_and(|t| t <= now) {
             flight.handle_timeout(now);
         }
