@@ -14,7 +14,7 @@ use crate::autopilot::{Command, CommandOutcome, Link, LinkEvent};
 use crate::msg::{FlightMode, LandedState, Scan, Setpoint, Severity, VehicleState};
 use crate::navigator::{NavDecision, Navigator};
 use crate::planning::CostGrid;
-use crate::replan::{ReplanOptions, Replanner};
+use crate::replan::{ReplanOptions, ReplanReason, Replanner};
 use crate::route::{RouteError, RoutePlanner};
 use crate::time::Timestamp;
 use nalgebra::Vector3;
@@ -790,24 +790,35 @@ impl Mission {
         // the farm that the gap beside the bar would save: then the tight route is tried as
         // well and the shorter one flown.
         let detour_m = DETOUR_FACTOR * polyline_m(here, &rest) + DETOUR_SLACK_M;
-        // (length, route, path, tight) of the shortest plan so far; the last error if none.
-        let mut best: Option<(f64, Vec<[f64; 2]>, crate::planning::PlannedPath, bool)> = None;
-        let mut error: Option<RouteError> = None;
-        for (k, slot) in self.flight_grids.iter_mut().enumerate() {
-            let tight = k == 1;
-            let planned = with_memory(planner, slot, memory, here, tight)
-                .and_then(|grid| planner.replan(grid, here, &rest, rejoin));
-            match planned {
-                Ok((route, path)) => {
-                    let len = polyline_m(here, &route);
-                    if best.as_ref().is_none_or(|b| len < b.0) {
-                        best = Some((len, route, path, tight));
-                    }
-                }
-                Err(e) => error = Some(e),
-            }
+        // Stalled at a gap only the vehicle-radius grid opens: close it, unless the way round
+        // is itself a detour (then the gap is still the best chance, and it stays open).
+        let closed = (why == ReplanReason::Stalled && self.replanned_tight == Some(true))
+            .then(|| close_stalled_gap(planner, &mut self.flight_grids, memory, here, &rest))
+            .flatten();
+        let (mut best, mut error) = best_replan(
+            planner,
+            &mut self.flight_grids,
+            memory,
+            here,
+            &rest,
+            rejoin,
+            detour_m,
+        );
+        if let Some((text, open)) = closed {
             if best.as_ref().is_some_and(|b| b.0 <= detour_m) {
-                break;
+                link.status_text(Severity::Info, &text);
+                self.notes.push((Severity::Info, text));
+            } else {
+                self.flight_grids[1] = Some(open);
+                (best, error) = best_replan(
+                    planner,
+                    &mut self.flight_grids,
+                    memory,
+                    here,
+                    &rest,
+                    rejoin,
+                    detour_m,
+                );
             }
         }
         let result = best
@@ -860,6 +871,109 @@ fn polyline_m(from: [f64; 2], points: &[[f64; 2]]) -> f64 {
 }
 
 /// The flight grid in `slot` (built on first use) with every remembered obstacle added once.
+/// (length, route, path, tight) of a re-planned route.
+type Replanned = (f64, Vec<[f64; 2]>, crate::planning::PlannedPath, bool);
+
+/// The route re-planned on the full-clearance grid and, when that fails or is longer than
+/// `detour_m`, on the vehicle-radius grid too: the shorter plan, or the last error if none.
+#[allow(clippy::too_many_arguments)]
+fn best_replan(
+    planner: &RoutePlanner,
+    grids: &mut [Option<(CostGrid, usize)>; 2],
+    memory: &crate::perception::memory::ObstacleMemory,
+    here: [f64; 2],
+    rest: &[[f64; 2]],
+    rejoin: f64,
+    detour_m: f64,
+) -> (Option<Replanned>, Option<RouteError>) {
+    let mut best: Option<Replanned> = None;
+    let mut error: Option<RouteError> = None;
+    for (k, slot) in grids.iter_mut().enumerate() {
+        let tight = k == 1;
+        let planned = with_memory(planner, slot, memory, here, tight)
+            .and_then(|grid| planner.replan(grid, here, rest, rejoin));
+        match planned {
+            Ok((route, path)) => {
+                let len = polyline_m(here, &route);
+                if best.as_ref().is_none_or(|b| len < b.0) {
+                    best = Some((len, route, path, tight));
+                }
+            }
+            Err(e) => error = Some(e),
+        }
+        if best.as_ref().is_some_and(|b| b.0 <= detour_m) {
+            break;
+        }
+    }
+    (best, error)
+}
+
+/// How far along the route ahead a stalled squeeze looks for the gap, metres.
+const GAP_SEARCH_M: f64 = 6.0;
+/// The disc that closes a gap on the vehicle-radius grid, metres beyond the vehicle radius.
+const GAP_CLOSE_DISC_M: f64 = 0.35;
+
+/// The vehicle stalled on a route through a gap only the vehicle-radius grid opens: the policy
+/// and the shield cannot take it (a bar across a gate leaves the airframe room on paper, not
+/// the shield's). The gap, the narrowest point of the route within [`GAP_SEARCH_M`] ahead on
+/// the full-clearance grid, is closed on the vehicle-radius grid for the rest of the flight, so
+/// the re-plan that follows finds another way instead of sending the vehicle back into it.
+/// Not when the vehicle is so close to the gap that the closed disc would hold its start.
+/// Returns the status line and the vehicle-radius grid as it was (to open the gap again), or
+/// None when no gap was closed.
+fn close_stalled_gap(
+    planner: &RoutePlanner,
+    grids: &mut [Option<(CostGrid, usize)>; 2],
+    memory: &crate::perception::memory::ObstacleMemory,
+    here: [f64; 2],
+    rest: &[[f64; 2]],
+) -> Option<(String, (CostGrid, usize))> {
+    let full = with_memory(planner, &mut grids[0], memory, here, false).ok()?;
+    let step = 0.5 * full.resolution();
+    // Along the planned route itself: the vehicle may have been pushed off it, and the line
+    // from there to the route can cross the very obstacle it stalled at.
+    let (first, rest) = rest.split_first()?;
+    let (mut prev, mut along) = (*first, 0.0);
+    // (clearance, point) of the narrowest sample so far.
+    let mut narrowest: Option<(f64, [f64; 2])> = None;
+    'route: for &p in rest {
+        let len = (p[0] - prev[0]).hypot(p[1] - prev[1]);
+        let n = (len / step).ceil().max(1.0) as usize;
+        for k in 1..=n {
+            let t = k as f64 / n as f64;
+            let q = [
+                prev[0] + t * (p[0] - prev[0]),
+                prev[1] + t * (p[1] - prev[1]),
+            ];
+            if let Some(d) = planner.obstacle_distance_m(full, q)
+                && d > 0.0
+                && narrowest.is_none_or(|(best, _)| d < best)
+            {
+                narrowest = Some((d, q));
+            }
+            if along + t * len >= GAP_SEARCH_M {
+                break 'route;
+            }
+        }
+        along += len;
+        prev = p;
+    }
+    let (d, gap) = narrowest?;
+    let block_m = GAP_CLOSE_DISC_M + planner.vehicle_radius_m();
+    let from_gap = (gap[0] - here[0]).hypot(gap[1] - here[1]);
+    if d >= planner.radius_m() || from_gap < block_m + planner.vehicle_radius_m() {
+        return None;
+    }
+    let slot = grids[1].as_mut()?;
+    let open = slot.clone();
+    planner.block_disc(&mut slot.0, gap, GAP_CLOSE_DISC_M);
+    let text = format!(
+        "relax: closing the gap at ({:.1}, {:.1}) ({:.2} m to the nearest obstacle) to vehicle-radius routes: stalled in front of it",
+        gap[0], gap[1], d
+    );
+    Some((text, open))
+}
+
 fn with_memory<'a>(
     planner: &RoutePlanner,
     slot: &'a mut Option<(CostGrid, usize)>,
@@ -874,4 +988,59 @@ fn with_memory<'a>(
     planner.add_obstacles(grid, &memory.confirmed()[*applied..], memory.cell_m());
     *applied = memory.confirmed().len();
     Ok(grid)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mapping::map_file::{Cell, MapImage};
+    use crate::perception::memory::{MemoryOptions, ObstacleMemory};
+    use crate::route::PlanningConfig;
+
+    /// A 20 x 10 m field at 0.1 m, a wall across x = 10 m with a 1 m gate at y = 2..3 (open at
+    /// the vehicle radius only: the full clearance needs 1.2 m) and a 3 m one at y = 6.5..9.5.
+    fn gated_field() -> RoutePlanner {
+        let mut m = MapImage::new(200, 100, 0.1, [0.0, 0.0, 0.0], Cell::Free);
+        for iy in 0..100 {
+            if !(20..30).contains(&iy) && !(65..95).contains(&iy) {
+                m.set(100, iy, Cell::Occupied);
+            }
+        }
+        RoutePlanner::from_image(&m, &PlanningConfig::default(), std::path::Path::new("<f>"))
+            .unwrap()
+    }
+
+    fn min_distance(route: &[[f64; 2]], p: [f64; 2]) -> f64 {
+        route
+            .windows(2)
+            .map(|w| crate::replan::point_segment_m(p, w[0], w[1]))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn a_stalled_squeeze_closes_its_gate_to_vehicle_radius_routes() {
+        let rp = gated_field();
+        let memory = ObstacleMemory::new(MemoryOptions::default());
+        let (here, target) = ([8.0, 2.5], [18.0, 2.5]);
+        let tight = rp.flight_grid(here, true).unwrap();
+        // GIVEN the vehicle-radius route through the narrow gate, stalled 2 m before it
+        let (route, _) = rp.replan(&tight, here, &[target], 0.0).unwrap();
+        assert!(min_distance(&route, [10.05, 2.5]) < 0.2, "{route:?}");
+        let mut grids = [None, Some((tight, 0))];
+        // WHEN the stall closes the gap
+        let (text, open) =
+            close_stalled_gap(&rp, &mut grids, &memory, here, &route).expect("the gate is closed");
+        assert!(text.contains("closing the gap"), "{text}");
+        // THEN a vehicle-radius plan takes the wide gate instead
+        let closed = &grids[1].as_ref().unwrap().0;
+        let (round, _) = rp.replan(closed, here, &[target], 0.0).unwrap();
+        assert!(min_distance(&round, [10.05, 2.5]) > 0.5, "{round:?}");
+        assert!(min_distance(&round, [10.05, 8.0]) < 1.5, "{round:?}");
+        // AND the grid handed back still has the gate open
+        let (again, _) = rp.replan(&open.0, here, &[target], 0.0).unwrap();
+        assert!(min_distance(&again, [10.05, 2.5]) < 0.2, "{again:?}");
+        // AND a vehicle stalled right at the gate does not close it on itself
+        let mut grids = [None, Some((rp.flight_grid(here, true).unwrap(), 0))];
+        assert!(close_stalled_gap(&rp, &mut grids, &memory, [9.6, 2.5], &route[1..]).is_none());
+    }
 }

@@ -180,6 +180,19 @@ impl RoutePlanner {
         grid.add_obstacles(&centres, cell_m * std::f64::consts::FRAC_1_SQRT_2);
     }
 
+    /// The distance from `p` (local frame) to the nearest obstacle of `grid` (a
+    /// [`RoutePlanner::flight_grid`]), metres, exact up to the grid's inflation radius; None off
+    /// the map.
+    pub fn obstacle_distance_m(&self, grid: &CostGrid, p: [f64; 2]) -> Option<f64> {
+        grid.obstacle_distance_m(self.to_map(p))
+    }
+
+    /// Blocks the disc of radius `disc_m` round `centre` (local frame) in `grid`, as if an
+    /// obstacle stood there (the grid's inflation is added to it).
+    pub fn block_disc(&self, grid: &mut CostGrid, centre: [f64; 2], disc_m: f64) {
+        grid.add_obstacles(&[self.to_map(centre)], disc_m);
+    }
+
     /// The vehicle's own radius (without the planner's margin), metres.
     pub fn vehicle_radius_m(&self) -> f64 {
         self.cfg.inflate.vehicle_radius_m

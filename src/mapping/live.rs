@@ -27,7 +27,8 @@ pub struct MappingConfig {
     pub enabled: bool,
     /// Folder for the map files (created if missing).
     pub maps_dir: PathBuf,
-    /// File stem: the map is `<maps_dir>/<name>.yaml` + `.pgm`.
+    /// File stem: the map is `<maps_dir>/<name>.yaml` + `.pgm`, the trajectory
+    /// `<name>.trajectory.csv`.
     pub name: String,
     /// Save a checkpoint this often while mapping, seconds (> 0).
     pub checkpoint_s: f64,
