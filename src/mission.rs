@@ -792,35 +792,32 @@ impl Mission {
         let detour_m = DETOUR_FACTOR * polyline_m(here, &rest) + DETOUR_SLACK_M;
         // Stalled at a gap only the vehicle-radius grid opens: close it, unless the way round
         // is itself a detour (then the gap is still the best chance, and it stays open).
-        let closed = (why == ReplanReason::Stalled && self.replanned_tight == Some(true))
+        let mut closed = (why == ReplanReason::Stalled && self.replanned_tight == Some(true))
             .then(|| close_stalled_gap(planner, &mut self.flight_grids, memory, here, &rest))
             .flatten();
-        let (mut best, mut error) = best_replan(
-            planner,
-            &mut self.flight_grids,
-            memory,
-            here,
-            &rest,
-            rejoin,
-            detour_m,
-        );
-        if let Some((text, open)) = closed {
-            if best.as_ref().is_some_and(|b| b.0 <= detour_m) {
-                link.status_text(Severity::Info, &text);
-                self.notes.push((Severity::Info, text));
-            } else {
-                self.flight_grids[1] = Some(open);
-                (best, error) = best_replan(
-                    planner,
-                    &mut self.flight_grids,
-                    memory,
-                    here,
-                    &rest,
-                    rejoin,
-                    detour_m,
-                );
+        let (best, error) = loop {
+            let (best, error) = best_replan(
+                planner,
+                &mut self.flight_grids,
+                memory,
+                here,
+                &rest,
+                rejoin,
+                detour_m,
+            );
+            match closed.take() {
+                Some((_, open)) if best.as_ref().is_none_or(|b| b.0 > detour_m) => {
+                    // The way round is a detour itself: the gap stays open, plan again.
+                    self.flight_grids[1] = Some(open);
+                }
+                Some((text, _)) => {
+                    link.status_text(Severity::Info, &text);
+                    self.notes.push((Severity::Info, text));
+                    break (best, error);
+                }
+                None => break (best, error),
             }
-        }
+        };
         let result = best
             .map(|(_, route, path, tight)| ((route, path), tight))
             .ok_or(error);
@@ -1010,12 +1007,7 @@ mod tests {
             .unwrap()
     }
 
-    fn min_distance(route: &[[f64; 2]], p: [f64; 2]) -> f64 {
-        route
-            .windows(2)
-            .map(|w| crate::replan::point_segment_m(p, w[0], w[1]))
-            .fold(f64::INFINITY, f64::min)
-    }
+    use crate::replan::polyline_distance_m as min_distance;
 
     #[test]
     fn a_stalled_squeeze_closes_its_gate_to_vehicle_radius_routes() {

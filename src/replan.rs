@@ -219,6 +219,15 @@ impl Replanner {
     }
 }
 
+/// Distance from `p` to the polyline through `points`, metres (infinite with fewer than two).
+#[cfg(test)]
+pub(crate) fn polyline_distance_m(points: &[[f64; 2]], p: [f64; 2]) -> f64 {
+    points
+        .windows(2)
+        .map(|w| point_segment_m(p, w[0], w[1]))
+        .fold(f64::INFINITY, f64::min)
+}
+
 /// Distance from `p` to the segment `a`-`b`, metres.
 pub(crate) fn point_segment_m(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);

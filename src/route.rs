@@ -322,12 +322,7 @@ mod tests {
         RoutePlanner::from_image(&m, &cfg, Path::new("<field>")).unwrap()
     }
 
-    fn min_distance(route: &[[f64; 2]], p: [f64; 2]) -> f64 {
-        route
-            .windows(2)
-            .map(|w| crate::replan::point_segment_m(p, w[0], w[1]))
-            .fold(f64::INFINITY, f64::min)
-    }
+    use crate::replan::polyline_distance_m as min_distance;
 
     #[test]
     fn a_blocked_route_is_replanned_around_the_seen_obstacle_and_rejoins() {
