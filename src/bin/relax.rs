@@ -731,13 +731,7 @@ fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
                 .last()
                 .is_none_or(|(at, _)| s.now().as_micros() >= at.as_micros() + 20_000)
             {
-                let v = s.vehicle();
-                let p = relax::msg::Pose2 {
-                    x: v.position.x,
-                    y: v.position.y,
-                    yaw: v.yaw,
-                };
-                truth.push((s.now(), p));
+                truth.push((s.now(), s.true_pose()));
             }
             // relaxd gone before the flight is over: nothing will map it, stop now.
             if early_exit.is_none()
@@ -801,7 +795,7 @@ fn sim_survey(args: &SimArgs, scenario: Scenario) -> Result<ExitCode> {
     let ok = flown.phase == PilotPhase::Done && sitl.collisions().is_empty();
     match &ate {
         Some(a) => println!(
-            "survey: trajectory {} ({} poses): ATE {:.3} m, {:.3} m after rigid alignment (frame turned {:.2} deg; relaxd's clock {:.3} s behind the SITL's)",
+            "survey: trajectory {} ({} poses): ATE {:.3} m, {:.3} m after rigid alignment (frame turned {:.2} deg; clock offset found {:.3} s)",
             traj_path.display(),
             a.poses,
             a.ate_m,

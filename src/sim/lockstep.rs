@@ -255,14 +255,7 @@ pub fn run_mission(
         if now >= next_truth {
             next_truth = now + Duration::from_millis(20);
             let v = sitl.vehicle();
-            truth.push((
-                now,
-                Pose2 {
-                    x: v.position.x,
-                    y: v.position.y,
-                    yaw: v.yaw,
-                },
-            ));
+            truth.push((now, sitl.true_pose()));
             let e = sitl.px4().estimated_position();
             px4_estimate.push((
                 now,

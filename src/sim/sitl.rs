@@ -138,6 +138,16 @@ impl Sitl {
         &self.vehicle
     }
 
+    /// The true horizontal pose (PX4 local frame, ENU): the ground truth a mapper's or
+    /// localizer's trajectory is scored against.
+    pub fn true_pose(&self) -> crate::msg::Pose2 {
+        crate::msg::Pose2 {
+            x: self.vehicle.position.x,
+            y: self.vehicle.position.y,
+            yaw: self.vehicle.yaw,
+        }
+    }
+
     /// The PX4 stand-in.
     pub fn px4(&self) -> &Px4 {
         &self.px4

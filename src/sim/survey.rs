@@ -168,15 +168,15 @@ pub fn ate_unsynchronised(
     estimate: &[(Timestamp, Pose2)],
     window_us: (i64, i64),
 ) -> Option<ClockedAte> {
+    // (aligned RMS, alignment, offset) of the best offset in from..=to.
     let best_in = |from: i64, to: i64, step: usize| {
         (from..=to)
             .step_by(step)
-            .filter_map(|off| ate_rms_aligned(truth, estimate, off).map(|(e, _)| (e, off)))
+            .filter_map(|off| ate_rms_aligned(truth, estimate, off).map(|(e, f)| (e, f, off)))
             .min_by(|a, b| a.0.total_cmp(&b.0))
     };
-    let (_, coarse) = best_in(window_us.0, window_us.1, 10_000)?;
-    let (aligned_m, offset_us) = best_in(coarse - 10_000, coarse + 10_000, 1_000)?;
-    let (_, frame) = ate_rms_aligned(truth, estimate, offset_us)?;
+    let (_, _, coarse) = best_in(window_us.0, window_us.1, 10_000)?;
+    let (aligned_m, frame, offset_us) = best_in(coarse - 10_000, coarse + 10_000, 1_000)?;
     Some(ClockedAte {
         ate_m: ate_rms(truth, estimate, offset_us)?,
         ate_aligned_m: aligned_m,
