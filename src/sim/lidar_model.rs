@@ -277,7 +277,7 @@ enum Candidates<'a> {
 }
 
 /// The first hit of a beam with map-frame direction `d` (unit vector); `h` must be
-/// `d[0].hypot(d[1])` (passed in so that a revolution computes them all in one tight loop).
+/// the horizontal length `sqrt(d[0]² + d[1]²)` (passed in so that a revolution computes them all in one tight loop).
 fn trace_dir(
     world: &World,
     pose: &LidarPose,
@@ -352,7 +352,9 @@ fn trace_dir(
 /// A direction with its horizontal length, as [`trace_dir`] takes it.
 #[inline]
 fn with_h(d: [f64; 3]) -> ([f64; 3], f64) {
-    (d, d[0].hypot(d[1]))
+    // Not `hypot`: glibc's costs ~30 ns, a tenth of a beam's whole budget, and its extra
+    // care (overflow, last-ulp rounding) buys nothing for a unit vector's components.
+    (d, (d[0] * d[0] + d[1] * d[1]).sqrt())
 }
 
 /// A monotone stand-in for the bearing of `v` (not necessarily unit), in `[0, 4)` over

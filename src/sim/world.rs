@@ -485,8 +485,11 @@ fn sub(a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
 fn dot(a: [f64; 2], b: [f64; 2]) -> f64 {
     a[0] * b[0] + a[1] * b[1]
 }
+/// Euclidean length. Plain sqrt, not `hypot`: glibc's costs ~30 ns, and the simulator calls
+/// this per obstacle per physics step and per lidar return; its guard against overflow and
+/// its last-ulp rounding buy nothing at metre scale.
 fn norm(a: [f64; 2]) -> f64 {
-    a[0].hypot(a[1])
+    (a[0] * a[0] + a[1] * a[1]).sqrt()
 }
 
 /// Distance from `p` to segment `a`-`b`, and the nearest point.
@@ -646,7 +649,7 @@ impl Prim {
 
     fn bounding_circle(&self) -> [f64; 3] {
         match *self {
-            Prim::Obb { c, h, .. } => [c[0], c[1], h[0].hypot(h[1]) + BIN_MARGIN_M],
+            Prim::Obb { c, h, .. } => [c[0], c[1], norm(h) + BIN_MARGIN_M],
             Prim::Circle { c, r } => [c[0], c[1], r + BIN_MARGIN_M],
             Prim::Capsule { a, u, len, r } => [
                 a[0] + u[0] * len * 0.5,
@@ -682,7 +685,7 @@ impl Prim {
                 let l = Prim::to_local(c, ax, p);
                 let qx = l[0].abs() - h[0];
                 let qy = l[1].abs() - h[1];
-                let outside = qx.max(0.0).hypot(qy.max(0.0));
+                let outside = norm([qx.max(0.0), qy.max(0.0)]);
                 outside + qx.max(qy).min(0.0)
             }
             Prim::Circle { c, r } => norm(sub(p, c)) - r,
@@ -905,7 +908,7 @@ fn extreme_directions(vs: &[[f64; 2]]) -> ([f64; 2], [f64; 2]) {
 fn aabb_distance(bb: &[f64; 4], p: [f64; 2]) -> f64 {
     let dx = (bb[0] - p[0]).max(p[0] - bb[2]).max(0.0);
     let dy = (bb[1] - p[1]).max(p[1] - bb[3]).max(0.0);
-    dx.hypot(dy)
+    norm([dx, dy])
 }
 
 fn aabb_overlap(a: &[f64; 4], b: &[f64; 4]) -> bool {
