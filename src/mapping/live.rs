@@ -99,6 +99,17 @@ impl MappingConfig {
         if self.slam.resolution_m.is_nan() || self.slam.resolution_m <= 0.0 {
             p.push("mapping.slam.resolution_m must be > 0".into());
         }
+        let lc = &self.slam.loop_closure;
+        for (key, v) in [("agree_m", lc.agree_m), ("agree_rad", lc.agree_rad)] {
+            if !(v >= 0.0 && v.is_finite()) {
+                p.push(format!(
+                    "mapping.slam.loop_closure.{key} must be a finite number >= 0"
+                ));
+            }
+        }
+        if !(0.0..=1.0).contains(&lc.agree_frac) {
+            p.push("mapping.slam.loop_closure.agree_frac must be in [0, 1]".into());
+        }
         p
     }
 

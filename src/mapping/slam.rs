@@ -8,7 +8,10 @@
 //! Loop closure: when a new keyframe comes within `search_radius_m` of a keyframe at least
 //! `min_keyframe_gap` keyframes older, the new scan is matched against a local map rendered from
 //! that old keyframe and its neighbours only (a correlative search on the coarsest level by
-//! branch and bound, then Gauss-Newton coarse to fine). A good enough match becomes a graph edge. An absolute heading
+//! branch and bound, then Gauss-Newton coarse to fine). A good enough match becomes a graph
+//! edge; one that would move the graph by more than a few centimetres waits until a second
+//! match, a few keyframes later, agrees with it (`LoopClosureOptions::agree_within_keyframes`).
+//! An absolute heading
 //! (the autopilot's EKF yaw) can be given per scan; it becomes a heading prior on the keyframe's
 //! node. After a new loop edge, or every `optimise_every_keyframes` heading priors, the graph is
 //! optimised and the map is re-rendered from the keyframes' stored scans at their optimised
@@ -69,6 +72,23 @@ pub struct LoopClosureOptions {
     /// more a slightly stale map sent ACES or fr079 into false loop closures, and 2 mm took the
     /// simulated manual survey's ATE just past its 0.40 m bound.
     pub rerender_tolerance_m: f64,
+    /// A loop-closure match that corrects the graph by more than `agree_m` or `agree_rad`
+    /// becomes an edge only when another match, at most this many keyframes later, agrees
+    /// with it (both then go in); 0 accepts every match alone. *(ours)* Default 6: on fr079
+    /// single matches let a false closure in (0.226 m against 0.036 m with agreement, ACES
+    /// unchanged at 0.043 m; `relax bench slam`, session 9, README).
+    pub agree_within_keyframes: usize,
+    /// Two matches agree when they put the later keyframe within this distance of each other,
+    /// metres: one through the earlier match and the new chain since, one through the later
+    /// match and the old chain between the two old keyframes. A match correcting less than
+    /// this (and `agree_rad`) needs no agreement. Default 0.15.
+    pub agree_m: f64,
+    /// As `agree_m`, for yaw, radians. Default 0.03.
+    pub agree_rad: f64,
+    /// The agreement tolerances grow to this fraction of the correction the new match makes
+    /// (a long loop's large drift is measured less precisely), 0..1. Default 0.5: ACES's
+    /// first loop corrects 1.6 m and 0.29 rad, and its matches there differ by 0.25 m.
+    pub agree_frac: f64,
 }
 
 impl Default for LoopClosureOptions {
@@ -90,6 +110,10 @@ impl Default for LoopClosureOptions {
             optimise_every_keyframes: 10,
             iterations: 10,
             rerender_tolerance_m: 0.0,
+            agree_within_keyframes: 6,
+            agree_m: 0.15,
+            agree_rad: 0.03,
+            agree_frac: 0.5,
         }
     }
 }
@@ -246,6 +270,8 @@ pub struct Slam {
     drawn: Vec<Drawn>,
     graph: PoseGraph,
     last_attempt: Option<usize>,
+    /// A loop-closure match waiting for a second one to agree.
+    unconfirmed: Option<LoopMatch>,
     headings_pending: usize,
     stats: LoopStats,
     scans: u64,
@@ -273,6 +299,7 @@ impl Slam {
             drawn: Vec::new(),
             graph: PoseGraph::new(),
             last_attempt: None,
+            unconfirmed: None,
             headings_pending: 0,
             stats: LoopStats::default(),
             scans: 0,
@@ -464,20 +491,53 @@ impl Slam {
             .last_attempt
             .is_none_or(|a| k >= a + lc.attempt_every_keyframes.max(1));
         if attempt_due && let Some((j, z)) = self.try_loop_closure(k) {
-            closed = self.graph.add_edge(Edge {
+            let new = LoopMatch {
                 from: j,
                 to: k,
                 measurement: z,
-                information: information(lc.loop_sigma_m, lc.loop_sigma_rad),
-            });
-            if closed {
-                self.stats.accepted += 1;
+            };
+            for m in self.confirmed(new) {
+                if self.graph.add_edge(Edge {
+                    from: m.from,
+                    to: m.to,
+                    measurement: m.measurement,
+                    information: information(lc.loop_sigma_m, lc.loop_sigma_rad),
+                }) {
+                    closed = true;
+                    self.stats.accepted += 1;
+                }
             }
         }
         let heading_due =
             lc.optimise_every_keyframes > 0 && self.headings_pending >= lc.optimise_every_keyframes;
         if closed || heading_due {
             self.optimise();
+        }
+    }
+
+    /// The loop-closure edges a new match lets in: itself alone when no agreement is asked
+    /// for or when it corrects the graph by less than `agree_m` and `agree_rad`; else itself
+    /// and the waiting match when the two agree ([`matches_agree`]), and none when they do not
+    /// (the new one waits instead). A false match (a corridor's next door, a repeated room)
+    /// rarely finds a second one that puts the vehicle in the same place.
+    fn confirmed(&mut self, new: LoopMatch) -> Vec<LoopMatch> {
+        let lc = self.opts.loop_closure;
+        let kf = |i: usize| self.keyframes[i].pose;
+        let c = correction(new, kf);
+        let small = (c.x * c.x + c.y * c.y).sqrt() <= lc.agree_m && c.yaw.abs() <= lc.agree_rad;
+        if lc.agree_within_keyframes == 0 || small {
+            return vec![new];
+        }
+        let waiting = self.unconfirmed.replace(new);
+        match waiting {
+            Some(first)
+                if new.to - first.to <= lc.agree_within_keyframes
+                    && matches_agree(first, new, kf, &lc) =>
+            {
+                self.unconfirmed = None;
+                vec![first, new]
+            }
+            _ => Vec::new(),
         }
     }
 
@@ -693,6 +753,45 @@ impl Slam {
 /// Scores are sums, over (at most 180 of) the scan points, of the coarse level's interpolated
 /// occupancy at the centre of the half-cell each point lands in; the search is branch and bound
 /// ([`branch_and_bound`]), which finds the same pose as scoring every one.
+/// A loop-closure match: keyframe `to` seen from the older keyframe `from` at `measurement`.
+#[derive(Copy, Clone, Debug, PartialEq)]
+struct LoopMatch {
+    from: usize,
+    to: usize,
+    measurement: Pose2,
+}
+
+/// How a match would move keyframe `to` from where the graph has it, in its own frame.
+fn correction(m: LoopMatch, pose: impl Fn(usize) -> Pose2) -> Pose2 {
+    between(between(pose(m.from), pose(m.to)), m.measurement)
+}
+
+/// Whether two loop-closure matches agree (`second` the later): they put `second.to` in
+/// `first.from`'s frame at nearly the same pose, once through `first` and the new chain
+/// (`first.to` to `second.to`), once through the old chain (`first.from` to `second.from`) and
+/// `second`. Both chains are short, so their drift is small next to a false match's error. The
+/// tolerance is `agree_m` / `agree_rad`, grown to `agree_frac` of the correction `second`
+/// makes: a long loop's large drift is measured less precisely.
+fn matches_agree(
+    first: LoopMatch,
+    second: LoopMatch,
+    pose: impl Fn(usize) -> Pose2,
+    lc: &LoopClosureOptions,
+) -> bool {
+    let via_first = compose(first.measurement, between(pose(first.to), pose(second.to)));
+    let via_second = compose(
+        between(pose(first.from), pose(second.from)),
+        second.measurement,
+    );
+    let d = between(via_first, via_second);
+    let c = correction(second, &pose);
+    let tol_m = lc
+        .agree_m
+        .max(lc.agree_frac * (c.x * c.x + c.y * c.y).sqrt());
+    let tol_rad = lc.agree_rad.max(lc.agree_frac * c.yaw.abs());
+    (d.x * d.x + d.y * d.y).sqrt() <= tol_m && d.yaw.abs() <= tol_rad
+}
+
 fn correlative_search(
     map: &MapPyramid,
     pts: &[Vector2<f64>],
@@ -728,6 +827,72 @@ mod tests {
             map_update_angle_rad: 0.1,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn loop_matches_agree_only_when_they_place_the_vehicle_alike() {
+        // GIVEN a true path: out along y = 0 (keyframes 0-3), back along y = 2 (4-7), where 4
+        // and 6 see 1 and 3 again; the graph's estimate of the way back has drifted 0.8 m
+        // and 0.05 rad.
+        let truth: Vec<Pose2> = (0..8)
+            .map(|i| {
+                let (x, y, yaw) = if i < 4 {
+                    (i as f64, 0.0, 0.0)
+                } else {
+                    (7.0 - i as f64, 2.0, std::f64::consts::PI)
+                };
+                Pose2 { x, y, yaw }
+            })
+            .collect();
+        let drift = Pose2 {
+            x: 0.8,
+            y: -0.3,
+            yaw: 0.05,
+        };
+        let est: Vec<Pose2> = (0..8)
+            .map(|i| {
+                if i < 4 {
+                    truth[i]
+                } else {
+                    compose(drift, truth[i])
+                }
+            })
+            .collect();
+        let pose = |i: usize| est[i];
+        let seen = |from: usize, to: usize| LoopMatch {
+            from,
+            to,
+            measurement: between(truth[from], truth[to]),
+        };
+        let lc = LoopClosureOptions {
+            agree_m: 0.1,
+            agree_rad: 0.03,
+            agree_frac: 0.0,
+            ..LoopClosureOptions::default()
+        };
+        // THEN two true matches agree, though each corrects the drift by nearly a metre
+        let (first, second) = (seen(1, 4), seen(3, 6));
+        let c = correction(second, pose);
+        assert!((c.x * c.x + c.y * c.y).sqrt() > 0.5, "{c:?}");
+        assert!(matches_agree(first, second, pose, &lc));
+        // AND a false first match, one metre down the corridor, does not
+        let mut false_first = first;
+        false_first.measurement.x += 1.0;
+        assert!(!matches_agree(false_first, second, pose, &lc));
+        // AND nor does one turned by 0.1 rad
+        let mut turned = first;
+        turned.measurement.yaw += 0.1;
+        assert!(!matches_agree(turned, second, pose, &lc));
+        // AND the tolerance grows with the correction: 0.5 of a ~1 m correction lets a
+        // 0.3 m disagreement pass
+        let mut near = first;
+        near.measurement.x += 0.3;
+        assert!(!matches_agree(near, second, pose, &lc));
+        let loose = LoopClosureOptions {
+            agree_frac: 0.5,
+            ..lc
+        };
+        assert!(matches_agree(near, second, pose, &loose));
     }
 
     #[test]
