@@ -75,11 +75,16 @@ impl Default for AutopilotConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PolicyConfig {
-    /// `baseline`: the classical reactive rule (steer to the free sector closest to the target);
-    /// `onnx`: a trained Q-network (`model`), run with tract.
+    /// `baseline` (default): the classical reactive rule (steer to the free sector closest to
+    /// the target); `onnx`: a trained Q-network (`model`), behind the navigator's shield.
+    /// *(ours)* The D3QN wins on the farm (99.0% over 1000 episodes, the baseline 97.0% on
+    /// seeds 0-199) but, flown in place of the baseline in session 9, it flew more than 1.15x
+    /// the direct line in the empty field, timed out in the GPS-denied arena circuit and, with
+    /// the shield off, hit a pole on the survey circuit; so the baseline stays the default.
     pub kind: String,
     /// `onnx`: the model file (relative paths are relative to the working directory, which
-    /// systemd sets to `/var/lib/relaxd`). Default `/usr/share/relaxd/models/d3qn.onnx`.
+    /// systemd sets to `/var/lib/relaxd`), or `builtin:d3qn` (default): the committed
+    /// `models/d3qn.onnx`, built into the binary.
     pub model: PathBuf,
     /// `onnx`: `"auto"` (default) flies a plain dense/ReLU model with relax's own kernel once
     /// it matched tract's answers at load, and any other graph with tract; `"tract"`: tract always.
@@ -92,7 +97,7 @@ impl Default for PolicyConfig {
     fn default() -> Self {
         PolicyConfig {
             kind: "baseline".into(),
-            model: PathBuf::from("/usr/share/relaxd/models/d3qn.onnx"),
+            model: PathBuf::from(crate::policy::onnx::BUILTIN_MODEL),
             engine: crate::policy::OnnxEngine::Auto,
             baseline: ReactiveBaselineOptions::default(),
         }

@@ -77,10 +77,12 @@ impl Flight {
     ) -> Result<Box<dyn Policy>, crate::policy::onnx::OnnxError> {
         Ok(match config.policy.kind.as_str() {
             "onnx" => {
-                let p = crate::policy::onnx::OnnxPolicy::load_with(
-                    &config.policy.model,
-                    config.policy.engine,
-                )?;
+                use crate::policy::onnx::{BUILTIN_D3QN, BUILTIN_MODEL, OnnxPolicy};
+                let p = if config.policy.model.as_os_str() == BUILTIN_MODEL {
+                    OnnxPolicy::from_bytes_with(BUILTIN_D3QN, BUILTIN_MODEL, config.policy.engine)?
+                } else {
+                    OnnxPolicy::load_with(&config.policy.model, config.policy.engine)?
+                };
                 tracing::info!(model = %p.file(), engine = p.engine(), "onnx policy loaded");
                 Box::new(p)
             }

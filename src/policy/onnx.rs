@@ -42,6 +42,11 @@ pub const OUTPUT_NAME: &str = "q_values";
 pub const OPSET: i64 = 13;
 /// The ONNX IR version the exporter writes (IR 7 goes with opset 13).
 pub const IR_VERSION: i64 = 7;
+/// The `[policy] model` value that names the model built into the binary: `models/d3qn.onnx`
+/// as committed (the D3QN that `relax eval` measures), so the default policy needs no file.
+pub const BUILTIN_MODEL: &str = "builtin:d3qn";
+/// The bytes of [`BUILTIN_MODEL`].
+pub static BUILTIN_D3QN: &[u8] = include_bytes!("../../models/d3qn.onnx");
 
 /// Everything that can go wrong writing or loading an ONNX policy. `file` is the path, or
 /// `"<bytes>"` for a model given as bytes.
@@ -1105,6 +1110,26 @@ mod tests {
             t.float_data.clear();
         }
         assert_eq!(dense_chain(graph), Some(n));
+    }
+
+    #[test]
+    fn the_builtin_model_is_the_committed_d3qn() {
+        // GIVEN the config's default model name and the committed file
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/d3qn.onnx");
+        let file = std::fs::read(&path).expect("models/d3qn.onnx is committed");
+        assert_eq!(BUILTIN_D3QN, file.as_slice());
+        let cfg = crate::config::Config {
+            policy: crate::config::PolicyConfig {
+                kind: "onnx".into(),
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        assert_eq!(cfg.policy.model.as_os_str(), BUILTIN_MODEL);
+        // WHEN the daemon builds its policy from it, THEN it loads, as the file does
+        let policy = crate::flight::Flight::policy_from_config(&cfg).expect("builtin loads");
+        let from_file = OnnxPolicy::load(&path).unwrap();
+        assert_eq!(policy.name(), crate::policy::Policy::name(&from_file));
     }
 
     #[test]
