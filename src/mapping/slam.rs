@@ -74,9 +74,9 @@ pub struct LoopClosureOptions {
     pub rerender_tolerance_m: f64,
     /// A loop-closure match that corrects the graph by more than `agree_m` or `agree_rad`
     /// becomes an edge only when another match, at most this many keyframes later, agrees
-    /// with it (both then go in); 0 accepts every match alone. *(ours)* Default 6: on fr079
-    /// single matches let a false closure in (0.226 m against 0.036 m with agreement, ACES
-    /// unchanged at 0.043 m; `relax bench slam`, session 9, README).
+    /// with it (both then go in); 0 accepts every match alone. *(ours)* Default 6: with
+    /// single matches fr079 scored 0.226 m, with agreement 0.036 m; ACES 0.043 m either way
+    /// (`relax bench slam`, session 9, README).
     pub agree_within_keyframes: usize,
     /// Two matches agree when they put the later keyframe within this distance of each other,
     /// metres: one through the earlier match and the new chain since, one through the later
