@@ -348,6 +348,21 @@ mod tests {
         Scan { stamp, samples }
     }
 
+    #[test]
+    fn bad_loop_closure_agreement_values_name_their_keys() {
+        assert!(MappingConfig::default().problems().is_empty());
+        let mut cfg = MappingConfig::default();
+        cfg.slam.loop_closure.agree_m = f64::NAN;
+        cfg.slam.loop_closure.agree_rad = -0.1;
+        cfg.slam.loop_closure.agree_frac = 1.5;
+        let p = cfg.problems();
+        for key in ["agree_m", "agree_rad", "agree_frac"] {
+            let full = format!("mapping.slam.loop_closure.{key} must");
+            assert!(p.iter().any(|m| m.starts_with(&full)), "{key}: {p:?}");
+        }
+        assert_eq!(p.len(), 3, "{p:?}");
+    }
+
     fn state(z: f64, armed: bool, t: Timestamp) -> VehicleState {
         VehicleState {
             stamp: t,
