@@ -867,7 +867,6 @@ fn polyline_m(from: [f64; 2], points: &[[f64; 2]]) -> f64 {
         .sum()
 }
 
-/// The flight grid in `slot` (built on first use) with every remembered obstacle added once.
 /// (length, route, path, tight) of a re-planned route.
 type Replanned = (f64, Vec<[f64; 2]>, crate::planning::PlannedPath, bool);
 
@@ -971,6 +970,7 @@ fn close_stalled_gap(
     Some((text, open))
 }
 
+/// The flight grid in `slot` (built on first use) with every remembered obstacle added once.
 fn with_memory<'a>(
     planner: &RoutePlanner,
     slot: &'a mut Option<(CostGrid, usize)>,
