@@ -40,16 +40,20 @@ fn arena_survey_builds_an_accurate_map() {
     if let Ok(j) = std::env::var("RELAX_SURVEY_PX4SIM") {
         opts.px4_sim = serde_json::from_str(&j).expect("RELAX_SURVEY_PX4SIM is Px4Sim JSON");
     }
-    let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
+    // RELAX_SURVEY_SEED: another seed (one seed is a noisy yardstick; the bounds are seed 1's).
+    let seed = std::env::var("RELAX_SURVEY_SEED")
+        .map_or(1, |s| s.parse().expect("RELAX_SURVEY_SEED is an integer"));
+    let run = run_mission(sc.clone(), seed, cfg, policy, None, &opts);
     assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
     assert!(run.report.landed, "{}", run.report.summary());
-    let survey = score_survey(&sc, 1, &run).expect("mapping mode produces a map and a track");
+    let survey = score_survey(&sc, seed, &run).expect("mapping mode produces a map and a track");
     let (ate, online, score) = (survey.ate_m, survey.online_ate_m, survey.map);
     println!(
-        "arena survey: {} scans, ATE RMS {:.3} m (online {:.3} m), map precision {:.3}, recall {:.3} ({} occupied, {} observed surface cells), loops {:?}, {}",
+        "arena survey: {} scans, ATE RMS {:.3} m (online {:.3} m, aligned {:.3} m), map precision {:.3}, recall {:.3} ({} occupied, {} observed surface cells), loops {:?}, {}",
         run.map_trajectory.len(),
         ate,
         online,
+        survey.ate_aligned_m,
         score.precision,
         score.recall,
         score.occupied_cells,

@@ -343,6 +343,21 @@ pub struct Px4Sim {
     pub yaw_error_seed: u64,
     /// The accelerometer error behind the dead reckoning when GPS is off (EKF2_GPS_CTRL).
     pub dead_reckoning: DeadReckoning,
+    /// With GPS: the estimator's horizontal velocity error, the stationary standard deviation
+    /// per axis of a first-order Gauss-Markov process, m/s, >= 0. 0 (the default) reports the
+    /// true position and velocity. A u-blox M8N's velocity accuracy is 0.05 m/s.
+    /// *(ours)* The position error is that velocity error integrated and pulled back towards
+    /// zero with [`Px4Sim::gps_position_error_tau_s`] (GPS position does not drift without
+    /// bound), so it wanders smoothly, as EKF2's GPS-fused position does: with 0.05 m/s,
+    /// 2 s and 60 s its standard deviation is about 0.5 m per axis, and a 0.18 s step is off by
+    /// about 1 cm.
+    pub gps_velocity_error_mps: f64,
+    /// Correlation time of the velocity error, seconds, > 0 (default 2).
+    pub gps_velocity_error_tau_s: f64,
+    /// Time constant pulling the position error back, seconds, > 0 (default 60).
+    pub gps_position_error_tau_s: f64,
+    /// Seed of the GPS error's random numbers (deterministic runs).
+    pub gps_error_seed: u64,
 }
 
 impl Default for Px4Sim {
@@ -359,6 +374,10 @@ impl Default for Px4Sim {
             yaw_error_bias_rad: 0.0,
             yaw_error_seed: 1,
             dead_reckoning: DeadReckoning::default(),
+            gps_velocity_error_mps: 0.0,
+            gps_velocity_error_tau_s: 2.0,
+            gps_position_error_tau_s: 60.0,
+            gps_error_seed: 2,
         }
     }
 }
@@ -829,6 +848,10 @@ pub struct Px4 {
     unix_offset_us: i64,
     /// Heading error state: (wander, time of the last update), and its random numbers.
     yaw_err: Option<(f64, Timestamp)>,
+    /// GPS position and velocity error (east/north, metres and m/s) and when they were last
+    /// advanced (see [`Px4Sim::gps_velocity_error_mps`]).
+    gps_err: Option<(Vector2<f64>, Vector2<f64>, Timestamp)>,
+    gps_rng: rand_chacha::ChaCha8Rng,
     yaw_rng: rand_chacha::ChaCha8Rng,
     /// The last MANUAL_CONTROL, and whether its loss has been reported.
     manual: Option<ManualInput>,
@@ -859,6 +882,7 @@ impl Px4 {
         let compid = params.MAV_COMP_ID.clamp(1, 255) as u8;
         let unix_offset_us = sim.boot_unix_us as i64;
         let yaw_seed = sim.yaw_error_seed;
+        let gps_seed = sim.gps_error_seed;
         Px4 {
             p: params,
             sim,
@@ -906,6 +930,8 @@ impl Px4 {
             gcs_lost: false,
             yaw_err: None,
             yaw_rng: rand::SeedableRng::seed_from_u64(yaw_seed),
+            gps_err: None,
+            gps_rng: rand::SeedableRng::seed_from_u64(gps_seed),
             unix_offset_us,
             manual: None,
             manual_lost: false,
@@ -1921,6 +1947,11 @@ impl Px4 {
             self.est.pos.y = e.position().y;
             self.est.vel.x = e.velocity().x;
             self.est.vel.y = e.velocity().y;
+        } else if let Some((dp, dv)) = self.gps_error(now) {
+            self.est.pos.x += dp.x;
+            self.est.pos.y += dp.y;
+            self.est.vel.x += dv.x;
+            self.est.vel.y += dv.y;
         }
         self.est.roll = v.roll;
         self.est.pitch = v.pitch;
@@ -1930,6 +1961,40 @@ impl Px4 {
         if v.crashed && !self.crashed {
             self.crash(now, "hard touchdown");
         }
+    }
+
+    /// The estimator's GPS position and velocity error now, None when it is off (see
+    /// [`Px4Sim::gps_velocity_error_mps`]).
+    fn gps_error(&mut self, now: Timestamp) -> Option<(Vector2<f64>, Vector2<f64>)> {
+        let sigma = self.sim.gps_velocity_error_mps;
+        if sigma.is_nan() || sigma <= 0.0 {
+            return None;
+        }
+        let mut normal = || {
+            // Box-Muller from two uniforms in (0, 1].
+            use rand::Rng;
+            let u1: f64 = 1.0 - self.gps_rng.random::<f64>();
+            let u2: f64 = self.gps_rng.random::<f64>();
+            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        };
+        let (p, u) = match self.gps_err {
+            // Start in the stationary state of the velocity error, with no position error yet
+            // (the EKF has just aligned on the ground).
+            None => (
+                Vector2::zeros(),
+                Vector2::new(sigma * normal(), sigma * normal()),
+            ),
+            Some((p, u, t)) => {
+                let dt = now.secs_since(t).max(0.0);
+                let a = (-dt / self.sim.gps_velocity_error_tau_s.max(1e-3)).exp();
+                let k = sigma * (1.0 - a * a).sqrt();
+                let u2 = Vector2::new(a * u.x + k * normal(), a * u.y + k * normal());
+                let b = (-dt / self.sim.gps_position_error_tau_s.max(1e-3)).exp();
+                (b * p + u2 * dt, u2)
+            }
+        };
+        self.gps_err = Some((p, u, now));
+        Some((p, u))
     }
 
     /// The estimator's heading error now (see [`Px4Sim::yaw_error_sigma_rad`]).
@@ -2995,6 +3060,45 @@ mod tests {
     use crate::sim::vehicle::VehicleParams;
     use std::f64::consts::FRAC_PI_2;
     use std::time::Duration;
+
+    #[test]
+    fn gps_error_is_off_by_default_and_wanders_as_documented() {
+        let mut px4 = Px4::new(Px4Params::default());
+        assert!(px4.gps_error(Timestamp::ZERO).is_none());
+        let mut px4 = Px4::with_sim(
+            Px4Params::default(),
+            Px4Sim {
+                gps_velocity_error_mps: 0.05,
+                ..Px4Sim::default()
+            },
+        );
+        // 20 000 simulated seconds at 20 Hz: the position's spread and a 0.18 s step's.
+        let dt = 0.05;
+        let (mut sum2, mut step2, mut n, mut steps) = (0.0, 0.0, 0usize, 0usize);
+        let mut prev: Option<Vector2<f64>> = None;
+        for k in 0..400_000u64 {
+            let now = Timestamp::from_secs_f64(k as f64 * dt);
+            let (p, u) = px4.gps_error(now).unwrap();
+            assert!(p.iter().chain(u.iter()).all(|x| x.is_finite()));
+            if k > 2_000 {
+                sum2 += p.x * p.x + p.y * p.y;
+                n += 2;
+                if k % 4 == 0 {
+                    // Every 0.2 s (the nearest to a revolution on this grid).
+                    if let Some(q) = prev {
+                        step2 += (p - q).norm_squared();
+                        steps += 2;
+                    }
+                    prev = Some(p);
+                }
+            }
+        }
+        let sigma = (sum2 / n as f64).sqrt();
+        let step = (step2 / steps as f64).sqrt();
+        // sigma_u * sqrt(tau_u * tau_p^2 / (tau_u + tau_p)) = 0.54 m; a step ~ 0.05 * 0.2 m.
+        assert!((0.35..0.75).contains(&sigma), "position sigma {sigma}");
+        assert!((0.005..0.015).contains(&step), "0.2 s step sigma {step}");
+    }
 
     const GCS: MavHeader = MavHeader {
         system_id: 255,
