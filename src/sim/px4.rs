@@ -1970,13 +1970,7 @@ impl Px4 {
         if sigma.is_nan() || sigma <= 0.0 {
             return None;
         }
-        let mut normal = || {
-            // Box-Muller from two uniforms in (0, 1].
-            use rand::Rng;
-            let u1: f64 = 1.0 - self.gps_rng.random::<f64>();
-            let u2: f64 = self.gps_rng.random::<f64>();
-            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-        };
+        let mut normal = || standard_normal(&mut self.gps_rng);
         let (p, u) = match self.gps_err {
             // Start in the stationary state of the velocity error, with no position error yet
             // (the EKF has just aligned on the ground).
@@ -2003,13 +1997,7 @@ impl Px4 {
         if sigma.is_nan() || sigma <= 0.0 {
             return self.sim.yaw_error_bias_rad;
         }
-        let mut normal = || {
-            // Box-Muller from two uniforms in (0, 1].
-            use rand::Rng;
-            let u1: f64 = 1.0 - self.yaw_rng.random::<f64>();
-            let u2: f64 = self.yaw_rng.random::<f64>();
-            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-        };
+        let mut normal = || standard_normal(&mut self.yaw_rng);
         let e = match self.yaw_err {
             None => sigma * normal(),
             Some((e, t)) => {
@@ -3052,6 +3040,14 @@ fn param_hash_message(p: &Px4Params) -> MavMessage {
 /// The message id of a [`MavMessage`] (re-exported for the framing layer's convenience).
 pub fn message_id(msg: &MavMessage) -> u32 {
     msg.message_id()
+}
+
+/// One standard normal draw (Box-Muller from two uniforms in (0, 1]) for the estimator errors.
+fn standard_normal(rng: &mut rand_chacha::ChaCha8Rng) -> f64 {
+    use rand::Rng;
+    let u1: f64 = 1.0 - rng.random::<f64>();
+    let u2: f64 = rng.random::<f64>();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 #[cfg(test)]
