@@ -133,19 +133,20 @@ fn arena_survey_builds_an_accurate_map() {
             }
         }
     }
-    // Regression bounds on today's figures: ATE 0.36 m (online 0.41 m), precision 0.46, recall
-    // 0.85. Before free passes stopped short of the returns and translation deskew was on: ATE
-    // 0.49 m, precision 0.48, recall 0.68. The offset that built up on the first leg was the
-    // walls receding under range noise (an overshooting beam cleared the wall's cells), which
-    // walked the pose towards the walls it saw; with a noiseless lidar (RELAX_SURVEY_LIDAR) the
-    // ATE is 0.04 m. Most of what is left comes with PX4's heading error (0.18 m without it,
-    // RELAX_SURVEY_PX4SIM='{"yaw_error_sigma_rad":0.0}'); the target is 5 cm.
+    // Regression bounds on today's figures (seed 1): ATE 0.210 m (online 0.345 m, aligned
+    // 0.191 m), precision 0.653, recall 0.976, since the heading priors act only at loop
+    // closures (session 10; seeds 1-6 average 0.208 m, precision 0.655, recall 0.962). With an
+    // optimisation every 10 keyframes for them it was 0.334 m, 0.517 and 0.875 (seeds 1-6:
+    // 0.306 m, 0.545, 0.895). Before free passes stopped short of the returns and translation
+    // deskew was on: ATE 0.49 m, precision 0.48, recall 0.68. With a noiseless lidar and PX4's
+    // heading exact (RELAX_SURVEY_LIDAR, RELAX_SURVEY_PX4SIM='{"yaw_error_sigma_rad":0.0}') the
+    // ATE is 0.04 m; range noise and the heading wander make the rest. The target is 5 cm.
     assert!(run.map_trajectory.len() > 300);
-    assert!(ate < 0.42, "ATE {ate:.3} m");
+    assert!(ate < 0.30, "ATE {ate:.3} m");
     let loops = run.map_loop_stats.expect("mapping mode");
     assert!(loops.accepted >= 1, "the circuit closes: {loops:?}");
-    assert!(score.precision > 0.45, "{score:?}");
-    assert!(score.recall > 0.8, "{score:?}");
+    assert!(score.precision > 0.58, "{score:?}");
+    assert!(score.recall > 0.9, "{score:?}");
 }
 
 #[test]

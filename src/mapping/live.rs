@@ -10,7 +10,7 @@
 
 use super::grid::UpdateOptions;
 use super::map_file::MapImage;
-use super::slam::{Anchor, LoopStats, Slam, SlamOptions};
+use super::slam::{Anchor, LoopClosureOptions, LoopStats, Slam, SlamOptions};
 use crate::msg::{Pose2, Scan, VehicleState};
 use crate::perception::level::horizontal_points;
 use crate::perception::{LevelOptions, LevelSample};
@@ -69,6 +69,13 @@ impl Default for MappingConfig {
                     free_stop_m: 0.05,
                     free_stop_per_m: 0.05,
                     ..UpdateOptions::default()
+                },
+                // The heading priors act at loop closures only: optimising every 10 keyframes
+                // for them took the lockstep survey's ATE from 0.208 to 0.306 m (seeds 1-6, all
+                // six worse; aligned 0.168 and 0.167 m), see the README (session 10).
+                loop_closure: LoopClosureOptions {
+                    optimise_every_keyframes: 0,
+                    ..LoopClosureOptions::default()
                 },
                 ..SlamOptions::default()
             },
