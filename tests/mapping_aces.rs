@@ -127,7 +127,16 @@ fn bench_slam_reports_the_issue_fields() {
         return;
     }
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_relax"))
-        .args(["bench", "slam", "--max-scans", "300", "--json", "--data"])
+        .args([
+            "bench",
+            "slam",
+            "--max-scans",
+            "300",
+            "--survey-seeds",
+            "2",
+            "--json",
+            "--data",
+        ])
         .arg(&dir)
         .output()
         .expect("relax runs");
@@ -157,8 +166,8 @@ fn bench_slam_reports_the_issue_fields() {
         "{last}"
     );
     let survey = &v["sitl_survey"];
-    assert!(survey["ate_m"].as_f64().is_some_and(|a| a < 0.42), "{last}");
-    // Aligned, the error can only shrink (measured: 0.150 m against 0.334 m unaligned).
+    assert!(survey["ate_m"].as_f64().is_some_and(|a| a < 0.30), "{last}");
+    // Aligned, the error can only shrink (measured: 0.191 m against 0.210 m unaligned).
     let aligned = survey["ate_aligned_m"].as_f64().expect("ate_aligned_m");
     assert!(
         aligned <= survey["ate_m"].as_f64().unwrap() && aligned < 0.25,
@@ -179,11 +188,26 @@ fn bench_slam_reports_the_issue_fields() {
         "{stdout}"
     );
     assert!(stdout.contains("target: ACES real-time factor"), "{stdout}");
+    // The survey over seeds 1 and 2: each row, and the targets judged on their mean.
+    let seeds = &v["sitl_survey_seeds"];
+    let rows = seeds["seeds"].as_array().expect("sitl_survey_seeds.seeds");
+    assert_eq!(rows.len(), 2, "{last}");
+    assert_eq!(rows[0], *survey, "seed 1 is the sitl_survey row");
+    let mean = (rows[0]["ate_m"].as_f64().unwrap() + rows[1]["ate_m"].as_f64().unwrap()) / 2.0;
     assert!(
-        stdout.contains("target: SITL survey ATE RMS (aligned, the TUM definition) at most 0.05 m")
-            && stdout.contains(
-                "target: SITL survey ATE RMS in PX4's frame (no alignment) at most 0.05 m"
-            ),
+        (seeds["ate_mean_m"].as_f64().unwrap() - mean).abs() < 1e-12,
+        "{last}"
+    );
+    for field in ["ate_aligned_mean_m", "precision_mean", "recall_mean"] {
+        assert!(seeds[field].as_f64().is_some(), "{field} missing: {last}");
+    }
+    assert!(stdout.contains("| **mean of 2 seeds** |"), "{stdout}");
+    assert!(
+        stdout.contains(
+            "target: SITL survey ATE RMS (aligned, the TUM definition), mean of 2 seeds at most 0.05 m"
+        ) && stdout.contains(
+            "target: SITL survey ATE RMS in PX4's frame (no alignment), mean of 2 seeds at most 0.05 m"
+        ),
         "{stdout}"
     );
 }

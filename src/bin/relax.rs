@@ -181,6 +181,10 @@ enum BenchCmd {
         /// experiments), e.g. '{"loop_closure":{"min_constraint_ratio":0.1}}'.
         #[arg(long)]
         slam: Option<String>,
+        /// Fly the lockstep SITL survey with seeds 1..=N and print each and their mean (one
+        /// seed is a noisy yardstick: seeds differ by more than most settings do), >= 1.
+        #[arg(long, default_value_t = 6)]
+        survey_seeds: u64,
         /// JSON output.
         #[arg(long)]
         json: bool,
@@ -1062,8 +1066,12 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             data,
             max_scans,
             slam,
+            survey_seeds,
             json,
         } => {
+            if survey_seeds == 0 {
+                bail!("--survey-seeds must be >= 1");
+            }
             use relax::mapping::bench::{BenchOptions, bench_dataset};
             // Hess et al., ICRA 2016, Table II (mean, std of translation m and rotation deg).
             let published = [
@@ -1154,31 +1162,56 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                 }
             }
             // The SITL survey (issue 3): relax maps the arena in lockstep; ground truth scores it.
-            let (sc, cfg, lopts) = relax::sim::survey::arena_survey();
-            let policy = Flight::policy_from_config(&cfg).context("survey policy")?;
-            let run = run_mission(sc.clone(), 1, cfg, policy, None, &lopts);
-            let survey = relax::sim::survey::score_survey(&sc, 1, &run).with_context(|| {
-                format!(
-                    "the SITL survey produced no map or track: {}",
-                    run.report.summary()
-                )
-            })?;
             println!();
             println!(
-                "| SITL survey (arena, seed 1, lockstep) | scans | ATE RMS, aligned (m) | map frame turned (deg) | ATE RMS, PX4 frame (m) | online ATE RMS, PX4 frame (m) | map precision | map recall |"
+                "| SITL survey (arena, lockstep, PX4 heading wander 0.01 rad) | scans | ATE RMS, aligned (m) | map frame turned (deg) | ATE RMS, PX4 frame (m) | online ATE RMS, PX4 frame (m) | map precision | map recall |"
             );
             println!("|---|---|---|---|---|---|---|---|");
+            let mut surveys = Vec::new();
+            for seed in 1..=survey_seeds {
+                let (sc, cfg, lopts) = relax::sim::survey::arena_survey();
+                let policy = Flight::policy_from_config(&cfg).context("survey policy")?;
+                let run = run_mission(sc.clone(), seed, cfg, policy, None, &lopts);
+                let survey =
+                    relax::sim::survey::score_survey(&sc, seed, &run).with_context(|| {
+                        format!(
+                            "the SITL survey (seed {seed}) produced no map or track: {}",
+                            run.report.summary()
+                        )
+                    })?;
+                println!(
+                    "| seed {seed} | {} | {:.3} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                    survey.scans,
+                    survey.ate_aligned_m,
+                    survey.frame_yaw_deg,
+                    survey.ate_m,
+                    survey.online_ate_m,
+                    survey.map.precision,
+                    survey.map.recall
+                );
+                surveys.push(survey);
+            }
+            let mean = |f: &dyn Fn(&relax::sim::survey::SurveyScore) -> f64| {
+                surveys.iter().map(f).sum::<f64>() / surveys.len() as f64
+            };
+            let (aligned, px4) = (mean(&|s| s.ate_aligned_m), mean(&|s| s.ate_m));
+            let (precision, recall) = (mean(&|s| s.map.precision), mean(&|s| s.map.recall));
             println!(
-                "| relax mapping mode, PX4 heading wander 0.01 rad | {} | {:.3} | {:.2} | {:.3} | {:.3} | {:.3} | {:.3} |",
-                survey.scans,
-                survey.ate_aligned_m,
-                survey.frame_yaw_deg,
-                survey.ate_m,
-                survey.online_ate_m,
-                survey.map.precision,
-                survey.map.recall
+                "| **mean of {} seeds** | | **{aligned:.3}** | | **{px4:.3}** | {:.3} | {precision:.3} | {recall:.3} |",
+                surveys.len(),
+                mean(&|s| s.online_ate_m)
             );
-            out.insert("sitl_survey".into(), serde_json::to_value(survey)?);
+            out.insert("sitl_survey".into(), serde_json::to_value(surveys[0])?);
+            out.insert(
+                "sitl_survey_seeds".into(),
+                serde_json::json!({
+                    "seeds": surveys,
+                    "ate_aligned_mean_m": aligned,
+                    "ate_mean_m": px4,
+                    "precision_mean": precision,
+                    "recall_mean": recall,
+                }),
+            );
             println!();
             if let Some(rt) = aces_rt {
                 println!(
@@ -1189,8 +1222,10 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             println!(
                 "{}",
                 target_line(
-                    "SITL survey ATE RMS (aligned, the TUM definition)",
-                    survey.ate_aligned_m,
+                    &format!(
+                        "SITL survey ATE RMS (aligned, the TUM definition), mean of {survey_seeds} seeds"
+                    ),
+                    aligned,
                     0.05,
                     false,
                     " m"
@@ -1199,8 +1234,10 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             println!(
                 "{}",
                 target_line(
-                    "SITL survey ATE RMS in PX4's frame (no alignment)",
-                    survey.ate_m,
+                    &format!(
+                        "SITL survey ATE RMS in PX4's frame (no alignment), mean of {survey_seeds} seeds"
+                    ),
+                    px4,
                     0.05,
                     false,
                     " m"
