@@ -848,11 +848,11 @@ pub struct Px4 {
     unix_offset_us: i64,
     /// Heading error state: (wander, time of the last update), and its random numbers.
     yaw_err: Option<(f64, Timestamp)>,
+    yaw_rng: rand_chacha::ChaCha8Rng,
     /// GPS position and velocity error (east/north, metres and m/s) and when they were last
-    /// advanced (see [`Px4Sim::gps_velocity_error_mps`]).
+    /// advanced (see [`Px4Sim::gps_velocity_error_mps`]), and its random numbers.
     gps_err: Option<(Vector2<f64>, Vector2<f64>, Timestamp)>,
     gps_rng: rand_chacha::ChaCha8Rng,
-    yaw_rng: rand_chacha::ChaCha8Rng,
     /// The last MANUAL_CONTROL, and whether its loss has been reported.
     manual: Option<ManualInput>,
     manual_lost: bool,
