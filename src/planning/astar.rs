@@ -163,13 +163,18 @@ impl Planner for GridSearch {
                 let (ng, np) = if self.kind == GridSearchKind::ThetaStar {
                     let pp = parent[cur];
                     let pn = pos(n);
-                    if pp != NONE && g.segment_free_c(pos(pp as usize), pn, &mut checks) {
-                        (
-                            gcost[pp as usize] + super::rrt::dist(pos(pp as usize), pn),
-                            pp,
-                        )
-                    } else {
-                        (gcost[cur] + super::rrt::dist(pos(cur), pn), cur as u32)
+                    let via_cur = gcost[cur] + super::rrt::dist(pos(cur), pn);
+                    let via_pp = (pp != NONE)
+                        .then(|| gcost[pp as usize] + super::rrt::dist(pos(pp as usize), pn));
+                    // The line-of-sight check only decides between the two costs: when neither
+                    // beats what `n` has, `n` keeps it whatever the check says, so it is
+                    // skipped (the same search, without most of its longest checks).
+                    if via_cur >= gcost[n] && via_pp.is_none_or(|c| c >= gcost[n]) {
+                        continue;
+                    }
+                    match via_pp {
+                        Some(c) if g.segment_free_c(pos(pp as usize), pn, &mut checks) => (c, pp),
+                        _ => (via_cur, cur as u32),
                     }
                 } else {
                     let step = if dx != 0 && dy != 0 { SQRT2 } else { 1.0 };
