@@ -183,7 +183,7 @@ enum BenchCmd {
         slam: Option<String>,
         /// Fly the lockstep SITL survey with seeds 1..=N and print each and their mean (one
         /// seed is a noisy yardstick: seeds differ by more than most settings do), >= 1.
-        #[arg(long, default_value_t = 6)]
+        #[arg(long, default_value_t = 6, value_parser = clap::value_parser!(u64).range(1..))]
         survey_seeds: u64,
         /// JSON output.
         #[arg(long)]
@@ -1069,9 +1069,6 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             survey_seeds,
             json,
         } => {
-            if survey_seeds == 0 {
-                bail!("--survey-seeds must be >= 1");
-            }
             use relax::mapping::bench::{BenchOptions, bench_dataset};
             // Hess et al., ICRA 2016, Table II (mean, std of translation m and rotation deg).
             let published = [
@@ -1168,10 +1165,10 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             );
             println!("|---|---|---|---|---|---|---|---|");
             let mut surveys = Vec::new();
+            let (sc, cfg, lopts) = relax::sim::survey::arena_survey();
             for seed in 1..=survey_seeds {
-                let (sc, cfg, lopts) = relax::sim::survey::arena_survey();
                 let policy = Flight::policy_from_config(&cfg).context("survey policy")?;
-                let run = run_mission(sc.clone(), seed, cfg, policy, None, &lopts);
+                let run = run_mission(sc.clone(), seed, cfg.clone(), policy, None, &lopts);
                 let survey =
                     relax::sim::survey::score_survey(&sc, seed, &run).with_context(|| {
                         format!(
