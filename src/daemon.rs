@@ -4,8 +4,9 @@
 //!
 //! Tasks: the lidar driver (reads the serial port, runs the lidar session, hands over whole
 //! scans through a channel of depth 2 with `try_send`, so a slow decision loop drops old scans
-//! and never blocks the reader) and the decision loop here (MAVLink in and out, scans, timers,
-//! systemd readiness and watchdog). If the decision loop hangs, the setpoint stream stops with it
+//! and never blocks the reader), in-flight re-plans on tokio's blocking pool (a plan over the
+//! whole site can outlast PX4's offboard-loss timeout), and the decision loop here (MAVLink in
+//! and out, scans, re-plan results, timers, systemd readiness and watchdog). If the decision loop hangs, the setpoint stream stops with it
 //! and PX4 runs its offboard-loss failsafe; the systemd watchdog then restarts the service.
 
 use crate::autopilot::transport::{
@@ -64,6 +65,15 @@ fn log_note(sev: Severity, text: &str) {
         Severity::Warning => warn!("{text}"),
         _ => info!("{text}"),
     }
+}
+
+/// The message of a caught panic.
+fn panic_text(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "the planner panicked".to_string())
 }
 
 /// Mapping mode: writes the map when the core says one is due. A failed write is logged and
@@ -136,7 +146,11 @@ pub async fn run(
         shield_m = config.navigator.shield_m,
         "re-planner policy"
     );
-    let mut flight = Flight::new(&config, policy, planner)?;
+    // Re-plans run on tokio's blocking pool: a whole-site plan can take longer than PX4's
+    // offboard-loss timeout (COM_OF_LOSS_T, 1 s), and this loop must keep streaming setpoints.
+    let mut flight = Flight::new(&config, policy, planner)?.with_background_replans();
+    let (replan_tx, mut replan_rx) =
+        tokio::sync::mpsc::channel::<Result<crate::replan::ReplanDone, String>>(1);
     if config.localization.enabled {
         let path = config
             .planning
@@ -206,6 +220,16 @@ pub async fn run(
                     LidarOutput::Event(ev) => debug!("lidar event: {ev:?}"),
                 }
             }
+            Some(done) = replan_rx.recv() => {
+                match done {
+                    Ok(done) => {
+                        let took_s = clock.now().secs_since(done.started);
+                        debug!(took_s = format_args!("{took_s:.3}"), "re-plan finished");
+                        flight.handle_replan(clock.now(), done);
+                    }
+                    Err(why) => flight.replan_lost(&why),
+                }
+            }
             _ = tokio::time::sleep_until(wake) => {
                 flight.handle_timeout(clock.now());
             }
@@ -221,6 +245,14 @@ pub async fn run(
             }
         }
 
+        if let Some(job) = flight.poll_replan() {
+            let tx = replan_tx.clone();
+            tokio::task::spawn_blocking(move || {
+                let done = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job.run()))
+                    .map_err(|p| panic_text(&*p));
+                let _ = tx.blocking_send(done);
+            });
+        }
         out.clear();
         while flight.poll_transmit(&mut out) {}
         if !out.is_empty() {

@@ -13,6 +13,7 @@ use crate::mission::{Mission, Outcome, Phase};
 use crate::msg::{Scan, Severity};
 use crate::navigator::{NavDecision, Navigator, NavigatorError};
 use crate::policy::Policy;
+use crate::replan::{ReplanDone, ReplanJob};
 use crate::route::RoutePlanner;
 use crate::time::{Timestamp, earliest};
 use mavlink::MavHeader;
@@ -31,6 +32,8 @@ pub struct Flight {
     notes: Vec<(Severity, String)>,
     scans: u64,
     decisions: u64,
+    /// Re-plans are handed to the caller ([`Flight::poll_replan`]) instead of run at once.
+    background_replans: bool,
 }
 
 impl Flight {
@@ -56,6 +59,7 @@ impl Flight {
             notes: Vec::new(),
             scans: 0,
             decisions: 0,
+            background_replans: false,
         })
     }
 
@@ -134,7 +138,42 @@ impl Flight {
         if d.is_some() {
             self.decisions += 1;
         }
+        if !self.background_replans
+            && let Some(job) = self.mission.take_replan_job()
+        {
+            let done = job.run();
+            self.mission.on_replan_done(now, done, &mut self.link);
+        }
         d
+    }
+
+    /// Hands re-plans to the caller ([`Flight::poll_replan`], [`Flight::handle_replan`]) to
+    /// run off its decision loop, instead of running them inside [`Flight::handle_scan`]
+    /// (the default, for simulated time, where a plan takes no time).
+    pub fn with_background_replans(mut self) -> Self {
+        self.background_replans = true;
+        self
+    }
+
+    /// With [`Flight::with_background_replans`]: a re-plan to run now ([`ReplanJob::run`],
+    /// pure and `Send`); its result goes to [`Flight::handle_replan`]. One at a time: the next
+    /// is asked for only after that.
+    pub fn poll_replan(&mut self) -> Option<ReplanJob> {
+        if self.background_replans {
+            self.mission.take_replan_job()
+        } else {
+            None
+        }
+    }
+
+    /// A re-plan from [`Flight::poll_replan`] has finished.
+    pub fn handle_replan(&mut self, now: Timestamp, done: ReplanDone) {
+        self.mission.on_replan_done(now, done, &mut self.link);
+    }
+
+    /// A re-plan from [`Flight::poll_replan`] will never finish (its thread panicked).
+    pub fn replan_lost(&mut self, why: &str) {
+        self.mission.on_replan_lost(&mut self.link, why);
     }
 
     /// Timers: the link's streams and retries, the mission's tick.

@@ -14,11 +14,14 @@ use crate::autopilot::{Command, CommandOutcome, Link, LinkEvent};
 use crate::msg::{FlightMode, LandedState, Scan, Setpoint, Severity, VehicleState};
 use crate::navigator::{NavDecision, Navigator};
 use crate::planning::CostGrid;
-use crate::replan::{ReplanOptions, ReplanReason, Replanner};
-use crate::route::{RouteError, RoutePlanner};
+use crate::replan::{
+    FlightGrids, NewRoute, ReplanDone, ReplanJob, ReplanOptions, ReplanReason, Replanner,
+};
+use crate::route::RoutePlanner;
 use crate::time::Timestamp;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 use std::time::Duration;
 
 /// Mission settings: the `[mission]` section of the daemon's config.
@@ -213,8 +216,9 @@ pub struct Mission {
     retry_at: Option<Timestamp>,
     /// When a mode other than Offboard was first seen in an Offboard phase.
     off_mode_since: Option<Timestamp>,
-    /// The survey map and planner, when the mission is planned before takeoff.
-    planner: Option<RoutePlanner>,
+    /// The survey map and planner, when the mission is planned before takeoff (shared with
+    /// the re-plans running off the decision loop).
+    planner: Option<Arc<RoutePlanner>>,
     /// Index of the route point the navigator steers for (the route is the waypoints, then the
     /// target).
     route_index: usize,
@@ -222,9 +226,13 @@ pub struct Mission {
     notes: Vec<(Severity, String)>,
     /// In-flight re-planning state (obstacle memory, progress).
     replanner: Replanner,
-    /// The survey map plus the remembered obstacles, and how many of them each has: at the
-    /// full clearance, and at the vehicle radius alone (built on first need).
-    flight_grids: [Option<(CostGrid, usize)>; 2],
+    /// The survey map plus the remembered obstacles, for the re-plans (out with a running
+    /// re-plan: then empty).
+    flight_grids: FlightGrids,
+    /// A re-plan asked for and not yet taken by the caller ([`Mission::take_replan_job`]).
+    replan_job: Option<ReplanJob>,
+    /// The re-plan running: when it was asked for, why, and whether its deadline was reported.
+    replan_running: Option<(Timestamp, ReplanReason, bool)>,
     /// Which flight grid the current route was re-planned on (`Some(true)`: the tight one);
     /// `None` while it is the survey map's route.
     replanned_tight: Option<bool>,
@@ -240,8 +248,10 @@ impl Mission {
         Mission {
             replanner: Replanner::new(opts.replan.clone()),
             flight_grids: [None, None],
+            replan_job: None,
+            replan_running: None,
             replanned_tight: None,
-            planner,
+            planner: planner.map(Arc::new),
             opts,
             phase: Phase::WaitAutopilot,
             outcome: None,
@@ -509,6 +519,7 @@ impl Mission {
             }
         }
 
+        self.check_replan_deadline(now, link);
         match self.phase.clone() {
             Phase::WaitAutopilot => {
                 if telemetry_ok {
@@ -741,7 +752,7 @@ impl Mission {
         } else {
             self.setpoint = Some(decision.setpoint);
             link.set_setpoint(now, decision.setpoint);
-            self.replan_if_needed(now, link, nav, &v, &route);
+            self.replan_if_needed(now, nav, &v, &route);
         }
         Some(decision)
     }
@@ -750,15 +761,16 @@ impl Mission {
     fn steer_grid(&self) -> Option<(&RoutePlanner, &CostGrid)> {
         let planner = self.planner.as_ref()?;
         let k = usize::from(self.replanned_tight?);
-        self.flight_grids[k].as_ref().map(|(g, _)| (planner, g))
+        self.flight_grids[k].as_ref().map(|(g, _)| (&**planner, g))
     }
 
-    /// After a cruise decision: record the scan in the obstacle memory and plan the route again
-    /// from here when it is blocked or the vehicle is stuck ([`crate::replan`]).
+    /// After a cruise decision: record the scan in the obstacle memory and, when the route is
+    /// blocked or the vehicle is stuck ([`crate::replan`]), ask for a re-plan from here: a
+    /// [`ReplanJob`] for the caller to run ([`Mission::take_replan_job`]) and hand back
+    /// ([`Mission::on_replan_done`]). The old route is flown meanwhile.
     fn replan_if_needed(
         &mut self,
         now: Timestamp,
-        link: &mut Link,
         nav: &Navigator,
         v: &VehicleState,
         route: &[Vector3<f64>],
@@ -783,46 +795,76 @@ impl Mission {
         ) else {
             return;
         };
-        let memory = self.replanner.memory();
-        let rejoin = self.replanner.options().rejoin_for(why);
-        // Full clearance first; a pocket of bars may only open at the vehicle radius alone,
-        // and a bar in a gate can turn the full-clearance route into a long detour round
-        // the farm that the gap beside the bar would save: then the tight route is tried as
-        // well and the shorter one flown.
-        let detour_m = DETOUR_FACTOR * polyline_m(here, &rest) + DETOUR_SLACK_M;
-        // Stalled at a gap only the vehicle-radius grid opens: close it, unless the way round
-        // is itself a detour (then the gap is still the best chance, and it stays open).
-        let mut closed = (why == ReplanReason::Stalled && self.replanned_tight == Some(true))
-            .then(|| close_stalled_gap(planner, &mut self.flight_grids, memory, here, &rest))
-            .flatten();
-        let (best, error) = loop {
-            let (best, error) = best_replan(
-                planner,
-                &mut self.flight_grids,
-                memory,
-                here,
-                &rest,
-                rejoin,
-                detour_m,
-            );
-            match closed.take() {
-                Some((_, open)) if best.as_ref().is_none_or(|b| b.0 > detour_m) => {
-                    // The way round is a detour itself: the gap stays open, plan again.
-                    self.flight_grids[1] = Some(open);
-                }
-                Some((text, _)) => {
-                    link.status_text(Severity::Info, &text);
-                    self.notes.push((Severity::Info, text));
-                    break (best, error);
-                }
-                None => break (best, error),
-            }
+        self.replanner.set_busy(true);
+        self.replan_running = Some((now, why, false));
+        self.replan_job = Some(ReplanJob::new(
+            Arc::clone(planner),
+            std::mem::take(&mut self.flight_grids),
+            self.replanner.memory(),
+            here,
+            rest,
+            why,
+            self.replanner.options().rejoin_for(why),
+            why == ReplanReason::Stalled && self.replanned_tight == Some(true),
+            now,
+        ));
+    }
+
+    /// The re-plan the last scan asked for, to run ([`ReplanJob::run`]) and hand back with
+    /// [`Mission::on_replan_done`]; at most one runs at a time.
+    pub fn take_replan_job(&mut self) -> Option<ReplanJob> {
+        self.replan_job.take()
+    }
+
+    /// A finished re-plan: its route is flown from now on, unless it came after
+    /// `replan.deadline_s` (it was planned from where the vehicle was then) or the cruise is
+    /// over; every outcome goes to the ground station.
+    pub fn on_replan_done(&mut self, now: Timestamp, done: ReplanDone, link: &mut Link) {
+        self.flight_grids = done.grids;
+        self.replanner.set_busy(false);
+        self.replan_running = None;
+        let why = done.why;
+        for text in done.notes {
+            self.note(link, Severity::Info, text);
+        }
+        if !matches!(self.phase, Phase::Cruise | Phase::Hold { .. }) {
+            return;
+        }
+        let took_s = now.secs_since(done.started);
+        let late = took_s > self.opts.replan.deadline_s;
+        // The vehicle flew on meanwhile: it joins the new route where it is now, if it can see
+        // it from there; a late route it cannot see is dropped (an on-time one starts at its
+        // beginning, as when the vehicle has not moved).
+        let join = match (&done.result, &self.planner) {
+            (Ok(new), Some(planner)) => self.flight_grids[usize::from(new.tight)]
+                .as_ref()
+                .and_then(|(grid, _)| {
+                    let v = link.vehicle();
+                    crate::replan::rejoin_index(
+                        planner,
+                        grid,
+                        &new.route,
+                        done.from,
+                        [v.position.x, v.position.y],
+                        self.opts.lookahead_m,
+                    )
+                }),
+            _ => None,
         };
-        let result = best
-            .map(|(_, route, path, tight)| ((route, path), tight))
-            .ok_or(error);
-        let (text, severity) = match result {
-            Ok(((mut route, path), tight)) => {
+        if late && done.result.is_ok() && join.is_none() {
+            let text = format!(
+                "relax: re-plan ({why}) took {took_s:.1} s, over mission.replan.deadline_s ({:.1} s), and the vehicle cannot see its route from where it is now: dropped, keeping the route",
+                self.opts.replan.deadline_s
+            );
+            self.note(link, Severity::Warning, text);
+            return;
+        }
+        let (text, severity) = match done.result {
+            Ok(NewRoute {
+                mut route,
+                path,
+                tight,
+            }) => {
                 let text = format!(
                     "relax: re-planned ({why}{}): {} path, {:.1} m, {} waypoints",
                     if tight { ", vehicle radius only" } else { "" },
@@ -832,8 +874,17 @@ impl Mission {
                 );
                 route.pop(); // the target itself is the route's last point
                 self.set_waypoints(route);
+                self.route_index = join.unwrap_or(0);
                 self.replanned_tight = Some(tight);
-                (text, Severity::Info)
+                if late {
+                    let text = format!(
+                        "{text}; it took {took_s:.1} s (over mission.replan.deadline_s): joined at waypoint {}",
+                        self.route_index
+                    );
+                    (text, Severity::Warning)
+                } else {
+                    (text, Severity::Info)
+                }
             }
             Err(e) => (
                 format!(
@@ -843,196 +894,38 @@ impl Mission {
                 Severity::Warning,
             ),
         };
+        self.note(link, severity, text);
+    }
+
+    /// The re-plan taken with [`Mission::take_replan_job`] never came back (its thread
+    /// panicked): the route is kept and the grids are built afresh for the next one.
+    pub fn on_replan_lost(&mut self, link: &mut Link, why: &str) {
+        self.replanner.set_busy(false);
+        self.replan_running = None;
+        self.flight_grids = [None, None];
+        let text = format!("relax: re-plan lost ({why}); keeping the route");
+        self.note(link, Severity::Error, text);
+    }
+
+    /// A status line for the ground station and the log.
+    fn note(&mut self, link: &mut Link, severity: Severity, text: String) {
         link.status_text(severity, &text);
         self.notes.push((severity, text));
     }
-}
 
-/// A re-planned route longer than this times the old route still to fly (plus
-/// [`DETOUR_SLACK_M`]) is a detour: the tight grid is tried too.
-const DETOUR_FACTOR: f64 = 1.5;
-/// See [`DETOUR_FACTOR`], metres.
-const DETOUR_SLACK_M: f64 = 10.0;
-
-/// Length of the polyline from `from` through `points`, metres.
-fn polyline_m(from: [f64; 2], points: &[[f64; 2]]) -> f64 {
-    let mut prev = from;
-    points
-        .iter()
-        .map(|&p| {
-            let d = (p[0] - prev[0]).hypot(p[1] - prev[1]);
-            prev = p;
-            d
-        })
-        .sum()
-}
-
-/// (length, route, path, tight) of a re-planned route.
-type Replanned = (f64, Vec<[f64; 2]>, crate::planning::PlannedPath, bool);
-
-/// The route re-planned on the full-clearance grid and, when that fails or is longer than
-/// `detour_m`, on the vehicle-radius grid too: the shorter plan, or the last error if none.
-#[allow(clippy::too_many_arguments)]
-fn best_replan(
-    planner: &RoutePlanner,
-    grids: &mut [Option<(CostGrid, usize)>; 2],
-    memory: &crate::perception::memory::ObstacleMemory,
-    here: [f64; 2],
-    rest: &[[f64; 2]],
-    rejoin: f64,
-    detour_m: f64,
-) -> (Option<Replanned>, Option<RouteError>) {
-    let mut best: Option<Replanned> = None;
-    let mut error: Option<RouteError> = None;
-    for (k, slot) in grids.iter_mut().enumerate() {
-        let tight = k == 1;
-        let planned = with_memory(planner, slot, memory, here, tight)
-            .and_then(|grid| planner.replan(grid, here, rest, rejoin));
-        match planned {
-            Ok((route, path)) => {
-                let len = polyline_m(here, &route);
-                if best.as_ref().is_none_or(|b| len < b.0) {
-                    best = Some((len, route, path, tight));
-                }
-            }
-            Err(e) => error = Some(e),
+    /// A re-plan running past its deadline is reported once (the route it brings will be
+    /// dropped).
+    fn check_replan_deadline(&mut self, now: Timestamp, link: &mut Link) {
+        let deadline_s = self.opts.replan.deadline_s;
+        if let Some((since, why, reported)) = &mut self.replan_running
+            && !*reported
+            && now.secs_since(*since) > deadline_s
+        {
+            *reported = true;
+            let text = format!(
+                "relax: re-plan ({why}) still running after {deadline_s:.1} s (mission.replan.deadline_s): flying the old route"
+            );
+            self.note(link, Severity::Warning, text);
         }
-        if best.as_ref().is_some_and(|b| b.0 <= detour_m) {
-            break;
-        }
-    }
-    (best, error)
-}
-
-/// How far along the route ahead a stalled squeeze looks for the gap, metres.
-const GAP_SEARCH_M: f64 = 6.0;
-/// The disc that closes a gap on the vehicle-radius grid, metres beyond the vehicle radius.
-const GAP_CLOSE_DISC_M: f64 = 0.35;
-
-/// The vehicle stalled on a route through a gap only the vehicle-radius grid opens: the policy
-/// and the shield cannot take it (a bar across a gate leaves the airframe room on paper, not
-/// the shield's). The gap, the narrowest point of the route within [`GAP_SEARCH_M`] ahead on
-/// the full-clearance grid, is closed on the vehicle-radius grid for the rest of the flight, so
-/// the re-plan that follows finds another way instead of sending the vehicle back into it.
-/// Not when the vehicle is so close to the gap that the closed disc would hold its start.
-/// Returns the status line and the vehicle-radius grid as it was (to open the gap again), or
-/// None when no gap was closed.
-fn close_stalled_gap(
-    planner: &RoutePlanner,
-    grids: &mut [Option<(CostGrid, usize)>; 2],
-    memory: &crate::perception::memory::ObstacleMemory,
-    here: [f64; 2],
-    rest: &[[f64; 2]],
-) -> Option<(String, (CostGrid, usize))> {
-    let full = with_memory(planner, &mut grids[0], memory, here, false).ok()?;
-    let step = 0.5 * full.resolution();
-    // Along the planned route itself: the vehicle may have been pushed off it, and the line
-    // from there to the route can cross the very obstacle it stalled at.
-    let (first, rest) = rest.split_first()?;
-    let (mut prev, mut along) = (*first, 0.0);
-    // (clearance, point) of the narrowest sample so far.
-    let mut narrowest: Option<(f64, [f64; 2])> = None;
-    'route: for &p in rest {
-        let len = (p[0] - prev[0]).hypot(p[1] - prev[1]);
-        let n = (len / step).ceil().max(1.0) as usize;
-        for k in 1..=n {
-            let t = k as f64 / n as f64;
-            let q = [
-                prev[0] + t * (p[0] - prev[0]),
-                prev[1] + t * (p[1] - prev[1]),
-            ];
-            if let Some(d) = planner.obstacle_distance_m(full, q)
-                && d > 0.0
-                && narrowest.is_none_or(|(best, _)| d < best)
-            {
-                narrowest = Some((d, q));
-            }
-            if along + t * len >= GAP_SEARCH_M {
-                break 'route;
-            }
-        }
-        along += len;
-        prev = p;
-    }
-    let (d, gap) = narrowest?;
-    let block_m = GAP_CLOSE_DISC_M + planner.vehicle_radius_m();
-    let from_gap = (gap[0] - here[0]).hypot(gap[1] - here[1]);
-    if d >= planner.radius_m() || from_gap < block_m + planner.vehicle_radius_m() {
-        return None;
-    }
-    let slot = grids[1].as_mut()?;
-    let open = slot.clone();
-    planner.block_disc(&mut slot.0, gap, GAP_CLOSE_DISC_M);
-    let text = format!(
-        "relax: closing the gap at ({:.1}, {:.1}) ({:.2} m to the nearest obstacle) to vehicle-radius routes: stalled in front of it",
-        gap[0], gap[1], d
-    );
-    Some((text, open))
-}
-
-/// The flight grid in `slot` (built on first use) with every remembered obstacle added once.
-fn with_memory<'a>(
-    planner: &RoutePlanner,
-    slot: &'a mut Option<(CostGrid, usize)>,
-    memory: &crate::perception::memory::ObstacleMemory,
-    here: [f64; 2],
-    tight: bool,
-) -> Result<&'a CostGrid, RouteError> {
-    let (grid, applied) = match slot {
-        Some(s) => s,
-        None => slot.insert((planner.flight_grid(here, tight)?, 0)),
-    };
-    planner.add_obstacles(grid, &memory.confirmed()[*applied..], memory.cell_m());
-    *applied = memory.confirmed().len();
-    Ok(grid)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::mapping::map_file::{Cell, MapImage};
-    use crate::perception::memory::{MemoryOptions, ObstacleMemory};
-    use crate::route::PlanningConfig;
-
-    /// A 20 x 10 m field at 0.1 m, a wall across x = 10 m with a 1 m gate at y = 2..3 (open at
-    /// the vehicle radius only: the full clearance needs 1.2 m) and a 3 m one at y = 6.5..9.5.
-    fn gated_field() -> RoutePlanner {
-        let mut m = MapImage::new(200, 100, 0.1, [0.0, 0.0, 0.0], Cell::Free);
-        for iy in 0..100 {
-            if !(20..30).contains(&iy) && !(65..95).contains(&iy) {
-                m.set(100, iy, Cell::Occupied);
-            }
-        }
-        RoutePlanner::from_image(&m, &PlanningConfig::default(), std::path::Path::new("<f>"))
-            .unwrap()
-    }
-
-    use crate::replan::polyline_distance_m as min_distance;
-
-    #[test]
-    fn a_stalled_squeeze_closes_its_gate_to_vehicle_radius_routes() {
-        let rp = gated_field();
-        let memory = ObstacleMemory::new(MemoryOptions::default());
-        let (here, target) = ([8.0, 2.5], [18.0, 2.5]);
-        let tight = rp.flight_grid(here, true).unwrap();
-        // GIVEN the vehicle-radius route through the narrow gate, stalled 2 m before it
-        let (route, _) = rp.replan(&tight, here, &[target], 0.0).unwrap();
-        assert!(min_distance(&route, [10.05, 2.5]) < 0.2, "{route:?}");
-        let mut grids = [None, Some((tight, 0))];
-        // WHEN the stall closes the gap
-        let (text, open) =
-            close_stalled_gap(&rp, &mut grids, &memory, here, &route).expect("the gate is closed");
-        assert!(text.contains("closing the gap"), "{text}");
-        // THEN a vehicle-radius plan takes the wide gate instead
-        let closed = &grids[1].as_ref().unwrap().0;
-        let (round, _) = rp.replan(closed, here, &[target], 0.0).unwrap();
-        assert!(min_distance(&round, [10.05, 2.5]) > 0.5, "{round:?}");
-        assert!(min_distance(&round, [10.05, 8.0]) < 1.5, "{round:?}");
-        // AND the grid handed back still has the gate open
-        let (again, _) = rp.replan(&open.0, here, &[target], 0.0).unwrap();
-        assert!(min_distance(&again, [10.05, 2.5]) < 0.2, "{again:?}");
-        // AND a vehicle stalled right at the gate does not close it on itself
-        let mut grids = [None, Some((rp.flight_grid(here, true).unwrap(), 0))];
-        assert!(close_stalled_gap(&rp, &mut grids, &memory, [9.6, 2.5], &route[1..]).is_none());
     }
 }

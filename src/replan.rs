@@ -10,16 +10,21 @@
 //!   `stall_s` (the policy is stuck in front of something).
 //!
 //! Re-plans are spaced at least `min_interval_s` apart. The navigator keeps flying the old route
-//! while a plan fails (the failure is reported); the policy and the shield still judge every
-//! move, so a wrong route costs time, never a collision.
+//! while a plan runs or fails (the failure is reported); the policy and the shield still judge
+//! every move, so a wrong route costs time, never a collision.
 //!
 //! Pure: [`Replanner::observe`] takes the scan's returns and the vehicle's pose and only says
-//! whether to re-plan; [`crate::mission::Mission`] plans with [`crate::route::RoutePlanner`].
+//! whether to re-plan; [`crate::mission::Mission`] then makes a [`ReplanJob`], which plans with
+//! [`crate::route::RoutePlanner`] on its own copy of everything, so the daemon can run it off
+//! its decision loop (the loop that streams the setpoints PX4 needs every second).
 
 use crate::perception::LevelSample;
 use crate::perception::memory::{MemoryOptions, ObstacleMemory};
+use crate::planning::{CostGrid, PlannedPath};
+use crate::route::{RouteError, RoutePlanner};
 use crate::time::Timestamp;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
 /// Re-planning settings: `[mission.replan]` in the daemon's TOML.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -40,6 +45,10 @@ pub struct ReplanOptions {
     /// (0: always to the target). Default 15: past a bar or a gate, and a search of a few
     /// thousand cells instead of the whole site. A stall re-plans to the target.
     pub rejoin_m: f64,
+    /// A re-plan still running this long after it was asked for is reported, and its route
+    /// is dropped when it comes (planned from where the vehicle was), seconds, `> 0`.
+    /// Default 2.
+    pub deadline_s: f64,
 }
 
 impl Default for ReplanOptions {
@@ -51,6 +60,7 @@ impl Default for ReplanOptions {
             stall_progress_m: 1.0,
             min_interval_s: 1.0,
             rejoin_m: 15.0,
+            deadline_s: 2.0,
         }
     }
 }
@@ -75,6 +85,12 @@ impl ReplanOptions {
             p.push(format!(
                 "mission.replan.min_interval_s must be >= 0 s, got {}",
                 self.min_interval_s
+            ));
+        }
+        if !(self.deadline_s.is_finite() && self.deadline_s > 0.0) {
+            p.push(format!(
+                "mission.replan.deadline_s must be > 0 s, got {}",
+                self.deadline_s
             ));
         }
         if !(self.rejoin_m.is_finite() && self.rejoin_m >= 0.0) {
@@ -123,6 +139,9 @@ pub struct Replanner {
     last_replan: Option<Timestamp>,
     /// Progress tracking: (route index, best distance to that point, when it was set).
     progress: Option<(usize, f64, Timestamp)>,
+    /// A re-plan is running: scans are still recorded, and what they find is kept for the
+    /// re-plan after it.
+    busy: bool,
 }
 
 impl Replanner {
@@ -134,7 +153,13 @@ impl Replanner {
             pending_blocked: 0,
             last_replan: None,
             progress: None,
+            busy: false,
         }
+    }
+
+    /// Marks a re-plan as running (or done): [`Replanner::observe`] asks for no other meanwhile.
+    pub fn set_busy(&mut self, busy: bool) {
+        self.busy = busy;
     }
 
     /// The options.
@@ -201,7 +226,7 @@ impl Replanner {
         let due = self
             .last_replan
             .is_none_or(|t| now.secs_since(t) >= self.opts.min_interval_s);
-        if !due {
+        if !due || self.busy {
             return None;
         }
         let reason = if self.pending_blocked > 0 {
@@ -217,6 +242,334 @@ impl Replanner {
         self.progress = None;
         Some(reason)
     }
+}
+
+/// The in-flight re-planner's grids: the survey map plus the remembered obstacles, and how many
+/// of them each has, at the full clearance (`[0]`) and at the vehicle radius alone (`[1]`);
+/// each built on first need.
+pub type FlightGrids = [Option<(CostGrid, usize)>; 2];
+
+/// The obstacles a re-plan adds to its grids: the memory's confirmed cells (local frame).
+#[derive(Clone, Debug)]
+struct SeenObstacles {
+    cells: Vec<[f64; 2]>,
+    cell_m: f64,
+}
+
+/// One re-plan, owning everything it needs, so that it can run away from the decision loop.
+///
+/// A plan over the whole site takes up to a second on a fast PC (several on a Raspberry Pi);
+/// the daemon runs it on a blocking thread while the setpoint stream, the heartbeats and the
+/// navigator go on flying the old route, which is what a failed re-plan does too. The lockstep
+/// simulator runs it at once, in the scan that asked for it. Made by
+/// [`crate::mission::Mission`], run by [`ReplanJob::run`], handed back with
+/// [`crate::flight::Flight::handle_replan`].
+#[derive(Debug)]
+pub struct ReplanJob {
+    planner: Arc<RoutePlanner>,
+    grids: FlightGrids,
+    seen: SeenObstacles,
+    here: [f64; 2],
+    rest: Vec<[f64; 2]>,
+    why: ReplanReason,
+    rejoin_m: f64,
+    /// Stalled on a route only the vehicle-radius grid opens: close that gap first.
+    close_gap: bool,
+    started: Timestamp,
+}
+
+/// A finished [`ReplanJob`]: the grids back, and the new route or why there is none.
+#[derive(Debug)]
+pub struct ReplanDone {
+    /// The job's grids, with the obstacles it added (and a gap it closed).
+    pub grids: FlightGrids,
+    /// Why the re-plan was asked for.
+    pub why: ReplanReason,
+    /// When it was asked for (the scan's time).
+    pub started: Timestamp,
+    /// Where the vehicle was then (local frame): the route starts there.
+    pub from: [f64; 2],
+    /// The new route, or the planner's last error (`None`: no grid could be built).
+    pub result: Result<NewRoute, Option<RouteError>>,
+    /// Status lines of the job itself (a gap it closed).
+    pub notes: Vec<String>,
+}
+
+/// A re-planned route.
+#[derive(Debug)]
+pub struct NewRoute {
+    /// Local frame, metres; its last point is the target.
+    pub route: Vec<[f64; 2]>,
+    /// The planner's path it came from.
+    pub path: PlannedPath,
+    /// Planned on the vehicle-radius grid (the full clearance found no way or a detour).
+    pub tight: bool,
+}
+
+impl ReplanJob {
+    /// A re-plan for `why` of `rest` (the route still to fly, target last) from `here`, on
+    /// `grids` with the obstacles of `memory` added; `close_gap` when the vehicle stalled on a
+    /// vehicle-radius route ([`close_stalled_gap`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        planner: Arc<RoutePlanner>,
+        grids: FlightGrids,
+        memory: &ObstacleMemory,
+        here: [f64; 2],
+        rest: Vec<[f64; 2]>,
+        why: ReplanReason,
+        rejoin_m: f64,
+        close_gap: bool,
+        started: Timestamp,
+    ) -> ReplanJob {
+        ReplanJob {
+            planner,
+            grids,
+            seen: SeenObstacles {
+                cells: memory.confirmed().to_vec(),
+                cell_m: memory.cell_m(),
+            },
+            here,
+            rest,
+            why,
+            rejoin_m,
+            close_gap,
+            started,
+        }
+    }
+
+    /// When the re-plan was asked for.
+    pub fn started(&self) -> Timestamp {
+        self.started
+    }
+
+    /// Plans: full clearance first; a pocket of bars may only open at the vehicle radius
+    /// alone, and a bar in a gate can turn the full-clearance route into a long detour round
+    /// the site that the gap beside the bar would save: then the tight route is tried as well
+    /// and the shorter one kept.
+    pub fn run(mut self) -> ReplanDone {
+        let (planner, here, rest) = (&*self.planner, self.here, &self.rest[..]);
+        let detour_m = DETOUR_FACTOR * polyline_m(here, rest) + DETOUR_SLACK_M;
+        let mut notes = Vec::new();
+        // Stalled at a gap only the vehicle-radius grid opens: close it, unless the way round
+        // is itself a detour (then the gap is still the best chance, and it stays open).
+        let mut closed = self
+            .close_gap
+            .then(|| close_stalled_gap(planner, &mut self.grids, &self.seen, here, rest))
+            .flatten();
+        let (best, error) = loop {
+            let (best, error) = best_replan(
+                planner,
+                &mut self.grids,
+                &self.seen,
+                here,
+                rest,
+                self.rejoin_m,
+                detour_m,
+            );
+            match closed.take() {
+                Some((_, open)) if best.as_ref().is_none_or(|b| b.0 > detour_m) => {
+                    // The way round is a detour itself: the gap stays open, plan again.
+                    self.grids[1] = Some(open);
+                }
+                Some((text, _)) => {
+                    notes.push(text);
+                    break (best, error);
+                }
+                None => break (best, error),
+            }
+        };
+        ReplanDone {
+            grids: self.grids,
+            why: self.why,
+            started: self.started,
+            from: self.here,
+            result: best
+                .map(|(_, route, path, tight)| NewRoute { route, path, tight })
+                .ok_or(error),
+            notes,
+        }
+    }
+}
+
+/// A re-planned route longer than this times the old route still to fly (plus
+/// [`DETOUR_SLACK_M`]) is a detour: the tight grid is tried too.
+const DETOUR_FACTOR: f64 = 1.5;
+/// See [`DETOUR_FACTOR`], metres.
+const DETOUR_SLACK_M: f64 = 10.0;
+
+/// Length of the polyline from `from` through `points`, metres.
+fn polyline_m(from: [f64; 2], points: &[[f64; 2]]) -> f64 {
+    let mut prev = from;
+    points
+        .iter()
+        .map(|&p| {
+            let d = (p[0] - prev[0]).hypot(p[1] - prev[1]);
+            prev = p;
+            d
+        })
+        .sum()
+}
+
+/// (length, route, path, tight) of a re-planned route.
+type Replanned = (f64, Vec<[f64; 2]>, PlannedPath, bool);
+
+/// Where a vehicle that flew on from `from` to `at` while a re-plan ran joins the new `route`
+/// (planned from `from`): the index of the point nearest `at` among the first
+/// `moved + lookahead_m` metres of the route, provided the straight line to it keeps the
+/// vehicle's clearance on `grid`; `None` when it does not. A vehicle that has not moved (less
+/// than [`STILL_M`]) joins at the start.
+pub fn rejoin_index(
+    planner: &RoutePlanner,
+    grid: &CostGrid,
+    route: &[[f64; 2]],
+    from: [f64; 2],
+    at: [f64; 2],
+    lookahead_m: f64,
+) -> Option<usize> {
+    let moved = (at[0] - from[0]).hypot(at[1] - from[1]);
+    if moved < STILL_M {
+        return Some(0);
+    }
+    let mut along = 0.0;
+    let mut prev = from;
+    let mut best: Option<(f64, usize)> = None;
+    for (j, &p) in route.iter().enumerate() {
+        along += (p[0] - prev[0]).hypot(p[1] - prev[1]);
+        prev = p;
+        if along > moved + lookahead_m && best.is_some() {
+            break;
+        }
+        let d = (p[0] - at[0]).hypot(p[1] - at[1]);
+        if best.is_none_or(|(bd, _)| d < bd) {
+            best = Some((d, j));
+        }
+    }
+    let (_, j) = best?;
+    let clearance = planner.vehicle_radius_m().min(grid.radius_m());
+    planner
+        .line_clear(grid, at, route[j], clearance)
+        .then_some(j)
+}
+
+/// Closer than this to where it asked for a re-plan, a vehicle has not moved, metres.
+pub const STILL_M: f64 = 0.05;
+
+/// The route re-planned on the full-clearance grid and, when that fails or is longer than
+/// `detour_m`, on the vehicle-radius grid too: the shorter plan, or the last error if none.
+#[allow(clippy::too_many_arguments)]
+fn best_replan(
+    planner: &RoutePlanner,
+    grids: &mut FlightGrids,
+    seen: &SeenObstacles,
+    here: [f64; 2],
+    rest: &[[f64; 2]],
+    rejoin: f64,
+    detour_m: f64,
+) -> (Option<Replanned>, Option<RouteError>) {
+    let mut best: Option<Replanned> = None;
+    let mut error: Option<RouteError> = None;
+    for (k, slot) in grids.iter_mut().enumerate() {
+        let tight = k == 1;
+        let planned = with_memory(planner, slot, seen, here, tight)
+            .and_then(|grid| planner.replan(grid, here, rest, rejoin));
+        match planned {
+            Ok((route, path)) => {
+                let len = polyline_m(here, &route);
+                if best.as_ref().is_none_or(|b| len < b.0) {
+                    best = Some((len, route, path, tight));
+                }
+            }
+            Err(e) => error = Some(e),
+        }
+        if best.as_ref().is_some_and(|b| b.0 <= detour_m) {
+            break;
+        }
+    }
+    (best, error)
+}
+
+/// How far along the route ahead a stalled squeeze looks for the gap, metres.
+const GAP_SEARCH_M: f64 = 6.0;
+/// The disc that closes a gap on the vehicle-radius grid, metres beyond the vehicle radius.
+const GAP_CLOSE_DISC_M: f64 = 0.35;
+
+/// The vehicle stalled on a route through a gap only the vehicle-radius grid opens: the policy
+/// and the shield cannot take it (a bar across a gate leaves the airframe room on paper, not
+/// the shield's). The gap, the narrowest point of the route within [`GAP_SEARCH_M`] ahead on
+/// the full-clearance grid, is closed on the vehicle-radius grid for the rest of the flight, so
+/// the re-plan that follows finds another way instead of sending the vehicle back into it.
+/// Not when the vehicle is so close to the gap that the closed disc would hold its start.
+/// Returns the status line and the vehicle-radius grid as it was (to open the gap again), or
+/// None when no gap was closed.
+fn close_stalled_gap(
+    planner: &RoutePlanner,
+    grids: &mut FlightGrids,
+    seen: &SeenObstacles,
+    here: [f64; 2],
+    rest: &[[f64; 2]],
+) -> Option<(String, (CostGrid, usize))> {
+    let full = with_memory(planner, &mut grids[0], seen, here, false).ok()?;
+    let step = 0.5 * full.resolution();
+    // Along the planned route itself: the vehicle may have been pushed off it, and the line
+    // from there to the route can cross the very obstacle it stalled at.
+    let (first, rest) = rest.split_first()?;
+    let (mut prev, mut along) = (*first, 0.0);
+    // (clearance, point) of the narrowest sample so far.
+    let mut narrowest: Option<(f64, [f64; 2])> = None;
+    'route: for &p in rest {
+        let len = (p[0] - prev[0]).hypot(p[1] - prev[1]);
+        let n = (len / step).ceil().max(1.0) as usize;
+        for k in 1..=n {
+            let t = k as f64 / n as f64;
+            let q = [
+                prev[0] + t * (p[0] - prev[0]),
+                prev[1] + t * (p[1] - prev[1]),
+            ];
+            if let Some(d) = planner.obstacle_distance_m(full, q)
+                && d > 0.0
+                && narrowest.is_none_or(|(best, _)| d < best)
+            {
+                narrowest = Some((d, q));
+            }
+            if along + t * len >= GAP_SEARCH_M {
+                break 'route;
+            }
+        }
+        along += len;
+        prev = p;
+    }
+    let (d, gap) = narrowest?;
+    let block_m = GAP_CLOSE_DISC_M + planner.vehicle_radius_m();
+    let from_gap = (gap[0] - here[0]).hypot(gap[1] - here[1]);
+    if d >= planner.radius_m() || from_gap < block_m + planner.vehicle_radius_m() {
+        return None;
+    }
+    let slot = grids[1].as_mut()?;
+    let open = slot.clone();
+    planner.block_disc(&mut slot.0, gap, GAP_CLOSE_DISC_M);
+    let text = format!(
+        "relax: closing the gap at ({:.1}, {:.1}) ({:.2} m to the nearest obstacle) to vehicle-radius routes: stalled in front of it",
+        gap[0], gap[1], d
+    );
+    Some((text, open))
+}
+
+/// The flight grid in `slot` (built on first use) with every remembered obstacle added once.
+fn with_memory<'a>(
+    planner: &RoutePlanner,
+    slot: &'a mut Option<(CostGrid, usize)>,
+    seen: &SeenObstacles,
+    here: [f64; 2],
+    tight: bool,
+) -> Result<&'a CostGrid, RouteError> {
+    let (grid, applied) = match slot {
+        Some(s) => s,
+        None => slot.insert((planner.flight_grid(here, tight)?, 0)),
+    };
+    planner.add_obstacles(grid, &seen.cells[*applied..], seen.cell_m);
+    *applied = seen.cells.len();
+    Ok(grid)
 }
 
 /// Distance from `p` to the polyline through `points`, metres (infinite with fewer than two).
@@ -347,5 +700,151 @@ mod tests {
             ..ReplanOptions::default()
         };
         assert!(o.problems()[0].contains("mission.replan.stall_s"));
+    }
+
+    use crate::mapping::map_file::{Cell, MapImage};
+    use crate::route::PlanningConfig;
+
+    /// A 20 x 10 m field at 0.1 m, a wall across x = 10 m with a 1 m gate at y = 2..3 (open at
+    /// the vehicle radius only: the full clearance needs 1.2 m) and a 3 m one at y = 6.5..9.5.
+    fn gated_field() -> RoutePlanner {
+        let mut m = MapImage::new(200, 100, 0.1, [0.0, 0.0, 0.0], Cell::Free);
+        for iy in 0..100 {
+            if !(20..30).contains(&iy) && !(65..95).contains(&iy) {
+                m.set(100, iy, Cell::Occupied);
+            }
+        }
+        RoutePlanner::from_image(&m, &PlanningConfig::default(), std::path::Path::new("<f>"))
+            .unwrap()
+    }
+
+    use polyline_distance_m as min_distance;
+
+    #[test]
+    fn a_stalled_squeeze_closes_its_gate_to_vehicle_radius_routes() {
+        let rp = gated_field();
+        let seen = SeenObstacles {
+            cells: Vec::new(),
+            cell_m: 0.1,
+        };
+        let (here, target) = ([8.0, 2.5], [18.0, 2.5]);
+        let tight = rp.flight_grid(here, true).unwrap();
+        // GIVEN the vehicle-radius route through the narrow gate, stalled 2 m before it
+        let (route, _) = rp.replan(&tight, here, &[target], 0.0).unwrap();
+        assert!(min_distance(&route, [10.05, 2.5]) < 0.2, "{route:?}");
+        let mut grids = [None, Some((tight, 0))];
+        // WHEN the stall closes the gap
+        let (text, open) =
+            close_stalled_gap(&rp, &mut grids, &seen, here, &route).expect("the gate is closed");
+        assert!(text.contains("closing the gap"), "{text}");
+        // THEN a vehicle-radius plan takes the wide gate instead
+        let closed = &grids[1].as_ref().unwrap().0;
+        let (round, _) = rp.replan(closed, here, &[target], 0.0).unwrap();
+        assert!(min_distance(&round, [10.05, 2.5]) > 0.5, "{round:?}");
+        assert!(min_distance(&round, [10.05, 8.0]) < 1.5, "{round:?}");
+        // AND the grid handed back still has the gate open
+        let (again, _) = rp.replan(&open.0, here, &[target], 0.0).unwrap();
+        assert!(min_distance(&again, [10.05, 2.5]) < 0.2, "{again:?}");
+        // AND a vehicle stalled right at the gate does not close it on itself
+        let mut grids = [None, Some((rp.flight_grid(here, true).unwrap(), 0))];
+        assert!(close_stalled_gap(&rp, &mut grids, &seen, [9.6, 2.5], &route[1..]).is_none());
+    }
+
+    #[test]
+    fn a_job_plans_on_its_own_grids_and_hands_them_back_with_the_obstacles_it_added() {
+        let rp = Arc::new(gated_field());
+        let mut memory = ObstacleMemory::new(MemoryOptions::default());
+        // GIVEN a wall seen (twice, so confirmed) 3 m north of the vehicle at (5, 5)
+        for _ in 0..2 {
+            memory.add_scan([5.0, 5.0], std::f64::consts::FRAC_PI_2, &wall(), 0.15);
+        }
+        assert!(!memory.confirmed().is_empty());
+        let (here, target) = ([5.0, 5.0], [5.0, 9.5]);
+        // WHEN a job re-plans the straight route through it
+        let job = ReplanJob::new(
+            rp,
+            [None, None],
+            &memory,
+            here,
+            vec![target],
+            ReplanReason::Blocked(1),
+            0.0,
+            false,
+            at(3.0),
+        );
+        assert_eq!(job.started(), at(3.0));
+        let done = job.run();
+        // THEN the route goes round the wall, and the full-clearance grid comes back with
+        // every confirmed cell in it
+        let NewRoute { route, tight, .. } = done.result.expect("a way round");
+        assert!(!tight);
+        assert!(route.len() > 2, "{route:?}");
+        assert!(min_distance(&route, [5.0, 8.0]) > 0.5, "{route:?}");
+        let (_, applied) = done.grids[0].as_ref().expect("the grid built");
+        assert_eq!(*applied, memory.confirmed().len());
+        assert_eq!(done.why, ReplanReason::Blocked(1));
+    }
+
+    #[test]
+    fn a_busy_replanner_asks_for_nothing_and_keeps_what_it_saw_for_after() {
+        let mut r = Replanner::new(ReplanOptions::default());
+        let yaw = std::f64::consts::FRAC_PI_2;
+        let route = [[0.0, 10.0]];
+        // GIVEN a re-plan running
+        r.set_busy(true);
+        // WHEN the wall across the route is confirmed meanwhile
+        for k in 0..3 {
+            let why = r.observe(
+                at(f64::from(k) * 0.2),
+                [0.0; 2],
+                yaw,
+                &wall(),
+                0.15,
+                &route,
+                0,
+                0.6,
+            );
+            // THEN no second re-plan is asked for
+            assert_eq!(why, None);
+        }
+        // AND once it is done, the next scan asks for one for what was seen
+        r.set_busy(false);
+        let why = r.observe(at(1.0), [0.0; 2], yaw, &[], 0.15, &route, 0, 0.6);
+        assert!(
+            matches!(why, Some(ReplanReason::Blocked(n)) if n > 5),
+            "{why:?}"
+        );
+    }
+
+    #[test]
+    fn a_vehicle_that_flew_on_joins_the_new_route_where_it_can_see_it() {
+        let rp = gated_field();
+        let grid = rp.flight_grid([5.0, 5.0], false).unwrap();
+        // GIVEN a route planned from (2, 5) east along y = 5, then north through the wide gate
+        let route: Vec<[f64; 2]> = (2..=8)
+            .map(|x| [f64::from(x), 5.0])
+            .chain([[9.0, 8.0], [11.0, 8.0], [18.0, 8.0]])
+            .collect();
+        // WHEN the vehicle had not moved: it joins at the start
+        assert_eq!(
+            rejoin_index(&rp, &grid, &route, [2.0, 5.0], [2.01, 5.0], 3.0),
+            Some(0)
+        );
+        // WHEN it flew on to (4.4, 5.3): it joins at the nearest point, (4, 5), not back at the start
+        assert_eq!(
+            rejoin_index(&rp, &grid, &route, [2.0, 5.0], [4.4, 5.3], 3.0),
+            Some(2)
+        );
+        // WHEN it flew to (9.5, 5) beside the wall: (8, 5), 1.5 m back, is nearer than the
+        // gate's (9, 8) and in view
+        assert_eq!(
+            rejoin_index(&rp, &grid, &route, [2.0, 5.0], [9.5, 5.0], 3.0),
+            Some(6)
+        );
+        // WHEN it is across the wall from the nearest point, (8, 5): it cannot join
+        assert_eq!(
+            rejoin_index(&rp, &grid, &route, [2.0, 5.0], [11.0, 4.5], 3.0),
+            None
+        );
     }
 }

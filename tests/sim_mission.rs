@@ -18,14 +18,18 @@ fn planner(sc: &Scenario, cfg: &Config) -> RoutePlanner {
 }
 
 fn fly(sc: &Scenario, seed: u64, plan: bool, faults: Vec<Fault>) -> LockstepRun {
-    let cfg = Config::default();
-    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
-    let planner = plan.then(|| planner(sc, &cfg));
     let opts = LockstepOptions {
         faults,
         ..Default::default()
     };
-    run_mission(sc.clone(), seed, cfg, policy, planner, &opts)
+    fly_with(sc, seed, plan, &opts)
+}
+
+fn fly_with(sc: &Scenario, seed: u64, plan: bool, opts: &LockstepOptions) -> LockstepRun {
+    let cfg = Config::default();
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+    let planner = plan.then(|| planner(sc, &cfg));
+    run_mission(sc.clone(), seed, cfg, policy, planner, opts)
 }
 
 /// The empty field, seed 1, planned, with one fault; the run and its status lines.
@@ -77,6 +81,46 @@ fn farm_mission_follows_the_plan_through_unmapped_bars() {
     assert_eq!(run.report.outcome, SimOutcome::Reached, "{text}");
     assert!(run.report.collisions.is_empty());
     assert!(run.report.landed);
+}
+
+/// The farm, seed 1, with every in-flight re-plan taking `latency_s` of simulated time (run
+/// off the decision loop, as relaxd runs it).
+fn farm_with_replan_latency(latency_s: f64) -> (LockstepRun, String) {
+    let opts = LockstepOptions {
+        replan_latency: Some(std::time::Duration::from_secs_f64(latency_s)),
+        ..Default::default()
+    };
+    let run = fly_with(&Scenario::builtin("farm").unwrap(), 1, true, &opts);
+    let text = notes(&run);
+    (run, text)
+}
+
+#[test]
+fn a_slow_replan_flies_the_old_route_meanwhile_then_the_new_one() {
+    // GIVEN re-plans that take 0.8 s each (a slow computer), under the 2 s deadline
+    let (run, text) = farm_with_replan_latency(0.8);
+    // THEN they are flown, and the mission is reached without a collision
+    assert!(text.contains("re-planned ("), "{text}");
+    assert!(!text.contains("deadline"), "{text}");
+    assert_eq!(run.report.outcome, SimOutcome::Reached, "{text}");
+    assert!(run.report.collisions.is_empty(), "{text}");
+}
+
+#[test]
+fn a_replan_past_its_deadline_is_reported_and_joined_from_where_the_vehicle_is() {
+    // GIVEN re-plans that take 3 s, past the 2 s deadline
+    let (run, text) = farm_with_replan_latency(3.0);
+    // THEN each is reported at the deadline
+    assert!(text.contains("still running after 2.0 s"), "{text}");
+    // AND its route is joined where the vehicle is when it comes, or dropped when the vehicle
+    // cannot see it from there
+    assert!(
+        text.contains("it took 3.0 s (over mission.replan.deadline_s): joined at waypoint"),
+        "{text}"
+    );
+    // AND the vehicle, under the shield throughout, hits nothing, and lands
+    assert!(run.report.collisions.is_empty(), "{text}");
+    assert!(run.report.landed, "{text}");
 }
 
 #[test]

@@ -101,6 +101,11 @@ pub struct LockstepOptions {
     /// relax a passenger that only maps or localizes), and the run ends once the pilot has
     /// flown the circuit and the vehicle is disarmed.
     pub pilot: Option<PilotPlan>,
+    /// How long each in-flight re-plan takes, in simulated time: with `Some`, re-plans run as
+    /// relaxd runs them (off the decision loop, the old route flown meanwhile) and their
+    /// results come back this much later, as from a slower computer; with `None` (the
+    /// default) they take no time, like every other computation here.
+    pub replan_latency: Option<Duration>,
 }
 
 impl Default for LockstepOptions {
@@ -114,6 +119,7 @@ impl Default for LockstepOptions {
             px4_sim: Px4Sim::default(),
             px4: Px4Params::default(),
             pilot: None,
+            replan_latency: None,
         }
     }
 }
@@ -206,6 +212,11 @@ pub fn run_mission(
         Timestamp::from_secs_f64(sitl.scenario().time_limit_s + 30.0) + opts.landing_grace;
     let mut flight = Flight::new(&config, policy, planner)
         .expect("navigator options are validated with the config");
+    if opts.replan_latency.is_some() {
+        flight = flight.with_background_replans();
+    }
+    // A re-plan running "off the loop": when it finishes, and the job.
+    let mut replan: Option<(Timestamp, crate::replan::ReplanJob)> = None;
     if let Some(map) = &opts.localization_map {
         match crate::localization::LiveLocalizer::new(
             map,
@@ -313,6 +324,14 @@ pub fn run_mission(
             if let (Some(t0), Some(_)) = (t0, d) {
                 decision_ns.push(t0.elapsed().as_nanos() as u64);
             }
+        }
+        if let (Some(latency), Some(job)) = (opts.replan_latency, flight.poll_replan()) {
+            replan = Some((now + latency, job));
+        }
+        if replan.as_ref().is_some_and(|(due, _)| *due <= now)
+            && let Some((_, job)) = replan.take()
+        {
+            flight.handle_replan(now, job.run());
         }
         while lidar.poll_event().is_some() {}
         while let Some(req) = lidar.poll_transmit() {

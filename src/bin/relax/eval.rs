@@ -47,6 +47,11 @@ pub struct EvalArgs {
     /// Episodes run in parallel (results do not depend on it).
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Every in-flight re-plan takes this long, seconds of simulated time, and runs off the
+    /// decision loop as relaxd runs it (the old route flown meanwhile): a slower computer.
+    /// Default: re-plans take no time.
+    #[arg(long, value_name = "SECONDS")]
+    replan_latency: Option<f64>,
 }
 
 /// A policy that times every call.
@@ -164,6 +169,14 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
     } else {
         Some(super::survey_planner(&scenario, &cfg)?)
     };
+    let lockstep = LockstepOptions {
+        replan_latency: match args.replan_latency {
+            None => None,
+            Some(s) if s.is_finite() && s >= 0.0 => Some(std::time::Duration::from_secs_f64(s)),
+            Some(s) => bail!("--replan-latency must be >= 0 seconds, got {s}"),
+        },
+        ..LockstepOptions::default()
+    };
     let mut rows = Vec::new();
     for spec in &specs {
         let (pspec, shield) = match spec.strip_suffix("+shield") {
@@ -182,6 +195,7 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
         drop(probe);
         eprintln!("== {name}: {} episodes", args.episodes);
         let ns = Arc::new(Mutex::new(Vec::new()));
+        let lockstep = &lockstep;
         let seeds: Vec<u64> = (args.seed..args.seed + args.episodes).collect();
         let threads = args.threads.max(1);
         let results: Vec<Result<(u64, MissionReport)>> = std::thread::scope(|sc| {
@@ -208,7 +222,7 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
                                     row_cfg.clone(),
                                     Box::new(policy),
                                     planner.clone(),
-                                    &LockstepOptions::default(),
+                                    lockstep,
                                 );
                                 Ok((seed, run.report))
                             })
