@@ -77,6 +77,9 @@ def test_mission_end_to_end(sim_factory, tmp_path, scenario, policy, instance, g
     assert landed_states[-1] == mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND, landed_states
     assert last_hb is not None and not is_armed(last_hb), "vehicle still armed at the end"
     assert any("relax:" in x for x in texts), f"no relaxd STATUSTEXT forwarded: {texts}"
+    if scenario == "farm":
+        # The bars on the route are re-planned around in flight, off relaxd's decision loop.
+        assert any("re-planned (" in x for x in texts), f"no in-flight re-plan reported: {texts}"
     if policy == "onnx":
         logs = "".join(p.read_text() for p in (tmp_path / "out").glob("relaxd-*.log"))
         assert "onnx:d3qn" in logs, f"relaxd did not report flying the ONNX policy:\n{logs[-2000:]}"
