@@ -103,3 +103,44 @@ fn unknown_scenario_lists_the_known_ones() {
     assert_ne!(code, 0);
     assert!(text.contains("farm"), "{text}");
 }
+
+#[test]
+fn out_of_range_mapper_settings_name_their_keys() {
+    // GIVEN mapping mode with a matcher that would never iterate and a negative prior
+    let dir = std::env::temp_dir().join(format!("relax-cli-slam-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("relaxd.toml");
+    std::fs::write(
+        &cfg,
+        "[mapping]\nenabled = true\n[mapping.slam.matcher]\niterations_fine = 0\nprior_weight_rotation = -1.0\n",
+    )
+    .unwrap();
+    // THEN relaxd refuses to start, naming both keys and the file
+    let (code, text) = run(relaxd().arg("--config").arg(&cfg));
+    assert_ne!(code, 0);
+    assert!(
+        text.contains("mapping.slam.matcher.iterations_fine must be within 1..=50, got 0"),
+        "{text}"
+    );
+    assert!(
+        text.contains("mapping.slam.matcher.prior_weight_rotation must be"),
+        "{text}"
+    );
+    assert!(text.contains("relaxd.toml"), "{text}");
+    // AND the benchmark refuses the same settings as --slam JSON before reading any log
+    let (code, text) = run(relax().args([
+        "bench",
+        "slam",
+        "--slam",
+        r#"{"cells":8,"matcher":{"iterations_fine":0}}"#,
+    ]));
+    assert_ne!(code, 0);
+    assert!(
+        text.contains("--slam.cells must be within 16..=16384, got 8"),
+        "{text}"
+    );
+    assert!(
+        text.contains("--slam.matcher.iterations_fine must be"),
+        "{text}"
+    );
+}

@@ -1093,6 +1093,10 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             };
             if let Some(j) = slam {
                 opts.slam = serde_json::from_str(&j).context("--slam is SlamOptions JSON")?;
+                let problems = opts.slam.problems("--slam");
+                if !problems.is_empty() {
+                    bail!("--slam: {}", problems.join("; "));
+                }
             }
             let mut out = serde_json::Map::new();
             let mut aces_rt = None;

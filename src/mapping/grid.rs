@@ -57,6 +57,47 @@ impl Default for UpdateOptions {
     }
 }
 
+impl UpdateOptions {
+    /// Problems with the values, each naming its key under `key` (e.g. `mapping.slam.update`).
+    pub fn problems(&self, key: &str) -> Vec<String> {
+        let mut p = Vec::new();
+        let f = self.update_factor_free;
+        if !(f > 0.0 && f < 0.5) {
+            p.push(format!(
+                "{key}.update_factor_free must be in (0, 0.5), got {f}"
+            ));
+        }
+        let o = self.update_factor_occupied;
+        if !(o > 0.5 && o < 1.0) {
+            p.push(format!(
+                "{key}.update_factor_occupied must be in (0.5, 1), got {o}"
+            ));
+        }
+        let (lo, hi) = (self.log_odds_min, self.log_odds_max);
+        if !(lo.is_finite() && lo < 0.0) {
+            p.push(format!(
+                "{key}.log_odds_min must be a finite number < 0, got {lo}"
+            ));
+        }
+        if !(hi.is_finite() && hi > 0.0) {
+            p.push(format!(
+                "{key}.log_odds_max must be a finite number > 0, got {hi}"
+            ));
+        }
+        for (name, v) in [
+            ("free_stop_m", self.free_stop_m),
+            ("free_stop_per_m", self.free_stop_per_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                p.push(format!(
+                    "{key}.{name} must be a finite number >= 0, got {v}"
+                ));
+            }
+        }
+        p
+    }
+}
+
 /// A fixed-size log-odds occupancy grid.
 #[derive(Clone, Debug)]
 pub struct OccupancyGrid {

@@ -96,27 +96,7 @@ impl MappingConfig {
         if !(self.heading_sigma_rad >= 0.0 && self.heading_sigma_rad.is_finite()) {
             p.push("mapping.heading_sigma_rad must be a finite number >= 0".into());
         }
-        let u = &self.slam.update;
-        if !(u.free_stop_m >= 0.0 && u.free_stop_m.is_finite()) {
-            p.push("mapping.slam.update.free_stop_m must be a finite number >= 0".into());
-        }
-        if !(u.free_stop_per_m >= 0.0 && u.free_stop_per_m.is_finite()) {
-            p.push("mapping.slam.update.free_stop_per_m must be a finite number >= 0".into());
-        }
-        if self.slam.resolution_m.is_nan() || self.slam.resolution_m <= 0.0 {
-            p.push("mapping.slam.resolution_m must be > 0".into());
-        }
-        let lc = &self.slam.loop_closure;
-        for (key, v) in [("agree_m", lc.agree_m), ("agree_rad", lc.agree_rad)] {
-            if !(v >= 0.0 && v.is_finite()) {
-                p.push(format!(
-                    "mapping.slam.loop_closure.{key} must be a finite number >= 0"
-                ));
-            }
-        }
-        if !(0.0..=1.0).contains(&lc.agree_frac) {
-            p.push("mapping.slam.loop_closure.agree_frac must be in [0, 1]".into());
-        }
+        p.extend(self.slam.problems("mapping.slam"));
         p
     }
 
@@ -368,6 +348,36 @@ mod tests {
             assert!(p.iter().any(|m| m.starts_with(&full)), "{key}: {p:?}");
         }
         assert_eq!(p.len(), 3, "{p:?}");
+    }
+
+    #[test]
+    fn bad_grid_matcher_and_update_values_name_their_keys() {
+        let mut cfg = MappingConfig::default();
+        cfg.slam.cells = 0;
+        cfg.slam.levels = 0;
+        cfg.slam.range_max_m = 0.05;
+        cfg.slam.matcher.iterations_fine = 0;
+        cfg.slam.matcher.max_angle_step_rad = f64::INFINITY;
+        cfg.slam.matcher.prior_weight_translation = -1.0;
+        cfg.slam.update.update_factor_free = 0.6;
+        cfg.slam.loop_closure.step_rad = 0.0;
+        cfg.slam.loop_closure.min_score = 2.0;
+        let p = cfg.problems();
+        for key in [
+            "slam.cells",
+            "slam.levels",
+            "slam.range_max_m",
+            "slam.matcher.iterations_fine",
+            "slam.matcher.max_angle_step_rad",
+            "slam.matcher.prior_weight_translation",
+            "slam.update.update_factor_free",
+            "slam.loop_closure.step_rad",
+            "slam.loop_closure.min_score",
+        ] {
+            let full = format!("mapping.{key} must");
+            assert!(p.iter().any(|m| m.starts_with(&full)), "{key}: {p:?}");
+        }
+        assert_eq!(p.len(), 9, "{p:?}");
     }
 
     fn state(z: f64, armed: bool, t: Timestamp) -> VehicleState {

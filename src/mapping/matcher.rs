@@ -45,6 +45,40 @@ impl Default for MatcherOptions {
     }
 }
 
+impl MatcherOptions {
+    /// Problems with the values, each naming its key under `key` (e.g. `mapping.slam.matcher`).
+    pub fn problems(&self, key: &str) -> Vec<String> {
+        let mut p = Vec::new();
+        for (name, v) in [
+            ("iterations_coarse", self.iterations_coarse),
+            ("iterations_fine", self.iterations_fine),
+        ] {
+            if !(1..=50).contains(&v) {
+                p.push(format!("{key}.{name} must be within 1..=50, got {v}"));
+            }
+        }
+        for (name, v) in [
+            ("max_angle_step_rad", self.max_angle_step_rad),
+            ("max_translation_step_m", self.max_translation_step_m),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                p.push(format!("{key}.{name} must be a finite number > 0, got {v}"));
+            }
+        }
+        for (name, v) in [
+            ("prior_weight_translation", self.prior_weight_translation),
+            ("prior_weight_rotation", self.prior_weight_rotation),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                p.push(format!(
+                    "{key}.{name} must be a finite number >= 0, got {v}"
+                ));
+            }
+        }
+        p
+    }
+}
+
 /// The outcome of matching one scan.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct MatchResult {

@@ -168,6 +168,113 @@ impl Default for SlamOptions {
     }
 }
 
+impl LoopClosureOptions {
+    /// Problems with the values, each naming its key under `key`.
+    pub fn problems(&self, key: &str) -> Vec<String> {
+        let mut p = Vec::new();
+        for (name, v) in [
+            ("min_keyframe_gap", self.min_keyframe_gap),
+            ("attempt_every_keyframes", self.attempt_every_keyframes),
+        ] {
+            if v == 0 {
+                p.push(format!("{key}.{name} must be >= 1"));
+            }
+        }
+        if !(1..=100).contains(&self.iterations) {
+            p.push(format!(
+                "{key}.iterations must be within 1..=100, got {}",
+                self.iterations
+            ));
+        }
+        for (name, v) in [
+            ("search_radius_m", self.search_radius_m),
+            ("step_rad", self.step_rad),
+            ("odometry_sigma_m", self.odometry_sigma_m),
+            ("odometry_sigma_rad", self.odometry_sigma_rad),
+            ("loop_sigma_m", self.loop_sigma_m),
+            ("loop_sigma_rad", self.loop_sigma_rad),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                p.push(format!("{key}.{name} must be a finite number > 0, got {v}"));
+            }
+        }
+        for (name, v) in [
+            ("window_m", self.window_m),
+            ("window_rad", self.window_rad),
+            ("rerender_tolerance_m", self.rerender_tolerance_m),
+            ("agree_m", self.agree_m),
+            ("agree_rad", self.agree_rad),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                p.push(format!(
+                    "{key}.{name} must be a finite number >= 0, got {v}"
+                ));
+            }
+        }
+        for (name, v) in [
+            ("min_score", self.min_score),
+            ("agree_frac", self.agree_frac),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                p.push(format!("{key}.{name} must be in [0, 1], got {v}"));
+            }
+        }
+        p
+    }
+}
+
+impl SlamOptions {
+    /// Problems with the values, each naming its key under `key` (e.g. `mapping.slam`): a
+    /// mapper is only built on options without any.
+    pub fn problems(&self, key: &str) -> Vec<String> {
+        let mut p = Vec::new();
+        if !(0.01..=1.0).contains(&self.resolution_m) {
+            p.push(format!(
+                "{key}.resolution_m must be within 0.01..=1 m, got {}",
+                self.resolution_m
+            ));
+        }
+        if !(16..=16384).contains(&self.cells) {
+            p.push(format!(
+                "{key}.cells must be within 16..=16384, got {}",
+                self.cells
+            ));
+        }
+        if !(1..=6).contains(&self.levels) {
+            p.push(format!(
+                "{key}.levels must be within 1..=6, got {}",
+                self.levels
+            ));
+        }
+        for (name, v) in [
+            ("map_update_distance_m", self.map_update_distance_m),
+            ("map_update_angle_rad", self.map_update_angle_rad),
+            ("range_min_m", self.range_min_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                p.push(format!(
+                    "{key}.{name} must be a finite number >= 0, got {v}"
+                ));
+            }
+        }
+        if self.range_max_m.is_nan() || self.range_max_m <= self.range_min_m {
+            p.push(format!(
+                "{key}.range_max_m must be greater than range_min_m, got {} (range_min_m {})",
+                self.range_max_m, self.range_min_m
+            ));
+        }
+        if self.loop_closure.enabled && !self.keep_keyframes {
+            p.push(format!(
+                "{key}.loop_closure.enabled needs {key}.keep_keyframes = true"
+            ));
+        }
+        p.extend(self.update.problems(&format!("{key}.update")));
+        p.extend(self.matcher.problems(&format!("{key}.matcher")));
+        p.extend(self.loop_closure.problems(&format!("{key}.loop_closure")));
+        p
+    }
+}
+
 /// A scan that went into the map, kept for the pose graph and for re-rendering the map.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Keyframe {
