@@ -85,6 +85,60 @@ fn arena_survey_builds_an_accurate_map() {
             "map rotated by {a:.4} rad against truth; ATE after undoing it {:.3} m",
             (e2 / rot.len().max(1) as f64).sqrt()
         );
+        // The pose graph's constraints against the truth: sequential edges' length ratio, and
+        // each loop closure's error (in the older keyframe's frame, and radially from the
+        // middle of the flown area).
+        if let Some((stamps, edges)) = &run.map_graph {
+            let truth_at = |t: relax::time::Timestamp| {
+                let tq = t + std::time::Duration::from_micros(SCAN_MIDDLE_US as u64);
+                let k = run.truth.partition_point(|(tt, _)| *tt <= tq);
+                run.truth.get(k).map(|(_, q)| *q)
+            };
+            let n = run.truth.len().max(1) as f64;
+            let cx = run.truth.iter().map(|(_, q)| q.x).sum::<f64>() / n;
+            let cy = run.truth.iter().map(|(_, q)| q.y).sum::<f64>() / n;
+            let (mut zl, mut tl) = (0.0, 0.0);
+            let mut loops = Vec::new();
+            for e in edges {
+                let (Some(a), Some(b)) = (truth_at(stamps[e.from]), truth_at(stamps[e.to])) else {
+                    continue;
+                };
+                let (sa, ca) = a.yaw.sin_cos();
+                let (dx, dy) = (b.x - a.x, b.y - a.y);
+                let (tx, ty) = (ca * dx + sa * dy, -sa * dx + ca * dy);
+                let (ex, ey) = (e.measurement.x - tx, e.measurement.y - ty);
+                let eyaw = (e.measurement.yaw - (b.yaw - a.yaw) + std::f64::consts::PI)
+                    .rem_euclid(std::f64::consts::TAU)
+                    - std::f64::consts::PI;
+                if e.to == e.from + 1 {
+                    zl += e.measurement.x.hypot(e.measurement.y);
+                    tl += tx.hypot(ty);
+                } else {
+                    // The error in the world, and its part along the outward radius at `b`.
+                    let (wx, wy) = (ca * ex - sa * ey, sa * ex + ca * ey);
+                    let (rx, ry) = (b.x - cx, b.y - cy);
+                    let r = rx.hypot(ry).max(1e-9);
+                    let radial = (wx * rx + wy * ry) / r;
+                    loops.push((e.from, e.to, ex, ey, eyaw, radial, r));
+                }
+            }
+            println!("sequential edges: length ratio {:.4}", zl / tl.max(1e-9));
+            let m = loops.len().max(1) as f64;
+            println!(
+                "loop edges: {}, mean error ({:.4}, {:.4}) m {:.4} rad, mean radial {:.4} m",
+                loops.len(),
+                loops.iter().map(|l| l.2).sum::<f64>() / m,
+                loops.iter().map(|l| l.3).sum::<f64>() / m,
+                loops.iter().map(|l| l.4).sum::<f64>() / m,
+                loops.iter().map(|l| l.5).sum::<f64>() / m
+            );
+            for l in &loops {
+                println!(
+                    "loop {} -> {}: error ({:.3}, {:.3}) m {:.4} rad, radial {:.3} m at r {:.1} m",
+                    l.0, l.1, l.2, l.3, l.4, l.5, l.6
+                );
+            }
+        }
         for off in (-300_000..=300_000).step_by(50_000) {
             let a = ate_rms(&run.truth, &run.map_trajectory, off).unwrap_or(f64::NAN);
             println!("offset {off} us: ATE {a:.3} m");

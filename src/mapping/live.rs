@@ -283,6 +283,11 @@ impl LiveMapper {
     pub fn loop_stats(&self) -> LoopStats {
         self.slam.as_ref().map(Slam::loop_stats).unwrap_or_default()
     }
+
+    /// The mapper itself (keyframes, pose graph), once the first scan is in.
+    pub fn slam(&self) -> Option<&Slam> {
+        self.slam.as_ref()
+    }
 }
 
 /// Moves every return of `scan` to where it would have been seen from the vehicle's position

@@ -146,6 +146,9 @@ pub struct LockstepRun {
     pub map_online_trajectory: Vec<(Timestamp, Pose2)>,
     /// Mapping mode: the mapper's loop-closure counters.
     pub map_loop_stats: Option<crate::mapping::slam::LoopStats>,
+    /// Mapping mode: the keyframes' stamps and the pose graph's edges (sequential and loop
+    /// closures), to score the constraints against the ground truth.
+    pub map_graph: Option<(Vec<Timestamp>, Vec<crate::mapping::graph::Edge>)>,
     /// Localization mode: the matched pose per scan, in the map frame.
     pub loc_trajectory: Vec<(Timestamp, Pose2)>,
     /// Mapping mode: every map the daemon core handed out for saving (as the daemon's
@@ -422,6 +425,12 @@ pub fn run_mission(
             .map(|m| m.online_trajectory())
             .unwrap_or_default(),
         map_loop_stats: flight.mapper().map(|m| m.loop_stats()),
+        map_graph: flight.mapper().and_then(|m| m.slam()).map(|s| {
+            (
+                s.keyframes().iter().map(|k| k.stamp).collect(),
+                s.graph().edges().to_vec(),
+            )
+        }),
         loc_trajectory: flight
             .localizer()
             .map(|l| l.trajectory().to_vec())
