@@ -17,7 +17,7 @@ pub struct PlanningConfig {
     /// The survey map (ROS map_server YAML). Unset: no mission planning; the navigator steers
     /// straight for the target (plus any configured waypoints).
     pub map: Option<PathBuf>,
-    /// Planner: rrt, rrt-connect, rrt-star, astar, dijkstra, theta-star.
+    /// Planner: rrt, rrt-connect, rrt-star, astar, dijkstra, theta-star, lazy-theta-star.
     pub planner: String,
     /// Inflation: vehicle radius and margin, unknown-cell policy.
     pub inflate: InflateOptions,

@@ -24,6 +24,7 @@ pub const PLANNER_NAMES: &[&str] = &[
     "astar",
     "dijkstra",
     "theta-star",
+    "lazy-theta-star",
 ];
 
 /// Options for [`plan_on_map`].
@@ -94,6 +95,7 @@ pub fn make_planner(name: &str, opts: &PlanOptions) -> Result<Box<dyn Planner>, 
         "astar" | "a-star" => Box::new(GridSearch::new(GridSearchKind::AStar)),
         "dijkstra" => Box::new(GridSearch::new(GridSearchKind::Dijkstra)),
         "theta-star" | "thetastar" => Box::new(GridSearch::new(GridSearchKind::ThetaStar)),
+        "lazy-theta-star" => Box::new(GridSearch::new(GridSearchKind::LazyThetaStar)),
         other => return Err(PlanError::UnknownPlanner(other.to_string())),
     })
 }

@@ -1,7 +1,10 @@
 //! Grid search on the inflated grid: A* and Dijkstra on the 8-connected grid (octile heuristic;
 //! a diagonal move needs both orthogonal neighbours free, so no move clips a blocked corner), and
 //! Theta* (Nash et al. 2007), which lets a node take its grandparent as parent when the two see
-//! each other, giving any-angle paths.
+//! each other, giving any-angle paths; and Lazy Theta* (Nash, Koenig and Tovey 2010), which
+//! assumes the grandparent is in sight when it updates a neighbour and checks once, when the
+//! neighbour is expanded (falling back to its best expanded neighbour when it is not): one
+//! line-of-sight check per expansion instead of one per neighbour update.
 //!
 //! Nodes sit at cell centres, except the start and goal nodes, which sit at the exact start and
 //! goal points (so every returned segment is what was checked).
@@ -24,9 +27,11 @@ pub enum GridSearchKind {
     Dijkstra,
     /// Theta* with the Euclidean heuristic.
     ThetaStar,
+    /// Lazy Theta* with the Euclidean heuristic.
+    LazyThetaStar,
 }
 
-/// A*, Dijkstra or Theta*.
+/// A*, Dijkstra, Theta* or Lazy Theta*.
 #[derive(Debug, Clone)]
 pub struct GridSearch {
     /// Which search.
@@ -49,6 +54,7 @@ impl Planner for GridSearch {
             GridSearchKind::AStar => "astar",
             GridSearchKind::Dijkstra => "dijkstra",
             GridSearchKind::ThetaStar => "theta-star",
+            GridSearchKind::LazyThetaStar => "lazy-theta-star",
         }
     }
 
@@ -96,7 +102,9 @@ impl Planner for GridSearch {
             match self.kind {
                 GridSearchKind::AStar => dx.max(dy) + (SQRT2 - 1.0) * dx.min(dy),
                 GridSearchKind::Dijkstra => 0.0,
-                GridSearchKind::ThetaStar => (dx * dx + dy * dy).sqrt(),
+                GridSearchKind::ThetaStar | GridSearchKind::LazyThetaStar => {
+                    (dx * dx + dy * dy).sqrt()
+                }
             }
         };
         let mut gcost = vec![f64::INFINITY; w * h];
@@ -118,10 +126,56 @@ impl Planner for GridSearch {
             (-1, 1),
             (-1, -1),
         ];
+        let lazy = self.kind == GridSearchKind::LazyThetaStar;
+        // A legal move from cell (x, y) by (dx, dy): the target free, and a diagonal's two
+        // orthogonal neighbours too (no move clips a blocked corner).
+        let legal = |x: i64, y: i64, dx: i64, dy: i64, checks: &mut u64| -> bool {
+            *checks += 1;
+            if g.cell_blocked(x + dx, y + dy) {
+                return false;
+            }
+            if dx != 0 && dy != 0 {
+                *checks += 2;
+                if g.cell_blocked(x + dx, y) || g.cell_blocked(x, y + dy) {
+                    return false;
+                }
+            }
+            true
+        };
         while let Some(Reverse((_, _, cur))) = open.pop() {
             let cur = cur as usize;
             if closed[cur] {
                 continue;
+            }
+            // Lazy Theta*: the parent was assumed in sight; check it now, and if it is not,
+            // take the best expanded neighbour instead (the one that put `cur` on the open
+            // list is among them, so there is always one).
+            if lazy
+                && parent[cur] != NONE
+                && !g.segment_free_c(pos(parent[cur] as usize), pos(cur), &mut checks)
+            {
+                let (cx, cy) = ((cur % w) as i64, (cur / w) as i64);
+                let mut best = (f64::INFINITY, NONE);
+                for &(dx, dy) in &NEIGH {
+                    let (nx, ny) = (cx + dx, cy + dy);
+                    // The move from the neighbour to `cur` is the reverse one.
+                    if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                        continue;
+                    }
+                    let nb = ny as usize * w + nx as usize;
+                    if !closed[nb] || !legal(nx, ny, -dx, -dy, &mut checks) {
+                        continue;
+                    }
+                    let c = gcost[nb] + super::rrt::dist(pos(nb), pos(cur));
+                    if c < best.0 {
+                        best = (c, nb as u32);
+                    }
+                }
+                if best.1 == NONE {
+                    continue;
+                }
+                gcost[cur] = best.0;
+                parent[cur] = best.1;
             }
             closed[cur] = true;
             if cur == g_idx {
@@ -132,7 +186,10 @@ impl Planner for GridSearch {
                     k = parent[k] as usize;
                 }
                 cells.reverse();
-                let cells = if self.kind == GridSearchKind::ThetaStar {
+                let cells = if matches!(
+                    self.kind,
+                    GridSearchKind::ThetaStar | GridSearchKind::LazyThetaStar
+                ) {
                     cells
                 } else {
                     collapse_collinear(&cells)
@@ -146,21 +203,24 @@ impl Planner for GridSearch {
             let (cx, cy) = ((cur % w) as i64, (cur / w) as i64);
             for &(dx, dy) in &NEIGH {
                 let (nx, ny) = (cx + dx, cy + dy);
-                checks += 1;
-                if g.cell_blocked(nx, ny) {
+                if !legal(cx, cy, dx, dy, &mut checks) {
                     continue;
-                }
-                if dx != 0 && dy != 0 {
-                    checks += 2;
-                    if g.cell_blocked(cx + dx, cy) || g.cell_blocked(cx, cy + dy) {
-                        continue;
-                    }
                 }
                 let n = ny as usize * w + nx as usize;
                 if closed[n] {
                     continue;
                 }
-                let (ng, np) = if self.kind == GridSearchKind::ThetaStar {
+                let (ng, np) = if lazy {
+                    // The parent's parent is assumed to see `n` (checked when `n` is expanded).
+                    let from = match parent[cur] {
+                        NONE => cur,
+                        pp => pp as usize,
+                    };
+                    (
+                        gcost[from] + super::rrt::dist(pos(from), pos(n)),
+                        from as u32,
+                    )
+                } else if self.kind == GridSearchKind::ThetaStar {
                     let pp = parent[cur];
                     let pn = pos(n);
                     let via_cur = gcost[cur] + super::rrt::dist(pos(cur), pn);
@@ -210,4 +270,68 @@ fn collapse_collinear(cells: &[[f64; 2]]) -> Vec<[f64; 2]> {
     }
     out.push(cells[cells.len() - 1]);
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planning::bench::{MapKind, generate_map_with};
+    use crate::planning::{CostGrid, InflateOptions, UnknownPolicy};
+    use rand::SeedableRng;
+
+    #[test]
+    fn lazy_theta_star_plans_as_short_as_theta_star_with_fewer_checks() {
+        let inflate = InflateOptions {
+            vehicle_radius_m: 0.1,
+            margin_m: 0.0,
+            unknown: UnknownPolicy::Occupied,
+        };
+        for (kind, seed) in [
+            (MapKind::Rects24, 1),
+            (MapKind::Rects41, 2),
+            (MapKind::Maze, 3),
+        ] {
+            let m = generate_map_with(kind, seed, 200, 0.1);
+            let grid = CostGrid::new(&m.grid, &inflate, Some(m.start)).unwrap();
+            let problem = Problem {
+                grid: &grid,
+                start: m.start,
+                goal: m.goal,
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let budget = Budget::default();
+            let theta = GridSearch::new(GridSearchKind::ThetaStar)
+                .plan(&problem, &mut rng, &budget)
+                .unwrap();
+            let lazy = GridSearch::new(GridSearchKind::LazyThetaStar)
+                .plan(&problem, &mut rng, &budget)
+                .unwrap();
+            // Every segment of the lazy path is free (checked when its end was expanded).
+            for w in lazy.waypoints.windows(2) {
+                let mut c = 0;
+                assert!(
+                    grid.segment_free_c(grid.to_cellf(w[0]), grid.to_cellf(w[1]), &mut c),
+                    "{}: {w:?}",
+                    m.name
+                );
+            }
+            assert_eq!(lazy.waypoints[0], m.start);
+            assert_eq!(*lazy.waypoints.last().unwrap(), m.goal);
+            // Nearly as short, for fewer cell look-ups.
+            assert!(
+                lazy.length_m <= theta.length_m * 1.02,
+                "{}: lazy {:.2} m, theta {:.2} m",
+                m.name,
+                lazy.length_m,
+                theta.length_m
+            );
+            assert!(
+                lazy.checks < theta.checks,
+                "{}: lazy {} checks, theta {}",
+                m.name,
+                lazy.checks,
+                theta.checks
+            );
+        }
+    }
 }

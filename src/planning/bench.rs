@@ -311,10 +311,17 @@ impl Default for BenchOptions {
             size_cells: 1000,
             map_seed: 1,
             extra_maps: Vec::new(),
-            planners: ["rrt", "rrt-connect", "rrt-star", "astar", "theta-star"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
+            planners: [
+                "rrt",
+                "rrt-connect",
+                "rrt-star",
+                "astar",
+                "theta-star",
+                "lazy-theta-star",
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect(),
             seeds: 20,
             radius_m: 0.3,
             plan: PlanOptions::default(),
@@ -417,7 +424,10 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, PlanError> {
         let mut map_rows = Vec::new();
         for name in &opts.planners {
             let mut planner = make_planner(name, &opts.plan)?;
-            let deterministic = matches!(name.as_str(), "astar" | "dijkstra" | "theta-star");
+            let deterministic = matches!(
+                name.as_str(),
+                "astar" | "dijkstra" | "theta-star" | "lazy-theta-star"
+            );
             let runs = if deterministic {
                 opts.seeds.min(3)
             } else {
@@ -947,7 +957,7 @@ mod tests {
             ..BenchOptions::default()
         };
         let rep = run_bench(&opts).unwrap();
-        assert_eq!(rep.rows.len(), 3 * 5);
+        assert_eq!(rep.rows.len(), 3 * 6);
         for r in &rep.rows {
             assert_eq!(r.successes, r.runs, "{r:?}");
             assert!(r.length_ratio >= 0.9, "{r:?}");

@@ -131,7 +131,7 @@ pub enum PlanError {
     },
     /// The planner name is not one of [`api::PLANNER_NAMES`].
     #[error(
-        "unknown planner {0:?} (known: rrt, rrt-connect, rrt-star, astar, dijkstra, theta-star)"
+        "unknown planner {0:?} (known: rrt, rrt-connect, rrt-star, astar, dijkstra, theta-star, lazy-theta-star)"
     )]
     UnknownPlanner(String),
     /// A parameter is out of range.
