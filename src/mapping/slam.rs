@@ -1125,3 +1125,120 @@ mod tests {
         );
     }
 }
+
+/// The front end's keyframe steps against the truth on a synthetic circuit (session 11: under
+/// range-proportional noise they come out short, see the README's "SITL survey").
+#[cfg(test)]
+mod keyframe_steps {
+    use super::*;
+    use crate::mapping::matcher::tests::cast;
+    use rand::{Rng, SeedableRng};
+
+    /// Flies `path` ("line": 16 m east; else two laps of a 16 x 10 m rectangle round a block)
+    /// in a 24 x 16 m room with exact odometry and range noise `max(rel * r, abs)`; returns the
+    /// keyframe steps' summed length over the true one and the last keyframe's error, metres.
+    fn run(rel: f64, abs: f64, path: &str, tweak: &dyn Fn(&mut SlamOptions)) -> (f64, f64) {
+        let v = Vector2::new;
+        let s = v(0.025, 0.025);
+        let mut world: Vec<(Vector2<f64>, Vector2<f64>)> = vec![
+            (v(-12.0, -8.0), v(12.0, -8.0)),
+            (v(12.0, -8.0), v(12.0, 8.0)),
+            (v(12.0, 8.0), v(-12.0, 8.0)),
+            (v(-12.0, 8.0), v(-12.0, -8.0)),
+            (v(-3.0, -2.0), v(3.0, -2.0)),
+            (v(3.0, -2.0), v(3.0, 2.0)),
+            (v(3.0, 2.0), v(-3.0, 2.0)),
+            (v(-3.0, 2.0), v(-3.0, -2.0)),
+        ];
+        for (p, q) in world.iter_mut() {
+            *p += s;
+            *q += s;
+        }
+        let mut opts = SlamOptions {
+            resolution_m: 0.05,
+            ..SlamOptions::default()
+        };
+        opts.loop_closure.enabled = false;
+        opts.update.free_stop_m = 0.05;
+        opts.update.free_stop_per_m = 0.05;
+        tweak(&mut opts);
+        let mut slam = Slam::starting_at(
+            opts,
+            Pose2 {
+                x: -8.0,
+                y: -5.0,
+                yaw: 0.0,
+            },
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        // A rectangle circuit round the block, 3 m from the outer walls, 0.27 m per scan.
+        let corners = [v(-8.0, -5.0), v(8.0, -5.0), v(8.0, 5.0), v(-8.0, 5.0)];
+        let mut truths = Vec::new();
+        let laps = if path == "line" { 1 } else { 2 };
+        for lap in 0..laps {
+            for c in 0..4 {
+                if path == "line" && c > 0 {
+                    break;
+                }
+                let (a, b) = (corners[c], corners[(c + 1) % 4]);
+                let yaw = (b - a).y.atan2((b - a).x);
+                let n = ((b - a).norm() / 0.27).round() as usize;
+                for k in 0..n {
+                    let p = a + (b - a) * (k as f64 / n as f64);
+                    truths.push(Pose2 {
+                        x: p.x,
+                        y: p.y,
+                        yaw,
+                    });
+                }
+                let _ = lap;
+            }
+        }
+        let mut kf_truth = Vec::new();
+        for (k, t) in truths.iter().enumerate() {
+            let pts: Vec<_> = cast(&world, *t, 360, 12.0)
+                .into_iter()
+                .map(|p| {
+                    let r = p.norm();
+                    let sigma = (rel * r).max(abs);
+                    let (u1, u2): (f64, f64) = (rng.random(), rng.random());
+                    let g = (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+                    p * ((r + sigma * g) / r)
+                })
+                .collect();
+            let before = slam.keyframes().len();
+            slam.add_scan(Timestamp::from_micros(k as u64 * 180_000), &pts, Some(*t));
+            if slam.keyframes().len() > before {
+                kf_truth.push(*t);
+            }
+        }
+        let kfs = slam.keyframes();
+        let (mut zl, mut tl) = (0.0, 0.0);
+        for i in 1..kfs.len() {
+            let z = between(kfs[i - 1].pose, kfs[i].pose);
+            let t = between(kf_truth[i - 1], kf_truth[i]);
+            zl += z.x.hypot(z.y);
+            tl += t.x.hypot(t.y);
+        }
+        let last = kfs.last().unwrap().pose;
+        let lt = *kf_truth.last().unwrap();
+        (zl / tl, (last.x - lt.x).hypot(last.y - lt.y))
+    }
+
+    #[test]
+    fn keyframe_steps_keep_their_length_under_range_independent_noise() {
+        for path in ["line", "circuit"] {
+            for (rel, abs) in [(0.0, 0.0), (0.0, 0.01)] {
+                let (ratio, end) = run(rel, abs, path, &|_| {});
+                assert!(
+                    (ratio - 1.0).abs() < 2e-3,
+                    "{path}, noise {rel} / {abs} m: steps {ratio:.4} of the truth"
+                );
+                assert!(
+                    end < 0.05,
+                    "{path}, noise {rel} / {abs} m: end error {end:.3} m"
+                );
+            }
+        }
+    }
+}
