@@ -231,8 +231,6 @@ pub struct Mission {
     flight_grids: FlightGrids,
     /// A re-plan asked for and not yet taken by the caller ([`Mission::take_replan_job`]).
     replan_job: Option<ReplanJob>,
-    /// The re-plan running: when it was asked for, why, and whether its deadline was reported.
-    replan_running: Option<(Timestamp, ReplanReason, bool)>,
     /// Which flight grid the current route was re-planned on (`Some(true)`: the tight one);
     /// `None` while it is the survey map's route.
     replanned_tight: Option<bool>,
@@ -249,7 +247,6 @@ impl Mission {
             replanner: Replanner::new(opts.replan.clone()),
             flight_grids: [None, None],
             replan_job: None,
-            replan_running: None,
             replanned_tight: None,
             planner: planner.map(Arc::new),
             opts,
@@ -795,8 +792,7 @@ impl Mission {
         ) else {
             return;
         };
-        self.replanner.set_busy(true);
-        self.replan_running = Some((now, why, false));
+        self.replanner.start(now, why);
         self.replan_job = Some(ReplanJob::new(
             Arc::clone(planner),
             std::mem::take(&mut self.flight_grids),
@@ -821,8 +817,7 @@ impl Mission {
     /// over; every outcome goes to the ground station.
     pub fn on_replan_done(&mut self, now: Timestamp, done: ReplanDone, link: &mut Link) {
         self.flight_grids = done.grids;
-        self.replanner.set_busy(false);
-        self.replan_running = None;
+        self.replanner.finish();
         let why = done.why;
         for text in done.notes {
             self.note(link, Severity::Info, text);
@@ -900,8 +895,7 @@ impl Mission {
     /// The re-plan taken with [`Mission::take_replan_job`] never came back (its thread
     /// panicked): the route is kept and the grids are built afresh for the next one.
     pub fn on_replan_lost(&mut self, link: &mut Link, why: &str) {
-        self.replanner.set_busy(false);
-        self.replan_running = None;
+        self.replanner.finish();
         self.flight_grids = [None, None];
         let text = format!("relax: re-plan lost ({why}); keeping the route");
         self.note(link, Severity::Error, text);
@@ -916,12 +910,8 @@ impl Mission {
     /// A re-plan running past its deadline is reported once (the route it brings will be
     /// dropped).
     fn check_replan_deadline(&mut self, now: Timestamp, link: &mut Link) {
-        let deadline_s = self.opts.replan.deadline_s;
-        if let Some((since, why, reported)) = &mut self.replan_running
-            && !*reported
-            && now.secs_since(*since) > deadline_s
-        {
-            *reported = true;
+        if let Some(why) = self.replanner.overdue(now) {
+            let deadline_s = self.opts.replan.deadline_s;
             let text = format!(
                 "relax: re-plan ({why}) still running after {deadline_s:.1} s (mission.replan.deadline_s): flying the old route"
             );

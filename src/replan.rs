@@ -139,9 +139,18 @@ pub struct Replanner {
     last_replan: Option<Timestamp>,
     /// Progress tracking: (route index, best distance to that point, when it was set).
     progress: Option<(usize, f64, Timestamp)>,
-    /// A re-plan is running: scans are still recorded, and what they find is kept for the
-    /// re-plan after it.
-    busy: bool,
+    /// The re-plan running, if any: scans are still recorded meanwhile, and what they find is
+    /// kept for the re-plan after it.
+    running: Option<Running>,
+}
+
+/// A re-plan asked for and not finished yet.
+#[derive(Copy, Clone, Debug)]
+struct Running {
+    since: Timestamp,
+    why: ReplanReason,
+    /// Its deadline has been reported.
+    reported: bool,
 }
 
 impl Replanner {
@@ -153,13 +162,34 @@ impl Replanner {
             pending_blocked: 0,
             last_replan: None,
             progress: None,
-            busy: false,
+            running: None,
         }
     }
 
-    /// Marks a re-plan as running (or done): [`Replanner::observe`] asks for no other meanwhile.
-    pub fn set_busy(&mut self, busy: bool) {
-        self.busy = busy;
+    /// A re-plan for `why` started at `now`: [`Replanner::observe`] asks for no other until
+    /// [`Replanner::finish`].
+    pub fn start(&mut self, now: Timestamp, why: ReplanReason) {
+        self.running = Some(Running {
+            since: now,
+            why,
+            reported: false,
+        });
+    }
+
+    /// The running re-plan is over (done, or lost).
+    pub fn finish(&mut self) {
+        self.running = None;
+    }
+
+    /// The running re-plan, once it has run past `deadline_s`: why it was asked for (once).
+    pub fn overdue(&mut self, now: Timestamp) -> Option<ReplanReason> {
+        let deadline_s = self.opts.deadline_s;
+        let r = self.running.as_mut()?;
+        if r.reported || now.secs_since(r.since) <= deadline_s {
+            return None;
+        }
+        r.reported = true;
+        Some(r.why)
     }
 
     /// The options.
@@ -226,7 +256,7 @@ impl Replanner {
         let due = self
             .last_replan
             .is_none_or(|t| now.secs_since(t) >= self.opts.min_interval_s);
-        if !due || self.busy {
+        if !due || self.running.is_some() {
             return None;
         }
         let reason = if self.pending_blocked > 0 {
@@ -791,7 +821,7 @@ mod tests {
         let yaw = std::f64::consts::FRAC_PI_2;
         let route = [[0.0, 10.0]];
         // GIVEN a re-plan running
-        r.set_busy(true);
+        r.start(at(0.0), ReplanReason::Stalled);
         // WHEN the wall across the route is confirmed meanwhile
         for k in 0..3 {
             let why = r.observe(
@@ -808,7 +838,7 @@ mod tests {
             assert_eq!(why, None);
         }
         // AND once it is done, the next scan asks for one for what was seen
-        r.set_busy(false);
+        r.finish();
         let why = r.observe(at(1.0), [0.0; 2], yaw, &[], 0.15, &route, 0, 0.6);
         assert!(
             matches!(why, Some(ReplanReason::Blocked(n)) if n > 5),

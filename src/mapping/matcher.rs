@@ -57,24 +57,17 @@ impl MatcherOptions {
                 p.push(format!("{key}.{name} must be within 1..=50, got {v}"));
             }
         }
-        for (name, v) in [
+        let (nn, pos) = (super::non_negative, super::positive);
+        let steps = [
             ("max_angle_step_rad", self.max_angle_step_rad),
             ("max_translation_step_m", self.max_translation_step_m),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                p.push(format!("{key}.{name} must be a finite number > 0, got {v}"));
-            }
-        }
-        for (name, v) in [
+        ];
+        super::check_each(&mut p, key, &steps, pos, "a finite number > 0");
+        let priors = [
             ("prior_weight_translation", self.prior_weight_translation),
             ("prior_weight_rotation", self.prior_weight_rotation),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                p.push(format!(
-                    "{key}.{name} must be a finite number >= 0, got {v}"
-                ));
-            }
-        }
+        ];
+        super::check_each(&mut p, key, &priors, nn, "a finite number >= 0");
         p
     }
 }

@@ -21,3 +21,29 @@ pub mod slam;
 pub use bench::{BenchOptions, MappingError, SlamBenchResult, bench_dataset, build_map_from_log};
 pub use map_file::{Cell, MapFileError, MapImage, load_map, save_map};
 pub use slam::{LoopClosureOptions, Slam, SlamOptions};
+
+/// Settings checks: a problem for each of `fields` (name, value) under `key` that `ok` refuses,
+/// saying what it must be.
+pub(crate) fn check_each(
+    problems: &mut Vec<String>,
+    key: &str,
+    fields: &[(&str, f64)],
+    ok: fn(f64) -> bool,
+    must_be: &str,
+) {
+    for &(name, v) in fields {
+        if !ok(v) {
+            problems.push(format!("{key}.{name} must be {must_be}, got {v}"));
+        }
+    }
+}
+
+/// For [`check_each`]: finite and `>= 0`.
+pub(crate) fn non_negative(v: f64) -> bool {
+    v.is_finite() && v >= 0.0
+}
+
+/// For [`check_each`]: finite and `> 0`.
+pub(crate) fn positive(v: f64) -> bool {
+    v.is_finite() && v > 0.0
+}

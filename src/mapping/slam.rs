@@ -186,39 +186,40 @@ impl LoopClosureOptions {
                 self.iterations
             ));
         }
-        for (name, v) in [
+        let sigmas = [
             ("search_radius_m", self.search_radius_m),
             ("step_rad", self.step_rad),
             ("odometry_sigma_m", self.odometry_sigma_m),
             ("odometry_sigma_rad", self.odometry_sigma_rad),
             ("loop_sigma_m", self.loop_sigma_m),
             ("loop_sigma_rad", self.loop_sigma_rad),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                p.push(format!("{key}.{name} must be a finite number > 0, got {v}"));
-            }
-        }
-        for (name, v) in [
+        ];
+        super::check_each(&mut p, key, &sigmas, super::positive, "a finite number > 0");
+        let windows = [
             ("window_m", self.window_m),
             ("window_rad", self.window_rad),
             ("rerender_tolerance_m", self.rerender_tolerance_m),
             ("agree_m", self.agree_m),
             ("agree_rad", self.agree_rad),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                p.push(format!(
-                    "{key}.{name} must be a finite number >= 0, got {v}"
-                ));
-            }
-        }
-        for (name, v) in [
+        ];
+        super::check_each(
+            &mut p,
+            key,
+            &windows,
+            super::non_negative,
+            "a finite number >= 0",
+        );
+        let fractions = [
             ("min_score", self.min_score),
             ("agree_frac", self.agree_frac),
-        ] {
-            if !(0.0..=1.0).contains(&v) {
-                p.push(format!("{key}.{name} must be in [0, 1], got {v}"));
-            }
-        }
+        ];
+        super::check_each(
+            &mut p,
+            key,
+            &fractions,
+            |v| (0.0..=1.0).contains(&v),
+            "in [0, 1]",
+        );
         p
     }
 }
@@ -246,17 +247,18 @@ impl SlamOptions {
                 self.levels
             ));
         }
-        for (name, v) in [
+        let gates = [
             ("map_update_distance_m", self.map_update_distance_m),
             ("map_update_angle_rad", self.map_update_angle_rad),
             ("range_min_m", self.range_min_m),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                p.push(format!(
-                    "{key}.{name} must be a finite number >= 0, got {v}"
-                ));
-            }
-        }
+        ];
+        super::check_each(
+            &mut p,
+            key,
+            &gates,
+            super::non_negative,
+            "a finite number >= 0",
+        );
         if self.range_max_m.is_nan() || self.range_max_m <= self.range_min_m {
             p.push(format!(
                 "{key}.range_max_m must be greater than range_min_m, got {} (range_min_m {})",
