@@ -4,8 +4,9 @@
 //!
 //! Tasks: the lidar driver (reads the serial port, runs the lidar session, hands over whole
 //! scans through a channel of depth 2 with `try_send`, so a slow decision loop drops old scans
-//! and never blocks the reader), in-flight re-plans on tokio's blocking pool (a plan over the
-//! whole site can outlast PX4's offboard-loss timeout), and the decision loop here (MAVLink in
+//! and never blocks the reader), in-flight re-plans and map writes on tokio's blocking pool (a plan over the
+//! whole site can outlast PX4's offboard-loss timeout, an `fsync` on an SD card can take most
+//! of a second), and the decision loop here (MAVLink in
 //! and out, scans, re-plan results, timers, systemd readiness and watchdog). If the decision loop hangs, the setpoint stream stops with it
 //! and PX4 runs its offboard-loss failsafe; the systemd watchdog then restarts the service.
 
@@ -76,25 +77,70 @@ fn panic_text(payload: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "the planner panicked".to_string())
 }
 
-/// Mapping mode: writes the map when the core says one is due. A failed write is logged and
-/// retried at the next checkpoint; it never stops the flight.
-fn save_map_if_due(flight: &mut Flight, now: crate::time::Timestamp, config: &Config) {
-    let Some(save) = flight.poll_map_save(now) else {
-        return;
-    };
+/// Mapping mode: writes the maps the core hands out, one write at a time, on tokio's blocking
+/// pool. A write ends with `fsync` (`map_file::save_map` is atomic), which on a Pi's SD card can
+/// take most of a second; inside the decision loop that would stall the setpoints, the obstacle
+/// distances and the scans. A failed write is logged and retried at the next checkpoint; it
+/// never stops the flight.
+#[derive(Default)]
+struct MapWriter {
+    running: Option<tokio::task::JoinHandle<()>>,
+}
+
+impl MapWriter {
+    /// Starts writing the map if one is due and no write is running. While one runs the core
+    /// keeps the next save due, so a checkpoint or the disarm's save is delayed, never lost.
+    fn poll(&mut self, flight: &mut Flight, now: crate::time::Timestamp, config: &Config) {
+        if self.running.as_ref().is_some_and(|h| !h.is_finished()) {
+            return;
+        }
+        self.running = None;
+        // Rendering the image stays here (it reads the live grid); only the file work moves.
+        let t0 = Instant::now();
+        let Some(save) = flight.poll_map_save(now) else {
+            return;
+        };
+        let render_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let path = config.mapping.yaml_path();
+        let dir = config.mapping.maps_dir.clone();
+        self.running = Some(tokio::task::spawn_blocking(move || {
+            write_map(&dir, &path, save, render_ms)
+        }));
+    }
+
+    /// Waits for the running write, if any (at shutdown).
+    async fn finish(&mut self) {
+        if let Some(h) = self.running.take()
+            && let Err(e) = h.await
+        {
+            error!("map write failed: {e}");
+        }
+    }
+}
+
+/// Writes one map save (PGM + YAML and the trajectory) and logs how it went and how long the
+/// render (in the loop, `render_ms`) and the write (here) took.
+fn write_map(
+    dir: &std::path::Path,
+    path: &std::path::Path,
+    save: crate::mapping::live::MapSave,
+    render_ms: f64,
+) {
+    use crate::mapping::map_file::{save_map, save_trajectory, trajectory_path};
+    let t0 = Instant::now();
     let reason = save.reason;
-    let path = config.mapping.yaml_path();
-    let result = std::fs::create_dir_all(&config.mapping.maps_dir)
-        .map_err(|e| format!("cannot create {}: {e}", config.mapping.maps_dir.display()))
+    let result = std::fs::create_dir_all(dir)
+        .map_err(|e| format!("cannot create {}: {e}", dir.display()))
         .and_then(|_| {
-            use crate::mapping::map_file::{save_map, save_trajectory, trajectory_path};
-            save_map(&path, &save.image)
-                .and_then(|_| save_trajectory(trajectory_path(&path), save.trajectory))
+            save_map(path, &save.image)
+                .and_then(|_| save_trajectory(trajectory_path(path), save.trajectory))
                 .map_err(|e| e.to_string())
         });
+    let write_ms = format_args!("{:.1}", t0.elapsed().as_secs_f64() * 1e3);
+    let render_ms = format_args!("{render_ms:.1}");
     match result {
-        Ok(()) => info!(path = %path.display(), ?reason, "map saved"),
-        Err(e) => error!("map not saved ({reason:?}): {e}"),
+        Ok(()) => info!(path = %path.display(), ?reason, render_ms, write_ms, "map saved"),
+        Err(e) => error!(?reason, render_ms, write_ms, "map not saved: {e}"),
     }
 }
 
@@ -175,6 +221,7 @@ pub async fn run(
     let mut abort_deadline: Option<Instant> = None;
     tokio::pin!(shutdown);
     let mut shutdown_seen = false;
+    let mut map_writer = MapWriter::default();
 
     loop {
         let now = clock.now();
@@ -267,7 +314,7 @@ pub async fn run(
         for (sev, text) in flight.drain_notes() {
             log_note(sev, &text);
         }
-        save_map_if_due(&mut flight, clock.now(), &config);
+        map_writer.poll(&mut flight, clock.now(), &config);
         if !ready_sent
             && !matches!(
                 flight.phase(),
@@ -291,8 +338,11 @@ pub async fn run(
             break;
         }
     }
+    // The last save: after the running write, so that it is the one left on disk.
+    map_writer.finish().await;
     flight.shutdown_mapping();
-    save_map_if_due(&mut flight, clock.now(), &config);
+    map_writer.poll(&mut flight, clock.now(), &config);
+    map_writer.finish().await;
     let (scans, decisions) = flight.counters();
     info!(scans, decisions, "daemon stopping");
     let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
