@@ -77,10 +77,10 @@ impl Default for AutopilotConfig {
 pub struct PolicyConfig {
     /// `baseline` (default): the classical reactive rule (steer to the free sector closest to
     /// the target); `onnx`: a trained Q-network (`model`), behind the navigator's shield.
-    /// *(ours)* The D3QN wins on the farm (99.0% over 1000 episodes, the baseline 97.0% on
-    /// seeds 0-199) but, flown in place of the baseline in session 9, it flew more than 1.15x
-    /// the direct line in the empty field, timed out in the GPS-denied arena circuit and, with
-    /// the shield off, hit a pole on the survey circuit; so the baseline stays the default.
+    /// *(ours)* The D3QN wins on the farm (99.8% over 1000 episodes, the baseline 99.1%) but,
+    /// flown in place of the baseline (sessions 9 and 12), it timed out in the GPS-denied
+    /// arena circuit and, with the shield off, hit a pole on the survey circuit; so the
+    /// baseline stays the default.
     pub kind: String,
     /// `onnx`: the model file (relative paths are relative to the working directory, which
     /// systemd sets to `/var/lib/relaxd`), or `builtin:d3qn` (default): the committed

@@ -15,9 +15,9 @@ use crate::mapping::localizer::{
 use crate::mapping::map_file::MapImage;
 use crate::msg::{Pose2, Scan, VehicleState};
 use crate::perception::LevelOptions;
-use crate::perception::level::horizontal_points;
+use crate::perception::level::MatchInput;
 use crate::time::Timestamp;
-use nalgebra::{Vector2, Vector3};
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
 
@@ -31,6 +31,10 @@ pub struct LocalizationConfig {
     pub rate_hz: f64,
     /// Land when the localization diverges in flight (the position source is gone).
     pub land_on_divergence: bool,
+    /// Deskew each scan for the vehicle's translation during the revolution (the autopilot's
+    /// velocity), as the mapper does (`mapping.deskew_translation`). On by default: without it
+    /// a 2 m/s flight smears each scan over 0.36 m and the match degrades until it diverges.
+    pub deskew_translation: bool,
     /// The localizer (matching, divergence rules, global search).
     pub localizer: LocalizerOptions,
 }
@@ -41,6 +45,7 @@ impl Default for LocalizationConfig {
             enabled: false,
             rate_hz: 30.0,
             land_on_divergence: true,
+            deskew_translation: true,
             localizer: LocalizerOptions::default(),
         }
     }
@@ -63,9 +68,8 @@ pub struct LiveLocalizer {
     cfg: LocalizationConfig,
     map_origin_in_local: [f64; 2],
     level: LevelOptions,
-    buf: Vec<crate::perception::LevelSample>,
-    points: Vec<Vector2<f64>>,
-    /// The last match and the autopilot's pose (map frame) at that scan.
+    input: MatchInput,
+    /// The last match and the autopilot's pose (map frame) at that scan's middle.
     last: Option<(Localization, Pose2)>,
     next_send: Timestamp,
     status: Option<LocStatus>,
@@ -84,8 +88,7 @@ impl LiveLocalizer {
             cfg,
             map_origin_in_local,
             level: LevelOptions::default(),
-            buf: Vec::with_capacity(1024),
-            points: Vec::with_capacity(1024),
+            input: MatchInput::default(),
             last: None,
             next_send: Timestamp::ZERO,
             status: None,
@@ -94,17 +97,29 @@ impl LiveLocalizer {
     }
 
     fn autopilot_pose_in_map(&self, v: &VehicleState) -> Pose2 {
-        Pose2 {
-            x: v.position.x - self.map_origin_in_local[0],
-            y: v.position.y - self.map_origin_in_local[1],
+        self.local_to_map(Pose2 {
+            x: v.position.x,
+            y: v.position.y,
             yaw: v.yaw,
+        })
+    }
+
+    fn local_to_map(&self, p: Pose2) -> Pose2 {
+        Pose2 {
+            x: p.x - self.map_origin_in_local[0],
+            y: p.y - self.map_origin_in_local[1],
+            yaw: p.yaw,
         }
     }
 
     /// Matches one scan. The first one starts at the autopilot's pose (the takeoff point).
     /// Returns the match and, when the status changed, a line for the ground station.
     pub fn on_scan(&mut self, scan: &Scan, v: &VehicleState) -> (Localization, Option<String>) {
-        let ap = self.autopilot_pose_in_map(v);
+        // The pose the points are seen from: the autopilot's at the revolution's middle.
+        let mid = self
+            .input
+            .prepare(scan, v, &self.level, self.cfg.deskew_translation);
+        let ap = self.local_to_map(mid);
         if self.last.is_none() && self.loc.pose().is_none() {
             self.loc.set_pose(ap);
         }
@@ -112,8 +127,7 @@ impl LiveLocalizer {
             .last
             .as_ref()
             .map(|(l, ap_then)| propagate(l.pose, relative(*ap_then, ap)));
-        horizontal_points(scan, v, &self.level, &mut self.buf, &mut self.points);
-        let l = self.loc.update(scan.stamp, &self.points, hint);
+        let l = self.loc.update(scan.stamp, self.input.points(), hint);
         let changed = self.status != Some(l.status);
         self.status = Some(l.status);
         self.trajectory.push((scan.stamp, l.pose));

@@ -187,9 +187,12 @@ fn arena_survey_builds_an_accurate_map() {
             }
         }
     }
-    // Regression bounds on today's figures (seed 1): ATE 0.210 m (online 0.345 m, aligned
-    // 0.191 m), precision 0.653, recall 0.976, since the heading priors act only at loop
-    // closures (session 10; seeds 1-6 average 0.208 m, precision 0.655, recall 0.962). With an
+    // Regression bounds on today's figures (seed 1): ATE 0.214 m (online 0.525 m, aligned
+    // 0.163 m), precision 0.569, recall 0.944, since session 12's navigator flies the route
+    // straight where nothing is near it (seeds 1-6 average 0.201 m, aligned 0.159 m, precision
+    // 0.639, recall 0.979; with 1 m policy moves everywhere seed 1 gave 0.210 m, 0.191 m,
+    // 0.653 and 0.976, seeds 1-6 0.208 m, 0.168 m, 0.655 and 0.962). Session 10: the heading
+    // priors act only at loop closures. With an
     // optimisation every 10 keyframes for them it was 0.334 m, 0.517 and 0.875 (seeds 1-6:
     // 0.306 m, 0.545, 0.895). Before free passes stopped short of the returns and translation
     // deskew was on: ATE 0.49 m, precision 0.48, recall 0.68. With a noiseless lidar and PX4's
@@ -199,7 +202,7 @@ fn arena_survey_builds_an_accurate_map() {
     assert!(ate < 0.30, "ATE {ate:.3} m");
     let loops = run.map_loop_stats.expect("mapping mode");
     assert!(loops.accepted >= 1, "the circuit closes: {loops:?}");
-    assert!(score.precision > 0.58, "{score:?}");
+    assert!(score.precision > 0.54, "{score:?}");
     assert!(score.recall > 0.9, "{score:?}");
 }
 
@@ -348,8 +351,9 @@ fn arena_localization_in_the_survey_map_tracks_truth() {
             .collect::<Vec<_>>()
     );
     assert!(airborne.len() > 300);
-    // Today's figure: 0.14 m (the matcher pulls points into wall cells at 0.05 m cells; see the
-    // localizer's notes). Regression bound:
+    // Today's figure: 0.102 m over 643 scans, no Degraded spell (session 12: translation
+    // deskew, and the route flown straight at 2 m/s; 0.14 m over 803 scans before, with brief
+    // Degraded spells). Regression bound:
     assert!(ate < 0.2, "ATE {ate:.3} m");
 }
 

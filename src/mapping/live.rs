@@ -12,10 +12,9 @@ use super::grid::UpdateOptions;
 use super::map_file::MapImage;
 use super::slam::{Anchor, LoopClosureOptions, LoopStats, Slam, SlamOptions};
 use crate::msg::{Pose2, Scan, VehicleState};
-use crate::perception::level::horizontal_points;
-use crate::perception::{LevelOptions, LevelSample};
+use crate::perception::LevelOptions;
+use crate::perception::level::MatchInput;
 use crate::time::Timestamp;
-use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -136,9 +135,7 @@ pub struct LiveMapper {
     /// Created at the first scan, in the autopilot's local frame.
     slam: Option<Slam>,
     level: LevelOptions,
-    buf: Vec<LevelSample>,
-    points: Vec<Vector2<f64>>,
-    deskewed: Scan,
+    input: MatchInput,
     last_save: Option<Timestamp>,
     dirty: bool,
     was_armed: bool,
@@ -154,12 +151,7 @@ impl LiveMapper {
             slam: None,
             cfg,
             level: LevelOptions::default(),
-            buf: Vec::with_capacity(1024),
-            points: Vec::with_capacity(1024),
-            deskewed: Scan {
-                stamp: Timestamp::ZERO,
-                samples: Vec::with_capacity(1024),
-            },
+            input: MatchInput::default(),
             last_save: None,
             dirty: false,
             was_armed: false,
@@ -182,33 +174,17 @@ impl LiveMapper {
         if v.position.z < self.cfg.min_height_m {
             return None;
         }
-        // The middle of the revolution: the instant the pose refers to.
-        let mid_us = match (scan.samples.first(), scan.samples.last()) {
-            (Some(a), Some(b)) => (a.offset_us as u64 + b.offset_us as u64) / 2,
-            _ => 0,
-        };
-        let t_mid = scan.stamp.as_micros() + mid_us;
-        let pos_at = v.position_at.unwrap_or(v.stamp).as_micros();
-        let dt_pos = (t_mid as f64 - pos_at as f64) * 1e-6;
-        let input = if self.cfg.deskew_translation {
-            deskew_translation(scan, v, mid_us, &mut self.deskewed);
-            &self.deskewed
-        } else {
-            scan
-        };
-        horizontal_points(input, v, &self.level, &mut self.buf, &mut self.points);
-        let odom = Pose2 {
-            x: v.position.x + v.velocity.x * dt_pos,
-            y: v.position.y + v.velocity.y * dt_pos,
-            yaw: v.yaw,
-        };
+        let odom = self
+            .input
+            .prepare(scan, v, &self.level, self.cfg.deskew_translation);
         let opts = self.cfg.slam;
         let slam = self
             .slam
             .get_or_insert_with(|| Slam::starting_at(opts, odom));
         let heading =
             (self.cfg.heading_sigma_rad > 0.0).then_some((v.yaw, self.cfg.heading_sigma_rad));
-        let local = slam.add_scan_with_heading(scan.stamp, &self.points, Some(odom), heading);
+        let local =
+            slam.add_scan_with_heading(scan.stamp, self.input.points(), Some(odom), heading);
         self.dirty = true;
         self.trajectory.push((scan.stamp, local, slam.anchor()));
         self.last_save.get_or_insert(now);
@@ -288,37 +264,6 @@ impl LiveMapper {
     pub fn slam(&self) -> Option<&Slam> {
         self.slam.as_ref()
     }
-}
-
-/// Moves every return of `scan` to where it would have been seen from the vehicle's position
-/// at `ref_us` after the scan's stamp, with the vehicle's horizontal velocity in `v`: a sample
-/// taken `dt` later than the reference is shifted by the body-frame displacement `v dt`.
-/// Dropouts stay dropouts.
-fn deskew_translation(scan: &Scan, v: &VehicleState, ref_us: u64, out: &mut Scan) {
-    let (s, c) = v.yaw.sin_cos();
-    // World velocity into the heading frame (x forward, y left).
-    let (vx, vy) = (
-        c * v.velocity.x + s * v.velocity.y,
-        -s * v.velocity.x + c * v.velocity.y,
-    );
-    out.stamp = scan.stamp;
-    out.samples.clear();
-    out.samples.extend(scan.samples.iter().map(|smp| {
-        if !smp.is_valid() {
-            return *smp;
-        }
-        let dt = (smp.offset_us as f64 - ref_us as f64) * 1e-6;
-        let a = smp.angle_rad as f64;
-        let r = smp.range_m as f64;
-        let (x, y) = (r * a.cos() + vx * dt, r * a.sin() + vy * dt);
-        let mut moved = *smp;
-        moved.angle_rad = y.atan2(x).rem_euclid(std::f64::consts::TAU) as f32;
-        if moved.angle_rad >= std::f32::consts::TAU {
-            moved.angle_rad = 0.0;
-        }
-        moved.range_m = (x * x + y * y).sqrt() as f32;
-        moved
-    }));
 }
 
 #[cfg(test)]

@@ -70,7 +70,10 @@ pub struct LocalizerOptions {
     pub min_inlier_fraction: f64,
     /// Inlier fraction that earns full quality, in (`min_inlier_fraction`, 1].
     pub full_quality_inlier_fraction: f64,
-    /// Largest accepted position covariance trace (`xx + yy`), m^2, > 0.
+    /// Largest accepted position covariance trace (`xx + yy`), m^2, > 0. Default 2e-3: over
+    /// the SITL's GPS-denied arena circuit at 2 m/s the matches' traces had p50 9e-5, p99
+    /// 9e-4 and max 1.5e-3, all with inlier fractions of 0.87-0.91, and at 1e-3 those few
+    /// good matches were refused and the pose drifted on the autopilot's motion instead.
     pub max_position_variance_m2: f64,
     /// Largest accepted yaw variance, rad^2, > 0.
     pub max_yaw_variance_rad2: f64,
@@ -109,7 +112,7 @@ impl Default for LocalizerOptions {
             inlier_distance_m: 0.1,
             min_inlier_fraction: 0.5,
             full_quality_inlier_fraction: 0.9,
-            max_position_variance_m2: 1e-3,
+            max_position_variance_m2: 2e-3,
             max_yaw_variance_rad2: 1e-3,
             diverge_after: 5,
             init_search_radius_m: 1.0,

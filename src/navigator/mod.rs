@@ -31,7 +31,10 @@
 //! - **Arrival.** Eq. 6 moves are grid steps, which cannot land on an arbitrary target. When the
 //!   target is within `approach_m` (at least one step) horizontally and the line to it is clear
 //!   beyond it (raw and filtered sector distance, and the shield's swept disc, all > distance +
-//!   `arrive_margin_m`), the setpoint is the target itself. The policy is still asked (so stateful policies and the trainer see every step) and
+//!   `arrive_margin_m`), the setpoint is the target itself. In a mission the target is the
+//!   route's look-ahead point, so with the default 5 m this is also how the route is flown where
+//!   nothing is near it: straight, at PX4's speed, the policy's moves taking over where
+//!   something is. The policy is still asked (so stateful policies and the trainer see every step) and
 //!   its action is reported in [`NavDecision::action`].
 //! - **`trust_raw_below_m`.** Algorithm 2, as written, never reports a sudden persistent drop to
 //!   1.5 m or less at its value (see [`crate::perception::filter`]). After the filter, any sector
@@ -96,9 +99,13 @@ pub struct NavigatorOptions {
     /// least this beyond it, metres, `>= 0`. Default 0.5.
     pub arrive_margin_m: f64,
     /// The final approach starts this far from the target (or one step, whichever is more),
-    /// metres, `>= 0`. Default 2.0: the learned policy's grid moves cannot land on an arbitrary
-    /// point and tend to dither around it, so the last metres are flown straight once the line
-    /// to the target is clear (sector, and the shield's swept disc when the corridor is on).
+    /// metres, `>= 0`: within it, once the line to the target is clear (sector, and the shield's
+    /// swept disc when the corridor is on), the setpoint is the target itself. Default 5.0, the
+    /// detection range: in a mission the target is the route's look-ahead point (3 m ahead), so
+    /// the route is flown straight wherever nothing is near it and the policy's moves take over
+    /// where something is (session 12: 1000 farm episodes, D3QN + shield, 99.8% success against
+    /// 99.0% at 2 m, mean time 83.5 s against 119.8 s). The trainer's environment keeps 2.0
+    /// ([`crate::rl::env::TRAINED_APPROACH_M`]), so the policy also learns the open field.
     pub approach_m: f64,
     /// Apply the paper's Algorithm 2 noise filter. Default `true`.
     pub noise_filter: bool,
@@ -163,7 +170,7 @@ impl Default for NavigatorOptions {
             min_range_m: 0.15,
             reach_radius_m: 1.0,
             arrive_margin_m: 0.5,
-            approach_m: 2.0,
+            approach_m: 5.0,
             noise_filter: true,
             trust_raw_below_m: 1.5,
             speckle_below_m: 1.5,

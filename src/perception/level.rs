@@ -137,6 +137,87 @@ pub fn horizontal_points(
     }));
 }
 
+/// Moves every return of `scan` to where it would have been seen from the vehicle's position
+/// at `ref_us` after the scan's stamp, with the vehicle's horizontal velocity in `v`: a sample
+/// taken `dt` later than the reference is shifted by the body-frame displacement `v dt`.
+/// Dropouts stay dropouts.
+pub fn deskew_translation(scan: &Scan, v: &VehicleState, ref_us: u64, out: &mut Scan) {
+    let (s, c) = v.yaw.sin_cos();
+    // World velocity into the heading frame (x forward, y left).
+    let (vx, vy) = (
+        c * v.velocity.x + s * v.velocity.y,
+        -s * v.velocity.x + c * v.velocity.y,
+    );
+    out.stamp = scan.stamp;
+    out.samples.clear();
+    out.samples.extend(scan.samples.iter().map(|smp| {
+        if !smp.is_valid() {
+            return *smp;
+        }
+        let dt = (smp.offset_us as f64 - ref_us as f64) * 1e-6;
+        let a = smp.angle_rad as f64;
+        let r = smp.range_m as f64;
+        let (x, y) = (r * a.cos() + vx * dt, r * a.sin() + vy * dt);
+        let mut moved = *smp;
+        moved.angle_rad = y.atan2(x).rem_euclid(std::f64::consts::TAU) as f32;
+        if moved.angle_rad >= std::f32::consts::TAU {
+            moved.angle_rad = 0.0;
+        }
+        moved.range_m = (x * x + y * y).sqrt() as f32;
+        moved
+    }));
+}
+
+/// A revolution as the scan matchers (the mapper, the localizer) take it: levelled, deskewed
+/// for the yaw rate and, if asked, for the vehicle's translation, as horizontal points in the
+/// heading frame seen from where the vehicle was at the middle of the revolution. At 2 m/s a
+/// 5.5 Hz revolution smears over 0.36 m without the translation deskew. Holds its scratch
+/// buffers between scans.
+#[derive(Clone, Debug, Default)]
+pub struct MatchInput {
+    deskewed: Scan,
+    buf: Vec<LevelSample>,
+    points: Vec<nalgebra::Vector2<f64>>,
+}
+
+impl MatchInput {
+    /// Prepares `scan` with the vehicle state `v`; returns the autopilot's pose at the middle of
+    /// the revolution (its position moved on by its velocity, its yaw as the levelling took
+    /// it), in the autopilot's local frame: the pose the points are seen from.
+    pub fn prepare(
+        &mut self,
+        scan: &Scan,
+        v: &VehicleState,
+        opts: &LevelOptions,
+        translation: bool,
+    ) -> crate::msg::Pose2 {
+        let mid_us = match (scan.samples.first(), scan.samples.last()) {
+            (Some(a), Some(b)) => (a.offset_us as u64 + b.offset_us as u64) / 2,
+            _ => 0,
+        };
+        let t_mid = scan.stamp.as_micros() + mid_us;
+        let pos_at = v.position_at.unwrap_or(v.stamp).as_micros();
+        let dt_pos = (t_mid as f64 - pos_at as f64) * 1e-6;
+        let input = if translation {
+            deskew_translation(scan, v, mid_us, &mut self.deskewed);
+            &self.deskewed
+        } else {
+            scan
+        };
+        horizontal_points(input, v, opts, &mut self.buf, &mut self.points);
+        crate::msg::Pose2 {
+            x: v.position.x + v.velocity.x * dt_pos,
+            y: v.position.y + v.velocity.y * dt_pos,
+            yaw: v.yaw,
+        }
+    }
+
+    /// The points of the last [`MatchInput::prepare`].
+    pub fn points(&self) -> &[nalgebra::Vector2<f64>] {
+        &self.points
+    }
+}
+
 /// One return after levelling.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct LevelSample {

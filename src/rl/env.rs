@@ -91,6 +91,12 @@ pub struct EnvConfig {
     pub reward: RewardConfig,
 }
 
+/// The navigator's final approach in the trainer's environment, metres: the committed models
+/// were trained with it (the flight default is larger, see
+/// [`NavigatorOptions::approach_m`]). Kept short so that episodes in the open are the policy's
+/// to fly, and it learns the way to a target as well as the way round a bar.
+pub const TRAINED_APPROACH_M: f64 = 2.0;
+
 impl Default for EnvConfig {
     fn default() -> Self {
         EnvConfig {
@@ -103,7 +109,10 @@ impl Default for EnvConfig {
             beams: 360,
             noise: LidarNoise::default(),
             noise_scale: [0.0, 3.0],
-            navigator: NavigatorOptions::default(),
+            navigator: NavigatorOptions {
+                approach_m: TRAINED_APPROACH_M,
+                ..NavigatorOptions::default()
+            },
             reward: RewardConfig {
                 // Our navigator's reach radius: the policy flies the last metres too.
                 reach_m: 1.0,
