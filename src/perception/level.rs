@@ -535,4 +535,59 @@ mod tests {
         };
         assert!(bad.validate().is_err());
     }
+
+    #[test]
+    fn match_input_deskews_a_moving_scan_to_the_revolution_middle() {
+        // GIVEN a vehicle flying east at 2 m/s, level, heading east, and a wall across its way
+        // at x = 5 m; one 180 ms revolution of 360 samples, the state taken at its end (x = 0)
+        let period_us = 180_000u64;
+        let stamp = Timestamp(10_000_000);
+        let v = VehicleState {
+            stamp: Timestamp(stamp.0 + period_us),
+            position_at: Some(Timestamp(stamp.0 + period_us)),
+            attitude_at: Some(Timestamp(stamp.0 + period_us)),
+            position: nalgebra::Vector3::new(0.0, 0.0, 2.5),
+            velocity: nalgebra::Vector3::new(2.0, 0.0, 0.0),
+            ..Default::default()
+        };
+        let x_at = |offset_us: u64| -2.0 * (period_us - offset_us) as f64 * 1e-6;
+        let samples = (0..360u64)
+            .map(|k| {
+                let offset_us = k * period_us / 360;
+                let bearing = k as f64 * std::f64::consts::TAU / 360.0;
+                let range = if bearing.cos() > 0.77 {
+                    (5.0 - x_at(offset_us)) / bearing.cos()
+                } else {
+                    0.0
+                };
+                sample(bearing as f32, range as f32, offset_us as u32)
+            })
+            .collect();
+        let scan = Scan { stamp, samples };
+        let mut input = MatchInput::default();
+        for translation in [true, false] {
+            // WHEN it is prepared for matching
+            let pose = input.prepare(&scan, &v, &LevelOptions::default(), translation);
+            // THEN the pose is the autopilot's at the middle of the revolution (between the
+            // first and the last sample)
+            let mid_us = (359 * period_us / 360) / 2;
+            assert!((pose.x - x_at(mid_us)).abs() < 1e-9, "{pose:?}");
+            let xs: Vec<f64> = input.points().iter().map(|p| p.x).collect();
+            assert_eq!(xs.len(), 79, "the wall's samples, bearings within ±39°");
+            let (lo, hi) = xs
+                .iter()
+                .fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+            if translation {
+                // AND with the translation deskew the wall is one straight line, seen from there
+                let want = 5.0 - pose.x;
+                assert!(
+                    lo > want - 2e-3 && hi < want + 2e-3,
+                    "{lo}..{hi}, want {want}"
+                );
+            } else {
+                // AND without it the wall is smeared over the revolution's 0.36 m
+                assert!(hi - lo > 0.34, "{lo}..{hi}");
+            }
+        }
+    }
 }
