@@ -173,6 +173,45 @@ fn close_target_with_clear_line_is_the_setpoint_itself() {
 }
 
 #[test]
+fn look_ahead_point_in_the_open_is_flown_straight_and_not_past_a_pole() {
+    // GIVEN the route's look-ahead point 4 m east (a mission's 3 m look-ahead and more), and
+    // the default options (approach_m 5)
+    let t = Vector3::new(14.0, 0.0, 2.0);
+    let st = state_at(10.0, 0.0, 2.0, 0.0);
+    let mut nav = baseline_nav(NavigatorOptions::default());
+    nav.set_target(t);
+    // WHEN nothing is near the line, THEN the setpoint is the point itself
+    let d = nav.step(&scan_of(&[], 10.0, 0.0, 0.0, 12.0), &st);
+    assert!(d.final_approach && !d.reached);
+    assert_eq!(setpoint_pos(&d).0, t);
+    // WHEN a pole stands on the line 2.5 m ahead, THEN it steps one move instead
+    let pole = Circle {
+        x: 12.5,
+        y: 0.0,
+        r: 0.1,
+    };
+    let mut nav = baseline_nav(NavigatorOptions::default());
+    nav.set_target(t);
+    let d = nav.step(&scan_of(&[pole], 10.0, 0.0, 0.0, 12.0), &st);
+    assert!(!d.final_approach);
+    let (p, _) = setpoint_pos(&d);
+    assert!(
+        (p - Vector3::new(10.0, 0.0, 2.0)).norm() <= 1.0 + 1e-9,
+        "{p}"
+    );
+    // AND with the trainer's 2 m approach the open-field point is the policy's to fly
+    let mut nav = baseline_nav(NavigatorOptions {
+        approach_m: crate::rl::env::TRAINED_APPROACH_M,
+        ..Default::default()
+    });
+    nav.set_target(t);
+    assert!(
+        !nav.step(&scan_of(&[], 10.0, 0.0, 0.0, 12.0), &st)
+            .final_approach
+    );
+}
+
+#[test]
 fn close_target_behind_an_obstacle_is_not_flown_to() {
     // GIVEN the target 0.8 m east and a pole whose face is 1.0 m east (< 0.8 + 0.5 margin)
     let pole = Circle {
