@@ -209,8 +209,8 @@ enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
-    /// Per-scan decision time of the daemon core (navigator + policy) over lockstep missions:
-    /// p50/p99 table.
+    /// Per-scan decision time of the daemon core (navigator + policy) over lockstep missions,
+    /// with the in-flight re-plans off the decision as relaxd runs them: p50/p99 table.
     Decision {
         /// Scenario name or path.
         #[arg(long, default_value = "farm")]
@@ -1263,8 +1263,11 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
         } => {
             let sc = load_scenario(&scenario)?;
             let cfg = Config::default();
+            // Re-plans handed back after the decision, as relaxd runs them (on its blocking
+            // pool, off the decision loop): a lockstep flight otherwise runs them inside it.
             let opts = LockstepOptions {
                 time_decisions: true,
+                replan_latency: Some(std::time::Duration::ZERO),
                 ..Default::default()
             };
             let mut all = Vec::new();
