@@ -4,11 +4,12 @@
 //!
 //! Tasks: the lidar driver (reads the serial port, runs the lidar session, hands over whole
 //! scans through a channel of depth 2 with `try_send`, so a slow decision loop drops old scans
-//! and never blocks the reader), in-flight re-plans and map writes on tokio's blocking pool (a plan over the
-//! whole site can outlast PX4's offboard-loss timeout, an `fsync` on an SD card can take most
-//! of a second), and the decision loop here (MAVLink in
-//! and out, scans, re-plan results, timers, systemd readiness and watchdog). If the decision loop hangs, the setpoint stream stops with it
-//! and PX4 runs its offboard-loss failsafe; the systemd watchdog then restarts the service.
+//! and never blocks the reader), in-flight re-plans and map writes on tokio's blocking pool (a
+//! plan over the whole site can outlast PX4's offboard-loss timeout, an `fsync` on an SD card
+//! can take most of a second), and the decision loop here (MAVLink in and out, scans, re-plan
+//! results, timers, systemd readiness and watchdog). If the decision loop hangs, the setpoint
+//! stream stops with it and PX4 runs its offboard-loss failsafe; the systemd watchdog then
+//! restarts the service.
 
 use crate::autopilot::transport::{
     ConnectionString, Transport, TransportError, wait_for_heartbeat,
@@ -74,7 +75,7 @@ fn panic_text(payload: &(dyn std::any::Any + Send)) -> String {
         .downcast_ref::<&str>()
         .map(|s| (*s).to_string())
         .or_else(|| payload.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "the planner panicked".to_string())
+        .unwrap_or_else(|| "a panic without a message".to_string())
 }
 
 /// Mapping mode: writes the maps the core hands out, one write at a time, on tokio's blocking
@@ -104,7 +105,11 @@ impl MapWriter {
         let path = config.mapping.yaml_path();
         let dir = config.mapping.maps_dir.clone();
         self.running = Some(tokio::task::spawn_blocking(move || {
-            write_map(&dir, &path, save, render_ms)
+            // Caught here: a finished handle is dropped unread, so a panic would go unlogged.
+            let write = std::panic::AssertUnwindSafe(|| write_map(&dir, &path, save, render_ms));
+            if let Err(p) = std::panic::catch_unwind(write) {
+                error!("map not saved: {}", panic_text(&*p));
+            }
         }));
     }
 

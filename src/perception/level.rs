@@ -117,7 +117,7 @@ impl ScanMotion {
 /// A scan levelled with the vehicle's attitude and deskewed with its yaw rate, as horizontal
 /// points in the heading frame (x forward, y left, metres): what the mapper and the localizer
 /// match. `buf` is scratch space reused between calls.
-pub fn horizontal_points(
+fn horizontal_points(
     scan: &Scan,
     state: &VehicleState,
     opts: &LevelOptions,
@@ -141,7 +141,7 @@ pub fn horizontal_points(
 /// at `ref_us` after the scan's stamp, with the vehicle's horizontal velocity in `v`: a sample
 /// taken `dt` later than the reference is shifted by the body-frame displacement `v dt`.
 /// Dropouts stay dropouts.
-pub fn deskew_translation(scan: &Scan, v: &VehicleState, ref_us: u64, out: &mut Scan) {
+fn deskew_translation(scan: &Scan, v: &VehicleState, ref_us: u64, out: &mut Scan) {
     let (s, c) = v.yaw.sin_cos();
     // World velocity into the heading frame (x forward, y left).
     let (vx, vy) = (
