@@ -51,3 +51,4 @@ pub mod rl;
 pub mod route;
 pub mod sim;
 pub mod time;
+pub mod trig;

@@ -388,10 +388,8 @@ fn sweep<const N: usize>(
         return out;
     }
     // Each direction in the heading frame.
-    let dirs: [(f32, f32); N] = std::array::from_fn(|a| {
-        let rel = (bearings[a] - yaw) as f32;
-        (rel.cos(), rel.sin())
-    });
+    let dc: [f32; N] = std::array::from_fn(|a| ((bearings[a] - yaw) as f32).cos());
+    let ds: [f32; N] = std::array::from_fn(|a| ((bearings[a] - yaw) as f32).sin());
     // The disc's start in the heading frame.
     let (cy, sy) = (yaw.cos(), yaw.sin());
     let (ox, oy) = (
@@ -405,21 +403,21 @@ fn sweep<const N: usize>(
         if r < min_range_m || r > reach {
             continue;
         }
-        let (px, py) = (r * s.bearing_rad.cos() - ox, r * s.bearing_rad.sin() - oy);
-        for (o, &(c, sn)) in out.iter_mut().zip(&dirs) {
-            let along = px * c + py * sn;
-            if along <= 0.0 {
-                continue;
-            }
-            let lat = py * c - px * sn;
+        let (sb, cb) = crate::trig::sin_cos_f32(s.bearing_rad);
+        let (px, py) = (r * cb - ox, r * sb - oy);
+        // Branch-free over the directions, so that the compiler can use SIMD lanes.
+        for a in 0..N {
+            let along = px * dc[a] + py * ds[a];
+            let lat = py * dc[a] - px * ds[a];
             let lat2 = lat * lat;
-            if lat2 < hw2 {
-                // The disc's centre touches the return this far along the move.
-                let free = (along - (hw2 - lat2).sqrt()).max(0.0);
-                if free < *o {
-                    *o = free;
-                }
-            }
+            // The disc's centre touches the return this far along the move.
+            let free = (along - (hw2 - lat2).max(0.0).sqrt()).max(0.0);
+            let touches = along > 0.0 && lat2 < hw2;
+            out[a] = if touches && free < out[a] {
+                free
+            } else {
+                out[a]
+            };
         }
     }
     out

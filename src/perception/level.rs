@@ -27,7 +27,6 @@
 
 use crate::msg::{Scan, ScanSample, VehicleState};
 use serde::{Deserialize, Serialize};
-use std::f32::consts::TAU;
 
 use super::PerceptionError;
 
@@ -281,7 +280,7 @@ pub fn level_into(
             });
             continue;
         }
-        let (sa, ca) = s.angle_rad.sin_cos();
+        let (sa, ca) = crate::trig::sin_cos_f32(s.angle_rad);
         let x = cp * ca + sp_sr * sa;
         let y = cr * sa;
         let z = -sp * ca + cp_sr * sa;
@@ -294,7 +293,7 @@ pub fn level_into(
         }
         let horiz = (x * x + y * y).sqrt();
         out.push(LevelSample {
-            bearing_rad: wrap_tau(y.atan2(x) + skew),
+            bearing_rad: wrap_tau(crate::trig::atan2_f32(y, x) + skew),
             range_m: s.range_m * horiz,
         });
     }
@@ -304,14 +303,14 @@ pub fn level_into(
 
 /// Wraps to `[0, 2π)` in f32.
 fn wrap_tau(a: f32) -> f32 {
-    let r = a.rem_euclid(TAU);
-    if r >= TAU { 0.0 } else { r }
+    crate::trig::wrap_tau_f32(a)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::time::Timestamp;
+    use std::f32::consts::TAU;
     use std::f32::consts::{FRAC_PI_2, PI};
 
     fn sample(angle_rad: f32, range_m: f32, offset_us: u32) -> ScanSample {

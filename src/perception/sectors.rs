@@ -28,7 +28,10 @@ pub fn sector_of(map_bearing_rad: f64) -> usize {
 
 #[inline]
 fn sector_of_f32(b: f32) -> usize {
-    let k = ((b + FRAC_PI_8) * (1.0 / FRAC_PI_4)).floor() as i32;
+    let v = (b + FRAC_PI_8) * (1.0 / FRAC_PI_4);
+    // Truncation is the floor for v >= 0 (bearings plus heading, the usual case); `floor` is
+    // a libm call on baseline x86-64.
+    let k = if v >= 0.0 { v as i32 } else { v.floor() as i32 };
     (k + 1).rem_euclid(SECTORS as i32) as usize
 }
 

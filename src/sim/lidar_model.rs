@@ -17,7 +17,8 @@
 //! A real A1 reports 47 for nearly every valid return, and so do we, spurious readings included:
 //! quality cannot tell them apart, which is why the filter exists.
 //!
-//! Pure: the randomness comes from a seeded `ChaCha8Rng`, a fixed number of draws per call.
+//! Pure: the randomness comes from a seeded `ChaCha8Rng`, a fixed number of draws per call
+//! (two 64-bit words per beam).
 
 use crate::sim::world::World;
 use rand::{RngCore, SeedableRng};
@@ -255,7 +256,7 @@ pub fn trace_beam(
     trace_dir(
         world,
         pose,
-        with_h(frame.direction(angle_ccw_rad)),
+        &Beam::new(frame.direction(angle_ccw_rad)),
         max_range_m,
         ground_hits,
         Candidates::Grid,
@@ -269,23 +270,51 @@ enum Candidates<'a> {
     Grid,
     /// Every obstacle within max range of the sensor (see [`NearCache`]).
     Near(&'a [u32]),
-    /// The bearing bins of one revolution at this pose (see [`ScanBins`]).
-    Bins(&'a ScanBins),
+    /// The entries of the beam's bearing bin in one revolution at this pose, nearest bound
+    /// first (see [`ScanBins`]).
+    Sorted(&'a [(f64, u32)]),
     /// Every obstacle, no pruning: the reference the others are tested against.
     #[cfg(test)]
     Brute,
 }
 
-/// The first hit of a beam with map-frame direction `d` (unit vector); `h` must be
-/// the horizontal length `sqrt(d[0]² + d[1]²)` (passed in so that a revolution computes them all in one tight loop).
+/// A beam's map-frame direction `d` (unit vector) with what a ray cast derives from it: its
+/// horizontal length `h`, unit horizontal direction and slope (rise per horizontal metre).
+/// `dir` and `slope` are meaningless when `h` is about 0 (a vertical beam).
+#[derive(Copy, Clone, Debug)]
+struct Beam {
+    d: [f64; 3],
+    h: f64,
+    dir: [f64; 2],
+    slope: f64,
+}
+
+impl Beam {
+    #[inline]
+    fn new(d: [f64; 3]) -> Beam {
+        // Not `hypot`: glibc's costs ~30 ns, a tenth of a beam's whole budget, and its extra
+        // care (overflow, last-ulp rounding) buys nothing for a unit vector's components.
+        let h = (d[0] * d[0] + d[1] * d[1]).sqrt();
+        Beam {
+            d,
+            h,
+            dir: [d[0] / h, d[1] / h],
+            slope: d[2] / h,
+        }
+    }
+}
+
+/// The first hit of `beam`. A revolution makes its beams in one tight loop first, where the
+/// divisions of [`Beam::new`] overlap, then casts them.
 fn trace_dir(
     world: &World,
     pose: &LidarPose,
-    (d, h): ([f64; 3], f64),
+    beam: &Beam,
     max_range_m: f64,
     ground_hits: bool,
     candidates: Candidates<'_>,
 ) -> Option<BeamHit> {
+    let Beam { d, h, dir, slope } = *beam;
     let ground = if ground_hits && d[2] < 0.0 {
         let s = pose.z.max(0.0) / -d[2];
         (s <= max_range_m).then_some(BeamHit::Ground {
@@ -298,9 +327,7 @@ fn trace_dir(
     if h < 1e-9 {
         return ground;
     }
-    let dir = [d[0] / h, d[1] / h];
     // Horizontal distance t corresponds to 3D distance t / h and height z + t · slope.
-    let slope = d[2] / h;
     let t_max = ground.map_or(max_range_m * h, |g| g.range_m() * h);
     let z = pose.z;
     let obstacles = world.obstacles();
@@ -323,9 +350,7 @@ fn trace_dir(
     let hit = match candidates {
         Candidates::Grid => world.ray_cast_with(origin, dir, t_max, accept),
         Candidates::Near(items) => world.ray_cast_among(items, origin, dir, t_max, accept),
-        Candidates::Bins(bins) => {
-            world.ray_cast_sorted(bins.for_direction(dir), origin, dir, t_max, accept)
-        }
+        Candidates::Sorted(items) => world.ray_cast_sorted(items, origin, dir, t_max, accept),
         #[cfg(test)]
         Candidates::Brute => world.ray_cast_brute(origin, dir, t_max, accept),
     };
@@ -347,14 +372,6 @@ fn trace_dir(
         }
         None => ground,
     }
-}
-
-/// A direction with its horizontal length, as [`trace_dir`] takes it.
-#[inline]
-fn with_h(d: [f64; 3]) -> ([f64; 3], f64) {
-    // Not `hypot`: glibc's costs ~30 ns, a tenth of a beam's whole budget, and its extra
-    // care (overflow, last-ulp rounding) buys nothing for a unit vector's components.
-    (d, (d[0] * d[0] + d[1] * d[1]).sqrt())
 }
 
 /// A monotone stand-in for the bearing of `v` (not necessarily unit), in `[0, 4)` over
@@ -457,11 +474,22 @@ impl ScanBins {
         }
     }
 
-    /// The candidates of the bin holding horizontal direction `dir`, nearest bound first.
+    /// The bin holding horizontal direction `dir`.
     #[inline]
-    fn for_direction(&self, dir: [f64; 2]) -> &[(f64, u32)] {
-        let k = ((pseudo_angle(dir) * (SCAN_BINS as f64 / 4.0)) as usize).min(SCAN_BINS - 1);
+    fn bin_of(dir: [f64; 2]) -> usize {
+        ((pseudo_angle(dir) * (SCAN_BINS as f64 / 4.0)) as usize).min(SCAN_BINS - 1)
+    }
+
+    /// Bin `k`'s candidates, nearest bound first.
+    #[inline]
+    fn bin(&self, k: usize) -> &[(f64, u32)] {
         &self.entries[self.starts[k] as usize..self.starts[k + 1] as usize]
+    }
+
+    /// The candidates of the bin holding horizontal direction `dir`, nearest bound first.
+    #[cfg(test)]
+    fn for_direction(&self, dir: [f64; 2]) -> &[(f64, u32)] {
+        self.bin(ScanBins::bin_of(dir))
     }
 }
 
@@ -469,6 +497,8 @@ impl ScanBins {
 #[derive(Clone, Debug)]
 pub struct LidarModel {
     noise: LidarNoise,
+    /// `cos(grazing_start_deg)`: computed once, not per beam.
+    grazing_cos: f64,
     rng: ChaCha8Rng,
     /// The rotation for the last attitude seen: a revolution usually shares one.
     frame: Option<((f64, f64, f64), BeamFrame)>,
@@ -478,8 +508,8 @@ pub struct LidarModel {
     bins: ScanBins,
     /// `(angle, sin, cos)` of the last revolution's bearings: they rarely change.
     trig: Vec<(f64, f64, f64)>,
-    /// Scratch of a revolution: each beam's draws, direction and horizontal length.
-    beams: Vec<(Draws, ([f64; 3], f64))>,
+    /// Scratch of a revolution: each beam's draws, geometry and bearing bin.
+    beams: Vec<(Draws, Beam, u32)>,
 }
 
 /// How far the sensor may move before [`LidarModel`] recollects the nearby obstacles, metres.
@@ -500,14 +530,15 @@ struct Draws {
     spurious_range: f64,
     drop: f64,
     graze: f64,
-    u1: f64,
-    u2: f64,
+    /// In (0, 1): the range noise's quantile.
+    normal: f64,
 }
 
 impl LidarModel {
     /// A lidar with these noise parameters and a seeded random stream.
     pub fn new(noise: LidarNoise, seed: u64) -> LidarModel {
         LidarModel {
+            grazing_cos: noise.grazing_start_deg.to_radians().cos(),
             noise,
             rng: ChaCha8Rng::seed_from_u64(seed),
             frame: None,
@@ -524,23 +555,21 @@ impl LidarModel {
     }
 
     /// A fixed number of draws per call keeps the stream aligned whatever the geometry.
-    /// Six 32-bit uniforms in [0, 1) from three 64-bit draws: plenty for noise.
+    /// Two 64-bit draws: one 53-bit uniform for the range noise, and four 16-bit uniforms for
+    /// the rare events (their probabilities resolve to 1/65536, plenty for noise).
     #[inline]
     fn draw(&mut self) -> Draws {
-        let split = |v: u64| {
-            const SCALE: f64 = 1.0 / 4_294_967_296.0;
-            ((v >> 32) as f64 * SCALE, (v & 0xffff_ffff) as f64 * SCALE)
-        };
-        let (spurious, spurious_range) = split(self.rng.next_u64());
-        let (drop, graze) = split(self.rng.next_u64());
-        let (u1, u2) = split(self.rng.next_u64());
+        const SCALE16: f64 = 1.0 / 65_536.0;
+        let gauss = self.rng.next_u64();
+        let events = self.rng.next_u64();
+        let field = |k: u32| ((events >> (16 * k)) & 0xffff) as f64 * SCALE16;
         Draws {
-            spurious,
-            spurious_range,
-            drop,
-            graze,
-            u1,
-            u2,
+            spurious: field(3),
+            spurious_range: field(2),
+            drop: field(1),
+            graze: field(0),
+            // The middle of one of 2^53 equal bins: strictly inside (0, 1).
+            normal: ((gauss >> 11) as f64 + 0.5) * (1.0 / 9_007_199_254_740_992.0),
         }
     }
 
@@ -601,7 +630,7 @@ impl LidarModel {
         let hit = trace_dir(
             world,
             pose,
-            with_h(frame.direction(angle_ccw_rad)),
+            &Beam::new(frame.direction(angle_ccw_rad)),
             self.noise.max_range_m,
             self.noise.ground_hits,
             Candidates::Near(near),
@@ -647,10 +676,12 @@ impl LidarModel {
         for k in 0..angles.len() {
             let u = self.draw();
             let (_, sa, ca) = self.trig[k];
-            self.beams.push((u, with_h(frame.direction_sc(sa, ca))));
+            let beam = Beam::new(frame.direction_sc(sa, ca));
+            self.beams
+                .push((u, beam, ScanBins::bin_of(beam.dir) as u32));
         }
-        for &(u, beam) in &self.beams {
-            if let Some(reading) = self.spurious(&u) {
+        for (u, beam, bin) in &self.beams {
+            if let Some(reading) = self.spurious(u) {
                 out.push(reading);
                 continue;
             }
@@ -660,9 +691,9 @@ impl LidarModel {
                 beam,
                 self.noise.max_range_m,
                 self.noise.ground_hits,
-                Candidates::Bins(&self.bins),
+                Candidates::Sorted(self.bins.bin(*bin as usize)),
             );
-            out.push(self.apply_noise(hit, &u));
+            out.push(self.apply_noise(hit, u));
         }
     }
 
@@ -678,7 +709,7 @@ impl LidarModel {
         }
         let cos_inc = hit.cos_incidence();
         // acos only for the few beams near grazing.
-        if n.grazing_start_deg < 90.0 && cos_inc < n.grazing_start_deg.to_radians().cos() {
+        if n.grazing_start_deg < 90.0 && cos_inc < self.grazing_cos {
             let inc_deg = cos_inc.acos().to_degrees();
             let p = (inc_deg - n.grazing_start_deg) / (90.0 - n.grazing_start_deg);
             if u.graze < p {
@@ -687,13 +718,63 @@ impl LidarModel {
         }
         let r = hit.range_m();
         let sigma = (n.range_sigma_rel * r).max(n.range_sigma_min_m);
-        // Box-Muller; 1 - u1 lies in (0, 1], so the logarithm is finite.
-        let gauss = (-2.0 * (1.0 - u.u1).ln()).sqrt() * (std::f64::consts::TAU * u.u2).cos();
-        let noisy = r + sigma * gauss;
+        let noisy = r + sigma * standard_normal_quantile(u.normal);
         if noisy < n.min_range_m || noisy > n.max_range_m {
             return (0.0, 0);
         }
         (noisy as f32, QUALITY_VALID)
+    }
+}
+
+/// The standard normal distribution's quantile (inverse CDF) at `p` in (0, 1): Acklam's
+/// rational approximation, relative error below 1.2e-9. One uniform per Gaussian, and no
+/// logarithm or cosine for the 95% of draws in the central region (Box-Muller needs both for
+/// every draw, which was 8% of an RL environment step).
+#[inline]
+pub fn standard_normal_quantile(p: f64) -> f64 {
+    const A: [f64; 6] = [
+        -3.969_683_028_665_376e1,
+        2.209_460_984_245_205e2,
+        -2.759_285_104_469_687e2,
+        1.383_577_518_672_69e2,
+        -3.066_479_806_614_716e1,
+        2.506_628_277_459_239,
+    ];
+    const B: [f64; 5] = [
+        -5.447_609_879_822_406e1,
+        1.615_858_368_580_409e2,
+        -1.556_989_798_598_866e2,
+        6.680_131_188_771_972e1,
+        -1.328_068_155_288_572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784_894_002_430_293e-3,
+        -3.223_964_580_411_365e-1,
+        -2.400_758_277_161_838,
+        -2.549_732_539_343_734,
+        4.374_664_141_464_968,
+        2.938_163_982_698_783,
+    ];
+    const D: [f64; 4] = [
+        7.784_695_709_041_462e-3,
+        3.224_671_290_700_398e-1,
+        2.445_134_137_142_996,
+        3.754_408_661_907_416,
+    ];
+    const P_LOW: f64 = 0.02425;
+    let tail = |q: f64| {
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    };
+    if p < P_LOW {
+        tail((-2.0 * p.ln()).sqrt())
+    } else if p > 1.0 - P_LOW {
+        -tail((-2.0 * (1.0 - p).ln()).sqrt())
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
     }
 }
 
@@ -929,10 +1010,16 @@ mod tests {
                     .chain((0..40).map(|_| rng.random_range(0.0..std::f64::consts::TAU)));
                 for a in angles {
                     let d = frame.direction(a);
-                    let beam = with_h(d);
-                    let fast =
-                        trace_dir(&w, &pose, beam, max_range, ground, Candidates::Bins(&bins));
-                    let brute = trace_dir(&w, &pose, beam, max_range, ground, Candidates::Brute);
+                    let beam = Beam::new(d);
+                    let fast = trace_dir(
+                        &w,
+                        &pose,
+                        &beam,
+                        max_range,
+                        ground,
+                        Candidates::Sorted(bins.for_direction(beam.dir)),
+                    );
+                    let brute = trace_dir(&w, &pose, &beam, max_range, ground, Candidates::Brute);
                     beams += 1;
                     match (fast, brute) {
                         (None, None) => {}
@@ -1050,6 +1137,33 @@ mod tests {
         for k in 0..100 {
             let ang = k as f64 * 0.0628;
             assert_eq!(a.measure(&w, &p, ang), b.measure(&w, &p, ang));
+        }
+    }
+
+    #[test]
+    fn normal_quantile_matches_reference_values() {
+        // Reference quantiles (to 16 digits) in both tails and the centre.
+        for (p, z) in [
+            (0.5, 0.0),
+            (0.975, 1.959_963_984_540_054),
+            (0.841_344_746_068_542_9, 1.0),
+            (0.02, -2.053_748_910_631_823),
+            (0.001, -3.090_232_306_167_813),
+            (1e-9, -5.997_807_015_007_686),
+        ] {
+            let got = standard_normal_quantile(p);
+            assert!(
+                (got - z).abs() <= 1e-8 * z.abs().max(1.0),
+                "p {p}: {got} vs {z}"
+            );
+            assert!((standard_normal_quantile(1.0 - p) + z).abs() <= 1e-8 * z.abs().max(1.0));
+        }
+        // Monotone across the region boundaries.
+        let mut last = f64::NEG_INFINITY;
+        for k in 1..100_000 {
+            let z = standard_normal_quantile(k as f64 / 100_000.0);
+            assert!(z > last, "not increasing at {k}");
+            last = z;
         }
     }
 
