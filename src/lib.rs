@@ -51,4 +51,3 @@ pub mod rl;
 pub mod route;
 pub mod sim;
 pub mod time;
-pub mod trig;

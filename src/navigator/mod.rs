@@ -403,21 +403,21 @@ fn sweep<const N: usize>(
         if r < min_range_m || r > reach {
             continue;
         }
-        let (sb, cb) = crate::trig::sin_cos_f32(s.bearing_rad);
-        let (px, py) = (r * cb - ox, r * sb - oy);
-        // Branch-free over the directions, so that the compiler can use SIMD lanes.
+        let (px, py) = (r * s.bearing_rad.cos() - ox, r * s.bearing_rad.sin() - oy);
         for a in 0..N {
             let along = px * dc[a] + py * ds[a];
+            if along <= 0.0 {
+                continue;
+            }
             let lat = py * dc[a] - px * ds[a];
             let lat2 = lat * lat;
-            // The disc's centre touches the return this far along the move.
-            let free = (along - (hw2 - lat2).max(0.0).sqrt()).max(0.0);
-            let touches = along > 0.0 && lat2 < hw2;
-            out[a] = if touches && free < out[a] {
-                free
-            } else {
-                out[a]
-            };
+            if lat2 < hw2 {
+                // The disc's centre touches the return this far along the move.
+                let free = (along - (hw2 - lat2).sqrt()).max(0.0);
+                if free < out[a] {
+                    out[a] = free;
+                }
+            }
         }
     }
     out

@@ -29,6 +29,7 @@ use crate::msg::{Scan, ScanSample, VehicleState};
 use serde::{Deserialize, Serialize};
 
 use super::PerceptionError;
+use std::f32::consts::TAU;
 
 /// How levelling treats the ground.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -280,7 +281,7 @@ pub fn level_into(
             });
             continue;
         }
-        let (sa, ca) = crate::trig::sin_cos_f32(s.angle_rad);
+        let (sa, ca) = s.angle_rad.sin_cos();
         let x = cp * ca + sp_sr * sa;
         let y = cr * sa;
         let z = -sp * ca + cp_sr * sa;
@@ -293,7 +294,7 @@ pub fn level_into(
         }
         let horiz = (x * x + y * y).sqrt();
         out.push(LevelSample {
-            bearing_rad: wrap_tau(crate::trig::atan2_f32(y, x) + skew),
+            bearing_rad: wrap_tau(y.atan2(x) + skew),
             range_m: s.range_m * horiz,
         });
     }
@@ -302,8 +303,24 @@ pub fn level_into(
 }
 
 /// Wraps to `[0, 2π)` in f32.
+#[inline]
 fn wrap_tau(a: f32) -> f32 {
-    crate::trig::wrap_tau_f32(a)
+    // One addition for the values levelling meets (within a turn of the range): `rem_euclid`
+    // is a libm `fmodf` call on baseline x86-64, once per return.
+    let r = if a < 0.0 {
+        a + TAU
+    } else if a >= TAU {
+        a - TAU
+    } else {
+        return a;
+    };
+    let r = if (0.0..TAU).contains(&r) {
+        r
+    } else {
+        a.rem_euclid(TAU)
+    };
+    // rem_euclid (and a + TAU for a tiny negative a) may round up to TAU itself.
+    if r >= TAU { 0.0 } else { r }
 }
 
 #[cfg(test)]
@@ -331,6 +348,28 @@ mod tests {
     fn ang_close(a: f32, b: f32, tol: f32) -> bool {
         let d = (a - b).rem_euclid(TAU);
         d < tol || TAU - d < tol
+    }
+
+    #[test]
+    fn wrap_tau_agrees_with_rem_euclid() {
+        for k in -40_000..40_000 {
+            let a = k as f32 * 1e-3;
+            let want = {
+                let r = a.rem_euclid(TAU);
+                if r >= TAU { 0.0 } else { r }
+            };
+            let got = wrap_tau(a);
+            assert!((0.0..TAU).contains(&got), "{a} -> {got}");
+            if (-TAU..2.0 * TAU).contains(&a) {
+                // Within a turn of the range: the very same value.
+                assert_eq!(got.to_bits(), want.to_bits(), "{a}");
+            } else {
+                assert!((got - want).abs() <= 4e-6 || (TAU - (got - want).abs()) <= 4e-6);
+            }
+        }
+        assert_eq!(wrap_tau(-1e-9), 0.0);
+        assert_eq!(wrap_tau(TAU), 0.0);
+        assert_eq!(wrap_tau(1.0), 1.0);
     }
 
     #[test]

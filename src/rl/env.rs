@@ -217,6 +217,8 @@ pub struct Env {
     scan: Scan,
     /// Beam bearings of a revolution, sensor frame (fixed by `cfg.beams`).
     angles: Vec<f64>,
+    /// Each beam's time offset into the revolution, microseconds (fixed by the config).
+    offsets_us: Vec<u32>,
     /// The lidar model's readings for the last revolution.
     readings: Vec<(f32, u8)>,
 }
@@ -275,6 +277,12 @@ impl Env {
             angles: (0..cfg.beams)
                 .map(|k| k as f64 * TAU / cfg.beams as f64)
                 .collect(),
+            offsets_us: {
+                let period_us = (cfg.step_period_s * 1e6) as u32 as u64;
+                (0..cfg.beams as u64)
+                    .map(|k| (k * period_us / cfg.beams as u64) as u32)
+                    .collect()
+            },
             readings: Vec::with_capacity(cfg.beams),
             pool,
         })
@@ -377,19 +385,19 @@ impl Env {
             yaw: v.yaw,
         };
         let world = &self.pool.worlds[self.world];
-        let n = self.cfg.beams;
         let period_us = (self.cfg.step_period_s * 1e6) as u32;
         self.scan.stamp = Timestamp(self.now.0.saturating_sub(period_us as u64));
         self.scan.samples.clear();
         self.lidar
             .measure_revolution(world, &pose, &self.angles, &mut self.readings);
-        for (k, (&angle, &(range_m, quality))) in self.angles.iter().zip(&self.readings).enumerate()
+        for ((&angle, &offset_us), &(range_m, quality)) in
+            self.angles.iter().zip(&self.offsets_us).zip(&self.readings)
         {
             self.scan.samples.push(ScanSample {
                 angle_rad: angle as f32,
                 range_m,
                 quality: if range_m > 0.0 { quality } else { 0 },
-                offset_us: (k as u64 * period_us as u64 / n as u64) as u32,
+                offset_us,
             });
         }
         let state = self.state();

@@ -17,8 +17,7 @@
 //! A real A1 reports 47 for nearly every valid return, and so do we, spurious readings included:
 //! quality cannot tell them apart, which is why the filter exists.
 //!
-//! Pure: the randomness comes from a seeded `ChaCha8Rng`, a fixed number of draws per call
-//! (two 64-bit words per beam).
+//! Pure: the randomness comes from a seeded `ChaCha8Rng`, a fixed number of draws per call.
 
 use crate::sim::world::World;
 use rand::{RngCore, SeedableRng};
@@ -510,6 +509,8 @@ pub struct LidarModel {
     trig: Vec<(f64, f64, f64)>,
     /// Scratch of a revolution: each beam's draws, geometry and bearing bin.
     beams: Vec<(Draws, Beam, u32)>,
+    /// Scratch of a revolution: its words of the random stream, three per beam.
+    words: Vec<u64>,
 }
 
 /// How far the sensor may move before [`LidarModel`] recollects the nearby obstacles, metres.
@@ -524,14 +525,36 @@ struct NearCache {
 }
 
 /// The uniforms one measurement draws, always all of them, in this order.
-#[derive(Copy, Clone, Debug)]
+#[derive(Copy, Clone, Debug, Default)]
 struct Draws {
     spurious: f64,
     spurious_range: f64,
     drop: f64,
     graze: f64,
-    /// In (0, 1): the range noise's quantile.
-    normal: f64,
+    u1: f64,
+    u2: f64,
+}
+
+impl Draws {
+    /// The uniforms of one measurement from its three words of the stream.
+    #[inline]
+    fn from_words(a: u64, b: u64, c: u64) -> Draws {
+        let split = |v: u64| {
+            const SCALE: f64 = 1.0 / 4_294_967_296.0;
+            ((v >> 32) as f64 * SCALE, (v & 0xffff_ffff) as f64 * SCALE)
+        };
+        let (spurious, spurious_range) = split(a);
+        let (drop, graze) = split(b);
+        let (u1, u2) = split(c);
+        Draws {
+            spurious,
+            spurious_range,
+            drop,
+            graze,
+            u1,
+            u2,
+        }
+    }
 }
 
 impl LidarModel {
@@ -546,6 +569,7 @@ impl LidarModel {
             bins: ScanBins::default(),
             trig: Vec::new(),
             beams: Vec::new(),
+            words: Vec::new(),
         }
     }
 
@@ -555,22 +579,13 @@ impl LidarModel {
     }
 
     /// A fixed number of draws per call keeps the stream aligned whatever the geometry.
-    /// Two 64-bit draws: one 53-bit uniform for the range noise, and four 16-bit uniforms for
-    /// the rare events (their probabilities resolve to 1/65536, plenty for noise).
+    /// Six 32-bit uniforms in [0, 1) from three 64-bit draws: plenty for noise.
     #[inline]
     fn draw(&mut self) -> Draws {
-        const SCALE16: f64 = 1.0 / 65_536.0;
-        let gauss = self.rng.next_u64();
-        let events = self.rng.next_u64();
-        let field = |k: u32| ((events >> (16 * k)) & 0xffff) as f64 * SCALE16;
-        Draws {
-            spurious: field(3),
-            spurious_range: field(2),
-            drop: field(1),
-            graze: field(0),
-            // The middle of one of 2^53 equal bins: strictly inside (0, 1).
-            normal: ((gauss >> 11) as f64 + 0.5) * (1.0 / 9_007_199_254_740_992.0),
-        }
+        let a = self.rng.next_u64();
+        let b = self.rng.next_u64();
+        let c = self.rng.next_u64();
+        Draws::from_words(a, b, c)
     }
 
     /// The spurious short reading these draws make, if they make one.
@@ -673,16 +688,37 @@ impl LidarModel {
         // libm calls overlap; the draws do not depend on the geometry, so the stream is the
         // same as beam by beam.
         self.beams.clear();
-        for k in 0..angles.len() {
-            let u = self.draw();
-            let (_, sa, ca) = self.trig[k];
-            let beam = Beam::new(frame.direction_sc(sa, ca));
-            self.beams
-                .push((u, beam, ScanBins::bin_of(beam.dir) as u32));
-        }
+        // The revolution's words in one call: the same words, in the same order, as
+        // `next_u64` beam by beam (ChaCha's stream is its bytes, little-endian).
+        self.words.resize(3 * angles.len(), 0);
+        rand::Rng::fill(&mut self.rng, &mut self.words[..]);
+        self.beams.extend(
+            self.words
+                .chunks_exact(3)
+                .zip(&self.trig)
+                .map(|(w, &(_, sa, ca))| {
+                    let beam = Beam::new(frame.direction_sc(sa, ca));
+                    (
+                        Draws::from_words(w[0], w[1], w[2]),
+                        beam,
+                        ScanBins::bin_of(beam.dir) as u32,
+                    )
+                }),
+        );
+        out.reserve(self.beams.len());
         for (u, beam, bin) in &self.beams {
             if let Some(reading) = self.spurious(u) {
                 out.push(reading);
+                continue;
+            }
+            let candidates = self.bins.bin(*bin as usize);
+            // Nothing in this bearing and no ground within range (as `trace_dir` decides it):
+            // no return, without the cast (most beams of an open field).
+            let ground = self.noise.ground_hits
+                && beam.d[2] < 0.0
+                && pose.z.max(0.0) / -beam.d[2] <= self.noise.max_range_m;
+            if candidates.is_empty() && !ground {
+                out.push((0.0, 0));
                 continue;
             }
             let hit = trace_dir(
@@ -691,7 +727,7 @@ impl LidarModel {
                 beam,
                 self.noise.max_range_m,
                 self.noise.ground_hits,
-                Candidates::Sorted(self.bins.bin(*bin as usize)),
+                Candidates::Sorted(candidates),
             );
             out.push(self.apply_noise(hit, u));
         }
@@ -718,63 +754,13 @@ impl LidarModel {
         }
         let r = hit.range_m();
         let sigma = (n.range_sigma_rel * r).max(n.range_sigma_min_m);
-        let noisy = r + sigma * standard_normal_quantile(u.normal);
+        // Box-Muller; 1 - u1 lies in (0, 1], so the logarithm is finite.
+        let gauss = (-2.0 * (1.0 - u.u1).ln()).sqrt() * (std::f64::consts::TAU * u.u2).cos();
+        let noisy = r + sigma * gauss;
         if noisy < n.min_range_m || noisy > n.max_range_m {
             return (0.0, 0);
         }
         (noisy as f32, QUALITY_VALID)
-    }
-}
-
-/// The standard normal distribution's quantile (inverse CDF) at `p` in (0, 1): Acklam's
-/// rational approximation, relative error below 1.2e-9. One uniform per Gaussian, and no
-/// logarithm or cosine for the 95% of draws in the central region (Box-Muller needs both for
-/// every draw, which was 8% of an RL environment step).
-#[inline]
-pub fn standard_normal_quantile(p: f64) -> f64 {
-    const A: [f64; 6] = [
-        -3.969_683_028_665_376e1,
-        2.209_460_984_245_205e2,
-        -2.759_285_104_469_687e2,
-        1.383_577_518_672_69e2,
-        -3.066_479_806_614_716e1,
-        2.506_628_277_459_239,
-    ];
-    const B: [f64; 5] = [
-        -5.447_609_879_822_406e1,
-        1.615_858_368_580_409e2,
-        -1.556_989_798_598_866e2,
-        6.680_131_188_771_972e1,
-        -1.328_068_155_288_572e1,
-    ];
-    const C: [f64; 6] = [
-        -7.784_894_002_430_293e-3,
-        -3.223_964_580_411_365e-1,
-        -2.400_758_277_161_838,
-        -2.549_732_539_343_734,
-        4.374_664_141_464_968,
-        2.938_163_982_698_783,
-    ];
-    const D: [f64; 4] = [
-        7.784_695_709_041_462e-3,
-        3.224_671_290_700_398e-1,
-        2.445_134_137_142_996,
-        3.754_408_661_907_416,
-    ];
-    const P_LOW: f64 = 0.02425;
-    let tail = |q: f64| {
-        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
-            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
-    };
-    if p < P_LOW {
-        tail((-2.0 * p.ln()).sqrt())
-    } else if p > 1.0 - P_LOW {
-        -tail((-2.0 * (1.0 - p).ln()).sqrt())
-    } else {
-        let q = p - 0.5;
-        let r = q * q;
-        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
-            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
     }
 }
 
@@ -1137,33 +1123,6 @@ mod tests {
         for k in 0..100 {
             let ang = k as f64 * 0.0628;
             assert_eq!(a.measure(&w, &p, ang), b.measure(&w, &p, ang));
-        }
-    }
-
-    #[test]
-    fn normal_quantile_matches_reference_values() {
-        // Reference quantiles (to 16 digits) in both tails and the centre.
-        for (p, z) in [
-            (0.5, 0.0),
-            (0.975, 1.959_963_984_540_054),
-            (0.841_344_746_068_542_9, 1.0),
-            (0.02, -2.053_748_910_631_823),
-            (0.001, -3.090_232_306_167_813),
-            (1e-9, -5.997_807_015_007_686),
-        ] {
-            let got = standard_normal_quantile(p);
-            assert!(
-                (got - z).abs() <= 1e-8 * z.abs().max(1.0),
-                "p {p}: {got} vs {z}"
-            );
-            assert!((standard_normal_quantile(1.0 - p) + z).abs() <= 1e-8 * z.abs().max(1.0));
-        }
-        // Monotone across the region boundaries.
-        let mut last = f64::NEG_INFINITY;
-        for k in 1..100_000 {
-            let z = standard_normal_quantile(k as f64 / 100_000.0);
-            assert!(z > last, "not increasing at {k}");
-            last = z;
         }
     }
 

@@ -819,8 +819,32 @@ impl Prim {
                 let q = sub(o, a);
                 let lo = [dot(q, u) - len * 0.5, -q[0] * u[1] + q[1] * u[0]];
                 let ld = [dot(d, u), -d[0] * u[1] + d[1] * u[0]];
+                // Where the ray crosses the strip |y| <= r around the axis: outside it, it is
+                // outside the capsule.
+                let strip = if ld[1] == 0.0 {
+                    (lo[1].abs() <= r).then_some((f64::NEG_INFINITY, f64::INFINITY))
+                } else {
+                    let inv = 1.0 / ld[1];
+                    let (t1, t2) = ((-r - lo[1]) * inv, (r - lo[1]) * inv);
+                    Some(if t1 <= t2 { (t1, t2) } else { (t2, t1) })
+                };
+                let (t1, t2) = strip?;
+                let half = len * 0.5;
+                if t1.is_finite() && t2.is_finite() {
+                    let (x1, x2) = (lo[0] + t1 * ld[0], lo[0] + t2 * ld[0]);
+                    // Both crossings beyond the same end disc: a miss (most rays that pass
+                    // the bounding circle of a thin bar).
+                    if (x1 > half + r && x2 > half + r) || (x1 < -half - r && x2 < -half - r) {
+                        return None;
+                    }
+                    // Both within the straight part: the strip is the capsule (the discs lie
+                    // inside it there, so they add nothing).
+                    if x1.abs() <= half && x2.abs() <= half {
+                        return (t2 >= 0.0).then_some((t1, t2));
+                    }
+                }
                 let b = [a[0] + u[0] * len, a[1] + u[1] * len];
-                let mut acc = slab(lo, ld, [len * 0.5, r]);
+                let mut acc = slab(lo, ld, [half, r]);
                 acc = merge(acc, circle_interval(o, d, a, r));
                 merge(acc, circle_interval(o, d, b, r))
             }
@@ -1253,6 +1277,68 @@ mod tests {
         }]);
         let (d, _) = w.ray_cast([0.0, 0.0], FRAC_PI_4, 12.0).unwrap();
         assert!(close(d, 2f64.sqrt() - 0.1), "{d}");
+    }
+
+    #[test]
+    fn capsule_shortcuts_agree_with_the_pieces() {
+        // The capsule's interval as the union of its rectangle and end discs, no shortcut.
+        fn pieces(
+            a: [f64; 2],
+            u: [f64; 2],
+            len: f64,
+            r: f64,
+            o: [f64; 2],
+            d: [f64; 2],
+        ) -> Option<(f64, f64)> {
+            let q = sub(o, a);
+            let lo = [dot(q, u) - len * 0.5, -q[0] * u[1] + q[1] * u[0]];
+            let ld = [dot(d, u), -d[0] * u[1] + d[1] * u[0]];
+            let b = [a[0] + u[0] * len, a[1] + u[1] * len];
+            let acc = merge(slab(lo, ld, [len * 0.5, r]), circle_interval(o, d, a, r));
+            let iv = merge(acc, circle_interval(o, d, b, r))?;
+            (iv.1 >= 0.0).then_some(iv)
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let (mut hits, mut misses) = (0, 0);
+        for _ in 0..200_000 {
+            let a = [rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0)];
+            let th: f64 = rng.random_range(-PI..PI);
+            let u = [th.cos(), th.sin()];
+            let len = rng.random_range(0.0..4.0);
+            let r = if rng.random_bool(0.5) {
+                0.03
+            } else {
+                rng.random_range(0.01..1.0)
+            };
+            let prim = Prim::Capsule { a, u, len, r };
+            let o = [rng.random_range(-6.0..6.0), rng.random_range(-6.0..6.0)];
+            // Axis-parallel rays too: the strip's degenerate case.
+            let phi: f64 = if rng.random_bool(0.05) {
+                th
+            } else {
+                rng.random_range(-PI..PI)
+            };
+            let d = [phi.cos(), phi.sin()];
+            let got = prim.ray_interval(o, d);
+            let want = pieces(a, u, len, r, o, d);
+            match (got, want) {
+                (None, None) => misses += 1,
+                (Some(g), Some(w)) => {
+                    assert!(
+                        (g.0 - w.0).abs() < 1e-9 && (g.1 - w.1).abs() < 1e-9,
+                        "{g:?} vs {w:?}"
+                    );
+                    hits += 1;
+                }
+                _ => {
+                    panic!("{got:?} vs {want:?} (a {a:?} u {u:?} len {len} r {r} o {o:?} d {d:?})")
+                }
+            }
+        }
+        assert!(
+            hits > 10_000 && misses > 10_000,
+            "{hits} hits, {misses} misses"
+        );
     }
 
     #[test]
