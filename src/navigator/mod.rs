@@ -388,8 +388,10 @@ fn sweep<const N: usize>(
         return out;
     }
     // Each direction in the heading frame.
-    let dc: [f32; N] = std::array::from_fn(|a| ((bearings[a] - yaw) as f32).cos());
-    let ds: [f32; N] = std::array::from_fn(|a| ((bearings[a] - yaw) as f32).sin());
+    let dirs: [(f32, f32); N] = std::array::from_fn(|a| {
+        let rel = (bearings[a] - yaw) as f32;
+        (rel.cos(), rel.sin())
+    });
     // The disc's start in the heading frame.
     let (cy, sy) = (yaw.cos(), yaw.sin());
     let (ox, oy) = (
@@ -404,18 +406,18 @@ fn sweep<const N: usize>(
             continue;
         }
         let (px, py) = (r * s.bearing_rad.cos() - ox, r * s.bearing_rad.sin() - oy);
-        for a in 0..N {
-            let along = px * dc[a] + py * ds[a];
+        for (o, &(c, sn)) in out.iter_mut().zip(&dirs) {
+            let along = px * c + py * sn;
             if along <= 0.0 {
                 continue;
             }
-            let lat = py * dc[a] - px * ds[a];
+            let lat = py * c - px * sn;
             let lat2 = lat * lat;
             if lat2 < hw2 {
                 // The disc's centre touches the return this far along the move.
                 let free = (along - (hw2 - lat2).sqrt()).max(0.0);
-                if free < out[a] {
-                    out[a] = free;
+                if free < *o {
+                    *o = free;
                 }
             }
         }

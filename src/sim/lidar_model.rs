@@ -314,15 +314,7 @@ fn trace_dir(
     candidates: Candidates<'_>,
 ) -> Option<BeamHit> {
     let Beam { d, h, dir, slope } = *beam;
-    let ground = if ground_hits && d[2] < 0.0 {
-        let s = pose.z.max(0.0) / -d[2];
-        (s <= max_range_m).then_some(BeamHit::Ground {
-            range_m: s,
-            cos_incidence: d[2].abs().min(1.0),
-        })
-    } else {
-        None
-    };
+    let ground = ground_hit(pose, d, max_range_m, ground_hits);
     if h < 1e-9 {
         return ground;
     }
@@ -371,6 +363,24 @@ fn trace_dir(
         }
         None => ground,
     }
+}
+
+/// Where a beam with map-frame direction `d` meets the ground plane within range, if it does.
+#[inline]
+fn ground_hit(
+    pose: &LidarPose,
+    d: [f64; 3],
+    max_range_m: f64,
+    ground_hits: bool,
+) -> Option<BeamHit> {
+    if !(ground_hits && d[2] < 0.0) {
+        return None;
+    }
+    let s = pose.z.max(0.0) / -d[2];
+    (s <= max_range_m).then_some(BeamHit::Ground {
+        range_m: s,
+        cos_incidence: d[2].abs().min(1.0),
+    })
 }
 
 /// A monotone stand-in for the bearing of `v` (not necessarily unit), in `[0, 4)` over
@@ -525,7 +535,7 @@ struct NearCache {
 }
 
 /// The uniforms one measurement draws, always all of them, in this order.
-#[derive(Copy, Clone, Debug, Default)]
+#[derive(Copy, Clone, Debug)]
 struct Draws {
     spurious: f64,
     spurious_range: f64,
@@ -712,12 +722,12 @@ impl LidarModel {
                 continue;
             }
             let candidates = self.bins.bin(*bin as usize);
-            // Nothing in this bearing and no ground within range (as `trace_dir` decides it):
-            // no return, without the cast (most beams of an open field).
-            let ground = self.noise.ground_hits
-                && beam.d[2] < 0.0
-                && pose.z.max(0.0) / -beam.d[2] <= self.noise.max_range_m;
-            if candidates.is_empty() && !ground {
+            // Nothing in this bearing and no ground within range: no return, without the cast
+            // (most beams of an open field).
+            if candidates.is_empty()
+                && ground_hit(pose, beam.d, self.noise.max_range_m, self.noise.ground_hits)
+                    .is_none()
+            {
                 out.push((0.0, 0));
                 continue;
             }
