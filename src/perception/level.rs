@@ -27,9 +27,9 @@
 
 use crate::msg::{Scan, ScanSample, VehicleState};
 use serde::{Deserialize, Serialize};
+use std::f32::consts::TAU;
 
 use super::PerceptionError;
-use std::f32::consts::TAU;
 
 /// How levelling treats the ground.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -327,7 +327,6 @@ fn wrap_tau(a: f32) -> f32 {
 mod tests {
     use super::*;
     use crate::time::Timestamp;
-    use std::f32::consts::TAU;
     use std::f32::consts::{FRAC_PI_2, PI};
 
     fn sample(angle_rad: f32, range_m: f32, offset_us: u32) -> ScanSample {

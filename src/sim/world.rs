@@ -549,25 +549,22 @@ fn segment_segment(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> f6
 /// Slab test of a ray (origin `o`, direction `d`, both in the box frame) against the box
 /// `|x| <= h[0], |y| <= h[1]`: the parameter interval inside, if any.
 fn slab(o: [f64; 2], d: [f64; 2], h: [f64; 2]) -> Option<(f64, f64)> {
-    let mut t_in = f64::NEG_INFINITY;
-    let mut t_out = f64::INFINITY;
-    for k in 0..2 {
-        if d[k] == 0.0 {
-            if o[k].abs() > h[k] {
-                return None;
-            }
-        } else {
-            let inv = 1.0 / d[k];
-            let mut t1 = (-h[k] - o[k]) * inv;
-            let mut t2 = (h[k] - o[k]) * inv;
-            if t1 > t2 {
-                std::mem::swap(&mut t1, &mut t2);
-            }
-            t_in = t_in.max(t1);
-            t_out = t_out.min(t2);
-        }
-    }
+    let (x0, x1) = axis_interval(o[0], d[0], h[0])?;
+    let (y0, y1) = axis_interval(o[1], d[1], h[1])?;
+    let (t_in, t_out) = (x0.max(y0), x1.min(y1));
     (t_in <= t_out).then_some((t_in, t_out))
+}
+
+/// Where a ray's coordinate `o + t d` lies within `[-h, h]`: the parameter interval (all of it
+/// when `d` is 0 and `o` is inside, none when it is outside).
+#[inline]
+fn axis_interval(o: f64, d: f64, h: f64) -> Option<(f64, f64)> {
+    if d == 0.0 {
+        return (o.abs() <= h).then_some((f64::NEG_INFINITY, f64::INFINITY));
+    }
+    let inv = 1.0 / d;
+    let (t1, t2) = ((-h - o) * inv, (h - o) * inv);
+    Some(if t1 <= t2 { (t1, t2) } else { (t2, t1) })
 }
 
 fn circle_interval(o: [f64; 2], d: [f64; 2], c: [f64; 2], r: f64) -> Option<(f64, f64)> {
@@ -821,14 +818,7 @@ impl Prim {
                 let ld = [dot(d, u), -d[0] * u[1] + d[1] * u[0]];
                 // Where the ray crosses the strip |y| <= r around the axis: outside it, it is
                 // outside the capsule.
-                let strip = if ld[1] == 0.0 {
-                    (lo[1].abs() <= r).then_some((f64::NEG_INFINITY, f64::INFINITY))
-                } else {
-                    let inv = 1.0 / ld[1];
-                    let (t1, t2) = ((-r - lo[1]) * inv, (r - lo[1]) * inv);
-                    Some(if t1 <= t2 { (t1, t2) } else { (t2, t1) })
-                };
-                let (t1, t2) = strip?;
+                let (t1, t2) = axis_interval(lo[1], ld[1], r)?;
                 let half = len * 0.5;
                 if t1.is_finite() && t2.is_finite() {
                     let (x1, x2) = (lo[0] + t1 * ld[0], lo[0] + t2 * ld[0]);
