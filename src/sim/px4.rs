@@ -2041,9 +2041,14 @@ impl Px4 {
         } else {
             let stage = self.p.LNDMC_TRIG_TIME as f64 / 3.0;
             let v = self.est.vel;
+            // Without a valid horizontal velocity PX4 counts horizontal movement as "not
+            // known", not as moving (MulticopterLandDetector::_get_ground_contact_state): a
+            // vehicle that lost its position source still lands and disarms.
+            let horizontal_movement =
+                self.local_position_valid() && v.xy().norm() >= self.p.LNDMC_XY_VEL_MAX as f64;
             let low_thrust_contact = self.est.on_ground
                 && v.z.abs() < self.p.LNDMC_Z_VEL_MAX as f64
-                && v.xy().norm() < self.p.LNDMC_XY_VEL_MAX as f64;
+                && !horizontal_movement;
             let descend_cmd = self
                 .target
                 .commanded_vz()
@@ -3122,6 +3127,8 @@ mod tests {
         setpoint: Option<SET_POSITION_TARGET_LOCAL_NED_DATA>,
         /// MANUAL_CONTROL sent on the GCS link at 25 Hz while set.
         sticks: Option<MANUAL_CONTROL_DATA>,
+        /// External vision (ODOMETRY of the true position) sent at 25 Hz while set.
+        vision: bool,
         steps: u64,
     }
 
@@ -3152,6 +3159,7 @@ mod tests {
                 companion_heartbeat: true,
                 setpoint: None,
                 sticks: None,
+                vision: false,
                 steps: 0,
             }
         }
@@ -3203,6 +3211,20 @@ mod tests {
             {
                 self.px4
                     .handle_message(self.now, LinkId::Gcs, GCS, &MavMessage::MANUAL_CONTROL(m));
+            }
+            if self.steps.is_multiple_of(10) && self.vision {
+                let p = enu_to_ned(self.veh.position);
+                let m = MavMessage::ODOMETRY(ODOMETRY_DATA {
+                    x: p.x as f32,
+                    y: p.y as f32,
+                    z: p.z as f32,
+                    frame_id: MavFrame::MAV_FRAME_LOCAL_NED,
+                    child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
+                    quality: 100,
+                    ..Default::default()
+                });
+                self.px4
+                    .handle_message(self.now, LinkId::Onboard, COMPANION, &m);
             }
             self.px4.update(self.now, &self.veh);
             let target = self.px4.control_target();
@@ -3699,6 +3721,74 @@ mod tests {
         );
         // STATUSTEXT never reaches the companion's link: no GCS heartbeat there.
         assert!(sim.texts(0, LinkId::Onboard).is_empty());
+    }
+
+    #[test]
+    fn without_gps_a_vehicle_that_lost_vision_still_lands_and_disarms() {
+        // GIVEN PX4 on external vision alone, with an accelerometer bias that walks fast enough
+        // that the dead-reckoned velocity passes LNDMC_XY_VEL_MAX soon after vision is lost
+        let params = Px4Params {
+            EKF2_GPS_CTRL: 0,
+            EKF2_EV_CTRL: 1,
+            ..Px4Params::default()
+        };
+        let sim_opts = Px4Sim {
+            dead_reckoning: DeadReckoning {
+                accel_bias_walk_m_s2_per_sqrt_s: 0.5,
+                seed: 3,
+                ..DeadReckoning::default()
+            },
+            ..Px4Sim::default()
+        };
+        let xy_vel_max = f64::from(params.LNDMC_XY_VEL_MAX);
+        let mut sim = Sim::new(params.clone());
+        sim.px4 = Px4::with_sim(params, sim_opts);
+        sim.vision = true;
+        sim.run(3.0);
+        assert!(sim.px4.local_position_valid());
+        sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+        sim.command(
+            LinkId::Gcs,
+            GCS,
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, NAN, NAN, NAN, NAN],
+        );
+        sim.run(1.0);
+        assert!(sim.run_until(15.0, |s| s.px4.nav_mode() == NavMode::Hold));
+        sim.run(3.0);
+        assert!(sim.veh.position.z > 2.0, "{:?}", sim.texts(0, LinkId::Gcs));
+        // WHEN vision stops in the air and the vehicle is told to land
+        sim.vision = false;
+        let since = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_NAV_LAND, [0.0; 7]);
+        assert!(sim.run_until(10.0, |s| !s.px4.local_position_valid()));
+        // THEN it still lands and disarms, although its estimated horizontal speed on the
+        // ground is above LNDMC_XY_VEL_MAX: with that velocity invalid, PX4's land detector
+        // counts horizontal movement as not known, not as moving
+        let mut ground_speed: f64 = 0.0;
+        for _ in 0..10_000 {
+            if !sim.px4.armed() {
+                break;
+            }
+            if sim.veh.position.z < 0.05 && !sim.px4.ld.landed {
+                ground_speed = ground_speed.max(sim.px4.est.vel.xy().norm());
+            }
+            sim.step();
+        }
+        assert!(
+            !sim.px4.armed(),
+            "still armed 40 s after the landing command"
+        );
+        assert!(
+            ground_speed > xy_vel_max,
+            "the test needs a drifting estimate: {ground_speed:.2} m/s"
+        );
+        assert!(sim.veh.position.z < 0.05, "{}", sim.veh.position.z);
+        let texts = sim.texts(since, LinkId::Gcs);
+        assert!(texts.iter().any(|t| t == "Landing detected\t"), "{texts:?}");
+        assert!(
+            texts.iter().any(|t| t == "Disarmed by landing\t"),
+            "{texts:?}"
+        );
     }
 
     #[test]
