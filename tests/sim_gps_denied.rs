@@ -44,6 +44,20 @@ fn max(e: &[(f64, f64)]) -> f64 {
 fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
     let (_, run) = localization_flight(Vec::new());
     let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    let vision = run.px4_vision.expect("GPS off");
+    let airborne = estimate_errors(&run, 10.0, run.report.time_s - 15.0);
+    let all = estimate_errors(&run, 0.0, f64::INFINITY);
+    // Printed before any assertion, so that a sweep over RELAX_LOC_SEED sees every outcome.
+    println!(
+        "GPS-denied circuit: {}; PX4 estimate error RMS {:.3} m, max {:.3} m in the air ({} samples; max {:.3} m overall); vision {:?}; states {:?}",
+        run.report.summary(),
+        rms(&airborne),
+        max(&airborne),
+        airborne.len(),
+        max(&all),
+        vision,
+        run.px4_states
+    );
     assert!(run.report.landed, "{} {notes:?}", run.report.summary());
     assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
     assert!(
@@ -57,19 +71,6 @@ fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
     assert!(
         !run.px4_states.iter().any(|s| s.2),
         "no failsafe: {:?}",
-        run.px4_states
-    );
-    let vision = run.px4_vision.expect("GPS off");
-    let airborne = estimate_errors(&run, 10.0, run.report.time_s - 15.0);
-    let all = estimate_errors(&run, 0.0, f64::INFINITY);
-    println!(
-        "GPS-denied circuit: PX4 estimate error RMS {:.3} m, max {:.3} m in the air ({} samples; max {:.3} m overall); vision {:?}; {:.1} s; states {:?}",
-        rms(&airborne),
-        max(&airborne),
-        airborne.len(),
-        max(&all),
-        vision,
-        run.report.time_s,
         run.px4_states
     );
     // Measured (seed 1): error RMS 0.185 m, max 0.609 m over 5750 airborne samples (every

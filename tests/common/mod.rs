@@ -25,6 +25,10 @@ pub fn arena_localization_flight(px4: Px4Params, faults: Vec<Fault>) -> (Scenari
         ..Default::default()
     };
     let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
-    let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
+    // RELAX_LOC_SEED: another seed (the tests' bounds are seed 1's; a sweep over seeds is the
+    // yardstick for a change to the localizer, see the README).
+    let seed = std::env::var("RELAX_LOC_SEED")
+        .map_or(1, |s| s.parse().expect("RELAX_LOC_SEED is an integer"));
+    let run = run_mission(sc.clone(), seed, cfg, policy, None, &opts);
     (sc, run)
 }
