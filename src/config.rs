@@ -142,6 +142,18 @@ pub fn parse_xy(s: &str) -> Result<[f64; 2], String> {
     Ok([num("X", parts[0])?, num("Y", parts[1])?])
 }
 
+/// Lays `over` onto `base`: tables merge key by key, any other value replaces.
+fn merge_tables(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 /// 1-based line and column of a byte offset.
 fn line_col(text: &str, offset: usize) -> (usize, usize) {
     let before = &text[..offset.min(text.len())];
@@ -153,7 +165,7 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
 impl Config {
     /// Parses configuration text; `path` only names the source in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| {
+        let parse_error = |e: toml::de::Error| {
             let (line, column) = e.span().map_or((0, 0), |s| line_col(text, s.start));
             ConfigError::Parse {
                 path: path.to_path_buf(),
@@ -161,7 +173,18 @@ impl Config {
                 column,
                 message: e.message().to_string(),
             }
-        })?;
+        };
+        // Read once as written, for errors that point at the file's line: unknown keys, types.
+        let _: Config = toml::from_str(text).map_err(parse_error)?;
+        // Then read the file laid over the daemon's defaults. Deserialising the text alone
+        // would fill a half-written nested section (`[mapping.slam.loop_closure]` with one key)
+        // from that struct's own `Default`, which is not always the daemon's: the live mapper
+        // and the localizer set some nested values of their own.
+        let over: toml::Table = toml::from_str(text).map_err(parse_error)?;
+        let mut merged = toml::Table::try_from(Config::default())
+            .expect("the default configuration serialises to TOML");
+        merge_tables(&mut merged, over);
+        let cfg: Config = toml::Value::Table(merged).try_into().map_err(parse_error)?;
         cfg.validate(path)?;
         Ok(cfg)
     }
@@ -240,6 +263,24 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(msg.starts_with("y.toml:3:"), "{msg}");
+    }
+
+    #[test]
+    fn a_partial_nested_section_keeps_the_daemons_defaults_for_the_rest() {
+        // The live mapper's defaults differ from the offline mapper's (SlamOptions::default);
+        // setting one key of a nested section must not bring back the offline ones.
+        let text = "[mapping.slam.loop_closure]\nmin_keyframe_gap = 15\n\n[mapping.slam.update]\nfree_stop_m = 0.1\n";
+        let cfg = Config::parse(text, Path::new("p.toml")).expect("valid");
+        let d = Config::default();
+        let (lc, dlc) = (&cfg.mapping.slam.loop_closure, &d.mapping.slam.loop_closure);
+        assert_eq!(lc.min_keyframe_gap, 15);
+        assert_eq!(lc.optimise_every_keyframes, dlc.optimise_every_keyframes);
+        assert_eq!(cfg.mapping.slam.update.free_stop_m, 0.1);
+        assert_eq!(
+            cfg.mapping.slam.update.free_stop_per_m,
+            d.mapping.slam.update.free_stop_per_m
+        );
+        assert_eq!(cfg.mapping.slam.resolution_m, d.mapping.slam.resolution_m);
     }
 
     #[test]
