@@ -73,14 +73,14 @@ fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
         "no failsafe: {:?}",
         run.px4_states
     );
-    // Measured (seed 1): error RMS 0.185 m, max 0.609 m over 5750 airborne samples (every
-    // 20 ms); 2570 vision positions fused, none rejected, one reset (the first fusion). The
-    // estimate follows relax's localization (0.13 m ATE, with brief Degraded spells) rather
-    // than drifting. Regression bounds:
+    // Measured (seed 1, session 14): error RMS 0.102 m, max 0.313 m over 5700 airborne
+    // samples (every 20 ms); 4161 vision positions fused, none rejected, one reset (the first
+    // fusion). Over seeds 1-320 (RELAX_LOC_SEED) 318 flights pass these bounds; the two others
+    // declare divergence and land. Regression bounds:
     assert!(airborne.len() > 5000);
-    assert!(vision.fused > 2000, "{vision:?}");
-    assert!(rms(&airborne) < 0.25, "{:.3}", rms(&airborne));
-    assert!(max(&airborne) < 0.8, "{:.3}", max(&airborne));
+    assert!(vision.fused > 3000, "{vision:?}");
+    assert!(rms(&airborne) < 0.18, "{:.3}", rms(&airborne));
+    assert!(max(&airborne) < 0.6, "{:.3}", max(&airborne));
 }
 
 #[test]

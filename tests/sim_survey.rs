@@ -351,10 +351,11 @@ fn arena_localization_in_the_survey_map_tracks_truth() {
             .collect::<Vec<_>>()
     );
     assert!(airborne.len() > 300);
-    // Today's figure: 0.102 m over 643 scans, no Degraded spell (session 12: translation
-    // deskew, and the route flown straight at 2 m/s; 0.14 m over 803 scans before, with brief
-    // Degraded spells). Regression bound:
-    assert!(ate < 0.2, "ATE {ate:.3} m");
+    // Today's figure: 0.098 m over 643 scans, no Degraded spell (session 14: the localizer's
+    // weaker prior; 0.102 m in session 12 with the translation deskew and the straight route;
+    // 0.14 m over 803 scans before). Seeds 1-40 (RELAX_LOC_SEED): 0.097 m mean, at most
+    // 0.106 m. Regression bound:
+    assert!(ate < 0.15, "ATE {ate:.3} m");
 }
 
 #[test]

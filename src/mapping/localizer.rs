@@ -50,7 +50,13 @@ use std::f64::consts::{PI, TAU};
 pub struct LocalizerOptions {
     /// Pyramid levels built from the map (level k has cells 2^k times the map's), 1-6.
     pub levels: usize,
-    /// Scan matcher settings.
+    /// Scan matcher settings. The default pulls toward the prediction ten times more weakly
+    /// than the mapper's (`prior_weight_translation` 0.1, not 1): the prediction is the
+    /// autopilot's own estimate moved on, which is fed by these matches, so a strong pull lets
+    /// the pose drift with the autopilot wherever the scan leaves a direction weakly held
+    /// (one long wall in range). Over 160 seeds of the SITL's GPS-denied arena circuit, 157
+    /// flights passed against 138 at 1 (158 with the covariance limit below), with PX4's error
+    /// RMS 0.105 m against 0.151 m (medians) and its worst 0.51 m against 5.6 m; README.
     pub matcher: MatcherOptions,
     /// Occupancy probability given to occupied map cells, in (0.5, 1).
     pub occupied_probability: f64,
@@ -70,10 +76,15 @@ pub struct LocalizerOptions {
     pub min_inlier_fraction: f64,
     /// Inlier fraction that earns full quality, in (`min_inlier_fraction`, 1].
     pub full_quality_inlier_fraction: f64,
-    /// Largest accepted position covariance trace (`xx + yy`), m^2, > 0. Default 2e-3: over
-    /// the SITL's GPS-denied arena circuit at 2 m/s the matches' traces had p50 9e-5, p99
-    /// 9e-4 and max 1.5e-3, all with inlier fractions of 0.87-0.91, and at 1e-3 those few
-    /// good matches were refused and the pose drifted on the autopilot's motion instead.
+    /// Largest accepted position covariance trace (`xx + yy`), m^2, > 0. Default 1e-2: no
+    /// axis then has a standard deviation over 10 cm, the least vision noise PX4 assumes
+    /// (EKF2_EVP_NOISE 0.1 m), so a match within it is one PX4 fuses at full weight anyway.
+    /// With the weaker prior (see `matcher`) the trace shows where the scan holds a direction
+    /// only weakly: beside the arena's north wall with one pole in range, good matches (fit
+    /// 0.98) had 2-7e-3, and at 2e-3 runs of them were refused until the localizer declared
+    /// divergence and landed. SITL, GPS-denied arena circuit, seeds 1-160: 158 pass at 1e-2,
+    /// 159 at 5e-3, 157 at 2e-3; seeds 161-320: 160 at 1e-2, 159 at 5e-3. With GPS on (40
+    /// seeds) the Degraded spells number 24 at 1e-2 and 132 at 5e-3.
     pub max_position_variance_m2: f64,
     /// Largest accepted yaw variance, rad^2, > 0.
     pub max_yaw_variance_rad2: f64,
@@ -102,7 +113,10 @@ impl Default for LocalizerOptions {
     fn default() -> Self {
         LocalizerOptions {
             levels: 3,
-            matcher: MatcherOptions::default(),
+            matcher: MatcherOptions {
+                prior_weight_translation: 0.1,
+                ..MatcherOptions::default()
+            },
             occupied_probability: 0.95,
             free_probability: 0.05,
             min_points: 20,
@@ -112,7 +126,7 @@ impl Default for LocalizerOptions {
             inlier_distance_m: 0.1,
             min_inlier_fraction: 0.5,
             full_quality_inlier_fraction: 0.9,
-            max_position_variance_m2: 2e-3,
+            max_position_variance_m2: 1e-2,
             max_yaw_variance_rad2: 1e-3,
             diverge_after: 5,
             init_search_radius_m: 1.0,
