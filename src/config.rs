@@ -248,6 +248,29 @@ mod tests {
     }
 
     #[test]
+    fn shipped_default_file_names_every_key() {
+        // Keys the code has but the file leaves out, as dotted paths.
+        fn missing(code: &toml::Table, file: &toml::Table, at: &str, out: &mut Vec<String>) {
+            for (k, v) in code {
+                let path = format!("{at}{k}");
+                match (v, file.get(k)) {
+                    (toml::Value::Table(c), Some(toml::Value::Table(f))) => {
+                        missing(c, f, &format!("{path}."), out)
+                    }
+                    (_, None) => out.push(path),
+                    _ => {}
+                }
+            }
+        }
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd/relaxd.toml");
+        let file: toml::Table = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let code = toml::Table::try_from(Config::default()).unwrap();
+        let mut out = Vec::new();
+        missing(&code, &file, "", &mut out);
+        assert!(out.is_empty(), "systemd/relaxd.toml leaves out {out:?}");
+    }
+
+    #[test]
     fn unknown_key_names_file_line_and_key() {
         let text = "[mission]\naltitude_m = 3.0\nalitude = 4\n";
         let err = Config::parse(text, Path::new("x.toml")).unwrap_err();
