@@ -134,6 +134,8 @@ fn bench_slam_reports_the_issue_fields() {
             "300",
             "--survey-seeds",
             "2",
+            "--loc-seeds",
+            "3",
             "--json",
             "--data",
         ])
@@ -202,6 +204,26 @@ fn bench_slam_reports_the_issue_fields() {
         assert!(seeds[field].as_f64().is_some(), "{field} missing: {last}");
     }
     assert!(stdout.contains("| **mean of 2 seeds** |"), "{stdout}");
+    // The GPS-denied circuit over seeds 1-3: every flight scored, and seed 1 as the test
+    // `circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded` measures it.
+    let loc = &v["sitl_gps_denied"];
+    let flights = loc["flights"].as_array().expect("sitl_gps_denied.flights");
+    assert_eq!(flights.len(), 3, "{last}");
+    assert_eq!(loc["seeds"].as_u64(), Some(3), "{last}");
+    let flown = flights.iter().filter(|f| f["flown"] == true).count();
+    assert_eq!(loc["flown"].as_u64(), Some(flown as u64), "{last}");
+    assert_eq!(flights[0]["flown"], true, "{last}");
+    assert!(
+        flights[0]["rms_m"].as_f64().is_some_and(|r| r < 0.18),
+        "{last}"
+    );
+    for field in ["rms_median_m", "max_median_m", "max_worst_m"] {
+        assert!(loc[field].as_f64().is_some(), "{field} missing: {last}");
+    }
+    assert!(
+        stdout.contains("| SITL GPS-denied circuit (arena, lockstep) |"),
+        "{stdout}"
+    );
     assert!(
         stdout.contains(
             "target: SITL survey ATE RMS (aligned, the TUM definition), mean of 2 seeds at most 0.05 m"

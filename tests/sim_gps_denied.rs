@@ -5,35 +5,13 @@
 mod common;
 
 use relax::sim::lockstep::{Fault, LockstepRun};
-use relax::sim::px4::{NavMode, Px4Params};
+use relax::sim::px4::NavMode;
 use relax::sim::scenario::Scenario;
-
-/// PX4's parameters for an indoor flight on external vision: no GPS, vision position fused.
-fn gps_denied() -> Px4Params {
-    Px4Params {
-        EKF2_GPS_CTRL: 0,
-        EKF2_EV_CTRL: 1,
-        ..Px4Params::default()
-    }
-}
+use relax::sim::survey::{estimate_errors, gps_denied, score_estimate};
 
 /// relax localizing in the arena's survey map and flying its circuit, PX4 without GPS.
 fn localization_flight(faults: Vec<Fault>) -> (Scenario, LockstepRun) {
     common::arena_localization_flight(gps_denied(), faults)
-}
-
-/// PX4's horizontal estimate error against the truth at each logged instant in `[from, to)` s.
-fn estimate_errors(run: &LockstepRun, from: f64, to: f64) -> Vec<(f64, f64)> {
-    run.truth
-        .iter()
-        .zip(&run.px4_estimate)
-        .filter(|((t, _), _)| (from..to).contains(&t.as_secs_f64()))
-        .map(|((t, q), (_, e))| (t.as_secs_f64(), (e.x - q.x).hypot(e.y - q.y)))
-        .collect()
-}
-
-fn rms(e: &[(f64, f64)]) -> f64 {
-    (e.iter().map(|(_, v)| v * v).sum::<f64>() / e.len().max(1) as f64).sqrt()
 }
 
 fn max(e: &[(f64, f64)]) -> f64 {
@@ -45,15 +23,15 @@ fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
     let (_, run) = localization_flight(Vec::new());
     let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
     let vision = run.px4_vision.expect("GPS off");
-    let airborne = estimate_errors(&run, 10.0, run.report.time_s - 15.0);
+    let score = score_estimate(&run);
     let all = estimate_errors(&run, 0.0, f64::INFINITY);
     // Printed before any assertion, so that a sweep over RELAX_LOC_SEED sees every outcome.
     println!(
         "GPS-denied circuit: {}; PX4 estimate error RMS {:.3} m, max {:.3} m in the air ({} samples; max {:.3} m overall); vision {:?}; states {:?}",
         run.report.summary(),
-        rms(&airborne),
-        max(&airborne),
-        airborne.len(),
+        score.rms_m,
+        score.max_m,
+        score.samples,
         max(&all),
         vision,
         run.px4_states
@@ -73,14 +51,15 @@ fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
         "no failsafe: {:?}",
         run.px4_states
     );
+    assert!(score.flown, "{score:?}");
     // Measured (seed 1, session 14): error RMS 0.102 m, max 0.313 m over 5700 airborne
     // samples (every 20 ms); 4161 vision positions fused, none rejected, one reset (the first
     // fusion). Over seeds 1-320 (RELAX_LOC_SEED) 318 flights pass these bounds; the two others
-    // declare divergence and land. Regression bounds:
-    assert!(airborne.len() > 5000);
+    // declare divergence and land. `relax bench slam --loc-seeds N` flies the sweep. Bounds:
+    assert!(score.samples > 5000);
     assert!(vision.fused > 3000, "{vision:?}");
-    assert!(rms(&airborne) < 0.18, "{:.3}", rms(&airborne));
-    assert!(max(&airborne) < 0.6, "{:.3}", max(&airborne));
+    assert!(score.rms_m < 0.18, "{:.3}", score.rms_m);
+    assert!(score.max_m < 0.6, "{:.3}", score.max_m);
 }
 
 #[test]

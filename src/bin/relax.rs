@@ -185,6 +185,10 @@ enum BenchCmd {
         /// seed is a noisy yardstick: seeds differ by more than most settings do), >= 1.
         #[arg(long, default_value_t = 6, value_parser = clap::value_parser!(u64).range(1..))]
         survey_seeds: u64,
+        /// Fly the lockstep GPS-denied localization circuit (the arena, PX4 on relax's
+        /// ODOMETRY alone) with seeds 1..=N and print how many flew it and PX4's error, >= 1.
+        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+        loc_seeds: u64,
         /// JSON output.
         #[arg(long)]
         json: bool,
@@ -1067,6 +1071,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             max_scans,
             slam,
             survey_seeds,
+            loc_seeds,
             json,
         } => {
             use relax::mapping::bench::{BenchOptions, bench_dataset};
@@ -1211,6 +1216,47 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                     "ate_mean_m": px4,
                     "precision_mean": precision,
                     "recall_mean": recall,
+                }),
+            );
+            // The GPS-denied circuit (issue 3's localization mode): PX4 flies on relax's
+            // ODOMETRY alone; a flight is flown when it reaches the target without a failsafe.
+            println!();
+            let (lsc, lcfg, lopts) =
+                relax::sim::survey::arena_localization(relax::sim::survey::gps_denied());
+            let mut flights = Vec::new();
+            for seed in 1..=loc_seeds {
+                let policy = Flight::policy_from_config(&lcfg).context("localization policy")?;
+                let run = run_mission(lsc.clone(), seed, lcfg.clone(), policy, None, &lopts);
+                flights.push(relax::sim::survey::score_estimate(&run));
+            }
+            let flown = flights.iter().filter(|f| f.flown).count();
+            let sorted = |f: &dyn Fn(&relax::sim::survey::EstimateScore) -> f64| {
+                let mut v: Vec<f64> = flights.iter().map(f).collect();
+                v.sort_by(f64::total_cmp);
+                v
+            };
+            let (rms, max) = (sorted(&|f| f.rms_m), sorted(&|f| f.max_m));
+            let median = |v: &[f64]| v[v.len() / 2];
+            println!(
+                "| SITL GPS-denied circuit (arena, lockstep) | seeds | flown (reached, no failsafe) | PX4 error RMS, median (m) | PX4 error max, median (m) | worst max (m) |"
+            );
+            println!("|---|---|---|---|---|---|");
+            println!(
+                "| seeds 1-{loc_seeds} | {loc_seeds} | {flown} ({:.1}%) | {:.3} | {:.3} | {:.3} |",
+                100.0 * flown as f64 / flights.len() as f64,
+                median(&rms),
+                median(&max),
+                max[max.len() - 1]
+            );
+            out.insert(
+                "sitl_gps_denied".into(),
+                serde_json::json!({
+                    "seeds": loc_seeds,
+                    "flown": flown,
+                    "rms_median_m": median(&rms),
+                    "max_median_m": median(&max),
+                    "max_worst_m": max[max.len() - 1],
+                    "flights": flights,
                 }),
             );
             println!();

@@ -305,6 +305,86 @@ pub fn score_survey(scenario: &Scenario, seed: u64, run: &LockstepRun) -> Option
     })
 }
 
+/// The localization flight: relax in localization mode in the arena's survey map (0.05 m
+/// cells, [`survey_map`]), flying the arena's square circuit with the default policy and
+/// landing at (0, -14). `px4` sets the autopilot's parameters ([`gps_denied`] or GPS).
+/// Flown by `relax bench slam` over seeds and by the GPS-denied and localization tests.
+pub fn arena_localization(px4: super::px4::Px4Params) -> (Scenario, Config, LockstepOptions) {
+    let mut sc = Scenario::builtin("arena").expect("the arena is built in");
+    sc.time_limit_s = 240.0;
+    sc.target.x = 0.0;
+    sc.target.y = -14.0;
+    let mut cfg = Config::default();
+    cfg.localization.enabled = true;
+    cfg.planning.map_origin_in_local_m = [-sc.start.x, -sc.start.y];
+    cfg.mission.waypoints_m = vec![[14.0, -14.0], [14.0, 14.0], [-14.0, 14.0], [-14.0, -14.0]];
+    let opts = LockstepOptions {
+        localization_map: Some(survey_map(&sc, 0.05)),
+        px4,
+        ..Default::default()
+    };
+    (sc, cfg, opts)
+}
+
+/// PX4's parameters for an indoor flight on external vision: no GPS (EKF2_GPS_CTRL 0), vision
+/// position fused (EKF2_EV_CTRL 1).
+pub fn gps_denied() -> super::px4::Px4Params {
+    super::px4::Px4Params {
+        EKF2_GPS_CTRL: 0,
+        EKF2_EV_CTRL: 1,
+        ..super::px4::Px4Params::default()
+    }
+}
+
+/// How PX4's own estimate followed the truth over a flight.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EstimateScore {
+    /// The mission reached its target (the truth came within its reach radius), landed and hit
+    /// nothing, and PX4 never failed safe.
+    pub flown: bool,
+    /// PX4's horizontal estimate error, RMS over the airborne samples, metres.
+    pub rms_m: f64,
+    /// Its largest airborne value, metres.
+    pub max_m: f64,
+    /// Airborne samples: from 10 s on, and up to 15 s before the flight ended (the landing).
+    pub samples: usize,
+    /// Vision positions PX4 fused (0 with GPS).
+    pub vision_fused: u64,
+    /// Vision positions its gate refused.
+    pub vision_rejected: u64,
+}
+
+/// PX4's horizontal estimate error against the truth at each logged instant in `[from, to)` s.
+pub fn estimate_errors(run: &LockstepRun, from: f64, to: f64) -> Vec<(f64, f64)> {
+    run.truth
+        .iter()
+        .zip(&run.px4_estimate)
+        .filter(|((t, _), _)| (from..to).contains(&t.as_secs_f64()))
+        .map(|((t, q), (_, e))| (t.as_secs_f64(), (e.x - q.x).hypot(e.y - q.y)))
+        .collect()
+}
+
+/// Scores PX4's estimate over `run` (see [`EstimateScore`]).
+pub fn score_estimate(run: &LockstepRun) -> EstimateScore {
+    let airborne = estimate_errors(run, 10.0, run.report.time_s - 15.0);
+    let n = airborne.len();
+    let rms_m = (airborne.iter().map(|(_, v)| v * v).sum::<f64>() / n.max(1) as f64).sqrt();
+    let max_m = airborne.iter().map(|(_, v)| *v).fold(0.0, f64::max);
+    let vision = run.px4_vision.unwrap_or_default();
+    let r = &run.report;
+    EstimateScore {
+        flown: r.outcome == super::report::SimOutcome::Reached
+            && r.landed
+            && r.collisions.is_empty()
+            && !run.px4_states.iter().any(|s| s.2),
+        rms_m,
+        max_m,
+        samples: n,
+        vision_fused: vision.fused,
+        vision_rejected: vision.rejected,
+    }
+}
+
 /// Rasterises `scenario.survey_world()`: a cell is occupied when an obstacle's surface is within
 /// half a cell diagonal of its centre (so a 1 cm wire still marks its cells), free otherwise.
 pub fn survey_map(scenario: &Scenario, resolution: f64) -> MapImage {
