@@ -15,7 +15,7 @@ use crate::mapping::localizer::{
 use crate::mapping::map_file::MapImage;
 use crate::msg::{Pose2, Scan, VehicleState};
 use crate::perception::LevelOptions;
-use crate::perception::level::MatchInput;
+use crate::perception::level::{MatchInput, scan_middle};
 use crate::time::Timestamp;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -62,6 +62,45 @@ impl LocalizationConfig {
     }
 }
 
+/// The autopilot's pose (map frame) and horizontal velocity (ENU, m/s) at an instant: where
+/// its motion since is measured from.
+#[derive(Copy, Clone, Debug, PartialEq)]
+struct Anchor {
+    pose: Pose2,
+    velocity: [f64; 2],
+    at: Timestamp,
+}
+
+/// A change of the autopilot's position that its velocity misses by more than this, metres,
+/// is an estimator reset, not motion: EKF2 moving its position onto relax's own ODOMETRY (a
+/// start away from the configured takeoff point), or onto GPS after a glitch. Over one
+/// revolution (0.18 s) a velocity error of 0.2 m/s misses by under 4 cm.
+pub const RESET_JUMP_M: f64 = 0.25;
+
+/// The autopilot's motion from `from` to `to`, as a body-frame delta at `from` (see
+/// [`relative`]). Where its position jumped beyond what its velocity explains
+/// ([`RESET_JUMP_M`]), the displacement is its velocity's, averaged over the interval: a
+/// reset fed into the prediction would be matched as motion, and fed into the ODOMETRY sent
+/// between scans it would move PX4 again by what it just moved.
+fn autopilot_motion(from: &Anchor, to: &Anchor) -> Pose2 {
+    let dt = to.at.secs_since(from.at);
+    let by_velocity = [
+        0.5 * (from.velocity[0] + to.velocity[0]) * dt,
+        0.5 * (from.velocity[1] + to.velocity[1]) * dt,
+    ];
+    let (dx, dy) = (to.pose.x - from.pose.x, to.pose.y - from.pose.y);
+    let target = if (dx - by_velocity[0]).hypot(dy - by_velocity[1]) > RESET_JUMP_M {
+        Pose2 {
+            x: from.pose.x + by_velocity[0],
+            y: from.pose.y + by_velocity[1],
+            yaw: to.pose.yaw,
+        }
+    } else {
+        to.pose
+    };
+    relative(from.pose, target)
+}
+
 /// The localizer in flight. See the module doc.
 pub struct LiveLocalizer {
     loc: Localizer,
@@ -70,7 +109,7 @@ pub struct LiveLocalizer {
     level: LevelOptions,
     input: MatchInput,
     /// The last match and the autopilot's pose (map frame) at that scan's middle.
-    last: Option<(Localization, Pose2)>,
+    last: Option<(Localization, Anchor)>,
     next_send: Timestamp,
     status: Option<LocStatus>,
     trajectory: Vec<(Timestamp, Pose2)>,
@@ -96,12 +135,17 @@ impl LiveLocalizer {
         })
     }
 
-    fn autopilot_pose_in_map(&self, v: &VehicleState) -> Pose2 {
-        self.local_to_map(Pose2 {
-            x: v.position.x,
-            y: v.position.y,
-            yaw: v.yaw,
-        })
+    /// The autopilot's pose now, as an anchor.
+    fn autopilot_now(&self, v: &VehicleState) -> Anchor {
+        Anchor {
+            pose: self.local_to_map(Pose2 {
+                x: v.position.x,
+                y: v.position.y,
+                yaw: v.yaw,
+            }),
+            velocity: [v.velocity.x, v.velocity.y],
+            at: v.position_at.unwrap_or(v.stamp),
+        }
     }
 
     fn local_to_map(&self, p: Pose2) -> Pose2 {
@@ -119,14 +163,18 @@ impl LiveLocalizer {
         let mid = self
             .input
             .prepare(scan, v, &self.level, self.cfg.deskew_translation);
-        let ap = self.local_to_map(mid);
+        let ap = Anchor {
+            pose: self.local_to_map(mid),
+            velocity: [v.velocity.x, v.velocity.y],
+            at: scan_middle(scan),
+        };
         if self.last.is_none() && self.loc.pose().is_none() {
-            self.loc.set_pose(ap);
+            self.loc.set_pose(ap.pose);
         }
         let hint = self
             .last
             .as_ref()
-            .map(|(l, ap_then)| propagate(l.pose, relative(*ap_then, ap)));
+            .map(|(l, ap_then)| propagate(l.pose, autopilot_motion(ap_then, &ap)));
         let l = self.loc.update(scan.stamp, self.input.points(), hint);
         let changed = self.status != Some(l.status);
         self.status = Some(l.status);
@@ -153,7 +201,7 @@ impl LiveLocalizer {
         } else {
             self.next_send + period
         };
-        let p = propagate(l.pose, relative(*ap_then, self.autopilot_pose_in_map(v)));
+        let p = propagate(l.pose, autopilot_motion(ap_then, &self.autopilot_now(v)));
         let o = self.map_origin_in_local;
         Some(OdometryInput {
             position: Vector3::new(p.x + o[0], p.y + o[1], v.position.z),
@@ -191,5 +239,50 @@ impl LiveLocalizer {
     /// Matched poses per scan, in the map frame.
     pub fn trajectory(&self) -> &[(Timestamp, Pose2)] {
         &self.trajectory
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn anchor(x: f64, y: f64, vx: f64, vy: f64, t_s: f64) -> Anchor {
+        Anchor {
+            pose: Pose2 { x, y, yaw: 0.5 },
+            velocity: [vx, vy],
+            at: Timestamp::from_secs_f64(t_s),
+        }
+    }
+
+    #[test]
+    fn autopilot_motion_follows_the_position_but_not_a_reset() {
+        // 2 m/s east for 0.2 s, the position agreeing: the position's own displacement counts
+        // (it carries the acceleration the two velocities only average).
+        let from = anchor(1.0, 2.0, 2.0, 0.0, 10.0);
+        let moved = anchor(1.43, 2.02, 2.2, 0.0, 10.2);
+        let d = autopilot_motion(&from, &moved);
+        assert_eq!(d, relative(from.pose, moved.pose));
+        // The same interval, but the estimator moved its position 0.7 m (a reset onto our own
+        // ODOMETRY): the motion is the velocity's, 0.42 m east, and the reset is not in it.
+        let reset = anchor(1.43 - 0.6, 2.02 + 0.4, 2.2, 0.0, 10.2);
+        let d = autopilot_motion(&from, &reset);
+        let expect = relative(
+            from.pose,
+            Pose2 {
+                x: 1.0 + 0.42,
+                y: 2.0,
+                yaw: 0.5,
+            },
+        );
+        assert!(
+            (d.x - expect.x).abs() < 1e-9 && (d.y - expect.y).abs() < 1e-9,
+            "{d:?}"
+        );
+        // Just inside the tolerance, it is motion.
+        let near = anchor(1.43 + 0.2, 2.02, 2.2, 0.0, 10.2);
+        assert_eq!(
+            autopilot_motion(&from, &near),
+            relative(from.pose, near.pose)
+        );
     }
 }

@@ -33,7 +33,9 @@
 //! # Between scans
 //! Scans come at 5-10 Hz, ODOMETRY should go at 30 Hz: the daemon sends
 //! `propagate(last.pose, relative(autopilot_pose_at_scan, autopilot_pose_now))`, the map pose
-//! moved by the autopilot's own motion since the scan (see [`propagate`], [`relative`]).
+//! moved by the autopilot's own motion since the scan (see [`propagate`], [`relative`]); a jump
+//! of the autopilot's position that its velocity does not explain (an estimator reset) is
+//! left out of that motion (`crate::localization::RESET_JUMP_M`).
 
 use super::grid::{OccupancyGrid, UpdateOptions, log_odds};
 use super::map_file::{Cell, MapImage};

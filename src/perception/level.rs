@@ -168,6 +168,16 @@ fn deskew_translation(scan: &Scan, v: &VehicleState, ref_us: u64, out: &mut Scan
     }));
 }
 
+/// The middle of a revolution: halfway between its first and last samples (its stamp if it
+/// has none). [`MatchInput::prepare`] returns the autopilot's pose at this instant.
+pub fn scan_middle(scan: &Scan) -> crate::time::Timestamp {
+    let mid_us = match (scan.samples.first(), scan.samples.last()) {
+        (Some(a), Some(b)) => (a.offset_us as u64 + b.offset_us as u64) / 2,
+        _ => 0,
+    };
+    crate::time::Timestamp::from_micros(scan.stamp.as_micros() + mid_us)
+}
+
 /// A revolution as the scan matchers (the mapper, the localizer) take it: levelled, deskewed
 /// for the yaw rate and, if asked, for the vehicle's translation, as horizontal points in the
 /// heading frame seen from where the vehicle was at the middle of the revolution. At 2 m/s a
@@ -191,11 +201,8 @@ impl MatchInput {
         opts: &LevelOptions,
         translation: bool,
     ) -> crate::msg::Pose2 {
-        let mid_us = match (scan.samples.first(), scan.samples.last()) {
-            (Some(a), Some(b)) => (a.offset_us as u64 + b.offset_us as u64) / 2,
-            _ => 0,
-        };
-        let t_mid = scan.stamp.as_micros() + mid_us;
+        let t_mid = scan_middle(scan).as_micros();
+        let mid_us = t_mid - scan.stamp.as_micros();
         let pos_at = v.position_at.unwrap_or(v.stamp).as_micros();
         let dt_pos = (t_mid as f64 - pos_at as f64) * 1e-6;
         let input = if translation {
