@@ -3133,6 +3133,17 @@ mod tests {
     }
 
     impl Sim {
+        /// The ground station arms, then commands a takeoff to the default altitude.
+        fn arm_and_take_off(&mut self) {
+            self.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
+            self.command(
+                LinkId::Gcs,
+                GCS,
+                MavCmd::MAV_CMD_NAV_TAKEOFF,
+                [0.0, 0.0, 0.0, NAN, NAN, NAN, NAN],
+            );
+        }
+
         /// The companion asks for Offboard, then arms.
         fn offboard_and_arm(&mut self) {
             self.command(
@@ -3746,13 +3757,7 @@ mod tests {
         sim.vision = true;
         sim.run(3.0);
         assert!(sim.px4.local_position_valid());
-        sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
-        sim.command(
-            LinkId::Gcs,
-            GCS,
-            MavCmd::MAV_CMD_NAV_TAKEOFF,
-            [0.0, 0.0, 0.0, NAN, NAN, NAN, NAN],
-        );
+        sim.arm_and_take_off();
         sim.run(1.0);
         assert!(sim.run_until(15.0, |s| s.px4.nav_mode() == NavMode::Hold));
         sim.run(3.0);
@@ -4156,13 +4161,7 @@ mod tests {
     fn crash_disarms_and_reports_and_ground_truth_goes_to_gcs() {
         let mut sim = Sim::new(Px4Params::default());
         sim.run(3.0);
-        sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
-        sim.command(
-            LinkId::Gcs,
-            GCS,
-            MavCmd::MAV_CMD_NAV_TAKEOFF,
-            [0.0, 0.0, 0.0, NAN, NAN, NAN, NAN],
-        );
+        sim.arm_and_take_off();
         assert!(sim.run_until(10.0, |s| s.px4.nav_mode() == NavMode::Hold));
         let s = sim.log.len();
         sim.px4.set_ground_truth(
