@@ -119,17 +119,23 @@ impl Flight {
                 self.link.status_text(sev, &text);
                 self.notes.push((sev, text));
             }
-            // The failsafe on the hook: without a position source the only safe thing is down.
-            if l.status() == Some(LocStatus::Diverged)
-                && l.land_on_divergence()
-                && self.mission.flying()
-            {
-                self.mission.land(
-                    now,
-                    &mut self.link,
-                    Outcome::Aborted("localization diverged".into()),
-                    "localization diverged: landing",
-                );
+            // The failsafe on the hook: without a position source the only safe thing is down,
+            // and before takeoff, to stay there.
+            if l.status() == Some(LocStatus::Diverged) && l.land_on_divergence() {
+                if self.mission.flying() {
+                    self.mission.land(
+                        now,
+                        &mut self.link,
+                        Outcome::Aborted("localization diverged".into()),
+                        "localization diverged: landing",
+                    );
+                } else if self.mission.before_takeoff() {
+                    self.mission.abort(
+                        now,
+                        &mut self.link,
+                        "localization diverged before takeoff: not taking off",
+                    );
+                }
             }
         }
         let d = self

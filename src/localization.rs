@@ -29,7 +29,8 @@ pub struct LocalizationConfig {
     pub enabled: bool,
     /// ODOMETRY rate, Hz (PX4 wants 30-50).
     pub rate_hz: f64,
-    /// Land when the localization diverges in flight (the position source is gone).
+    /// Land when the localization diverges in flight (the position source is gone), and do
+    /// not take off while it is diverged.
     pub land_on_divergence: bool,
     /// Deskew each scan for the vehicle's translation during the revolution (the autopilot's
     /// velocity), as the mapper does (`mapping.deskew_translation`). On by default: without it

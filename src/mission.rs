@@ -413,6 +413,19 @@ impl Mission {
         self.in_offboard_phase()
     }
 
+    /// Whether the mission is still on its way to a takeoff: waiting for the autopilot or the
+    /// lidar, streaming the warm-up setpoints, arming or entering Offboard.
+    pub fn before_takeoff(&self) -> bool {
+        matches!(
+            self.phase,
+            Phase::WaitAutopilot
+                | Phase::WaitLidar
+                | Phase::Warmup { .. }
+                | Phase::Arming
+                | Phase::EnterOffboard
+        )
+    }
+
     fn in_offboard_phase(&self) -> bool {
         matches!(
             self.phase,

@@ -359,8 +359,8 @@ fn arena_localization_in_the_survey_map_tracks_truth() {
 }
 
 #[test]
-fn localization_divergence_in_flight_lands() {
-    // GIVEN localization in the wrong map: the arena's walls while flying the empty field
+fn localization_diverged_before_takeoff_means_no_takeoff() {
+    // GIVEN localization in the wrong map: the arena's walls while standing in the empty field
     let arena = Scenario::builtin("arena").unwrap();
     let sc = Scenario::builtin("empty").unwrap();
     let mut cfg = Config::default();
@@ -372,9 +372,50 @@ fn localization_divergence_in_flight_lands() {
     let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let run = run_mission(sc, 1, cfg, policy, None, &opts);
     let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
-    // THEN the divergence is reported and the vehicle lands, short of the target
+    // THEN the divergence is reported on the ground and relax never takes off (before session
+    // 14 it armed, climbed and only then landed)
     assert!(
         notes.iter().any(|n| n.contains("localization Diverged")),
+        "{notes:?}"
+    );
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("aborted: localization diverged before takeoff")),
+        "{notes:?}"
+    );
+    assert!(!notes.iter().any(|n| n.contains("climbing")), "{notes:?}");
+    assert!(run.report.path_m < 0.1, "{}", run.report.summary());
+    assert!(run.report.collisions.is_empty());
+}
+
+#[test]
+fn localization_divergence_in_flight_lands() {
+    // GIVEN a survey map that holds only what lies within 10 m of the start: the localizer
+    // tracks on the ground and on the way out, until the arena's walls come into view
+    let (sc, cfg, mut opts) = relax::sim::survey::arena_localization(Default::default());
+    let mut map = relax::sim::survey::survey_map(&sc, 0.05);
+    for iy in 0..map.height as i64 {
+        for ix in 0..map.width as i64 {
+            let (x, y) = map.cell_center(ix, iy);
+            if (x - sc.start.x).hypot(y - sc.start.y) > 10.0 {
+                map.set(ix, iy, relax::mapping::map_file::Cell::Unknown);
+            }
+        }
+    }
+    opts.localization_map = Some(map);
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+    let run = run_mission(sc, 1, cfg, policy, None, &opts);
+    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    // THEN it climbs, the divergence is reported in the air and the vehicle lands, short of
+    // the target
+    let climb = run.notes.iter().position(|(_, n)| n.contains("climbing"));
+    let diverged = run
+        .notes
+        .iter()
+        .position(|(_, n)| n.contains("localization Diverged"));
+    assert!(
+        matches!((climb, diverged), (Some(c), Some(d)) if c < d),
         "{notes:?}"
     );
     assert!(
@@ -385,4 +426,9 @@ fn localization_divergence_in_flight_lands() {
     );
     assert!(run.report.landed, "{notes:?}");
     assert!(run.report.collisions.is_empty());
+    assert!(
+        run.report.final_distance_m > 1.0,
+        "{}",
+        run.report.summary()
+    );
 }
