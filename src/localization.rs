@@ -36,8 +36,23 @@ pub struct LocalizationConfig {
     /// velocity), as the mapper does (`mapping.deskew_translation`). On by default: without it
     /// a 2 m/s flight smears each scan over 0.36 m and the match degrades until it diverges.
     pub deskew_translation: bool,
+    /// Where the first pose comes from: `"takeoff"` (the autopilot's position through
+    /// `planning.map_origin_in_local_m`, searched within `localizer.init_search_radius_m`)
+    /// or `"search"` (a search of the whole map on the first scan, for a vehicle started
+    /// anywhere in it; about 0.1-0.3 s, on the ground).
+    pub start: StartPose,
     /// The localizer (matching, divergence rules, global search).
     pub localizer: LocalizerOptions,
+}
+
+/// Where localization mode takes its first pose from (`[localization] start`).
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StartPose {
+    /// The takeoff point: the autopilot's pose in the map, give or take the start search.
+    Takeoff,
+    /// A search over the whole map ([`crate::mapping::localizer::Localizer::global_search`]).
+    Search,
 }
 
 impl Default for LocalizationConfig {
@@ -47,6 +62,7 @@ impl Default for LocalizationConfig {
             rate_hz: 30.0,
             land_on_divergence: true,
             deskew_translation: true,
+            start: StartPose::Takeoff,
             localizer: LocalizerOptions::default(),
         }
     }
@@ -169,8 +185,13 @@ impl LiveLocalizer {
             velocity: [v.velocity.x, v.velocity.y],
             at: scan_middle(scan),
         };
+        let mut found = None;
         if self.last.is_none() && self.loc.pose().is_none() {
-            self.loc.set_pose(ap.pose);
+            match self.cfg.start {
+                StartPose::Takeoff => self.loc.set_pose(ap.pose),
+                // Not found: the pose stays unset, and the update below reports Diverged.
+                StartPose::Search => found = Some(self.loc.global_search(self.input.points())),
+            }
         }
         let hint = self
             .last
@@ -181,8 +202,22 @@ impl LiveLocalizer {
         self.status = Some(l.status);
         self.trajectory.push((scan.stamp, l.pose));
         self.last = Some((l, ap));
-        let note =
+        let status =
             changed.then(|| format!("relax: localization {:?} (quality {})", l.status, l.quality));
+        let note = match found {
+            Some(Some((p, fit))) => Some(format!(
+                "relax: localization start found by a map search at ({:.2}, {:.2}) m, {:.0} deg, fit {fit:.2}{}",
+                p.x,
+                p.y,
+                p.yaw.to_degrees(),
+                status.map_or(String::new(), |s| format!("; {}", &s["relax: ".len()..]))
+            )),
+            Some(None) => Some(format!(
+                "relax: localization start not found by a map search{}",
+                status.map_or(String::new(), |s| format!("; {}", &s["relax: ".len()..]))
+            )),
+            None => status,
+        };
         (l, note)
     }
 

@@ -184,3 +184,66 @@ fn a_start_displaced_from_the_surveyed_takeoff_point_is_found_and_flown_in_the_m
         "landed at {end:?}, the mission's target is at {goal:?} in the world"
     );
 }
+
+#[test]
+fn a_vehicle_started_anywhere_is_found_by_a_map_search_and_only_then_flies() {
+    // GIVEN the configured origin puts the takeoff point 5 m from where the vehicle stands,
+    // beyond the takeoff start's 1 m search, PX4 without GPS
+    let shift = [-4.0, 3.0];
+    let fly = |start: relax::localization::StartPose| {
+        let (sc, mut cfg, opts) = arena_localization(gps_denied());
+        cfg.planning.map_origin_in_local_m = [-(sc.start.x + shift[0]), -(sc.start.y + shift[1])];
+        // Straight to the target, which is at map (-4, -11) in the frame the origin defines.
+        cfg.mission.waypoints_m.clear();
+        cfg.localization.start = start;
+        let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+        run_mission(sc, 2, cfg, policy, None, &opts)
+    };
+    // WHEN the localizer starts from the takeoff point: it never tracks, and relax stays down
+    let takeoff = fly(relax::localization::StartPose::Takeoff);
+    let notes: Vec<&String> = takeoff.notes.iter().map(|(_, n)| n).collect();
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("aborted: localization diverged before takeoff")),
+        "{notes:?}"
+    );
+    assert!(takeoff.report.path_m < 0.1, "{}", takeoff.report.summary());
+    // WHEN it starts with a search of the whole map: the first match is the true pose, and
+    // the mission flies in the map's frame as the configured origin defines it
+    let search = fly(relax::localization::StartPose::Search);
+    let notes: Vec<&String> = search.notes.iter().map(|(_, n)| n).collect();
+    println!(
+        "map-search start: first match {:?}; {}; notes {:?}",
+        search.loc_trajectory.first(),
+        search.report.summary(),
+        notes
+    );
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("start found by a map search")),
+        "{notes:?}"
+    );
+    let first = search.loc_trajectory.first().expect("a scan was matched");
+    assert!(first.1.x.hypot(first.1.y) < 0.15, "{first:?}");
+    let ate = ate_rms(&search.truth, &search.loc_trajectory, SCAN_MIDDLE_US).expect("overlap");
+    assert!(ate < 0.2, "ATE {ate:.3} m");
+    assert!(search.report.landed, "{}", search.report.summary());
+    assert!(
+        search.report.collisions.is_empty(),
+        "{}",
+        search.report.summary()
+    );
+    assert!(
+        notes.iter().any(|n| n.contains("done: target reached")),
+        "{notes:?}"
+    );
+    let (sc, _, _) = arena_localization(gps_denied());
+    let end = search.track.last().expect("a track");
+    let goal = [sc.target.x + shift[0], sc.target.y + shift[1]];
+    assert!(
+        (end[0] - goal[0]).hypot(end[1] - goal[1]) < 1.0 + 0.6,
+        "landed at {end:?}, the mission's target is at {goal:?} in the world"
+    );
+}
