@@ -22,6 +22,33 @@ fn max(e: &[(f64, f64)]) -> f64 {
     e.iter().map(|(_, v)| *v).fold(0.0, f64::max)
 }
 
+/// The arena's GPS-denied localization flight (seed 2) with the configured map origin putting
+/// the takeoff point `shift` metres from where the vehicle stands; `edit` changes the rest of
+/// the config. Returns the scenario too: its target, moved by `shift`, is where the mission
+/// should land in the world.
+fn displaced_flight(
+    shift: [f64; 2],
+    edit: impl FnOnce(&mut relax::config::Config),
+) -> (Scenario, LockstepRun) {
+    let (sc, mut cfg, opts) = arena_localization(gps_denied());
+    cfg.planning.map_origin_in_local_m = [-(sc.start.x + shift[0]), -(sc.start.y + shift[1])];
+    edit(&mut cfg);
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+    let run = run_mission(sc.clone(), 2, cfg, policy, None, &opts);
+    (sc, run)
+}
+
+/// The flight landed within the reach radius (plus the estimate's slack) of the scenario's
+/// target moved by `shift`: where the map, placed by the configured origin, puts it.
+fn assert_landed_at_shifted_target(sc: &Scenario, run: &LockstepRun, shift: [f64; 2]) {
+    let end = run.track.last().expect("a track");
+    let goal = [sc.target.x + shift[0], sc.target.y + shift[1]];
+    assert!(
+        (end[0] - goal[0]).hypot(end[1] - goal[1]) < 1.0 + 0.6,
+        "landed at {end:?}, the mission's target is at {goal:?} in the world"
+    );
+}
+
 #[test]
 fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
     let (_, run) = localization_flight(Vec::new());
@@ -132,13 +159,10 @@ fn a_start_displaced_from_the_surveyed_takeoff_point_is_found_and_flown_in_the_m
     // GIVEN the configured map origin puts the takeoff point at map (0.6, -0.4) while the
     // vehicle stands at (0, 0): the localizer starts 0.72 m off, PX4 without GPS
     let shift = [0.6, -0.4];
-    let (sc, mut cfg, opts) = arena_localization(gps_denied());
-    cfg.planning.map_origin_in_local_m = [-(sc.start.x + shift[0]), -(sc.start.y + shift[1])];
-    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     // Seed 2: over seeds 1-40 this flight is flown on 38; on seed 1 the localization
     // diverges on the last leg (110 s) and relax lands, on seed 10 the baseline policy runs
     // out of time among the obstacles, the localization fine (0.097 m).
-    let run = run_mission(sc.clone(), 2, cfg, policy, None, &opts);
+    let (sc, run) = displaced_flight(shift, |_| {});
     let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
     // The map frame is the world's, and the truth is logged in PX4's local frame, which the
     // SITL puts at the true start (0, 0): both compare directly.
@@ -177,12 +201,7 @@ fn a_start_displaced_from_the_surveyed_takeoff_point_is_found_and_flown_in_the_m
     assert!(run.report.landed, "{}", run.report.summary());
     assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
     assert!(!run.px4_states.iter().any(|s| s.2), "{:?}", run.px4_states);
-    let end = run.track.last().expect("a track");
-    let goal = [sc.target.x + shift[0], sc.target.y + shift[1]];
-    assert!(
-        (end[0] - goal[0]).hypot(end[1] - goal[1]) < 1.0 + 0.6,
-        "landed at {end:?}, the mission's target is at {goal:?} in the world"
-    );
+    assert_landed_at_shifted_target(&sc, &run, shift);
 }
 
 #[test]
@@ -191,16 +210,14 @@ fn a_vehicle_started_anywhere_is_found_by_a_map_search_and_only_then_flies() {
     // beyond the takeoff start's 1 m search, PX4 without GPS
     let shift = [-4.0, 3.0];
     let fly = |start: relax::localization::StartPose| {
-        let (sc, mut cfg, opts) = arena_localization(gps_denied());
-        cfg.planning.map_origin_in_local_m = [-(sc.start.x + shift[0]), -(sc.start.y + shift[1])];
-        // Straight to the target, which is at map (-4, -11) in the frame the origin defines.
-        cfg.mission.waypoints_m.clear();
-        cfg.localization.start = start;
-        let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
-        run_mission(sc, 2, cfg, policy, None, &opts)
+        displaced_flight(shift, |cfg| {
+            // Straight to the target, which is at map (-4, -11) in the frame the origin defines.
+            cfg.mission.waypoints_m.clear();
+            cfg.localization.start = start;
+        })
     };
     // WHEN the localizer starts from the takeoff point: it never tracks, and relax stays down
-    let takeoff = fly(relax::localization::StartPose::Takeoff);
+    let (_, takeoff) = fly(relax::localization::StartPose::Takeoff);
     let notes: Vec<&String> = takeoff.notes.iter().map(|(_, n)| n).collect();
     assert!(
         notes
@@ -211,7 +228,7 @@ fn a_vehicle_started_anywhere_is_found_by_a_map_search_and_only_then_flies() {
     assert!(takeoff.report.path_m < 0.1, "{}", takeoff.report.summary());
     // WHEN it starts with a search of the whole map: the first match is the true pose, and
     // the mission flies in the map's frame as the configured origin defines it
-    let search = fly(relax::localization::StartPose::Search);
+    let (sc, search) = fly(relax::localization::StartPose::Search);
     let notes: Vec<&String> = search.notes.iter().map(|(_, n)| n).collect();
     println!(
         "map-search start: first match {:?}; {}; notes {:?}",
@@ -239,11 +256,5 @@ fn a_vehicle_started_anywhere_is_found_by_a_map_search_and_only_then_flies() {
         notes.iter().any(|n| n.contains("done: target reached")),
         "{notes:?}"
     );
-    let (sc, _, _) = arena_localization(gps_denied());
-    let end = search.track.last().expect("a track");
-    let goal = [sc.target.x + shift[0], sc.target.y + shift[1]];
-    assert!(
-        (end[0] - goal[0]).hypot(end[1] - goal[1]) < 1.0 + 0.6,
-        "landed at {end:?}, the mission's target is at {goal:?} in the world"
-    );
+    assert_landed_at_shifted_target(&sc, &search, shift);
 }
