@@ -517,8 +517,8 @@ pub struct LidarModel {
     bins: ScanBins,
     /// `(angle, sin, cos)` of the last revolution's bearings: they rarely change.
     trig: Vec<(f64, f64, f64)>,
-    /// Scratch of a revolution: each beam's draws, geometry and bearing bin.
-    beams: Vec<(Draws, Beam, u32)>,
+    /// Scratch of a revolution: each beam's map-frame direction and bearing bin.
+    beams: Vec<([f64; 3], u32)>,
     /// Scratch of a revolution: its words of the random stream, three per beam.
     words: Vec<u64>,
 }
@@ -608,6 +608,13 @@ impl LidarModel {
         })
     }
 
+    /// [`LidarModel::spurious`] from a measurement's first word alone (its only two uniforms).
+    #[inline]
+    fn spurious_word(&self, a: u64) -> Option<(f32, u8)> {
+        let u = Draws::from_words(a, 0, 0);
+        self.spurious(&u)
+    }
+
     /// The rotation for `pose`'s attitude, cached.
     fn frame_for(&mut self, pose: &LidarPose) -> BeamFrame {
         let attitude = (pose.roll, pose.pitch, pose.yaw);
@@ -694,39 +701,32 @@ impl LidarModel {
                 (a, s, c)
             }));
         }
-        // Two passes: the draws and beam directions first, in a loop without branches whose
-        // libm calls overlap; the draws do not depend on the geometry, so the stream is the
-        // same as beam by beam.
+        // Two passes: the beam directions and bearing bins first, in a loop without branches;
+        // then per beam only what its case needs: most beams of an open field are settled by
+        // one word of the stream and their bin, and never pay for the rest of their draws, the
+        // horizontal direction's divisions or a cast.
         self.beams.clear();
         // The revolution's words in one call: the same words, in the same order, as
         // `next_u64` beam by beam (ChaCha's stream is its bytes, little-endian).
         self.words.resize(3 * angles.len(), 0);
         rand::Rng::fill(&mut self.rng, &mut self.words[..]);
-        self.beams.extend(
-            self.words
-                .chunks_exact(3)
-                .zip(&self.trig)
-                .map(|(w, &(_, sa, ca))| {
-                    let beam = Beam::new(frame.direction_sc(sa, ca));
-                    (
-                        Draws::from_words(w[0], w[1], w[2]),
-                        beam,
-                        ScanBins::bin_of(beam.dir) as u32,
-                    )
-                }),
-        );
+        self.beams.extend(self.trig.iter().map(|&(_, sa, ca)| {
+            let d = frame.direction_sc(sa, ca);
+            // The bin from the unnormalised horizontal part: the pseudo-angle does not
+            // depend on the length, and the bins' widening covers the rounding.
+            (d, ScanBins::bin_of([d[0], d[1]]) as u32)
+        }));
         out.reserve(self.beams.len());
-        for (u, beam, bin) in &self.beams {
-            if let Some(reading) = self.spurious(u) {
+        for (&(d, bin), w) in self.beams.iter().zip(self.words.chunks_exact(3)) {
+            if let Some(reading) = self.spurious_word(w[0]) {
                 out.push(reading);
                 continue;
             }
-            let candidates = self.bins.bin(*bin as usize);
+            let candidates = self.bins.bin(bin as usize);
             // Nothing in this bearing and no ground within range: no return, without the cast
             // (most beams of an open field).
             if candidates.is_empty()
-                && ground_hit(pose, beam.d, self.noise.max_range_m, self.noise.ground_hits)
-                    .is_none()
+                && ground_hit(pose, d, self.noise.max_range_m, self.noise.ground_hits).is_none()
             {
                 out.push((0.0, 0));
                 continue;
@@ -734,12 +734,12 @@ impl LidarModel {
             let hit = trace_dir(
                 world,
                 pose,
-                beam,
+                &Beam::new(d),
                 self.noise.max_range_m,
                 self.noise.ground_hits,
                 Candidates::Sorted(candidates),
             );
-            out.push(self.apply_noise(hit, u));
+            out.push(self.apply_noise(hit, &Draws::from_words(w[0], w[1], w[2])));
         }
     }
 
