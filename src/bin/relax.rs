@@ -934,10 +934,10 @@ fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -
     }
     let mut rows = Vec::new();
     println!(
-        "| beams | steps/run | runs | best steps/CPU-s | median steps/CPU-s | median steps/s (wall) | us/step (best) | vs {:.0}k target |",
+        "| beams | steps/run | runs | best steps/CPU-s | median steps/CPU-s | median steps/s (wall) | us/step (best) | vs {:.0}k target | fingerprint (first run) |",
         ENV_TARGET_STEPS_PER_S / 1e3
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for b in beams.split(',').map(str::trim).filter(|b| !b.is_empty()) {
         let beams: usize = b.parse().with_context(|| format!("--beams: `{b}`"))?;
         let cfg = EnvConfig {
@@ -950,9 +950,13 @@ fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -
         // Warm-up: caches, allocations, CPU frequency.
         drive(&mut env, steps.min(5_000), 1_000_000)?;
         let (mut rates, mut walls) = (Vec::with_capacity(runs), Vec::with_capacity(runs));
+        // Each run starts from its own seeds; the first's fingerprint depends only on the
+        // build's arithmetic and the settings, not on the warm-up (every reset reseeds).
+        let mut fingerprint = None;
         for run in 0..runs {
             let (t0, c0) = (std::time::Instant::now(), thread_cpu_s());
-            drive(&mut env, steps, run as u64 * 100_000)?;
+            let drove = drive(&mut env, steps, run as u64 * 100_000)?;
+            fingerprint.get_or_insert(drove.fingerprint);
             let wall = t0.elapsed().as_secs_f64();
             let cpu = match (c0, thread_cpu_s()) {
                 (Some(a), Some(b)) if b > a => b - a,
@@ -975,15 +979,16 @@ fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -
                 ENV_TARGET_STEPS_PER_S / best
             )
         };
+        let fingerprint = format!("{:016x}", fingerprint.unwrap_or_default());
         println!(
-            "| {beams} | {steps} | {runs} | {best:.0} | {median:.0} | {wall_median:.0} | {:.2} | {verdict} |",
+            "| {beams} | {steps} | {runs} | {best:.0} | {median:.0} | {wall_median:.0} | {:.2} | {verdict} | {fingerprint} |",
             1e6 / best
         );
         rows.push(serde_json::json!({
             "beams": beams, "steps": steps, "runs": runs, "best_steps_per_cpu_s": best,
             "median_steps_per_cpu_s": median, "median_steps_per_wall_s": wall_median,
             "target_steps_per_s": ENV_TARGET_STEPS_PER_S,
-            "met": best >= ENV_TARGET_STEPS_PER_S,
+            "met": best >= ENV_TARGET_STEPS_PER_S, "fingerprint": fingerprint,
         }));
     }
     if json {

@@ -484,23 +484,54 @@ impl Env {
     }
 }
 
+/// What [`drive`] did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Drive {
+    /// Episodes begun.
+    pub episodes: u64,
+    /// FNV-1a over the bits of every step's observation, raw sectors, shield corridor, reward
+    /// and done verdict: equal fingerprints mean the environment computed the same steps, so a
+    /// speed change can show it left the simulation bit for bit as it was.
+    pub fingerprint: u64,
+}
+
 /// Drives `env` for `steps` steps with a fixed action cycle (action `k mod 8` at step `k`),
-/// resetting with seeds `first_seed`, `first_seed + 1`, ... whenever an episode ends; returns
-/// the episodes begun. The workload of `relax bench env` and the speed probe: every part of a
-/// step runs, resets included, as in training.
-pub fn drive(env: &mut Env, steps: u64, first_seed: u64) -> Result<u64, EnvError> {
+/// resetting with seeds `first_seed`, `first_seed + 1`, ... whenever an episode ends. The
+/// workload of `relax bench env` and the speed probe: every part of a step runs, resets
+/// included, as in training.
+pub fn drive(env: &mut Env, steps: u64, first_seed: u64) -> Result<Drive, EnvError> {
+    const FNV_PRIME: u64 = 0x0000_0100_0000_01b3;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut mix = |bits: u32| {
+        for b in bits.to_le_bytes() {
+            h = (h ^ b as u64).wrapping_mul(FNV_PRIME);
+        }
+    };
     let mut seed = first_seed;
     env.reset(seed)?;
     let mut episodes = 1;
     for k in 0..steps {
         let t = env.step(Action::ALL[(k % 8) as usize]);
+        let p = env.percept();
+        let o = &t.observation;
+        o.direction
+            .iter()
+            .chain(&o.sectors)
+            .chain(&p.raw_sectors)
+            .chain(&p.corridor_m)
+            .chain(std::iter::once(&t.reward))
+            .for_each(|v| mix(v.to_bits()));
+        mix(t.done.is_done() as u32);
         if t.done.is_done() {
             seed += 1;
             env.reset(seed)?;
             episodes += 1;
         }
     }
-    Ok(episodes)
+    Ok(Drive {
+        episodes,
+        fingerprint: h,
+    })
 }
 
 #[cfg(test)]
@@ -609,10 +640,11 @@ mod speed {
         let mut env = Env::new(&cfg, pool).unwrap();
         let t0 = std::time::Instant::now();
         let n = 200_000;
-        let seed = drive(&mut env, n, 0).unwrap();
+        let run = drive(&mut env, n, 0).unwrap();
         let s = t0.elapsed().as_secs_f64();
         println!(
-            "{n} steps, {seed} episodes in {s:.2} s: {:.0} steps/s",
+            "{n} steps, {} episodes in {s:.2} s: {:.0} steps/s",
+            run.episodes,
             n as f64 / s
         );
     }
