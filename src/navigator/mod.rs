@@ -388,10 +388,8 @@ fn sweep<const N: usize>(
         return out;
     }
     // Each direction in the heading frame.
-    let dirs: [(f32, f32); N] = std::array::from_fn(|a| {
-        let rel = (bearings[a] - yaw) as f32;
-        (rel.cos(), rel.sin())
-    });
+    let rel: [f32; N] = std::array::from_fn(|a| (bearings[a] - yaw) as f32);
+    let (cs, sn): ([f32; N], [f32; N]) = (rel.map(f32::cos), rel.map(f32::sin));
     // The disc's start in the heading frame.
     let (cy, sy) = (yaw.cos(), yaw.sin());
     let (ox, oy) = (
@@ -406,20 +404,16 @@ fn sweep<const N: usize>(
             continue;
         }
         let (px, py) = (r * s.bearing_rad.cos() - ox, r * s.bearing_rad.sin() - oy);
-        for (o, &(c, sn)) in out.iter_mut().zip(&dirs) {
-            let along = px * c + py * sn;
-            if along <= 0.0 {
-                continue;
-            }
-            let lat = py * c - px * sn;
-            let lat2 = lat * lat;
-            if lat2 < hw2 {
-                // The disc's centre touches the return this far along the move.
-                let free = (along - (hw2 - lat2).sqrt()).max(0.0);
-                if free < *o {
-                    *o = free;
-                }
-            }
+        // Without branches, so that the directions go through in SIMD lanes; a direction the
+        // return does not block computes its value and keeps the old one.
+        for a in 0..N {
+            let along = px * cs[a] + py * sn[a];
+            let lat = py * cs[a] - px * sn[a];
+            let gap = hw2 - lat * lat;
+            // The disc's centre touches the return this far along the move.
+            let free = (along - gap.max(0.0).sqrt()).max(0.0);
+            let blocks = (along > 0.0) & (gap > 0.0) & (free < out[a]);
+            out[a] = if blocks { free } else { out[a] };
         }
     }
     out

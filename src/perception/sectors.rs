@@ -94,8 +94,9 @@ pub fn min_pool(
     let heading = heading_rad.rem_euclid(std::f64::consts::TAU) as f32;
     for s in samples {
         let r = s.range_m;
-        // `r >= min_range_m` is false for NaN, so non-finite junk is skipped too.
-        if !(r >= min_range_m && r > 0.0 && r.is_finite()) {
+        // `r >= min_range_m` is false for NaN, so non-finite junk is skipped too (compares,
+        // not `is_finite`, which compiles to a longer bit-class test).
+        if !(r >= min_range_m && r > 0.0 && r < f32::INFINITY) {
             continue;
         }
         let i = sector_of_f32(s.bearing_rad + heading);

@@ -387,18 +387,28 @@ impl Env {
         let world = &self.pool.worlds[self.world];
         let period_us = (self.cfg.step_period_s * 1e6) as u32;
         self.scan.stamp = Timestamp(self.now.0.saturating_sub(period_us as u64));
-        self.scan.samples.clear();
         self.lidar
             .measure_revolution(world, &pose, &self.angles, &mut self.readings);
-        for ((&angle, &offset_us), &(range_m, quality)) in
-            self.angles.iter().zip(&self.offsets_us).zip(&self.readings)
-        {
-            self.scan.samples.push(ScanSample {
-                angle_rad: angle as f32,
-                range_m,
-                quality: if range_m > 0.0 { quality } else { 0 },
-                offset_us,
-            });
+        // The bearings and times are the same every revolution: only the readings change.
+        if self.scan.samples.len() != self.angles.len() {
+            self.scan.samples.clear();
+            self.scan
+                .samples
+                .extend(
+                    self.angles
+                        .iter()
+                        .zip(&self.offsets_us)
+                        .map(|(&angle, &offset_us)| ScanSample {
+                            angle_rad: angle as f32,
+                            range_m: 0.0,
+                            quality: 0,
+                            offset_us,
+                        }),
+                );
+        }
+        for (s, &(range_m, quality)) in self.scan.samples.iter_mut().zip(&self.readings) {
+            s.range_m = range_m;
+            s.quality = if range_m > 0.0 { quality } else { 0 };
         }
         let state = self.state();
         self.percept = self.nav.perceive(&self.scan, &state);
