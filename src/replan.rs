@@ -339,7 +339,7 @@ pub struct NewRoute {
 impl ReplanJob {
     /// A re-plan for `why` of `rest` (the route still to fly, target last) from `here`, on
     /// `grids` with the obstacles of `memory` added; `close_gap` when the vehicle stalled on a
-    /// vehicle-radius route ([`close_stalled_gap`]).
+    /// vehicle-radius route (`close_stalled_gap`).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         planner: Arc<RoutePlanner>,

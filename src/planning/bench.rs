@@ -1,7 +1,7 @@
 //! Benchmark maps and the planner benchmark.
 //!
 //! This is the one module of `planning` that reads a clock: [`run_bench`] times each
-//! [`Planner::plan`] call with `std::time::Instant` (wall time around the call only, the grid is
+//! [`Planner::plan`](super::Planner::plan) call with `std::time::Instant` (wall time around the call only, the grid is
 //! inflated once per map beforehand). Everything else here is deterministic. [`run_ompl`] is
 //! the one place that spawns a process: the OMPL side (bench/ompl/run.py in the repository's
 //! `.venv-bench`, created by bench/ompl/setup.sh when missing).

@@ -13,11 +13,11 @@
 //! - [`transform`]: the map -> world similarity (the general form of the paper's Eq. 1-2).
 //! - [`validate`]: start/goal checks and the "no path: disconnected?" flood fill.
 //! - [`api`]: [`api::plan_on_map`], the one call behind `relax plan`.
-//! - [`bench`]: generated benchmark maps and the planner benchmark (the only place that reads a
+//! - [`mod@bench`]: generated benchmark maps and the planner benchmark (the only place that reads a
 //!   clock).
 //!
 //! # Determinism
-//! Everything but [`bench`] is pure: no clock, no I/O (except [`api::write_csv`]/[`api::write_json`],
+//! Everything but [`mod@bench`] is pure: no clock, no I/O (except [`api::write_csv`]/[`api::write_json`],
 //! which write to a caller-provided writer). Sampling planners take a seeded
 //! [`rand_chacha::ChaCha8Rng`] and a [`Budget`] counted in iterations, so the same seed gives the
 //! same path on every machine.

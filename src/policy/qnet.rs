@@ -368,7 +368,7 @@ mod tests {
     }
 }
 
-/// A [`QNetwork`] as a [`Policy`], in pure Rust (the reference the ONNX/tract policy is checked
+/// A [`QNetwork`] as a [`Policy`](crate::policy::Policy), in pure Rust (the reference the ONNX/tract policy is checked
 /// against, and the trainer's greedy evaluator). Preferences are the Q-values.
 #[derive(Clone, Debug)]
 pub struct QNetworkPolicy {

@@ -24,27 +24,27 @@ pub struct VehicleParams {
     /// Horizontal speed limit, m/s (0.1-20) [`MPC_XY_VEL_MAX`, PX4 default 12; 5 here as for a
     /// small indoor quad, equal to PX4's `MPC_XY_CRUISE` default].
     pub max_speed_xy: f64,
-    /// Climb speed limit, m/s (0.1-10) [`MPC_Z_VEL_MAX_UP`].
+    /// Climb speed limit, m/s (0.1-10) (PX4 `MPC_Z_VEL_MAX_UP`).
     pub max_speed_up: f64,
-    /// Descent speed limit, m/s (0.1-10) [`MPC_Z_VEL_MAX_DN`].
+    /// Descent speed limit, m/s (0.1-10) (PX4 `MPC_Z_VEL_MAX_DN`).
     pub max_speed_down: f64,
-    /// Horizontal acceleration limit, m/s² (0.5-15) [`MPC_ACC_HOR_MAX`].
+    /// Horizontal acceleration limit, m/s² (0.5-15) (PX4 `MPC_ACC_HOR_MAX`).
     pub max_accel_xy: f64,
-    /// Vertical acceleration limit, m/s² (0.5-15) [`MPC_ACC_UP_MAX`/`MPC_ACC_DOWN_MAX`].
+    /// Vertical acceleration limit, m/s² (0.5-15) (PX4 `MPC_ACC_UP_MAX`/`MPC_ACC_DOWN_MAX`).
     pub max_accel_z: f64,
-    /// Tilt limit, degrees (5-60) [`MPC_TILTMAX_AIR`].
+    /// Tilt limit, degrees (5-60) (PX4 `MPC_TILTMAX_AIR`).
     pub max_tilt_deg: f64,
-    /// Horizontal position gain, 1/s (0-5) [`MPC_XY_P`].
+    /// Horizontal position gain, 1/s (0-5) (PX4 `MPC_XY_P`).
     pub pos_gain_xy: f64,
-    /// Vertical position gain, 1/s (0-5) [`MPC_Z_P`].
+    /// Vertical position gain, 1/s (0-5) (PX4 `MPC_Z_P`).
     pub pos_gain_z: f64,
-    /// Horizontal velocity gain, 1/s (0-10) [`MPC_XY_VEL_P_ACC`].
+    /// Horizontal velocity gain, 1/s (0-10) (PX4 `MPC_XY_VEL_P_ACC`).
     pub vel_gain_xy: f64,
-    /// Vertical velocity gain, 1/s (0-20) [`MPC_Z_VEL_P_ACC`].
+    /// Vertical velocity gain, 1/s (0-20) (PX4 `MPC_Z_VEL_P_ACC`).
     pub vel_gain_z: f64,
-    /// Heading gain, 1/s (0-10) [`MC_YAW_P`].
+    /// Heading gain, 1/s (0-10) (PX4 `MC_YAW_P`).
     pub yaw_gain: f64,
-    /// Yaw rate limit, degrees/s (1-360) [`MPC_YAWRAUTO_MAX`].
+    /// Yaw rate limit, degrees/s (1-360) (PX4 `MPC_YAWRAUTO_MAX`).
     pub max_yaw_rate_deg: f64,
     /// Linear drag coefficient, 1/s (0-2): drag acceleration = -drag · velocity. The controller
     /// feeds it forward, as PX4's velocity integrator would learn it.
