@@ -15,7 +15,8 @@ use crate::msg::{FlightMode, LandedState, Scan, Setpoint, Severity, VehicleState
 use crate::navigator::{NavDecision, Navigator};
 use crate::planning::CostGrid;
 use crate::replan::{
-    FlightGrids, NewRoute, ReplanDone, ReplanJob, ReplanOptions, ReplanReason, Replanner,
+    FlightGrids, NewRoute, ReplanDone, ReplanJob, ReplanOptions, ReplanReason, ReplanRequest,
+    Replanner,
 };
 use crate::route::RoutePlanner;
 use crate::time::Timestamp;
@@ -810,12 +811,14 @@ impl Mission {
             Arc::clone(planner),
             std::mem::take(&mut self.flight_grids),
             self.replanner.memory(),
-            here,
-            rest,
-            why,
-            self.replanner.options().rejoin_for(why),
-            why == ReplanReason::Stalled && self.replanned_tight == Some(true),
-            now,
+            ReplanRequest {
+                here,
+                rest,
+                why,
+                rejoin_m: self.replanner.options().rejoin_for(why),
+                close_gap: why == ReplanReason::Stalled && self.replanned_tight == Some(true),
+                started: now,
+            },
         ));
     }
 

@@ -299,13 +299,26 @@ pub struct ReplanJob {
     planner: Arc<RoutePlanner>,
     grids: FlightGrids,
     seen: SeenObstacles,
-    here: [f64; 2],
-    rest: Vec<[f64; 2]>,
-    why: ReplanReason,
-    rejoin_m: f64,
-    /// Stalled on a route only the vehicle-radius grid opens: close that gap first.
-    close_gap: bool,
-    started: Timestamp,
+    ask: ReplanRequest,
+}
+
+/// What a [`ReplanJob`] is asked to plan, and why.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReplanRequest {
+    /// Where the vehicle is (local frame, metres): the new route starts here.
+    pub here: [f64; 2],
+    /// The route still to fly, target last.
+    pub rest: Vec<[f64; 2]>,
+    /// Why the re-plan was asked for.
+    pub why: ReplanReason,
+    /// How far along `rest` the new route may rejoin it, metres
+    /// ([`ReplanOptions::rejoin_for`]).
+    pub rejoin_m: f64,
+    /// Stalled on a route only the vehicle-radius grid opens: close that gap first
+    /// (`close_stalled_gap`).
+    pub close_gap: bool,
+    /// When it was asked for (the scan's time).
+    pub started: Timestamp,
 }
 
 /// A finished [`ReplanJob`]: the grids back, and the new route or why there is none.
@@ -337,20 +350,12 @@ pub struct NewRoute {
 }
 
 impl ReplanJob {
-    /// A re-plan for `why` of `rest` (the route still to fly, target last) from `here`, on
-    /// `grids` with the obstacles of `memory` added; `close_gap` when the vehicle stalled on a
-    /// vehicle-radius route (`close_stalled_gap`).
-    #[allow(clippy::too_many_arguments)]
+    /// The re-plan `ask` describes, on `grids` with the obstacles of `memory` added.
     pub fn new(
         planner: Arc<RoutePlanner>,
         grids: FlightGrids,
         memory: &ObstacleMemory,
-        here: [f64; 2],
-        rest: Vec<[f64; 2]>,
-        why: ReplanReason,
-        rejoin_m: f64,
-        close_gap: bool,
-        started: Timestamp,
+        ask: ReplanRequest,
     ) -> ReplanJob {
         ReplanJob {
             planner,
@@ -359,18 +364,13 @@ impl ReplanJob {
                 cells: memory.confirmed().to_vec(),
                 cell_m: memory.cell_m(),
             },
-            here,
-            rest,
-            why,
-            rejoin_m,
-            close_gap,
-            started,
+            ask,
         }
     }
 
     /// When the re-plan was asked for.
     pub fn started(&self) -> Timestamp {
-        self.started
+        self.ask.started
     }
 
     /// Plans: full clearance first; a pocket of bars may only open at the vehicle radius
@@ -378,12 +378,13 @@ impl ReplanJob {
     /// the site that the gap beside the bar would save: then the tight route is tried as well
     /// and the shorter one kept.
     pub fn run(mut self) -> ReplanDone {
-        let (planner, here, rest) = (&*self.planner, self.here, &self.rest[..]);
+        let (planner, here, rest) = (&*self.planner, self.ask.here, &self.ask.rest[..]);
         let detour_m = DETOUR_FACTOR * polyline_m(here, rest) + DETOUR_SLACK_M;
         let mut notes = Vec::new();
         // Stalled at a gap only the vehicle-radius grid opens: close it, unless the way round
         // is itself a detour (then the gap is still the best chance, and it stays open).
         let mut closed = self
+            .ask
             .close_gap
             .then(|| close_stalled_gap(planner, &mut self.grids, &self.seen, here, rest))
             .flatten();
@@ -394,7 +395,7 @@ impl ReplanJob {
                 &self.seen,
                 here,
                 rest,
-                self.rejoin_m,
+                self.ask.rejoin_m,
                 detour_m,
             );
             match closed.take() {
@@ -411,9 +412,9 @@ impl ReplanJob {
         };
         ReplanDone {
             grids: self.grids,
-            why: self.why,
-            started: self.started,
-            from: self.here,
+            why: self.ask.why,
+            started: self.ask.started,
+            from: self.ask.here,
             result: best
                 .map(|(_, route, path, tight)| NewRoute { route, path, tight })
                 .ok_or(error),
@@ -795,12 +796,14 @@ mod tests {
             rp,
             [None, None],
             &memory,
-            here,
-            vec![target],
-            ReplanReason::Blocked(1),
-            0.0,
-            false,
-            at(3.0),
+            ReplanRequest {
+                here,
+                rest: vec![target],
+                why: ReplanReason::Blocked(1),
+                rejoin_m: 0.0,
+                close_gap: false,
+                started: at(3.0),
+            },
         );
         assert_eq!(job.started(), at(3.0));
         let done = job.run();
