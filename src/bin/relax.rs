@@ -189,6 +189,11 @@ enum BenchCmd {
         /// ODOMETRY alone) with seeds 1..=N and print how many flew it and PX4's error, >= 1.
         #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
         loc_seeds: u64,
+        /// The SITL lidar's noise salt for both (decimal or 0x hex); the default is the noise
+        /// the mapper and localizer were tuned on, another gives fresh noise (README, "SITL
+        /// survey", session 15).
+        #[arg(long, value_parser = parse_u64_hex, default_value = "0x5eed1da2")]
+        lidar_salt: u64,
         /// JSON output.
         #[arg(long)]
         json: bool,
@@ -927,6 +932,16 @@ fn thread_cpu_s() -> Option<f64> {
     Some(ns as f64 * 1e-9)
 }
 
+/// A `u64` written in decimal or as `0x` hex (underscores allowed), for clap.
+fn parse_u64_hex(text: &str) -> std::result::Result<u64, String> {
+    let t = text.trim().replace('_', "");
+    let parsed = match t.strip_prefix("0x").or_else(|| t.strip_prefix("0X")) {
+        Some(hex) => u64::from_str_radix(hex, 16),
+        None => t.parse(),
+    };
+    parsed.map_err(|e| format!("`{text}` is not a decimal or 0x-hex u64: {e}"))
+}
+
 fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -> Result<ExitCode> {
     use relax::rl::env::{Env, EnvConfig, WorldPool, drive};
     if steps == 0 || runs == 0 {
@@ -1077,9 +1092,15 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             slam,
             survey_seeds,
             loc_seeds,
+            lidar_salt,
             json,
         } => {
             use relax::mapping::bench::{BenchOptions, bench_dataset};
+            let salt_note = if lidar_salt == relax::sim::sitl::LIDAR_SALT {
+                String::new()
+            } else {
+                format!(", lidar salt {lidar_salt:#x}")
+            };
             // Hess et al., ICRA 2016, Table II (mean, std of translation m and rotation deg).
             let published = [
                 (
@@ -1175,11 +1196,12 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             // The SITL survey (issue 3): relax maps the arena in lockstep; ground truth scores it.
             println!();
             println!(
-                "| SITL survey (arena, lockstep, PX4 heading wander 0.01 rad) | scans | ATE RMS, aligned (m) | map frame turned (deg) | ATE RMS, PX4 frame (m) | online ATE RMS, PX4 frame (m) | map precision | map recall |"
+                "| SITL survey (arena, lockstep, PX4 heading wander 0.01 rad{salt_note}) | scans | ATE RMS, aligned (m) | map frame turned (deg) | ATE RMS, PX4 frame (m) | online ATE RMS, PX4 frame (m) | map precision | map recall |"
             );
             println!("|---|---|---|---|---|---|---|---|");
             let mut surveys = Vec::new();
-            let (sc, cfg, lopts) = relax::sim::survey::arena_survey();
+            let (sc, cfg, mut lopts) = relax::sim::survey::arena_survey();
+            lopts.lidar_salt = lidar_salt;
             for seed in 1..=survey_seeds {
                 let policy = Flight::policy_from_config(&cfg).context("survey policy")?;
                 let run = run_mission(sc.clone(), seed, cfg.clone(), policy, None, &lopts);
@@ -1221,18 +1243,30 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                     "ate_mean_m": px4,
                     "precision_mean": precision,
                     "recall_mean": recall,
+                    "lidar_salt": lidar_salt,
                 }),
             );
             // The GPS-denied circuit (issue 3's localization mode): PX4 flies on relax's
             // ODOMETRY alone; a flight is flown when it reaches the target without a failsafe.
             println!();
-            let (lsc, lcfg, lopts) =
+            let (lsc, lcfg, mut lopts) =
                 relax::sim::survey::arena_localization(relax::sim::survey::gps_denied());
+            lopts.lidar_salt = lidar_salt;
             let mut flights = Vec::new();
             for seed in 1..=loc_seeds {
                 let policy = Flight::policy_from_config(&lcfg).context("localization policy")?;
                 let run = run_mission(lsc.clone(), seed, lcfg.clone(), policy, None, &lopts);
-                flights.push(relax::sim::survey::score_estimate(&run));
+                let score = relax::sim::survey::score_estimate(&run);
+                if !score.flown {
+                    // Which flights failed, and how: the outcome and relax's last words.
+                    let last = run.notes.iter().rev().take(2).rev();
+                    let last: Vec<&str> = last.map(|(_, n)| n.as_str()).collect();
+                    eprintln!(
+                        "GPS-denied circuit, seed {seed} not flown: {}; last notes {last:?}",
+                        run.report.summary()
+                    );
+                }
+                flights.push(score);
             }
             let flown = flights.iter().filter(|f| f.flown).count();
             let sorted = |f: &dyn Fn(&relax::sim::survey::EstimateScore) -> f64| {
@@ -1243,7 +1277,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             let (rms, max) = (sorted(&|f| f.rms_m), sorted(&|f| f.max_m));
             let median = |v: &[f64]| v[v.len() / 2];
             println!(
-                "| SITL GPS-denied circuit (arena, lockstep) | seeds | flown (reached, no failsafe) | PX4 error RMS, median (m) | PX4 error max, median (m) | worst max (m) |"
+                "| SITL GPS-denied circuit (arena, lockstep{salt_note}) | seeds | flown (reached, no failsafe) | PX4 error RMS, median (m) | PX4 error max, median (m) | worst max (m) |"
             );
             println!("|---|---|---|---|---|---|");
             println!(
@@ -1262,6 +1296,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                     "max_median_m": median(&max),
                     "max_worst_m": max[max.len() - 1],
                     "flights": flights,
+                    "lidar_salt": lidar_salt,
                 }),
             );
             println!();

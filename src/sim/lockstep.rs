@@ -106,6 +106,8 @@ pub struct LockstepOptions {
     /// results come back this much later, as from a slower computer; with `None` (the
     /// default) they take no time, like every other computation here.
     pub replan_latency: Option<Duration>,
+    /// The lidar's noise salt ([`super::sitl::SitlOptions::lidar_salt`]).
+    pub lidar_salt: u64,
 }
 
 impl Default for LockstepOptions {
@@ -120,6 +122,7 @@ impl Default for LockstepOptions {
             px4: Px4Params::default(),
             pilot: None,
             replan_latency: None,
+            lidar_salt: super::sitl::LIDAR_SALT,
         }
     }
 }
@@ -196,6 +199,7 @@ pub fn run_mission(
     let sitl_opts = SitlOptions {
         px4_sim: opts.px4_sim.clone(),
         px4: opts.px4.clone(),
+        lidar_salt: opts.lidar_salt,
         ..SitlOptions::default()
     };
     let mut sitl = Sitl::new(scenario, seed, sitl_opts);

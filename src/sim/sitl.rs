@@ -43,7 +43,15 @@ pub struct SitlOptions {
     pub px4_sim: Px4Sim,
     /// The lidar device.
     pub lidar: DeviceOptions,
+    /// The lidar's noise stream is seeded with `seed ^ lidar_salt`. The default
+    /// [`LIDAR_SALT`] is the noise every SITL figure in the README was measured (and every
+    /// setting tuned) on; another salt flies the same scenario, obstacles and PX4 noise with
+    /// lidar noise nothing was tuned on.
+    pub lidar_salt: u64,
 }
+
+/// The default [`SitlOptions::lidar_salt`].
+pub const LIDAR_SALT: u64 = 0x5eed_1da2;
 
 impl Default for SitlOptions {
     fn default() -> Self {
@@ -52,6 +60,7 @@ impl Default for SitlOptions {
             px4: Px4Params::default(),
             px4_sim: Px4Sim::default(),
             lidar: DeviceOptions::default(),
+            lidar_salt: LIDAR_SALT,
         }
     }
 }
@@ -98,7 +107,7 @@ impl Sitl {
         };
         vehicle_params.max_speed_xy = scenario.vehicle.max_speed;
         let vehicle = Vehicle::new(vehicle_params, Vector3::zeros(), scenario.start.yaw);
-        let model = LidarModel::new(scenario.lidar.clone(), seed ^ 0x5eed_1da2);
+        let model = LidarModel::new(scenario.lidar.clone(), seed ^ opts.lidar_salt);
         Sitl {
             px4: Px4::with_sim(opts.px4.clone(), opts.px4_sim.clone()),
             lidar: RplidarDevice::new(opts.lidar.clone()),
@@ -301,5 +310,57 @@ impl Sitl {
             pose,
         };
         self.lidar.poll_output(self.now, &mut src)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A revolution of readings from the SITL's lidar model at a fixed pose in the farm.
+    fn readings(salt: u64) -> (Vec<(f32, u8)>, usize) {
+        let farm = Scenario::builtin("farm").expect("built in");
+        let obstacles = farm.world(3).obstacles().len();
+        let opts = SitlOptions {
+            lidar_salt: salt,
+            ..SitlOptions::default()
+        };
+        let mut sitl = Sitl::new(farm, 3, opts);
+        let pose = LidarPose {
+            x: 20.0,
+            y: 0.0,
+            z: 2.5,
+            roll: 0.0,
+            pitch: 0.0,
+            yaw: 0.3,
+        };
+        let out = (0..360)
+            .map(|k| {
+                let a = k as f64 * std::f64::consts::TAU / 360.0;
+                sitl.model.measure(&sitl.world, &pose, a)
+            })
+            .collect();
+        (out, obstacles.min(sitl.world.obstacles().len()))
+    }
+
+    #[test]
+    fn another_lidar_salt_is_other_noise_on_the_same_world() {
+        let (a, n) = readings(LIDAR_SALT);
+        let (again, _) = readings(LIDAR_SALT);
+        let (b, m) = readings(0x1234_5678);
+        assert_eq!(a, again, "the same salt, the same readings");
+        assert_eq!(n, m, "the same obstacles");
+        // The same returns, each with its own noise: a reading at all in the same beams
+        // (dropouts and spurious returns aside) and different ranges.
+        let both = a.iter().zip(&b).filter(|(x, y)| x.0 > 0.0 && y.0 > 0.0);
+        let (mut same, mut differ) = (0, 0);
+        for (x, y) in both {
+            if (x.0 - y.0).abs() < 0.5 {
+                differ += (x.0 != y.0) as usize;
+                same += 1;
+            }
+        }
+        assert!(same > 50, "{same} beams return in both");
+        assert!(differ * 10 > same * 9, "{differ} of {same} differ");
     }
 }
