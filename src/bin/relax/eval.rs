@@ -52,6 +52,11 @@ pub struct EvalArgs {
     /// Default: re-plans take no time.
     #[arg(long, value_name = "SECONDS")]
     replan_latency: Option<f64>,
+    /// The SITL lidar's noise salt (decimal or 0x hex): the default is the noise the
+    /// navigator's settings were chosen on, another gives the same episodes with fresh lidar
+    /// noise (README, "SITL survey", session 15).
+    #[arg(long, value_parser = super::parse_u64_hex, default_value = "0x5eed1da2")]
+    lidar_salt: u64,
 }
 
 /// A policy that times every call.
@@ -175,6 +180,7 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
             Some(s) if s.is_finite() && s >= 0.0 => Some(std::time::Duration::from_secs_f64(s)),
             Some(s) => bail!("--replan-latency must be >= 0 seconds, got {s}"),
         },
+        lidar_salt: args.lidar_salt,
         ..LockstepOptions::default()
     };
     let mut rows = Vec::new();
