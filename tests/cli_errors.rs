@@ -144,3 +144,15 @@ fn out_of_range_mapper_settings_name_their_keys() {
         "{text}"
     );
 }
+
+#[test]
+fn a_bad_lidar_salt_is_named_before_anything_runs() {
+    for sub in [&["eval"][..], &["bench", "slam"][..]] {
+        let (code, text) = run(relax().args(sub).args(["--lidar-salt", "0xzz"]));
+        assert_ne!(code, 0, "{text}");
+        assert!(
+            text.contains("--lidar-salt") && text.contains("0xzz"),
+            "{sub:?}: {text}"
+        );
+    }
+}
