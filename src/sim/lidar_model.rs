@@ -486,7 +486,16 @@ impl ScanBins {
     /// The bin holding horizontal direction `dir`.
     #[inline]
     fn bin_of(dir: [f64; 2]) -> usize {
-        ((pseudo_angle(dir) * (SCAN_BINS as f64 / 4.0)) as usize).min(SCAN_BINS - 1)
+        let k = pseudo_angle(dir) * (SCAN_BINS as f64 / 4.0);
+        // Range first: there the compiler drops the saturating cast's checks, and the two
+        // ends keep what that cast gave (NaN and below 0 to 0).
+        if (0.0..SCAN_BINS as f64).contains(&k) {
+            k as u32 as usize
+        } else if k >= SCAN_BINS as f64 {
+            SCAN_BINS - 1
+        } else {
+            0
+        }
     }
 
     /// Bin `k`'s candidates, nearest bound first.
