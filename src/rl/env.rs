@@ -556,6 +556,27 @@ mod tests {
     }
 
     #[test]
+    fn drive_fingerprints_the_steps_it_computed() {
+        let cfg = small();
+        let pool = WorldPool::new(&cfg).unwrap();
+        let mut env = Env::new(&cfg, pool.clone()).unwrap();
+        let a = drive(&mut env, 300, 7).unwrap();
+        // Another environment, another history before: the same seeds give the same steps.
+        let mut other = Env::new(&cfg, pool.clone()).unwrap();
+        drive(&mut other, 50, 1000).unwrap();
+        assert_eq!(drive(&mut other, 300, 7).unwrap(), a);
+        assert!(a.episodes >= 1);
+        // Other seeds, or other noise, compute other steps.
+        assert_ne!(drive(&mut env, 300, 8).unwrap().fingerprint, a.fingerprint);
+        let noisier = EnvConfig {
+            noise_scale: [3.0, 3.0],
+            ..small()
+        };
+        let mut n = Env::new(&noisier, WorldPool::new(&noisier).unwrap()).unwrap();
+        assert_ne!(drive(&mut n, 300, 7).unwrap().fingerprint, a.fingerprint);
+    }
+
+    #[test]
     fn reset_is_deterministic_and_draws_free_endpoints() {
         let cfg = small();
         let pool = WorldPool::new(&cfg).unwrap();
