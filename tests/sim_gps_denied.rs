@@ -52,7 +52,7 @@ fn assert_landed_at_shifted_target(sc: &Scenario, run: &LockstepRun, shift: [f64
 #[test]
 fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
     let (_, run) = localization_flight(Vec::new());
-    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    let notes = common::Notes::of(&run);
     let vision = run.px4_vision.expect("GPS off");
     let score = score_estimate(&run);
     let all = estimate_errors(&run, 0.0, f64::INFINITY);
@@ -101,7 +101,7 @@ fn odometry_cut_in_flight_drifts_and_px4_descends_not_silently() {
         from_s: cut,
         until_s: f64::INFINITY,
     }]);
-    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    let notes = common::Notes::of(&run);
     // THEN PX4 flags its local position invalid EKF2_NOAID_TOUT after the cut and fails safe
     // into Land (a descent without horizontal position control)
     let invalid = run
@@ -122,10 +122,7 @@ fn odometry_cut_in_flight_drifts_and_px4_descends_not_silently() {
     assert_eq!(failsafe.1, NavMode::Land, "{:?}", run.px4_states);
     assert!(failsafe.0 - invalid.0 < 0.1, "{:?}", run.px4_states);
     // AND relax sees it (PX4 left Offboard) and hands back; the vehicle lands, unharmed
-    assert!(
-        notes.iter().any(|n| n.contains("left Offboard")),
-        "{notes:?}"
-    );
+    assert!(notes.any("left Offboard"), "{notes:?}");
     assert!(run.report.landed, "{}", run.report.summary());
     assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
     assert!(run.report.final_distance_m > 1.0);
@@ -163,7 +160,7 @@ fn a_start_displaced_from_the_surveyed_takeoff_point_is_found_and_flown_in_the_m
     // diverges on the last leg (110 s) and relax lands, on seed 10 the baseline policy runs
     // out of time among the obstacles, the localization fine (0.097 m).
     let (sc, run) = displaced_flight(shift, |_| {});
-    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    let notes = common::Notes::of(&run);
     // The map frame is the world's, and the truth is logged in PX4's local frame, which the
     // SITL puts at the true start (0, 0): both compare directly.
     let first = run.loc_trajectory.first().expect("a scan was matched");
@@ -190,7 +187,7 @@ fn a_start_displaced_from_the_surveyed_takeoff_point_is_found_and_flown_in_the_m
     // THEN the very first match finds the true pose (the start search around the prediction)
     assert!(first.1.x.hypot(first.1.y) < 0.15, "{first:?}");
     assert!(ate < 0.2, "ATE {ate:.3} m");
-    assert!(!notes.iter().any(|n| n.contains("Diverged")), "{notes:?}");
+    assert!(!notes.any("Diverged"), "{notes:?}");
     // AND PX4's local frame is moved onto the map's as the configured origin defines it (its
     // estimate is off the SITL's local truth by minus the shift), so the mission, given in
     // that frame, is flown where the map says
@@ -218,30 +215,23 @@ fn a_vehicle_started_anywhere_is_found_by_a_map_search_and_only_then_flies() {
     };
     // WHEN the localizer starts from the takeoff point: it never tracks, and relax stays down
     let (_, takeoff) = fly(relax::localization::StartPose::Takeoff);
-    let notes: Vec<&String> = takeoff.notes.iter().map(|(_, n)| n).collect();
+    let notes = common::Notes::of(&takeoff);
     assert!(
-        notes
-            .iter()
-            .any(|n| n.contains("aborted: localization diverged before takeoff")),
+        notes.any("aborted: localization diverged before takeoff"),
         "{notes:?}"
     );
     assert!(takeoff.report.path_m < 0.1, "{}", takeoff.report.summary());
     // WHEN it starts with a search of the whole map: the first match is the true pose, and
     // the mission flies in the map's frame as the configured origin defines it
     let (sc, search) = fly(relax::localization::StartPose::Search);
-    let notes: Vec<&String> = search.notes.iter().map(|(_, n)| n).collect();
+    let notes = common::Notes::of(&search);
     println!(
         "map-search start: first match {:?}; {}; notes {:?}",
         search.loc_trajectory.first(),
         search.report.summary(),
         notes
     );
-    assert!(
-        notes
-            .iter()
-            .any(|n| n.contains("start found by a map search")),
-        "{notes:?}"
-    );
+    assert!(notes.any("start found by a map search"), "{notes:?}");
     let first = search.loc_trajectory.first().expect("a scan was matched");
     assert!(first.1.x.hypot(first.1.y) < 0.15, "{first:?}");
     let ate = ate_rms(&search.truth, &search.loc_trajectory, SCAN_MIDDLE_US).expect("overlap");
@@ -252,9 +242,6 @@ fn a_vehicle_started_anywhere_is_found_by_a_map_search_and_only_then_flies() {
         "{}",
         search.report.summary()
     );
-    assert!(
-        notes.iter().any(|n| n.contains("done: target reached")),
-        "{notes:?}"
-    );
+    assert!(notes.any("done: target reached"), "{notes:?}");
     assert_landed_at_shifted_target(&sc, &search, shift);
 }

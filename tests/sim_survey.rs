@@ -229,20 +229,12 @@ fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
     };
     let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let run = run_mission(sc.clone(), 1, cfg, policy, None, &opts);
-    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    let notes = common::Notes::of(&run);
     // THEN the pilot flew the whole circuit and disarmed; relax never took control
     assert_eq!(run.pilot_phase, Some(PilotPhase::Done), "{notes:?}");
     assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
-    assert!(
-        !notes
-            .iter()
-            .any(|n| n.contains("Offboard") || n.contains("arming")),
-        "{notes:?}"
-    );
-    assert!(
-        notes.iter().any(|n| n.contains("no mission target")),
-        "{notes:?}"
-    );
+    assert!(!(notes.any("Offboard") || notes.any("arming")), "{notes:?}");
+    assert!(notes.any("no mission target"), "{notes:?}");
     // AND the map was handed out for saving on the disarm, and it is the final map
     assert_eq!(
         run.map_saves.last().map(|s| s.1),
@@ -306,15 +298,10 @@ fn sigterm_to_a_passenger_in_flight_leaves_the_vehicle_to_its_pilot() {
     };
     let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let run = run_mission(sc, 1, cfg, policy, None, &opts);
-    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    let notes = common::Notes::of(&run);
     // THEN relax says so and does not land the vehicle: the pilot flies on and lands it
-    assert!(
-        notes
-            .iter()
-            .any(|n| n.contains("the pilot keeps the vehicle")),
-        "{notes:?}"
-    );
-    assert!(!notes.iter().any(|n| n.contains("landing")), "{notes:?}");
+    assert!(notes.any("the pilot keeps the vehicle"), "{notes:?}");
+    assert!(!notes.any("landing"), "{notes:?}");
     assert!(
         !run.px4_states
             .iter()
@@ -330,8 +317,8 @@ fn sigterm_to_a_passenger_in_flight_leaves_the_vehicle_to_its_pilot() {
 fn arena_localization_in_the_survey_map_tracks_truth() {
     let (_, run) = common::arena_localization_flight(Default::default(), Vec::new());
     assert!(run.report.landed, "{}", run.report.summary());
-    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
-    assert!(!notes.iter().any(|n| n.contains("refused")), "{notes:?}");
+    let notes = common::Notes::of(&run);
+    assert!(!notes.any("refused"), "{notes:?}");
     // Only scans in the air (after the climb, before the landing): on the ground the scan plane
     // grazes the ground.
     let airborne: Vec<_> = run
@@ -345,10 +332,7 @@ fn arena_localization_in_the_survey_map_tracks_truth() {
         "arena localization: {} scans matched in the air, ATE RMS {:.3} m; notes: {:?}",
         airborne.len(),
         ate,
-        notes
-            .iter()
-            .filter(|n| n.contains("localization"))
-            .collect::<Vec<_>>()
+        notes.containing("localization")
     );
     assert!(airborne.len() > 300);
     // Today's figure: 0.098 m over 643 scans, no Degraded spell (session 14: the localizer's
@@ -371,20 +355,15 @@ fn localization_diverged_before_takeoff_means_no_takeoff() {
     };
     let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let run = run_mission(sc, 1, cfg, policy, None, &opts);
-    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    let notes = common::Notes::of(&run);
     // THEN the divergence is reported on the ground and relax never takes off (before session
     // 14 it armed, climbed and only then landed)
+    assert!(notes.any("localization Diverged"), "{notes:?}");
     assert!(
-        notes.iter().any(|n| n.contains("localization Diverged")),
+        notes.any("aborted: localization diverged before takeoff"),
         "{notes:?}"
     );
-    assert!(
-        notes
-            .iter()
-            .any(|n| n.contains("aborted: localization diverged before takeoff")),
-        "{notes:?}"
-    );
-    assert!(!notes.iter().any(|n| n.contains("climbing")), "{notes:?}");
+    assert!(!notes.any("climbing"), "{notes:?}");
     assert!(run.report.path_m < 0.1, "{}", run.report.summary());
     assert!(run.report.collisions.is_empty());
 }
@@ -406,7 +385,7 @@ fn localization_divergence_in_flight_lands() {
     opts.localization_map = Some(map);
     let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let run = run_mission(sc, 1, cfg, policy, None, &opts);
-    let notes: Vec<&String> = run.notes.iter().map(|(_, n)| n).collect();
+    let notes = common::Notes::of(&run);
     // THEN it climbs, the divergence is reported in the air and the vehicle lands, short of
     // the target
     let climb = run.notes.iter().position(|(_, n)| n.contains("climbing"));
@@ -418,12 +397,7 @@ fn localization_divergence_in_flight_lands() {
         matches!((climb, diverged), (Some(c), Some(d)) if c < d),
         "{notes:?}"
     );
-    assert!(
-        notes
-            .iter()
-            .any(|n| n.contains("localization diverged: landing")),
-        "{notes:?}"
-    );
+    assert!(notes.any("localization diverged: landing"), "{notes:?}");
     assert!(run.report.landed, "{notes:?}");
     assert!(run.report.collisions.is_empty());
     assert!(

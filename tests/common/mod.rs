@@ -18,3 +18,34 @@ pub fn arena_localization_flight(px4: Px4Params, faults: Vec<Fault>) -> (Scenari
     let run = run_mission(sc.clone(), seed, cfg, policy, None, &opts);
     (sc, run)
 }
+
+/// relax's status lines of a run, in order, with the search the tests make of them; prints
+/// as the list.
+pub struct Notes<'a>(Vec<&'a str>);
+
+impl<'a> Notes<'a> {
+    /// The status lines of `run`.
+    pub fn of(run: &'a LockstepRun) -> Notes<'a> {
+        Notes(run.notes.iter().map(|(_, n)| n.as_str()).collect())
+    }
+
+    /// The lines that contain `text`.
+    pub fn containing(&self, text: &str) -> Vec<&'a str> {
+        self.0
+            .iter()
+            .copied()
+            .filter(|n| n.contains(text))
+            .collect()
+    }
+
+    /// Whether some line contains `text`.
+    pub fn any(&self, text: &str) -> bool {
+        !self.containing(text).is_empty()
+    }
+}
+
+impl std::fmt::Debug for Notes<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
