@@ -204,17 +204,23 @@ impl LiveLocalizer {
         self.last = Some((l, ap));
         let status =
             changed.then(|| format!("relax: localization {:?} (quality {})", l.status, l.quality));
+        // The search's line carries the status change, if any, after it.
+        let then = || {
+            status.as_deref().map_or(String::new(), |s| {
+                format!("; {}", s.trim_start_matches("relax: "))
+            })
+        };
         let note = match found {
             Some(Some((p, fit))) => Some(format!(
                 "relax: localization start found by a map search at ({:.2}, {:.2}) m, {:.0} deg, fit {fit:.2}{}",
                 p.x,
                 p.y,
                 p.yaw.to_degrees(),
-                status.map_or(String::new(), |s| format!("; {}", &s["relax: ".len()..]))
+                then()
             )),
             Some(None) => Some(format!(
                 "relax: localization start not found by a map search{}",
-                status.map_or(String::new(), |s| format!("; {}", &s["relax: ".len()..]))
+                then()
             )),
             None => status,
         };
