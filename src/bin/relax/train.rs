@@ -10,26 +10,28 @@ use std::process::ExitCode;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
-    /// `d3qn` (the paper's dueling double DQN) or `dqn` (its plain DQN baseline).
-    #[arg(long, default_value = "d3qn")]
-    algorithm: String,
-    /// Seed of the run (network init, exploration, episodes).
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Episodes in the training scenario (Table III: 500).
-    #[arg(long, default_value_t = 500)]
-    episodes: u64,
-    /// Training scenario.
-    #[arg(long, default_value = "train")]
-    scenario: String,
-    /// Episodes of fine-tuning after training (0: none).
-    #[arg(long, default_value_t = 0)]
-    finetune_episodes: u64,
-    /// Fine-tuning scenario.
-    #[arg(long, default_value = "finetune")]
-    finetune_scenario: String,
-    /// A TOML file with a full `TrainConfig` (the flags above override its stages, seed and
-    /// algorithm).
+    /// `d3qn` (the paper's dueling double DQN) or `dqn` (its plain DQN baseline) [default: the
+    /// config's, else d3qn].
+    #[arg(long)]
+    algorithm: Option<String>,
+    /// Seed of the run (network init, exploration, episodes) [default: the config's, else 0].
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Episodes in the training scenario (Table III: 500) [default: 500]. Any of the four stage
+    /// flags replaces the config's stages with these two.
+    #[arg(long)]
+    episodes: Option<u64>,
+    /// Training scenario [default: train].
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Episodes of fine-tuning after training (0: none) [default: 0].
+    #[arg(long)]
+    finetune_episodes: Option<u64>,
+    /// Fine-tuning scenario [default: finetune].
+    #[arg(long)]
+    finetune_scenario: Option<String>,
+    /// A TOML file with a full `TrainConfig`; the flags above, where given, override its
+    /// algorithm, seed and stages.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Where the model goes: `NAME.onnx`, with the model card `NAME.md` beside it.
@@ -57,6 +59,41 @@ fn load_train_config(path: &Option<PathBuf>) -> Result<TrainConfig> {
     }
 }
 
+/// The flags given on the command line over the config's algorithm, seed and stages.
+fn apply_flags(cfg: &mut TrainConfig, args: &TrainArgs) -> Result<()> {
+    if let Some(a) = &args.algorithm {
+        cfg.algorithm = match a.as_str() {
+            "d3qn" => Algorithm::D3qn,
+            "dqn" => Algorithm::Dqn,
+            other => bail!("--algorithm {other:?} is not known (known: d3qn, dqn)"),
+        };
+    }
+    if let Some(seed) = args.seed {
+        cfg.seed = seed;
+    }
+    let stage_flags = args.episodes.is_some()
+        || args.scenario.is_some()
+        || args.finetune_episodes.is_some()
+        || args.finetune_scenario.is_some();
+    if stage_flags {
+        cfg.stages = vec![Stage {
+            scenario: args.scenario.clone().unwrap_or_else(|| "train".into()),
+            episodes: args.episodes.unwrap_or(500),
+        }];
+        let finetune = args.finetune_episodes.unwrap_or(0);
+        if finetune > 0 {
+            cfg.stages.push(Stage {
+                scenario: args
+                    .finetune_scenario
+                    .clone()
+                    .unwrap_or_else(|| "finetune".into()),
+                episodes: finetune,
+            });
+        }
+    }
+    Ok(())
+}
+
 pub fn train(args: TrainArgs) -> Result<ExitCode> {
     let mut command = std::env::args().collect::<Vec<_>>().join(" ");
     if args.resume.is_some() {
@@ -78,22 +115,7 @@ pub fn train(args: TrainArgs) -> Result<ExitCode> {
         Trainer::resume(dir).with_context(|| format!("resuming from {}", dir.display()))?
     } else {
         let mut cfg = load_train_config(&args.config)?;
-        cfg.algorithm = match args.algorithm.as_str() {
-            "d3qn" => Algorithm::D3qn,
-            "dqn" => Algorithm::Dqn,
-            other => bail!("--algorithm {other:?} is not known (known: d3qn, dqn)"),
-        };
-        cfg.seed = args.seed;
-        cfg.stages = vec![Stage {
-            scenario: args.scenario.clone(),
-            episodes: args.episodes,
-        }];
-        if args.finetune_episodes > 0 {
-            cfg.stages.push(Stage {
-                scenario: args.finetune_scenario.clone(),
-                episodes: args.finetune_episodes,
-            });
-        }
+        apply_flags(&mut cfg, &args)?;
         Trainer::new(cfg, Some(ck_dir.clone()))?
     };
     let cfg = trainer.config().clone();
@@ -270,4 +292,90 @@ fn model_card(
         succ = 100.0 * t.recent.success_rate(),
         toml = toml::to_string(cfg).unwrap_or_default(),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: TrainArgs,
+    }
+
+    fn parse(argv: &[&str]) -> TrainArgs {
+        Cli::try_parse_from(std::iter::once("train").chain(argv.iter().copied()))
+            .expect("valid flags")
+            .args
+    }
+
+    /// A config of three stages, seed 9, DQN.
+    fn three_stages() -> TrainConfig {
+        let mut cfg = TrainConfig {
+            algorithm: Algorithm::Dqn,
+            seed: 9,
+            ..TrainConfig::default()
+        };
+        cfg.stages = ["train", "arena", "finetune"]
+            .iter()
+            .map(|s| Stage {
+                scenario: (*s).into(),
+                episodes: 100,
+            })
+            .collect();
+        cfg
+    }
+
+    #[test]
+    fn a_config_keeps_its_stages_seed_and_algorithm_unless_a_flag_is_given() {
+        let mut cfg = three_stages();
+        apply_flags(&mut cfg, &parse(&["--config", "x.toml"])).unwrap();
+        assert_eq!(cfg, three_stages());
+
+        let mut cfg = three_stages();
+        apply_flags(&mut cfg, &parse(&["--seed", "4", "--algorithm", "d3qn"])).unwrap();
+        assert_eq!((cfg.seed, cfg.algorithm), (4, Algorithm::D3qn));
+        assert_eq!(cfg.stages, three_stages().stages);
+    }
+
+    #[test]
+    fn any_stage_flag_replaces_the_stages_with_the_flags_and_their_defaults() {
+        let mut cfg = three_stages();
+        apply_flags(&mut cfg, &parse(&["--finetune-episodes", "40"])).unwrap();
+        let want = vec![
+            Stage {
+                scenario: "train".into(),
+                episodes: 500,
+            },
+            Stage {
+                scenario: "finetune".into(),
+                episodes: 40,
+            },
+        ];
+        assert_eq!(cfg.stages, want);
+        assert_eq!(cfg.seed, 9, "the seed is not a stage flag");
+
+        let mut cfg = three_stages();
+        apply_flags(
+            &mut cfg,
+            &parse(&["--episodes", "7", "--scenario", "arena"]),
+        )
+        .unwrap();
+        assert_eq!(
+            cfg.stages,
+            vec![Stage {
+                scenario: "arena".into(),
+                episodes: 7,
+            }]
+        );
+    }
+
+    #[test]
+    fn an_unknown_algorithm_is_named() {
+        let mut cfg = TrainConfig::default();
+        let e = apply_flags(&mut cfg, &parse(&["--algorithm", "ppo"])).unwrap_err();
+        assert!(e.to_string().contains("\"ppo\""), "{e}");
+    }
 }
