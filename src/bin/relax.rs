@@ -192,7 +192,7 @@ enum BenchCmd {
         /// The SITL lidar's noise salt for both (decimal or 0x hex); the default is the noise
         /// the mapper and localizer were tuned on, another gives fresh noise (README, "SITL
         /// survey", session 15).
-        #[arg(long, value_parser = parse_u64_hex, default_value = "0x5eed1da2")]
+        #[arg(long, value_parser = parse_u64_hex, default_value_t = relax::sim::sitl::LIDAR_SALT)]
         lidar_salt: u64,
         /// JSON output.
         #[arg(long)]

@@ -317,10 +317,10 @@ impl Sitl {
 mod tests {
     use super::*;
 
-    /// A revolution of readings from the SITL's lidar model at a fixed pose in the farm.
+    /// A revolution of readings from the SITL's lidar model at a fixed pose in the farm, and
+    /// the number of obstacles in its world.
     fn readings(salt: u64) -> (Vec<(f32, u8)>, usize) {
         let farm = Scenario::builtin("farm").expect("built in");
-        let obstacles = farm.world(3).obstacles().len();
         let opts = SitlOptions {
             lidar_salt: salt,
             ..SitlOptions::default()
@@ -340,7 +340,7 @@ mod tests {
                 sitl.model.measure(&sitl.world, &pose, a)
             })
             .collect();
-        (out, obstacles.min(sitl.world.obstacles().len()))
+        (out, sitl.world.obstacles().len())
     }
 
     #[test]
