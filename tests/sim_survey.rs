@@ -187,8 +187,11 @@ fn arena_survey_builds_an_accurate_map() {
             }
         }
     }
-    // Regression bounds on today's figures (seed 1): ATE 0.214 m (online 0.525 m, aligned
-    // 0.163 m), precision 0.569, recall 0.944, since session 12's navigator flies the route
+    // Regression bounds on today's figures (seed 1): ATE 0.178 m (online 0.277 m, aligned
+    // 0.127 m), precision 0.675, recall 0.977 since session 17 (the matcher's log-odds
+    // temperature 2, heading priors that share PX4's heading error over 60 s); before, ATE
+    // 0.214 m (online 0.525 m, aligned 0.163 m), precision 0.569, recall 0.944, since session
+    // 12's navigator flies the route
     // straight where nothing is near it (seeds 1-6 average 0.201 m, aligned 0.159 m, precision
     // 0.639, recall 0.979; with 1 m policy moves everywhere seed 1 gave 0.210 m, 0.191 m,
     // 0.653 and 0.976, seeds 1-6 0.208 m, 0.168 m, 0.655 and 0.962). Session 10: the heading
@@ -199,11 +202,11 @@ fn arena_survey_builds_an_accurate_map() {
     // heading exact (RELAX_SURVEY_LIDAR, RELAX_SURVEY_PX4SIM='{"yaw_error_sigma_rad":0.0}') the
     // ATE is 0.04 m; range noise and the heading wander make the rest. The target is 5 cm.
     assert!(run.map_trajectory.len() > 300);
-    assert!(ate < 0.30, "ATE {ate:.3} m");
+    assert!(ate < 0.25, "ATE {ate:.3} m");
     let loops = run.map_loop_stats.expect("mapping mode");
     assert!(loops.accepted >= 1, "the circuit closes: {loops:?}");
-    assert!(score.precision > 0.54, "{score:?}");
-    assert!(score.recall > 0.9, "{score:?}");
+    assert!(score.precision > 0.6, "{score:?}");
+    assert!(score.recall > 0.94, "{score:?}");
 }
 
 #[test]
@@ -263,14 +266,16 @@ fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
         run.report.time_s,
         run.report.path_m,
     );
-    // Measured (seed 1, PX4 heading error as in the Offboard survey): 792 scans, ATE 0.328 m
-    // (online 0.321 m), precision 0.538, recall 0.854, 5 loop closures, saves at 34, 64, 94,
-    // 124 s (checkpoints) and 152 s (disarm), 155 s and 135 m flown. Regression bounds:
+    // Measured (seed 1, PX4 heading error as in the Offboard survey): 793 scans, ATE 0.205 m
+    // (online 0.138 m), precision 0.634, recall 0.932, 4 loop closures, saves at 34, 64, 94,
+    // 124 s (checkpoints) and 152 s (disarm), 155 s and 135 m flown. Until session 17 the
+    // heading priors held the map to PX4's wandering heading as if each keyframe's error were
+    // its own: ATE 0.328 m, precision 0.548, recall 0.839. Regression bounds:
     assert!(run.map_trajectory.len() > 600);
-    assert!(ate < 0.40, "ATE {ate:.3} m");
+    assert!(ate < 0.28, "ATE {ate:.3} m");
     assert!(run.map_loop_stats.expect("mapping mode").accepted >= 1);
-    assert!(score.precision > 0.48, "{score:?}");
-    assert!(score.recall > 0.8, "{score:?}");
+    assert!(score.precision > 0.58, "{score:?}");
+    assert!(score.recall > 0.88, "{score:?}");
 }
 
 #[test]

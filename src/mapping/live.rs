@@ -10,6 +10,7 @@
 
 use super::grid::UpdateOptions;
 use super::map_file::MapImage;
+use super::matcher::MatcherOptions;
 use super::slam::{Anchor, LoopClosureOptions, LoopStats, Slam, SlamOptions};
 use crate::msg::{Pose2, Scan, VehicleState};
 use crate::perception::LevelOptions;
@@ -39,6 +40,13 @@ pub struct MappingConfig {
     /// heading to the autopilot's over a long circuit. 0 = no heading prior. Default 0.02
     /// (about 1 degree, a calibrated magnetometer away from steel), >= 0.
     pub heading_sigma_rad: f64,
+    /// How long the autopilot's heading error stays the same error, seconds, >= 0 (0: a fresh
+    /// error at every keyframe). A magnetometer's bias changes over tens of seconds, so the
+    /// priors of the keyframes within this time share one error: each prior carries only its
+    /// share of the time (its sigma grows by `sqrt(correlation / keyframe interval)`), so
+    /// together they hold the map to `heading_sigma_rad` over that time, not to
+    /// `heading_sigma_rad / sqrt(keyframes)`. Default 60.
+    pub heading_correlation_s: f64,
     /// Deskew each scan for the vehicle's translation during the revolution (the autopilot's
     /// velocity), to the middle of the revolution: at 2 m/s a 5.5 Hz revolution smears the scan
     /// over 0.36 m. On by default. (It looked harmful in the SITL arena survey only while the
@@ -60,6 +68,7 @@ impl Default for MappingConfig {
             checkpoint_s: 30.0,
             min_height_m: 0.5,
             heading_sigma_rad: 0.02,
+            heading_correlation_s: 60.0,
             deskew_translation: true,
             slam: SlamOptions {
                 resolution_m: 0.1,
@@ -75,6 +84,13 @@ impl Default for MappingConfig {
                 loop_closure: LoopClosureOptions {
                     optimise_every_keyframes: 0,
                     ..LoopClosureOptions::default()
+                },
+                // Walls seen through range noise are bands of saturated cells; at 2 the matcher
+                // keeps their hit counts (3 was better for the navigator's circuit and worse
+                // for a pilot's; README, "SITL survey", session 17).
+                matcher: MatcherOptions {
+                    log_odds_temperature: 2.0,
+                    ..MatcherOptions::default()
                 },
                 ..SlamOptions::default()
             },
@@ -95,6 +111,9 @@ impl MappingConfig {
         if !(self.heading_sigma_rad >= 0.0 && self.heading_sigma_rad.is_finite()) {
             p.push("mapping.heading_sigma_rad must be a finite number >= 0".into());
         }
+        if !(self.heading_correlation_s >= 0.0 && self.heading_correlation_s.is_finite()) {
+            p.push("mapping.heading_correlation_s must be a finite number >= 0".into());
+        }
         p.extend(self.slam.problems("mapping.slam"));
         p
     }
@@ -102,6 +121,21 @@ impl MappingConfig {
     /// The YAML path the map is saved to.
     pub fn yaml_path(&self) -> PathBuf {
         self.maps_dir.join(format!("{}.yaml", self.name))
+    }
+}
+
+/// The sigma of the heading prior on the keyframe `stamp` may create: `heading_sigma_rad`
+/// spread over the keyframes within `heading_correlation_s` (see there).
+fn heading_sigma(cfg: &MappingConfig, slam: &Slam, stamp: Timestamp) -> f64 {
+    let tau = cfg.heading_correlation_s;
+    let Some(last) = slam.keyframes().last() else {
+        return cfg.heading_sigma_rad;
+    };
+    let interval = stamp.secs_since(last.stamp).max(1e-3);
+    if interval >= tau {
+        cfg.heading_sigma_rad
+    } else {
+        cfg.heading_sigma_rad * (tau / interval).sqrt()
     }
 }
 
@@ -181,8 +215,8 @@ impl LiveMapper {
         let slam = self
             .slam
             .get_or_insert_with(|| Slam::starting_at(opts, odom));
-        let heading =
-            (self.cfg.heading_sigma_rad > 0.0).then_some((v.yaw, self.cfg.heading_sigma_rad));
+        let heading = (self.cfg.heading_sigma_rad > 0.0)
+            .then(|| (v.yaw, heading_sigma(&self.cfg, slam, scan.stamp)));
         let local =
             slam.add_scan_with_heading(scan.stamp, self.input.points(), Some(odom), heading);
         self.dirty = true;
@@ -286,6 +320,36 @@ mod tests {
     }
 
     #[test]
+    fn keyframes_within_the_heading_correlation_share_one_priors_weight() {
+        let mut cfg = MappingConfig::default();
+        let mut slam = Slam::starting_at(cfg.slam, Pose2::default());
+        let t0 = Timestamp::from_secs_f64(10.0);
+        assert_eq!(heading_sigma(&cfg, &slam, t0), 0.02, "the first keyframe");
+        let pts: Vec<_> = (0..90)
+            .map(|i| 3.0 * nalgebra::Vector2::new((i as f64 * 0.07).cos(), (i as f64 * 0.07).sin()))
+            .collect();
+        slam.add_scan(t0, &pts, None);
+        assert_eq!(slam.keyframes().len(), 1);
+        // 0.6 s after it: a hundredth of the 60 s, so ten times the sigma.
+        let soon = Timestamp::from_secs_f64(10.6);
+        assert!((heading_sigma(&cfg, &slam, soon) - 0.2).abs() < 1e-9);
+        // A minute or more after it: an error of its own.
+        let late = Timestamp::from_secs_f64(75.0);
+        assert_eq!(heading_sigma(&cfg, &slam, late), 0.02);
+        cfg.heading_correlation_s = 0.0;
+        assert_eq!(
+            heading_sigma(&cfg, &slam, soon),
+            0.02,
+            "0: independent errors"
+        );
+        cfg.heading_correlation_s = f64::NAN;
+        assert_eq!(
+            cfg.problems(),
+            ["mapping.heading_correlation_s must be a finite number >= 0"]
+        );
+    }
+
+    #[test]
     fn bad_loop_closure_agreement_values_name_their_keys() {
         assert!(MappingConfig::default().problems().is_empty());
         let mut cfg = MappingConfig::default();
@@ -309,6 +373,7 @@ mod tests {
         cfg.slam.matcher.iterations_fine = 0;
         cfg.slam.matcher.max_angle_step_rad = f64::INFINITY;
         cfg.slam.matcher.prior_weight_translation = -1.0;
+        cfg.slam.matcher.log_odds_temperature = 0.0;
         cfg.slam.update.update_factor_free = 0.6;
         cfg.slam.loop_closure.step_rad = 0.0;
         cfg.slam.loop_closure.min_score = 2.0;
@@ -320,6 +385,7 @@ mod tests {
             "slam.matcher.iterations_fine",
             "slam.matcher.max_angle_step_rad",
             "slam.matcher.prior_weight_translation",
+            "slam.matcher.log_odds_temperature",
             "slam.update.update_factor_free",
             "slam.loop_closure.step_rad",
             "slam.loop_closure.min_score",
@@ -327,7 +393,7 @@ mod tests {
             let full = format!("mapping.{key} must");
             assert!(p.iter().any(|m| m.starts_with(&full)), "{key}: {p:?}");
         }
-        assert_eq!(p.len(), 9, "{p:?}");
+        assert_eq!(p.len(), 10, "{p:?}");
     }
 
     fn state(z: f64, armed: bool, t: Timestamp) -> VehicleState {

@@ -30,6 +30,11 @@ pub struct MatcherOptions {
     pub prior_weight_translation: f64,
     /// Prior weight toward the initial guess on yaw, per scan point, 1/rad^2, >= 0.
     pub prior_weight_rotation: f64,
+    /// The cost reads each cell as the probability of its log-odds divided by this, > 0
+    /// (1: Hector). The probability saturates after two or three hits, so a wall seen through
+    /// range noise is a band of cells all near 1, and a scan can settle anywhere in it;
+    /// above 1 the band keeps its hit counts and peaks where most returns fell.
+    pub log_odds_temperature: f64,
 }
 
 impl Default for MatcherOptions {
@@ -41,6 +46,7 @@ impl Default for MatcherOptions {
             max_translation_step_m: 0.5,
             prior_weight_translation: 1.0,
             prior_weight_rotation: 1.0,
+            log_odds_temperature: 1.0,
         }
     }
 }
@@ -68,7 +74,14 @@ impl MatcherOptions {
             ("prior_weight_rotation", self.prior_weight_rotation),
         ];
         super::check_each(&mut p, key, &priors, nn, "a finite number >= 0");
+        let temperature = [("log_odds_temperature", self.log_odds_temperature)];
+        super::check_each(&mut p, key, &temperature, pos, "a finite number > 0");
         p
+    }
+
+    /// The factor on each cell's log-odds the cost reads.
+    fn gain(&self) -> f32 {
+        (1.0 / self.log_odds_temperature) as f32
     }
 }
 
@@ -84,7 +97,7 @@ pub struct MatchResult {
     /// mean squared residual.
     pub covariance: Matrix3<f64>,
     /// Mean interpolated occupancy probability at the matched scan points, 0..1 (1: every point
-    /// on a certain wall).
+    /// on a certain wall), of the map itself whatever `log_odds_temperature` is.
     pub score: f64,
 }
 
@@ -103,6 +116,7 @@ fn linearise(
     grid: &OccupancyGrid,
     points: &[Vector2<f64>],
     xi: Vector3<f64>,
+    gain: f32,
 ) -> (Matrix3<f64>, Vector3<f64>, f64, f64) {
     let (s, c) = xi.z.sin_cos();
     let t = Vector2::new(xi.x, xi.y);
@@ -112,7 +126,7 @@ fn linearise(
     let mut sum_m = 0.0;
     for p in points {
         let w = Vector2::new(c * p.x - s * p.y, s * p.x + c * p.y) + t;
-        let m = grid.sample(w);
+        let m = grid.sample_scaled(w, gain);
         let r = 1.0 - m.value;
         let g = m.gradient;
         let dyaw = g.x * (-s * p.x - c * p.y) + g.y * (c * p.x - s * p.y);
@@ -140,6 +154,7 @@ pub fn match_level(
         opts.prior_weight_translation * n,
         opts.prior_weight_rotation * n,
     ));
+    let gain = opts.gain();
     let xi0 = to_vec(prior);
     let mut xi = to_vec(guess);
     let prior_cost = |x: &Vector3<f64>| {
@@ -147,7 +162,7 @@ pub fn match_level(
         d.z = wrap(d.z);
         (d.transpose() * w * d)[(0, 0)]
     };
-    let (mut h, mut b, r2, _) = linearise(grid, points, xi);
+    let (mut h, mut b, r2, _) = linearise(grid, points, xi, gain);
     let mut cost = r2 + prior_cost(&xi);
     for _ in 0..iterations {
         let mut diff = xi0 - xi;
@@ -170,7 +185,7 @@ pub fn match_level(
         let mut accepted = false;
         for _ in 0..4 {
             let cand = xi + d;
-            let (h2, b2, r2, _) = linearise(grid, points, cand);
+            let (h2, b2, r2, _) = linearise(grid, points, cand, gain);
             let c2 = r2 + prior_cost(&cand);
             if c2 < cost {
                 (xi, h, b, cost) = (cand, h2, b2, c2);
@@ -207,7 +222,11 @@ pub fn match_scan(
         pose = match_level(grid, points, pose, guess, it, opts);
     }
     let n = points.len().max(1) as f64;
-    let (h, _, sum_r2, sum_m) = linearise(pyramid.finest(), points, to_vec(pose));
+    let gain = opts.gain();
+    let (h, _, sum_r2, mut sum_m) = linearise(pyramid.finest(), points, to_vec(pose), gain);
+    if gain != 1.0 {
+        sum_m = linearise(pyramid.finest(), points, to_vec(pose), 1.0).3;
+    }
     let w = Matrix3::from_diagonal(&Vector3::new(
         opts.prior_weight_translation * n,
         opts.prior_weight_translation * n,
@@ -229,7 +248,7 @@ pub fn match_scan(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::mapping::grid::UpdateOptions;
+    use crate::mapping::grid::{UpdateOptions, log_odds};
 
     /// Wall segments of a synthetic world.
     pub(crate) type Segments = Vec<(Vector2<f64>, Vector2<f64>)>;
@@ -394,6 +413,49 @@ pub(crate) mod tests {
         };
         let r = match_level(&pyr.levels()[2], &scan, guess, guess, 3, &capped);
         assert!((r.yaw - guess.yaw).abs() <= 0.15 + 1e-12, "{r:?}");
+    }
+
+    #[test]
+    fn a_temperature_lets_the_scan_find_the_peak_of_a_saturated_band() {
+        // A wall seen through range noise: five columns hit 1, 3, 10, 3 and 1 times (Hector's
+        // 0.9 per hit), free in front, unknown behind. The scan's wall lands on the 3-hit
+        // column; the true wall is the 10-hit column, 0.05 m further.
+        let opts = UpdateOptions::default();
+        let mut grid = OccupancyGrid::new(80, 80, 0.05, Vector2::zeros(), opts);
+        let hit = log_odds(opts.update_factor_occupied);
+        for iy in 0..80 {
+            for ix in 0..38 {
+                grid.set_log_odds(ix, iy, 10.0 * log_odds(opts.update_factor_free));
+            }
+            for (ix, hits) in (38..).zip([1.0, 3.0, 10.0, 3.0, 1.0]) {
+                grid.set_log_odds(ix, iy, hits * hit);
+            }
+        }
+        let points: Vec<_> = (-30..=30)
+            .map(|k| Vector2::new(1.0, k as f64 * 0.05))
+            .collect();
+        let guess = Pose2 {
+            x: 39.5 * 0.05 - 1.0,
+            y: 2.0,
+            yaw: 0.0,
+        };
+        let peak = 40.5 * 0.05 - 1.0;
+        let matched = |t: f64| {
+            let o = MatcherOptions {
+                log_odds_temperature: t,
+                ..MatcherOptions::default()
+            };
+            match_level(&grid, &points, guess, guess, 5, &o)
+        };
+        // Hector's reading: the band is all but 1, its gradient vanishes under the prior.
+        let hector = matched(1.0);
+        assert!((hector.x - guess.x).abs() < 0.005, "{hector:?}");
+        let tempered = matched(3.0);
+        assert!(
+            (tempered.x - peak).abs() < 0.015,
+            "{tempered:?}, peak at x {peak}"
+        );
+        assert!(tempered.yaw.abs() < 1e-3 && (tempered.y - 2.0).abs() < 1e-3);
     }
 
     #[test]
