@@ -36,8 +36,9 @@ pub struct MappingConfig {
     /// scan plane grazes the ground itself.
     pub min_height_m: f64,
     /// Standard deviation of the autopilot's heading (PX4's EKF yaw from gyro and
-    /// magnetometer), radians; each keyframe gets a heading prior with it, which holds the map's
-    /// heading to the autopilot's over a long circuit. 0 = no heading prior. Default 0.02
+    /// magnetometer), radians; the keyframes get heading priors with it (shared over
+    /// `heading_correlation_s`), which hold the map's heading to the autopilot's over a long
+    /// circuit. 0 = no heading prior. Default 0.02
     /// (about 1 degree, a calibrated magnetometer away from steel), >= 0.
     pub heading_sigma_rad: f64,
     /// How long the autopilot's heading error stays the same error, seconds, >= 0 (0: a fresh
@@ -54,8 +55,8 @@ pub struct MappingConfig {
     /// with a noiseless lidar it takes the survey's ATE from 0.21 m to 0.04 m.)
     pub deskew_translation: bool,
     /// The mapper; the default here is 0.1 m cells over 204.8 m (about 45 MB with 3 levels),
-    /// and free passes that stop 5 cm + 5 % of the range short of each return (the RPLiDAR A1's
-    /// range noise is 1-2.5 % of the range).
+    /// free passes that stop 5 cm + 5 % of the range short of each return (the RPLiDAR A1's
+    /// range noise is 1-2.5 % of the range), and the matcher at log-odds temperature 2.
     pub slam: SlamOptions,
 }
 
