@@ -4,7 +4,7 @@
 //! [`relax::policy::QNetwork::q_values`], for 11-64-64-8 and 11-128-128-8 folded networks, and
 //! both ways of writing a dense layer in the ONNX graph (Gemm, MatMul+Add).
 //!
-//! Run: `cargo bench --bench infer`. Criterion prints the time per inference. The issue-5
+//! Run: `cargo bench --bench infer`. Criterion prints the time per inference. The
 //! target is 5 us median.
 
 use criterion::{Criterion, criterion_group, criterion_main};

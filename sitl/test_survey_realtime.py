@@ -26,14 +26,11 @@ def test_realtime_survey_maps_the_arena_and_saves_on_disarm(sim_factory, tmp_pat
     assert result["relaxd_exit"] == 0, out[-3000:]
     score = result["map_score"]
     print("map score:", score, "ATE:", result["ate"])
-    # Measured on this machine (seed 1, real time), six runs in session 8: precision 0.47-0.66,
-    # recall 0.63-0.76 over 5600-6900 observed surface cells; the low ends with the CPU shared
-    # (four flights side by side in CI, or busy loops on both cores). Since session 14 relaxd's
-    # generated `[mapping.slam]` keeps the live mapper's defaults for the keys it leaves out
-    # (free passes stopping short of the return, heading priors only at loop closures): three
-    # runs gave precision 0.60-0.76, recall 0.96-1.00 over 3400-5200 observed surface cells
-    # (two of them side by side). Regression bounds, loose for that jitter: a map built in a
-    # turned or shifted frame, or from smeared scans, falls far below them.
+    # Measured on this machine (seed 1, real time), three runs (two of them side by side):
+    # precision 0.60-0.76, recall 0.96-1.00 over 3400-5200 observed surface cells. Real time
+    # jitters with the CPU: with it shared (flights side by side in CI, or busy loops on both
+    # cores) the figures sit at the low end. The bounds are loose for that jitter: a map built
+    # in a turned or shifted frame, or from smeared scans, falls far below them.
     assert score["observed_surface_cells"] > 2500, score
     assert score["precision"] > 0.35, score
     assert score["recall"] > 0.45, score

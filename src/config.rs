@@ -78,7 +78,7 @@ pub struct PolicyConfig {
     /// `baseline` (default): the classical reactive rule (steer to the free sector closest to
     /// the target); `onnx`: a trained Q-network (`model`), behind the navigator's shield.
     /// *(ours)* The D3QN wins on the farm (99.8% over 1000 episodes, the baseline 99.1%) but,
-    /// flown in place of the baseline (sessions 9, 12 and 16), it timed out in the GPS-denied
+    /// flown in place of the baseline, it timed out in the GPS-denied
     /// arena circuit and, with the shield off, hit a pole on the survey circuit. A D3QN trained
     /// in the arena too flew 308 of 320 GPS-denied circuits against the baseline's 318; so the
     /// baseline stays the default.

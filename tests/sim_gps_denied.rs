@@ -83,7 +83,7 @@ fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
         run.px4_states
     );
     assert!(score.flown, "{score:?}");
-    // Measured (seed 1, session 14): error RMS 0.102 m, max 0.313 m over 5700 airborne
+    // Measured (seed 1): error RMS 0.102 m, max 0.313 m over 5700 airborne
     // samples (every 20 ms); 4161 vision positions fused, none rejected, one reset (the first
     // fusion). Over seeds 1-320 (RELAX_LOC_SEED) 318 flights pass these bounds; the two others
     // declare divergence and land. `relax bench slam --loc-seeds N` flies the sweep. Bounds:
@@ -139,10 +139,10 @@ fn odometry_cut_in_flight_drifts_and_px4_descends_not_silently() {
         descent.last().map_or(f64::NAN, |e| e.1),
         run.report.summary()
     );
-    // Measured (seed 1): with the session-3 navigator 0.018 m when the position went invalid
-    // (the filter had learnt the accelerometer bias, so 5 s of dead reckoning stay close) and
-    // 0.326 m at touchdown; with session 4's shield (another path) 0.178 m and 0.230 m. What
-    // holds either way: the descent on dead reckoning alone only drifts further.
+    // Measured (seed 1): 0.018 m when the position went invalid (the filter had learnt the
+    // accelerometer bias, so 5 s of dead reckoning stay close) and 0.326 m at touchdown; on
+    // another path (with the navigator's shield) 0.178 m and 0.230 m. What holds on any path:
+    // the descent on dead reckoning alone only drifts further.
     let at_invalid = after.last().map_or(f64::NAN, |e| e.1);
     let at_end = descent.last().map_or(0.0, |e| e.1);
     assert!(

@@ -188,19 +188,15 @@ fn arena_survey_builds_an_accurate_map() {
         }
     }
     // Regression bounds on today's figures (seed 1): ATE 0.178 m (online 0.277 m, aligned
-    // 0.127 m), precision 0.675, recall 0.977 since session 17 (the matcher's log-odds
-    // temperature 2, heading priors that share PX4's heading error over 60 s); before, ATE
-    // 0.214 m (online 0.525 m, aligned 0.163 m), precision 0.569, recall 0.944, since session
-    // 12's navigator flies the route
-    // straight where nothing is near it (seeds 1-6 average 0.201 m, aligned 0.159 m, precision
-    // 0.639, recall 0.979; with 1 m policy moves everywhere seed 1 gave 0.210 m, 0.191 m,
-    // 0.653 and 0.976, seeds 1-6 0.208 m, 0.168 m, 0.655 and 0.962). Session 10: the heading
-    // priors act only at loop closures. With an
-    // optimisation every 10 keyframes for them it was 0.334 m, 0.517 and 0.875 (seeds 1-6:
-    // 0.306 m, 0.545, 0.895). Before free passes stopped short of the returns and translation
-    // deskew was on: ATE 0.49 m, precision 0.48, recall 0.68. With a noiseless lidar and PX4's
-    // heading exact (RELAX_SURVEY_LIDAR, RELAX_SURVEY_PX4SIM='{"yaw_error_sigma_rad":0.0}') the
-    // ATE is 0.04 m; range noise and the heading wander make the rest. The target is 5 cm.
+    // 0.127 m), precision 0.675, recall 0.977, with the matcher's log-odds temperature 2 and
+    // heading priors that share PX4's heading error over 60 s (each keyframe's error taken as
+    // its own gave ATE 0.214 m, precision 0.569, recall 0.944). The heading priors act only at
+    // loop closures: with an optimisation every 10 keyframes for them it was 0.334 m, 0.517
+    // and 0.875 (seeds 1-6: 0.306 m, 0.545, 0.895). Free passes stop short of the returns and
+    // translation deskew is on; without both: ATE 0.49 m, precision 0.48, recall 0.68. With a
+    // noiseless lidar and PX4's heading exact (RELAX_SURVEY_LIDAR,
+    // RELAX_SURVEY_PX4SIM='{"yaw_error_sigma_rad":0.0}') the ATE is 0.04 m; range noise and
+    // the heading wander make the rest. The target is 5 cm.
     assert!(run.map_trajectory.len() > 300);
     assert!(ate < 0.25, "ATE {ate:.3} m");
     let loops = run.map_loop_stats.expect("mapping mode");
@@ -268,9 +264,9 @@ fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
     );
     // Measured (seed 1, PX4 heading error as in the Offboard survey): 793 scans, ATE 0.205 m
     // (online 0.138 m), precision 0.634, recall 0.932, 4 loop closures, saves at 34, 64, 94,
-    // 124 s (checkpoints) and 152 s (disarm), 155 s and 135 m flown. Until session 17 the
-    // heading priors held the map to PX4's wandering heading as if each keyframe's error were
-    // its own: ATE 0.328 m, precision 0.548, recall 0.839. Regression bounds:
+    // 124 s (checkpoints) and 152 s (disarm), 155 s and 135 m flown. Heading priors that took
+    // each keyframe's heading error as its own held the map to PX4's wandering heading: ATE
+    // 0.328 m, precision 0.548, recall 0.839. Regression bounds:
     assert!(run.map_trajectory.len() > 600);
     assert!(ate < 0.28, "ATE {ate:.3} m");
     assert!(run.map_loop_stats.expect("mapping mode").accepted >= 1);
@@ -340,10 +336,9 @@ fn arena_localization_in_the_survey_map_tracks_truth() {
         notes.containing("localization")
     );
     assert!(airborne.len() > 300);
-    // Today's figure: 0.098 m over 643 scans, no Degraded spell (session 14: the localizer's
-    // weaker prior; 0.102 m in session 12 with the translation deskew and the straight route;
-    // 0.14 m over 803 scans before). Seeds 1-40 (RELAX_LOC_SEED): 0.097 m mean, at most
-    // 0.106 m. Regression bound:
+    // Today's figure: 0.098 m over 643 scans, no Degraded spell (the localizer's weak prior
+    // lets the scan match lead; with a stronger one it was 0.102 m). Seeds 1-40
+    // (RELAX_LOC_SEED): 0.097 m mean, at most 0.106 m. Regression bound:
     assert!(ate < 0.15, "ATE {ate:.3} m");
 }
 
@@ -361,8 +356,8 @@ fn localization_diverged_before_takeoff_means_no_takeoff() {
     let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
     let run = run_mission(sc, 1, cfg, policy, None, &opts);
     let notes = common::Notes::of(&run);
-    // THEN the divergence is reported on the ground and relax never takes off (before session
-    // 14 it armed, climbed and only then landed)
+    // THEN the divergence is reported on the ground and relax never takes off (it must not
+    // arm, climb and only then land)
     assert!(notes.any("localization Diverged"), "{notes:?}");
     assert!(
         notes.any("aborted: localization diverged before takeoff"),

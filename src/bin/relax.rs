@@ -190,8 +190,7 @@ enum BenchCmd {
         #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
         loc_seeds: u64,
         /// The SITL lidar's noise salt for both (decimal or 0x hex); the default is the noise
-        /// the mapper and localizer were tuned on, another gives fresh noise (README, "SITL
-        /// survey", session 15).
+        /// the mapper and localizer were tuned on, another gives fresh noise.
         #[arg(long, value_parser = parse_u64_hex, default_value_t = relax::sim::sitl::LIDAR_SALT)]
         lidar_salt: u64,
         /// JSON output.
@@ -199,7 +198,7 @@ enum BenchCmd {
         json: bool,
     },
     /// Steps per second of the lockstep RL environment (`relax::rl::env`), one core, against
-    /// the 100k steps/s target (issue 5): a table per beam count, per CPU-second of the
+    /// the 100k steps/s target: a table per beam count, per CPU-second of the
     /// benchmark thread (and wall-clock, for comparison on a busy machine).
     Env {
         /// Beams per revolution, comma-separated (8 shows the cost of everything but the lidar).
@@ -921,7 +920,7 @@ fn percentile(sorted: &[u64], q: f64) -> f64 {
     sorted[i] as f64
 }
 
-/// The issue-5 target for the RL environment, steps per second on one core.
+/// The target for the RL environment, steps per second on one core.
 const ENV_TARGET_STEPS_PER_S: f64 = 100_000.0;
 
 /// This thread's CPU time so far, seconds (Linux `schedstat`), if the kernel tells: on a
@@ -1193,7 +1192,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                     aces_rt = Some(r.realtime_factor);
                 }
             }
-            // The SITL survey (issue 3): relax maps the arena in lockstep; ground truth scores it.
+            // The SITL survey: relax maps the arena in lockstep; ground truth scores it.
             println!();
             println!(
                 "| SITL survey (arena, lockstep, PX4 heading wander 0.01 rad{salt_note}) | scans | ATE RMS, aligned (m) | map frame turned (deg) | ATE RMS, PX4 frame (m) | online ATE RMS, PX4 frame (m) | map precision | map recall |"
@@ -1246,7 +1245,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                     "lidar_salt": lidar_salt,
                 }),
             );
-            // The GPS-denied circuit (issue 3's localization mode): PX4 flies on relax's
+            // The GPS-denied circuit (localization mode): PX4 flies on relax's
             // ODOMETRY alone; a flight is flown when it reaches the target without a failsafe.
             println!();
             let (lsc, lcfg, mut lopts) =

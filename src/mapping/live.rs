@@ -81,14 +81,14 @@ impl Default for MappingConfig {
                 },
                 // The heading priors act at loop closures only: optimising every 10 keyframes
                 // for them took the lockstep survey's ATE from 0.208 to 0.306 m (seeds 1-6, all
-                // six worse; aligned 0.168 and 0.167 m), see the README (session 10).
+                // six worse; aligned 0.168 and 0.167 m).
                 loop_closure: LoopClosureOptions {
                     optimise_every_keyframes: 0,
                     ..LoopClosureOptions::default()
                 },
                 // Walls seen through range noise are bands of saturated cells; at 2 the matcher
                 // keeps their hit counts (3 was better for the navigator's circuit and worse
-                // for a pilot's; README, "SITL survey", session 17).
+                // for a pilot's survey).
                 matcher: MatcherOptions {
                     log_odds_temperature: 2.0,
                     ..MatcherOptions::default()

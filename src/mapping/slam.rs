@@ -76,7 +76,7 @@ pub struct LoopClosureOptions {
     /// becomes an edge only when another match, at most this many keyframes later, agrees
     /// with it (both then go in); 0 accepts every match alone. *(ours)* Default 6: with
     /// single matches fr079 scored 0.226 m, with agreement 0.036 m; ACES 0.043 m either way
-    /// (`relax bench slam`, session 9, README).
+    /// (`relax bench slam`, see BENCHMARKS.md).
     pub agree_within_keyframes: usize,
     /// Two matches agree when they put the later keyframe within this distance of each other,
     /// metres: one through the earlier match and the new chain since, one through the later
@@ -1128,8 +1128,8 @@ mod tests {
     }
 }
 
-/// The front end's keyframe steps against the truth on a synthetic circuit (session 11: under
-/// range-proportional noise they come out short, see the README's "SITL survey").
+/// The front end's keyframe steps against the truth on a synthetic circuit (under
+/// range-proportional noise they come out short).
 #[cfg(test)]
 mod keyframe_steps {
     use super::*;

@@ -103,7 +103,7 @@ pub struct NavigatorOptions {
     /// swept disc when the corridor is on), the setpoint is the target itself. Default 5.0, the
     /// detection range: in a mission the target is the route's look-ahead point (3 m ahead), so
     /// the route is flown straight wherever nothing is near it and the policy's moves take over
-    /// where something is (session 12: 1000 farm episodes, D3QN + shield, 99.8% success against
+    /// where something is (1000 farm episodes, D3QN + shield: 99.8% success against
     /// 99.0% at 2 m, mean time 83.5 s against 119.8 s). The trainer's environment keeps 2.0
     /// ([`crate::rl::env::TRAINED_APPROACH_M`]), so the policy also learns the open field.
     pub approach_m: f64,

@@ -245,7 +245,7 @@ pub fn survey_heading_error() -> Px4Sim {
 
 /// The SITL survey of `relax bench slam` and `tests/sim_survey.rs`: the arena with its target
 /// at the circuit's start, relax in mapping mode at 0.05 m cells flying [`ARENA_CIRCUIT`] (with
-/// the session-2 speckle filter and shield off, the configuration its figures were measured
+/// the speckle filter and shield off, the configuration its figures were measured
 /// on), and PX4's heading wander ([`survey_heading_error`]).
 pub fn arena_survey() -> (Scenario, Config, LockstepOptions) {
     let mut sc = Scenario::builtin("arena").expect("the arena is built in");

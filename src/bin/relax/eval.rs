@@ -54,7 +54,7 @@ pub struct EvalArgs {
     replan_latency: Option<f64>,
     /// The SITL lidar's noise salt (decimal or 0x hex): the default is the noise the
     /// navigator's settings were chosen on, another gives the same episodes with fresh lidar
-    /// noise (README, "SITL survey", session 15).
+    /// noise.
     #[arg(long, value_parser = super::parse_u64_hex, default_value_t = relax::sim::sitl::LIDAR_SALT)]
     lidar_salt: u64,
 }
