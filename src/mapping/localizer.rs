@@ -58,7 +58,7 @@ pub struct LocalizerOptions {
     /// the pose drift with the autopilot wherever the scan leaves a direction weakly held
     /// (one long wall in range). Over 160 seeds of the SITL's GPS-denied arena circuit, 157
     /// flights passed against 138 at 1 (158 with the covariance limit below), with PX4's error
-    /// RMS 0.105 m against 0.151 m (medians) and its worst 0.51 m against 5.6 m; README.
+    /// RMS 0.105 m against 0.151 m (medians) and its worst 0.51 m against 5.6 m.
     pub matcher: MatcherOptions,
     /// Occupancy probability given to occupied map cells, in (0.5, 1).
     pub occupied_probability: f64,

@@ -44,7 +44,7 @@ pub struct SitlOptions {
     /// The lidar device.
     pub lidar: DeviceOptions,
     /// The lidar's noise stream is seeded with `seed ^ lidar_salt`. The default
-    /// [`LIDAR_SALT`] is the noise every SITL figure in the README was measured (and every
+    /// [`LIDAR_SALT`] is the noise every SITL figure in BENCHMARKS.md was measured (and every
     /// setting tuned) on; another salt flies the same scenario, obstacles and PX4 noise with
     /// lidar noise nothing was tuned on.
     pub lidar_salt: u64,
