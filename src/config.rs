@@ -59,6 +59,8 @@ pub struct AutopilotConfig {
     pub heartbeat_wait_s: f64,
     /// MAVLink session settings.
     pub link: LinkOptions,
+    /// `[autopilot.params]`: PX4's failsafe parameters, read before relax takes control.
+    pub params: crate::autopilot::params::ParamCheckOptions,
 }
 
 impl Default for AutopilotConfig {
@@ -67,6 +69,7 @@ impl Default for AutopilotConfig {
             connection: "udpin:0.0.0.0:14540".into(),
             heartbeat_wait_s: 30.0,
             link: LinkOptions::default(),
+            params: crate::autopilot::params::ParamCheckOptions::default(),
         }
     }
 }

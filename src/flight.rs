@@ -9,7 +9,7 @@ use crate::config::Config;
 use crate::localization::LiveLocalizer;
 use crate::mapping::live::{LiveMapper, MapSave};
 use crate::mapping::localizer::LocStatus;
-use crate::mission::{Mission, Outcome, Phase};
+use crate::mission::{Mission, Outcome, Phase, StartReply};
 use crate::msg::{Scan, Severity};
 use crate::navigator::{NavDecision, Navigator, NavigatorError};
 use crate::policy::Policy;
@@ -17,7 +17,7 @@ use crate::replan::{ReplanDone, ReplanJob};
 use crate::route::RoutePlanner;
 use crate::time::{Timestamp, earliest};
 use mavlink::MavHeader;
-use mavlink::dialects::common::MavMessage;
+use mavlink::dialects::common::{MavCmd, MavMessage, MavResult};
 
 /// The daemon core. See the module doc.
 pub struct Flight {
@@ -49,7 +49,11 @@ impl Flight {
     ) -> Result<Self, NavigatorError> {
         Ok(Flight {
             link: Link::new(config.autopilot.link.clone()),
-            mission: Mission::new(config.mission.clone(), planner),
+            mission: Mission::new(config.mission.clone(), planner).with_param_check(
+                config.autopilot.params.clone(),
+                config.localization.enabled,
+                config.autopilot.link.setpoint_liveness_s,
+            ),
             nav: Navigator::new(config.navigator.clone(), policy)?,
             mapper: config
                 .mapping
@@ -190,7 +194,7 @@ impl Flight {
         if let Some(l) = &mut self.localizer
             && let Some(odo) = l.poll_odometry(now, self.link.vehicle())
         {
-            self.link.odometry(now, &odo);
+            self.link.odometry(&odo);
         }
     }
 
@@ -207,13 +211,46 @@ impl Flight {
 
     fn drain_link_events(&mut self, now: Timestamp) {
         while let Some(ev) = self.link.poll_event() {
-            if let (LinkEvent::ArmedChanged(armed), Some(m)) = (&ev, &mut self.mapper) {
-                m.on_armed(*armed);
-            }
-            if let LinkEvent::CommandResult { .. } | LinkEvent::HeartbeatLost = ev {
-                self.mission.on_link_event(now, &ev, &mut self.link);
+            match &ev {
+                LinkEvent::ArmedChanged(armed) => {
+                    if let Some(m) = &mut self.mapper {
+                        m.on_armed(*armed);
+                    }
+                }
+                LinkEvent::CommandResult { .. }
+                | LinkEvent::HeartbeatLost
+                | LinkEvent::Param { .. }
+                | LinkEvent::ParamUnanswered { .. } => {
+                    self.mission.on_link_event(now, &ev, &mut self.link);
+                }
+                LinkEvent::Px4Event { severity, text } => {
+                    // What PX4 would have told a ground station, for relaxd's journal.
+                    self.notes.push((*severity, format!("PX4: {text}")));
+                }
+                LinkEvent::CommandReceived {
+                    from_system,
+                    from_component,
+                    command,
+                    ..
+                } => self.on_command(now, (*from_system, *from_component), *command),
+                _ => {}
             }
         }
+    }
+
+    /// A command to relaxd's own component: MISSION_START is the ground station's go.
+    fn on_command(&mut self, now: Timestamp, from: (u8, u8), command: MavCmd) {
+        let result = match command {
+            MavCmd::MAV_CMD_MISSION_START => {
+                match self.mission.start_command(now, &mut self.link) {
+                    StartReply::Accepted => MavResult::MAV_RESULT_ACCEPTED,
+                    StartReply::NotReady(_) => MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+                    StartReply::Denied(_) => MavResult::MAV_RESULT_DENIED,
+                }
+            }
+            _ => MavResult::MAV_RESULT_UNSUPPORTED,
+        };
+        self.link.answer_command(from, command, result);
     }
 
     /// Mapping mode: a map due for saving (checkpoint, disarm, shutdown) and why. The caller

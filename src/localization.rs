@@ -246,6 +246,8 @@ impl LiveLocalizer {
         let p = propagate(l.pose, autopilot_motion(ap_then, &self.autopilot_now(v)));
         let o = self.map_origin_in_local;
         Some(OdometryInput {
+            // The pose is the vehicle's as of the autopilot's newest position.
+            stamp: v.position_at.map_or(now, |t| t.min(now)),
             position: Vector3::new(p.x + o[0], p.y + o[1], v.position.z),
             roll: v.roll,
             pitch: v.pitch,

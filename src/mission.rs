@@ -1,16 +1,25 @@
 //! The mission executive: a pure state machine that takes the vehicle from the ground to the
 //! target and back onto the ground, and decides what to do when something goes wrong.
 //!
-//! Sequence (as MAVSDK and PX4 expect it): wait for the autopilot and the lidar, stream a hold
-//! setpoint, arm, switch to Offboard, climb to the mission altitude, cruise with the navigator
-//! (one decision per scan), land with PX4's Land mode, wait for the auto-disarm. Every phase change
-//! goes to the ground station as a STATUSTEXT.
+//! Nothing arms, takes off or takes control without an explicit go ([`StartMode`]). Sequence:
+//! wait for the autopilot and the lidar, read PX4's failsafe parameters, stream a hold setpoint
+//! and wait for the go. The pilot's go is arming and switching to Offboard (PX4's own companion
+//! pattern); the ground station's is MAV_CMD_MISSION_START to relaxd's component, after which
+//! relax switches to Offboard while disarmed and then arms (as PX4 requires: Hold needs a global
+//! position that a GPS-denied vehicle lacks). Then climb, cruise with the navigator (one
+//! decision per scan), stop and hold over the target until slow, land with PX4's Land mode and
+//! judge the mission by where the vehicle touched down. Every phase change goes to the ground
+//! station as a STATUSTEXT. A mode change or arming is judged by PX4's HEARTBEAT, not by its
+//! COMMAND_ACK (some PX4 v1.16 builds ACK DO_SET_MODE twice), and a refusal is logged with
+//! PX4's reason.
 //!
 //! Failsafes: a stale lidar holds position, then lands; a lost heartbeat stops the setpoint stream
 //! at once, so PX4 runs its own offboard-loss failsafe (Land, per `firmware-config/`); a mode change
-//! by the pilot or PX4 hands control back and relax stops commanding; the time limit lands.
+//! by the pilot or PX4 hands control back for good (relax never re-engages in that flight); the
+//! time limit lands.
 
-use crate::autopilot::{Command, CommandOutcome, Link, LinkEvent};
+use crate::autopilot::params::{ParamCheck, ParamCheckOptions};
+use crate::autopilot::{Command, CommandId, CommandOutcome, Link, LinkEvent};
 use crate::msg::{FlightMode, LandedState, Scan, Setpoint, Severity, VehicleState};
 use crate::navigator::{NavDecision, Navigator};
 use crate::planning::CostGrid;
@@ -25,6 +34,33 @@ use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Duration;
 
+/// Who says go.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StartMode {
+    /// The pilot arms and switches to Offboard (RC or ground station) while relaxd streams
+    /// its setpoints; relaxd never arms.
+    #[default]
+    Pilot,
+    /// A ground station sends MAV_CMD_MISSION_START to relaxd's component; relaxd answers with
+    /// COMMAND_ACK, switches to Offboard and arms.
+    Command,
+    /// relaxd starts by itself as soon as it is ready: the simulator's mode, given only on the
+    /// command line (`relaxd --start auto`) and refused on a serial autopilot link.
+    Auto,
+}
+
+impl StartMode {
+    /// What the operator has to do, for the log.
+    fn waiting_for(self) -> &'static str {
+        match self {
+            StartMode::Pilot => "waiting for the pilot to arm and switch to Offboard",
+            StartMode::Command => "waiting for MISSION_START from the ground station",
+            StartMode::Auto => "starting by itself (SITL)",
+        }
+    }
+}
+
 /// Mission settings: the `[mission]` section of the daemon's config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -35,6 +71,8 @@ pub struct MissionOptions {
     /// Waypoints to pass on the way to the target, metres east and north of the local origin
     /// (usually the mission planner's path; empty: straight for the target).
     pub waypoints_m: Vec<[f64; 2]>,
+    /// Who starts the mission: `"pilot"` (default) or `"command"` ([`StartMode`]).
+    pub start: StartMode,
     /// The navigator steers for the first waypoint at least this far ahead, metres (> 0): a
     /// look-ahead along the path, so the drone does not stop at every metre-spaced waypoint.
     pub lookahead_m: f64,
@@ -42,8 +80,8 @@ pub struct MissionOptions {
     pub altitude_m: f64,
     /// Altitude error at which the climb counts as done, metres (> 0).
     pub altitude_tolerance_m: f64,
-    /// How long to stream the hold setpoint before arming, seconds (PX4 needs > 0.5 s of
-    /// setpoints at > 2 Hz before Offboard is allowed).
+    /// How long the hold setpoint must have streamed before relax switches to Offboard,
+    /// seconds (PX4 needs > 0.5 s of setpoints at > 2 Hz before Offboard is allowed).
     pub setpoint_warmup_s: f64,
     /// The whole mission from arming must end within this, seconds; then it lands where it is.
     pub time_limit_s: f64,
@@ -55,9 +93,19 @@ pub struct MissionOptions {
     pub telemetry_timeout_s: f64,
     /// How often a refused arm or mode command is tried before the mission is aborted.
     pub command_attempts: u32,
+    /// How long PX4's HEARTBEAT may take to show a requested mode or arming before the command
+    /// is sent again, seconds (PX4's heartbeat comes at 1 Hz).
+    pub mode_confirm_s: f64,
     /// How long the vehicle may report a mode other than Offboard before relax accepts that the
     /// pilot or PX4 took over, seconds (covers the heartbeat's 1 Hz lag).
     pub mode_change_grace_s: f64,
+    /// Over the target the vehicle holds until its horizontal speed is below this, m/s, before
+    /// Land (PX4's Land does not stop first: it brakes while it descends).
+    pub settle_speed_m_s: f64,
+    /// ... for this long, seconds.
+    pub settle_hold_s: f64,
+    /// Land anyway after holding over the target this long, seconds.
+    pub settle_timeout_s: f64,
     /// In-flight re-planning around obstacles the survey map lacks (`[mission.replan]`).
     pub replan: ReplanOptions,
 }
@@ -67,6 +115,7 @@ impl Default for MissionOptions {
         MissionOptions {
             target_m: None,
             waypoints_m: Vec::new(),
+            start: StartMode::Pilot,
             lookahead_m: 3.0,
             altitude_m: 2.5,
             altitude_tolerance_m: 0.3,
@@ -76,7 +125,11 @@ impl Default for MissionOptions {
             lidar_land_after_s: 5.0,
             telemetry_timeout_s: 1.0,
             command_attempts: 3,
+            mode_confirm_s: 2.5,
             mode_change_grace_s: 1.5,
+            settle_speed_m_s: 0.3,
+            settle_hold_s: 1.0,
+            settle_timeout_s: 15.0,
             replan: ReplanOptions::default(),
         }
     }
@@ -91,30 +144,63 @@ impl MissionOptions {
                 p.push(format!("mission.{msg}"));
             }
         };
+        let secs = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
         check(
             (0.5..=50.0).contains(&self.altitude_m),
             "altitude_m must be within 0.5..=50 m",
         );
         check(
-            self.altitude_tolerance_m > 0.0,
+            self.altitude_tolerance_m > 0.0 && self.altitude_tolerance_m.is_finite(),
             "altitude_tolerance_m must be > 0",
         );
         check(
-            self.setpoint_warmup_s >= 0.5,
-            "setpoint_warmup_s must be >= 0.5 s",
-        );
-        check(self.time_limit_s > 0.0, "time_limit_s must be > 0");
-        check(self.lidar_timeout_s > 0.0, "lidar_timeout_s must be > 0");
-        check(
-            self.lidar_land_after_s > self.lidar_timeout_s,
-            "lidar_land_after_s must be greater than lidar_timeout_s",
+            secs(self.setpoint_warmup_s, 0.5, 60.0),
+            "setpoint_warmup_s must be within 0.5..=60 s",
         );
         check(
-            self.telemetry_timeout_s > 0.0,
-            "telemetry_timeout_s must be > 0",
+            secs(self.time_limit_s, 1.0, 86_400.0),
+            "time_limit_s must be within 1..=86400 s",
         );
-        check(self.command_attempts >= 1, "command_attempts must be >= 1");
-        check(self.lookahead_m > 0.0, "lookahead_m must be > 0");
+        check(
+            secs(self.lidar_timeout_s, 0.05, 60.0),
+            "lidar_timeout_s must be within 0.05..=60 s",
+        );
+        check(
+            self.lidar_land_after_s > self.lidar_timeout_s && self.lidar_land_after_s <= 600.0,
+            "lidar_land_after_s must be greater than lidar_timeout_s and at most 600 s",
+        );
+        check(
+            secs(self.telemetry_timeout_s, 0.05, 60.0),
+            "telemetry_timeout_s must be within 0.05..=60 s",
+        );
+        check(
+            (1..=20).contains(&self.command_attempts),
+            "command_attempts must be within 1..=20",
+        );
+        check(
+            secs(self.mode_confirm_s, 0.5, 30.0),
+            "mode_confirm_s must be within 0.5..=30 s",
+        );
+        check(
+            secs(self.mode_change_grace_s, 0.0, 30.0),
+            "mode_change_grace_s must be within 0..=30 s",
+        );
+        check(
+            secs(self.settle_speed_m_s, 0.05, 5.0),
+            "settle_speed_m_s must be within 0.05..=5 m/s",
+        );
+        check(
+            secs(self.settle_hold_s, 0.0, 30.0),
+            "settle_hold_s must be within 0..=30 s",
+        );
+        check(
+            secs(self.settle_timeout_s, 1.0, 300.0) && self.settle_timeout_s > self.settle_hold_s,
+            "settle_timeout_s must be within 1..=300 s and above settle_hold_s",
+        );
+        check(
+            self.lookahead_m > 0.0 && self.lookahead_m.is_finite(),
+            "lookahead_m must be > 0",
+        );
         check(
             self.waypoints_m.iter().flatten().all(|v| v.is_finite()),
             "waypoints_m must hold finite numbers",
@@ -139,15 +225,17 @@ pub enum Phase {
     WaitLidar,
     /// No target configured: connected, idle.
     Idle,
-    /// Streaming a hold setpoint before arming.
-    Warmup {
+    /// Reading PX4's failsafe parameters before anything else.
+    CheckParams,
+    /// Streaming a hold setpoint and waiting for the go ([`StartMode`]).
+    Ready {
         /// When the stream started.
         since: Timestamp,
     },
-    /// Arm command sent.
-    Arming,
-    /// Offboard mode requested.
+    /// Offboard mode requested (disarmed: PX4 accepts any mode then).
     EnterOffboard,
+    /// Arm command sent, in Offboard.
+    Arming,
     /// Climbing to the mission altitude over the takeoff point.
     Climb,
     /// Flying toward the target, one navigator decision per scan.
@@ -157,9 +245,14 @@ pub enum Phase {
         /// Since when.
         since: Timestamp,
     },
+    /// Holding over the target until the vehicle is slow enough to land there.
+    Settle {
+        /// Since when.
+        since: Timestamp,
+    },
     /// Land mode requested or active.
     Landing,
-    /// The vehicle is down and disarmed: the mission is over.
+    /// The mission is over (see [`Mission::outcome`]).
     Done,
     /// The autopilot's heartbeat was lost in flight; PX4 runs its own failsafe.
     LinkLost,
@@ -171,12 +264,14 @@ impl Phase {
             Phase::WaitAutopilot => "waiting for autopilot",
             Phase::WaitLidar => "waiting for lidar",
             Phase::Idle => "idle (no target)",
-            Phase::Warmup { .. } => "streaming setpoints",
-            Phase::Arming => "arming",
+            Phase::CheckParams => "reading PX4 parameters",
+            Phase::Ready { .. } => "ready",
             Phase::EnterOffboard => "entering offboard",
+            Phase::Arming => "arming",
             Phase::Climb => "climbing",
             Phase::Cruise => "cruising",
             Phase::Hold { .. } => "holding (lidar stale)",
+            Phase::Settle { .. } => "stopping over the target",
             Phase::Landing => "landing",
             Phase::Done => "done",
             Phase::LinkLost => "autopilot link lost",
@@ -187,12 +282,35 @@ impl Phase {
 /// How a mission ended.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize)]
 pub enum Outcome {
-    /// Target reached, landed and disarmed.
+    /// The vehicle touched down within the reach radius of the target and disarmed.
     Reached,
-    /// The mission was given up; the text says why (the vehicle was landed or handed back).
+    /// The mission was given up; the text says why (the vehicle was landed, or never flew).
     Aborted(String),
+    /// The pilot or PX4 took the vehicle out of Offboard: relax handed it back for good.
+    HandedBack(String),
     /// The time limit ran out; the vehicle landed where it was.
     TimedOut,
+}
+
+/// The answer to a start command (MAV_CMD_MISSION_START).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum StartReply {
+    /// Started (MAV_RESULT_ACCEPTED).
+    Accepted,
+    /// Not yet: try again later (MAV_RESULT_TEMPORARILY_REJECTED); the text says why.
+    NotReady(String),
+    /// Never in this run (MAV_RESULT_DENIED); the text says why.
+    Denied(String),
+}
+
+/// An arm or mode command in flight, judged by the HEARTBEAT.
+#[derive(Clone, Debug)]
+struct Request {
+    command: Command,
+    id: CommandId,
+    sent: Timestamp,
+    attempts: u32,
+    retry_at: Option<Timestamp>,
 }
 
 /// The mission executive.
@@ -205,18 +323,27 @@ pub struct Mission {
     land_reason: Option<Outcome>,
     /// Arrival time of the newest scan.
     last_scan_at: Option<Timestamp>,
-    /// When the vehicle armed (the mission clock starts here).
+    /// When relax took control (the mission clock starts here).
     armed_at: Option<Timestamp>,
     /// Position over which the climb happens.
     takeoff_xy: Option<[f64; 2]>,
     /// The setpoint to keep streaming between decisions.
     setpoint: Option<Setpoint>,
-    /// Outstanding command and attempts made.
-    pending: Option<(crate::autopilot::CommandId, Command)>,
-    attempts: u32,
-    retry_at: Option<Timestamp>,
+    /// The arm, mode or land command relax waits to see in the heartbeat.
+    request: Option<Request>,
     /// When a mode other than Offboard was first seen in an Offboard phase.
     off_mode_since: Option<Timestamp>,
+    /// A go was given (start command accepted, or auto start).
+    go: bool,
+    /// The vehicle was armed or in the air when relaxd became ready: it commands nothing
+    /// unless the pilot hands the vehicle over by switching to Offboard.
+    flying_at_start: bool,
+    /// PX4's parameters, read before relax may take control.
+    params: ParamCheck,
+    /// The navigator's reach radius, for judging the touchdown.
+    reach_m: f64,
+    /// Since when the vehicle has been slow over the target.
+    still_since: Option<Timestamp>,
     /// The survey map and planner, when the mission is planned before takeoff (shared with
     /// the re-plans running off the decision loop).
     planner: Option<Arc<RoutePlanner>>,
@@ -239,10 +366,14 @@ pub struct Mission {
 
 /// Period of the executive's own tick (setpoint refresh, staleness checks).
 const TICK: Duration = Duration::from_millis(50);
+/// How long after PX4 refused a command relax tries again.
+const RETRY_AFTER: Duration = Duration::from_secs(1);
 
 impl Mission {
     /// A mission in its first phase; with a `planner`, the route is planned on the survey map
-    /// before takeoff and the vehicle does not take off when there is no path.
+    /// before takeoff and the vehicle does not take off when there is no path. PX4's
+    /// parameters are checked with the defaults of [`ParamCheckOptions`] unless
+    /// [`Mission::with_param_check`] says otherwise.
     pub fn new(opts: MissionOptions, planner: Option<RoutePlanner>) -> Self {
         Mission {
             replanner: Replanner::new(opts.replan.clone()),
@@ -258,13 +389,28 @@ impl Mission {
             armed_at: None,
             takeoff_xy: None,
             setpoint: None,
-            pending: None,
-            attempts: 0,
-            retry_at: None,
+            request: None,
             off_mode_since: None,
+            go: false,
+            flying_at_start: false,
+            params: ParamCheck::new(ParamCheckOptions::default(), false, 0.5),
+            reach_m: 1.0,
+            still_since: None,
             route_index: 0,
             notes: Vec::new(),
         }
+    }
+
+    /// The parameter check to run before relax takes control: its options, whether relax
+    /// flies on its own ODOMETRY (GPS-denied), and the link's setpoint liveness.
+    pub fn with_param_check(
+        mut self,
+        opts: ParamCheckOptions,
+        localization: bool,
+        setpoint_liveness_s: f64,
+    ) -> Self {
+        self.params = ParamCheck::new(opts, localization, setpoint_liveness_s);
+        self
     }
 
     /// The current phase.
@@ -334,26 +480,88 @@ impl Mission {
     }
 
     fn finish(&mut self, link: &mut Link, outcome: Outcome) {
-        let detail = match &outcome {
-            Outcome::Reached => "target reached".to_string(),
-            Outcome::Aborted(why) => format!("aborted: {why}"),
-            Outcome::TimedOut => "time limit reached".to_string(),
-        };
-        let sev = if outcome == Outcome::Reached {
-            Severity::Info
-        } else {
-            Severity::Warning
+        let (detail, sev) = match &outcome {
+            Outcome::Reached => ("target reached".to_string(), Severity::Info),
+            Outcome::Aborted(why) => (format!("aborted: {why}"), Severity::Warning),
+            Outcome::HandedBack(why) => (format!("handed back: {why}"), Severity::Warning),
+            Outcome::TimedOut => ("time limit reached".to_string(), Severity::Warning),
         };
         link.clear_setpoint();
         self.setpoint = None;
+        self.request = None;
         self.outcome = Some(outcome);
         self.set_phase(link, Phase::Done, &detail, sev);
     }
 
-    fn send(&mut self, now: Timestamp, link: &mut Link, cmd: Command) {
-        let id = link.command(now, cmd);
-        self.pending = Some((id, cmd));
-        self.retry_at = None;
+    /// Sends `command` and waits to see it in the heartbeat ([`Mission::drive_request`]).
+    fn request(&mut self, now: Timestamp, link: &mut Link, command: Command) {
+        let id = link.command(now, command);
+        self.request = Some(Request {
+            command,
+            id,
+            sent: now,
+            attempts: 1,
+            retry_at: None,
+        });
+    }
+
+    /// Resends the outstanding request when PX4 refused it a second ago or the heartbeat has
+    /// not shown it within `mode_confirm_s`. Returns the reason once every attempt is spent.
+    fn drive_request(
+        &mut self,
+        now: Timestamp,
+        link: &mut Link,
+        unlimited: bool,
+    ) -> Option<String> {
+        let r = self.request.as_ref()?;
+        let due = match r.retry_at {
+            Some(at) => now >= at,
+            None => now.secs_since(r.sent) > self.opts.mode_confirm_s,
+        };
+        if !due {
+            return None;
+        }
+        if r.attempts >= self.opts.command_attempts && !unlimited {
+            let what = describe(r.command);
+            let reason = self.refusal_text(link, r.command, None);
+            self.request = None;
+            return Some(format!("{what} refused: {reason}"));
+        }
+        let (command, attempts) = (r.command, r.attempts);
+        let id = link.command(now, command);
+        self.request = Some(Request {
+            command,
+            id,
+            sent: now,
+            attempts: attempts + 1,
+            retry_at: None,
+        });
+        None
+    }
+
+    /// PX4's reason for refusing `command`, as far as it has told.
+    fn refusal_text(
+        &self,
+        link: &Link,
+        command: Command,
+        result: Option<CommandOutcome>,
+    ) -> String {
+        let mode = match command {
+            Command::SetMode(m) => Some(m),
+            Command::Arm => link.vehicle().mode,
+            _ => None,
+        };
+        let reason = link.refusal_reason(mode);
+        let ack = match result {
+            Some(CommandOutcome::Timeout) => "no answer from PX4".to_string(),
+            Some(r) => format!("PX4 answered {r:?}"),
+            None => "PX4's heartbeat never showed it".to_string(),
+        };
+        if reason.is_empty() {
+            ack
+        } else {
+            format!("{reason} ({ack})")
+        }
     }
 
     fn hold_here(&mut self, now: Timestamp, link: &mut Link, v: &VehicleState, z: f64) {
@@ -371,8 +579,7 @@ impl Mission {
             return;
         }
         self.land_reason = Some(reason);
-        self.attempts = 0;
-        self.send(now, link, Command::Land);
+        self.request(now, link, Command::Land);
         let sev = if detail.is_empty() {
             Severity::Info
         } else {
@@ -381,9 +588,9 @@ impl Mission {
         self.set_phase(link, Phase::Landing, detail, sev);
     }
 
-    /// A request from outside (SIGTERM, operator) to end the mission safely: land if flying,
-    /// otherwise stop. A passenger ([`Mission::passenger`]) leaves the vehicle alone: the
-    /// pilot flying the survey keeps it, and relaxd stops without an outcome.
+    /// A request from outside (SIGTERM, operator) to end the mission safely: land if relax
+    /// is flying, otherwise stop without touching the vehicle. A passenger
+    /// ([`Mission::passenger`]) and a vehicle the pilot flies are left alone.
     pub fn abort(&mut self, now: Timestamp, link: &mut Link, why: &str) {
         if self.passenger() {
             let text = format!("relax: stopping ({why}); the pilot keeps the vehicle");
@@ -391,12 +598,63 @@ impl Mission {
             self.notes.push((Severity::Info, text));
             return;
         }
-        let v = link.vehicle().clone();
-        if v.armed {
+        if (self.flying() || matches!(self.phase, Phase::Arming | Phase::EnterOffboard))
+            && link.vehicle().armed
+        {
             self.land(now, link, Outcome::Aborted(why.to_string()), why);
-        } else if self.outcome.is_none() {
+            return;
+        }
+        if self.outcome.is_none() && !matches!(self.phase, Phase::Landing) {
             self.finish(link, Outcome::Aborted(why.to_string()));
         }
+    }
+
+    /// A start command (MAV_CMD_MISSION_START) from a ground station, in `[mission] start =
+    /// "command"`: accepted when relax is ready and the vehicle is on the ground, disarmed.
+    pub fn start_command(&mut self, now: Timestamp, link: &mut Link) -> StartReply {
+        let reply = if self.opts.start != StartMode::Command {
+            StartReply::Denied(format!(
+                "mission.start is \"{}\", not \"command\"",
+                match self.opts.start {
+                    StartMode::Pilot => "pilot",
+                    StartMode::Command => "command",
+                    StartMode::Auto => "auto",
+                }
+            ))
+        } else if self.passenger() {
+            StartReply::Denied("no mission target".into())
+        } else if self.go || self.armed_at.is_some() || self.outcome.is_some() {
+            StartReply::Denied("the mission has already started".into())
+        } else if self.flying_at_start {
+            StartReply::Denied(
+                "the vehicle was already armed or flying: switch to Offboard to hand it to relax"
+                    .into(),
+            )
+        } else if let Phase::Ready { .. } = self.phase {
+            if link.vehicle().armed {
+                StartReply::Denied("the vehicle is armed: relax arms it itself".into())
+            } else {
+                StartReply::Accepted
+            }
+        } else {
+            StartReply::NotReady(format!("relax is {}", self.phase.name()))
+        };
+        let text = match &reply {
+            StartReply::Accepted => "relax: start command accepted".to_string(),
+            StartReply::NotReady(why) => format!("relax: start refused for now: {why}"),
+            StartReply::Denied(why) => format!("relax: start refused: {why}"),
+        };
+        let sev = if reply == StartReply::Accepted {
+            Severity::Info
+        } else {
+            Severity::Warning
+        };
+        self.note(link, sev, text);
+        if reply == StartReply::Accepted {
+            self.go = true;
+            self.tick(now, link);
+        }
+        reply
     }
 
     fn fresh(&self, now: Timestamp, at: Option<Timestamp>, limit_s: f64) -> bool {
@@ -409,19 +667,20 @@ impl Mission {
         self.opts.target_m.is_none()
     }
 
-    /// Whether relax is flying the vehicle (climb, cruise or hold).
+    /// Whether relax is flying the vehicle (climb, cruise, hold or stopping over the target).
     pub fn flying(&self) -> bool {
         self.in_offboard_phase()
     }
 
     /// Whether the mission is still on its way to a takeoff: waiting for the autopilot or the
-    /// lidar, streaming the warm-up setpoints, arming or entering Offboard.
+    /// lidar, checking parameters, ready for the go, entering Offboard or arming.
     pub fn before_takeoff(&self) -> bool {
         matches!(
             self.phase,
             Phase::WaitAutopilot
                 | Phase::WaitLidar
-                | Phase::Warmup { .. }
+                | Phase::CheckParams
+                | Phase::Ready { .. }
                 | Phase::Arming
                 | Phase::EnterOffboard
         )
@@ -430,11 +689,11 @@ impl Mission {
     fn in_offboard_phase(&self) -> bool {
         matches!(
             self.phase,
-            Phase::Climb | Phase::Cruise | Phase::Hold { .. }
+            Phase::Climb | Phase::Cruise | Phase::Hold { .. } | Phase::Settle { .. }
         )
     }
 
-    /// A link event (command results, heartbeat loss) from [`Link::poll_event`].
+    /// A link event (command results, heartbeat loss, parameters) from [`Link::poll_event`].
     pub fn on_link_event(&mut self, now: Timestamp, ev: &LinkEvent, link: &mut Link) {
         match ev {
             LinkEvent::HeartbeatLost => {
@@ -443,6 +702,7 @@ impl Mission {
                     // offboard-loss failsafe (Land) take over at once instead of after a stale hold.
                     link.clear_setpoint();
                     self.setpoint = None;
+                    self.request = None;
                     self.set_phase(
                         link,
                         Phase::LinkLost,
@@ -450,6 +710,9 @@ impl Mission {
                         Severity::Critical,
                     );
                 } else if !matches!(self.phase, Phase::Done) {
+                    link.clear_setpoint();
+                    self.setpoint = None;
+                    self.request = None;
                     self.set_phase(
                         link,
                         Phase::WaitAutopilot,
@@ -459,32 +722,32 @@ impl Mission {
                 }
             }
             LinkEvent::CommandResult { id, result, .. } => {
-                let Some((pid, cmd)) = self.pending else {
+                let Some(r) = &self.request else {
                     return;
                 };
-                if pid != *id {
+                if r.id != *id {
                     return;
                 }
-                self.pending = None;
-                match result {
-                    CommandOutcome::Accepted | CommandOutcome::InProgress => {}
-                    other => {
-                        self.attempts += 1;
-                        let detail = format!("{cmd:?} refused by autopilot: {other:?}");
-                        if self.attempts >= self.opts.command_attempts {
-                            if link.vehicle().armed && !matches!(cmd, Command::Land) {
-                                self.land(now, link, Outcome::Aborted(detail.clone()), &detail);
-                            } else {
-                                self.finish(link, Outcome::Aborted(detail));
-                            }
-                        } else {
-                            self.notes.push((Severity::Warning, detail));
-                            self.retry_at = Some(now + Duration::from_secs(1));
-                            self.pending = Some((pid, cmd));
-                        }
-                    }
+                if matches!(
+                    result,
+                    CommandOutcome::Accepted | CommandOutcome::InProgress
+                ) {
+                    // The heartbeat decides; a second ACK may still say otherwise.
+                    return;
                 }
+                let what = describe(r.command);
+                let reason = self.refusal_text(link, r.command, Some(*result));
+                let text = format!(
+                    "relax: {what} refused: {reason} (attempt {} of {})",
+                    r.attempts, self.opts.command_attempts
+                );
+                if let Some(r) = &mut self.request {
+                    r.retry_at = Some(now + RETRY_AFTER);
+                }
+                self.note(link, Severity::Warning, text);
             }
+            LinkEvent::Param { name, value } => self.params.on_value(name, *value),
+            LinkEvent::ParamUnanswered { name } => self.params.on_unanswered(name),
             _ => {}
         }
     }
@@ -492,27 +755,21 @@ impl Mission {
     /// The periodic step: phase transitions that depend on telemetry and time, setpoint refresh.
     pub fn tick(&mut self, now: Timestamp, link: &mut Link) {
         let v = link.vehicle().clone();
-        // A refused command waits a second, then goes again.
-        if let (Some(at), Some((_, cmd))) = (self.retry_at, self.pending)
-            && now >= at
-        {
-            self.send(now, link, cmd);
-        }
         let telemetry_ok = link.connected(now)
             && self.fresh(now, v.position_at, self.opts.telemetry_timeout_s)
             && self.fresh(now, v.attitude_at, self.opts.telemetry_timeout_s);
         let lidar_ok = self.fresh(now, self.last_scan_at, self.opts.lidar_timeout_s);
 
-        // The pilot or PX4 (failsafe) took the vehicle out of Offboard: hand it back.
+        // The pilot or PX4 (failsafe) took the vehicle out of Offboard: hand it back for good.
         if self.in_offboard_phase() {
             if v.mode != Some(FlightMode::Offboard) {
                 let since = *self.off_mode_since.get_or_insert(now);
                 if now.secs_since(since) > self.opts.mode_change_grace_s {
                     let why = format!(
-                        "vehicle left Offboard (now {:?}); control handed back",
+                        "vehicle left Offboard (now {:?}); relax will not take control again in this flight",
                         v.mode
                     );
-                    self.finish(link, Outcome::Aborted(why));
+                    self.finish(link, Outcome::HandedBack(why));
                     return;
                 }
             } else {
@@ -543,89 +800,85 @@ impl Mission {
                 }
                 if self.opts.target_m.is_none() {
                     self.set_phase(link, Phase::Idle, "no mission target", Severity::Info);
-                } else if v.armed && v.landed != LandedState::OnGround {
-                    // relaxd (re)started with the vehicle in the air: the only safe thing is down.
-                    self.land(
-                        now,
-                        link,
-                        Outcome::Aborted("started while airborne".into()),
-                        "started while airborne",
-                    );
                 } else {
-                    if let (Some(planner), Some(target)) = (&self.planner, self.opts.target_m) {
-                        match planner.plan([v.position.x, v.position.y], target) {
-                            Ok(path) => {
-                                let detail = format!(
-                                    "{} path, {:.1} m, {} waypoints",
-                                    path.planner,
-                                    path.length_m,
-                                    path.waypoints.len()
-                                );
-                                let mut wps = path.waypoints;
-                                wps.pop(); // the target itself is the route's last point
-                                self.set_waypoints(wps);
-                                self.notes
-                                    .push((Severity::Info, format!("relax: planned: {detail}")));
-                                link.status_text(
-                                    Severity::Info,
-                                    &format!("relax: planned: {detail}"),
-                                );
-                            }
-                            Err(e) => {
-                                let why = format!("no mission: {e}");
-                                link.status_text(Severity::Critical, &format!("relax: {why}"));
-                                self.finish(link, Outcome::Aborted(why));
-                                return;
-                            }
-                        }
-                    }
-                    let z = v.position.z;
-                    self.hold_here(now, link, &v, z);
-                    self.set_phase(link, Phase::Warmup { since: now }, "", Severity::Info);
+                    self.params.start(now, link);
+                    self.set_phase(link, Phase::CheckParams, "", Severity::Info);
                 }
             }
             Phase::Idle => {}
-            Phase::Warmup { since } => {
-                if let Some(sp) = self.setpoint {
-                    link.set_setpoint(now, sp);
-                }
-                if !telemetry_ok {
+            Phase::CheckParams => {
+                if !self.params.done(now) {
                     return;
                 }
-                if now.secs_since(since) >= self.opts.setpoint_warmup_s {
-                    self.attempts = 0;
-                    self.send(now, link, Command::Arm);
+                for text in self.params.warnings() {
+                    self.note(link, Severity::Warning, format!("relax: PX4 {text}"));
+                }
+                let refusals = self.params.refusals();
+                if !refusals.is_empty() {
+                    let why = format!("not taking control: {}", refusals.join("; "));
+                    self.finish(link, Outcome::Aborted(why));
+                    return;
+                }
+                self.note(
+                    link,
+                    Severity::Info,
+                    format!("relax: PX4 parameters: {}", self.params.summary()),
+                );
+                if !self.plan_route(link, &v) {
+                    return;
+                }
+                self.flying_at_start = v.armed || !matches!(v.landed, LandedState::OnGround);
+                self.go = self.opts.start == StartMode::Auto && !self.flying_at_start;
+                self.hold_here(now, link, &v, v.position.z);
+                let detail = if self.flying_at_start {
+                    "the vehicle is already armed or flying: relax commands nothing; switch to Offboard to hand it over"
+                } else {
+                    self.opts.start.waiting_for()
+                };
+                self.set_phase(link, Phase::Ready { since: now }, detail, Severity::Info);
+            }
+            Phase::Ready { since } => {
+                // The hold setpoint follows the vehicle, so that a pilot who flew it somewhere
+                // and then switches to Offboard has it hold there.
+                self.hold_here(now, link, &v, v.position.z);
+                if v.armed && v.mode == Some(FlightMode::Offboard) {
+                    // The pilot handed the vehicle over (relax's stream is what PX4 flies now).
+                    self.engage(now, link, &v, "the pilot switched to Offboard");
+                    return;
+                }
+                if !self.go || !telemetry_ok || now.secs_since(since) < self.opts.setpoint_warmup_s
+                {
+                    return;
+                }
+                self.request(now, link, Command::SetMode(FlightMode::Offboard));
+                self.set_phase(link, Phase::EnterOffboard, "", Severity::Info);
+            }
+            Phase::EnterOffboard => {
+                self.hold_here(now, link, &v, v.position.z);
+                if v.armed {
+                    // Armed by someone else meanwhile: relax does not fly what it did not arm.
+                    self.finish(
+                        link,
+                        Outcome::Aborted(
+                            "armed by someone else while relax entered Offboard".into(),
+                        ),
+                    );
+                } else if v.mode == Some(FlightMode::Offboard) {
+                    self.request(now, link, Command::Arm);
                     self.set_phase(link, Phase::Arming, "", Severity::Info);
+                } else if let Some(why) = self.drive_request(now, link, false) {
+                    self.finish(link, Outcome::Aborted(why));
                 }
             }
             Phase::Arming => {
-                if let Some(sp) = self.setpoint {
-                    link.set_setpoint(now, sp);
-                }
-                if v.armed {
-                    self.armed_at = Some(now);
-                    self.takeoff_xy = Some([v.position.x, v.position.y]);
-                    self.attempts = 0;
-                    self.send(now, link, Command::SetMode(FlightMode::Offboard));
-                    self.set_phase(link, Phase::EnterOffboard, "", Severity::Info);
-                }
-            }
-            Phase::EnterOffboard => {
-                if let Some(sp) = self.setpoint {
-                    link.set_setpoint(now, sp);
-                }
-                if v.mode == Some(FlightMode::Offboard) {
-                    let xy = self.takeoff_xy.unwrap_or([v.position.x, v.position.y]);
-                    let sp = Setpoint::Position {
-                        position: Vector3::new(xy[0], xy[1], self.opts.altitude_m),
-                        yaw: v.yaw,
-                    };
-                    self.setpoint = Some(sp);
-                    link.set_setpoint(now, sp);
-                    let detail = format!("to {:.1} m", self.opts.altitude_m);
-                    self.set_phase(link, Phase::Climb, &detail, Severity::Info);
-                } else if !v.armed && self.armed_at.is_some() {
-                    self.finish(link, Outcome::Aborted("disarmed before Offboard".into()));
+                self.hold_here(now, link, &v, v.position.z);
+                if v.armed && v.mode == Some(FlightMode::Offboard) {
+                    self.engage(now, link, &v, "armed in Offboard");
+                } else if v.mode.is_some_and(|m| m != FlightMode::Offboard) {
+                    let why = format!("PX4 left Offboard before arming (now {:?})", v.mode);
+                    self.finish(link, Outcome::Aborted(why));
+                } else if let Some(why) = self.drive_request(now, link, false) {
+                    self.finish(link, Outcome::Aborted(why));
                 }
             }
             Phase::Climb => {
@@ -668,15 +921,26 @@ impl Mission {
                     link.set_setpoint(now, sp);
                 }
             }
+            Phase::Settle { since } => self.settle(now, link, &v, since),
             Phase::Landing => {
                 if v.mode == Some(FlightMode::Land) {
                     // PX4 flies the descent itself now; our stream only keeps Offboard alive.
                     link.clear_setpoint();
                     self.setpoint = None;
+                    self.request = None;
                 }
-                if !v.armed && self.pending.is_none() {
-                    let outcome = self.land_reason.clone().unwrap_or(Outcome::Reached);
+                if !v.armed {
+                    let outcome = match self.land_reason.clone() {
+                        Some(Outcome::Reached) | None => self.judge_touchdown(&v),
+                        Some(other) => other,
+                    };
                     self.finish(link, outcome);
+                } else if v.mode != Some(FlightMode::Land) {
+                    // Land is always allowed: keep asking while the vehicle is up.
+                    let _ = self.drive_request(now, link, true);
+                    if self.request.is_none() {
+                        self.request(now, link, Command::Land);
+                    }
                 }
             }
             Phase::LinkLost => {
@@ -697,6 +961,95 @@ impl Mission {
                 }
             }
             Phase::Done => {}
+        }
+    }
+
+    /// relax takes control: the climb over where the vehicle is.
+    fn engage(&mut self, now: Timestamp, link: &mut Link, v: &VehicleState, how: &str) {
+        self.request = None;
+        self.armed_at = Some(now);
+        let xy = [v.position.x, v.position.y];
+        self.takeoff_xy = Some(xy);
+        let sp = Setpoint::Position {
+            position: Vector3::new(xy[0], xy[1], self.opts.altitude_m),
+            yaw: v.yaw,
+        };
+        self.setpoint = Some(sp);
+        link.set_setpoint(now, sp);
+        let detail = format!("{how}; to {:.1} m", self.opts.altitude_m);
+        self.set_phase(link, Phase::Climb, &detail, Severity::Info);
+    }
+
+    /// Plans the route on the survey map from where the vehicle is; false (and the mission
+    /// aborted) when there is no path.
+    fn plan_route(&mut self, link: &mut Link, v: &VehicleState) -> bool {
+        let (Some(planner), Some(target)) = (&self.planner, self.opts.target_m) else {
+            return true;
+        };
+        match planner.plan([v.position.x, v.position.y], target) {
+            Ok(path) => {
+                let detail = format!(
+                    "{} path, {:.1} m, {} waypoints",
+                    path.planner,
+                    path.length_m,
+                    path.waypoints.len()
+                );
+                let mut wps = path.waypoints;
+                wps.pop(); // the target itself is the route's last point
+                self.set_waypoints(wps);
+                self.note(link, Severity::Info, format!("relax: planned: {detail}"));
+                true
+            }
+            Err(e) => {
+                let why = format!("no mission: {e}");
+                link.status_text(Severity::Critical, &format!("relax: {why}"));
+                self.finish(link, Outcome::Aborted(why));
+                false
+            }
+        }
+    }
+
+    /// Over the target: hold there until the vehicle is slow, then land.
+    fn settle(&mut self, now: Timestamp, link: &mut Link, v: &VehicleState, since: Timestamp) {
+        if let Some(sp) = self.setpoint {
+            link.set_setpoint(now, sp);
+        }
+        let speed = v.velocity.xy().norm();
+        let off = self
+            .opts
+            .target_m
+            .map_or(0.0, |t| (v.position.x - t[0]).hypot(v.position.y - t[1]));
+        let held = if speed < self.opts.settle_speed_m_s && off <= self.reach_m {
+            now.secs_since(*self.still_since.get_or_insert(now))
+        } else {
+            self.still_since = None;
+            0.0
+        };
+        if held >= self.opts.settle_hold_s {
+            let detail = format!("{speed:.2} m/s, {off:.2} m from the target");
+            self.land(now, link, Outcome::Reached, &detail);
+        } else if now.secs_since(since) > self.opts.settle_timeout_s {
+            let detail = format!(
+                "still {speed:.2} m/s and {off:.2} m from the target after {:.0} s: landing anyway",
+                self.opts.settle_timeout_s
+            );
+            self.land(now, link, Outcome::Reached, &detail);
+        }
+    }
+
+    /// Where the vehicle touched down decides the mission.
+    fn judge_touchdown(&self, v: &VehicleState) -> Outcome {
+        let Some(t) = self.opts.target_m else {
+            return Outcome::Reached;
+        };
+        let d = (v.position.x - t[0]).hypot(v.position.y - t[1]);
+        if d <= self.reach_m {
+            Outcome::Reached
+        } else {
+            Outcome::Aborted(format!(
+                "touched down {d:.1} m from the target, outside the reach radius of {:.1} m",
+                self.reach_m
+            ))
         }
     }
 
@@ -759,7 +1112,18 @@ impl Mission {
             "decision"
         );
         if decision.reached && last {
-            self.land(now, link, Outcome::Reached, "");
+            // Stop and hold over the target before Land: PX4's Land brakes while it descends,
+            // so a vehicle still moving would touch down past the target.
+            self.reach_m = nav.options().reach_radius_m;
+            let sp = Setpoint::Position {
+                position: goal,
+                yaw: v.yaw,
+            };
+            self.setpoint = Some(sp);
+            link.set_setpoint(now, sp);
+            self.still_since = None;
+            let detail = format!("{:.2} m away", decision.distance_to_target);
+            self.set_phase(link, Phase::Settle { since: now }, &detail, Severity::Info);
         } else {
             self.setpoint = Some(decision.setpoint);
             link.set_setpoint(now, decision.setpoint);
@@ -933,5 +1297,16 @@ impl Mission {
             );
             self.note(link, Severity::Warning, text);
         }
+    }
+}
+
+/// How a command is named in the log.
+fn describe(command: Command) -> String {
+    match command {
+        Command::Arm => "arming".into(),
+        Command::SetMode(FlightMode::Offboard) => "Offboard".into(),
+        Command::SetMode(m) => format!("mode {m:?}"),
+        Command::Land => "Land".into(),
+        other => format!("{other:?}"),
     }
 }

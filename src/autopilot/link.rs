@@ -29,6 +29,8 @@ use crate::frames;
 use crate::msg::{FlightMode, LandedState, Setpoint, Severity, VehicleState};
 use crate::time::{Timestamp, earliest};
 
+use super::events::{Px4Events, unhealthy_sensors};
+use super::params::ParamValue;
 use super::wire;
 
 /// MAV_COMP_ID_ONBOARD_COMPUTER.
@@ -52,6 +54,12 @@ pub mod msg_id {
 const FORCE_MAGIC: f32 = 21196.0;
 /// How long an IN_PROGRESS command may stay open before it is reported as timed out.
 const IN_PROGRESS_TIMEOUT: Duration = Duration::from_secs(10);
+/// How long after its ACK a command's result may still be contradicted by a second ACK: some
+/// PX4 v1.16 builds ACK DO_SET_MODE twice, ACCEPTED at once and Commander's result after it
+/// (PX4 pull requests 24704 and 27343).
+const SECOND_ACK_WINDOW: Duration = Duration::from_secs(1);
+/// How many of PX4's recent events to ask for again at connection (its last health report).
+const EVENT_REPLAY: u16 = 24;
 /// Position + yaw (ignore velocity, acceleration, yaw rate): MAVSDK's and PX4's 0x09F8.
 pub const TYPE_MASK_POSITION: u16 = 2552;
 /// Velocity + yaw (ignore position, acceleration, yaw rate).
@@ -330,6 +338,41 @@ pub enum LinkEvent {
     ModeChanged(FlightMode),
     /// EXTENDED_SYS_STATE.landed_state changed.
     LandedChanged(LandedState),
+    /// An event from PX4 (the MAVLink events protocol), decoded with PX4's own definitions:
+    /// what a ground station would show. Checks of PX4's health report are not reported one by
+    /// one; [`Link::refusal_reason`] gives them when PX4 refuses something.
+    Px4Event {
+        /// Severity (the event's external log level).
+        severity: Severity,
+        /// PX4's text with its arguments.
+        text: String,
+    },
+    /// A parameter read with [`Link::read_param`] came back.
+    Param {
+        /// PX4's name.
+        name: String,
+        /// The value, integers decoded byte-wise.
+        value: ParamValue,
+    },
+    /// A parameter read got no answer after all retries (PX4 does not have it).
+    ParamUnanswered {
+        /// PX4's name.
+        name: String,
+    },
+    /// A COMMAND_LONG addressed to relaxd's own component (e.g. MAV_CMD_MISSION_START from a
+    /// ground station, forwarded by PX4); answer it with [`Link::answer_command`].
+    CommandReceived {
+        /// Sender's system id.
+        from_system: u8,
+        /// Sender's component id.
+        from_component: u8,
+        /// The command.
+        command: MavCmd,
+        /// param1..param7.
+        params: [f32; 7],
+        /// The `confirmation` field (0 on the first send, more on resends).
+        confirmation: u8,
+    },
     /// A STATUSTEXT from the autopilot (chunks are not reassembled; NULs removed).
     StatusText {
         /// Severity.
@@ -342,6 +385,8 @@ pub enum LinkEvent {
 /// Input for an ODOMETRY message (external position for PX4's EKF2), in our frames.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct OdometryInput {
+    /// When the pose was, on relaxd's clock; sent on PX4's clock ([`Link::px4_time_us`]).
+    pub stamp: Timestamp,
     /// Position in the map frame, ENU metres.
     pub position: Vector3<f64>,
     /// Roll (FLU), radians.
@@ -379,6 +424,64 @@ struct Pending {
     in_progress: bool,
 }
 
+/// A command whose ACK came: kept for [`SECOND_ACK_WINDOW`].
+#[derive(Clone, Debug)]
+struct Acked {
+    id: CommandId,
+    command: Command,
+    mav_cmd: MavCmd,
+    result: CommandOutcome,
+    at: Timestamp,
+}
+
+/// PX4's clock as relaxd sees it, from relaxd's own TIMESYNC requests: what relaxd stamps
+/// ODOMETRY with, and what it answers PX4's TIMESYNC requests with, so that PX4's own offset
+/// estimate comes out near zero and its `sync_stamp` leaves the stamp as it is.
+#[derive(Clone, Debug, Default)]
+struct ClockSync {
+    /// PX4's clock minus ours, nanoseconds.
+    offset_ns: Option<f64>,
+    /// Samples in a row far from the estimate (PX4 rebooted: its clock jumped).
+    far: u32,
+    next_request: Option<Timestamp>,
+}
+
+/// A TIMESYNC reply slower than this is not a sample.
+const CLOCK_MAX_RTT_NS: i64 = 50_000_000;
+/// A sample this far from the estimate counts as far.
+const CLOCK_JUMP_NS: f64 = 50_000_000.0;
+
+impl ClockSync {
+    fn on_reply(&mut self, now_ns: i64, tc1: i64, ts1: i64) {
+        let rtt = now_ns - ts1;
+        if !(0..CLOCK_MAX_RTT_NS).contains(&rtt) {
+            return;
+        }
+        let sample = (tc1 - (ts1 + now_ns) / 2) as f64;
+        match self.offset_ns {
+            Some(o) if (sample - o).abs() > CLOCK_JUMP_NS => {
+                self.far += 1;
+                if self.far > 5 {
+                    self.offset_ns = Some(sample);
+                    self.far = 0;
+                }
+            }
+            Some(o) => {
+                self.offset_ns = Some(o + 0.1 * (sample - o));
+                self.far = 0;
+            }
+            None => self.offset_ns = Some(sample),
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+struct ParamRead {
+    name: String,
+    sends: u32,
+    deadline: Option<Timestamp>,
+}
+
 #[derive(Clone, Debug)]
 struct Stream {
     setpoint: Setpoint,
@@ -406,6 +509,13 @@ pub struct Link {
     statustext_id: u16,
     tx: VecDeque<MavMessage>,
     events: VecDeque<LinkEvent>,
+    px4_events: Px4Events,
+    events_requested: bool,
+    /// SYS_STATUS sensors: present, enabled, healthy.
+    sys_status: Option<[u32; 3]>,
+    acked: VecDeque<Acked>,
+    param_reads: Vec<ParamRead>,
+    clock: ClockSync,
 }
 
 impl Link {
@@ -426,6 +536,12 @@ impl Link {
             statustext_id: 0,
             tx: VecDeque::new(),
             events: VecDeque::new(),
+            px4_events: Px4Events::default(),
+            events_requested: false,
+            sys_status: None,
+            acked: VecDeque::new(),
+            param_reads: Vec::new(),
+            clock: ClockSync::default(),
         }
     }
 
@@ -495,6 +611,21 @@ impl Link {
             self.on_heartbeat(now, header, hb);
             return;
         }
+        if let MavMessage::COMMAND_LONG(c) = msg
+            && c.target_system == self.system_id()
+            && c.target_component == self.opts.component_id
+        {
+            self.events.push_back(LinkEvent::CommandReceived {
+                from_system: header.system_id.min(255) as u8,
+                from_component: header.component_id,
+                command: c.command,
+                params: [
+                    c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
+                ],
+                confirmation: c.confirmation,
+            });
+            return;
+        }
         let Some((sys, comp)) = self.autopilot else {
             return;
         };
@@ -535,7 +666,44 @@ impl Link {
             }
             MavMessage::SYS_STATUS(s) => {
                 self.vehicle.battery_pct = battery_pct(s.battery_remaining);
+                self.sys_status = Some([
+                    s.onboard_control_sensors_present.bits(),
+                    s.onboard_control_sensors_enabled.bits(),
+                    s.onboard_control_sensors_health.bits(),
+                ]);
                 self.vehicle.stamp = now;
+            }
+            MavMessage::EVENT(e) => {
+                if let Some(ev) = self.px4_events.on_event(e)
+                    && let Some(severity) = ev.severity
+                {
+                    self.events.push_back(LinkEvent::Px4Event {
+                        severity,
+                        text: ev.text,
+                    });
+                }
+            }
+            MavMessage::CURRENT_EVENT_SEQUENCE(c) if !self.events_requested => {
+                // PX4 sends its health report only when it changes; ask for the recent events
+                // again so that a relaxd started after PX4 knows the report in force.
+                self.events_requested = true;
+                self.tx
+                    .push_back(MavMessage::REQUEST_EVENT(REQUEST_EVENT_DATA {
+                        first_sequence: c.sequence.wrapping_sub(EVENT_REPLAY - 1),
+                        last_sequence: c.sequence,
+                        target_system: sys,
+                        target_component: comp,
+                    }));
+            }
+            MavMessage::PARAM_VALUE(v) => {
+                let name = v.param_id.to_str().unwrap_or_default().to_string();
+                if let Some(i) = self.param_reads.iter().position(|r| r.name == name) {
+                    self.param_reads.remove(i);
+                    self.events.push_back(LinkEvent::Param {
+                        name,
+                        value: ParamValue::from_wire(v.param_value, v.param_type),
+                    });
+                }
             }
             MavMessage::BATTERY_STATUS(b) => {
                 self.vehicle.battery_pct = battery_pct(b.battery_remaining);
@@ -546,13 +714,20 @@ impl Link {
                 self.home = Some((frames::ned_to_enu(p), h.altitude as f64 / 1000.0));
             }
             MavMessage::COMMAND_ACK(ack) => self.on_ack(now, ack),
-            MavMessage::TIMESYNC(ts) if ts.tc1 == 0 && self.opts.answer_timesync => {
-                self.tx.push_back(MavMessage::TIMESYNC(TIMESYNC_DATA {
-                    tc1: now.as_micros() as i64 * 1000,
-                    ts1: ts.ts1,
-                    target_system: sys,
-                    target_component: comp,
-                }));
+            MavMessage::TIMESYNC(ts) if self.opts.answer_timesync => {
+                let now_ns = now.as_micros() as i64 * 1000;
+                if ts.tc1 != 0 {
+                    self.clock.on_reply(now_ns, ts.tc1, ts.ts1);
+                } else if let Some(offset) = self.clock.offset_ns {
+                    // Answered on PX4's own clock (see ClockSync); not before it is known, so
+                    // that PX4's filter never starts from relaxd's clock.
+                    self.tx.push_back(MavMessage::TIMESYNC(TIMESYNC_DATA {
+                        tc1: now_ns + offset as i64,
+                        ts1: ts.ts1,
+                        target_system: sys,
+                        target_component: comp,
+                    }));
+                }
             }
             MavMessage::STATUSTEXT(st) => {
                 let bytes: Vec<u8> = st.text.iter().copied().take_while(|&b| b != 0).collect();
@@ -647,15 +822,16 @@ impl Link {
         if !ours {
             return;
         }
+        let result = CommandOutcome::from_result(ack.result);
         // The ACK answers the oldest sent command with that MAV_CMD (only one is ever in flight).
         let Some(i) = self
             .pending
             .iter()
             .position(|p| p.mav_cmd == ack.command && p.deadline.is_some())
         else {
+            self.second_ack(now, ack.command, result);
             return;
         };
-        let result = CommandOutcome::from_result(ack.result);
         if result == CommandOutcome::InProgress {
             let p = &mut self.pending[i];
             if !p.in_progress {
@@ -668,8 +844,117 @@ impl Link {
         }
         let ev = self.result_event(i, result);
         self.events.extend(ev);
-        self.pending.remove(i);
+        let p = self.pending.remove(i);
+        if p.interval_of.is_none() {
+            self.acked.push_back(Acked {
+                id: p.id,
+                command: p.command,
+                mav_cmd: p.mav_cmd,
+                result,
+                at: now,
+            });
+        }
         self.send_ready_commands(now);
+    }
+
+    /// An ACK for no command in flight: a second ACK of one just answered. When it says
+    /// otherwise than the first, the command's result is reported again with it.
+    fn second_ack(&mut self, now: Timestamp, mav_cmd: MavCmd, result: CommandOutcome) {
+        self.acked
+            .retain(|a| now.secs_since(a.at) <= SECOND_ACK_WINDOW.as_secs_f64());
+        if let Some(a) = self.acked.iter_mut().rev().find(|a| a.mav_cmd == mav_cmd)
+            && a.result != result
+        {
+            a.result = result;
+            self.events.push_back(LinkEvent::CommandResult {
+                id: a.id,
+                command: a.command,
+                result,
+            });
+        }
+    }
+
+    /// Why PX4 refuses to arm or to enter a mode, in PX4's words, as far as it has told:
+    /// the failing checks of its latest health report that block `mode` (all of them when
+    /// `None`), else the unhealthy SYS_STATUS sensors. Empty when PX4 said nothing.
+    pub fn refusal_reason(&self, mode: Option<FlightMode>) -> String {
+        let custom = mode.map(|m| {
+            let (main, sub) = px4_main_sub(m);
+            ((main as u32) << 16) | ((sub as u32) << 24)
+        });
+        let checks = self.px4_events.failing_checks(custom);
+        if !checks.is_empty() {
+            return checks.join("; ");
+        }
+        match self.sys_status {
+            Some([present, enabled, health]) => {
+                let bad = unhealthy_sensors(present, enabled, health);
+                if bad.is_empty() {
+                    String::new()
+                } else {
+                    format!("unhealthy: {}", bad.join(", "))
+                }
+            }
+            None => String::new(),
+        }
+    }
+
+    /// Answers a [`LinkEvent::CommandReceived`] with a COMMAND_ACK to its sender.
+    pub fn answer_command(&mut self, to: (u8, u8), command: MavCmd, result: MavResult) {
+        self.tx.push_back(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command,
+            result,
+            progress: 0,
+            result_param2: 0,
+            target_system: to.0,
+            target_component: to.1,
+        }));
+    }
+
+    /// Reads one of PX4's parameters (PARAM_REQUEST_READ by name, resent as commands are);
+    /// the answer comes as [`LinkEvent::Param`] or [`LinkEvent::ParamUnanswered`].
+    pub fn read_param(&mut self, now: Timestamp, name: &str) {
+        if self.param_reads.iter().any(|r| r.name == name) {
+            return;
+        }
+        self.param_reads.push(ParamRead {
+            name: name.to_string(),
+            sends: 0,
+            deadline: None,
+        });
+        self.param_timers(now);
+    }
+
+    fn param_timers(&mut self, now: Timestamp) {
+        let Some((sys, comp)) = self.autopilot else {
+            return;
+        };
+        // Parameters answer slower than commands (PX4 serves them from a queue): twice the wait.
+        let wait = Duration::from_secs_f64(2.0 * self.opts.command_timeout_s.max(0.0));
+        let retries = self.opts.command_retries;
+        let mut i = 0;
+        while i < self.param_reads.len() {
+            let r = &mut self.param_reads[i];
+            if r.deadline.is_some_and(|d| now < d) {
+                i += 1;
+                continue;
+            }
+            if r.sends > retries {
+                let name = self.param_reads.remove(i).name;
+                self.events.push_back(LinkEvent::ParamUnanswered { name });
+                continue;
+            }
+            self.tx
+                .push_back(MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+                    param_index: -1,
+                    target_system: sys,
+                    target_component: comp,
+                    param_id: r.name.as_str().into(),
+                }));
+            r.sends += 1;
+            r.deadline = Some(now + wait);
+            i += 1;
+        }
     }
 
     fn result_event(&self, i: usize, result: CommandOutcome) -> Option<LinkEvent> {
@@ -759,7 +1044,39 @@ impl Link {
             self.events.push_back(LinkEvent::HeartbeatLost);
         }
         self.command_timers(now);
+        self.param_timers(now);
+        self.clock_timer(now);
         self.stream_timer(now);
+    }
+
+    /// relaxd's own TIMESYNC requests: 10 Hz until PX4's clock is known, then 1 Hz.
+    fn clock_timer(&mut self, now: Timestamp) {
+        let Some((sys, comp)) = self.autopilot else {
+            return;
+        };
+        if !self.opts.answer_timesync || self.clock.next_request.is_some_and(|t| now < t) {
+            return;
+        }
+        let period_ms = if self.clock.offset_ns.is_some() {
+            1000
+        } else {
+            100
+        };
+        self.clock.next_request = Some(now + Duration::from_millis(period_ms));
+        self.tx.push_back(MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: 0,
+            ts1: now.as_micros() as i64 * 1000,
+            target_system: sys,
+            target_component: comp,
+        }));
+    }
+
+    /// A time on relaxd's clock as a time on PX4's (microseconds since PX4's boot), once
+    /// TIMESYNC has told the offset.
+    pub fn px4_time_us(&self, t: Timestamp) -> Option<u64> {
+        let offset = self.clock.offset_ns?;
+        let ns = t.as_micros() as f64 * 1000.0 + offset;
+        (ns >= 0.0).then(|| (ns / 1000.0) as u64)
     }
 
     fn command_timers(&mut self, now: Timestamp) {
@@ -895,9 +1212,14 @@ impl Link {
             }));
     }
 
-    /// Queues an ODOMETRY with the localizer's pose (external vision input for EKF2).
-    pub fn odometry(&mut self, now: Timestamp, odo: &OdometryInput) {
-        self.tx.push_back(odometry_message(now, odo));
+    /// Queues an ODOMETRY with the localizer's pose (external vision input for EKF2), stamped
+    /// with the pose's time on PX4's clock (relaxd's own until TIMESYNC told the offset; PX4
+    /// uses the arrival time then anyway).
+    pub fn odometry(&mut self, odo: &OdometryInput) {
+        let time_usec = self
+            .px4_time_us(odo.stamp)
+            .unwrap_or_else(|| odo.stamp.as_micros());
+        self.tx.push_back(odometry_message(time_usec, odo));
     }
 
     /// The next message to send, if any.
@@ -925,6 +1247,9 @@ impl Link {
     /// past (or [`Timestamp::ZERO`] before the first call) means "now".
     pub fn poll_timeout(&self) -> Option<Timestamp> {
         let mut t = Some(self.next_heartbeat.unwrap_or(Timestamp::ZERO));
+        if let Some(c) = self.clock.next_request.filter(|_| self.autopilot.is_some()) {
+            t = earliest(t, Some(c));
+        }
         if let (Some(_), Some(hb), false) = (self.autopilot, self.last_heartbeat, self.lost) {
             t = earliest(
                 t,
@@ -933,6 +1258,11 @@ impl Link {
         }
         for p in &self.pending {
             t = earliest(t, p.deadline);
+        }
+        if self.autopilot.is_some() {
+            for r in &self.param_reads {
+                t = earliest(t, Some(r.deadline.unwrap_or(Timestamp::ZERO)));
+            }
         }
         if let Some(s) = &self.stream {
             t = earliest(t, Some(s.next_send));
@@ -1019,7 +1349,7 @@ pub fn position_target(now: Timestamp, sys: u8, comp: u8, setpoint: &Setpoint) -
 /// ODOMETRY for a localizer pose: position NED (or world-FRD), attitude quaternion FRD, velocity
 /// unknown (NaN), pose covariance diagonal from the variances, estimator type VISION (the type
 /// PX4 routes to its external-vision input).
-pub fn odometry_message(now: Timestamp, odo: &OdometryInput) -> MavMessage {
+pub fn odometry_message(time_usec: u64, odo: &OdometryInput) -> MavMessage {
     let p = frames::enu_to_ned(odo.position);
     let (roll, pitch) = frames::attitude_flu_to_frd(odo.roll, odo.pitch);
     let yaw = frames::yaw_enu_to_ned(odo.yaw);
@@ -1038,7 +1368,7 @@ pub fn odometry_message(now: Timestamp, odo: &OdometryInput) -> MavMessage {
     let mut vel_cov = [0.0f32; 21];
     vel_cov[0] = f32::NAN;
     MavMessage::ODOMETRY(ODOMETRY_DATA {
-        time_usec: now.as_micros(),
+        time_usec,
         x: p.x as f32,
         y: p.y as f32,
         z: p.z as f32,
@@ -1456,7 +1786,7 @@ mod tests {
             if c.command == MavCmd::MAV_CMD_DO_SET_MODE && c.param1 == 1.0 && c.param2 == 6.0
             && c.param3 == 0.0 && c.confirmation == 0 && c.target_system == 1
             && c.target_component == 1));
-        assert_eq!(link.poll_timeout(), Some(t(1.1).min(t(1.5))));
+        assert!(link.poll_timeout().is_some_and(|d| d <= t(1.5)));
         link.handle_timeout(t(1.2));
         assert!(
             drain_tx(&mut link)
@@ -1723,6 +2053,7 @@ mod tests {
     #[test]
     fn odometry_encoding() {
         let odo = OdometryInput {
+            stamp: t(1.5),
             position: Vector3::new(3.0, 4.0, 1.0),
             roll: 0.0,
             pitch: 0.0,
@@ -1734,7 +2065,7 @@ mod tests {
             quality: 80,
             local_frd: false,
         };
-        let MavMessage::ODOMETRY(o) = odometry_message(t(1.5), &odo) else {
+        let MavMessage::ODOMETRY(o) = odometry_message(1_500_000, &odo) else {
             panic!("wrong message")
         };
         assert_eq!((o.x, o.y, o.z), (4.0, 3.0, -1.0));
@@ -1768,33 +2099,77 @@ mod tests {
     }
 
     #[test]
-    fn timesync_is_answered() {
+    fn px4_clock_from_timesync_stamps_odometry_and_answers_on_px4_time() {
         let mut link = connected_link(LinkOptions::default());
-        link.handle_message(
-            t(2.0),
-            PX4,
-            &MavMessage::TIMESYNC(TIMESYNC_DATA {
-                tc1: 0,
-                ts1: 12345,
+        let timesync = |tc1: i64, ts1: i64| {
+            MavMessage::TIMESYNC(TIMESYNC_DATA {
+                tc1,
+                ts1,
                 target_system: 0,
                 target_component: 0,
-            }),
-        );
+            })
+        };
+        // Before PX4's clock is known, PX4's requests go unanswered (its filter must not start
+        // from relaxd's clock).
+        link.handle_message(t(2.0), PX4, &timesync(0, 12345));
         let tx = drain_tx(&mut link);
-        assert!(matches!(&tx[..], [MavMessage::TIMESYNC(ts)]
-            if ts.tc1 == 2_000_000_000 && ts.ts1 == 12345 && ts.target_system == 1));
-        // A reply (tc1 != 0) is not answered.
-        link.handle_message(
-            t(2.0),
-            PX4,
-            &MavMessage::TIMESYNC(TIMESYNC_DATA {
-                tc1: 5,
-                ts1: 1,
-                target_system: 0,
-                target_component: 0,
-            }),
+        assert!(
+            !tx.iter()
+                .any(|m| matches!(m, MavMessage::TIMESYNC(ts) if ts.tc1 != 0))
         );
-        assert!(drain_tx(&mut link).is_empty());
+        // relaxd's own request goes out with its clock in ts1.
+        link.handle_timeout(t(2.1));
+        let ts1 = drain_tx(&mut link)
+            .into_iter()
+            .find_map(|m| match m {
+                MavMessage::TIMESYNC(ts) if ts.tc1 == 0 => Some(ts.ts1),
+                _ => None,
+            })
+            .expect("a TIMESYNC request");
+        assert_eq!(ts1, 2_100_000_000);
+        // PX4, booted 40 s before relaxd's clock started, answers 4 ms later.
+        let px4_ahead_ns: i64 = 40_000_000_000;
+        link.handle_message(
+            t(2.104),
+            PX4,
+            &timesync(ts1 + 2_000_000 + px4_ahead_ns, ts1),
+        );
+        let px4_now = link.px4_time_us(t(3.0)).expect("known");
+        assert!((px4_now as i64 - 43_000_000).abs() < 10, "{px4_now}");
+        // PX4's requests are answered on PX4's clock now.
+        link.handle_message(t(3.0), PX4, &timesync(0, 777));
+        let tx = drain_tx(&mut link);
+        assert!(
+            tx.iter().any(|m| matches!(m, MavMessage::TIMESYNC(ts)
+                if ts.ts1 == 777 && (ts.tc1 - 43_000_000_000).abs() < 10_000)),
+            "{tx:?}"
+        );
+        // ODOMETRY carries the pose's time on PX4's clock.
+        let odo = OdometryInput {
+            stamp: t(2.95),
+            position: Vector3::zeros(),
+            roll: 0.0,
+            pitch: 0.0,
+            yaw: 0.0,
+            var_xy_m2: f32::NAN,
+            var_z_m2: f32::NAN,
+            var_yaw_rad2: f32::NAN,
+            reset_counter: 0,
+            quality: 50,
+            local_frd: false,
+        };
+        link.odometry(&odo);
+        let stamp = drain_tx(&mut link)
+            .into_iter()
+            .find_map(|m| match m {
+                MavMessage::ODOMETRY(o) => Some(o.time_usec),
+                _ => None,
+            })
+            .expect("odometry");
+        assert!((stamp as i64 - 42_950_000).abs() < 10, "{stamp}");
+        // A reply that took 100 ms is not a sample.
+        link.handle_message(t(4.0), PX4, &timesync(1, 3_900_000_000));
+        assert_eq!(link.px4_time_us(t(3.0)), Some(px4_now));
     }
 
     #[test]

@@ -99,6 +99,28 @@ struct SimArgs {
     /// arena's circuit (other scenarios need one).
     #[arg(long)]
     circuit: Option<String>,
+    /// Who starts relaxd's mission: auto (relaxd arms by itself, the simulator's default),
+    /// pilot or command (a script of yours is the pilot or the ground station).
+    #[arg(long, value_enum, default_value_t = SimStart::Auto)]
+    start: SimStart,
+}
+
+/// `relax sim --start`: relaxd's `--start`.
+#[derive(Copy, Clone, Debug, clap::ValueEnum)]
+enum SimStart {
+    Auto,
+    Pilot,
+    Command,
+}
+
+impl SimStart {
+    fn as_str(self) -> &'static str {
+        match self {
+            SimStart::Auto => "auto",
+            SimStart::Pilot => "pilot",
+            SimStart::Command => "command",
+        }
+    }
 }
 
 #[derive(clap::Args, Debug)]
@@ -522,8 +544,9 @@ fn sim(args: SimArgs) -> Result<ExitCode> {
         .join(format!("relaxd-{}-seed{}.log", scenario.name, args.seed));
     let t = sitl.target_local();
     let mut cmd = relaxd_command(&server, &opts, &log_path)?;
-    cmd.arg("--target")
-        .arg(format!("{:.3},{:.3}", t[0], t[1]))
+    cmd.arg(format!("--target={:.3},{:.3}", t[0], t[1]))
+        .arg("--start")
+        .arg(args.start.as_str())
         .arg("--altitude")
         .arg(format!("{}", scenario.altitude))
         .arg("--time-limit")

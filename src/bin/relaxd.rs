@@ -5,13 +5,25 @@ use anyhow::{Context, Result, bail};
 use clap::Parser;
 use relax::config::Config;
 use relax::config::parse_xy;
-use relax::mission::Outcome;
+use relax::mission::{Outcome, StartMode};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// Exit statuses (also in `docs/cli.md`); the systemd unit restarts on none of the mission
+/// outcomes (`RestartPreventExitStatus=`), only on a crash or an error.
+const EXIT_ABORTED: u8 = 3;
+const EXIT_HANDED_BACK: u8 = 4;
+const EXIT_TIMED_OUT: u8 = 5;
+
 /// The relax flight daemon: flies a PX4 drone with one 2D lidar to its target, dodging what it sees.
 #[derive(Parser, Debug)]
-#[command(version, about)]
+#[command(
+    version,
+    about,
+    after_help = "Exit status: 0 target reached (or stopped with no mission), 1 runtime error, \
+                  2 usage or configuration error, 3 mission aborted (landed or never flew), \
+                  4 handed back to the pilot, 5 time limit (landed where it was)."
+)]
 struct Args {
     /// Config file (TOML). Default: /etc/relaxd/relaxd.toml if it exists, else built-in defaults.
     #[arg(long)]
@@ -35,6 +47,11 @@ struct Args {
     /// planning.map_origin_in_local_m).
     #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
     map_origin: Option<[f64; 2]>,
+    /// Who starts the mission (overrides mission.start): pilot (arms and switches to
+    /// Offboard), command (MAV_CMD_MISSION_START to relaxd's component), or auto (the
+    /// simulator's: relaxd arms by itself; refused on a serial autopilot link).
+    #[arg(long, value_enum)]
+    start: Option<StartArg>,
     /// Cruise altitude, metres (overrides mission.altitude_m).
     #[arg(long)]
     altitude: Option<f64>,
@@ -47,6 +64,13 @@ struct Args {
     /// Log format: auto (journald under systemd, else text), journald, text.
     #[arg(long, default_value = "auto")]
     log: String,
+}
+
+#[derive(Copy, Clone, Debug, clap::ValueEnum)]
+enum StartArg {
+    Pilot,
+    Command,
+    Auto,
 }
 
 fn init_logging(kind: &str) -> Result<()> {
@@ -80,11 +104,30 @@ fn init_logging(kind: &str) -> Result<()> {
 
 fn load_config(args: &Args) -> Result<Config> {
     let default_path = PathBuf::from("/etc/relaxd/relaxd.toml");
-    let mut cfg = match &args.config {
+    let file = match &args.config {
+        Some(p) => Some(p.clone()),
+        None if default_path.exists() => Some(default_path),
+        None => None,
+    };
+    let mut cfg = match &file {
         Some(p) => Config::load(p)?,
-        None if default_path.exists() => Config::load(&default_path)?,
         None => Config::default(),
     };
+    if let Some(p) = &file
+        && cfg.mission.start == StartMode::Auto
+    {
+        bail!(
+            "{}: mission.start = \"auto\" makes relaxd arm by itself, which only the simulator may ask for: give --start auto on the command line",
+            p.display()
+        );
+    }
+    if let Some(s) = args.start {
+        cfg.mission.start = match s {
+            StartArg::Pilot => StartMode::Pilot,
+            StartArg::Command => StartMode::Command,
+            StartArg::Auto => StartMode::Auto,
+        };
+    }
     if let Some(s) = &args.serial {
         cfg.lidar.port = s.clone();
     }
@@ -107,6 +150,12 @@ fn load_config(args: &Args) -> Result<Config> {
         cfg.mission.time_limit_s = t;
     }
     cfg.validate(std::path::Path::new("<command line>"))?;
+    if cfg.mission.start == StartMode::Auto && cfg.autopilot.connection.starts_with("serial:") {
+        bail!(
+            "--start auto is for the simulator: refused on the serial autopilot link {} (use pilot or command)",
+            cfg.autopilot.connection
+        );
+    }
     Ok(cfg)
 }
 
@@ -157,6 +206,9 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
+    if cfg.mission.start == StartMode::Auto {
+        tracing::warn!("--start auto: relaxd will arm and take off by itself (simulator only)");
+    }
     match rt.block_on(relax::daemon::run(cfg, shutdown_signal())) {
         Ok(Some(Outcome::Reached)) => {
             tracing::info!("mission complete: target reached");
@@ -164,7 +216,11 @@ fn main() -> ExitCode {
         }
         Ok(Some(other)) => {
             tracing::warn!("mission ended: {other:?}");
-            ExitCode::from(3)
+            ExitCode::from(match other {
+                Outcome::HandedBack(_) => EXIT_HANDED_BACK,
+                Outcome::TimedOut => EXIT_TIMED_OUT,
+                _ => EXIT_ABORTED,
+            })
         }
         Ok(None) => ExitCode::SUCCESS,
         Err(e) => {

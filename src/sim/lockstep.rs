@@ -16,6 +16,7 @@ use crate::flight::Flight;
 use crate::lidar::LidarSession;
 use crate::mapping::live::SaveReason;
 use crate::mapping::map_file::MapImage;
+use crate::mission::StartMode;
 use crate::msg::Pose2;
 use crate::policy::Policy;
 use crate::route::RoutePlanner;
@@ -108,6 +109,9 @@ pub struct LockstepOptions {
     pub replan_latency: Option<Duration>,
     /// The lidar's noise salt ([`super::sitl::SitlOptions::lidar_salt`]).
     pub lidar_salt: u64,
+    /// Who starts the mission: [`StartMode::Auto`] (the default: the simulator's own go), or
+    /// the pilot or a ground station of the test's.
+    pub start: StartMode,
 }
 
 impl Default for LockstepOptions {
@@ -123,6 +127,7 @@ impl Default for LockstepOptions {
             pilot: None,
             replan_latency: None,
             lidar_salt: super::sitl::LIDAR_SALT,
+            start: StartMode::Auto,
         }
     }
 }
@@ -205,6 +210,7 @@ pub fn run_mission(
     let mut sitl = Sitl::new(scenario, seed, sitl_opts);
     if opts.pilot.is_none() {
         config.mission.target_m = Some(sitl.target_local());
+        config.mission.start = opts.start;
     }
     let mut pilot = opts.pilot.clone().map(Pilot::new);
     let mut to_pilot = Deframer::default();

@@ -5,6 +5,7 @@
 //! - [`rplidar`]: the RPLiDAR device side of the serial protocol.
 //! - [`vehicle`]: multicopter dynamics behind a PX4-like position controller.
 //! - [`estimator`]: the stand-in's horizontal estimate without GPS (dead reckoning + vision).
+//! - [`health`]: the stand-in's health report as PX4's EVENTs.
 //! - [`px4`]: the PX4 stand-in (commander, navigator, offboard rules, MAVLink streams).
 //! - [`pilot`]: a scripted manual-mode pilot (a ground station flying by stick).
 //! - [`render`]: PNG pictures of the world and the flown track.
@@ -12,9 +13,11 @@
 //! - [`lockstep`]: the daemon core against the SITL core in simulated time.
 //! - [`server`]: the SITL on real UDP ports and a pseudo-terminal in real time (the edge).
 //! - [`report`]: the ground truth's verdict on a mission.
+//! - [`timesync`]: PX4's TIMESYNC filter (ODOMETRY's time on PX4's clock).
 //! - [`survey`]: the survey map (surveyed obstacles only) as a ROS map.
 
 pub mod estimator;
+pub mod health;
 pub mod lidar_model;
 pub mod lockstep;
 pub mod pilot;
@@ -27,5 +30,6 @@ pub mod scenario;
 pub mod server;
 pub mod sitl;
 pub mod survey;
+pub mod timesync;
 pub mod vehicle;
 pub mod world;

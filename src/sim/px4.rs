@@ -44,14 +44,7 @@ pub enum Px4Error {
     },
 }
 
-/// A parameter value with PX4's two parameter types.
-#[derive(Copy, Clone, Debug, PartialEq)]
-pub enum ParamValue {
-    /// `MAV_PARAM_TYPE_INT32`.
-    Int(i32),
-    /// `MAV_PARAM_TYPE_REAL32`.
-    Float(f32),
-}
+pub use crate::autopilot::params::ParamValue;
 
 trait ParamField: Sized {
     fn to_value(&self) -> ParamValue;
@@ -131,6 +124,11 @@ px4_params! {
     MAV_COMP_ID: i32 = 1;
     /// HEARTBEAT.type (2 = quadrotor, as `rc.mc_defaults` sets).
     MAV_TYPE: i32 = 2;
+    /// The companion link's MAVLink mode (2 = Onboard). Served only: the stand-in's links are
+    /// fixed, as SITL's are started by script (PX4's SITL has no MAV_1_CONFIG either).
+    MAV_1_MODE: i32 = 2;
+    /// The companion link's forwarding (served only; the stand-in's server forwards).
+    MAV_1_FORWARD: i32 = 0;
     /// Offboard signal timeout, seconds (0-60).
     COM_OF_LOSS_T: f32 = 1.0;
     /// Offboard loss action: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold,
@@ -238,6 +236,9 @@ px4_params! {
     EKF2_EV_NOISE_MD: i32 = 0;
     /// Vision messages with a lower quality are dropped (-1 = failed, 0 = unknown).
     EKF2_EV_QMIN: i32 = 0;
+    /// Vision delay relative to IMU measurements, milliseconds (0-300): subtracted from the
+    /// ODOMETRY's time on PX4's clock ([`super::timesync`]) to get the time of the pose.
+    EKF2_EV_DELAY: f32 = 0.0;
     /// Dead-reckoning time limit, microseconds: with no aiding fused for this long the local
     /// position is invalid.
     EKF2_NOAID_TOUT: i32 = 5_000_000;
@@ -358,6 +359,16 @@ pub struct Px4Sim {
     pub gps_position_error_tau_s: f64,
     /// Seed of the GPS error's random numbers (deterministic runs).
     pub gps_error_seed: u64,
+    /// Answer DO_SET_MODE twice, ACCEPTED at once and Commander's result after it, as the
+    /// PX4 v1.16.0 build in `sitl/px4/` does (PX4 pull requests 24704 and 27343; the default).
+    pub double_ack_set_mode: bool,
+    /// Where AUTO.LAND touches down when entered at speed: `lag * v + v^2 / (2 * decel)`
+    /// ahead of the vehicle. Fitted to the v1.16 SITL (SIH) entering Land at 0.5-3.5 m/s:
+    /// 0.51 m past at 0.46 m/s, 1.96 m at 1.78 m/s, 4.79 m at 3.52 m/s (residuals under
+    /// 0.14 m). Lag, seconds.
+    pub land_brake_lag_s: f64,
+    /// ... and deceleration, m/s² (> 0).
+    pub land_brake_decel_m_s2: f64,
 }
 
 impl Default for Px4Sim {
@@ -378,6 +389,9 @@ impl Default for Px4Sim {
             gps_velocity_error_tau_s: 2.0,
             gps_position_error_tau_s: 60.0,
             gps_error_seed: 2,
+            double_ack_set_mode: true,
+            land_brake_lag_s: 0.89,
+            land_brake_decel_m_s2: 3.9,
         }
     }
 }
@@ -837,6 +851,11 @@ pub struct Px4 {
     battery: f64,
     consumed_mah: f64,
     last_update: Option<Timestamp>,
+    /// The health and arming-check report, as EVENTs.
+    health: super::health::HealthReport,
+    /// The companion's clock on ours (TIMESYNC), for ODOMETRY's time.
+    timesync: super::timesync::Timesync,
+    next_event_sequence_at: Timestamp,
     mode_text_at: Option<Timestamp>,
     ground_truth: Option<GroundTruth>,
     gt_next: Timestamp,
@@ -920,6 +939,9 @@ impl Px4 {
             battery: 1.0,
             consumed_mah: 0.0,
             last_update: None,
+            health: super::health::HealthReport::default(),
+            timesync: super::timesync::Timesync::default(),
+            next_event_sequence_at: Timestamp::ZERO,
             mode_text_at: None,
             ground_truth: None,
             gt_next: Timestamp::ZERO,
@@ -1022,6 +1044,11 @@ impl Px4 {
         self.p.EKF2_GPS_CTRL & 1 != 0
     }
 
+    /// Whether EKF2 has a global position: only with GPS fused (vision gives a local one).
+    pub fn global_position_valid(&self) -> bool {
+        self.aligned && self.gps()
+    }
+
     /// The landed state as EXTENDED_SYS_STATE reports it.
     pub fn landed_state(&self) -> LandedState {
         match self.mav_landed_state() {
@@ -1099,6 +1126,13 @@ impl Px4 {
                 }
                 _ => {}
             },
+            MavMessage::REQUEST_EVENT(r)
+                if r.target_system as i32 == self.p.MAV_SYS_ID
+                    && r.target_component as i32 == self.p.MAV_COMP_ID =>
+            {
+                let again = self.health.replay(r.first_sequence, r.last_sequence);
+                self.links[link.index()].out.extend(again);
+            }
             MavMessage::COMMAND_LONG(c) => {
                 if !self.target_ok(c.target_system, c.target_component, c.command) {
                     return;
@@ -1160,7 +1194,9 @@ impl Px4 {
                 }
             }
             MavMessage::TIMESYNC(ts) => {
-                if ts.tc1 == 0 {
+                if ts.tc1 != 0 && link == LinkId::Onboard {
+                    self.timesync.on_reply(now.as_micros(), ts.tc1, ts.ts1);
+                } else if ts.tc1 == 0 {
                     let reply = TIMESYNC_DATA {
                         tc1: (now.as_micros() * 1000) as i64,
                         ts1: ts.ts1,
@@ -1232,13 +1268,13 @@ impl Px4 {
                     return;
                 }
                 let name = s.param_id.to_str().unwrap_or("");
-                let value = match s.param_type {
-                    MavParamType::MAV_PARAM_TYPE_INT32 => {
-                        ParamValue::Int(s.param_value.to_bits() as i32)
-                    }
-                    MavParamType::MAV_PARAM_TYPE_REAL32 => ParamValue::Float(s.param_value),
-                    _ => return,
-                };
+                if !matches!(
+                    s.param_type,
+                    MavParamType::MAV_PARAM_TYPE_INT32 | MavParamType::MAV_PARAM_TYPE_REAL32
+                ) {
+                    return;
+                }
+                let value = ParamValue::from_wire(s.param_value, s.param_type);
                 if self.p.set(name, value)
                     && let Some(i) = Px4Params::NAMES.iter().position(|n| *n == name)
                 {
@@ -1367,6 +1403,10 @@ impl Px4 {
                 }
             }
             MavCmd::MAV_CMD_DO_SET_MODE => {
+                if self.sim.double_ack_set_mode {
+                    // The MAVLink module's own ACK, before Commander has judged the command.
+                    self.ack(link, src, cmd, MAV_RESULT_ACCEPTED, false);
+                }
                 if let Some(r) = self.cmd_set_mode(now, src, [p[0], p[1], p[2]]) {
                     self.ack(link, src, cmd, r, false);
                 }
@@ -1418,6 +1458,10 @@ impl Px4 {
                     MavSeverity::MAV_SEVERITY_CRITICAL,
                     "Arming denied: Resolve system health failures first\t",
                 );
+                let denied = self.health.arm_denied((now.as_micros() / 1000) as u32);
+                for l in &mut self.links {
+                    l.out.push_back(denied.clone());
+                }
                 return Some(MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
             }
             if let Some(text) = self.throttle_arming_check(now) {
@@ -1591,7 +1635,19 @@ impl Px4 {
         } else {
             floor
         };
-        let z = ned_to_enu(Vector3::new(o.x as f64, o.y as f64, 0.0)).xy();
+        // When the pose was: the companion's stamp on PX4's clock once TIMESYNC converged,
+        // the arrival time before, less EKF2_EV_DELAY. EKF2 fuses it at that time on its
+        // delayed horizon; the stand-in's estimate is at `now`, so the pose is moved on by the
+        // estimated velocity. A pose from outside EKF2's buffer (half a second) is dropped.
+        let now_us = now.as_micros();
+        let at_us = self.timesync.sync_stamp(o.time_usec, now_us) as f64
+            - self.p.EKF2_EV_DELAY as f64 * 1000.0;
+        let age_s = (now_us as f64 - at_us) * 1e-6;
+        if !(-0.05..=0.5).contains(&age_s) {
+            return;
+        }
+        let z =
+            ned_to_enu(Vector3::new(o.x as f64, o.y as f64, 0.0)).xy() + self.est.vel.xy() * age_s;
         let gate = self.p.EKF2_EVP_GATE as f64;
         let Some(e) = &mut self.hekf else {
             return;
@@ -1616,8 +1672,13 @@ impl Px4 {
             return false;
         }
         match mode {
-            NavMode::Hold | NavMode::Takeoff => self.local_position_valid(),
-            NavMode::Return => self.local_position_valid() && self.home.is_some(),
+            // Multicopter Hold and Return need a global position (commander's
+            // ModeUtil/mode_requirements.cpp): without GPS there is none.
+            NavMode::Hold => self.local_position_valid() && self.global_position_valid(),
+            NavMode::Takeoff => self.local_position_valid(),
+            NavMode::Return => {
+                self.local_position_valid() && self.global_position_valid() && self.home.is_some()
+            }
             NavMode::Land | NavMode::Termination => true,
             NavMode::Offboard => self.offboard_signal(self.now),
             NavMode::Mission => false,
@@ -1696,7 +1757,21 @@ impl Px4 {
             }
             NavMode::Takeoff => self.enter_takeoff(now),
             NavMode::Land => {
-                self.land_xy = (self.est.pos.x, self.est.pos.y, self.est.yaw);
+                // PX4 does not stop first: it lands at a point ahead, as far as it brakes.
+                let v = self.est.vel.xy();
+                let speed = v.norm();
+                let ahead = if speed > 1e-6 {
+                    v / speed
+                        * (self.sim.land_brake_lag_s * speed
+                            + speed * speed / (2.0 * self.sim.land_brake_decel_m_s2))
+                } else {
+                    v
+                };
+                self.land_xy = (
+                    self.est.pos.x + ahead.x,
+                    self.est.pos.y + ahead.y,
+                    self.est.yaw,
+                );
             }
             NavMode::Return => self.enter_rtl(now),
             NavMode::Offboard => self.tko_ramp_start = None,
@@ -1815,6 +1890,7 @@ impl Px4 {
         }
 
         self.links_health(now);
+        self.report_health(now);
         self.land_detector(now);
 
         // Manual control: loss and regain reports, and the loss failsafe.
@@ -2007,6 +2083,72 @@ impl Px4 {
         };
         self.yaw_err = Some((e, now));
         e + self.sim.yaw_error_bias_rad
+    }
+
+    /// PX4's health and arming-check report: sent on every link when the failing checks change
+    /// (see [`super::health`]), and the event sequence at 0.2 Hz.
+    fn report_health(&mut self, now: Timestamp) {
+        use super::health::{Check, LEVEL_ERROR, LEVEL_INFO, LEVEL_WARNING, groups};
+        let mut checks = Vec::new();
+        let mut fail = |name, modes, component, level| {
+            checks.push(Check {
+                name,
+                modes,
+                component,
+                level,
+            })
+        };
+        if !self.local_position_valid() {
+            fail(
+                "check_modes_local_pos",
+                groups::LOCAL_POSITION,
+                0x11,
+                LEVEL_ERROR,
+            );
+        }
+        if !self.global_position_valid() {
+            fail(
+                "check_modes_global_pos",
+                groups::GLOBAL_POSITION,
+                0x18,
+                LEVEL_ERROR,
+            );
+        }
+        fail("check_modes_mission", groups::MISSION, 0x14, LEVEL_INFO);
+        if !self.offboard_signal(now) {
+            fail(
+                "check_modes_offboard_signal",
+                groups::OFFBOARD,
+                0x14,
+                LEVEL_ERROR,
+            );
+        }
+        if !self.manual_control_present(now) {
+            fail(
+                "check_modes_manual_control",
+                groups::ALL,
+                0x07,
+                LEVEL_WARNING,
+            );
+        }
+        if self.gcs_lost || self.gcs_hb_at.is_none() {
+            fail("check_rc_dl_no_dllink", groups::ALL, 0x0c, LEVEL_INFO);
+        }
+        let boot_ms = (now.as_micros() / 1000) as u32;
+        let events = self.health.update(boot_ms, checks);
+        if now >= self.next_event_sequence_at {
+            self.next_event_sequence_at = now + std::time::Duration::from_secs(5);
+            let seq = MavMessage::CURRENT_EVENT_SEQUENCE(CURRENT_EVENT_SEQUENCE_DATA {
+                sequence: self.health.last_sequence(),
+                flags: MavEventCurrentSequenceFlags::empty(),
+            });
+            for l in &mut self.links {
+                l.out.push_back(seq.clone());
+            }
+        }
+        for l in &mut self.links {
+            l.out.extend(events.iter().cloned());
+        }
     }
 
     fn links_health(&mut self, now: Timestamp) {
@@ -3005,11 +3147,10 @@ fn statustext_msg(severity: MavSeverity, text: &str) -> MavMessage {
 
 fn param_value_message(p: &Px4Params, index: usize) -> MavMessage {
     let name = Px4Params::NAMES[index];
-    let (value, ty) = match p.get(name) {
-        Some(ParamValue::Int(i)) => (f32::from_bits(i as u32), MavParamType::MAV_PARAM_TYPE_INT32),
-        Some(ParamValue::Float(f)) => (f, MavParamType::MAV_PARAM_TYPE_REAL32),
-        None => (0.0, MavParamType::MAV_PARAM_TYPE_REAL32),
-    };
+    let (value, ty) = p.get(name).map_or(
+        (0.0, MavParamType::MAV_PARAM_TYPE_REAL32),
+        ParamValue::to_wire,
+    );
     MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
         param_value: value,
         param_count: Px4Params::NAMES.len() as u16,
@@ -3412,7 +3553,8 @@ mod tests {
         let i = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_DO_SET_MODE, SET_POSCTL);
         assert_eq!(
             sim.acks(i, LinkId::Gcs),
-            vec![(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED)]
+            vec![(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED); 2],
+            "ACKed twice, as PX4 v1.16.0 does"
         );
         let i = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
         assert_eq!(
@@ -3757,11 +3899,15 @@ mod tests {
         sim.vision = true;
         sim.run(3.0);
         assert!(sim.px4.local_position_valid());
+        // Without GPS there is no Hold (no global position): a companion takes off in Offboard.
         sim.arm_and_take_off();
+        assert!(!sim.px4.armed(), "armed in Hold without a global position");
+        sim.setpoint = Some(position_setpoint(0.0, 0.0, -3.0));
         sim.run(1.0);
-        assert!(sim.run_until(15.0, |s| s.px4.nav_mode() == NavMode::Hold));
-        sim.run(3.0);
-        assert!(sim.veh.position.z > 2.0, "{:?}", sim.texts(0, LinkId::Gcs));
+        sim.offboard_and_arm();
+        assert!(sim.px4.armed());
+        assert!(sim.run_until(15.0, |s| s.veh.position.z > 2.5));
+        sim.setpoint = None;
         // WHEN vision stops in the air and the vehicle is told to land
         sim.vision = false;
         let since = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_NAV_LAND, [0.0; 7]);
@@ -3815,10 +3961,13 @@ mod tests {
         );
         assert_eq!(
             sim.acks(r, LinkId::Onboard),
-            vec![(
-                MavCmd::MAV_CMD_DO_SET_MODE,
-                MavResult::MAV_RESULT_TEMPORARILY_REJECTED
-            )]
+            vec![
+                (MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED),
+                (
+                    MavCmd::MAV_CMD_DO_SET_MODE,
+                    MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+                )
+            ]
         );
         // North 2, east 3, 2 m up, facing north.
         sim.setpoint = Some(position_setpoint(2.0, 3.0, -2.0));
@@ -3831,7 +3980,7 @@ mod tests {
         );
         assert_eq!(
             sim.acks(a, LinkId::Onboard),
-            vec![(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED)]
+            vec![(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED); 2]
         );
         assert_eq!(sim.px4.nav_mode(), NavMode::Offboard);
         sim.run(12.0);
@@ -4320,9 +4469,16 @@ mod tests {
         sim.run(3.0);
         sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, ARM);
         let n = sim.command(LinkId::Gcs, GCS, MavCmd::MAV_CMD_DO_SET_MODE, SET_OFFBOARD);
+        // The MAVLink module's immediate ACCEPTED, then Commander's refusal.
         assert_eq!(
-            sim.acks(n, LinkId::Gcs)[0].1,
-            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+            sim.acks(n, LinkId::Gcs)
+                .iter()
+                .map(|a| a.1)
+                .collect::<Vec<_>>(),
+            vec![
+                MavResult::MAV_RESULT_ACCEPTED,
+                MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+            ]
         );
         assert_eq!(
             sim.texts(n, LinkId::Gcs),
