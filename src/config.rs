@@ -205,12 +205,7 @@ impl Config {
         problems.extend(self.planning.problems());
         problems.extend(self.mapping.problems());
         problems.extend(self.localization.problems());
-        if self.lidar.baud == 0 {
-            problems.push("lidar.baud must be > 0".into());
-        }
-        if self.lidar.port.is_empty() {
-            problems.push("lidar.port must name the lidar's serial device".into());
-        }
+        problems.extend(self.lidar.problems());
         if self.autopilot.heartbeat_wait_s <= 0.0 {
             problems.push("autopilot.heartbeat_wait_s must be > 0".into());
         }

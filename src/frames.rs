@@ -3,9 +3,11 @@
 //! Internally relax uses REP-103: a local map frame ENU (x east, y north, z up, yaw
 //! counter-clockwise from east) and a body frame FLU (x forward, y left, z up). PX4 speaks NED
 //! (x north, y east, z down, yaw clockwise from north) and body FRD. The RPLiDAR reports
-//! clockwise degrees. Every conversion between those lives here, and only here.
+//! clockwise degrees in its own frame, which [`LidarMount`] places on the body. Every conversion
+//! between those lives here, and only here.
 
 use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
 /// Wraps an angle to `(-π, π]`.
@@ -69,6 +71,132 @@ pub fn ccw_rad_to_lidar_cw_deg(angle_ccw_rad: f64) -> f64 {
     if d >= 360.0 { 0.0 } else { d }
 }
 
+/// How the RPLiDAR sits on the vehicle: `[lidar.mount]` in the daemon's configuration, and in a
+/// SITL scenario's `[lidar]` for the simulated one. The default is the identity: the A1 upright
+/// at the vehicle's reference point, its 0° on the nose.
+///
+/// Top view (z up, body FLU), an A1 turned by `yaw_deg` = +90 and offset forward and left:
+///
+/// ```text
+///                  body x (nose)
+///                      ^
+///                      |   A1 at (x_m, y_m)
+///       A1's 0° <---[A1]      yaw_deg: where the A1's 0° points, counter-clockwise
+///                      |      from the nose (REP-103), here +90: to the left
+///                      |
+///      body y <--------+ vehicle's reference point
+/// ```
+///
+/// Upright, the A1's angles grow clockwise seen from above; `upside_down` (the A1 hung under
+/// the frame, its top facing down) makes them grow counter-clockwise seen from above: the scan
+/// is mirrored. `yaw_deg` is where the 0° mark points once mounted, whichever way up.
+///
+/// The A1's centre of rotation is taken in the body's horizontal plane through the reference
+/// point: a height above or below it is not modelled (levelling then puts a return a few
+/// centimetres too high or low, within `navigator.ground_tolerance_m`).
+#[derive(Copy, Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LidarMount {
+    /// Where the A1's 0° points, degrees counter-clockwise from the vehicle's nose seen from
+    /// above (REP-103: 90 = to the left, -90 = to the right), within ±360.
+    pub yaw_deg: f64,
+    /// The A1 is mounted upside down (hanging under the frame): seen from above its angles grow
+    /// counter-clockwise.
+    pub upside_down: bool,
+    /// The A1's centre, metres forward of the vehicle's reference point (body x), within ±1.
+    pub x_m: f64,
+    /// The A1's centre, metres left of the vehicle's reference point (body y), within ±1.
+    pub y_m: f64,
+}
+
+/// Largest lidar offset from the vehicle's reference point [`LidarMount::problems`] accepts,
+/// metres: the A1 sits on the airframe.
+pub const MAX_LIDAR_OFFSET_M: f64 = 1.0;
+
+impl LidarMount {
+    /// Upright, at the reference point, 0° on the nose: the scan needs no conversion beyond
+    /// [`lidar_cw_deg_to_ccw_rad`].
+    pub fn is_identity(&self) -> bool {
+        *self == LidarMount::default()
+    }
+
+    /// Problems with the values, each naming its key under `key` (e.g. `lidar.mount`).
+    pub fn problems(&self, key: &str) -> Vec<String> {
+        self.violations()
+            .into_iter()
+            .map(|(field, why)| format!("{key}.{field} {why}"))
+            .collect()
+    }
+
+    /// The fields out of range and why: `(field, "must be ...")`.
+    pub fn violations(&self) -> Vec<(&'static str, String)> {
+        let mut p = Vec::new();
+        if !(-360.0..=360.0).contains(&self.yaw_deg) {
+            p.push((
+                "yaw_deg",
+                format!(
+                    "must be a number within -360..=360 degrees, got {}",
+                    self.yaw_deg
+                ),
+            ));
+        }
+        for (name, v) in [("x_m", self.x_m), ("y_m", self.y_m)] {
+            if !(-MAX_LIDAR_OFFSET_M..=MAX_LIDAR_OFFSET_M).contains(&v) {
+                p.push((
+                    name,
+                    format!(
+                        "must be a number within -{MAX_LIDAR_OFFSET_M}..={MAX_LIDAR_OFFSET_M} m, got {v}"
+                    ),
+                ));
+            }
+        }
+        p
+    }
+
+    /// Body-frame bearing (counter-clockwise radians from the nose, `[0, 2π)`) of the A1's beam
+    /// at its clockwise angle `angle_cw_deg`, as seen from the A1's centre.
+    pub fn beam_bearing(&self, angle_cw_deg: f64) -> f64 {
+        if self.upside_down {
+            wrap_two_pi((angle_cw_deg + self.yaw_deg).to_radians())
+        } else {
+            // `a - 0.0` is `a`: the identity mount gives today's bearings bit for bit.
+            lidar_cw_deg_to_ccw_rad(angle_cw_deg - self.yaw_deg)
+        }
+    }
+
+    /// [`LidarMount::beam_bearing`] of a beam given in the A1's own frame as counter-clockwise
+    /// radians (its clockwise angle mirrored, as [`lidar_cw_deg_to_ccw_rad`] gives it): what the
+    /// simulated sensor casts.
+    pub fn beam_bearing_of_sensor_ccw(&self, angle_ccw_rad: f64) -> f64 {
+        let yaw = self.yaw_deg.to_radians();
+        if self.upside_down {
+            wrap_two_pi(yaw - angle_ccw_rad)
+        } else {
+            wrap_two_pi(yaw + angle_ccw_rad)
+        }
+    }
+
+    /// The A1's centre in the body frame (FLU x, y), metres.
+    pub fn offset_m(&self) -> [f64; 2] {
+        [self.x_m, self.y_m]
+    }
+
+    /// One A1 reading (its clockwise angle in degrees and its range in metres, 0 = no return)
+    /// as the body frame sees it: the bearing (counter-clockwise radians from the nose,
+    /// `[0, 2π)`) and range of the return from the vehicle's reference point. An offset mount
+    /// changes both; a reading without a return keeps range 0 (at the beam's bearing).
+    pub fn reading_to_body(&self, angle_cw_deg: f64, range_m: f64) -> (f64, f64) {
+        let bearing = self.beam_bearing(angle_cw_deg);
+        let returned = range_m > 0.0 && range_m < f64::INFINITY;
+        if (self.x_m == 0.0 && self.y_m == 0.0) || !returned {
+            return (bearing, range_m);
+        }
+        let (s, c) = bearing.sin_cos();
+        let (x, y) = (self.x_m + range_m * c, self.y_m + range_m * s);
+        (wrap_two_pi(y.atan2(x)), x.hypot(y))
+    }
+}
+
 /// A body-frame FLU vector rotated into the map frame by a heading.
 pub fn body_to_map_2d(yaw: f64, x_body: f64, y_body: f64) -> (f64, f64) {
     let (s, c) = yaw.sin_cos();
@@ -111,6 +239,194 @@ mod tests {
             ccw_rad_to_lidar_cw_deg(lidar_cw_deg_to_ccw_rad(33.0)),
             33.0
         ));
+    }
+
+    /// The body-frame point of a reading.
+    fn point(m: &LidarMount, cw_deg: f64, r: f64) -> (f64, f64) {
+        let (b, range) = m.reading_to_body(cw_deg, r);
+        (range * b.cos(), range * b.sin())
+    }
+
+    fn close_pt(a: (f64, f64), b: (f64, f64)) -> bool {
+        close(a.0, b.0) && close(a.1, b.1)
+    }
+
+    #[test]
+    fn identity_mount_is_todays_conversion_bit_for_bit() {
+        let m = LidarMount::default();
+        assert!(m.is_identity());
+        for k in 0..23040u32 {
+            // Every angle a standard node can carry (1/64 degree), and its range unchanged.
+            let a = k as f64 / 64.0;
+            let r = (k % 700) as f32 / 50.0;
+            let (b, range) = m.reading_to_body(a, r as f64);
+            assert_eq!(b.to_bits(), lidar_cw_deg_to_ccw_rad(a).to_bits(), "{a}");
+            assert_eq!((range as f32).to_bits(), r.to_bits());
+        }
+    }
+
+    #[test]
+    fn mount_yaw_turns_the_a1s_zero_counter_clockwise() {
+        // GIVEN the A1's 0° pointing left (yaw +90)
+        let m = LidarMount {
+            yaw_deg: 90.0,
+            ..Default::default()
+        };
+        // THEN its 0° is the body's +y, its 90° (clockwise: its right) the nose
+        assert!(close(m.beam_bearing(0.0), FRAC_PI_2));
+        assert!(close_pt(point(&m, 0.0, 2.0), (0.0, 2.0)));
+        assert!(close_pt(point(&m, 90.0, 2.0), (2.0, 0.0)));
+        assert!(close_pt(point(&m, 180.0, 2.0), (0.0, -2.0)));
+        // AND a turn to the right is the same as -90 or +270
+        let right = LidarMount {
+            yaw_deg: -90.0,
+            ..Default::default()
+        };
+        let right2 = LidarMount {
+            yaw_deg: 270.0,
+            ..Default::default()
+        };
+        for a in [0.0, 33.0, 271.5] {
+            assert!(close(
+                wrap_pi(right.beam_bearing(a) - right2.beam_bearing(a)),
+                0.0
+            ));
+            assert!(close(
+                wrap_pi(right.beam_bearing(a) - lidar_cw_deg_to_ccw_rad(a) + FRAC_PI_2),
+                0.0
+            ));
+        }
+    }
+
+    #[test]
+    fn upside_down_mount_mirrors_the_scan() {
+        // GIVEN the A1 hung under the frame, 0° on the nose
+        let m = LidarMount {
+            upside_down: true,
+            ..Default::default()
+        };
+        // THEN its clockwise angles are counter-clockwise bearings: its 90° is the body's left
+        assert!(close(m.beam_bearing(0.0), 0.0));
+        assert!(close_pt(point(&m, 90.0, 3.0), (0.0, 3.0)));
+        assert!(close_pt(point(&m, 270.0, 3.0), (0.0, -3.0)));
+        assert!(close(m.beam_bearing(30.0), 30f64.to_radians()));
+        // AND upright the same reading is on the right
+        assert!(close_pt(
+            point(&LidarMount::default(), 90.0, 3.0),
+            (0.0, -3.0)
+        ));
+        // AND with a yaw the mirror is about the A1's own 0° axis
+        let m = LidarMount {
+            upside_down: true,
+            yaw_deg: 135.0,
+            ..Default::default()
+        };
+        assert!(close(m.beam_bearing(0.0), 135f64.to_radians()));
+        assert!(close(m.beam_bearing(10.0), 145f64.to_radians()));
+    }
+
+    #[test]
+    fn offset_mount_moves_range_and_bearing_to_the_vehicles_centre() {
+        // GIVEN the A1 0.1 m forward and 0.05 m left of the centre
+        let m = LidarMount {
+            x_m: 0.1,
+            y_m: 0.05,
+            ..Default::default()
+        };
+        // THEN a return 2 m ahead of the A1 is 2.1 m ahead of the centre, 0.05 m left
+        assert!(close_pt(point(&m, 0.0, 2.0), (2.1, 0.05)));
+        let (b, r) = m.reading_to_body(0.0, 2.0);
+        assert!(close(r, 2.1f64.hypot(0.05)));
+        assert!(close(b, 0.05f64.atan2(2.1)));
+        // AND one 1 m to the A1's right (clockwise 90°) is at (0.1, -0.95)
+        assert!(close_pt(point(&m, 90.0, 1.0), (0.1, -0.95)));
+        // AND one 0.08 m behind the A1 is in front of the centre, bearing and all
+        let (b, r) = m.reading_to_body(180.0, 0.08);
+        assert!(close(r, 0.02f64.hypot(0.05)) && b < FRAC_PI_2, "{b} {r}");
+        // AND no return stays no return, at the beam's bearing
+        let (b, r) = m.reading_to_body(90.0, 0.0);
+        assert!(close(b, 1.5 * PI) && r == 0.0);
+        assert!(m.reading_to_body(90.0, f64::INFINITY).1.is_infinite());
+    }
+
+    #[test]
+    fn a_full_mount_places_a_point_where_the_sensor_saw_it() {
+        // GIVEN a rotated, mirrored and offset A1, and a point in the body frame
+        let m = LidarMount {
+            yaw_deg: 135.0,
+            upside_down: true,
+            x_m: 0.1,
+            y_m: 0.05,
+        };
+        for &(px, py) in &[(3.0, 1.0), (-2.0, 0.5), (0.4, -4.0), (-1.0, -1.0)] {
+            // WHEN the simulated sensor looks at it: the point in the A1's own frame (its
+            // counter-clockwise angle as the model takes it, and the range)...
+            let (dx, dy) = (px - m.x_m, py - m.y_m);
+            let body_beam = dy.atan2(dx);
+            let range = dx.hypot(dy);
+            let sensor_ccw = wrap_two_pi(-(body_beam - m.yaw_deg.to_radians()));
+            assert!(close(
+                wrap_pi(m.beam_bearing_of_sensor_ccw(sensor_ccw) - body_beam),
+                0.0
+            ));
+            // ...and its clockwise degrees on the wire
+            let cw = ccw_rad_to_lidar_cw_deg(sensor_ccw);
+            // THEN the daemon's conversion gives the point back
+            assert!(close_pt(point(&m, cw, range), (px, py)), "{px} {py}");
+        }
+    }
+
+    #[test]
+    fn mount_problems_name_the_keys() {
+        assert!(LidarMount::default().problems("lidar.mount").is_empty());
+        let good = LidarMount {
+            yaw_deg: -360.0,
+            upside_down: true,
+            x_m: 1.0,
+            y_m: -1.0,
+        };
+        assert!(good.problems("lidar.mount").is_empty());
+        for (bad, key) in [
+            (
+                LidarMount {
+                    yaw_deg: 361.0,
+                    ..Default::default()
+                },
+                "lidar.mount.yaw_deg",
+            ),
+            (
+                LidarMount {
+                    yaw_deg: f64::NAN,
+                    ..Default::default()
+                },
+                "lidar.mount.yaw_deg",
+            ),
+            (
+                LidarMount {
+                    x_m: 1.5,
+                    ..Default::default()
+                },
+                "lidar.mount.x_m",
+            ),
+            (
+                LidarMount {
+                    x_m: f64::NAN,
+                    ..Default::default()
+                },
+                "lidar.mount.x_m",
+            ),
+            (
+                LidarMount {
+                    y_m: f64::NEG_INFINITY,
+                    ..Default::default()
+                },
+                "lidar.mount.y_m",
+            ),
+        ] {
+            let p = bad.problems("lidar.mount");
+            assert_eq!(p.len(), 1, "{p:?}");
+            assert!(p[0].starts_with(key), "{p:?}");
+        }
     }
 
     #[test]

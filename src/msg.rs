@@ -6,13 +6,15 @@ use crate::time::Timestamp;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-/// One lidar return, already converted from the sensor's clockwise degrees into our frame.
+/// One lidar return, already converted from the sensor's clockwise degrees into the body frame
+/// (with the lidar's mounting, [`crate::frames::LidarMount`]).
 #[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ScanSample {
-    /// Bearing in the sensor frame, counter-clockwise from the sensor's forward axis, in
-    /// `[0, 2π)` radians.
+    /// Bearing in the body frame, counter-clockwise from the vehicle's forward axis, seen from
+    /// its reference point, in `[0, 2π)` radians.
     pub angle_rad: f32,
-    /// Range in metres; `0.0` means no return (the sensor's own convention for "nothing seen").
+    /// Range from the vehicle's reference point in metres; `0.0` means no return (the sensor's
+    /// own convention for "nothing seen").
     pub range_m: f32,
     /// Sensor quality value (0-63 for standard scan nodes, 0 when the mode has none).
     pub quality: u8,

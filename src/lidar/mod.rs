@@ -14,8 +14,9 @@
 //!   scan, reply timeouts, stall restart). Pure, quinn-style `handle_*`/`poll_*`.
 //! - [`driver`]: the tokio edge: serial port opening, DTR motor control, and the pump loop.
 //!
-//! Wire angles are clockwise degrees; they become counter-clockwise radians in [`scan`] through
-//! [`crate::frames::lidar_cw_deg_to_ccw_rad`] and nowhere else.
+//! Wire angles are clockwise degrees in the A1's own frame; they become body-frame
+//! counter-clockwise radians (and ranges from the vehicle's reference point) in [`scan`] through
+//! [`crate::frames::LidarMount::reading_to_body`] and nowhere else.
 
 pub mod codec;
 pub mod driver;

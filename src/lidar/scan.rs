@@ -10,9 +10,11 @@
 //!   is not interpolated but dropped. The device sends a capsule once its samples are measured,
 //!   so sample k of capsule n is stamped `arrival(n) − (32 − k)·(arrival(n+1) − arrival(n))/32`.
 //!
-//! Angles become counter-clockwise radians with [`frames::lidar_cw_deg_to_ccw_rad`], ranges metres
-//! (0 = no return). `Scan::stamp` is the time of the first sample; `offset_us` is each sample's
-//! time after it.
+//! Each reading (the A1's clockwise degrees, its range) becomes a body-frame bearing
+//! (counter-clockwise radians from the nose) and range from the vehicle's reference point with
+//! [`frames::LidarMount::reading_to_body`], the lidar's mounting (0 = no return). With the default
+//! mount that is [`frames::lidar_cw_deg_to_ccw_rad`] and the range as read. `Scan::stamp` is the
+//! time of the first sample; `offset_us` is each sample's time after it.
 
 use crate::frames;
 use crate::lidar::codec::{CABINS, ExpressCapsule, ScanNode};
@@ -36,12 +38,23 @@ pub struct ScanAssembler {
     last_express_angle: Option<f64>,
     /// Capsules dropped as gaps.
     dropped_capsules: u64,
+    /// How the lidar sits on the vehicle.
+    mount: frames::LidarMount,
 }
 
 impl ScanAssembler {
-    /// An assembler waiting for the start of a revolution.
+    /// An assembler waiting for the start of a revolution, for a lidar at the vehicle's
+    /// reference point, upright, its 0° on the nose.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An assembler whose scans are in the body frame of a lidar mounted as `mount`.
+    pub fn with_mount(mount: frames::LidarMount) -> Self {
+        ScanAssembler {
+            mount,
+            ..Self::default()
+        }
     }
 
     /// Forgets the revolution in progress (after STOP or a restart).
@@ -58,9 +71,10 @@ impl ScanAssembler {
 
     fn add_sample(&mut self, t: Timestamp, angle_cw_deg: f64, range_m: f32, quality: u8) {
         if let Some(scan) = self.current.as_mut() {
+            let (bearing, range) = self.mount.reading_to_body(angle_cw_deg, range_m as f64);
             scan.samples.push(ScanSample {
-                angle_rad: frames::lidar_cw_deg_to_ccw_rad(angle_cw_deg) as f32,
-                range_m,
+                angle_rad: bearing as f32,
+                range_m: range as f32,
                 quality,
                 offset_us: t.0.saturating_sub(scan.stamp.0).min(u32::MAX as u64) as u32,
             });
@@ -229,6 +243,52 @@ mod tests {
             assert_eq!(smp.range_m, 2.5);
             assert_eq!(smp.offset_us, (k as u32) * 250);
         }
+    }
+
+    #[test]
+    fn a_mounted_lidars_scan_is_in_the_body_frame() {
+        // GIVEN an A1 turned 90° left, upside down, 0.1 m forward and 0.05 m left, and one
+        // revolution of standard nodes all reading 2 m
+        let mount = frames::LidarMount {
+            yaw_deg: 90.0,
+            upside_down: true,
+            x_m: 0.1,
+            y_m: 0.05,
+        };
+        let revolution = |a: &mut ScanAssembler| {
+            let mut out = None;
+            for rev in 0..2 {
+                for k in 0..360u16 {
+                    let node = ScanNode {
+                        start: k == 0,
+                        quality: 30,
+                        angle_q6: k * 64,
+                        distance_q2: if k == 7 { 0 } else { 8000 },
+                    };
+                    let t = Timestamp(1_000_000 + (rev * 360 + k as u64) * 500);
+                    out = out.or(a.push_node(t, node));
+                }
+            }
+            out.expect("one revolution")
+        };
+        let plain = revolution(&mut ScanAssembler::new());
+        let s = revolution(&mut ScanAssembler::with_mount(mount));
+        // THEN every sample is the mount's conversion of the reading, the times unchanged
+        for (k, (smp, p)) in s.samples.iter().zip(&plain.samples).enumerate() {
+            let r = if k == 7 { 0.0 } else { 2.0 };
+            let (b, range) = mount.reading_to_body(k as f64, r);
+            assert_eq!((smp.angle_rad, smp.range_m), (b as f32, range as f32));
+            assert_eq!(smp.offset_us, p.offset_us);
+        }
+        // AND the A1's 0° (its forward mark, pointing left) is 2 m left of the A1
+        let (x, y) = (
+            s.samples[0].range_m * s.samples[0].angle_rad.cos(),
+            s.samples[0].range_m * s.samples[0].angle_rad.sin(),
+        );
+        assert!((x - 0.1).abs() < 1e-5 && (y - 2.05).abs() < 1e-5, "{x} {y}");
+        // AND the dropout stays a dropout
+        assert_eq!(s.samples[7].range_m, 0.0);
+        assert_ne!(s.samples[7].angle_rad, plain.samples[7].angle_rad);
     }
 
     #[test]

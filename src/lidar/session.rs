@@ -71,6 +71,10 @@ pub struct LidarOptions {
     pub max_restarts: u32,
     /// RESETs tried when GET_HEALTH reports Error before giving up (0-10).
     pub max_health_resets: u32,
+    /// `[lidar.mount]`: how the A1 sits on the vehicle (yaw, upside down, offset from the
+    /// vehicle's reference point). Every scan is turned into the body frame with it
+    /// ([`crate::frames::LidarMount`]).
+    pub mount: crate::frames::LidarMount,
 }
 
 impl Default for LidarOptions {
@@ -87,7 +91,41 @@ impl Default for LidarOptions {
             stall_timeout_ms: 1000,
             max_restarts: 0,
             max_health_resets: 3,
+            mount: crate::frames::LidarMount::default(),
         }
+    }
+}
+
+impl LidarOptions {
+    /// Problems with the values, each naming its key under `lidar`.
+    pub fn problems(&self) -> Vec<String> {
+        let mut p = Vec::new();
+        if self.port.is_empty() {
+            p.push("lidar.port must name the lidar's serial device".into());
+        }
+        if self.baud == 0 {
+            p.push("lidar.baud must be > 0".into());
+        }
+        for (key, v, lo, hi) in [
+            ("settle_ms", self.settle_ms, 10, 2000),
+            ("reset_ms", self.reset_ms, 100, 5000),
+            ("reply_timeout_ms", self.reply_timeout_ms, 50, 10_000),
+            (
+                "first_data_timeout_ms",
+                self.first_data_timeout_ms,
+                100,
+                20_000,
+            ),
+            ("stall_timeout_ms", self.stall_timeout_ms, 100, 10_000),
+            ("reply_retries", self.reply_retries as u64, 0, 10),
+            ("max_health_resets", self.max_health_resets as u64, 0, 10),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                p.push(format!("lidar.{key} must be within {lo}..={hi}, got {v}"));
+            }
+        }
+        p.extend(self.mount.problems("lidar.mount"));
+        p
     }
 }
 
@@ -215,11 +253,12 @@ const MAX_QUEUED_SCANS: usize = 4;
 impl LidarSession {
     /// A session that does nothing until [`LidarSession::start`].
     pub fn new(opts: LidarOptions) -> Self {
+        let mount = opts.mount;
         LidarSession {
             opts,
             phase: Phase::Idle,
             decoder: ResponseDecoder::new(),
-            assembler: ScanAssembler::new(),
+            assembler: ScanAssembler::with_mount(mount),
             transmit: VecDeque::new(),
             motor: None,
             scans: VecDeque::new(),

@@ -7,9 +7,16 @@
 //! horizontal bearing and horizontal range, and drops the ground hits.
 //!
 //! # Frames
-//! - Input bearings are in the sensor frame, counter-clockwise from the sensor's forward axis.
-//!   *(ours)* The lidar is mounted level with its forward axis on the body's forward axis (FLU x);
-//!   a mounting yaw offset, if any, is applied by the lidar codec, not here.
+//! - Input bearings and ranges are in the body frame (FLU), counter-clockwise from the vehicle's
+//!   forward axis, from the vehicle's reference point: the scan assembler has already applied
+//!   the lidar's mounting (`[lidar.mount]`: yaw, upside down, offset; see
+//!   [`crate::frames::LidarMount::reading_to_body`]), so nothing here knows where the lidar sits.
+//!   *(ours)* The lidar is mounted level, its scan plane the body's x-y plane through the
+//!   reference point. A return is then the body point `range · (cos θ, sin θ, 0)` whatever the
+//!   lidar's offset in that plane, and tilting that point by roll and pitch is exact: the
+//!   offset needs no term of its own. A lidar above or below the reference point is not
+//!   modelled; it moves a return's height by at most that height (covered by
+//!   `ground_tolerance_m`) and its horizontal position by that height times `sin(tilt)`.
 //! - Output bearings are in the **heading frame**: gravity-aligned, x = the vehicle's forward axis
 //!   projected onto the horizontal plane, counter-clockwise, `[0, 2π)`. Adding the vehicle's yaw
 //!   gives a map-frame bearing ([`super::sectors::min_pool`] does that).
