@@ -52,6 +52,12 @@ pub struct LidarNoise {
     pub spurious_max_m: f64,
     /// Whether beams that point down see the ground plane z = 0.
     pub ground_hits: bool,
+    /// `[lidar.mount]`: how the simulated A1 sits on the vehicle (yaw, upside down, offset),
+    /// the same fields as relaxd's `[lidar.mount]`. The SITL measures from the mounted pose
+    /// ([`crate::sim::sitl::Sitl::lidar_poll_output`]); the model itself measures in the frame
+    /// of the pose it is given, and `relax train`'s environment, which builds its scans from
+    /// the model directly, ignores the mount.
+    pub mount: crate::frames::LidarMount,
 }
 
 impl Default for LidarNoise {
@@ -67,6 +73,7 @@ impl Default for LidarNoise {
             spurious_min_m: 0.2,
             spurious_max_m: 2.0,
             ground_hits: true,
+            mount: crate::frames::LidarMount::default(),
         }
     }
 }
@@ -161,6 +168,21 @@ pub struct LidarPose {
     pub pitch: f64,
     /// Heading, radians counter-clockwise from east.
     pub yaw: f64,
+}
+
+impl LidarPose {
+    /// The pose of a sensor at `(x_m, y_m)` in this pose's body frame (FLU), with the same
+    /// attitude: the offset turned by the whole attitude, so a tilted vehicle carries its
+    /// sensor up or down with it.
+    pub fn offset_in_body(&self, x_m: f64, y_m: f64) -> LidarPose {
+        let f = BeamFrame::new(self);
+        LidarPose {
+            x: self.x + x_m * f.forward[0] + y_m * f.left[0],
+            y: self.y + x_m * f.forward[1] + y_m * f.left[1],
+            z: self.z + x_m * f.forward[2] + y_m * f.left[2],
+            ..*self
+        }
+    }
 }
 
 /// What a beam met, without noise.
@@ -829,6 +851,43 @@ mod tests {
         assert!((r - 4.9).abs() < 1e-5, "{r}");
         // Behind: nothing within 12 m.
         assert_eq!(m.measure(&w, &pose(2.5, 0.0, 0.0, 0.0), PI), (0.0, 0));
+    }
+
+    #[test]
+    fn a_sensor_offset_in_the_body_turns_and_tilts_with_the_vehicle() {
+        // GIVEN a vehicle at (1, 2, 3) facing north, and a sensor 0.1 m ahead, 0.05 m left
+        let p = LidarPose {
+            x: 1.0,
+            y: 2.0,
+            z: 3.0,
+            yaw: FRAC_PI_2,
+            ..Default::default()
+        };
+        let s = p.offset_in_body(0.1, 0.05);
+        // THEN it is 0.1 m north and 0.05 m west, at the same height and attitude
+        assert!(
+            (s.x - 0.95).abs() < 1e-12 && (s.y - 2.1).abs() < 1e-12,
+            "{s:?}"
+        );
+        assert_eq!((s.z, s.roll, s.pitch, s.yaw), (3.0, 0.0, 0.0, FRAC_PI_2));
+        // AND pitched nose down the forward offset goes down with the nose, rolled right
+        // side down the left offset goes up
+        let pitched = LidarPose { pitch: 0.2, ..p }.offset_in_body(0.1, 0.0);
+        assert!((pitched.z - (3.0 - 0.1 * 0.2f64.sin())).abs() < 1e-12);
+        let rolled = LidarPose { roll: 0.2, ..p }.offset_in_body(0.0, 0.05);
+        assert!((rolled.z - (3.0 + 0.05 * 0.2f64.sin())).abs() < 1e-12);
+        // AND a level wall 4.9 m ahead of the vehicle is 4.8 m from the sensor
+        let w = wall_world(10.0);
+        let mut m = LidarModel::new(LidarNoise::ideal(), 1);
+        let east = LidarPose {
+            yaw: 0.0,
+            x: 0.0,
+            y: 0.0,
+            ..p
+        }
+        .offset_in_body(0.1, 0.05);
+        let (r, _) = m.measure(&w, &east, 0.0);
+        assert!((r - 4.8).abs() < 1e-5, "{r}");
     }
 
     #[test]

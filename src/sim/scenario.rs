@@ -509,6 +509,15 @@ impl Scenario {
                 message,
             ));
         }
+        if let Some((field, message)) = raw.lidar.mount.violations().into_iter().next() {
+            // `[lidar.mount]` as a table of its own, or `mount = { ... }` inline in `[lidar]`.
+            let line = if src.lines().any(|l| l.trim() == "[lidar.mount]") {
+                line_of(src, Some("lidar.mount"), field)
+            } else {
+                line_of(src, Some("lidar"), "mount")
+            };
+            return Err(ck.invalid(line, format!("lidar.mount.{field}"), message));
+        }
         let mut obstacles = Vec::with_capacity(raw.obstacle.len());
         for (i, spanned) in raw.obstacle.iter().enumerate() {
             let (line, _) = line_col(src, spanned.span().start);
@@ -1208,6 +1217,49 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("/nonexistent/x.toml"), "{e}");
+    }
+
+    #[test]
+    fn the_lidar_mount_parses_and_bad_values_name_the_key() {
+        // GIVEN a rotated, mirrored and offset A1, as its own table and inline
+        let table = format!(
+            "{MINIMAL}[lidar]\ndropout_prob = 0.0\n\n[lidar.mount]\nyaw_deg = 135.0\nupside_down = true\nx_m = 0.1\ny_m = 0.05\n"
+        );
+        let inline = format!(
+            "{MINIMAL}[lidar]\nmount = {{ yaw_deg = 135.0, upside_down = true, x_m = 0.1, y_m = 0.05 }}\n"
+        );
+        let want = crate::frames::LidarMount {
+            yaw_deg: 135.0,
+            upside_down: true,
+            x_m: 0.1,
+            y_m: 0.05,
+        };
+        for src in [&table, &inline] {
+            assert_eq!(Scenario::parse(src, "m.toml").unwrap().lidar.mount, want);
+        }
+        // AND without one the A1 is upright at the centre
+        let s = Scenario::parse(MINIMAL, "m.toml").unwrap();
+        assert!(s.lidar.mount.is_identity());
+        // THEN an offset off the airframe names its key and line
+        let msg = Scenario::parse(&table.replace("x_m = 0.1", "x_m = 10.0"), "m.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.starts_with("m.toml:17:") && msg.contains("lidar.mount.x_m"),
+            "{msg}"
+        );
+        let msg = Scenario::parse(&inline.replace("135.0", "400.0"), "m.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.starts_with("m.toml:12:") && msg.contains("lidar.mount.yaw_deg"),
+            "{msg}"
+        );
+        // AND an unknown mount key is refused
+        let msg = Scenario::parse(&table.replace("y_m", "z_m"), "m.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("z_m"), "{msg}");
     }
 
     fn bar_shapes(w: &World) -> Vec<Shape> {

@@ -293,8 +293,21 @@ impl Sitl {
         self.lidar.set_motor(self.now, on);
     }
 
-    /// Bytes the lidar sends by now, sampling the world at the vehicle's pose.
+    /// Bytes the lidar sends by now, sampling the world from the lidar's pose: the vehicle's,
+    /// moved and turned by the scenario's `[lidar] mount`.
     pub fn lidar_poll_output(&mut self) -> Vec<u8> {
+        /// The world as a turned or upside-down A1 sees it: the device asks at an angle in its
+        /// own frame, the beam leaves at the body bearing the mount gives that angle.
+        struct Mounted<'a> {
+            ranges: WorldRanges<'a>,
+            mount: crate::frames::LidarMount,
+        }
+        impl RangeSource for Mounted<'_> {
+            fn measure(&mut self, t: Timestamp, angle_ccw_rad: f64) -> (f32, u8) {
+                let bearing = self.mount.beam_bearing_of_sensor_ccw(angle_ccw_rad);
+                self.ranges.measure(t, bearing)
+            }
+        }
         let p = self.position_world();
         let pose = LidarPose {
             x: p.x,
@@ -304,10 +317,23 @@ impl Sitl {
             pitch: self.vehicle.pitch,
             yaw: self.vehicle.yaw,
         };
-        let mut src = WorldRanges {
-            world: &self.world,
-            model: &mut self.model,
-            pose,
+        let mount = self.scenario.lidar.mount;
+        if mount.is_identity() {
+            let mut src = WorldRanges {
+                world: &self.world,
+                model: &mut self.model,
+                pose,
+            };
+            return self.lidar.poll_output(self.now, &mut src);
+        }
+        let [x_m, y_m] = mount.offset_m();
+        let mut src = Mounted {
+            ranges: WorldRanges {
+                world: &self.world,
+                model: &mut self.model,
+                pose: pose.offset_in_body(x_m, y_m),
+            },
+            mount,
         };
         self.lidar.poll_output(self.now, &mut src)
     }
