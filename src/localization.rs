@@ -73,8 +73,12 @@ impl LocalizationConfig {
     pub fn problems(&self) -> Vec<String> {
         let mut p = Vec::new();
         if !(1.0..=100.0).contains(&self.rate_hz) {
-            p.push("localization.rate_hz must be within 1..=100".into());
+            p.push(format!(
+                "localization.rate_hz must be within 1..=100 Hz, got {}",
+                self.rate_hz
+            ));
         }
+        p.extend(self.localizer.problems("localization.localizer"));
         p
     }
 }

@@ -59,12 +59,24 @@ impl PlanningConfig {
                 PLANNER_NAMES.join(", ")
             ));
         }
-        if self.inflate.vehicle_radius_m.is_nan()
-            || self.inflate.margin_m.is_nan()
-            || self.inflate.vehicle_radius_m < 0.0
-            || self.inflate.margin_m < 0.0
-        {
-            p.push("planning.inflate.vehicle_radius_m and margin_m must be >= 0".into());
+        for (key, v) in [
+            ("inflate.vehicle_radius_m", self.inflate.vehicle_radius_m),
+            ("inflate.margin_m", self.inflate.margin_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                p.push(format!(
+                    "planning.{key} must be a finite number >= 0 m, got {v}"
+                ));
+            }
+        }
+        if !self.map_origin_in_local_m.iter().all(|v| v.is_finite()) {
+            p.push(format!(
+                "planning.map_origin_in_local_m must be two finite numbers, got {:?}",
+                self.map_origin_in_local_m
+            ));
+        }
+        if self.map.as_ref().is_some_and(|m| m.as_os_str().is_empty()) {
+            p.push("planning.map must name a map file (or be left out)".into());
         }
         p
     }

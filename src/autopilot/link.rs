@@ -141,6 +141,68 @@ impl Default for LinkOptions {
     }
 }
 
+impl LinkOptions {
+    /// Problems with the values, each naming its key under `autopilot.link`. Every period and
+    /// timeout here becomes a `Duration`, so each must be a finite number in its range.
+    pub fn problems(&self) -> Vec<String> {
+        let mut p = Vec::new();
+        if self.system_id == Some(0) {
+            p.push("autopilot.link.system_id must be within 1..=255 (or unset)".into());
+        }
+        if self.component_id == 0 {
+            p.push("autopilot.link.component_id must be within 1..=255".into());
+        }
+        // (key, value, low, high, unit); `contains` is false for NaN and infinities here.
+        for (key, v, lo, hi, unit) in [
+            ("heartbeat_hz", self.heartbeat_hz, 0.2, 10.0, "Hz"),
+            (
+                "heartbeat_timeout_s",
+                self.heartbeat_timeout_s,
+                1.0,
+                30.0,
+                "s",
+            ),
+            ("command_timeout_s", self.command_timeout_s, 0.05, 5.0, "s"),
+            (
+                "setpoint_liveness_s",
+                self.setpoint_liveness_s,
+                0.1,
+                0.9,
+                "s",
+            ),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                p.push(format!(
+                    "autopilot.link.{key} must be within {lo}..={hi} {unit}, got {v}"
+                ));
+            }
+        }
+        // PX4 leaves Offboard below 2 Hz of setpoints.
+        if !(self.setpoint_hz > 2.0 && self.setpoint_hz <= 100.0) {
+            p.push(format!(
+                "autopilot.link.setpoint_hz must be > 2 and <= 100 Hz (PX4 needs more than 2), got {}",
+                self.setpoint_hz
+            ));
+        }
+        if self.command_retries > 10 {
+            p.push(format!(
+                "autopilot.link.command_retries must be within 0..=10, got {}",
+                self.command_retries
+            ));
+        }
+        for (i, m) in self.message_intervals.iter().enumerate() {
+            // 0 or less stops the stream; above that the interval is 1e6 / hz microseconds.
+            if !(m.hz.is_finite() && m.hz <= 1000.0) {
+                p.push(format!(
+                    "autopilot.link.message_intervals[{i}].hz must be a number <= 1000 Hz (<= 0 stops the stream), got {}",
+                    m.hz
+                ));
+            }
+        }
+        p
+    }
+}
+
 /// Something we ask the autopilot to do.
 #[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Command {

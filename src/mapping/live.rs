@@ -103,8 +103,20 @@ impl MappingConfig {
     /// Problems with the values, each naming its key.
     pub fn problems(&self) -> Vec<String> {
         let mut p = Vec::new();
-        if self.checkpoint_s.is_nan() || self.checkpoint_s <= 0.0 {
-            p.push("mapping.checkpoint_s must be > 0".into());
+        if !(self.checkpoint_s.is_finite() && self.checkpoint_s > 0.0) {
+            p.push(format!(
+                "mapping.checkpoint_s must be a finite number > 0 s, got {}",
+                self.checkpoint_s
+            ));
+        }
+        if !(self.min_height_m.is_finite() && self.min_height_m >= 0.0) {
+            p.push(format!(
+                "mapping.min_height_m must be a finite number >= 0 m, got {}",
+                self.min_height_m
+            ));
+        }
+        if self.maps_dir.as_os_str().is_empty() {
+            p.push("mapping.maps_dir must name a folder".into());
         }
         if self.name.is_empty() || self.name.contains('/') {
             p.push("mapping.name must be a plain file stem".into());

@@ -334,64 +334,105 @@ pub struct Localizer {
 }
 
 fn check_options(o: &LocalizerOptions) -> Result<(), LocalizerError> {
-    let bad = |field: &'static str, value: f64| Err(LocalizerError::BadOption { field, value });
-    if !(1..=6).contains(&o.levels) {
-        return bad("levels", o.levels as f64);
+    match o.violations().into_iter().next() {
+        Some((field, value, _)) => Err(LocalizerError::BadOption { field, value }),
+        None => Ok(()),
     }
-    if !(o.occupied_probability > 0.5 && o.occupied_probability < 1.0) {
-        return bad("occupied_probability", o.occupied_probability);
+}
+
+impl LocalizerOptions {
+    /// Problems with the values, each naming its key under `key` (e.g.
+    /// `localization.localizer`): a localizer is only built on options without any.
+    pub fn problems(&self, key: &str) -> Vec<String> {
+        let mut p: Vec<String> = self
+            .violations()
+            .into_iter()
+            .map(|(field, value, why)| format!("{key}.{field} must be {why}, got {value}"))
+            .collect();
+        p.extend(self.matcher.problems(&format!("{key}.matcher")));
+        p
     }
-    if !(o.free_probability > 0.0 && o.free_probability < 0.5) {
-        return bad("free_probability", o.free_probability);
-    }
-    if o.min_points < 3 {
-        return bad("min_points", o.min_points as f64);
-    }
-    if o.diverge_after < 1 {
-        return bad("diverge_after", 0.0);
-    }
-    for (f, v) in [
-        ("max_jump_m", o.max_jump_m),
-        ("max_jump_rad", o.max_jump_rad),
-        ("inlier_distance_m", o.inlier_distance_m),
-        ("max_position_variance_m2", o.max_position_variance_m2),
-        ("max_yaw_variance_rad2", o.max_yaw_variance_rad2),
-        ("search_step_m", o.search_step_m),
-        ("search_sigma_m", o.search_sigma_m),
-    ] {
-        if !(v.is_finite() && v > 0.0) {
-            return bad(f, v);
+
+    /// Every field out of its range: (field, value, the range in words).
+    fn violations(&self) -> Vec<(&'static str, f64, &'static str)> {
+        let o = self;
+        let mut out = Vec::new();
+        let mut check = |ok: bool, field: &'static str, value: f64, why: &'static str| {
+            if !ok {
+                out.push((field, value, why));
+            }
+        };
+        check(
+            (1..=6).contains(&o.levels),
+            "levels",
+            o.levels as f64,
+            "within 1..=6",
+        );
+        check(
+            o.occupied_probability > 0.5 && o.occupied_probability < 1.0,
+            "occupied_probability",
+            o.occupied_probability,
+            "in (0.5, 1)",
+        );
+        check(
+            o.free_probability > 0.0 && o.free_probability < 0.5,
+            "free_probability",
+            o.free_probability,
+            "in (0, 0.5)",
+        );
+        check(o.min_points >= 3, "min_points", o.min_points as f64, ">= 3");
+        check(o.diverge_after >= 1, "diverge_after", 0.0, ">= 1");
+        for (f, v) in [
+            ("max_jump_m", o.max_jump_m),
+            ("max_jump_rad", o.max_jump_rad),
+            ("inlier_distance_m", o.inlier_distance_m),
+            ("max_position_variance_m2", o.max_position_variance_m2),
+            ("max_yaw_variance_rad2", o.max_yaw_variance_rad2),
+            ("search_step_m", o.search_step_m),
+            ("search_sigma_m", o.search_sigma_m),
+        ] {
+            check(v.is_finite() && v > 0.0, f, v, "a finite number > 0");
         }
-    }
-    for (f, v) in [
-        ("init_search_radius_m", o.init_search_radius_m),
-        ("init_search_range_rad", o.init_search_range_rad),
-    ] {
-        if !(v.is_finite() && v >= 0.0) {
-            return bad(f, v);
+        for (f, v) in [
+            ("init_search_radius_m", o.init_search_radius_m),
+            ("init_search_range_rad", o.init_search_range_rad),
+        ] {
+            check(v.is_finite() && v >= 0.0, f, v, "a finite number >= 0");
         }
-    }
-    if !(o.search_step_rad > 0.0 && o.search_step_rad <= PI) {
-        return bad("search_step_rad", o.search_step_rad);
-    }
-    if o.search_max_candidates < 1 {
-        return bad("search_max_candidates", 0.0);
-    }
-    if o.search_points < 3 {
-        return bad("search_points", o.search_points as f64);
-    }
-    if o.search_refine < 1 {
-        return bad("search_refine", 0.0);
-    }
-    if !(o.full_quality_inlier_fraction > o.min_inlier_fraction
-        && o.full_quality_inlier_fraction <= 1.0)
-    {
-        return bad(
+        check(
+            o.search_step_rad > 0.0 && o.search_step_rad <= PI,
+            "search_step_rad",
+            o.search_step_rad,
+            "in (0, pi]",
+        );
+        check(
+            o.search_max_candidates >= 1,
+            "search_max_candidates",
+            0.0,
+            ">= 1",
+        );
+        check(
+            o.search_points >= 3,
+            "search_points",
+            o.search_points as f64,
+            ">= 3",
+        );
+        check(o.search_refine >= 1, "search_refine", 0.0, ">= 1");
+        for (f, v) in [
+            ("min_score", o.min_score),
+            ("min_inlier_fraction", o.min_inlier_fraction),
+        ] {
+            check((0.0..=1.0).contains(&v), f, v, "in [0, 1]");
+        }
+        check(
+            o.full_quality_inlier_fraction > o.min_inlier_fraction
+                && o.full_quality_inlier_fraction <= 1.0,
             "full_quality_inlier_fraction",
             o.full_quality_inlier_fraction,
+            "in (min_inlier_fraction, 1]",
         );
+        out
     }
-    Ok(())
 }
 
 /// Builds the static pyramid: level 0 is the map itself; a coarser cell is occupied if any of

@@ -198,84 +198,104 @@ impl NavigatorOptions {
         }
     }
 
-    /// Checks every field against its documented range.
+    /// Checks every field against its documented range; the first problem found.
     pub fn validate(&self) -> Result<(), NavigatorError> {
-        fn check(
-            field: &'static str,
-            value: f64,
-            ok: bool,
-            why: &'static str,
-        ) -> Result<(), NavigatorError> {
-            if ok && value.is_finite() {
-                Ok(())
-            } else {
-                Err(NavigatorError::OutOfRange { field, value, why })
-            }
+        match self.violations().into_iter().next() {
+            Some(e) => Err(e),
+            None => Ok(()),
         }
-        check("step_m", self.step_m, self.step_m > 0.0, "must be > 0")?;
+    }
+
+    /// Every field out of its documented range, each naming its key under `navigator`.
+    pub fn problems(&self) -> Vec<String> {
+        self.violations()
+            .into_iter()
+            .map(|e| match e {
+                NavigatorError::OutOfRange { field, value, why }
+                | NavigatorError::Perception(PerceptionError::OutOfRange { field, value, why }) => {
+                    format!("navigator.{field} {why}, got {value}")
+                }
+            })
+            .collect()
+    }
+
+    /// Every field out of its documented range, in field order.
+    fn violations(&self) -> Vec<NavigatorError> {
+        let mut out = Vec::new();
+        let mut check = |field: &'static str, value: f64, ok: bool, why: &'static str| {
+            if !(ok && value.is_finite()) {
+                out.push(NavigatorError::OutOfRange { field, value, why });
+            }
+        };
+        check("step_m", self.step_m, self.step_m > 0.0, "must be > 0");
         let det = self.det_range_m;
         check(
             "det_range_m",
             det,
             (2.0..=12.0).contains(&det),
             "must be in [2, 12]",
-        )?;
+        );
         let min = self.min_range_m;
         check(
             "min_range_m",
             min,
             min >= 0.0 && min < det,
             "must be in [0, det_range_m)",
-        )?;
+        );
         let r = self.reach_radius_m;
-        check("reach_radius_m", r, r >= 0.0, "must be >= 0")?;
+        check("reach_radius_m", r, r >= 0.0, "must be >= 0");
         let m = self.arrive_margin_m;
-        check("arrive_margin_m", m, m >= 0.0, "must be >= 0")?;
+        check("arrive_margin_m", m, m >= 0.0, "must be >= 0");
         let ap = self.approach_m;
-        check("approach_m", ap, ap >= 0.0, "must be >= 0")?;
+        check("approach_m", ap, ap >= 0.0, "must be >= 0");
         let t = self.trust_raw_below_m;
-        check("trust_raw_below_m", t, t >= 0.0, "must be >= 0")?;
+        check("trust_raw_below_m", t, t >= 0.0, "must be >= 0");
         let sp = self.speckle_below_m;
-        check("speckle_below_m", sp, sp >= 0.0, "must be >= 0")?;
+        check("speckle_below_m", sp, sp >= 0.0, "must be >= 0");
         let st = self.speckle_tolerance_m;
-        check("speckle_tolerance_m", st, st > 0.0, "must be > 0")?;
+        check("speckle_tolerance_m", st, st > 0.0, "must be > 0");
         let sh = self.shield_m;
         check(
             "shield_m",
             sh,
             sh >= 0.0 && sh < det,
             "must be in [0, det_range_m)",
-        )?;
+        );
         let sc = self.shield_corridor_m;
         check(
             "shield_corridor_m",
             sc,
             (0.0..=2.0).contains(&sc),
             "must be in [0, 2]",
-        )?;
+        );
         let sq = self.squeeze_corridor_m;
         check(
             "squeeze_corridor_m",
             sq,
             (0.0..=sc).contains(&sq),
             "must be in [0, shield_corridor_m]",
-        )?;
+        );
         let ss = self.squeeze_shield_m;
         check(
             "squeeze_shield_m",
             ss,
             (0.0..=sh).contains(&ss),
             "must be in [0, shield_m]",
-        )?;
+        );
         let sl = self.shield_lead_s;
         check(
             "shield_lead_s",
             sl,
             (0.0..=3.0).contains(&sl),
             "must be in [0, 3]",
-        )?;
-        self.level_options().validate()?;
-        Ok(())
+        );
+        out.extend(
+            self.level_options()
+                .violations()
+                .into_iter()
+                .map(NavigatorError::Perception),
+        );
+        out
     }
 }
 

@@ -64,11 +64,20 @@ impl Default for LevelOptions {
 }
 
 impl LevelOptions {
-    /// Checks every field against its documented range.
+    /// Checks every field against its documented range; the first problem found.
     pub fn validate(&self) -> Result<(), PerceptionError> {
+        match self.violations().into_iter().next() {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// Every field out of its documented range.
+    pub fn violations(&self) -> Vec<PerceptionError> {
+        let mut out = Vec::new();
         let d = self.ground_min_depression_deg;
         if !(0.0..90.0).contains(&d) {
-            return Err(PerceptionError::OutOfRange {
+            out.push(PerceptionError::OutOfRange {
                 field: "ground_min_depression_deg",
                 value: d,
                 why: "must be in [0, 90)",
@@ -76,13 +85,13 @@ impl LevelOptions {
         }
         let t = self.ground_tolerance_m;
         if !(t >= 0.0 && t.is_finite()) {
-            return Err(PerceptionError::OutOfRange {
+            out.push(PerceptionError::OutOfRange {
                 field: "ground_tolerance_m",
                 value: t,
                 why: "must be finite and >= 0",
             });
         }
-        Ok(())
+        out
     }
 }
 

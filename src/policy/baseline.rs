@@ -29,6 +29,28 @@ impl Default for ReactiveBaselineOptions {
     }
 }
 
+impl ReactiveBaselineOptions {
+    /// Problems with the values, each naming its key under `key` (e.g. `policy.baseline`);
+    /// `det_range_m` is the navigator's, which `clearance_m` must stay below (a sector never
+    /// reads more, so no move would ever be free).
+    pub fn problems(&self, key: &str, det_range_m: f64) -> Vec<String> {
+        let mut p = Vec::new();
+        let c = self.clearance_m as f64;
+        if !(c > 0.0 && c < det_range_m) {
+            p.push(format!(
+                "{key}.clearance_m must be > 0 and below navigator.det_range_m ({det_range_m}), got {c}"
+            ));
+        }
+        let n = self.neighbour_clearance_m as f64;
+        if !(n >= 0.0 && n < det_range_m) {
+            p.push(format!(
+                "{key}.neighbour_clearance_m must be >= 0 and below navigator.det_range_m ({det_range_m}), got {n}"
+            ));
+        }
+        p
+    }
+}
+
 /// Greedy "go towards the target through the freest gap".
 ///
 /// Rule (deterministic, stateless):
