@@ -71,6 +71,28 @@ impl Default for AutopilotConfig {
     }
 }
 
+impl AutopilotConfig {
+    /// Problems with the values, each naming its key under `autopilot`.
+    pub fn problems(&self) -> Vec<String> {
+        let mut p = Vec::new();
+        if let Err(e) = self
+            .connection
+            .parse::<crate::autopilot::transport::ConnectionString>()
+        {
+            p.push(format!("autopilot.connection: {e}"));
+        }
+        // A Duration is built from it: NaN, infinite or negative would panic.
+        if !(self.heartbeat_wait_s > 0.0 && self.heartbeat_wait_s <= 3600.0) {
+            p.push(format!(
+                "autopilot.heartbeat_wait_s must be > 0 and <= 3600 s, got {}",
+                self.heartbeat_wait_s
+            ));
+        }
+        p.extend(self.link.problems());
+        p
+    }
+}
+
 /// Which policy picks the navigator's moves.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -102,6 +124,25 @@ impl Default for PolicyConfig {
             engine: crate::policy::OnnxEngine::Auto,
             baseline: ReactiveBaselineOptions::default(),
         }
+    }
+}
+
+impl PolicyConfig {
+    /// Problems with the values, each naming its key under `policy`; `det_range_m` is the
+    /// navigator's (the baseline's clearances must stay below it).
+    pub fn problems(&self, det_range_m: f64) -> Vec<String> {
+        let mut p = Vec::new();
+        if !["baseline", "onnx"].contains(&self.kind.as_str()) {
+            p.push(format!(
+                "policy.kind = {:?} is not known (known: \"baseline\", \"onnx\")",
+                self.kind
+            ));
+        }
+        if self.model.as_os_str().is_empty() {
+            p.push("policy.model must name a model file or \"builtin:d3qn\"".into());
+        }
+        p.extend(self.baseline.problems("policy.baseline", det_range_m));
+        p
     }
 }
 
@@ -199,28 +240,10 @@ impl Config {
         Config::parse(&text, path)
     }
 
-    /// Checks value ranges, collecting every problem.
+    /// Checks value ranges, collecting every problem: each section's own `problems()` and the
+    /// bounds between sections.
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
-        let mut problems = self.mission.problems();
-        problems.extend(self.planning.problems());
-        problems.extend(self.mapping.problems());
-        problems.extend(self.localization.problems());
-        problems.extend(self.lidar.problems());
-        if self.autopilot.heartbeat_wait_s <= 0.0 {
-            problems.push("autopilot.heartbeat_wait_s must be > 0".into());
-        }
-        if !["baseline", "onnx"].contains(&self.policy.kind.as_str()) {
-            problems.push(format!(
-                "policy.kind = {:?} is not known (known: \"baseline\", \"onnx\")",
-                self.policy.kind
-            ));
-        }
-        if self.policy.baseline.clearance_m.is_nan() || self.policy.baseline.clearance_m <= 0.0 {
-            problems.push("policy.baseline.clearance_m must be > 0".into());
-        }
-        if let Err(e) = self.navigator.validate() {
-            problems.push(format!("navigator.{e}"));
-        }
+        let problems = self.problems();
         if problems.is_empty() {
             Ok(())
         } else {
@@ -229,6 +252,19 @@ impl Config {
                 problems,
             })
         }
+    }
+
+    /// Every value out of range, one line each naming its key (empty when all are valid).
+    pub fn problems(&self) -> Vec<String> {
+        let mut problems = self.lidar.problems();
+        problems.extend(self.autopilot.problems());
+        problems.extend(self.navigator.problems());
+        problems.extend(self.policy.problems(self.navigator.det_range_m));
+        problems.extend(self.mission.problems());
+        problems.extend(self.planning.problems());
+        problems.extend(self.mapping.problems());
+        problems.extend(self.localization.problems());
+        problems
     }
 }
 
@@ -300,6 +336,229 @@ mod tests {
             d.mapping.slam.update.free_stop_per_m
         );
         assert_eq!(cfg.mapping.slam.resolution_m, d.mapping.slam.resolution_m);
+    }
+
+    /// Every bound `Config::validate` checks: `[section]` and a value just outside the bound (or
+    /// NaN, or infinite); the message must name `section.key`.
+    const OUT_OF_RANGE: &[(&str, &str)] = &[
+        ("lidar", "port = \"\""),
+        ("lidar", "baud = 0"),
+        ("lidar", "settle_ms = 9"),
+        ("lidar", "settle_ms = 2001"),
+        ("lidar", "reset_ms = 99"),
+        ("lidar", "reset_ms = 5001"),
+        ("lidar", "reply_timeout_ms = 49"),
+        ("lidar", "reply_timeout_ms = 10001"),
+        ("lidar", "reply_retries = 11"),
+        ("lidar", "first_data_timeout_ms = 99"),
+        ("lidar", "first_data_timeout_ms = 20001"),
+        ("lidar", "stall_timeout_ms = 99"),
+        ("lidar", "stall_timeout_ms = 10001"),
+        ("lidar", "max_health_resets = 11"),
+        ("lidar.mount", "yaw_deg = 360.5"),
+        ("lidar.mount", "yaw_deg = nan"),
+        ("lidar.mount", "x_m = 1.01"),
+        ("lidar.mount", "x_m = inf"),
+        ("lidar.mount", "y_m = -1.01"),
+        ("autopilot", "connection = \"tcp:1.2.3.4:5760\""),
+        ("autopilot", "connection = \"udpin:0.0.0.0:99999\""),
+        ("autopilot", "heartbeat_wait_s = 0.0"),
+        ("autopilot", "heartbeat_wait_s = nan"),
+        ("autopilot", "heartbeat_wait_s = inf"),
+        ("autopilot", "heartbeat_wait_s = 3601.0"),
+        ("autopilot.link", "system_id = 0"),
+        ("autopilot.link", "component_id = 0"),
+        ("autopilot.link", "heartbeat_hz = 0.19"),
+        ("autopilot.link", "heartbeat_hz = 10.5"),
+        ("autopilot.link", "heartbeat_hz = nan"),
+        ("autopilot.link", "heartbeat_timeout_s = 0.9"),
+        ("autopilot.link", "heartbeat_timeout_s = inf"),
+        ("autopilot.link", "command_timeout_s = 0.04"),
+        ("autopilot.link", "command_timeout_s = 5.1"),
+        ("autopilot.link", "command_timeout_s = nan"),
+        ("autopilot.link", "command_retries = 11"),
+        ("autopilot.link", "setpoint_hz = 2.0"),
+        ("autopilot.link", "setpoint_hz = 101.0"),
+        ("autopilot.link", "setpoint_hz = inf"),
+        ("autopilot.link", "setpoint_liveness_s = 0.09"),
+        ("autopilot.link", "setpoint_liveness_s = 0.91"),
+        ("autopilot.link", "setpoint_liveness_s = inf"),
+        ("autopilot.link", "setpoint_liveness_s = nan"),
+        (
+            "autopilot.link",
+            "message_intervals = [{ msg_id = 30, hz = inf }]",
+        ),
+        (
+            "autopilot.link",
+            "message_intervals = [{ msg_id = 1, hz = 1.0 }, { msg_id = 30, hz = 1001.0 }]",
+        ),
+        ("navigator", "step_m = 0.0"),
+        ("navigator", "det_range_m = 12.5"),
+        ("navigator", "min_range_m = nan"),
+        ("navigator", "reach_radius_m = inf"),
+        ("navigator", "arrive_margin_m = -0.1"),
+        ("navigator", "approach_m = -1.0"),
+        ("navigator", "trust_raw_below_m = -1.0"),
+        ("navigator", "speckle_below_m = nan"),
+        ("navigator", "speckle_tolerance_m = 0.0"),
+        ("navigator", "shield_m = 5.0"),
+        ("navigator", "shield_corridor_m = 2.5"),
+        ("navigator", "squeeze_corridor_m = 0.6"),
+        ("navigator", "squeeze_shield_m = 1.1"),
+        ("navigator", "shield_lead_s = 3.5"),
+        ("navigator", "ground_min_depression_deg = 90.0"),
+        ("navigator", "ground_tolerance_m = inf"),
+        ("policy", "kind = \"magic\""),
+        ("policy", "model = \"\""),
+        ("policy.baseline", "clearance_m = 0.0"),
+        ("policy.baseline", "clearance_m = 5.0"),
+        ("policy.baseline", "clearance_m = nan"),
+        ("policy.baseline", "neighbour_clearance_m = -0.5"),
+        ("policy.baseline", "neighbour_clearance_m = inf"),
+        ("mission", "lookahead_m = inf"),
+        ("mission", "altitude_tolerance_m = inf"),
+        ("mission", "setpoint_warmup_s = inf"),
+        ("mission", "time_limit_s = inf"),
+        ("mission", "lidar_timeout_s = inf"),
+        ("mission", "lidar_land_after_s = inf"),
+        ("mission", "telemetry_timeout_s = inf"),
+        ("mission", "mode_change_grace_s = -0.1"),
+        ("mission", "mode_change_grace_s = 10.5"),
+        ("mission", "mode_change_grace_s = nan"),
+        ("planning", "map = \"\""),
+        ("planning", "map_origin_in_local_m = [inf, 0.0]"),
+        ("planning.inflate", "vehicle_radius_m = inf"),
+        ("planning.inflate", "margin_m = nan"),
+        ("mapping", "checkpoint_s = inf"),
+        ("mapping", "min_height_m = -0.5"),
+        ("mapping", "min_height_m = nan"),
+        ("mapping", "maps_dir = \"\""),
+        ("localization", "rate_hz = nan"),
+        ("localization.localizer", "levels = 7"),
+        ("localization.localizer", "occupied_probability = 1.0"),
+        ("localization.localizer", "free_probability = 0.5"),
+        ("localization.localizer", "min_points = 2"),
+        ("localization.localizer", "max_jump_m = inf"),
+        ("localization.localizer", "max_jump_rad = 0.0"),
+        ("localization.localizer", "min_score = 1.5"),
+        ("localization.localizer", "inlier_distance_m = nan"),
+        ("localization.localizer", "min_inlier_fraction = -0.1"),
+        (
+            "localization.localizer",
+            "full_quality_inlier_fraction = 0.4",
+        ),
+        ("localization.localizer", "max_position_variance_m2 = 0.0"),
+        ("localization.localizer", "max_yaw_variance_rad2 = inf"),
+        ("localization.localizer", "diverge_after = 0"),
+        ("localization.localizer", "init_search_radius_m = -1.0"),
+        ("localization.localizer", "init_search_range_rad = inf"),
+        ("localization.localizer", "search_step_m = 0.0"),
+        ("localization.localizer", "search_step_rad = 3.2"),
+        ("localization.localizer", "search_max_candidates = 0"),
+        ("localization.localizer", "search_points = 2"),
+        ("localization.localizer", "search_sigma_m = nan"),
+        ("localization.localizer", "search_refine = 0"),
+        ("localization.localizer.matcher", "iterations_fine = 0"),
+        (
+            "localization.localizer.matcher",
+            "max_translation_step_m = inf",
+        ),
+    ];
+
+    /// Values at the edge of each bound just checked, which must pass.
+    const AT_THE_BOUND: &[(&str, &str)] = &[
+        (
+            "lidar",
+            "settle_ms = 10\nreset_ms = 5000\nreply_timeout_ms = 50\nreply_retries = 10",
+        ),
+        (
+            "lidar",
+            "first_data_timeout_ms = 20000\nstall_timeout_ms = 100\nmax_health_resets = 0",
+        ),
+        (
+            "lidar.mount",
+            "yaw_deg = -360.0\nupside_down = true\nx_m = 1.0\ny_m = -1.0",
+        ),
+        (
+            "autopilot",
+            "heartbeat_wait_s = 3600.0\nconnection = \"serial:/dev/serial0:921600\"",
+        ),
+        (
+            "autopilot.link",
+            "system_id = 255\nheartbeat_hz = 0.2\nheartbeat_timeout_s = 30.0",
+        ),
+        (
+            "autopilot.link",
+            "command_timeout_s = 0.05\ncommand_retries = 10\nsetpoint_hz = 100.0",
+        ),
+        ("autopilot.link", "setpoint_liveness_s = 0.9"),
+        ("autopilot.link", "setpoint_liveness_s = 0.1"),
+        (
+            "autopilot.link",
+            "message_intervals = [{ msg_id = 30, hz = 0.0 }, { msg_id = 32, hz = -1.0 }]",
+        ),
+        (
+            "policy.baseline",
+            "clearance_m = 4.9\nneighbour_clearance_m = 0.0",
+        ),
+        ("mission", "mode_change_grace_s = 0.0"),
+        ("mission", "mode_change_grace_s = 10.0"),
+        ("mapping", "min_height_m = 0.0"),
+        (
+            "localization.localizer",
+            "min_score = 0.0\nmin_inlier_fraction = 0.0\nsearch_step_rad = 3.14159",
+        ),
+    ];
+
+    #[test]
+    fn every_bound_is_checked_and_names_its_key() {
+        for (section, line) in OUT_OF_RANGE {
+            let text = format!("[{section}]\n{line}\n");
+            let key = format!("{section}.{}", line.split(' ').next().unwrap());
+            match Config::parse(&text, Path::new("b.toml")) {
+                Err(ConfigError::Invalid { problems, .. }) => assert!(
+                    problems.iter().any(|p| p.starts_with(&key)),
+                    "[{section}] {line}: {problems:?} does not name {key}"
+                ),
+                other => panic!("[{section}] {line}: {other:?}"),
+            }
+        }
+        for (section, lines) in AT_THE_BOUND {
+            let text = format!("[{section}]\n{lines}\n");
+            if let Err(e) = Config::parse(&text, Path::new("g.toml")) {
+                panic!("[{section}] {lines}: {e}");
+            }
+        }
+        assert_eq!(Config::default().problems(), Vec::<String>::new());
+    }
+
+    #[test]
+    fn bad_values_of_every_section_are_reported_together() {
+        // GIVEN one bad value in each section, two in the navigator's
+        let text = "[lidar]\nstall_timeout_ms = 5\n[autopilot.link]\nsetpoint_liveness_s = inf\n\
+            [navigator]\nstep_m = 0.0\nshield_lead_s = 9.0\n[policy.baseline]\nclearance_m = 9.0\n\
+            [mission]\ntime_limit_s = inf\n[planning.inflate]\nmargin_m = inf\n\
+            [mapping]\ncheckpoint_s = inf\n[localization.localizer]\nlevels = 0\n";
+        let Err(ConfigError::Invalid { problems, .. }) = Config::parse(text, Path::new("a.toml"))
+        else {
+            panic!("accepted");
+        };
+        // THEN each is named, once, in one error
+        let want = [
+            "lidar.stall_timeout_ms",
+            "autopilot.link.setpoint_liveness_s",
+            "navigator.step_m",
+            "navigator.shield_lead_s",
+            "policy.baseline.clearance_m",
+            "mission.time_limit_s",
+            "planning.inflate.margin_m",
+            "mapping.checkpoint_s",
+            "localization.localizer.levels",
+        ];
+        assert_eq!(problems.len(), want.len(), "{problems:#?}");
+        for (p, w) in problems.iter().zip(want) {
+            assert!(p.starts_with(w), "{p} should name {w}");
+        }
     }
 
     #[test]
