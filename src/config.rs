@@ -92,6 +92,7 @@ impl AutopilotConfig {
             ));
         }
         p.extend(self.link.problems());
+        p.extend(self.params.problems());
         p
     }
 }
@@ -461,6 +462,14 @@ mod tests {
         ("localization.localizer", "search_points = 2"),
         ("localization.localizer", "search_sigma_m = nan"),
         ("localization.localizer", "search_refine = 0"),
+        ("mission", "mode_confirm_s = 0.1"),
+        ("mission", "settle_speed_m_s = nan"),
+        ("mission", "settle_hold_s = -1.0"),
+        ("mission", "settle_timeout_s = inf"),
+        ("mission", "command_attempts = 0"),
+        ("autopilot.params", "mavlink_instance = 10"),
+        ("autopilot.params", "max_offboard_loss_s = inf"),
+        ("autopilot.params", "read_timeout_s = 0.5"),
         ("localization.localizer.matcher", "iterations_fine = 0"),
         (
             "localization.localizer.matcher",

@@ -144,6 +144,7 @@ impl MissionOptions {
                 p.push(format!("mission.{msg}"));
             }
         };
+        // Each time is compared with elapsed time: an infinite or NaN one would never expire.
         let secs = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
         check(
             (0.5..=50.0).contains(&self.altitude_m),
@@ -182,8 +183,8 @@ impl MissionOptions {
             "mode_confirm_s must be within 0.5..=30 s",
         );
         check(
-            secs(self.mode_change_grace_s, 0.0, 30.0),
-            "mode_change_grace_s must be within 0..=30 s",
+            secs(self.mode_change_grace_s, 0.0, 10.0),
+            "mode_change_grace_s must be within 0..=10 s",
         );
         check(
             secs(self.settle_speed_m_s, 0.05, 5.0),
@@ -211,22 +212,6 @@ impl MissionOptions {
                 "target_m must be two finite numbers",
             );
         }
-        // Each time is compared with elapsed time: an infinite or NaN one never expires.
-        for (key, v) in [
-            ("lookahead_m", self.lookahead_m),
-            ("altitude_tolerance_m", self.altitude_tolerance_m),
-            ("setpoint_warmup_s", self.setpoint_warmup_s),
-            ("time_limit_s", self.time_limit_s),
-            ("lidar_timeout_s", self.lidar_timeout_s),
-            ("lidar_land_after_s", self.lidar_land_after_s),
-            ("telemetry_timeout_s", self.telemetry_timeout_s),
-        ] {
-            check(v.is_finite(), &format!("{key} must be a finite number"));
-        }
-        check(
-            (0.0..=10.0).contains(&self.mode_change_grace_s),
-            "mode_change_grace_s must be within 0..=10 s",
-        );
         p.extend(self.replan.problems());
         p
     }
