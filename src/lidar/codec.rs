@@ -17,6 +17,10 @@
 //!   b2..b3 = start_angle_q6 (bits 0-14) | S << 15
 //!   16 cabins × 5 bytes: u16 LE dist1_mm << 2 | dθ1 >> 4 & 3, u16 LE dist2_mm << 2 | dθ2 >> 4 & 3,
 //!                        u8 dθ1 & 0xF | (dθ2 & 0xF) << 4     (dθ: q3 degrees, subtracted)
+//! ultra capsule (type 0x84, 132 bytes; the A1's Boost and Sensitivity modes):
+//!   b0..b3 as the express capsule (sync nibbles, checksum of b4..b131, start angle | S << 15)
+//!   32 cabins × u32 LE: predict2 (10 bits, signed) << 22 | predict1 (10 bits, signed) << 12
+//!                       | major (12 bits, variable bit scale)
 //! ```
 //! Angles on the wire are clockwise degrees; conversion to our frame happens in
 //! [`crate::lidar::scan`] through [`crate::frames`].
@@ -74,6 +78,8 @@ pub mod answer {
     pub const MEASUREMENT: u8 = 0x81;
     /// Express (legacy) capsule stream (84-byte records).
     pub const CAPSULED: u8 = 0x82;
+    /// Ultra capsule stream (132-byte records, three samples per cabin).
+    pub const CAPSULED_ULTRA: u8 = 0x84;
 }
 
 /// Length of a standard scan node.
@@ -82,6 +88,12 @@ pub const NODE_LEN: usize = 5;
 pub const CAPSULE_LEN: usize = 84;
 /// Cabins per express capsule (two samples each).
 pub const CABINS: usize = 16;
+/// Length of an ultra capsule.
+pub const ULTRA_CAPSULE_LEN: usize = 132;
+/// Cabins per ultra capsule (three samples each).
+pub const ULTRA_CABINS: usize = 32;
+/// Samples per ultra capsule.
+pub const ULTRA_SAMPLES: usize = ULTRA_CABINS * 3;
 
 /// Longest single reply we accept; anything longer is taken for a corrupted descriptor.
 const MAX_SINGLE_LEN: u32 = 1024;
@@ -363,6 +375,13 @@ impl Descriptor {
         len: CAPSULE_LEN as u32,
         mode: SendMode::Stream,
         data_type: answer::CAPSULED,
+    };
+
+    /// The descriptor before ultra capsules (`A5 5A 84 00 00 40 84`).
+    pub const ULTRA: Descriptor = Descriptor {
+        len: ULTRA_CAPSULE_LEN as u32,
+        mode: SendMode::Stream,
+        data_type: answer::CAPSULED_ULTRA,
     };
 
     /// Appends the 7 descriptor bytes.
@@ -665,6 +684,177 @@ impl ExpressCapsule {
     }
 }
 
+/// The variable bit scale of an ultra cabin's 12-bit major distance, as Slamtec's SDK decodes it
+/// (`_varbitscale_decode`): `(first scaled value, first distance in mm, scale level)` of each
+/// band, widest first. A scaled value `s` in a band stands for `mm + ((s - first) << level)`.
+const VARBITSCALE: [(u32, u32, u32); 5] = [
+    (3328, 1 << 14, 4),
+    (1792, 1 << 12, 3),
+    (1280, 1 << 11, 2),
+    (512, 1 << 9, 1),
+    (0, 0, 0),
+];
+
+/// A major distance (12-bit scaled value) in mm and its scale level.
+pub fn varbitscale_decode(scaled: u32) -> (u32, u32) {
+    for (first, mm, level) in VARBITSCALE {
+        if scaled >= first {
+            return (mm + ((scaled - first) << level), level);
+        }
+    }
+    (0, 0)
+}
+
+/// The 12-bit scaled value nearest to `mm` (distances beyond the top band clamp to 4095).
+pub fn varbitscale_encode(mm: u32) -> u32 {
+    for (first, base, level) in VARBITSCALE {
+        if mm >= base {
+            // Rounding up past a band's top lands on the next band's first value, which
+            // stands for exactly that distance: the bands are contiguous.
+            let half = (1u32 << level) >> 1;
+            return (first + ((mm - base + half) >> level)).min(0xFFF);
+        }
+    }
+    0
+}
+
+/// The two values a 10-bit predict field reserves for "no return" (`0x1FF` and `-512`).
+const PREDICT_NONE: i32 = 0x1FF;
+
+/// One ultra cabin from its three distances (mm, 0 = no return) and the next cabin's first
+/// distance (its major), which the second and third predictions are relative to, exactly as
+/// the SDK decodes them ([`UltraCapsule::distances_mm`]). A prediction that does not fit its
+/// 10 bits (a jump of more than about 511 mm × 2^level from its base) is sent as no return.
+pub fn ultra_cabin(mm: [u16; 3], next_major_mm: u16) -> u32 {
+    let major = varbitscale_encode(mm[0] as u32);
+    let next = varbitscale_encode(next_major_mm as u32);
+    let (major_mm, major_lvl) = varbitscale_decode(major);
+    let (next_mm, next_lvl) = varbitscale_decode(next);
+    // The SDK takes the next major as the first prediction's base when this one is empty.
+    let (base1, lvl1) = if major_mm == 0 && next_mm != 0 {
+        (next_mm, next_lvl)
+    } else {
+        (major_mm, major_lvl)
+    };
+    let predict = |d: u16, base: u32, lvl: u32| -> i32 {
+        if d == 0 {
+            return PREDICT_NONE;
+        }
+        let step = (1u32 << lvl) as f64;
+        let p = ((d as f64 - base as f64) / step).round() as i64;
+        // 511 and -512 mean no return; a prediction that decodes to 0 would read as one too.
+        if !(-511..=510).contains(&p) || base as i64 + (p << lvl) <= 0 {
+            return PREDICT_NONE;
+        }
+        p as i32
+    };
+    let p1 = predict(mm[1], base1, lvl1);
+    let p2 = predict(mm[2], next_mm, next_lvl);
+    ((p2 as u32 & 0x3FF) << 22) | ((p1 as u32 & 0x3FF) << 12) | (major & 0xFFF)
+}
+
+/// How far (degrees) Slamtec's SDK turns an ultra-capsule sample back from the angle it
+/// interpolates between capsule start angles, given the sample's distance in mm × 4
+/// (`_onScanNodeUltraCapsuleData`): the triangulation parallax of the A1's laser and camera,
+/// which the firmware leaves to the host in this format (express capsules carry a dθ instead).
+/// Integer steps as in the SDK, so a device can aim where the host will put the sample.
+pub fn ultra_angle_offset_deg(dist_q2: u32) -> f64 {
+    use std::f64::consts::PI;
+    let offset_q16: i64 = if dist_q2 >= 50 * 4 {
+        let k2 = 98_361 / dist_q2 as i64;
+        (8.0 * PI * 65536.0 / 180.0) as i64 - (k2 << 6) - (k2 * k2 * k2) / 98_304
+    } else {
+        (7.5 * PI * 65536.0 / 180.0) as i64
+    };
+    // The SDK converts back to degrees with a shorter π than the one it converted with; the
+    // same constant keeps the integer result the same.
+    #[allow(clippy::approx_constant)]
+    const SDK_PI_SHORT: f64 = 3.141_592_65;
+    let deg_q16 = (offset_q16 as f64 * 180.0 / SDK_PI_SHORT) as i64;
+    deg_q16 as f64 / 65536.0
+}
+
+/// One ultra capsule: 96 samples whose angles are known once the next capsule arrives.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct UltraCapsule {
+    /// First capsule after the scan started.
+    pub start: bool,
+    /// Clockwise angle of the first sample in 1/64 degree (15 bits).
+    pub start_angle_q6: u16,
+    /// The cabins as sent (see [`ultra_cabin`]).
+    pub cabins: [u32; ULTRA_CABINS],
+}
+
+impl UltraCapsule {
+    /// Appends the 132 capsule bytes.
+    pub fn encode(&self, out: &mut Vec<u8>) {
+        let mut body = Vec::with_capacity(ULTRA_CAPSULE_LEN - 2);
+        let a = (self.start_angle_q6 & 0x7FFF) | ((self.start as u16) << 15);
+        body.extend_from_slice(&a.to_le_bytes());
+        for c in &self.cabins {
+            body.extend_from_slice(&c.to_le_bytes());
+        }
+        let chk = body.iter().fold(0u8, |a, b| a ^ b);
+        out.push(0xA0 | (chk & 0xF));
+        out.push(0x50 | (chk >> 4));
+        out.extend_from_slice(&body);
+    }
+
+    fn decode(b: &[u8], stats: &mut DecodeStats) -> Option<UltraCapsule> {
+        let chk = b[2..ULTRA_CAPSULE_LEN].iter().fold(0u8, |a, b| a ^ b);
+        if b[0] >> 4 != 0xA || b[1] >> 4 != 0x5 || (b[0] & 0xF) | ((b[1] & 0xF) << 4) != chk {
+            stats.bad_capsule_checksum += 1;
+            return None;
+        }
+        let a = u16::from_le_bytes([b[2], b[3]]);
+        let mut cabins = [0u32; ULTRA_CABINS];
+        for (i, c) in cabins.iter_mut().enumerate() {
+            let o = 4 + i * 4;
+            *c = u32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]);
+        }
+        Some(UltraCapsule {
+            start: a & 0x8000 != 0,
+            start_angle_q6: a & 0x7FFF,
+            cabins,
+        })
+    }
+
+    /// The 96 distances (mm, 0 = no return) as Slamtec's SDK decodes them; the last cabin's
+    /// third sample is relative to the first cabin of `next`.
+    pub fn distances_mm(&self, next: &UltraCapsule) -> [u32; ULTRA_SAMPLES] {
+        let mut out = [0u32; ULTRA_SAMPLES];
+        for pos in 0..ULTRA_CABINS {
+            let c = self.cabins[pos];
+            let next_major = if pos + 1 < ULTRA_CABINS {
+                self.cabins[pos + 1] & 0xFFF
+            } else {
+                next.cabins[0] & 0xFFF
+            };
+            let (major, mut lvl1) = varbitscale_decode(c & 0xFFF);
+            let (major2, lvl2) = varbitscale_decode(next_major);
+            let mut base1 = major;
+            if major == 0 && major2 != 0 {
+                base1 = major2;
+                lvl1 = lvl2;
+            }
+            // Sign-extend the two 10-bit fields.
+            let p1 = ((c << 10) as i32) >> 22;
+            let p2 = (c as i32) >> 22;
+            let predicted = |p: i32, base: u32, lvl: u32| -> u32 {
+                if p == PREDICT_NONE || p == -512 {
+                    0
+                } else {
+                    (base as i64 + ((p as i64) << lvl)).max(0) as u32
+                }
+            };
+            out[pos * 3] = major;
+            out[pos * 3 + 1] = predicted(p1, base1, lvl1);
+            out[pos * 3 + 2] = predicted(p2, major2, lvl2);
+        }
+        out
+    }
+}
+
 /// Something the device sent.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Response {
@@ -682,6 +872,8 @@ pub enum Response {
     ScanNode(ScanNode),
     /// An express capsule.
     ExpressCapsule(ExpressCapsule),
+    /// An ultra capsule.
+    UltraCapsule(UltraCapsule),
     /// A reply or record of a type we do not decode (kept raw).
     Unknown {
         /// Descriptor data type.
@@ -882,6 +1074,10 @@ impl ResponseDecoder {
                                     ExpressCapsule::decode(&rec, &mut self.stats)
                                         .map(Response::ExpressCapsule)
                                 }
+                                (answer::CAPSULED_ULTRA, ULTRA_CAPSULE_LEN) => {
+                                    UltraCapsule::decode(&rec, &mut self.stats)
+                                        .map(Response::UltraCapsule)
+                                }
                                 _ => Some(Response::Unknown {
                                     data_type: d.data_type,
                                     payload: rec,
@@ -1066,6 +1262,106 @@ mod tests {
         assert_eq!(d.next(), Some(Response::ExpressCapsule(cap)));
         assert_eq!(d.next(), None);
         assert!(d.stats().bad_capsule_checksum >= 1);
+    }
+
+    #[test]
+    fn varbitscale_bands_match_the_sdk() {
+        // Band starts (SDK: X2 at 512 -> 2^9, X4 at 1280 -> 2^11, X8 at 1792 -> 2^12,
+        // X16 at 3328 -> 2^14) and the top of the 12-bit field.
+        assert_eq!(varbitscale_decode(511), (511, 0));
+        assert_eq!(varbitscale_decode(512), (512, 1));
+        assert_eq!(varbitscale_decode(1280), (2048, 2));
+        assert_eq!(varbitscale_decode(1792), (4096, 3));
+        assert_eq!(varbitscale_decode(3328), (16384, 4));
+        assert_eq!(varbitscale_decode(4095), (16384 + (767 << 4), 4));
+        for mm in (0..20_000u32).step_by(7) {
+            let (back, lvl) = varbitscale_decode(varbitscale_encode(mm));
+            assert!(back.abs_diff(mm) <= (1 << lvl) / 2 + 1, "{mm} mm -> {back}");
+        }
+    }
+
+    #[test]
+    fn ultra_capsule_round_trip_with_gaps_and_jumps() {
+        // Three capsules of distances: smooth, with no-returns, a jump too far to predict.
+        let mut mm = [[0u16; ULTRA_SAMPLES]; 3];
+        for (c, caps) in mm.iter_mut().enumerate() {
+            for (k, d) in caps.iter_mut().enumerate() {
+                *d = 3000 + (c * 96 + k) as u16 * 11;
+            }
+        }
+        mm[0][4] = 0; // a no-return in a predicted slot
+        mm[0][6] = 0; // ...and as a major, with the next major present
+        mm[0][10] = 400; // a jump of 3 m from its major: cannot be predicted at 8 mm steps
+        let mut caps = Vec::new();
+        for c in 0..3 {
+            let mut cabins = [0u32; ULTRA_CABINS];
+            for (i, cab) in cabins.iter_mut().enumerate() {
+                let next = if i + 1 < ULTRA_CABINS {
+                    mm[c][3 * i + 3]
+                } else {
+                    mm.get(c + 1).map_or(0, |n| n[0])
+                };
+                *cab = ultra_cabin([mm[c][3 * i], mm[c][3 * i + 1], mm[c][3 * i + 2]], next);
+            }
+            caps.push(UltraCapsule {
+                start: c == 0,
+                start_angle_q6: (c as u16 * 1521) % 23040,
+                cabins,
+            });
+        }
+        let mut bytes = Vec::new();
+        Descriptor::ULTRA.encode(&mut bytes);
+        assert_eq!(bytes, [0xA5, 0x5A, 0x84, 0x00, 0x00, 0x40, 0x84]);
+        let mut corrupt = Vec::new();
+        caps[1].encode(&mut corrupt);
+        corrupt[60] ^= 0x01;
+        bytes.extend_from_slice(&corrupt);
+        for c in &caps {
+            c.encode(&mut bytes);
+        }
+        let mut d = ResponseDecoder::new();
+        d.push(&bytes);
+        assert!(matches!(d.next(), Some(Response::Descriptor(_))));
+        let got: Vec<UltraCapsule> = std::iter::from_fn(|| d.next())
+            .filter_map(|r| match r {
+                Response::UltraCapsule(c) => Some(c),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(got, caps, "the corrupted copy is dropped, the rest decode");
+        assert!(d.stats().bad_capsule_checksum >= 1);
+        for c in 0..2 {
+            let back = caps[c].distances_mm(&caps[c + 1]);
+            for k in 0..ULTRA_SAMPLES {
+                let want = mm[c][k] as u32;
+                if (c, k) == (0, 10) {
+                    assert_eq!(back[k], 0, "an unpredictable jump reads as no return");
+                } else if (c, k) == (0, 5) {
+                    // A cabin's third sample is predicted from the next major, a no-return
+                    // here: the SDK gives it no other base, so it is lost.
+                    assert_eq!(back[k], 0);
+                } else {
+                    // 3-6 m: steps of 4 mm below 4.096 m, 8 mm above; half a step off at most.
+                    let tol = if want < 4096 { 2 } else { 4 };
+                    let got = back[k];
+                    assert!(
+                        got.abs_diff(want) <= tol,
+                        "capsule {c} sample {k}: {want} -> {got}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn ultra_parallax_follows_the_sdk_formula() {
+        // No return or nearer than 50 mm: 7.5 degrees. Farther: 8 degrees less a term that
+        // shrinks with distance (about 6.7 at 1 m, 7.7 at 4 m, 7.9 at 10 m).
+        assert!((ultra_angle_offset_deg(0) - 7.5).abs() < 0.01);
+        let at = |m: f64| ultra_angle_offset_deg((m * 4000.0) as u32);
+        assert!((at(1.0) - 6.66).abs() < 0.02, "{}", at(1.0));
+        assert!((at(4.0) - 7.66).abs() < 0.02, "{}", at(4.0));
+        assert!(at(0.3) < at(1.0) && at(1.0) < at(4.0) && at(4.0) < at(10.0) && at(10.0) < 8.0);
     }
 
     #[test]
