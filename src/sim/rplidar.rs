@@ -8,31 +8,46 @@
 //! - The head turns at `rotation_hz` once the motor has been on for `spinup_ms`; with the motor
 //!   off no samples are taken (a scan request is still answered with its descriptor, as the real
 //!   A1 does, and data starts once the head spins).
-//! - Standard scan: one sample every `standard_sample_us` (A1: 500 µs, 2000 samples/s). Express
-//!   (legacy capsules, working mode 0): one every `express_sample_us` (A1: 250 µs), sent as a
-//!   capsule of 32 once the 32nd is measured.
+//! - Scan modes, as an A1M8 with firmware 1.29 advertises them through GET_LIDAR_CONF (see
+//!   [`SCAN_MODES`]): 0 Standard (SCAN: 5-byte nodes, one sample every `standard_sample_us`,
+//!   A1: 500 µs), 1 Express (capsules of 32 samples, one every `express_sample_us`, A1: 250 µs),
+//!   2 Boost and 3 Sensitivity (ultra capsules of 96 samples, one every `boost_sample_us`, A1
+//!   8 kHz), typical mode Sensitivity. EXPRESS_SCAN with working mode 0 (the legacy request) or
+//!   1 starts Express, 2 or 3 the ultra capsules; Slamtec's SDK sends the mode id it read from
+//!   GET_LIDAR_CONF. A capsule is sent once its last sample is measured (an ultra capsule once
+//!   the first sample of the next one is, whose distance its last cabin predicts from).
 //! - Each sample is taken at its own time `t` and angle: the head's angle at `t` plus a jitter of
 //!   up to `angle_jitter_deg`. Standard nodes report the jittered angle (1/64°); express capsules
 //!   report the jitter as the cabin's dθ (the nominal angle minus dθ/8 is where the sample was
-//!   taken). The [`RangeSource`] is asked at exactly that angle.
+//!   taken). Ultra capsules carry no per-sample angle: the host subtracts the A1's
+//!   distance-dependent parallax ([`ultra_angle_offset_deg`]) from the interpolated head angle,
+//!   so the device aims each sample there (and adds no jitter). The [`RangeSource`] is asked at
+//!   exactly the angle the host will report.
 //! - The wire: 10 bits per byte at `baud`; bytes are queued in order and released when their last
 //!   bit would have left the UART, never faster. The queue holds at most [`TX_QUEUE_LIMIT`] bytes
 //!   (more means the configured sample rate exceeds the baud; excess samples are dropped).
 //! - Requests: STOP stops a scan; RESET stops everything, ignores input for `reset_ms` and then
 //!   behaves as after power-up (the real A1 prints a text banner; we skip it, a host must ignore
-//!   bytes after RESET anyway). GET_INFO, GET_HEALTH, GET_SAMPLERATE and GET_LIDAR_CONF (types
-//!   0x70, 0x71, 0x74, 0x75, 0x7C, 0x7F; others echo the type with no data) are answered when not
-//!   scanning. SCAN and FORCE_SCAN start a standard scan, EXPRESS_SCAN with working mode 0 an
-//!   express scan, when not already scanning. While scanning, everything but STOP and RESET is
-//!   ignored. SET_MOTOR_PWM is ignored (A1: the motor is on DTR, see
-//!   [`RplidarDevice::set_motor`]).
+//!   bytes after RESET anyway). GET_INFO, GET_HEALTH, GET_SAMPLERATE and GET_LIDAR_CONF are
+//!   answered when not scanning. GET_LIDAR_CONF knows the mode count (0x70), the typical mode
+//!   (0x7C) and, for an advertised mode id, its sample duration (0x71), maximum distance (0x74),
+//!   answer type (0x75) and name (0x7F); any other entry or mode id gets no reply (an entry the
+//!   A1 does not have, such as the desired motor speed 0x01, must not be answered with an empty
+//!   payload: Slamtec's SDK reads the value without checking its length and crashes; what a
+//!   real A1 sends there is not documented, and silence costs the SDK one 2 s reply timeout
+//!   per scan start, when it asks for the desired motor speed). SCAN and
+//!   FORCE_SCAN start a standard scan, EXPRESS_SCAN a scan in the mode its working mode names,
+//!   when not already scanning; an unknown working mode gets no reply. While scanning,
+//!   everything but STOP and RESET is ignored. SET_MOTOR_PWM is ignored (A1: the motor is on
+//!   DTR, see [`RplidarDevice::set_motor`]).
 //! - Fault injection: [`RplidarDevice::set_silent`] makes the device neither send nor listen
 //!   (a hung core or an unplugged cable).
 
 use crate::frames;
 use crate::lidar::codec::{
     CABINS, Cabin, Descriptor, DeviceInfo, ExpressCapsule, Health, HealthStatus, LidarConf,
-    Request, RequestDecoder, SampleRate, ScanNode,
+    Request, RequestDecoder, SampleRate, ScanNode, ULTRA_CABINS, ULTRA_SAMPLES, UltraCapsule,
+    answer, ultra_angle_offset_deg, ultra_cabin,
 };
 use crate::time::Timestamp;
 use rand::{Rng, SeedableRng};
@@ -63,6 +78,8 @@ pub struct DeviceOptions {
     pub standard_sample_us: u16,
     /// Time per express sample, µs (A1: 250).
     pub express_sample_us: u16,
+    /// Time per Boost or Sensitivity sample, µs (A1: 125, 8000 samples/s).
+    pub boost_sample_us: u16,
     /// Baud rate (A1: 115200); 10 bits per byte on the wire.
     pub baud: u32,
     /// Time from motor on to a steady rotation, ms.
@@ -94,6 +111,7 @@ impl Default for DeviceOptions {
             rotation_hz: 5.5,
             standard_sample_us: 500,
             express_sample_us: 250,
+            boost_sample_us: 125,
             baud: 115_200,
             spinup_ms: 800,
             reset_ms: 500,
@@ -104,11 +122,77 @@ impl Default for DeviceOptions {
     }
 }
 
+/// The data format a scan mode sends.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
-enum ScanKind {
+pub enum ScanKind {
+    /// 5-byte nodes (answer type 0x81).
     Standard,
+    /// Express capsules (0x82).
     Express,
+    /// Ultra capsules (0x84).
+    Ultra,
 }
+
+impl ScanKind {
+    /// The descriptor's data type.
+    pub fn answer_type(self) -> u8 {
+        match self {
+            ScanKind::Standard => answer::MEASUREMENT,
+            ScanKind::Express => answer::CAPSULED,
+            ScanKind::Ultra => answer::CAPSULED_ULTRA,
+        }
+    }
+
+    fn descriptor(self) -> Descriptor {
+        match self {
+            ScanKind::Standard => Descriptor::SCAN,
+            ScanKind::Express => Descriptor::EXPRESS,
+            ScanKind::Ultra => Descriptor::ULTRA,
+        }
+    }
+}
+
+/// A scan mode the device advertises through GET_LIDAR_CONF; its index in [`SCAN_MODES`] is
+/// the mode id.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct ScanModeInfo {
+    /// Name (conf entry 0x7F).
+    pub name: &'static str,
+    /// Data format (its answer type is conf entry 0x75).
+    pub kind: ScanKind,
+    /// Maximum distance, metres (conf entry 0x74).
+    pub max_distance_m: u32,
+}
+
+/// What an A1M8 with firmware 1.29 (hardware 7) reports: Standard, Express, Boost and
+/// Sensitivity, 12 m each, typical mode Sensitivity (Slamtec's SDK lists these four for such
+/// a unit and starts Sensitivity at 8 kHz as its typical scan; firmware 1.24 had only the
+/// first three). Sample durations come from [`DeviceOptions`].
+pub const SCAN_MODES: [ScanModeInfo; 4] = [
+    ScanModeInfo {
+        name: "Standard",
+        kind: ScanKind::Standard,
+        max_distance_m: 12,
+    },
+    ScanModeInfo {
+        name: "Express",
+        kind: ScanKind::Express,
+        max_distance_m: 12,
+    },
+    ScanModeInfo {
+        name: "Boost",
+        kind: ScanKind::Ultra,
+        max_distance_m: 12,
+    },
+    ScanModeInfo {
+        name: "Sensitivity",
+        kind: ScanKind::Ultra,
+        max_distance_m: 12,
+    },
+];
+
+/// The mode id GET_LIDAR_CONF reports as typical (Sensitivity).
+pub const TYPICAL_SCAN_MODE: u16 = 3;
 
 #[derive(Clone, Debug)]
 struct ScanGen {
@@ -122,6 +206,10 @@ struct ScanGen {
     last_angle: Option<f64>,
     /// Express: samples of the capsule being filled (mm, dθ q3).
     capsule: Vec<(u16, u8)>,
+    /// Ultra: distances (mm) of the capsule being filled.
+    ultra: Vec<u16>,
+    /// Ultra: the last distance measured (mm), the first guess of the next sample's parallax.
+    ultra_last_mm: u16,
     capsule_start_q6: u16,
     capsule_start_deg: f64,
     first_capsule: bool,
@@ -218,6 +306,7 @@ impl RplidarDevice {
         s.next_k = 0;
         s.last_angle = None;
         s.capsule.clear();
+        s.ultra.clear();
     }
 
     fn enqueue(&mut self, t: Timestamp, bytes: &[u8]) {
@@ -271,64 +360,70 @@ impl RplidarDevice {
             }
             .encode(&mut out),
             Request::GetLidarConf { conf_type, payload } => {
-                self.conf(conf_type, &payload).encode(&mut out)
+                if let Some(c) = self.conf(conf_type, &payload) {
+                    c.encode(&mut out)
+                }
             }
             Request::Scan | Request::ForceScan => {
-                Descriptor::SCAN.encode(&mut out);
-                self.start_scan(now, ScanKind::Standard);
+                self.start_scan(now, ScanKind::Standard, &mut out)
             }
-            Request::ExpressScan {
-                working_mode: 0, ..
-            } => {
-                Descriptor::EXPRESS.encode(&mut out);
-                self.start_scan(now, ScanKind::Express);
+            Request::ExpressScan { working_mode, .. } => {
+                // Working mode 0 is the legacy express request; any other names a mode id.
+                let kind = match working_mode {
+                    0 => Some(ScanKind::Express),
+                    m => SCAN_MODES.get(m as usize).map(|i| i.kind),
+                };
+                if let Some(kind) = kind {
+                    self.start_scan(now, kind, &mut out);
+                }
             }
-            Request::ExpressScan { .. } | Request::SetMotorPwm(_) => {}
+            Request::SetMotorPwm(_) => {}
         }
         if !out.is_empty() {
             self.enqueue(now, &out);
         }
     }
 
-    fn conf(&self, conf_type: u32, payload: &[u8]) -> LidarConf {
+    /// Time per sample of a data format, µs.
+    pub fn sample_us(&self, kind: ScanKind) -> u16 {
+        match kind {
+            ScanKind::Standard => self.opts.standard_sample_us,
+            ScanKind::Express => self.opts.express_sample_us,
+            ScanKind::Ultra => self.opts.boost_sample_us,
+        }
+    }
+
+    /// The GET_LIDAR_CONF reply to an entry, None for one the device does not answer.
+    fn conf(&self, conf_type: u32, payload: &[u8]) -> Option<LidarConf> {
+        // Per-mode entries name the mode id in the payload's first two bytes.
         let mode = if payload.len() >= 2 {
             u16::from_le_bytes([payload[0], payload[1]])
         } else {
             0
         };
+        let info = SCAN_MODES.get(mode as usize);
         let data = match conf_type {
-            0x70 => 2u16.to_le_bytes().to_vec(),
-            0x7C => 1u16.to_le_bytes().to_vec(),
-            0x71 => {
-                let us = if mode == 1 {
-                    self.opts.express_sample_us
-                } else {
-                    self.opts.standard_sample_us
-                };
-                ((us as u32) << 8).to_le_bytes().to_vec()
-            }
-            0x74 => (12u32 << 8).to_le_bytes().to_vec(),
-            0x75 => vec![if mode == 1 { 0x82 } else { 0x81 }],
+            0x70 => (SCAN_MODES.len() as u16).to_le_bytes().to_vec(),
+            0x7C => TYPICAL_SCAN_MODE.to_le_bytes().to_vec(),
+            // Q8 fixed point: µs per sample, metres.
+            0x71 => ((self.sample_us(info?.kind) as u32) << 8)
+                .to_le_bytes()
+                .to_vec(),
+            0x74 => (info?.max_distance_m << 8).to_le_bytes().to_vec(),
+            0x75 => vec![info?.kind.answer_type()],
             0x7F => {
-                let mut n = if mode == 1 {
-                    b"Express".to_vec()
-                } else {
-                    b"Standard".to_vec()
-                };
+                let mut n = info?.name.as_bytes().to_vec();
                 n.push(0);
                 n
             }
-            _ => Vec::new(),
+            _ => return None,
         };
-        LidarConf { conf_type, data }
+        Some(LidarConf { conf_type, data })
     }
 
-    fn start_scan(&mut self, now: Timestamp, kind: ScanKind) {
-        let period_us = match kind {
-            ScanKind::Standard => self.opts.standard_sample_us,
-            ScanKind::Express => self.opts.express_sample_us,
-        }
-        .max(1) as u64;
+    fn start_scan(&mut self, now: Timestamp, kind: ScanKind, out: &mut Vec<u8>) {
+        kind.descriptor().encode(out);
+        let period_us = self.sample_us(kind).max(1) as u64;
         let t0 = match self.spin_ready_at {
             Some(r) => r.max(now),
             None => now,
@@ -340,6 +435,8 @@ impl RplidarDevice {
             period_us,
             last_angle: None,
             capsule: Vec::with_capacity(CABINS * 2),
+            ultra: Vec::with_capacity(ULTRA_SAMPLES),
+            ultra_last_mm: 0,
             capsule_start_q6: 0,
             capsule_start_deg: 0.0,
             first_capsule: true,
@@ -383,6 +480,7 @@ impl RplidarDevice {
             s.next_k = s.next_k.max((now.0 - s.t0.0) / s.period_us + 1);
             s.last_angle = None;
             s.capsule.clear();
+            s.ultra.clear();
         }
     }
 
@@ -413,6 +511,7 @@ impl RplidarDevice {
             match kind {
                 ScanKind::Standard => self.standard_sample(t, head, jitter, source),
                 ScanKind::Express => self.express_sample(t, head, jitter, source),
+                ScanKind::Ultra => self.ultra_sample(t, head, source),
             }
             if let Some(s) = self.scan.as_mut() {
                 s.next_k += 1;
@@ -501,6 +600,81 @@ impl RplidarDevice {
         self.send_sample(t, &bytes);
     }
 
+    fn ultra_sample(&mut self, t: Timestamp, head: f64, src: &mut dyn RangeSource) {
+        let Some(s) = self.scan.as_mut() else {
+            return;
+        };
+        let head_q6 = ((head * 64.0).round() as u32 % (360 * 64)) as u16;
+        if s.ultra.is_empty() {
+            s.capsule_start_q6 = head_q6;
+            s.capsule_start_deg = head;
+        }
+        // Where the host's interpolation between start angles will put this sample...
+        let nominal = if s.ultra.len() == ULTRA_SAMPLES {
+            head_q6 as f64 / 64.0
+        } else {
+            s.capsule_start_q6 as f64 / 64.0 + (head - s.capsule_start_deg).rem_euclid(360.0)
+        };
+        // ...less the parallax it subtracts for the distance it decodes. The distance depends
+        // on the bearing: aim by the previous sample's distance, and where the parallax of what
+        // was seen differs, look again there. The second look is kept only when it saw the same
+        // surface: a first look that differs from it is a spurious reading or an edge, which
+        // keeps its small aiming error rather than being measured away (so the ultra modes have
+        // the noise the others have).
+        let to_mm = |range_m: f32| {
+            if range_m.is_finite() && range_m > 0.0 {
+                (range_m as f64 * 1000.0).round().min(16383.0) as u16
+            } else {
+                0
+            }
+        };
+        let aim = |mm: u16| {
+            let deg = (nominal - ultra_angle_offset_deg(mm as u32 * 4)).rem_euclid(360.0);
+            frames::lidar_cw_deg_to_ccw_rad(deg)
+        };
+        let guess = s.ultra_last_mm;
+        let mut mm = to_mm(src.measure(t, aim(guess)).0);
+        let parallax = |mm: u16| ultra_angle_offset_deg(mm as u32 * 4);
+        if mm != 0 && (parallax(mm) - parallax(guess)).abs() > 0.05 {
+            let again = to_mm(src.measure(t, aim(mm)).0);
+            let same_surface = (again as f64 - mm as f64).abs() < 50.0 + 0.05 * mm as f64;
+            if again != 0 && same_surface {
+                mm = again;
+            }
+        }
+        let Some(s) = self.scan.as_mut() else {
+            return;
+        };
+        s.ultra_last_mm = mm;
+        if s.ultra.len() < ULTRA_SAMPLES {
+            s.ultra.push(mm);
+            return;
+        }
+        // This sample opens the next capsule; its distance is the major the last cabin's
+        // third sample is predicted from.
+        let mut cabins = [0u32; ULTRA_CABINS];
+        for (i, c) in cabins.iter_mut().enumerate() {
+            let next = s.ultra.get(3 * i + 3).copied().unwrap_or(mm);
+            *c = ultra_cabin(
+                [s.ultra[3 * i], s.ultra[3 * i + 1], s.ultra[3 * i + 2]],
+                next,
+            );
+        }
+        let cap = UltraCapsule {
+            start: s.first_capsule,
+            start_angle_q6: s.capsule_start_q6,
+            cabins,
+        };
+        s.first_capsule = false;
+        s.ultra.clear();
+        s.ultra.push(mm);
+        s.capsule_start_q6 = head_q6;
+        s.capsule_start_deg = head;
+        let mut bytes = Vec::with_capacity(crate::lidar::codec::ULTRA_CAPSULE_LEN);
+        cap.encode(&mut bytes);
+        self.send_sample(t, &bytes);
+    }
+
     fn send_sample(&mut self, t: Timestamp, bytes: &[u8]) {
         if self.tx.len() + bytes.len() > TX_QUEUE_LIMIT {
             self.dropped_samples += 1;
@@ -527,7 +701,7 @@ impl RplidarDevice {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::lidar::codec::{Response, ResponseDecoder};
+    use crate::lidar::codec::{DecodeStats, Response, ResponseDecoder};
 
     struct Const(f32);
     impl RangeSource for Const {
@@ -581,6 +755,223 @@ mod tests {
         assert!((5..=6).contains(&starts), "{starts} revolutions");
         assert!(nodes.iter().all(|n| n.distance_q2 == 8000));
         assert_eq!(d.stats().bad_check_bit + d.stats().bad_start_flags, 0);
+    }
+
+    /// The replies to `req` sent at `t`, with the device polled every 100 µs for 20 ms.
+    fn replies(dev: &mut RplidarDevice, t: Timestamp, req: Request) -> Vec<Response> {
+        dev.handle_bytes(t, &req.to_bytes());
+        let bytes = run_until(dev, t, t + Duration::from_millis(20));
+        let mut d = ResponseDecoder::new();
+        d.push(&bytes);
+        std::iter::from_fn(|| d.next()).collect()
+    }
+
+    fn conf_data(dev: &mut RplidarDevice, conf_type: u32, mode: Option<u16>) -> Option<Vec<u8>> {
+        let payload = mode.map(|m| m.to_le_bytes().to_vec()).unwrap_or_default();
+        // After whatever the wire still carries.
+        let t = Timestamp(dev.wire_free_ns / 1000 + 1000);
+        let got = replies(dev, t, Request::GetLidarConf { conf_type, payload });
+        match got.as_slice() {
+            [] => None,
+            [Response::Descriptor(_), Response::LidarConf(c)] => {
+                assert_eq!(c.conf_type, conf_type);
+                Some(c.data.clone())
+            }
+            other => panic!("conf {conf_type:#x}: {other:?}"),
+        }
+    }
+
+    fn u32_le(b: &[u8]) -> u32 {
+        u32::from_le_bytes(b[..4].try_into().expect("4 bytes"))
+    }
+
+    #[test]
+    fn lidar_conf_advertises_the_a1_fw_1_29_modes() {
+        let mut dev = RplidarDevice::new(DeviceOptions::default());
+        let count = conf_data(&mut dev, 0x70, None).expect("mode count");
+        assert_eq!(count, 4u16.to_le_bytes());
+        let typical = conf_data(&mut dev, 0x7C, None).expect("typical mode");
+        assert_eq!(typical, 3u16.to_le_bytes());
+        let want = [
+            ("Standard", 500, 0x81),
+            ("Express", 250, 0x82),
+            ("Boost", 125, 0x84),
+            ("Sensitivity", 125, 0x84),
+        ];
+        for (id, (name, us, ans)) in want.into_iter().enumerate() {
+            let id = Some(id as u16);
+            let n = conf_data(&mut dev, 0x7F, id).expect("name");
+            assert_eq!(n, format!("{name}\0").as_bytes());
+            let d = conf_data(&mut dev, 0x71, id).expect("µs per sample");
+            assert_eq!(u32_le(&d), us << 8, "{name}: µs q8");
+            let d = conf_data(&mut dev, 0x74, id).expect("max distance");
+            assert_eq!(u32_le(&d), 12 << 8, "{name}: metres q8");
+            assert_eq!(
+                conf_data(&mut dev, 0x75, id),
+                Some(vec![ans]),
+                "{name}: answer type"
+            );
+        }
+        // A mode id it does not have, and entries the A1 does not have (desired motor speed,
+        // MAC address): no reply, never an empty one.
+        assert_eq!(conf_data(&mut dev, 0x7F, Some(4)), None);
+        assert_eq!(conf_data(&mut dev, 0x01, None), None);
+        assert_eq!(conf_data(&mut dev, 0x79, None), None);
+    }
+
+    /// Starts `req` and returns the descriptor and the decoded records of `secs` of scanning
+    /// at a range given by `range_at(ccw bearing)`.
+    fn scan_records(
+        req: Request,
+        secs: f64,
+        range_at: fn(f64) -> f32,
+    ) -> (Option<Descriptor>, Vec<Response>, DecodeStats) {
+        struct F(fn(f64) -> f32);
+        impl RangeSource for F {
+            fn measure(&mut self, _t: Timestamp, a: f64) -> (f32, u8) {
+                ((self.0)(a), 40)
+            }
+        }
+        let mut dev = RplidarDevice::new(DeviceOptions::default());
+        dev.handle_bytes(Timestamp(0), &req.to_bytes());
+        let mut bytes = Vec::new();
+        let end = (secs * 1e6) as u64;
+        let mut t = 0;
+        while t <= end {
+            bytes.extend(dev.poll_output(Timestamp(t), &mut F(range_at)));
+            t += 100;
+        }
+        assert_eq!(dev.dropped_samples(), 0, "the wire carries every sample");
+        let mut d = ResponseDecoder::new();
+        d.push(&bytes);
+        let mut all: Vec<Response> = std::iter::from_fn(|| d.next()).collect();
+        let desc = match all.first() {
+            Some(Response::Descriptor(x)) => Some(*x),
+            _ => None,
+        };
+        if desc.is_some() {
+            all.remove(0);
+        }
+        (desc, all, d.stats())
+    }
+
+    fn express(working_mode: u8) -> Request {
+        Request::ExpressScan {
+            working_mode,
+            flags: 0,
+            param: 0,
+        }
+    }
+
+    fn two_m(_a: f64) -> f32 {
+        2.0
+    }
+
+    #[test]
+    fn standard_mode_by_scan_request() {
+        let (desc, recs, stats) = scan_records(Request::Scan, 1.0, two_m);
+        assert_eq!(desc, Some(Descriptor::SCAN));
+        let nodes: Vec<ScanNode> = recs
+            .iter()
+            .filter_map(|r| match r {
+                Response::ScanNode(n) => Some(*n),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(nodes.len(), recs.len());
+        // 2000 samples/s less the descriptor's and the last node's wire time.
+        assert!(
+            (1990..=2000).contains(&nodes.len()),
+            "{} nodes",
+            nodes.len()
+        );
+        assert!(nodes.iter().all(|n| n.distance_q2 == 8000));
+        assert_eq!(stats.bad_check_bit + stats.bad_start_flags, 0);
+    }
+
+    #[test]
+    fn express_mode_by_legacy_and_by_mode_id() {
+        for mode in [0u8, 1] {
+            let (desc, recs, stats) = scan_records(express(mode), 1.0, two_m);
+            assert_eq!(desc, Some(Descriptor::EXPRESS), "working mode {mode}");
+            let caps: Vec<&ExpressCapsule> = recs
+                .iter()
+                .filter_map(|r| match r {
+                    Response::ExpressCapsule(c) => Some(c),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(caps.len(), recs.len());
+            // 4000 samples/s in capsules of 32.
+            assert!((123..=125).contains(&caps.len()), "{} capsules", caps.len());
+            assert!(caps[0].start && caps[1..].iter().all(|c| !c.start));
+            assert!(
+                caps.iter()
+                    .flat_map(|c| c.cabins.iter())
+                    .all(|c| c.distance_mm == [2000, 2000])
+            );
+            assert_eq!(stats.bad_capsule_checksum, 0);
+        }
+    }
+
+    /// A smooth world: the range swings between 0.5 and 3.5 m around the sensor.
+    fn swinging(a: f64) -> f32 {
+        (2.0 + 1.5 * (2.0 * a).sin()) as f32
+    }
+
+    #[test]
+    fn boost_and_sensitivity_send_ultra_capsules_the_sdk_decodes_in_place() {
+        for mode in [2u8, 3] {
+            let (desc, recs, stats) = scan_records(express(mode), 1.0, swinging);
+            assert_eq!(desc, Some(Descriptor::ULTRA), "working mode {mode}");
+            let caps: Vec<&UltraCapsule> = recs
+                .iter()
+                .filter_map(|r| match r {
+                    Response::UltraCapsule(c) => Some(c),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(caps.len(), recs.len());
+            assert_eq!(stats.bad_capsule_checksum, 0);
+            // 8000 samples/s in capsules of 96 (the last one waits for the next's first).
+            assert!((81..=83).contains(&caps.len()), "{} capsules", caps.len());
+            assert!(caps[0].start && caps[1..].iter().all(|c| !c.start));
+            // Decode as Slamtec's SDK does: interpolate between start angles, subtract the
+            // parallax for the distance; the world at that bearing must be what was decoded.
+            let mut worst = 0.0f64;
+            let mut wraps = 0;
+            for w in caps.windows(2) {
+                let (a, b) = (w[0], w[1]);
+                let start = a.start_angle_q6 as f64 / 64.0;
+                let diff =
+                    (b.start_angle_q6 as f64 - a.start_angle_q6 as f64).rem_euclid(23040.0) / 64.0;
+                // 96 samples of 125 µs at 5.5 Hz.
+                assert!((23.5..24.0).contains(&diff), "{diff}° per capsule");
+                if b.start_angle_q6 < a.start_angle_q6 {
+                    wraps += 1;
+                }
+                for (k, &mm) in a.distances_mm(b).iter().enumerate() {
+                    assert!(mm > 0, "every sample of this world returns");
+                    let raw = start + k as f64 * diff / ULTRA_SAMPLES as f64;
+                    let deg = raw - ultra_angle_offset_deg(mm * 4);
+                    let truth = swinging(frames::lidar_cw_deg_to_ccw_rad(deg)) as f64 * 1000.0;
+                    worst = worst.max((truth - mm as f64).abs());
+                }
+            }
+            // Distance steps of 4 mm at 2-4 m, angle steps of 1/64°: a few mm.
+            assert!(
+                worst < 8.0,
+                "mode {mode}: worst {worst:.1} mm off the world"
+            );
+            assert!((5..=6).contains(&wraps), "{wraps} revolutions");
+        }
+    }
+
+    #[test]
+    fn unknown_working_mode_gets_no_reply() {
+        let (desc, recs, _) = scan_records(express(4), 0.2, two_m);
+        assert_eq!(desc, None);
+        assert!(recs.is_empty());
     }
 
     #[test]
