@@ -112,12 +112,25 @@ impl MotorControl for NoMotor {
 mod modem {
     nix::ioctl_write_ptr_bad!(tiocmbis, nix::libc::TIOCMBIS, nix::libc::c_int);
     nix::ioctl_write_ptr_bad!(tiocmbic, nix::libc::TIOCMBIC, nix::libc::c_int);
+    nix::ioctl_read_bad!(tiocoutq, nix::libc::TIOCOUTQ, nix::libc::c_int);
 }
-use modem::{tiocmbic, tiocmbis};
+use modem::{tiocmbic, tiocmbis, tiocoutq};
 
-/// The A1 motor through the USB adapter's DTR line. Polarity follows Slamtec's SDK
-/// (`startMotor` clears DTR, `stopMotor` sets it). A pseudo-terminal has no modem lines
-/// (ENOTTY): that is logged once at debug level and otherwise ignored.
+/// Whether DTR is asserted for a motor wish: the A1's motor runs while DTR is low, as Slamtec's
+/// SDK drives it (`setMotorSpeed`: DTR set for speed 0, cleared otherwise).
+pub fn dtr_asserted(motor_on: bool) -> bool {
+    !motor_on
+}
+
+/// Longest wait for written bytes to leave the UART before the motor line changes.
+const DRAIN_BEFORE_MOTOR_OFF: std::time::Duration = std::time::Duration::from_millis(100);
+
+/// The A1 motor through the USB adapter's DTR line ([`dtr_asserted`]). Turning it off first
+/// waits (at most [`DRAIN_BEFORE_MOTOR_OFF`]) for the bytes written before, so the STOP sent at
+/// shutdown reaches the A1 before the motor stops, as the SDK orders them. [`open_serial`]
+/// clears HUPCL, so the level set last (off, at shutdown) outlives the port's close. A
+/// pseudo-terminal has no modem lines (ENOTTY): that is logged once at debug level and
+/// otherwise ignored.
 #[derive(Debug)]
 pub struct SerialMotor {
     port: serialport::TTYPort,
@@ -137,15 +150,18 @@ impl MotorControl for SerialMotor {
         if self.no_modem_lines {
             return Ok(());
         }
+        if !on {
+            self.wait_sent(DRAIN_BEFORE_MOTOR_OFF);
+        }
         let bits: nix::libc::c_int = nix::libc::TIOCM_DTR;
         let fd = self.port.as_raw_fd();
         // SAFETY: `fd` is the open descriptor owned by `self.port` for the whole call, and the
         // ioctl reads one c_int through a pointer to a live local.
         let r = unsafe {
-            if on {
-                tiocmbic(fd, &bits)
-            } else {
+            if dtr_asserted(on) {
                 tiocmbis(fd, &bits)
+            } else {
+                tiocmbic(fd, &bits)
             }
         };
         match r {
@@ -158,6 +174,39 @@ impl MotorControl for SerialMotor {
             Err(e) => Err(io::Error::other(format!("DTR on {}: {e}", self.path))),
         }
     }
+}
+
+impl SerialMotor {
+    /// Waits until the kernel's output queue is empty or `max` has passed (a wedged adapter
+    /// must not hold up shutdown).
+    fn wait_sent(&self, max: std::time::Duration) {
+        let fd = self.port.as_raw_fd();
+        let end = std::time::Instant::now() + max;
+        loop {
+            let mut queued: nix::libc::c_int = 0;
+            // SAFETY: `fd` is the open descriptor owned by `self.port`, and the ioctl writes one
+            // c_int through a pointer to a live local.
+            match unsafe { tiocoutq(fd, &mut queued) } {
+                Ok(_) if queued > 0 && std::time::Instant::now() < end => {
+                    std::thread::sleep(std::time::Duration::from_millis(1))
+                }
+                _ => return,
+            }
+        }
+    }
+}
+
+/// Clears HUPCL: closing a tty with it set drops DTR (and RTS), which on the A1 starts the
+/// motor again after the motor-off sent at shutdown. Without it the lines keep the levels set
+/// last. (Opening a tty still raises DTR, so the motor stays off until the session starts it.)
+fn keep_modem_lines_on_close(fd: &OwnedFd) -> nix::Result<()> {
+    use nix::sys::termios::{ControlFlags, SetArg, tcgetattr, tcsetattr};
+    let mut t = tcgetattr(fd)?;
+    if t.control_flags.contains(ControlFlags::HUPCL) {
+        t.control_flags.remove(ControlFlags::HUPCL);
+        tcsetattr(fd, SetArg::TCSANOW, &t)?;
+    }
+    Ok(())
 }
 
 /// A serial port as a tokio stream (non-blocking fd in [`AsyncFd`]).
@@ -224,8 +273,9 @@ fn register_file(file: File) -> io::Result<AsyncFd<File>> {
     unsafe { AsyncFd::register(file) }.map_err(io::Error::from)
 }
 
-/// Opens a serial port (a real tty or a pty slave) raw 8N1 at `baud`, exclusively, and returns
-/// its async stream and its motor line. Must be called inside a tokio runtime.
+/// Opens a serial port (a real tty or a pty slave) raw 8N1 at `baud`, exclusively, with HUPCL
+/// cleared (the motor line keeps its level across close), and returns its async stream and its
+/// motor line. Must be called inside a tokio runtime.
 pub fn open_serial(path: &str, baud: u32) -> Result<(SerialStream, SerialMotor), LidarError> {
     let port = serialport::new(path, baud)
         .data_bits(serialport::DataBits::Eight)
@@ -254,6 +304,7 @@ pub fn open_serial(path: &str, baud: u32) -> Result<(SerialStream, SerialMotor),
     // SAFETY: `into_raw_fd` hands over ownership of a valid, open descriptor; nothing else
     // closes it.
     let fd = unsafe { OwnedFd::from_raw_fd(dup.into_raw_fd()) };
+    keep_modem_lines_on_close(&fd).map_err(|e| setup(e.into()))?;
     let flags =
         nix::fcntl::fcntl(&fd, nix::fcntl::FcntlArg::F_GETFL).map_err(|e| setup(e.into()))?;
     let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
@@ -402,7 +453,7 @@ async fn flush_session<S: AsyncWrite + Unpin, M: MotorControl>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::lidar::session::{LidarOptions, ScanMode};
+    use crate::lidar::session::{LidarOptions, LidarState, ScanMode};
     use crate::sim::rplidar::{DeviceOptions, RangeSource, RplidarDevice};
     use std::time::Duration;
 
@@ -538,6 +589,215 @@ mod tests {
             .expect("driver failed");
         assert!(status.scans >= 2);
         drop(pty.slave);
+    }
+
+    /// What the driver did, in its own order: bytes it wrote and motor wishes it applied.
+    #[derive(Clone, Debug, PartialEq)]
+    enum Did {
+        Wrote(Vec<u8>),
+        Motor(bool),
+    }
+    type Log = std::sync::Arc<std::sync::Mutex<Vec<Did>>>;
+
+    struct LoggedIo<S> {
+        inner: S,
+        log: Log,
+    }
+
+    impl<S: AsyncRead + Unpin> AsyncRead for LoggedIo<S> {
+        fn poll_read(
+            mut self: Pin<&mut Self>,
+            cx: &mut Context<'_>,
+            buf: &mut ReadBuf<'_>,
+        ) -> Poll<io::Result<()>> {
+            Pin::new(&mut self.inner).poll_read(cx, buf)
+        }
+    }
+
+    impl<S: AsyncWrite + Unpin> AsyncWrite for LoggedIo<S> {
+        fn poll_write(
+            mut self: Pin<&mut Self>,
+            cx: &mut Context<'_>,
+            data: &[u8],
+        ) -> Poll<io::Result<usize>> {
+            let r = Pin::new(&mut self.inner).poll_write(cx, data);
+            if let Poll::Ready(Ok(n)) = r {
+                let wrote = Did::Wrote(data[..n].to_vec());
+                self.log.lock().expect("log").push(wrote);
+            }
+            r
+        }
+
+        fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+            Pin::new(&mut self.inner).poll_flush(cx)
+        }
+
+        fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+            Pin::new(&mut self.inner).poll_shutdown(cx)
+        }
+    }
+
+    struct LoggedMotor<M> {
+        inner: M,
+        log: Log,
+    }
+
+    impl<M: MotorControl> MotorControl for LoggedMotor<M> {
+        fn set_motor(&mut self, on: bool) -> io::Result<()> {
+            self.log.lock().expect("log").push(Did::Motor(on));
+            self.inner.set_motor(on)
+        }
+    }
+
+    fn hupcl(fd: &OwnedFd) -> bool {
+        use nix::sys::termios::{ControlFlags, tcgetattr};
+        let t = tcgetattr(fd).expect("tcgetattr");
+        t.control_flags.contains(ControlFlags::HUPCL)
+    }
+
+    /// A pty slave with HUPCL set, as a real tty has it by default (a pty starts without).
+    fn pty_with_hupcl() -> (nix::pty::OpenptyResult, String) {
+        use nix::sys::termios::{ControlFlags, SetArg, tcgetattr, tcsetattr};
+        let pty = nix::pty::openpty(None, None).expect("openpty");
+        let mut t = tcgetattr(&pty.slave).expect("tcgetattr");
+        t.control_flags.insert(ControlFlags::HUPCL);
+        tcsetattr(&pty.slave, SetArg::TCSANOW, &t).expect("tcsetattr");
+        assert!(hupcl(&pty.slave), "the pty keeps HUPCL");
+        let path = nix::unistd::ttyname(&pty.slave).expect("ttyname");
+        (pty, path.to_str().expect("utf-8 pty path").to_owned())
+    }
+
+    #[tokio::test]
+    async fn open_serial_clears_hupcl_so_close_leaves_the_motor_line_alone() {
+        let (pty, path) = pty_with_hupcl();
+        let (stream, motor) = open_serial(&path, 115_200).expect("open pty");
+        assert!(!hupcl(&pty.slave), "HUPCL still set after open_serial");
+        drop(stream);
+        drop(motor);
+        assert!(!hupcl(&pty.slave), "HUPCL set again on close");
+    }
+
+    #[test]
+    fn motor_off_is_dtr_asserted() {
+        // The A1 adapter: DTR low spins the motor (Slamtec's SDK clears DTR to start it).
+        assert!(dtr_asserted(false));
+        assert!(!dtr_asserted(true));
+    }
+
+    #[tokio::test]
+    async fn shutdown_sends_stop_then_turns_the_motor_off() {
+        let (pty, path) = pty_with_hupcl();
+        let clock = Clock::new(std::time::Instant::now());
+        let (stream, motor) = open_serial(&path, 115_200).expect("open pty");
+        let log: Log = Default::default();
+        // The master side: the simulated device, and a record of every byte it was sent.
+        let master = File::from(pty.master);
+        let flags = nix::fcntl::fcntl(&master, nix::fcntl::FcntlArg::F_GETFL).expect("getfl");
+        let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
+        nix::fcntl::fcntl(&master, nix::fcntl::FcntlArg::F_SETFL(flags)).expect("setfl");
+        let received = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let tap = LoggedDevice {
+            inner: SerialStream {
+                fd: register_file(master).expect("asyncfd"),
+            },
+            received: received.clone(),
+        };
+        let dev = RplidarDevice::new(DeviceOptions {
+            spinup_ms: 100,
+            ..Default::default()
+        });
+        tokio::spawn(device_task(tap, dev, clock));
+        let (tx, mut rx) = mpsc::channel(8);
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let io = LoggedIo {
+            inner: stream,
+            log: log.clone(),
+        };
+        let motor = LoggedMotor {
+            inner: motor,
+            log: log.clone(),
+        };
+        let session = LidarSession::new(LidarOptions::default());
+        let task = tokio::spawn(run(io, motor, session, clock, tx, async {
+            let _ = stop_rx.await;
+        }));
+        assert!(!collect_scans(&mut rx, 1).await.is_empty(), "no scan");
+        let _ = stop_tx.send(());
+        let status = tokio::time::timeout(Duration::from_secs(5), task)
+            .await
+            .expect("driver did not stop")
+            .expect("driver task panicked")
+            .expect("driver failed");
+        assert_eq!(status.state, LidarState::Stopped);
+        let did = log.lock().expect("log").clone();
+        // Start-up: the motor on before the scan request.
+        let on = did.iter().position(|d| *d == Did::Motor(true));
+        let scan = did.iter().position(|d| *d == Did::Wrote(vec![0xA5, 0x20]));
+        assert!(on.is_some() && on < scan, "{did:?}");
+        // The last two things the driver did: STOP, then the motor off. Nothing after.
+        let n = did.len();
+        assert!(n >= 2, "{did:?}");
+        assert_eq!(
+            did[n - 1],
+            Did::Motor(false),
+            "{:?}",
+            &did[n.saturating_sub(4)..]
+        );
+        assert_eq!(
+            did[n - 2],
+            Did::Wrote(vec![0xA5, 0x25]),
+            "{:?}",
+            &did[n - 2..]
+        );
+        // The STOP reached the device.
+        let end = tokio::time::Instant::now() + Duration::from_secs(2);
+        while !received.lock().expect("rx").ends_with(&[0xA5, 0x25]) {
+            assert!(
+                tokio::time::Instant::now() < end,
+                "the device never got the STOP"
+            );
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        // The port is closed (run dropped it) and HUPCL stayed clear: DTR keeps "motor off".
+        assert!(!hupcl(&pty.slave));
+    }
+
+    /// The device's end of a stream, recording what it receives.
+    struct LoggedDevice<S> {
+        inner: S,
+        received: std::sync::Arc<std::sync::Mutex<Vec<u8>>>,
+    }
+
+    impl<S: AsyncRead + Unpin> AsyncRead for LoggedDevice<S> {
+        fn poll_read(
+            mut self: Pin<&mut Self>,
+            cx: &mut Context<'_>,
+            buf: &mut ReadBuf<'_>,
+        ) -> Poll<io::Result<()>> {
+            let before = buf.filled().len();
+            let r = Pin::new(&mut self.inner).poll_read(cx, buf);
+            let got = buf.filled()[before..].to_vec();
+            self.received.lock().expect("rx").extend_from_slice(&got);
+            r
+        }
+    }
+
+    impl<S: AsyncWrite + Unpin> AsyncWrite for LoggedDevice<S> {
+        fn poll_write(
+            mut self: Pin<&mut Self>,
+            cx: &mut Context<'_>,
+            data: &[u8],
+        ) -> Poll<io::Result<usize>> {
+            Pin::new(&mut self.inner).poll_write(cx, data)
+        }
+
+        fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+            Pin::new(&mut self.inner).poll_flush(cx)
+        }
+
+        fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+            Pin::new(&mut self.inner).poll_shutdown(cx)
+        }
     }
 
     #[tokio::test]
