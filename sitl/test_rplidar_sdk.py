@@ -1,6 +1,10 @@
 """Slamtec's own SDK (the C++ driver inside rplidar_ros, wrapped by PyPI's `pyrplidarsdk`) reads
 the simulated A1 of `relax sim --serve` in every scan mode the device advertises.
 
+Each mode is read in a child process: the SDK is C++ in this process's address space, and a
+crash there (an empty GET_LIDAR_CONF reply makes it read through a null pointer) must fail this
+test, not take the pytest worker and the SITL's cleanup with it.
+
 The SDK starts its typical scan mode: it asks GET_LIDAR_CONF for the typical mode id, then
 sends EXPRESS_SCAN with that id as working mode (SCAN when the mode's answer type is 0x81), and
 `pyrplidarsdk` can start nothing else. So the SDK talks to the device through a relay
@@ -12,6 +16,7 @@ The arena (walls 20 m away, beyond the A1's 12 m) from its centre: returns only 
 the container and the poles within 12 m, the nearest a crate face about 6.9 m off.
 """
 import math
+import multiprocessing
 import os
 import select
 import time
@@ -45,13 +50,14 @@ class Relay:
         self.path = os.ttyname(self.slave)
         log_r, log_w = os.pipe()
         self.log = log_r
+        owner = os.getpid()
         self.pid = os.fork()
         if self.pid == 0:  # the pump
             try:
                 os.close(log_r)
                 dev = os.open(device_path, os.O_RDWR | os.O_NOCTTY)
                 tty.setraw(dev)
-                _pump(master, dev, log_w, typical)
+                _pump(master, dev, log_w, typical, owner)
             finally:
                 os._exit(0)
         os.close(master)
@@ -70,10 +76,10 @@ class Relay:
         return [(r[1], r[3:-1] if r[1] & 0x80 else b"") for r in reqs]
 
 
-def _pump(master, dev, log, typical):
+def _pump(master, dev, log, typical, owner):
     pending = b""
-    while True:
-        ready, _, _ = select.select([master, dev], [], [])
+    while os.getppid() == owner:  # ends with the process that started it, however it ends
+        ready, _, _ = select.select([master, dev], [], [], 0.2)
         if master in ready:
             pending += os.read(master, 4096)
             fwd = b""
@@ -136,6 +142,43 @@ def read_revolutions(path, count):
         drv.disconnect()
 
 
+def _read_mode_child(conn, device_path, typical):
+    try:
+        relay = Relay(device_path, typical)
+        try:
+            revs = read_revolutions(relay.path, 4)
+        finally:
+            requests = relay.close()
+        conn.send(("ok", revs, requests))
+    except Exception as e:  # reported to the test, which fails on it
+        conn.send(("error", repr(e), None))
+
+
+def read_mode(device_path, typical, timeout=30):
+    """`read_revolutions` through a `Relay`, in a child process; returns (revolutions,
+    requests)."""
+    ctx = multiprocessing.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_read_mode_child, args=(send, device_path, typical))
+    child.start()
+    send.close()
+    got = None
+    try:
+        if recv.poll(timeout):
+            got = recv.recv()
+    except EOFError:
+        pass
+    child.join(5)
+    if child.is_alive():
+        child.kill()
+        child.join()
+    assert got is not None, (f"the SDK's process ended with {child.exitcode} and no result "
+                             "(negative: killed by that signal)")
+    status, revs, requests = got
+    assert status == "ok", revs
+    return revs, requests
+
+
 def face_bearing_deg(revs):
     """Median bearing (clockwise degrees) of the returns from the nearest crate's face."""
     face = sorted(a * 180.0 / math.pi for angles, ranges, _ in revs
@@ -147,7 +190,7 @@ def face_bearing_deg(revs):
 # (forced typical mode or None for the device's own, the request that must start it, its
 # samples per second)
 MODES = {
-    "sensitivity (typical)": (None, (CMD_EXPRESS_SCAN, 3), 8000),
+    "sensitivity (typical)": (None, (CMD_EXPRESS_SCAN, TYPICAL_MODE), 8000),
     "standard": (0, (CMD_SCAN, None), 2000),
     "express": (1, (CMD_EXPRESS_SCAN, 1), 4000),
     "boost": (2, (CMD_EXPRESS_SCAN, 2), 8000),
@@ -167,11 +210,7 @@ def test_slamtec_sdk_reads_every_advertised_mode(sim_factory, tmp_path):
 
     bearing = {}
     for name, (typical, (cmd, working_mode), rate) in MODES.items():
-        relay = Relay(str(link), typical)
-        try:
-            revs = read_revolutions(relay.path, 4)
-        finally:
-            requests = relay.close()
+        revs, requests = read_mode(str(link), typical)
         # The SDK asked for this mode the way it asks a real A1 for it.
         starts = [(c, p[0] if p else None) for c, p in requests if c in (CMD_SCAN, CMD_EXPRESS_SCAN)]
         assert starts[-1:] == [(cmd, working_mode)], f"{name}: {starts}"
