@@ -469,6 +469,7 @@ fn print_result(report: &MissionReport, png: &Path, json: bool) {
             "collisions": report.collisions.len(),
             "time_s": (report.time_s * 10.0).round() / 10.0,
             "path_m": (report.path_m * 10.0).round() / 10.0,
+            "touchdown_m": report.touchdown_m.map(|d| (d * 100.0).round() / 100.0),
             "png": png.display().to_string(),
         });
         println!("{v}");
@@ -932,6 +933,7 @@ fn exit_for(o: SimOutcome) -> ExitCode {
         SimOutcome::Reached => ExitCode::SUCCESS,
         SimOutcome::Collided => ExitCode::from(3),
         SimOutcome::Timeout => ExitCode::from(4),
+        SimOutcome::Missed => ExitCode::from(5),
     }
 }
 

@@ -9,6 +9,7 @@
 //! - [`px4`]: the PX4 stand-in (commander, navigator, offboard rules, MAVLink streams).
 //! - [`pilot`]: a scripted manual-mode pilot (a ground station flying by stick).
 //! - [`render`]: PNG pictures of the world and the flown track.
+//! - [`surroundings`]: the world, the simulated A1 and the judge, following any vehicle.
 //! - [`sitl`]: all of the above stepped together (pure).
 //! - [`lockstep`]: the daemon core against the SITL core in simulated time.
 //! - [`server`]: the SITL on real UDP ports and a pseudo-terminal in real time (the edge).
@@ -29,6 +30,7 @@ pub mod rplidar;
 pub mod scenario;
 pub mod server;
 pub mod sitl;
+pub mod surroundings;
 pub mod survey;
 pub mod timesync;
 pub mod vehicle;

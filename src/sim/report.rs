@@ -1,18 +1,23 @@
 //! What a simulated mission came to: the ground truth's verdict, shared by the lockstep harness
 //! and the real-time `relax sim`.
 
-use super::sitl::{Collision, Sitl};
+use super::sitl::Sitl;
+use super::surroundings::{Collision, Surroundings};
+use crate::time::Timestamp;
 use serde::Serialize;
 
 /// The verdict on a simulated mission, from the simulator's ground truth (not from relaxd).
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SimOutcome {
-    /// Came within the reach radius of the target with no collision.
+    /// Touched down within the reach radius of the target, with no collision.
     Reached,
     /// Touched an obstacle.
     Collided,
-    /// Neither, within the time limit (or the daemon gave up).
+    /// Touched down, but outside the reach radius (a landing past the target, or a failsafe
+    /// landing on the way).
+    Missed,
+    /// None of these within the time limit (or the daemon gave up before flying).
     Timeout,
 }
 
@@ -21,6 +26,7 @@ impl std::fmt::Display for SimOutcome {
         f.write_str(match self {
             SimOutcome::Reached => "reached",
             SimOutcome::Collided => "collided",
+            SimOutcome::Missed => "missed",
             SimOutcome::Timeout => "timeout",
         })
     }
@@ -47,8 +53,10 @@ pub struct MissionReport {
     /// keeping the vehicle radius plus the path margin ([`super::scenario::shortest_path_m`]);
     /// the direct distance if none is found.
     pub optimal_m: f64,
-    /// Closest approach to the target, metres.
+    /// Distance from the target at the end, metres.
     pub final_distance_m: f64,
+    /// Where the vehicle touched down (first disarm after arming), metres from the target.
+    pub touchdown_m: Option<f64>,
     /// Whether the vehicle ended landed and disarmed.
     pub landed: bool,
     /// Whether the vehicle was ever armed.
@@ -60,32 +68,42 @@ pub struct MissionReport {
 impl MissionReport {
     /// The verdict for the SITL as it stands now.
     pub fn from_sitl(sitl: &Sitl, seed: u64, daemon_outcome: Option<String>) -> Self {
-        let sc = sitl.scenario();
-        let outcome = if !sitl.collisions().is_empty() {
-            SimOutcome::Collided
-        } else if sitl.reached_at().is_some() {
-            SimOutcome::Reached
-        } else {
-            SimOutcome::Timeout
+        Self::from_surroundings(sitl.surroundings(), sitl.now(), seed, daemon_outcome)
+    }
+
+    /// The verdict on a flight in `env` at `now` (whichever vehicle flew it).
+    pub fn from_surroundings(
+        env: &Surroundings,
+        now: Timestamp,
+        seed: u64,
+        daemon_outcome: Option<String>,
+    ) -> Self {
+        let sc = env.scenario();
+        let outcome = match env.touchdown_distance_m() {
+            _ if !env.collisions().is_empty() => SimOutcome::Collided,
+            Some(d) if d <= sc.reach_radius => SimOutcome::Reached,
+            Some(_) => SimOutcome::Missed,
+            None => SimOutcome::Timeout,
         };
         MissionReport {
             scenario: sc.name.clone(),
             seed,
             outcome,
-            collisions: sitl.collisions().to_vec(),
-            time_s: sitl.now().as_secs_f64(),
-            path_m: sitl.path_m(),
+            collisions: env.collisions().to_vec(),
+            time_s: now.as_secs_f64(),
+            path_m: env.path_m(),
             direct_m: (sc.target.x - sc.start.x).hypot(sc.target.y - sc.start.y),
             optimal_m: super::scenario::shortest_path_m(
-                sitl.world(),
+                env.world(),
                 sc.start_xy(),
                 sc.target_xy(),
                 sc.vehicle.radius + super::scenario::PATH_MARGIN_M,
             )
             .unwrap_or((sc.target.x - sc.start.x).hypot(sc.target.y - sc.start.y)),
-            final_distance_m: sitl.distance_to_target(),
-            landed: sitl.flight_over(),
-            armed: sitl.was_armed(),
+            final_distance_m: env.distance_to_target(),
+            touchdown_m: env.touchdown_distance_m(),
+            landed: env.flight_over(),
+            armed: env.was_armed(),
             daemon_outcome,
         }
     }

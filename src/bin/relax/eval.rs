@@ -270,9 +270,9 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
 fn print_rows(rows: &[Row], json: bool) {
     println!();
     println!(
-        "| policy | episodes | success | collision | timeout | mean time (s) | path / optimal | infer p50 (us) | infer p99 (us) |"
+        "| policy | episodes | success | collision | missed | timeout | mean time (s) | path / optimal | infer p50 (us) | infer p99 (us) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let mut out = Vec::new();
     for row in rows {
         let n = row.reports.len().max(1) as f64;
@@ -297,11 +297,12 @@ fn print_rows(rows: &[Row], json: bool) {
             percentile_us(&row.infer_ns, 0.99),
         );
         println!(
-            "| {} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1} | {:.2} | {:.2} | {:.2} |",
+            "| {} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.1} | {:.2} | {:.2} | {:.2} |",
             row.name,
             row.reports.len(),
             100.0 * count(SimOutcome::Reached),
             100.0 * count(SimOutcome::Collided),
+            100.0 * count(SimOutcome::Missed),
             100.0 * count(SimOutcome::Timeout),
             mean_time,
             path_ratio,
@@ -313,6 +314,7 @@ fn print_rows(rows: &[Row], json: bool) {
             "episodes": row.reports.len(),
             "success_rate": count(SimOutcome::Reached),
             "collision_rate": count(SimOutcome::Collided),
+            "missed_rate": count(SimOutcome::Missed),
             "timeout_rate": count(SimOutcome::Timeout),
             "path_ratio": path_ratio,
             "mean_time_s": mean_time,

@@ -1,0 +1,278 @@
+//! What a simulated vehicle flies in: the scenario's world, the simulated A1 that sees it from
+//! the vehicle's pose, and the judge that scores the flight against the truth (track, path,
+//! collisions, where it touched down). Any vehicle can be followed: the stand-in's physics
+//! ([`super::sitl::Sitl`]) or the real PX4's SIH ([`super::firmware`]), which report the true
+//! pose with [`Surroundings::observe`].
+//!
+//! Frames: the world (scenario) frame is ENU; positions handed in are world positions.
+
+use super::lidar_model::{LidarModel, LidarPose};
+use super::rplidar::{DeviceOptions, RangeSource, RplidarDevice};
+use super::scenario::Scenario;
+use super::world::World;
+use crate::time::Timestamp;
+use nalgebra::Vector3;
+use serde::Serialize;
+
+/// A collision of the vehicle's body with an obstacle.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Collision {
+    /// Simulated time, seconds.
+    pub t_s: f64,
+    /// World position, metres.
+    pub at: [f64; 2],
+    /// The obstacle's name.
+    pub obstacle: String,
+    /// Whether the obstacle was on the survey map.
+    pub surveyed: bool,
+}
+
+/// The world, the simulated A1 and the judge.
+pub struct Surroundings {
+    scenario: Scenario,
+    world: World,
+    lidar: RplidarDevice,
+    model: LidarModel,
+    start: [f64; 2],
+    /// The vehicle's true pose in the world frame, as last observed.
+    pose: LidarPose,
+    track: Vec<[f64; 2]>,
+    path_m: f64,
+    collisions: Vec<Collision>,
+    reached_at: Option<Timestamp>,
+    armed: bool,
+    was_armed: bool,
+    touchdown: Option<[f64; 2]>,
+}
+
+struct WorldRanges<'a> {
+    world: &'a World,
+    model: &'a mut LidarModel,
+    pose: LidarPose,
+}
+
+impl RangeSource for WorldRanges<'_> {
+    fn measure(&mut self, _t: Timestamp, angle_ccw_rad: f64) -> (f32, u8) {
+        self.model.measure(self.world, &self.pose, angle_ccw_rad)
+    }
+}
+
+impl Surroundings {
+    /// `scenario` with its random obstacles drawn from `seed`; the A1's noise is seeded with
+    /// `seed ^ lidar_salt`.
+    pub fn new(scenario: Scenario, seed: u64, lidar: DeviceOptions, lidar_salt: u64) -> Self {
+        let world = scenario.world(seed);
+        let start = [scenario.start.x, scenario.start.y];
+        let model = LidarModel::new(scenario.lidar.clone(), seed ^ lidar_salt);
+        Surroundings {
+            lidar: RplidarDevice::new(lidar),
+            model,
+            world,
+            start,
+            pose: LidarPose {
+                x: start[0],
+                y: start[1],
+                z: 0.0,
+                roll: 0.0,
+                pitch: 0.0,
+                yaw: scenario.start.yaw,
+            },
+            track: vec![start],
+            path_m: 0.0,
+            collisions: Vec::new(),
+            reached_at: None,
+            armed: false,
+            was_armed: false,
+            touchdown: None,
+            scenario,
+        }
+    }
+
+    /// The vehicle's true state at `now`: its world position, attitude (FLU roll and pitch,
+    /// ENU yaw) and whether it is armed. Scores the flight; returns the collision when this is
+    /// the first one (a flight ends at its first).
+    pub fn observe(
+        &mut self,
+        now: Timestamp,
+        p: Vector3<f64>,
+        roll: f64,
+        pitch: f64,
+        yaw: f64,
+        armed: bool,
+    ) -> Option<&Collision> {
+        let step = (p.x - self.pose.x).hypot(p.y - self.pose.y);
+        self.pose = LidarPose {
+            x: p.x,
+            y: p.y,
+            z: p.z,
+            roll,
+            pitch,
+            yaw,
+        };
+        if step > 0.0 {
+            self.path_m += step;
+            let last = self.track.last().copied().unwrap_or([p.x, p.y]);
+            if (p.x - last[0]).hypot(p.y - last[1]) >= 0.1 {
+                self.track.push([p.x, p.y]);
+            }
+        }
+        if self.armed && !armed && self.touchdown.is_none() {
+            self.touchdown = Some([p.x, p.y]);
+        }
+        self.armed = armed;
+        self.was_armed |= armed;
+        if self.reached_at.is_none() && self.distance_to_target() <= self.scenario.reach_radius {
+            self.reached_at = Some(now);
+        }
+        if !self.collisions.is_empty() {
+            return None;
+        }
+        let idx = self
+            .world
+            .collision([p.x, p.y], self.scenario.vehicle.radius)?;
+        let ob = &self.world.obstacles()[idx];
+        self.collisions.push(Collision {
+            t_s: now.as_secs_f64(),
+            at: [p.x, p.y],
+            obstacle: ob.name.clone(),
+            surveyed: ob.surveyed,
+        });
+        self.collisions.last()
+    }
+
+    /// The scenario.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// The world with this seed's obstacles.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The start point (PX4's local origin) in the world frame.
+    pub fn start(&self) -> [f64; 2] {
+        self.start
+    }
+
+    /// The target in PX4's local frame (what the companion is told to fly to).
+    pub fn target_local(&self) -> [f64; 2] {
+        [
+            self.scenario.target.x - self.start[0],
+            self.scenario.target.y - self.start[1],
+        ]
+    }
+
+    /// The vehicle's position in the world frame, as last observed.
+    pub fn position_world(&self) -> Vector3<f64> {
+        Vector3::new(self.pose.x, self.pose.y, self.pose.z)
+    }
+
+    /// Horizontal distance from the vehicle to the target, metres.
+    pub fn distance_to_target(&self) -> f64 {
+        (self.pose.x - self.scenario.target.x).hypot(self.pose.y - self.scenario.target.y)
+    }
+
+    /// The flown track in the world frame.
+    pub fn track(&self) -> &[[f64; 2]] {
+        &self.track
+    }
+
+    /// Horizontal path length flown, metres.
+    pub fn path_m(&self) -> f64 {
+        self.path_m
+    }
+
+    /// Collisions so far.
+    pub fn collisions(&self) -> &[Collision] {
+        &self.collisions
+    }
+
+    /// When the vehicle first came within the scenario's reach radius of the target.
+    pub fn reached_at(&self) -> Option<Timestamp> {
+        self.reached_at
+    }
+
+    /// Where the vehicle was when it first disarmed after arming (world frame).
+    pub fn touchdown(&self) -> Option<[f64; 2]> {
+        self.touchdown
+    }
+
+    /// How far from the target it touched down, metres.
+    pub fn touchdown_distance_m(&self) -> Option<f64> {
+        let t = &self.scenario.target;
+        self.touchdown.map(|p| (p[0] - t.x).hypot(p[1] - t.y))
+    }
+
+    /// Whether the vehicle has been armed and is now disarmed (a flight ended).
+    pub fn flight_over(&self) -> bool {
+        self.was_armed && !self.armed
+    }
+
+    /// Whether the vehicle was ever armed.
+    pub fn was_armed(&self) -> bool {
+        self.was_armed
+    }
+
+    /// Whether it is armed now.
+    pub fn armed(&self) -> bool {
+        self.armed
+    }
+
+    /// Request bytes from the host arriving at the lidar.
+    pub fn lidar_receive(&mut self, now: Timestamp, bytes: &[u8]) {
+        self.lidar.handle_bytes(now, bytes);
+    }
+
+    /// Fault injection: the lidar stops sending anything (a cable fault) while `silent`.
+    pub fn lidar_set_silent(&mut self, silent: bool) {
+        self.lidar.set_silent(silent);
+    }
+
+    /// The lidar's motor line (DTR) as the host drives it.
+    pub fn lidar_set_motor(&mut self, now: Timestamp, on: bool) {
+        self.lidar.set_motor(now, on);
+    }
+
+    /// Bytes the lidar sends by `now`, sampling the world from the lidar's pose: the vehicle's,
+    /// moved and turned by the scenario's `[lidar] mount`.
+    pub fn lidar_poll_output(&mut self, now: Timestamp) -> Vec<u8> {
+        /// The world as a turned or upside-down A1 sees it: the device asks at an angle in its
+        /// own frame, the beam leaves at the body bearing the mount gives that angle.
+        struct Mounted<'a> {
+            ranges: WorldRanges<'a>,
+            mount: crate::frames::LidarMount,
+        }
+        impl RangeSource for Mounted<'_> {
+            fn measure(&mut self, t: Timestamp, angle_ccw_rad: f64) -> (f32, u8) {
+                let bearing = self.mount.beam_bearing_of_sensor_ccw(angle_ccw_rad);
+                self.ranges.measure(t, bearing)
+            }
+        }
+        let pose = self.pose;
+        let mount = self.scenario.lidar.mount;
+        if mount.is_identity() {
+            let mut src = WorldRanges {
+                world: &self.world,
+                model: &mut self.model,
+                pose,
+            };
+            return self.lidar.poll_output(now, &mut src);
+        }
+        let [x_m, y_m] = mount.offset_m();
+        let mut src = Mounted {
+            ranges: WorldRanges {
+                world: &self.world,
+                model: &mut self.model,
+                pose: pose.offset_in_body(x_m, y_m),
+            },
+            mount,
+        };
+        self.lidar.poll_output(now, &mut src)
+    }
+
+    /// One reading of the lidar model at `pose` (for tests of the noise streams).
+    pub fn measure_at(&mut self, pose: &LidarPose, angle_ccw_rad: f64) -> (f32, u8) {
+        self.model.measure(&self.world, pose, angle_ccw_rad)
+    }
+}
