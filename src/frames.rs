@@ -197,6 +197,71 @@ impl LidarMount {
     }
 }
 
+/// A point on Earth: WGS-84 latitude and longitude, degrees, and altitude, metres AMSL.
+#[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Geodetic {
+    /// Latitude, degrees north.
+    pub lat_deg: f64,
+    /// Longitude, degrees east.
+    pub lon_deg: f64,
+    /// Altitude, metres above mean sea level.
+    pub alt_m: f64,
+}
+
+/// PX4's radius of the Earth for its local projection (`CONSTANTS_RADIUS_OF_EARTH`), metres.
+pub const EARTH_RADIUS_M: f64 = 6_371_000.0;
+
+/// `p` in the local ENU frame of `origin`, metres, with PX4's own projection (its
+/// `MapProjection`: azimuthal equidistant about the origin), so that a local position here is
+/// the one PX4's EKF reports for the same point.
+pub fn geodetic_to_enu(origin: &Geodetic, p: &Geodetic) -> Vector3<f64> {
+    let (lat0, lon0) = (origin.lat_deg.to_radians(), origin.lon_deg.to_radians());
+    let (lat, lon) = (p.lat_deg.to_radians(), p.lon_deg.to_radians());
+    let (sin0, cos0) = lat0.sin_cos();
+    let (sin_lat, cos_lat) = lat.sin_cos();
+    let cos_d_lon = (lon - lon0).cos();
+    let c = (sin0 * sin_lat + cos0 * cos_lat * cos_d_lon)
+        .clamp(-1.0, 1.0)
+        .acos();
+    let k = if c.abs() > 0.0 { c / c.sin() } else { 1.0 };
+    let north = k * (cos0 * sin_lat - sin0 * cos_lat * cos_d_lon) * EARTH_RADIUS_M;
+    let east = k * cos_lat * (lon - lon0).sin() * EARTH_RADIUS_M;
+    Vector3::new(east, north, p.alt_m - origin.alt_m)
+}
+
+/// Inverse of [`geodetic_to_enu`]: the point `enu` metres from `origin`.
+pub fn enu_to_geodetic(origin: &Geodetic, enu: Vector3<f64>) -> Geodetic {
+    let (lat0, lon0) = (origin.lat_deg.to_radians(), origin.lon_deg.to_radians());
+    let (sin0, cos0) = lat0.sin_cos();
+    let (x, y) = (enu.y / EARTH_RADIUS_M, enu.x / EARTH_RADIUS_M);
+    let c = x.hypot(y);
+    let (lat, lon) = if c > 0.0 {
+        let (sin_c, cos_c) = c.sin_cos();
+        (
+            (cos_c * sin0 + x * sin_c * cos0 / c).asin(),
+            lon0 + (y * sin_c).atan2(c * cos0 * cos_c - x * sin0 * sin_c),
+        )
+    } else {
+        (lat0, lon0)
+    };
+    Geodetic {
+        lat_deg: lat.to_degrees(),
+        lon_deg: lon.to_degrees(),
+        alt_m: origin.alt_m + enu.z,
+    }
+}
+
+/// An attitude quaternion of the FRD body in NED (PX4's, `[w, x, y, z]`) as our FLU roll,
+/// pitch and ENU yaw.
+pub fn attitude_from_ned_quaternion(q: [f64; 4]) -> (f64, f64, f64) {
+    let uq = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        q[0], q[1], q[2], q[3],
+    ));
+    let (roll, pitch, yaw) = uq.euler_angles();
+    let (r, p) = attitude_frd_to_flu(roll, pitch);
+    (r, p, yaw_ned_to_enu(yaw))
+}
+
 /// A body-frame FLU vector rotated into the map frame by a heading.
 pub fn body_to_map_2d(yaw: f64, x_body: f64, y_body: f64) -> (f64, f64) {
     let (s, c) = yaw.sin_cos();
@@ -209,6 +274,51 @@ mod tests {
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() < 1e-9
+    }
+
+    #[test]
+    fn px4_projection_round_trips_and_has_the_right_scale() {
+        let home = Geodetic {
+            lat_deg: 47.397742,
+            lon_deg: 8.545594,
+            alt_m: 489.4,
+        };
+        // 1e-5 degree of latitude is 1.112 m on PX4's sphere; of longitude, that times cos(lat).
+        let north = geodetic_to_enu(
+            &home,
+            &Geodetic {
+                lat_deg: home.lat_deg + 1e-5,
+                ..home
+            },
+        );
+        assert!((north.y - 1.11195).abs() < 1e-4 && north.x.abs() < 1e-9, "{north}");
+        let east = geodetic_to_enu(
+            &home,
+            &Geodetic {
+                lon_deg: home.lon_deg + 1e-5,
+                ..home
+            },
+        );
+        let want = 1.11195 * home.lat_deg.to_radians().cos();
+        assert!((east.x - want).abs() < 1e-4, "{east} vs {want}");
+        for enu in [
+            Vector3::new(35.0, -20.0, 3.0),
+            Vector3::new(-400.0, 1200.0, -2.0),
+        ] {
+            let back = geodetic_to_enu(&home, &enu_to_geodetic(&home, enu));
+            assert!((back - enu).norm() < 1e-6, "{back} vs {enu}");
+        }
+    }
+
+    #[test]
+    fn ned_quaternion_attitude_in_our_frames() {
+        // Facing east (NED yaw 90 degrees), level: ENU yaw 0.
+        let h = std::f64::consts::FRAC_PI_4;
+        let (r, p, y) = attitude_from_ned_quaternion([h.cos(), 0.0, 0.0, h.sin()]);
+        assert!(close(r, 0.0) && close(p, 0.0) && close(y, 0.0), "{r} {p} {y}");
+        // Nose up 0.1 rad facing north (FRD pitch +0.1): FLU pitch -0.1, ENU yaw 90 degrees.
+        let (r, p, y) = attitude_from_ned_quaternion([0.05f64.cos(), 0.0, 0.05f64.sin(), 0.0]);
+        assert!(close(r, 0.0) && close(p, -0.1) && close(y, FRAC_PI_2), "{r} {p} {y}");
     }
 
     #[test]

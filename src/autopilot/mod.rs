@@ -6,6 +6,7 @@
 //! - [`events`]: PX4's events decoded with its own definitions ([`px4_events`]), and its
 //!   latest health report (why it refuses to arm).
 //! - [`params`]: PX4's parameters as relaxd reads them, and the failsafe rules.
+//! - [`statustext`]: STATUSTEXT chunks put back together.
 //! - [`transport`]: the tokio edge (UDP in/out, serial) and connection strings.
 //!
 //! NED/FRD appear only inside this module, converted with [`crate::frames`].
@@ -14,6 +15,7 @@ pub mod events;
 pub mod link;
 pub mod params;
 pub mod px4_events;
+pub mod statustext;
 pub mod transport;
 pub mod wire;
 

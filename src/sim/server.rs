@@ -118,7 +118,7 @@ impl UdpLink {
 /// The lidar's pseudo-terminal: we hold the master and keep the slave open so reads never see
 /// a hang-up while no daemon has the port open.
 pub struct Pty {
-    master: std::fs::File,
+    pub(crate) master: std::fs::File,
     _slave: OwnedFd,
     /// Path of the slave device, for the daemon's `--serial`.
     pub path: PathBuf,
@@ -149,10 +149,12 @@ impl Pty {
 
 /// What the server tells its caller while it runs.
 pub enum ServeEvent<'a> {
-    /// Once per `progress_every`: the SITL as it stands.
-    Progress(&'a Sitl),
-    /// A STATUSTEXT the companion sent.
+    /// Once per `progress_every`: the flight as it stands.
+    Progress(&'a dyn super::SimView),
+    /// A STATUSTEXT the companion sent (its chunks joined).
     CompanionText(&'a str),
+    /// A STATUSTEXT the autopilot sent on the ground station's link (its chunks joined).
+    AutopilotText(&'a str),
 }
 
 /// The running SITL's wires.
@@ -161,6 +163,7 @@ pub struct Server {
     onboard: UdpLink,
     pty: Pty,
     opts: ServeOptions,
+    texts: crate::autopilot::statustext::StatusTextAssembler,
 }
 
 impl Server {
@@ -184,6 +187,7 @@ impl Server {
             onboard,
             pty,
             opts,
+            texts: Default::default(),
         })
     }
 
@@ -204,7 +208,7 @@ impl Server {
         stop: Arc<AtomicBool>,
         progress_every: Duration,
         mut on_event: impl FnMut(ServeEvent<'_>),
-        mut done: impl FnMut(&Sitl) -> bool,
+        mut done: impl FnMut(&dyn super::SimView) -> bool,
     ) {
         let epoch = Instant::now() - Duration::from_micros(sitl.now().as_micros());
         let mut next_progress = Instant::now();
@@ -212,7 +216,7 @@ impl Server {
         let mut out = Vec::with_capacity(512);
         let mut seq = 0u8;
         let tick = Duration::from_millis(2);
-        while !stop.load(Ordering::Relaxed) && !done(sitl) {
+        while !stop.load(Ordering::Relaxed) && !done(&*sitl) {
             let now = Timestamp::from_micros(epoch.elapsed().as_micros() as u64);
             sitl.advance_to(now);
 
@@ -281,26 +285,23 @@ impl Server {
 
             if Instant::now() >= next_progress {
                 next_progress += progress_every;
-                on_event(ServeEvent::Progress(sitl));
+                on_event(ServeEvent::Progress(&*sitl));
             }
             std::thread::sleep(tick);
         }
     }
 
     fn forward_from_companion(
-        &self,
+        &mut self,
         h: MavHeader,
         m: &MavMessage,
         on_event: &mut impl FnMut(ServeEvent<'_>),
     ) {
         if let MavMessage::STATUSTEXT(st) = m {
-            let end = st
-                .text
-                .iter()
-                .position(|&b| b == 0)
-                .unwrap_or(st.text.len());
-            let text = String::from_utf8_lossy(&st.text[..end]).into_owned();
-            on_event(ServeEvent::CompanionText(&text));
+            let from = (h.system_id.min(255) as u8, h.component_id);
+            for (_, text) in self.texts.push(from, st) {
+                on_event(ServeEvent::CompanionText(&text));
+            }
         }
         let to_autopilot = matches!(m.target_system_id(), Some(s) if s == 1 || s == 0)
             && !matches!(m, MavMessage::STATUSTEXT(_) | MavMessage::HEARTBEAT(_));

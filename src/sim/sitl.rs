@@ -225,6 +225,11 @@ impl Sitl {
         self.env.lidar_set_silent(silent);
     }
 
+    /// Fault injection: the lidar goes silent for good `after_s` after the first arming.
+    pub fn lidar_fails_after_arming(&mut self, after_s: f64) {
+        self.env.lidar_fails_after_arming(after_s);
+    }
+
     /// The lidar's motor line (DTR) as the host drives it.
     pub fn lidar_set_motor(&mut self, on: bool) {
         self.env.lidar_set_motor(self.now, on);
@@ -234,6 +239,24 @@ impl Sitl {
     /// ([`Surroundings::lidar_poll_output`]).
     pub fn lidar_poll_output(&mut self) -> Vec<u8> {
         self.env.lidar_poll_output(self.now)
+    }
+}
+
+impl super::SimView for Sitl {
+    fn now(&self) -> Timestamp {
+        self.now
+    }
+    fn surroundings(&self) -> &Surroundings {
+        &self.env
+    }
+    fn armed(&self) -> bool {
+        self.px4.armed()
+    }
+    fn px4_estimate(&self) -> Option<Vector3<f64>> {
+        Some(self.px4.estimated_position())
+    }
+    fn true_pose(&self) -> crate::msg::Pose2 {
+        Sitl::true_pose(self)
     }
 }
 

@@ -36,13 +36,19 @@ pub struct Surroundings {
     start: [f64; 2],
     /// The vehicle's true pose in the world frame, as last observed.
     pose: LidarPose,
+    /// Where the lidar samples the world from: the pose, or a pose between observations
+    /// ([`Surroundings::place_lidar`]).
+    lidar_pose: LidarPose,
     track: Vec<[f64; 2]>,
     path_m: f64,
     collisions: Vec<Collision>,
     reached_at: Option<Timestamp>,
     armed: bool,
     was_armed: bool,
+    armed_at: Option<Timestamp>,
     touchdown: Option<[f64; 2]>,
+    /// Fault injection: the lidar goes silent this long after the first arming, seconds.
+    lidar_fails_after_s: Option<f64>,
 }
 
 struct WorldRanges<'a> {
@@ -77,13 +83,23 @@ impl Surroundings {
                 pitch: 0.0,
                 yaw: scenario.start.yaw,
             },
+            lidar_pose: LidarPose {
+                x: start[0],
+                y: start[1],
+                z: 0.0,
+                roll: 0.0,
+                pitch: 0.0,
+                yaw: scenario.start.yaw,
+            },
             track: vec![start],
             path_m: 0.0,
             collisions: Vec::new(),
             reached_at: None,
             armed: false,
             was_armed: false,
+            armed_at: None,
             touchdown: None,
+            lidar_fails_after_s: None,
             scenario,
         }
     }
@@ -109,6 +125,7 @@ impl Surroundings {
             pitch,
             yaw,
         };
+        self.lidar_pose = self.pose;
         if step > 0.0 {
             self.path_m += step;
             let last = self.track.last().copied().unwrap_or([p.x, p.y]);
@@ -121,6 +138,9 @@ impl Surroundings {
         }
         self.armed = armed;
         self.was_armed |= armed;
+        if armed && self.armed_at.is_none() {
+            self.armed_at = Some(now);
+        }
         if self.reached_at.is_none() && self.distance_to_target() <= self.scenario.reach_radius {
             self.reached_at = Some(now);
         }
@@ -138,6 +158,12 @@ impl Surroundings {
             surveyed: ob.surveyed,
         });
         self.collisions.last()
+    }
+
+    /// Moves the lidar's viewpoint alone (the vehicle's pose between two observations of a
+    /// truth that comes slower than the lidar samples); the judge is not touched.
+    pub fn place_lidar(&mut self, pose: LidarPose) {
+        self.lidar_pose = pose;
     }
 
     /// The scenario.
@@ -166,6 +192,11 @@ impl Surroundings {
     /// The vehicle's position in the world frame, as last observed.
     pub fn position_world(&self) -> Vector3<f64> {
         Vector3::new(self.pose.x, self.pose.y, self.pose.z)
+    }
+
+    /// The vehicle's heading as last observed, radians counter-clockwise from east.
+    pub fn yaw(&self) -> f64 {
+        self.pose.yaw
     }
 
     /// Horizontal distance from the vehicle to the target, metres.
@@ -229,6 +260,12 @@ impl Surroundings {
         self.lidar.set_silent(silent);
     }
 
+    /// Fault injection: the lidar goes silent for good `after_s` seconds after the vehicle
+    /// first armed (a cable that shakes loose in flight).
+    pub fn lidar_fails_after_arming(&mut self, after_s: f64) {
+        self.lidar_fails_after_s = Some(after_s);
+    }
+
     /// The lidar's motor line (DTR) as the host drives it.
     pub fn lidar_set_motor(&mut self, now: Timestamp, on: bool) {
         self.lidar.set_motor(now, on);
@@ -249,7 +286,12 @@ impl Surroundings {
                 self.ranges.measure(t, bearing)
             }
         }
-        let pose = self.pose;
+        if let (Some(after), Some(at)) = (self.lidar_fails_after_s, self.armed_at)
+            && now.secs_since(at) >= after
+        {
+            self.lidar.set_silent(true);
+        }
+        let pose = self.lidar_pose;
         let mount = self.scenario.lidar.mount;
         if mount.is_identity() {
             let mut src = WorldRanges {
