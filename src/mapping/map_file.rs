@@ -346,7 +346,13 @@ fn parse_f64(path: &Path, key: &str, e: &Entry, text: &str) -> Result<f64, MapFi
 /// Reads and checks the YAML file of a map.
 pub fn load_meta(yaml_path: &Path) -> Result<(MapMeta, usize), MapFileError> {
     let text = fs::read_to_string(yaml_path).map_err(io_err(yaml_path))?;
-    let entries = parse_yaml(yaml_path, &text)?;
+    parse_meta(yaml_path, &text)
+}
+
+/// Checks the text of a map's YAML file (`yaml_path` only names it in errors); also returns the
+/// line of the `image:` key.
+pub fn parse_meta(yaml_path: &Path, text: &str) -> Result<(MapMeta, usize), MapFileError> {
+    let entries = parse_yaml(yaml_path, text)?;
     let get = |key: &str| entries.iter().find(|(k, _)| k == key).map(|(_, e)| e);
     let bad = |e: &Entry, key: &str, msg: String| MapFileError::BadValue {
         path: yaml_path.to_path_buf(),
@@ -673,7 +679,16 @@ pub fn load_map(yaml_path: impl AsRef<Path>) -> Result<MapImage, MapFileError> {
         }
         Err(e) => return Err(io_err(&image_path)(e)),
     };
-    let pgm = decode_pgm(&image_path, &data)?;
+    map_from_pgm(&meta, &image_path, &data)
+}
+
+/// Decodes the PGM bytes of a map described by `meta` (`image_path` only names it in errors).
+pub fn map_from_pgm(
+    meta: &MapMeta,
+    image_path: &Path,
+    data: &[u8],
+) -> Result<MapImage, MapFileError> {
+    let pgm = decode_pgm(image_path, data)?;
     let w = pgm.width as usize;
     let h = pgm.height as usize;
     let mut cells = Vec::with_capacity(w * h);
@@ -682,7 +697,7 @@ pub fn load_map(yaml_path: impl AsRef<Path>) -> Result<MapImage, MapFileError> {
         cells.extend(
             pgm.pixels[row * w..(row + 1) * w]
                 .iter()
-                .map(|&v| classify(&meta, v, pgm.maxval)),
+                .map(|&v| classify(meta, v, pgm.maxval)),
         );
     }
     Ok(MapImage {
