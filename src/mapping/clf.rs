@@ -100,7 +100,10 @@ fn stamp_us(s: &str) -> Option<i64> {
     } else {
         format!("{frac:0<6}").parse().ok()?
     };
-    Some(i * 1_000_000 + if i < 0 { -f } else { f })
+    // Checked: a stamp past i64 microseconds (about 292,000 years) is unreadable, not wrapped.
+    // The sign is the text's, so `-0.5` is negative though its integer part is 0.
+    let f = if int.starts_with('-') { -f } else { f };
+    i.checked_mul(1_000_000)?.checked_add(f)
 }
 
 /// Parses a log from any reader; `path` is used in error messages only.
@@ -242,6 +245,24 @@ RLASER 1 1.0 0 0 0 0 0 0 1.0 host 1.0\n";
         assert_eq!(stamp_us("90.2"), Some(90_200_000));
         assert_eq!(stamp_us("7"), Some(7_000_000));
         assert_eq!(stamp_us("1.12345678"), Some(1_123_457));
+        assert_eq!(stamp_us("-0.5"), Some(-500_000));
+        assert_eq!(stamp_us("-2.25"), Some(-2_250_000));
+    }
+
+    #[test]
+    fn a_stamp_too_large_for_microseconds_is_an_error_not_an_overflow() {
+        // Found by fuzzing (fuzz/README.md): the integer part times 10^6 overflowed i64.
+        assert_eq!(stamp_us("033333333333333333"), None);
+        assert_eq!(stamp_us("9223372036854.775807"), Some(i64::MAX));
+        assert_eq!(stamp_us("9223372036854.775808"), None);
+        let log = "FLASER 1 1 0 0 0 0 0 0 033333333333333333 h 0\n";
+        let e = parse_clf(log.as_bytes(), Path::new("big.clf"))
+            .expect_err("stamp out of range")
+            .to_string();
+        assert!(
+            e.contains("big.clf:1") && e.contains("ipc_timestamp"),
+            "{e}"
+        );
     }
 
     #[test]
