@@ -936,6 +936,19 @@ fn check_io(graph: &pb::GraphProto, file: &str) -> Result<(), OnnxError> {
             format!("the graph has {} outputs, expected 1", graph.output.len()),
         ));
     }
+    // tract looks the output up by name among the values the graph computes and panics when
+    // none has it.
+    let out = graph.output[0].name.as_str();
+    let computed = graph.node.iter().flat_map(|n| &n.output).any(|o| o == out)
+        || graph.input.iter().any(|i| i.name == out)
+        || inits.contains(out);
+    if !computed {
+        return Err(err(
+            "output",
+            out,
+            "no node of the graph computes it".into(),
+        ));
+    }
     // Each value as (elem_type, dims), a dim as Some(n) or None for a symbol.
     let describe = |v: &pb::ValueInfoProto| -> Option<(i32, Vec<Option<i64>>)> {
         let Some(pb::type_proto::Value::TensorType(t)) = v.r#type.as_ref()?.value.as_ref() else {
@@ -1010,6 +1023,20 @@ mod tests {
                 layer(&mut rng, hidden, ACTIONS, false),
             ],
         }
+    }
+
+    #[test]
+    fn an_output_that_no_node_computes_is_an_error_not_a_panic() {
+        // Found by fuzzing (fuzz/README.md): tract panicked looking the output up by name.
+        let mut proto = model_proto(&net(5, 4), &meta(), DenseOp::Gemm).unwrap();
+        proto.graph.as_mut().unwrap().output[0].name = "q_nowhere".into();
+        let e = OnnxPolicy::from_bytes_named(&proto.encode_to_vec(), "m.onnx")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("m.onnx: output `q_nowhere`") && e.contains("no node"),
+            "{e}"
+        );
     }
 
     fn meta() -> ModelMeta {
