@@ -48,7 +48,7 @@ for t in "${targets[@]}"; do
       -artifact_prefix="$dir/artifacts/" corpus "$root/fuzz/corpus/$t" >/dev/null 2>&1); then
     failed+=("$t")
   fi
-  grep -E '^(#[0-9]+ +DONE|stat::number_of_executed_units|stat::peak_rss_mb)' "$dir/fuzz-0.log" |
+  grep -E '^(#[0-9]+[[:space:]]+DONE|stat::number_of_executed_units|stat::peak_rss_mb)' "$dir/fuzz-0.log" |
     tr '\n' ' ' || true
   echo
   if [ -n "$(ls -A "$dir/artifacts")" ]; then
