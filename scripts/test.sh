@@ -21,7 +21,14 @@ phase "cargo test --release"
 cargo test --release --quiet 2>&1 | tee target/cargo-test.log
 phase "python venv"
 scripts/setup-venv.sh
-phase "pymavlink SITL regression (real time)"
-# One worker per flight (pytest-xdist): each flight has its own PX4 instance's UDP ports.
-RELAX_BIN="$PWD/target/release" .venv/bin/python -m pytest -q -n 4 sitl/
+phase "PX4 v1.16 SITL bundle"
+RELAX_PX4_DIR="$(scripts/setup-px4.sh)"
+export RELAX_PX4_DIR
+export RELAX_BIN="$PWD/target/release"
+phase "pymavlink SITL regression, PX4 stand-in (real time)"
+# One worker per flight (pytest-xdist): each flight has its own instance's UDP ports.
+.venv/bin/python -m pytest -q -n 4 -m "not px4" sitl/
+phase "pymavlink SITL regression, real PX4 v1.16 (real time)"
+# Two at a time on two cores: a starved SITL's PX4 steers late, which no flight controller does.
+.venv/bin/python -m pytest -q -n 2 -m px4 sitl/
 phase "done"

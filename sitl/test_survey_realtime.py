@@ -10,17 +10,22 @@ it saved on the disarm, and the map and relaxd's trajectory match the true world
 """
 import json
 
+import pytest
+
+from conftest import autopilot_args, ulog_note
 from yaml_free_check import assert_map_files
 
 
-def test_realtime_survey_maps_the_arena_and_saves_on_disarm(sim_factory, tmp_path):
-    sim = sim_factory(["sim", "--scenario", "arena", "--seed", "1", "--survey", "--instance", "9",
-                       "--gcs-port", "14690", "--json", "--out", "out"])
+@pytest.mark.parametrize("autopilot,instance,gcs_port", [("standin", 19, 14690), ("px4", 4, 14730)])
+def test_realtime_survey_maps_the_arena_and_saves_on_disarm(sim_factory, tmp_path, autopilot, instance, gcs_port):
+    sim = sim_factory(["sim", "--scenario", "arena", "--seed", "1", "--survey", "--instance", str(instance),
+                       "--gcs-port", str(gcs_port), "--json", "--out", "out"] + autopilot_args(autopilot))
     code = sim.wait(420)
     out = sim.output()
-    assert code == 0, f"relax sim --survey exited with {code}:\n{out[-4000:]}"
+    note = ulog_note(out)
+    assert code == 0, f"relax sim --survey exited with {code}:\n{out[-4000:]}{note}"
     result = json.loads(out.strip().splitlines()[-1])
-    assert result["pilot"] == "Done", out[-4000:]
+    assert result["pilot"] == "Done", out[-4000:] + note
     assert result["collisions"] == 0
     # relaxd, a passenger, stops cleanly on the SIGTERM after the flight
     assert result["relaxd_exit"] == 0, out[-3000:]

@@ -112,7 +112,11 @@ impl Flight {
         if let Some(m) = &mut self.mapper {
             m.on_scan(now, scan, self.link.vehicle());
         }
-        if let Some(l) = &mut self.localizer {
+        // The localizer's prior is the autopilot's pose: without PX4's attitude yet, a scan
+        // would be matched at a made-up heading (and counted against the localization).
+        if let Some(l) = &mut self.localizer
+            && self.link.vehicle().attitude_at.is_some()
+        {
             let (_, note) = l.on_scan(scan, self.link.vehicle());
             if let Some(text) = note {
                 let sev = match l.status() {

@@ -291,7 +291,10 @@ mod tests {
                 ..home
             },
         );
-        assert!((north.y - 1.11195).abs() < 1e-4 && north.x.abs() < 1e-9, "{north}");
+        assert!(
+            (north.y - 1.11195).abs() < 1e-4 && north.x.abs() < 1e-9,
+            "{north}"
+        );
         let east = geodetic_to_enu(
             &home,
             &Geodetic {
@@ -315,10 +318,16 @@ mod tests {
         // Facing east (NED yaw 90 degrees), level: ENU yaw 0.
         let h = std::f64::consts::FRAC_PI_4;
         let (r, p, y) = attitude_from_ned_quaternion([h.cos(), 0.0, 0.0, h.sin()]);
-        assert!(close(r, 0.0) && close(p, 0.0) && close(y, 0.0), "{r} {p} {y}");
+        assert!(
+            close(r, 0.0) && close(p, 0.0) && close(y, 0.0),
+            "{r} {p} {y}"
+        );
         // Nose up 0.1 rad facing north (FRD pitch +0.1): FLU pitch -0.1, ENU yaw 90 degrees.
         let (r, p, y) = attitude_from_ned_quaternion([0.05f64.cos(), 0.0, 0.05f64.sin(), 0.0]);
-        assert!(close(r, 0.0) && close(p, -0.1) && close(y, FRAC_PI_2), "{r} {p} {y}");
+        assert!(
+            close(r, 0.0) && close(p, -0.1) && close(y, FRAC_PI_2),
+            "{r} {p} {y}"
+        );
     }
 
     #[test]

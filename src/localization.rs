@@ -202,6 +202,21 @@ impl LiveLocalizer {
             .as_ref()
             .map(|(l, ap_then)| propagate(l.pose, autopilot_motion(ap_then, &ap)));
         let l = self.loc.update(scan.stamp, self.input.points(), hint);
+        tracing::debug!(
+            samples = scan.samples.len(),
+            points = self.input.points().len(),
+            ap_x = ap.pose.x,
+            ap_y = ap.pose.y,
+            ap_yaw_deg = ap.pose.yaw.to_degrees(),
+            x = l.pose.x,
+            y = l.pose.y,
+            yaw_deg = l.pose.yaw.to_degrees(),
+            fit = l.inlier_fraction,
+            score = l.score,
+            jump_m = l.jump_m,
+            status = ?l.status,
+            "localizer match"
+        );
         let changed = self.status != Some(l.status);
         self.status = Some(l.status);
         self.trajectory.push((scan.stamp, l.pose));

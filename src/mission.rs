@@ -102,10 +102,20 @@ pub struct MissionOptions {
     /// Over the target the vehicle holds until its horizontal speed is below this, m/s, before
     /// Land (PX4's Land does not stop first: it brakes while it descends).
     pub settle_speed_m_s: f64,
+    /// ... and it is within this of the target, metres (inside the reach radius, so that the
+    /// estimate's error and the descent's drift still leave the touchdown inside it).
+    pub settle_radius_m: f64,
     /// ... for this long, seconds.
     pub settle_hold_s: f64,
     /// Land anyway after holding over the target this long, seconds.
     pub settle_timeout_s: f64,
+    /// Once still over the target, relax itself descends to this height above the takeoff
+    /// point before PX4's Land takes over, metres (0: Land from the cruise altitude). PX4's Land
+    /// drifts while it descends (the SITL touched down 0.4-1.5 m from where Land was asked,
+    /// hovering); held in Offboard the descent stays over the target.
+    pub descend_to_m: f64,
+    /// Descent rate of that descent, m/s.
+    pub descend_speed_m_s: f64,
     /// In-flight re-planning around obstacles the survey map lacks (`[mission.replan]`).
     pub replan: ReplanOptions,
 }
@@ -128,8 +138,11 @@ impl Default for MissionOptions {
             mode_confirm_s: 2.5,
             mode_change_grace_s: 1.5,
             settle_speed_m_s: 0.3,
+            settle_radius_m: 0.3,
             settle_hold_s: 1.0,
             settle_timeout_s: 15.0,
+            descend_to_m: 0.4,
+            descend_speed_m_s: 0.5,
             replan: ReplanOptions::default(),
         }
     }
@@ -191,12 +204,24 @@ impl MissionOptions {
             "settle_speed_m_s must be within 0.05..=5 m/s",
         );
         check(
+            secs(self.settle_radius_m, 0.05, 10.0),
+            "settle_radius_m must be within 0.05..=10 m",
+        );
+        check(
             secs(self.settle_hold_s, 0.0, 30.0),
             "settle_hold_s must be within 0..=30 s",
         );
         check(
             secs(self.settle_timeout_s, 1.0, 300.0) && self.settle_timeout_s > self.settle_hold_s,
             "settle_timeout_s must be within 1..=300 s and above settle_hold_s",
+        );
+        check(
+            secs(self.descend_to_m, 0.0, 10.0),
+            "descend_to_m must be within 0..=10 m",
+        );
+        check(
+            secs(self.descend_speed_m_s, 0.1, 3.0),
+            "descend_speed_m_s must be within 0.1..=3 m/s",
         );
         check(
             self.lookahead_m > 0.0 && self.lookahead_m.is_finite(),
@@ -251,6 +276,15 @@ pub enum Phase {
         /// Since when.
         since: Timestamp,
     },
+    /// Descending over the target in Offboard, to `mission.descend_to_m`.
+    Descend {
+        /// Since when.
+        since: Timestamp,
+        /// The height setpoint, metres (lowered at `descend_speed_m_s`).
+        z: f64,
+        /// When it was last lowered.
+        at: Timestamp,
+    },
     /// Land mode requested or active.
     Landing,
     /// The mission is over (see [`Mission::outcome`]).
@@ -273,6 +307,7 @@ impl Phase {
             Phase::Cruise => "cruising",
             Phase::Hold { .. } => "holding (lidar stale)",
             Phase::Settle { .. } => "stopping over the target",
+            Phase::Descend { .. } => "descending over the target",
             Phase::Landing => "landing",
             Phase::Done => "done",
             Phase::LinkLost => "autopilot link lost",
@@ -690,7 +725,11 @@ impl Mission {
     fn in_offboard_phase(&self) -> bool {
         matches!(
             self.phase,
-            Phase::Climb | Phase::Cruise | Phase::Hold { .. } | Phase::Settle { .. }
+            Phase::Climb
+                | Phase::Cruise
+                | Phase::Hold { .. }
+                | Phase::Settle { .. }
+                | Phase::Descend { .. }
         )
     }
 
@@ -923,6 +962,7 @@ impl Mission {
                 }
             }
             Phase::Settle { since } => self.settle(now, link, &v, since),
+            Phase::Descend { since, z, at } => self.descend(now, link, &v, since, z, at),
             Phase::Landing => {
                 if v.mode == Some(FlightMode::Land) {
                     // PX4 flies the descent itself now; our stream only keeps Offboard alive.
@@ -987,6 +1027,15 @@ impl Mission {
         let (Some(planner), Some(target)) = (&self.planner, self.opts.target_m) else {
             return true;
         };
+        if !self.opts.waypoints_m.is_empty() {
+            // The operator's own route: flown as given (the map still serves the re-plans).
+            let text = format!(
+                "relax: flying the {} configured waypoints",
+                self.opts.waypoints_m.len()
+            );
+            self.note(link, Severity::Info, text);
+            return true;
+        }
         match planner.plan([v.position.x, v.position.y], target) {
             Ok(path) => {
                 let detail = format!(
@@ -1020,19 +1069,77 @@ impl Mission {
             .opts
             .target_m
             .map_or(0.0, |t| (v.position.x - t[0]).hypot(v.position.y - t[1]));
-        let held = if speed < self.opts.settle_speed_m_s && off <= self.reach_m {
+        let radius = self.opts.settle_radius_m.min(self.reach_m);
+        let held = if speed < self.opts.settle_speed_m_s && off <= radius {
             now.secs_since(*self.still_since.get_or_insert(now))
         } else {
             self.still_since = None;
             0.0
         };
-        if held >= self.opts.settle_hold_s {
-            let detail = format!("{speed:.2} m/s, {off:.2} m from the target");
-            self.land(now, link, Outcome::Reached, &detail);
+        let detail = if held >= self.opts.settle_hold_s {
+            format!("{speed:.2} m/s, {off:.2} m from the target")
         } else if now.secs_since(since) > self.opts.settle_timeout_s {
-            let detail = format!(
-                "still {speed:.2} m/s and {off:.2} m from the target after {:.0} s: landing anyway",
+            format!(
+                "still {speed:.2} m/s and {off:.2} m from the target after {:.0} s",
                 self.opts.settle_timeout_s
+            )
+        } else {
+            return;
+        };
+        if v.position.z > self.opts.descend_to_m + self.opts.altitude_tolerance_m {
+            let phase = Phase::Descend {
+                since: now,
+                z: v.position.z,
+                at: now,
+            };
+            self.set_phase(link, phase, &detail, Severity::Info);
+        } else {
+            self.land(now, link, Outcome::Reached, &detail);
+        }
+    }
+
+    /// Down over the target in Offboard, then PX4's Land for the touchdown.
+    fn descend(
+        &mut self,
+        now: Timestamp,
+        link: &mut Link,
+        v: &VehicleState,
+        since: Timestamp,
+        z: f64,
+        at: Timestamp,
+    ) {
+        let floor = self.opts.descend_to_m;
+        let Some(t) = self.opts.target_m else {
+            return;
+        };
+        // PX4's position controller lets the vehicle wander off the point while it descends
+        // (half a metre in SIH); the descent pauses until it is back over the target.
+        let off = (v.position.x - t[0]).hypot(v.position.y - t[1]);
+        let over = off <= self.opts.settle_radius_m.min(self.reach_m);
+        let z = if over {
+            (z - self.opts.descend_speed_m_s * now.secs_since(at)).max(floor)
+        } else {
+            z
+        };
+        let yaw = match self.setpoint {
+            Some(Setpoint::Position { yaw, .. } | Setpoint::Velocity { yaw, .. }) => yaw,
+            None => v.yaw,
+        };
+        let sp = Setpoint::Position {
+            position: Vector3::new(t[0], t[1], z),
+            yaw,
+        };
+        self.setpoint = Some(sp);
+        link.set_setpoint(now, sp);
+        self.phase = Phase::Descend { since, z, at: now };
+        let low = v.position.z <= floor + self.opts.altitude_tolerance_m;
+        // Long enough for the whole descent and as long again to settle on the floor.
+        let budget =
+            2.0 * (self.opts.altitude_m / self.opts.descend_speed_m_s) + self.opts.settle_timeout_s;
+        if (low && over) || now.secs_since(since) > budget {
+            let detail = format!(
+                "{:.2} m above the takeoff point, {off:.2} m from the target",
+                v.position.z
             );
             self.land(now, link, Outcome::Reached, &detail);
         }

@@ -308,10 +308,10 @@ impl ParamCheck {
         match (ev & 1 != 0, gps & 1 != 0) {
             (true, _) => Verdict::Ok,
             (false, true) => Verdict::Warn(format!(
-                "EKF2_EV_CTRL is {ev}: PX4 ignores relax's ODOMETRY and flies on GPS (EKF2_GPS_CTRL {gps}); set EKF2_EV_CTRL 15 to fly without GPS"
+                "EKF2_EV_CTRL is {ev}: PX4 ignores relax's ODOMETRY and flies on GPS (EKF2_GPS_CTRL {gps}); set EKF2_EV_CTRL 1 (9 to fuse relax's yaw as well) to fly without GPS"
             )),
             (false, false) => Verdict::Refuse(format!(
-                "EKF2_EV_CTRL is {ev} and EKF2_GPS_CTRL is {gps}: PX4 has no horizontal position source, it does not fuse relax's ODOMETRY (EKF2_EV_CTRL bit 0); set EKF2_EV_CTRL 15"
+                "EKF2_EV_CTRL is {ev} and EKF2_GPS_CTRL is {gps}: PX4 has no horizontal position source, it does not fuse relax's ODOMETRY (EKF2_EV_CTRL bit 0); set EKF2_EV_CTRL 1 (9 to fuse relax's yaw as well)"
             )),
         }
     }

@@ -38,17 +38,15 @@ impl StatusTextAssembler {
     /// A chunk from `from` (system, component). Returns every text it completes: the text this
     /// chunk ends, and an unfinished one from the same sender that a new text cut off (with
     /// " [...]" where its end was lost).
-    pub fn push(
-        &mut self,
-        from: (u8, u8),
-        st: &STATUSTEXT_DATA,
-    ) -> Vec<(MavSeverity, String)> {
+    pub fn push(&mut self, from: (u8, u8), st: &STATUSTEXT_DATA) -> Vec<(MavSeverity, String)> {
         let (text, last) = chunk_text(st);
         let mut out = Vec::new();
         let i = self.partial.iter().position(|p| p.from == from);
         // A chunk of another text, or out of order: the text in progress is cut off.
         if let Some(k) = i
-            && (st.id == 0 || self.partial[k].id != st.id || self.partial[k].next_seq != st.chunk_seq)
+            && (st.id == 0
+                || self.partial[k].id != st.id
+                || self.partial[k].next_seq != st.chunk_seq)
         {
             let p = self.partial.remove(k);
             out.push((p.severity, format!("{} [...]", p.text)));
@@ -62,7 +60,11 @@ impl StatusTextAssembler {
                 p.text.push_str(&text);
                 p.next_seq = p.next_seq.wrapping_add(1);
                 if last {
-                    let k = self.partial.iter().position(|p| p.from == from).unwrap_or(0);
+                    let k = self
+                        .partial
+                        .iter()
+                        .position(|p| p.from == from)
+                        .unwrap_or(0);
                     let p = self.partial.remove(k);
                     out.push((p.severity, p.text));
                 }
@@ -106,7 +108,10 @@ mod tests {
             vec![(MavSeverity::MAV_SEVERITY_INFO, "Takeoff detected".into())]
         );
         let done = a.push((1, 191), &chunk(7, 1, "end"));
-        assert_eq!(done, vec![(MavSeverity::MAV_SEVERITY_INFO, format!("{long}end"))]);
+        assert_eq!(
+            done,
+            vec![(MavSeverity::MAV_SEVERITY_INFO, format!("{long}end"))]
+        );
         // A text of exactly 50 bytes is closed by an empty chunk.
         assert!(a.push((1, 191), &chunk(8, 0, &long)).is_empty());
         assert_eq!(a.push((1, 191), &chunk(8, 1, "")).len(), 1);

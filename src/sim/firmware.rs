@@ -20,8 +20,8 @@ use crate::autopilot::statustext::StatusTextAssembler;
 use crate::autopilot::wire::{Deframer, encode};
 use crate::frames::{Geodetic, attitude_from_ned_quaternion, geodetic_to_enu, ned_to_enu};
 use crate::time::Timestamp;
-use mavlink::{MavHeader, MessageData};
 use mavlink::dialects::common::*;
+use mavlink::{MavHeader, MessageData};
 use nalgebra::Vector3;
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, UdpSocket};
@@ -72,6 +72,16 @@ pub enum FirmwareError {
         /// PX4's console log.
         log: PathBuf,
     },
+    /// PX4 exited while starting.
+    #[error(
+        "PX4 exited while starting: {why} (console log {log}; a lock on /tmp/px4_lock-N means another PX4 runs that instance: give another --instance)"
+    )]
+    Exited {
+        /// The last error line of its console log.
+        why: String,
+        /// Its console log.
+        log: PathBuf,
+    },
     /// The lidar's pseudo-terminal.
     #[error(transparent)]
     Serve(#[from] super::server::ServeError),
@@ -117,7 +127,12 @@ pub fn params_from_file(text: &str) -> Result<Vec<(String, String)>, String> {
             [_, _, name, value, _] if value.parse::<f64>().is_ok() => {
                 out.push((name.to_string(), value.to_string()))
             }
-            _ => return Err(format!("line {}: not `SYS COMP NAME VALUE TYPE`: {line}", i + 1)),
+            _ => {
+                return Err(format!(
+                    "line {}: not `SYS COMP NAME VALUE TYPE`: {line}",
+                    i + 1
+                ));
+            }
         }
     }
     Ok(out)
@@ -142,6 +157,19 @@ pub struct Px4Options {
 pub struct Px4Process {
     child: Option<Child>,
     run_dir: PathBuf,
+}
+
+/// The child gets SIGTERM when this process dies, however it dies: a simulated vehicle's
+/// processes never outlive the simulator that judges them.
+pub fn die_with_parent(cmd: &mut Command) {
+    // SAFETY: prctl in the child between fork and exec touches no shared state.
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
 }
 
 impl Px4Process {
@@ -169,14 +197,7 @@ impl Px4Process {
         }
         // PX4 must not outlive the simulator (it would keep flying in a namespace nobody
         // can reach): the script gets SIGTERM when this process dies, and passes it on.
-        // SAFETY: prctl in the child between fork and exec touches no shared state.
-        unsafe {
-            use std::os::unix::process::CommandExt;
-            cmd.pre_exec(|| {
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-                Ok(())
-            });
-        }
+        die_with_parent(&mut cmd);
         let child = cmd.spawn().map_err(|source| FirmwareError::Spawn {
             path: script.clone(),
             source,
@@ -185,6 +206,13 @@ impl Px4Process {
             child: Some(child),
             run_dir: o.run_dir.clone(),
         })
+    }
+
+    /// Whether PX4 (its start script) has exited.
+    pub fn exited(&mut self) -> bool {
+        self.child
+            .as_mut()
+            .is_none_or(|c| matches!(c.try_wait(), Ok(Some(_))))
     }
 
     /// PX4's console log.
@@ -295,7 +323,8 @@ impl TruthFrame {
 /// The ports of one firmware flight.
 #[derive(Clone, Debug)]
 pub struct FirmwarePorts {
-    /// PX4's instance where it runs (0 inside a private network namespace).
+    /// PX4's instance (its ports shift by it, its system id is it plus one); a run's own also
+    /// inside a namespace, as PX4 locks `/tmp/px4_lock-<instance>`, which namespaces share.
     pub px4_instance: u8,
     /// The user's ground-station port on this machine (PX4's GCS link is relayed there).
     pub gcs_port: u16,
@@ -439,8 +468,15 @@ impl FirmwareSitl {
                 ))
             })?;
         }
+        // Inside, the relay sits where PX4's companion link sends before anyone has spoken to
+        // it (14540+i), so that PX4's first heartbeats reach the user's companion too.
         let companion_inner = match outer.companion {
-            Some(_) => Some(Udp::bind(0, 14580 + k, false, "the companion relay (inside)")?),
+            Some(_) => Some(Udp::bind(
+                14540 + k,
+                14580 + k,
+                false,
+                "the companion relay (inside)",
+            )?),
             None => None,
         };
         let now = Instant::now();
@@ -477,10 +513,12 @@ impl FirmwareSitl {
 
     /// The pilot's phase at the end and its notes (seconds since the flight started).
     pub fn pilot_outcome(&self) -> (super::pilot::PilotPhase, Vec<(f64, String)>) {
-        let phase = self.pilot.as_ref().map_or(
-            super::pilot::PilotPhase::Aborted("no pilot".into()),
-            |p| p.phase().clone(),
-        );
+        let phase = self
+            .pilot
+            .as_ref()
+            .map_or(super::pilot::PilotPhase::Aborted("no pilot".into()), |p| {
+                p.phase().clone()
+            });
         (phase, self.pilot_notes.clone())
     }
 
@@ -494,7 +532,8 @@ impl FirmwareSitl {
         self.truth_count
     }
 
-    fn now(&self) -> Timestamp {
+    /// Wall-clock time since the flight started.
+    pub fn now(&self) -> Timestamp {
         Timestamp::from_micros(self.epoch.elapsed().as_micros() as u64)
     }
 
@@ -509,11 +548,28 @@ impl FirmwareSitl {
         out
     }
 
-    /// Waits until PX4's heartbeat comes on its GCS link (PX4 is up), at most `limit`.
-    pub fn wait_for_px4(&mut self, limit: Duration, log: &Path) -> Result<(), FirmwareError> {
+    /// Waits until PX4's heartbeat comes on its GCS link (PX4 is up), at most `limit`; fails
+    /// at once when `px4` has exited (its console log says why).
+    pub fn wait_for_px4(
+        &mut self,
+        px4: &mut Px4Process,
+        limit: Duration,
+    ) -> Result<(), FirmwareError> {
         let until = Instant::now() + limit;
         let mut buf = vec![0u8; 4096];
+        let log = px4.console_log();
         while Instant::now() < until {
+            if px4.exited() {
+                let text = std::fs::read_to_string(&log).unwrap_or_default();
+                let why = text
+                    .lines()
+                    .rev()
+                    .find(|l| l.contains("ERROR"))
+                    .unwrap_or("no error in its console log")
+                    .trim()
+                    .to_string();
+                return Err(FirmwareError::Exited { why, log });
+            }
             self.heartbeat_if_due();
             for (h, m) in self.gcs.recv(&mut buf).into_iter().flat_map(|(_, f)| f) {
                 if matches!(m, MavMessage::HEARTBEAT(ref hb) if hb.autopilot == MavAutopilot::MAV_AUTOPILOT_PX4)
@@ -526,7 +582,7 @@ impl FirmwareSitl {
         }
         Err(FirmwareError::NoHeartbeat {
             secs: limit.as_secs(),
-            log: log.to_path_buf(),
+            log,
         })
     }
 
@@ -552,7 +608,11 @@ impl FirmwareSitl {
         let Some((sys, comp)) = self.px4_ids else {
             return;
         };
-        if self.truth_acked || self.truth_asked_at.is_some_and(|t| t.elapsed() < Duration::from_secs(1)) {
+        if self.truth_acked
+            || self
+                .truth_asked_at
+                .is_some_and(|t| t.elapsed() < Duration::from_secs(1))
+        {
             return;
         }
         self.truth_asked_at = Some(Instant::now());
@@ -672,29 +732,31 @@ impl FirmwareSitl {
             for (raw, frames) in self.gcs.recv(&mut buf) {
                 self.outer.gcs.send(&raw);
                 for (h, m) in frames {
-                let from = (h.system_id.min(255) as u8, h.component_id);
-                match &m {
-                    MavMessage::HEARTBEAT(hb) if Some(from) == self.px4_ids => {
-                        self.armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-                    }
-                    MavMessage::LOCAL_POSITION_NED(p) if Some(from) == self.px4_ids => {
-                        let ned = Vector3::new(p.x as f64, p.y as f64, p.z as f64);
-                        self.estimate = Some(ned_to_enu(ned));
-                    }
-                    MavMessage::STATUSTEXT(st) => {
-                        for (_, text) in self.texts.push(from, st) {
-                            if Some(from) == self.px4_ids {
-                                on_event(ServeEvent::AutopilotText(&text));
-                            } else {
-                                on_event(ServeEvent::CompanionText(&text));
+                    let from = (h.system_id.min(255) as u8, h.component_id);
+                    match &m {
+                        MavMessage::HEARTBEAT(hb) if Some(from) == self.px4_ids => {
+                            self.armed = hb
+                                .base_mode
+                                .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                        }
+                        MavMessage::LOCAL_POSITION_NED(p) if Some(from) == self.px4_ids => {
+                            let ned = Vector3::new(p.x as f64, p.y as f64, p.z as f64);
+                            self.estimate = Some(ned_to_enu(ned));
+                        }
+                        MavMessage::STATUSTEXT(st) => {
+                            for (_, text) in self.texts.push(from, st) {
+                                if Some(from) == self.px4_ids {
+                                    on_event(ServeEvent::AutopilotText(&text));
+                                } else {
+                                    on_event(ServeEvent::CompanionText(&text));
+                                }
                             }
                         }
+                        _ => {}
                     }
-                    _ => {}
-                }
-                if let Some(p) = &mut self.pilot {
-                    p.handle_message(now, h, &m);
-                }
+                    if let Some(p) = &mut self.pilot {
+                        p.handle_message(now, h, &m);
+                    }
                 }
             }
             // The user's ground station to PX4.
@@ -720,7 +782,8 @@ impl FirmwareSitl {
                     .extend(notes.into_iter().map(|(t, n)| (t.as_secs_f64(), n)));
             }
             // The companion relay (--serve in a namespace).
-            if let (Some(outer), Some(inner)) = (&mut self.outer.companion, &mut self.companion_inner)
+            if let (Some(outer), Some(inner)) =
+                (&mut self.outer.companion, &mut self.companion_inner)
             {
                 for (raw, _) in outer.recv(&mut buf) {
                     inner.send(&raw);
@@ -799,14 +862,19 @@ mod tests {
         assert!((home.attitude.2 - std::f64::consts::FRAC_PI_2).abs() < 1e-9);
         assert!((home.velocity - Vector3::new(-0.5, 1.0, 0.2)).norm() < 1e-9);
         let up_north = f.truth(&at(47.3977432 + 1e-5, 8.5455942, 491_399, level_north));
-        assert!((up_north.position.y - (-3.0 + 1.112)).abs() < 0.01, "{}", up_north.position);
+        assert!(
+            (up_north.position.y - (-3.0 + 1.112)).abs() < 0.01,
+            "{}",
+            up_north.position
+        );
         assert!((up_north.position.z - 2.0).abs() < 1e-6);
     }
 
     #[test]
     fn the_firmware_config_file_reads_as_px4_start_parameters() {
         let text = std::fs::read_to_string(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware-config/px4-companion-telem2.params"),
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("firmware-config/px4-companion-telem2.params"),
         )
         .expect("shipped");
         let p = params_from_file(&text).expect("parses");

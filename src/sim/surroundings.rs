@@ -14,6 +14,11 @@ use crate::time::Timestamp;
 use nalgebra::Vector3;
 use serde::Serialize;
 
+/// Height of the A1's scan plane above the vehicle's ground contact, metres: a vehicle on the
+/// ground at height 0 with a tilt of a hair's breadth would otherwise send every beam on the
+/// low side into the ground at once (SIH's truth is never exactly level).
+pub const LIDAR_HEIGHT_M: f64 = 0.1;
+
 /// A collision of the vehicle's body with an obstacle.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Collision {
@@ -86,7 +91,7 @@ impl Surroundings {
             lidar_pose: LidarPose {
                 x: start[0],
                 y: start[1],
-                z: 0.0,
+                z: LIDAR_HEIGHT_M,
                 roll: 0.0,
                 pitch: 0.0,
                 yaw: scenario.start.yaw,
@@ -125,7 +130,10 @@ impl Surroundings {
             pitch,
             yaw,
         };
-        self.lidar_pose = self.pose;
+        self.lidar_pose = LidarPose {
+            z: p.z + LIDAR_HEIGHT_M,
+            ..self.pose
+        };
         if step > 0.0 {
             self.path_m += step;
             let last = self.track.last().copied().unwrap_or([p.x, p.y]);
@@ -160,10 +168,13 @@ impl Surroundings {
         self.collisions.last()
     }
 
-    /// Moves the lidar's viewpoint alone (the vehicle's pose between two observations of a
+    /// Moves the lidar's viewpoint alone (`pose` is the vehicle's, as in [`Self::observe`]) (the vehicle's pose between two observations of a
     /// truth that comes slower than the lidar samples); the judge is not touched.
     pub fn place_lidar(&mut self, pose: LidarPose) {
-        self.lidar_pose = pose;
+        self.lidar_pose = LidarPose {
+            z: pose.z + LIDAR_HEIGHT_M,
+            ..pose
+        };
     }
 
     /// The scenario.

@@ -40,8 +40,9 @@ pub struct SimArgs {
     /// Run the simulator alone for an external relaxd or script; print its pty path and UDP ports.
     #[arg(long)]
     serve: bool,
-    /// PX4 SITL instance number (shifts the UDP ports, for several simulators on one machine).
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=9))]
+    /// PX4 SITL instance number (shifts the UDP ports, for several simulators on one machine):
+    /// 0-9 with --autopilot px4 (PX4's own range), 0-49 with the stand-in.
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=49))]
     instance: u8,
     /// Port the ground-station link sends to (PX4: 14550).
     #[arg(long, default_value_t = 14550)]
@@ -127,14 +128,15 @@ impl SimStart {
 }
 
 /// The firmware configuration relax ships, applied to the real PX4 at start.
-const FIRMWARE_PARAMS: &str =
-    include_str!("../../../firmware-config/px4-companion-telem2.params");
+const FIRMWARE_PARAMS: &str = include_str!("../../../firmware-config/px4-companion-telem2.params");
 
 /// PX4 without GPS, on relax's ODOMETRY: the GPS-denied circuit's parameters.
 const GPS_DENIED_PARAMS: &[(&str, &str)] = &[
     ("EKF2_GPS_CTRL", "0"),
     ("SYS_HAS_GPS", "0"),
-    ("EKF2_EV_CTRL", "1"),
+    ("EKF2_EV_CTRL", "9"),
+    // A degraded match (quality 0) is PX4's own motion fed back: not fused.
+    ("EKF2_EV_QMIN", "1"),
 ];
 
 /// The autopilot side of a real-time flight.
@@ -215,8 +217,10 @@ impl Backend {
                 }
             }
         };
+        // The instance is the run's own even inside a namespace: PX4 takes a lock per instance
+        // in /tmp, which namespaces do not separate.
         let ports = FirmwarePorts {
-            px4_instance: if isolated { 0 } else { args.instance },
+            px4_instance: args.instance,
             gcs_port: args.gcs_port,
             companion_relay: relay.filter(|_| isolated),
         };
@@ -249,7 +253,8 @@ impl Backend {
             // The pilot flies on PX4's GCS link from inside the simulator's loop.
             fw = fw.with_pilot(p);
         }
-        fw.wait_for_px4(Duration::from_secs(60), &px4.console_log())?;
+        let mut px4 = px4;
+        fw.wait_for_px4(&mut px4, Duration::from_secs(60))?;
         println!(
             "relax sim: PX4 v1.16 SITL up ({}; run folder {})",
             if isolated {
@@ -257,7 +262,9 @@ impl Backend {
             } else {
                 format!("instance {}", ports.px4_instance)
             },
-            px4.console_log().parent().map_or(String::new(), |p| p.display().to_string())
+            px4.console_log()
+                .parent()
+                .map_or(String::new(), |p| p.display().to_string())
         );
         Ok(Backend::Px4 {
             fw: Box::new(fw),
@@ -298,6 +305,17 @@ impl Backend {
         match self {
             Backend::StandIn { sitl, server, .. } => server.run(sitl, stop, every, on_event, done),
             Backend::Px4 { fw, .. } => fw.run(stop, every, on_event, done),
+        }
+    }
+
+    /// SIH truth messages per second so far (the stand-in's truth is its own physics).
+    fn truth_hz(&self) -> Option<f64> {
+        match self {
+            Backend::StandIn { .. } => None,
+            Backend::Px4 { fw, .. } => {
+                let t = fw.now().as_secs_f64();
+                (t > 0.0).then(|| (fw.truth_count() as f64 / t * 10.0).round() / 10.0)
+            }
         }
     }
 
@@ -370,10 +388,14 @@ fn print_result(report: &MissionReport, png: &Path, extra: serde_json::Value, js
 fn check_flags(args: &SimArgs) -> Result<()> {
     let px4 = args.autopilot == Autopilot::Px4;
     if args.lockstep && px4 {
-        bail!("--lockstep flies the stand-in only: the real PX4 runs in real time (drop --lockstep)");
+        bail!(
+            "--lockstep flies the stand-in only: the real PX4 runs in real time (drop --lockstep)"
+        );
     }
     if args.lockstep && (args.serve || args.survey || args.gps_denied) {
-        bail!("--lockstep flies one mission in-process: not with --serve, --survey or --gps-denied");
+        bail!(
+            "--lockstep flies one mission in-process: not with --serve, --survey or --gps-denied"
+        );
     }
     if args.circuit.is_some() && !args.survey {
         bail!("--circuit is the survey's circuit: give --survey too");
@@ -381,10 +403,19 @@ fn check_flags(args: &SimArgs) -> Result<()> {
     if args.survey && args.gps_denied {
         bail!("--survey and --gps-denied are two different flights: give one");
     }
+    if px4 && args.instance > 9 {
+        bail!(
+            "--instance {} with --autopilot px4: PX4 SITL instances are 0-9",
+            args.instance
+        );
+    }
     if !px4 && (args.px4_dir.is_some() || !args.px4_params.is_empty() || args.no_netns) {
         bail!("--px4-dir, --px4-param and --no-netns are for --autopilot px4");
     }
-    if args.lidar_fail_after.is_some_and(|s| !(s.is_finite() && s >= 0.0)) {
+    if args
+        .lidar_fail_after
+        .is_some_and(|s| !(s.is_finite() && s >= 0.0))
+    {
         bail!("--lidar-fail-after must be a number of seconds >= 0");
     }
     if args.lidar_fail_after.is_some() && (args.serve || args.lockstep) {
@@ -472,7 +503,9 @@ fn serve(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode> {
     let stop = Arc::new(AtomicBool::new(false));
     signal_flag(stop.clone());
     backend.run(stop, Duration::from_secs(5), |_| {}, |_| false);
-    backend.finish();
+    if let Some(u) = backend.finish() {
+        println!("PX4 ULog: {}", u.display());
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -494,6 +527,7 @@ fn relaxd_command(lidar: &Path, companion_port: u16, log_path: &Path) -> Result<
     if std::env::var_os("RUST_LOG").is_none() {
         cmd.env("RUST_LOG", "info,relax=debug");
     }
+    relax::sim::firmware::die_with_parent(&mut cmd);
     Ok(cmd)
 }
 
@@ -640,6 +674,7 @@ fn sim_mission(args: &SimArgs, mut scenario: Scenario, out: &Path) -> Result<Exi
     let env = view.surroundings();
     let png = write_png(out, env.world(), &scenario, env.track(), &report)?;
     let estimate = errors.json();
+    let truth_hz = backend.truth_hz();
     let ulog = backend.finish();
     if let Some(u) = &ulog {
         println!("PX4 ULog: {}", u.display());
@@ -648,6 +683,7 @@ fn sim_mission(args: &SimArgs, mut scenario: Scenario, out: &Path) -> Result<Exi
         "autopilot": format!("{:?}", args.autopilot).to_lowercase(),
         "relaxd_exit": daemon_exit.and_then(|s| s.code()),
         "px4_estimate_error": estimate,
+        "truth_hz": truth_hz,
         "ulog": ulog.map(|u| u.display().to_string()),
     });
     print_result(&report, &png, extra, args.json);
@@ -681,9 +717,7 @@ fn survey_circuit(args: &SimArgs, scenario: &Scenario) -> Result<Vec<[f64; 2]>> 
             .split(';')
             .map(str::trim)
             .filter(|w| !w.is_empty())
-            .map(|w| {
-                relax::config::parse_xy(w).map_err(|e| anyhow::anyhow!("--circuit: {e}"))
-            })
+            .map(|w| relax::config::parse_xy(w).map_err(|e| anyhow::anyhow!("--circuit: {e}")))
             .collect::<Result<_>>()?,
         (None, "arena") => relax::sim::survey::ARENA_PILOT_CIRCUIT.to_vec(),
         (None, other) => {
@@ -724,6 +758,11 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
     let plan = PilotPlan {
         waypoints,
         altitude_m: scenario.altitude,
+        // PX4's system id is its instance plus one (the stand-in's is always 1).
+        target_system: match args.autopilot {
+            Autopilot::Standin => 1,
+            Autopilot::Px4 => args.instance + 1,
+        },
         ..PilotPlan::default()
     };
     let limit = scenario.time_limit_s.max(60.0) + 120.0;
