@@ -211,6 +211,14 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
 impl Config {
     /// Parses configuration text; `path` only names the source in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let cfg = Config::parse_unvalidated(text, path)?;
+        cfg.validate(path)?;
+        Ok(cfg)
+    }
+
+    /// [`Config::parse`] without the range checks: for a caller that reports the problems of
+    /// [`Config::validate`] itself and still uses the sections that are valid (`relaxd check`).
+    pub fn parse_unvalidated(text: &str, path: &Path) -> Result<Config, ConfigError> {
         let parse_error = |e: toml::de::Error| {
             let (line, column) = e.span().map_or((0, 0), |s| line_col(text, s.start));
             ConfigError::Parse {
@@ -230,18 +238,23 @@ impl Config {
         let mut merged = toml::Table::try_from(Config::default())
             .expect("the default configuration serialises to TOML");
         merge_tables(&mut merged, over);
-        let cfg: Config = toml::Value::Table(merged).try_into().map_err(parse_error)?;
-        cfg.validate(path)?;
-        Ok(cfg)
+        toml::Value::Table(merged).try_into().map_err(parse_error)
     }
 
     /// Reads and checks a configuration file.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let cfg = Config::load_unvalidated(path)?;
+        cfg.validate(path)?;
+        Ok(cfg)
+    }
+
+    /// Reads a configuration file without the range checks ([`Config::parse_unvalidated`]).
+    pub fn load_unvalidated(path: &Path) -> Result<Config, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.to_path_buf(),
             source,
         })?;
-        Config::parse(&text, path)
+        Config::parse_unvalidated(&text, path)
     }
 
     /// Checks value ranges, collecting every problem: each section's own `problems()` and the
@@ -571,6 +584,29 @@ mod tests {
         for (p, w) in problems.iter().zip(want) {
             assert!(p.starts_with(w), "{p} should name {w}");
         }
+    }
+
+    #[test]
+    fn unvalidated_parse_keeps_bad_values_for_validate_to_report() {
+        let text = "[mission]\naltitude_m = 100.0\n[lidar]\nport = \"/dev/rplidar\"\n";
+        let cfg = Config::parse_unvalidated(text, Path::new("u.toml")).expect("parses");
+        assert_eq!(cfg.mission.altitude_m, 100.0);
+        assert_eq!(cfg.lidar.port, "/dev/rplidar");
+        assert!(cfg.lidar.problems().is_empty());
+        match cfg.validate(Path::new("u.toml")) {
+            Err(ConfigError::Invalid { problems, .. }) => {
+                assert_eq!(problems.len(), 1, "{problems:?}");
+                assert!(
+                    problems[0].starts_with("mission.altitude_m"),
+                    "{problems:?}"
+                );
+            }
+            other => panic!("{other:?}"),
+        }
+        // Syntax and unknown keys still fail at once.
+        assert!(
+            Config::parse_unvalidated("[mission]\nalitude = 3\n", Path::new("u.toml")).is_err()
+        );
     }
 
     #[test]

@@ -322,13 +322,22 @@ impl Px4Events {
     /// `custom_mode` (a HEARTBEAT custom_mode) when it is given. Errors (what blocks arming or
     /// the mode) when there are any, else warnings; informational ones never.
     pub fn failing_checks(&self, custom_mode: Option<u32>) -> Vec<String> {
+        self.failing_checks_except(custom_mode, &[])
+    }
+
+    /// [`Px4Events::failing_checks`] without the checks named in `except` (PX4's event
+    /// names, e.g. `check_modes_offboard_signal`).
+    pub fn failing_checks_except(&self, custom_mode: Option<u32>, except: &[&str]) -> Vec<String> {
         let Some(report) = &self.report else {
             return Vec::new();
         };
         let bit = custom_mode.and_then(mode_group_bit);
-        let affects = |e: &&Px4Event| match (bit, e.modes) {
-            (Some(b), Some(m)) => m & (1u32 << b) != 0,
-            _ => true,
+        let affects = |e: &&Px4Event| {
+            !except.contains(&e.name)
+                && match (bit, e.modes) {
+                    (Some(b), Some(m)) => m & (1u32 << b) != 0,
+                    _ => true,
+                }
         };
         let pick = |worst: Severity| -> Vec<String> {
             let mut texts: Vec<String> = Vec::new();
@@ -443,6 +452,10 @@ mod tests {
             vec!["Navigation error: No valid global position estimate"]
         );
         assert_eq!(ev.failing_checks(None).len(), 2);
+        assert!(
+            ev.failing_checks_except(Some(6 << 16), &["check_modes_offboard_signal"])
+                .is_empty()
+        );
         // A new report replaces the old one: everything passes now.
         ev.on_event(&event(start, 5, 0x88, &[]));
         ev.on_event(&event(end, 6, 0x88, &[]));

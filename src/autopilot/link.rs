@@ -940,11 +940,17 @@ impl Link {
     /// the failing checks of its latest health report that block `mode` (all of them when
     /// `None`), else the unhealthy SYS_STATUS sensors. Empty when PX4 said nothing.
     pub fn refusal_reason(&self, mode: Option<FlightMode>) -> String {
+        self.refusal_reason_except(mode, &[])
+    }
+
+    /// [`Link::refusal_reason`] without PX4's checks named in `except` (its event names, e.g.
+    /// `check_modes_offboard_signal`, which relaxd's own setpoint stream clears).
+    pub fn refusal_reason_except(&self, mode: Option<FlightMode>, except: &[&str]) -> String {
         let custom = mode.map(|m| {
             let (main, sub) = px4_main_sub(m);
             ((main as u32) << 16) | ((sub as u32) << 24)
         });
-        let checks = self.px4_events.failing_checks(custom);
+        let checks = self.px4_events.failing_checks_except(custom, except);
         if !checks.is_empty() {
             return checks.join("; ");
         }

@@ -229,6 +229,21 @@ pub fn judge(
     }
 }
 
+/// The name [`ParamCheck::results`] gives the verdict on PX4's position source in
+/// localization mode (it judges two parameters together).
+pub const POSITION_SOURCE: &str = "EKF2 position source";
+
+/// One parameter as [`ParamCheck::results`] reports it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParamResult {
+    /// PX4's name (or [`POSITION_SOURCE`]).
+    pub name: String,
+    /// The value read; `None` when PX4 did not answer (or for [`POSITION_SOURCE`]).
+    pub value: Option<ParamValue>,
+    /// What it means for taking control.
+    pub verdict: Verdict,
+}
+
 /// The parameter check before relax takes control: reads [`ParamCheckOptions::wanted`] and
 /// judges each answer ([`judge`]). Pure: the reads go out through the [`super::Link`].
 #[derive(Clone, Debug)]
@@ -316,24 +331,59 @@ impl ParamCheck {
         }
     }
 
-    fn verdicts(&self) -> impl Iterator<Item = Verdict> + '_ {
-        let fusion = self.localization.then(|| self.fusion_verdict());
-        self.reads
+    /// Counts every read still waiting as unanswered: the caller's time is up.
+    pub fn give_up(&mut self) {
+        for r in self.reads.iter_mut().filter(|r| r.2.is_none()) {
+            r.2 = Some(None);
+        }
+    }
+
+    /// Whether the check is on (`autopilot.params.enabled`).
+    pub fn enabled(&self) -> bool {
+        self.opts.enabled
+    }
+
+    /// Each parameter read with its value and verdict, in the order read; in localization mode
+    /// then the verdict on PX4's position source (EKF2_EV_CTRL with EKF2_GPS_CTRL), named
+    /// [`POSITION_SOURCE`]. Empty when the check is off.
+    pub fn results(&self) -> Vec<ParamResult> {
+        let mut out: Vec<ParamResult> = self
+            .reads
             .iter()
-            .map(|(name, required, answer)| match answer {
-                Some(Some(v)) => judge(
-                    &self.opts,
-                    name,
-                    *v,
-                    self.localization,
-                    self.setpoint_liveness_s,
-                ),
-                _ if *required => Verdict::Refuse(format!(
-                    "{name} could not be read from PX4: relax does not fly without knowing it"
-                )),
-                _ => Verdict::Warn(format!("{name} could not be read from PX4")),
+            .map(|(name, required, answer)| {
+                let value = (*answer).flatten();
+                let verdict = match value {
+                    Some(v) => judge(
+                        &self.opts,
+                        name,
+                        v,
+                        self.localization,
+                        self.setpoint_liveness_s,
+                    ),
+                    None if *required => Verdict::Refuse(format!(
+                        "{name} could not be read from PX4: relax does not fly without knowing it"
+                    )),
+                    None => Verdict::Warn(format!("{name} could not be read from PX4")),
+                };
+                ParamResult {
+                    name: name.clone(),
+                    value,
+                    verdict,
+                }
             })
-            .chain(fusion)
+            .collect();
+        if self.localization && self.opts.enabled {
+            out.push(ParamResult {
+                name: POSITION_SOURCE.to_string(),
+                value: None,
+                verdict: self.fusion_verdict(),
+            });
+        }
+        out
+    }
+
+    fn verdicts(&self) -> impl Iterator<Item = Verdict> {
+        self.results().into_iter().map(|r| r.verdict)
     }
 
     /// What is worth a warning.
@@ -476,6 +526,61 @@ mod tests {
         let mut c = ParamCheck::new(ParamCheckOptions::default(), false, 0.5);
         c.reads = vec![("COM_OBL_RC_ACT".into(), true, Some(None))];
         assert!(c.refusals()[0].contains("COM_OBL_RC_ACT could not be read"));
+    }
+
+    #[test]
+    fn results_give_each_parameter_its_value_and_verdict() {
+        use ParamValue::{Float, Int};
+        let mut link = super::super::Link::new(Default::default());
+        let mut c = ParamCheck::new(ParamCheckOptions::default(), true, 0.5);
+        c.start(crate::time::Timestamp::ZERO, &mut link);
+        c.on_value("COM_OF_LOSS_T", Float(10.0));
+        c.on_value("COM_OBL_RC_ACT", Int(4));
+        c.on_value("EKF2_EV_CTRL", Int(9));
+        c.on_value("EKF2_GPS_CTRL", Int(0));
+        c.on_value("MAV_1_MODE", Int(2));
+        assert!(!c.done(crate::time::Timestamp::ZERO));
+        // WHEN the caller's time is up, THEN the rest count as unanswered
+        c.give_up();
+        assert!(c.done(crate::time::Timestamp::ZERO));
+        let r = c.results();
+        let names: Vec<&str> = r.iter().map(|r| r.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "COM_OF_LOSS_T",
+                "COM_OBL_RC_ACT",
+                "EKF2_EV_CTRL",
+                "EKF2_GPS_CTRL",
+                "MAV_1_CONFIG",
+                "MAV_1_MODE",
+                "MAV_1_FORWARD",
+                POSITION_SOURCE
+            ]
+        );
+        assert!(matches!(r[0].verdict, Verdict::Refuse(_)));
+        assert_eq!(r[0].value, Some(Float(10.0)));
+        assert_eq!(r[1].verdict, Verdict::Ok);
+        assert_eq!(r[4].value, None);
+        assert!(matches!(&r[4].verdict, Verdict::Warn(t) if t.contains("could not be read")));
+        assert_eq!(
+            r[7].verdict,
+            Verdict::Ok,
+            "EKF2_EV_CTRL 9 fuses the position"
+        );
+        // The refusals and warnings are the results' own.
+        assert_eq!(c.refusals().len(), 1);
+        assert_eq!(c.warnings().len(), 2);
+        // A check that is off reads nothing and judges nothing.
+        let off = ParamCheck::new(
+            ParamCheckOptions {
+                enabled: false,
+                ..Default::default()
+            },
+            true,
+            0.5,
+        );
+        assert!(off.results().is_empty() && !off.enabled());
     }
 
     #[test]

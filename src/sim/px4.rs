@@ -3098,6 +3098,40 @@ impl Px4 {
                 os_custom_version: [0; 8],
                 ..Default::default()
             }),
+            // Only on request (REQUEST_MESSAGE), not streamed: a 3D fix whenever GPS is used
+            // (the stand-in has no receiver of its own), nothing without GPS.
+            GPS_RAW_INT_DATA::ID => {
+                if !self.gps() {
+                    return None;
+                }
+                let (lat, lon, alt) = self.geodetic(self.est.pos);
+                MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
+                    time_usec: now.as_micros(),
+                    lat,
+                    lon,
+                    alt,
+                    eph: 80,
+                    epv: 120,
+                    vel: u16::MAX,
+                    cog: u16::MAX,
+                    fix_type: GpsFixType::GPS_FIX_TYPE_3D_FIX,
+                    satellites_visible: 12,
+                    ..Default::default()
+                })
+            }
+            // The EKF's origin, set once it fuses GPS (on request only).
+            GPS_GLOBAL_ORIGIN_DATA::ID => {
+                if !self.global_position_valid() {
+                    return None;
+                }
+                let (latitude, longitude, altitude) = self.geodetic(Vector3::zeros());
+                MavMessage::GPS_GLOBAL_ORIGIN(GPS_GLOBAL_ORIGIN_DATA {
+                    latitude,
+                    longitude,
+                    altitude,
+                    time_usec: now.as_micros(),
+                })
+            }
             PROTOCOL_VERSION_DATA::ID => MavMessage::PROTOCOL_VERSION(PROTOCOL_VERSION_DATA {
                 version: 200,
                 min_version: 100,
@@ -4238,6 +4272,58 @@ mod tests {
         m.target_component = 1;
         let n = sim.send(LinkId::Onboard, COMPANION, MavMessage::COMMAND_LONG(m));
         assert_eq!(sim.acks(n, LinkId::Onboard).len(), 1);
+    }
+
+    #[test]
+    fn gps_and_the_ekf_origin_are_sent_on_request() {
+        let req = |id: u32| [id as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let ask = |sim: &mut Sim, id: u32| {
+            let n = sim.command(
+                LinkId::Onboard,
+                COMPANION,
+                MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                req(id),
+            );
+            let got = sim.log[n..]
+                .iter()
+                .find(|(_, l, m)| *l == LinkId::Onboard && m.message_id() == id)
+                .map(|(_, _, m)| m.clone());
+            (sim.acks(n, LinkId::Onboard)[0].1, got)
+        };
+        // With GPS: a 3D fix at once, the origin once the EKF has aligned.
+        let mut sim = Sim::new(Px4Params::default());
+        sim.run(0.5);
+        match ask(&mut sim, GPS_RAW_INT_DATA::ID) {
+            (MavResult::MAV_RESULT_ACCEPTED, Some(MavMessage::GPS_RAW_INT(g))) => {
+                assert_eq!(g.fix_type, GpsFixType::GPS_FIX_TYPE_3D_FIX);
+                assert!(g.satellites_visible >= 6);
+            }
+            other => panic!("{other:?}"),
+        }
+        let (r, _) = ask(&mut sim, GPS_GLOBAL_ORIGIN_DATA::ID);
+        assert_eq!(
+            r,
+            MavResult::MAV_RESULT_DENIED,
+            "no origin before alignment"
+        );
+        sim.run(2.0);
+        assert!(matches!(
+            ask(&mut sim, GPS_GLOBAL_ORIGIN_DATA::ID),
+            (
+                MavResult::MAV_RESULT_ACCEPTED,
+                Some(MavMessage::GPS_GLOBAL_ORIGIN(_))
+            )
+        ));
+        // Without GPS: neither.
+        let mut sim = Sim::new(Px4Params {
+            EKF2_GPS_CTRL: 0,
+            EKF2_EV_CTRL: 1,
+            ..Px4Params::default()
+        });
+        sim.run(3.0);
+        for id in [GPS_RAW_INT_DATA::ID, GPS_GLOBAL_ORIGIN_DATA::ID] {
+            assert_eq!(ask(&mut sim, id), (MavResult::MAV_RESULT_DENIED, None));
+        }
     }
 
     #[test]
