@@ -26,10 +26,13 @@
 //! - [`config`]: the daemon's TOML configuration.
 //! - [`daemon`]: the only place that spawns tasks and touches sockets and serial ports for the
 //!   flight daemon.
+//! - [`preflight`]: `relaxd check`, the preflight check: facts from the lidar, PX4, the map and
+//!   the model judged OK, WARN or FAIL; it only reads.
 //!
 //! # The sans-IO rule
-//! Everything but `daemon`, the `*::driver`/`*::transport` edges and `sim::server` is plain
-//! synchronous Rust that takes `now` as an argument and never reads a clock or a socket.
+//! Everything but `daemon`, the `*::driver`/`*::transport` edges, `preflight::probe` and
+//! `sim::server` is plain synchronous Rust that takes `now` as an argument and never reads a
+//! clock or a socket.
 #![warn(missing_docs)]
 
 pub mod autopilot;
@@ -46,6 +49,7 @@ pub mod navigator;
 pub mod perception;
 pub mod planning;
 pub mod policy;
+pub mod preflight;
 pub mod replan;
 pub mod rl;
 pub mod route;

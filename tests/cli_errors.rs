@@ -68,6 +68,74 @@ fn malformed_config_names_file_line_and_key() {
 }
 
 #[test]
+fn check_names_each_failed_item_and_exits_1() {
+    let dir = std::env::temp_dir().join(format!("relax-cli-check-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("check.toml");
+    std::fs::write(&cfg, "[mission]\naltitude_m = 100.0\n").unwrap();
+    let out = relaxd()
+        .arg("check")
+        .arg("--config")
+        .arg(&cfg)
+        .args([
+            "--serial",
+            "/dev/does-not-exist-relax",
+            "--mavlink",
+            "udpin:127.0.0.1:0",
+            "--map",
+            "/nonexistent/site.yaml",
+            "--wait",
+            "0.5",
+            "--log",
+            "text",
+        ])
+        .output()
+        .expect("relaxd runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{stdout}");
+    let lines: Vec<&str> = stdout.lines().collect();
+    let failed = |item: &str, names: &str| {
+        assert!(
+            lines
+                .iter()
+                .any(|l| l.starts_with(&format!("FAIL {item}: ")) && l.contains(names)),
+            "FAIL {item} naming {names} in {stdout}"
+        )
+    };
+    failed("config", "mission.altitude_m");
+    failed("lidar", "/dev/does-not-exist-relax");
+    failed("autopilot", "udpin:127.0.0.1:0");
+    failed("map", "/nonexistent/site.yaml");
+    assert!(
+        lines.contains(&"OK   model: none needed (policy.kind = \"baseline\": the reactive rule)")
+    );
+    for l in &lines {
+        assert!(
+            l.starts_with("OK   ") || l.starts_with("WARN ") || l.starts_with("FAIL "),
+            "{l}"
+        );
+    }
+}
+
+#[test]
+fn check_with_a_config_that_does_not_parse_fails_it_and_a_bad_wait_is_a_usage_error() {
+    let dir = std::env::temp_dir().join(format!("relax-cli-check-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("bad.toml");
+    std::fs::write(&cfg, "[mission]\nspeed = 4\n").unwrap();
+    let (code, text) = run(relaxd().arg("check").arg("--config").arg(&cfg));
+    assert_eq!(code, 1, "{text}");
+    assert!(text.starts_with("FAIL config: "), "{text}");
+    assert!(
+        text.contains("bad.toml:2") && text.contains("speed"),
+        "{text}"
+    );
+    let (code, text) = run(relaxd().args(["check", "--wait", "0"]));
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("the wait"), "{text}");
+}
+
+#[test]
 fn unreadable_map_refuses_to_fly() {
     let (code, text) = run(relaxd().args([
         "--map",

@@ -1,12 +1,12 @@
 //! `relaxd`: the relax flight daemon. Parses arguments, loads the config, sets up logging and
-//! runs [`relax::daemon::run`]; everything else lives in the library.
+//! runs [`relax::daemon::run`] (or, for `relaxd check`, the preflight check of
+//! [`relax::preflight`]); everything else lives in the library.
 
 use anyhow::{Context, Result, bail};
-use clap::Parser;
-use relax::config::Config;
-use relax::config::parse_xy;
+use clap::{Parser, Subcommand};
+use relax::config::{Config, ConfigError, parse_xy};
 use relax::mission::{Outcome, StartMode};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 /// Exit statuses (also in `docs/cli.md`); the systemd unit restarts on none of the mission
@@ -22,48 +22,71 @@ const EXIT_TIMED_OUT: u8 = 5;
     about,
     after_help = "Exit status: 0 target reached (or stopped with no mission), 1 runtime error, \
                   2 usage or configuration error, 3 mission aborted (landed or never flew), \
-                  4 handed back to the pilot, 5 time limit (landed where it was)."
+                  4 handed back to the pilot, 5 time limit (landed where it was).\n\
+                  relaxd check: 0 a flight could start (every item OK or WARN), 1 an item FAILed \
+                  (or the check could not run), 2 usage error."
 )]
 struct Args {
+    #[command(subcommand)]
+    command: Option<Sub>,
     /// Config file (TOML). Default: /etc/relaxd/relaxd.toml if it exists, else built-in defaults.
-    #[arg(long)]
+    #[arg(long, global = true)]
     config: Option<PathBuf>,
     /// The lidar's serial device (overrides lidar.port).
-    #[arg(long)]
+    #[arg(long, global = true)]
     serial: Option<String>,
     /// The autopilot connection string, e.g. udpin:0.0.0.0:14540 or serial:/dev/serial0:921600
     /// (overrides autopilot.connection).
-    #[arg(long)]
+    #[arg(long, global = true)]
     mavlink: Option<String>,
     /// Mission target "X,Y": metres east,north of the autopilot's local origin (overrides
     /// mission.target_m).
-    #[arg(long, value_parser = parse_xy)]
+    #[arg(long, global = true, value_parser = parse_xy)]
     target: Option<[f64; 2]>,
     /// Survey map (ROS map_server YAML) to plan the mission on before takeoff (overrides
     /// planning.map).
-    #[arg(long)]
+    #[arg(long, global = true)]
     map: Option<PathBuf>,
     /// Where the map frame's origin is in PX4's local frame, "X,Y" metres (overrides
     /// planning.map_origin_in_local_m).
-    #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
+    #[arg(long, global = true, value_parser = parse_xy, allow_hyphen_values = true)]
     map_origin: Option<[f64; 2]>,
     /// Who starts the mission (overrides mission.start): pilot (arms and switches to
     /// Offboard), command (MAV_CMD_MISSION_START to relaxd's component), or auto (the
     /// simulator's: relaxd arms by itself; refused on a serial autopilot link).
-    #[arg(long, value_enum)]
+    #[arg(long, global = true, value_enum)]
     start: Option<StartArg>,
     /// Cruise altitude, metres (overrides mission.altitude_m).
-    #[arg(long)]
+    #[arg(long, global = true)]
     altitude: Option<f64>,
     /// Mission time limit, seconds (overrides mission.time_limit_s).
-    #[arg(long)]
+    #[arg(long, global = true)]
     time_limit: Option<f64>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
     /// Log format: auto (journald under systemd, else text), journald, text.
-    #[arg(long, default_value = "auto")]
+    #[arg(long, global = true, default_value = "auto")]
     log: String,
+}
+
+#[derive(Subcommand, Debug)]
+enum Sub {
+    /// Preflight check: opens the lidar and listens to PX4 with the same configuration and
+    /// flags relaxd flies with, reads the map and the model, and prints one line per item
+    /// (OK, WARN or FAIL). It only reads: it never arms, changes a mode or sends a setpoint.
+    Check(CheckArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct CheckArgs {
+    /// How long each item may wait, seconds: the lidar to answer and scan, PX4's heartbeat,
+    /// PX4's answers (0.5-120).
+    #[arg(long, default_value_t = 5.0)]
+    wait: f64,
+    /// How long the lidar's scan rate and returns are measured, seconds (0.5-60).
+    #[arg(long, default_value_t = 2.0)]
+    lidar_seconds: f64,
 }
 
 #[derive(Copy, Clone, Debug, clap::ValueEnum)]
@@ -73,10 +96,11 @@ enum StartArg {
     Auto,
 }
 
-fn init_logging(kind: &str) -> Result<()> {
+/// Sets up logging; `default_level` applies unless RUST_LOG is set.
+fn init_logging(kind: &str, default_level: &str) -> Result<()> {
     use tracing_subscriber::prelude::*;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level));
     let journald = match kind {
         "journald" => true,
         "text" => false,
@@ -102,25 +126,57 @@ fn init_logging(kind: &str) -> Result<()> {
     Ok(())
 }
 
-fn load_config(args: &Args) -> Result<Config> {
+/// The config file relaxd reads: `--config`, else /etc/relaxd/relaxd.toml if it exists.
+fn config_file(args: &Args) -> Option<PathBuf> {
     let default_path = PathBuf::from("/etc/relaxd/relaxd.toml");
-    let file = match &args.config {
+    match &args.config {
         Some(p) => Some(p.clone()),
         None if default_path.exists() => Some(default_path),
         None => None,
-    };
+    }
+}
+
+/// `mission.start = "auto"` written in a config file: refused (only the command line may ask).
+fn auto_start_in_file(cfg: &Config, file: Option<&Path>) -> Option<String> {
+    let p = file?;
+    (cfg.mission.start == StartMode::Auto).then(|| {
+        format!(
+            "{}: mission.start = \"auto\" makes relaxd arm by itself, which only the simulator may ask for: give --start auto on the command line",
+            p.display()
+        )
+    })
+}
+
+/// `--start auto` on a serial autopilot link: refused (it is the simulator's).
+fn auto_start_on_serial(cfg: &Config) -> Option<String> {
+    (cfg.mission.start == StartMode::Auto && cfg.autopilot.connection.starts_with("serial:"))
+        .then(|| {
+            format!(
+                "--start auto is for the simulator: refused on the serial autopilot link {} (use pilot or command)",
+                cfg.autopilot.connection
+            )
+        })
+}
+
+fn load_config(args: &Args) -> Result<Config> {
+    let file = config_file(args);
     let mut cfg = match &file {
         Some(p) => Config::load(p)?,
         None => Config::default(),
     };
-    if let Some(p) = &file
-        && cfg.mission.start == StartMode::Auto
-    {
-        bail!(
-            "{}: mission.start = \"auto\" makes relaxd arm by itself, which only the simulator may ask for: give --start auto on the command line",
-            p.display()
-        );
+    if let Some(why) = auto_start_in_file(&cfg, file.as_deref()) {
+        bail!(why);
     }
+    apply_overrides(args, &mut cfg);
+    cfg.validate(Path::new("<command line>"))?;
+    if let Some(why) = auto_start_on_serial(&cfg) {
+        bail!(why);
+    }
+    Ok(cfg)
+}
+
+/// The command line's flags laid over the configuration.
+fn apply_overrides(args: &Args, cfg: &mut Config) {
     if let Some(s) = args.start {
         cfg.mission.start = match s {
             StartArg::Pilot => StartMode::Pilot,
@@ -149,14 +205,78 @@ fn load_config(args: &Args) -> Result<Config> {
     if let Some(t) = args.time_limit {
         cfg.mission.time_limit_s = t;
     }
-    cfg.validate(std::path::Path::new("<command line>"))?;
-    if cfg.mission.start == StartMode::Auto && cfg.autopilot.connection.starts_with("serial:") {
-        bail!(
-            "--start auto is for the simulator: refused on the serial autopilot link {} (use pilot or command)",
-            cfg.autopilot.connection
-        );
+}
+
+/// `relaxd check`: the configuration as relaxd would run with it (its problems become FAIL
+/// lines, the valid sections are still checked), then the lidar, PX4, the map and the model.
+/// Exit 0 when a flight could start, 1 otherwise.
+fn check(args: &Args, c: &CheckArgs) -> Result<ExitCode> {
+    use relax::preflight::{ConfigFacts, judge, probe};
+    let opts = match probe::ProbeOptions::new(c.wait, c.lidar_seconds) {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("relaxd check: {e}");
+            return Ok(ExitCode::from(2));
+        }
+    };
+    init_logging(&args.log, "warn")?;
+    let file = config_file(args);
+    let source = file
+        .as_ref()
+        .map_or("built-in defaults".to_string(), |p| p.display().to_string());
+    let mut cfg = match &file {
+        // Read without the range checks: validate() below reports them all.
+        Some(p) => match Config::load_unvalidated(p) {
+            Ok(cfg) => cfg,
+            Err(e) => {
+                // Nothing to check with: the file does not read or parse.
+                println!("FAIL config: {e}; fix the file (systemd/relaxd.toml lists every key)");
+                return Ok(ExitCode::FAILURE);
+            }
+        },
+        None => Config::default(),
+    };
+    let mut problems: Vec<String> = auto_start_in_file(&cfg, file.as_deref())
+        .into_iter()
+        .collect();
+    apply_overrides(args, &mut cfg);
+    let path = file.as_deref().unwrap_or(Path::new("<command line>"));
+    match cfg.validate(path) {
+        Ok(()) => {}
+        Err(ConfigError::Invalid { problems: p, .. }) => problems.extend(p),
+        Err(e) => problems.push(e.to_string()),
     }
-    Ok(cfg)
+    problems.extend(auto_start_on_serial(&cfg));
+    let config = ConfigFacts {
+        source,
+        problems,
+        start: cfg.mission.start,
+        target: cfg.mission.target_m,
+        localization: cfg.localization.enabled,
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the runtime")?;
+    tracing::info!("preflight check: only reading, commanding nothing");
+    let facts = rt.block_on(probe::gather(&cfg, config, &opts));
+    let report = judge(&facts);
+    for line in &report.lines {
+        println!("{line}");
+    }
+    use relax::preflight::Level;
+    let (ok, warn, fail) = (
+        report.count(Level::Ok),
+        report.count(Level::Warn),
+        report.count(Level::Fail),
+    );
+    if report.flight_could_start() {
+        eprintln!("relaxd check: a flight could start ({ok} OK, {warn} WARN)");
+        Ok(ExitCode::SUCCESS)
+    } else {
+        eprintln!("relaxd check: no flight: {fail} FAIL ({ok} OK, {warn} WARN)");
+        Ok(ExitCode::FAILURE)
+    }
 }
 
 async fn shutdown_signal() {
@@ -173,6 +293,15 @@ async fn shutdown_signal() {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    if let Some(Sub::Check(c)) = &args.command {
+        return match check(&args, c) {
+            Ok(code) => code,
+            Err(e) => {
+                eprintln!("relaxd: {e:#}");
+                ExitCode::FAILURE
+            }
+        };
+    }
     let cfg = match load_config(&args) {
         Ok(c) => c,
         Err(e) => {
@@ -192,7 +321,7 @@ fn main() -> ExitCode {
             }
         }
     }
-    if let Err(e) = init_logging(&args.log) {
+    if let Err(e) = init_logging(&args.log, "info") {
         eprintln!("relaxd: {e:#}");
         return ExitCode::from(2);
     }
