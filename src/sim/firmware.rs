@@ -347,6 +347,9 @@ struct Udp {
     deframer: Deframer,
 }
 
+/// One datagram as received: its bytes and the whole frames in it.
+type Datagram = (Vec<u8>, Vec<(MavHeader, MavMessage)>);
+
 impl Udp {
     fn bind(port: u16, remote: u16, latch: bool, what: &'static str) -> Result<Udp, FirmwareError> {
         let addr: SocketAddr = ([0, 0, 0, 0], port).into();
@@ -367,7 +370,7 @@ impl Udp {
     }
 
     /// Every datagram received by now, with its whole frames.
-    fn recv(&mut self, buf: &mut [u8]) -> Vec<(Vec<u8>, Vec<(MavHeader, MavMessage)>)> {
+    fn recv(&mut self, buf: &mut [u8]) -> Vec<Datagram> {
         let mut out = Vec::new();
         loop {
             match self.socket.recv_from(buf) {

@@ -143,7 +143,7 @@ const GPS_DENIED_PARAMS: &[(&str, &str)] = &[
 enum Backend {
     StandIn {
         sitl: Box<Sitl>,
-        server: Server,
+        server: Box<Server>,
         opts: ServeOptions,
     },
     Px4 {
@@ -168,7 +168,7 @@ impl Backend {
             gcs_port: args.gcs_port,
             lidar_link: args.lidar_link.clone(),
         };
-        let server = Server::bind(opts.clone())?;
+        let server = Box::new(Server::bind(opts.clone())?);
         Ok(Backend::StandIn {
             sitl: Box::new(sitl),
             server,
