@@ -587,7 +587,10 @@ impl FirmwareSitl {
     }
 
     fn heartbeat_if_due(&mut self) {
-        if Instant::now() < self.next_heartbeat || self.pilot.is_some() {
+        // A pilot sends its own heartbeats once PX4 is up; until then PX4 must hear a ground
+        // station on this link before it talks on it.
+        if Instant::now() < self.next_heartbeat || (self.pilot.is_some() && self.px4_ids.is_some())
+        {
             return;
         }
         self.next_heartbeat += Duration::from_secs(1);

@@ -39,12 +39,34 @@ pub fn score_map(
     map_origin_in_world: [f64; 2],
     tolerance_m: f64,
 ) -> MapScore {
+    score_map_in_frame(
+        world,
+        map,
+        map_origin_in_world,
+        Pose2::default(),
+        tolerance_m,
+    )
+}
+
+/// [`score_map`] with the map first moved by `frame` (a rotation about the map origin, then a
+/// shift): the map scored in the frame that best lays the survey's trajectory onto the truth
+/// ([`ClockedAte::frame`]), so that the heading PX4 gave the map frame is not counted against
+/// the map's shape.
+pub fn score_map_in_frame(
+    world: &World,
+    map: &MapImage,
+    map_origin_in_world: [f64; 2],
+    frame: Pose2,
+    tolerance_m: f64,
+) -> MapScore {
+    let (fs, fc) = frame.yaw.sin_cos();
     let half_diag = map.resolution * std::f64::consts::FRAC_1_SQRT_2;
     let (mut occ, mut occ_ok, mut surf, mut surf_ok) = (0usize, 0usize, 0usize, 0usize);
     let reach = (tolerance_m / map.resolution).ceil() as i64;
     for iy in 0..map.height as i64 {
         for ix in 0..map.width as i64 {
             let (x, y) = map.cell_center(ix, iy);
+            let (x, y) = (fc * x - fs * y + frame.x, fs * x + fc * y + frame.y);
             let p = [x + map_origin_in_world[0], y + map_origin_in_world[1]];
             let cell = map.get(ix, iy);
             let d = world.clearance(p).0.abs();
@@ -202,6 +224,17 @@ pub struct ClockedAte {
     pub offset_us: i64,
     /// Estimated poses inside the truth's time span at that offset.
     pub poses: usize,
+}
+
+impl ClockedAte {
+    /// The alignment as a pose: the estimate's frame in the truth's.
+    pub fn frame(&self) -> Pose2 {
+        Pose2 {
+            x: self.frame_shift_m[0],
+            y: self.frame_shift_m[1],
+            yaw: self.frame_yaw_deg.to_radians(),
+        }
+    }
 }
 
 /// The survey circuit relax's navigator flies in mapping mode over the `arena` scenario: out

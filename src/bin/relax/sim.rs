@@ -11,7 +11,7 @@ use relax::sim::firmware::{
     FirmwarePorts, FirmwareSitl, OuterSockets, Px4Options, Px4Process, params_from_file,
 };
 use relax::sim::lockstep::{LockstepOptions, run_mission};
-use relax::sim::pilot::{Pilot, PilotPhase, PilotPlan};
+use relax::sim::pilot::{Pilot, PilotPhase, PilotPlan, StickCurve};
 use relax::sim::px4::Px4Params;
 use relax::sim::report::{MissionReport, SimOutcome};
 use relax::sim::scenario::Scenario;
@@ -129,6 +129,15 @@ impl SimStart {
 
 /// The firmware configuration relax ships, applied to the real PX4 at start.
 const FIRMWARE_PARAMS: &str = include_str!("../../../firmware-config/px4-companion-telem2.params");
+
+/// A parameter's value in [`FIRMWARE_PARAMS`].
+fn firmware_param(name: &str) -> Option<f64> {
+    relax::sim::firmware::params_from_file(FIRMWARE_PARAMS)
+        .ok()?
+        .into_iter()
+        .find(|(n, _)| n == name)
+        .and_then(|(_, v)| v.parse().ok())
+}
 
 /// PX4 without GPS, on relax's ODOMETRY: the GPS-denied circuit's parameters.
 const GPS_DENIED_PARAMS: &[(&str, &str)] = &[
@@ -763,6 +772,15 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
             Autopilot::Standin => 1,
             Autopilot::Px4 => args.instance + 1,
         },
+        sticks: match args.autopilot {
+            Autopilot::Standin => StickCurve::default(),
+            // Full stick is PX4's min(MPC_VEL_MANUAL, MPC_XY_VEL_MAX): the shipped file's cap.
+            Autopilot::Px4 => StickCurve {
+                full_speed_m_s: firmware_param("MPC_XY_VEL_MAX")
+                    .unwrap_or(StickCurve::default().full_speed_m_s),
+                ..StickCurve::default()
+            },
+        },
         ..PilotPlan::default()
     };
     let limit = scenario.time_limit_s.max(60.0) + 120.0;
@@ -893,6 +911,17 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
         &truth_path,
         truth.iter().map(|(t, p)| (t.as_secs_f64(), *p)),
     )?;
+    // The map in the frame that lays the trajectory onto the truth: its shape, whatever heading
+    // PX4's estimator gave the frame (the real PX4's magnetometer heading is degrees off).
+    let score_aligned = ate.map(|a| {
+        relax::sim::survey::score_map_in_frame(
+            env.world(),
+            &map,
+            [scenario.start.x, scenario.start.y],
+            a.frame(),
+            0.1,
+        )
+    });
     let collisions = env.collisions().len();
     let ok = phase == PilotPhase::Done && collisions == 0;
     match &ate {
@@ -925,6 +954,12 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
         score.occupied_cells,
         score.observed_surface_cells
     );
+    if let Some(a) = &score_aligned {
+        println!(
+            "survey: map in the trajectory's aligned frame: precision {:.3}, recall {:.3}",
+            a.precision, a.recall
+        );
+    }
     let ulog = backend.finish();
     if let Some(u) = &ulog {
         println!("PX4 ULog: {}", u.display());
@@ -939,6 +974,7 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
             "relaxd_exit": daemon_exit.and_then(|s| s.code()),
             "map": yaml.display().to_string(),
             "map_score": score,
+            "map_score_aligned": score_aligned,
             "trajectory": traj_path.display().to_string(),
             "ate": ate,
             "ulog": ulog.map(|u| u.display().to_string()),
