@@ -15,8 +15,8 @@ import time
 import pytest
 
 from conftest import (PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER, autopilot_args,
-                      autopilot_sysid, command_acks, gcs_heartbeat, is_armed, main_mode, mavutil,
-                      sub_mode, ulog_note)
+                      autopilot_sysid, command_acks, gcs_heartbeat, main_mode, mavutil, sub_mode,
+                      ulog_note)
 
 
 class Watch:
@@ -97,19 +97,20 @@ def test_pilot_takeover_is_final(sim_factory, autopilot, instance, gcs_port):
         w.step()
     assert w.said("handed back"), f"relaxd did not hand back: {w.texts}"
     assert not w.offboard_after_takeover, "Offboard again after the pilot's Hold"
-    # The pilot lands.
+    # The pilot lands (NAV_LAND until PX4 accepts it), then the simulator ends on the disarm.
+    for _ in range(5):
+        if mavutil.mavlink.MAV_RESULT_ACCEPTED in command_acks(gcs, (sysid, 1), mavutil.mavlink.MAV_CMD_NAV_LAND,
+                                                                wait=1.0):
+            break
     deadline = time.time() + 60
     while time.time() < deadline and sim.proc.poll() is None:
-        if w.hb is not None and is_armed(w.hb):
-            command_acks(gcs, (sysid, 1), mavutil.mavlink.MAV_CMD_NAV_LAND, wait=0.5)
-        for _ in range(10):
-            w.step()
+        w.step()
     code, result, out = result_of(sim)
     note = ulog_note(out)
     assert result["relaxd_exit"] == 4, f"relaxd exit {result['relaxd_exit']}, not 4 (handed back):\n{out}{note}"
     assert result["collisions"] == 0 and w.max_coll == 0, out + note
     assert not w.offboard_after_takeover, "Offboard again after the pilot's Hold" + note
-    assert w.hb is not None and not is_armed(w.hb), "vehicle still armed at the end" + note
+    assert "landed and disarmed" in out, "not landed and disarmed at the end:\n" + out[-2000:] + note
 
 
 @pytest.mark.parametrize("autopilot,instance,gcs_port", [("standin", 23, 14640), ("px4", 7, 14755)])
@@ -126,5 +127,4 @@ def test_lidar_lost_in_flight_lands(sim_factory, autopilot, instance, gcs_port):
     assert result["relaxd_exit"] == 3, f"relaxd exit {result['relaxd_exit']}, not 3 (aborted):\n{out}{note}"
     assert result["collisions"] == 0 and w.max_coll == 0, out + note
     assert mavutil.mavlink.MAV_LANDED_STATE_IN_AIR in w.landed, w.landed
-    assert w.landed[-1] == mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND, w.landed
-    assert w.hb is not None and not is_armed(w.hb), "vehicle still armed at the end" + note
+    assert "landed and disarmed" in out, "not landed and disarmed at the end:\n" + out[-2000:] + note

@@ -508,6 +508,11 @@ struct ClockSync {
     next_request: Option<Timestamp>,
 }
 
+/// STATUSTEXT chunks sent at once before pacing starts.
+const TEXT_BURST: f64 = 4.0;
+/// STATUSTEXT chunks per second after a burst (PX4 itself sends at most a few per second).
+const TEXT_RATE_HZ: f64 = 10.0;
+
 /// A TIMESYNC reply slower than this is not a sample.
 const CLOCK_MAX_RTT_NS: i64 = 50_000_000;
 /// A sample this far from the estimate counts as far.
@@ -570,6 +575,12 @@ pub struct Link {
     stream: Option<Stream>,
     statustext_id: u16,
     tx: VecDeque<MavMessage>,
+    /// STATUSTEXT chunks not yet sent: paced by a token bucket ([`TEXT_BURST`] at once, then
+    /// [`TEXT_RATE_HZ`]), as PX4 forwards them on a link whose buffer a burst overflows.
+    texts: VecDeque<MavMessage>,
+    text_tokens: f64,
+    /// When the bucket was last refilled (the last `handle_timeout`).
+    text_clock: Option<Timestamp>,
     events: VecDeque<LinkEvent>,
     px4_events: Px4Events,
     events_requested: bool,
@@ -597,6 +608,9 @@ impl Link {
             stream: None,
             statustext_id: 0,
             tx: VecDeque::new(),
+            texts: VecDeque::new(),
+            text_tokens: TEXT_BURST,
+            text_clock: None,
             events: VecDeque::new(),
             px4_events: Px4Events::default(),
             events_requested: false,
@@ -1109,6 +1123,7 @@ impl Link {
         self.param_timers(now);
         self.clock_timer(now);
         self.stream_timer(now);
+        self.text_timer(now);
     }
 
     /// relaxd's own TIMESYNC requests: 10 Hz until PX4's clock is known, then 1 Hz.
@@ -1241,13 +1256,36 @@ impl Link {
             0
         };
         for (seq, chunk) in chunks.iter().enumerate() {
-            self.tx.push_back(MavMessage::STATUSTEXT(STATUSTEXT_DATA {
-                severity: severity_to_mav(severity),
-                text: chunk.as_str().into(),
-                id,
-                chunk_seq: seq as u8,
-            }));
+            self.texts
+                .push_back(MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+                    severity: severity_to_mav(severity),
+                    text: chunk.as_str().into(),
+                    id,
+                    chunk_seq: seq as u8,
+                }));
         }
+        self.release_texts();
+    }
+
+    /// Moves queued STATUSTEXT chunks to the transmit queue while the bucket allows.
+    fn release_texts(&mut self) {
+        while self.text_tokens >= 1.0 {
+            let Some(m) = self.texts.pop_front() else {
+                break;
+            };
+            self.text_tokens -= 1.0;
+            self.tx.push_back(m);
+        }
+    }
+
+    /// Refills the STATUSTEXT bucket for the time since the last call, then releases.
+    fn text_timer(&mut self, now: Timestamp) {
+        if let Some(t) = self.text_clock {
+            let gained = now.secs_since(t).max(0.0) * TEXT_RATE_HZ;
+            self.text_tokens = (self.text_tokens + gained).min(TEXT_BURST);
+        }
+        self.text_clock = Some(now);
+        self.release_texts();
     }
 
     /// Queues an OBSTACLE_DISTANCE: 72 bins of 5°, clockwise from forward in MAV_FRAME_BODY_FRD,
@@ -1328,6 +1366,13 @@ impl Link {
         }
         if let Some(s) = &self.stream {
             t = earliest(t, Some(s.next_send));
+        }
+        if !self.texts.is_empty() {
+            let wait = ((1.0 - self.text_tokens).max(0.0) / TEXT_RATE_HZ).max(0.001);
+            let at = self
+                .text_clock
+                .map_or(Timestamp::ZERO, |c| c + Duration::from_secs_f64(wait));
+            t = earliest(t, Some(at));
         }
         t
     }

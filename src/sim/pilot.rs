@@ -205,6 +205,8 @@ pub struct Pilot {
     next_command: Timestamp,
     out: VecDeque<MavMessage>,
     notes: Vec<(Timestamp, String)>,
+    /// STATUSTEXT chunks joined into whole texts.
+    texts: crate::autopilot::statustext::StatusTextAssembler,
     stick_period: Duration,
     was_flying: bool,
 }
@@ -232,6 +234,7 @@ impl Pilot {
             next_command: Timestamp::ZERO,
             out: VecDeque::new(),
             notes: Vec::new(),
+            texts: Default::default(),
             stick_period: Duration::from_secs_f64(1.0 / hz),
             was_flying: false,
         }
@@ -285,9 +288,10 @@ impl Pilot {
         // station: relaxd's heartbeat says "disarmed" and is not the autopilot's state.
         if header.component_id != AUTOPILOT_COMPONENT {
             if let MavMessage::STATUSTEXT(t) = msg {
-                let text = t.text.to_str().unwrap_or("").trim_end().to_string();
                 let from = header.component_id;
-                self.notes.push((now, format!("component {from}: {text}")));
+                for (_, text) in self.texts.push((header.system_id.min(255) as u8, from), t) {
+                    self.notes.push((now, format!("component {from}: {text}")));
+                }
             }
             return;
         }
@@ -316,8 +320,10 @@ impl Pilot {
                 }
             }
             MavMessage::STATUSTEXT(t) => {
-                let text = t.text.to_str().unwrap_or("").trim_end().to_string();
-                self.notes.push((now, format!("PX4: {text}")));
+                let from = (header.system_id.min(255) as u8, header.component_id);
+                for (_, text) in self.texts.push(from, t) {
+                    self.notes.push((now, format!("PX4: {text}")));
+                }
             }
             _ => {}
         }

@@ -6,7 +6,8 @@
 //! (`gcs_port`), the onboard (companion) link binds 14580+i and sends to 14540+i. Each link sends
 //! to 127.0.0.1 until the first datagram arrives, then only to that sender (PX4's latching).
 //! Messages the companion sends that are not addressed to the autopilot are forwarded to the
-//! ground-station link, as PX4's `-f` does, so a ground station sees the companion's STATUSTEXT.
+//! ground-station link, as PX4's `-f` does, so a ground station sees the companion's STATUSTEXT;
+//! the ground station's, but for those addressed to the autopilot, go on to the companion.
 //! A pseudo-terminal has no modem lines, so the lidar's motor cannot be switched by DTR here: the
 //! simulated A1 spins from the start.
 
@@ -241,8 +242,11 @@ impl Server {
                                 }
                             }
                             for (h, m) in msgs {
-                                if link_id == LinkId::Onboard {
-                                    self.forward_from_companion(h, &m, &mut on_event);
+                                match link_id {
+                                    LinkId::Onboard => {
+                                        self.forward_from_companion(h, &m, &mut on_event)
+                                    }
+                                    LinkId::Gcs => self.forward_from_gcs(h, &m),
                                 }
                                 sitl.px4_receive(link_id, h, &m);
                             }
@@ -288,6 +292,19 @@ impl Server {
                 on_event(ServeEvent::Progress(&*sitl));
             }
             std::thread::sleep(tick);
+        }
+    }
+
+    /// The ground station's messages on to the companion, as PX4's forwarding GCS link does:
+    /// everything but what is addressed to the autopilot itself (MAV_CMD_MISSION_START to
+    /// relaxd's component 191 reaches relaxd).
+    fn forward_from_gcs(&mut self, h: MavHeader, m: &MavMessage) {
+        let to_autopilot_only =
+            m.target_system_id() == Some(1) && m.target_component_id() == Some(1);
+        if !to_autopilot_only {
+            let mut out = Vec::with_capacity(300);
+            encode(h, m, &mut out);
+            self.onboard.send(&out);
         }
     }
 

@@ -14,10 +14,10 @@ use crate::time::Timestamp;
 use nalgebra::Vector3;
 use serde::Serialize;
 
-/// Height of the A1's scan plane above the vehicle's ground contact, metres: a vehicle on the
-/// ground at height 0 with a tilt of a hair's breadth would otherwise send every beam on the
-/// low side into the ground at once (SIH's truth is never exactly level).
-pub const LIDAR_HEIGHT_M: f64 = 0.1;
+/// Height of the A1's scan plane above the vehicle's ground contact, metres: the A1 on the top
+/// plate of a small quadrotor on its legs. At height 0 a tilt of a hair's breadth would send
+/// every beam on the low side into the ground at once (SIH's truth is never exactly level).
+pub const LIDAR_HEIGHT_M: f64 = 0.15;
 
 /// A collision of the vehicle's body with an obstacle.
 #[derive(Clone, Debug, PartialEq, Serialize)]
