@@ -52,8 +52,10 @@ pub enum ConfigError {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AutopilotConfig {
-    /// Connection string: `udpin:HOST:PORT` (PX4 SITL's onboard link sends to 14540),
-    /// `udpout:HOST:PORT`, or `serial:PATH:BAUD` (TELEM2 at 921600 on the Pi's UART).
+    /// Connection string: `serial:PATH:BAUD` (default `serial:/dev/serial0:921600`: PX4's
+    /// TELEM2 on the Pi's UART, as `firmware-config/` sets it up), `udpin:HOST:PORT` (PX4
+    /// SITL's onboard link sends to 14540; `relax sim` passes its own with `--mavlink`) or
+    /// `udpout:HOST:PORT`.
     pub connection: String,
     /// How long to wait for the first heartbeat at start-up before giving up, seconds.
     pub heartbeat_wait_s: f64,
@@ -66,7 +68,7 @@ pub struct AutopilotConfig {
 impl Default for AutopilotConfig {
     fn default() -> Self {
         AutopilotConfig {
-            connection: "udpin:0.0.0.0:14540".into(),
+            connection: "serial:/dev/serial0:921600".into(),
             heartbeat_wait_s: 30.0,
             link: LinkOptions::default(),
             params: crate::autopilot::params::ParamCheckOptions::default(),

@@ -25,6 +25,37 @@ use std::future::Future;
 use std::time::{Duration, Instant};
 use tracing::{debug, error, info, warn};
 
+/// relaxd's exit statuses, as `relaxd --help` lists them. `systemd/relaxd.service` restarts
+/// relaxd after none of [`exit_status::NO_RESTART`] (`RestartPreventExitStatus=`): a mission
+/// outcome is not a failure, and a restart could fly the mission again.
+pub mod exit_status {
+    /// The target was reached, or relaxd was stopped with no mission.
+    pub const REACHED: u8 = 0;
+    /// A runtime error: a port failed, the autopilot link broke, a map or model did not load.
+    /// The one status systemd restarts relaxd after (besides crashes and the watchdog).
+    pub const RUNTIME_ERROR: u8 = 1;
+    /// A usage or configuration error: running again would not fix it.
+    pub const USAGE: u8 = 2;
+    /// The mission was aborted: the vehicle landed, or never flew.
+    pub const ABORTED: u8 = 3;
+    /// The pilot or PX4 took the vehicle out of Offboard: relax handed it back.
+    pub const HANDED_BACK: u8 = 4;
+    /// The time limit ran out: the vehicle landed where it was.
+    pub const TIMED_OUT: u8 = 5;
+    /// Every documented status, in order.
+    pub const ALL: [u8; 6] = [
+        REACHED,
+        RUNTIME_ERROR,
+        USAGE,
+        ABORTED,
+        HANDED_BACK,
+        TIMED_OUT,
+    ];
+    /// The statuses after which the service must not restart, besides 0 (a clean exit, which
+    /// `Restart=on-failure` never restarts).
+    pub const NO_RESTART: [u8; 4] = [USAGE, ABORTED, HANDED_BACK, TIMED_OUT];
+}
+
 /// Why the daemon could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum DaemonError {
@@ -216,7 +247,7 @@ pub async fn run(
             config.planning.map_origin_in_local_m,
         )
         .map_err(|e| DaemonError::Localizer(e.to_string()))?;
-        info!(map = %path.display(), "localization mode: ODOMETRY to PX4");
+        info!(map = %path.display(), odometry = ?config.localization.odometry, "localization mode: ODOMETRY to PX4");
         flight = flight.with_localizer(loc);
     }
     let mut buf = vec![0u8; 2048];

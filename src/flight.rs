@@ -4,9 +4,10 @@
 //! This is the single code path that flies: `daemon` drives it from tokio tasks on the drone and
 //! in real-time SITL, and `sim::lockstep` drives it in simulated time for tests and evaluation.
 
+use crate::autopilot::params::VisionFusion;
 use crate::autopilot::{Link, LinkEvent};
 use crate::config::Config;
-use crate::localization::LiveLocalizer;
+use crate::localization::{LiveLocalizer, OdometrySend};
 use crate::mapping::live::{LiveMapper, MapSave};
 use crate::mapping::localizer::LocStatus;
 use crate::mission::{Mission, Outcome, Phase, StartReply};
@@ -28,6 +29,13 @@ pub struct Flight {
     mapper: Option<LiveMapper>,
     /// Localization mode, when enabled.
     localizer: Option<LiveLocalizer>,
+    /// `[localization] odometry`.
+    odometry: OdometrySend,
+    /// Localization mode: whether PX4 fuses the ODOMETRY, from EKF2_EV_CTRL; None until it
+    /// is asked for (with the link's first timer, once the localizer is set).
+    vision: Option<VisionFusion>,
+    /// Whether PX4's parameters may be read (`[autopilot.params] enabled`).
+    read_params: bool,
     /// Status lines of the core itself (localization), merged with the mission's.
     notes: Vec<(Severity, String)>,
     scans: u64,
@@ -60,6 +68,9 @@ impl Flight {
                 .enabled
                 .then(|| LiveMapper::new(config.mapping.clone())),
             localizer: None,
+            odometry: config.localization.odometry,
+            vision: None,
+            read_params: config.autopilot.params.enabled,
             notes: Vec::new(),
             scans: 0,
             decisions: 0,
@@ -192,14 +203,61 @@ impl Flight {
 
     /// Timers: the link's streams and retries, the mission's tick.
     pub fn handle_timeout(&mut self, now: Timestamp) {
+        if self.localizer.is_some() && self.vision.is_none() {
+            // Asked at once, also for a passenger (which reads no other parameter); the link
+            // sends it when it has heard the autopilot.
+            self.vision = Some(if self.read_params {
+                self.link.read_param(now, "EKF2_EV_CTRL");
+                VisionFusion::Pending
+            } else {
+                VisionFusion::Unknown
+            });
+        }
         self.link.handle_timeout(now);
         self.drain_link_events(now);
         self.mission.tick(now, &mut self.link);
         if let Some(l) = &mut self.localizer
             && let Some(odo) = l.poll_odometry(now, self.link.vehicle())
         {
-            self.link.odometry(&odo);
+            // Polled either way, so that the localizer's schedule moves on.
+            if self.odometry_wanted() {
+                self.link.odometry(&odo);
+            }
         }
+    }
+
+    /// Whether the localizer's poses go to PX4. ODOMETRY has no target, so PX4 forwards each
+    /// one to the ground station's link too: worth it only while EKF2 uses it. Held while
+    /// EKF2_EV_CTRL is being read (a few tenths of a second after PX4 is heard: on the
+    /// ground), sent when it cannot be known.
+    fn odometry_wanted(&self) -> bool {
+        match self.odometry {
+            OdometrySend::Always => true,
+            OdometrySend::Fused => {
+                matches!(
+                    self.vision,
+                    Some(VisionFusion::Fused | VisionFusion::Unknown)
+                )
+            }
+        }
+    }
+
+    /// EKF2_EV_CTRL's answer (or none) for [`Flight::odometry_wanted`].
+    fn on_vision_param(&mut self, fusion: VisionFusion) {
+        if self.vision != Some(VisionFusion::Pending) {
+            return;
+        }
+        self.vision = Some(fusion);
+        let text = match (fusion, self.odometry) {
+            (VisionFusion::Ignored, OdometrySend::Fused) => {
+                "relax: PX4 does not fuse external vision (EKF2_EV_CTRL has none of bits 0-3): localization runs, its ODOMETRY is not sent ([localization] odometry = \"always\" sends it)"
+            }
+            (VisionFusion::Unknown, _) => {
+                "relax: EKF2_EV_CTRL unknown (not answered, or not an integer): ODOMETRY is sent as if PX4 fused it"
+            }
+            _ => return,
+        };
+        self.notes.push((Severity::Info, text.into()));
     }
 
     /// Ends the mission safely from outside (SIGTERM): lands if flying; a passenger leaves
@@ -220,6 +278,14 @@ impl Flight {
                     if let Some(m) = &mut self.mapper {
                         m.on_armed(*armed);
                     }
+                }
+                LinkEvent::Param { name, value } if name == "EKF2_EV_CTRL" => {
+                    self.on_vision_param(VisionFusion::from_ev_ctrl(*value));
+                    self.mission.on_link_event(now, &ev, &mut self.link);
+                }
+                LinkEvent::ParamUnanswered { name } if name == "EKF2_EV_CTRL" => {
+                    self.on_vision_param(VisionFusion::Unknown);
+                    self.mission.on_link_event(now, &ev, &mut self.link);
                 }
                 LinkEvent::CommandResult { .. }
                 | LinkEvent::HeartbeatLost

@@ -29,6 +29,9 @@ pub struct LocalizationConfig {
     pub enabled: bool,
     /// ODOMETRY rate, Hz (PX4 wants 30-50).
     pub rate_hz: f64,
+    /// When the poses go to PX4 as ODOMETRY: only while PX4 fuses them (the default), or
+    /// always.
+    pub odometry: OdometrySend,
     /// Land when the localization diverges in flight (the position source is gone), and do
     /// not take off while it is diverged.
     pub land_on_divergence: bool,
@@ -43,6 +46,24 @@ pub struct LocalizationConfig {
     pub start: StartPose,
     /// The localizer (matching, divergence rules, global search).
     pub localizer: LocalizerOptions,
+}
+
+/// When localization mode sends its poses to PX4 (`[localization] odometry`).
+///
+/// ODOMETRY carries no target, so PX4 forwards it to every link with forwarding on: with
+/// `MAV_1_FORWARD = 1` (relax's STATUSTEXT to the ground station) 30 Hz of it, about 7 kB/s,
+/// goes to the telemetry radio too. It is worth that only when EKF2 uses it.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OdometrySend {
+    /// While PX4 fuses external vision: EKF2_EV_CTRL has a bit of 0-3 set (horizontal or
+    /// vertical position, velocity, yaw). It is read as soon as PX4 is heard, passenger or not;
+    /// the poses are held until PX4 answers (on the ground, before anything flies), and sent
+    /// when it cannot be known (no answer, or `[autopilot.params] enabled = false`).
+    Fused,
+    /// Every pose, also when EKF2 ignores it (for instance to log relax's pose in PX4's ULog
+    /// beside the GPS's, as `vehicle_visual_odometry`).
+    Always,
 }
 
 /// Where localization mode takes its first pose from (`[localization] start`).
@@ -60,6 +81,7 @@ impl Default for LocalizationConfig {
         LocalizationConfig {
             enabled: false,
             rate_hz: 30.0,
+            odometry: OdometrySend::Fused,
             land_on_divergence: true,
             deskew_translation: true,
             start: StartPose::Takeoff,

@@ -328,6 +328,19 @@ pub enum Outcome {
     TimedOut,
 }
 
+impl Outcome {
+    /// relaxd's exit status for this outcome ([`crate::daemon::exit_status`]).
+    pub fn exit_status(&self) -> u8 {
+        use crate::daemon::exit_status::{ABORTED, HANDED_BACK, REACHED, TIMED_OUT};
+        match self {
+            Outcome::Reached => REACHED,
+            Outcome::Aborted(_) => ABORTED,
+            Outcome::HandedBack(_) => HANDED_BACK,
+            Outcome::TimedOut => TIMED_OUT,
+        }
+    }
+}
+
 /// The answer to a start command (MAV_CMD_MISSION_START).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum StartReply {

@@ -89,6 +89,10 @@ fn circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded() {
     // declare divergence and land. `relax bench slam --loc-seeds N` flies the sweep. Bounds:
     assert!(score.samples > 5000);
     assert!(vision.fused > 3000, "{vision:?}");
+    // PX4 fuses vision (EKF2_EV_CTRL 1): relax streams its pose at the configured 30 Hz.
+    let odometry = run.companion_sent["ODOMETRY"];
+    let hz = odometry.count as f64 / run.report.time_s;
+    assert!(hz > 25.0, "{hz:.1} Hz over {:.0} s", run.report.time_s);
     assert!(score.rms_m < 0.18, "{:.3}", score.rms_m);
     assert!(score.max_m < 0.6, "{:.3}", score.max_m);
 }

@@ -81,6 +81,26 @@ fn farm_mission_follows_the_plan_through_unmapped_bars() {
     assert_eq!(run.report.outcome, SimOutcome::Reached, "{text}");
     assert!(run.report.collisions.is_empty());
     assert!(run.report.landed);
+    // Outside localization mode relax sends no ODOMETRY (nor OBSTACLE_DISTANCE), and of what
+    // it sends PX4 would forward to the ground station (the untargeted messages) only its
+    // heartbeat and its status lines.
+    let sent = &run.companion_sent;
+    assert!(!sent.contains_key("ODOMETRY"), "{sent:?}");
+    assert!(!sent.contains_key("OBSTACLE_DISTANCE"), "{sent:?}");
+    let to_all: Vec<&str> = sent
+        .iter()
+        .filter(|(_, s)| s.to_all)
+        .map(|(n, _)| *n)
+        .collect();
+    assert_eq!(to_all, ["HEARTBEAT", "STATUSTEXT"], "{sent:?}");
+    let forwarded: u64 = sent.values().filter(|s| s.to_all).map(|s| s.bytes).sum();
+    let per_s = forwarded as f64 / run.report.time_s;
+    println!(
+        "farm seed 1: {per_s:.0} B/s of relax's untargeted traffic over {:.0} s; sent {sent:?}",
+        run.report.time_s
+    );
+    // Measured: 50 B/s (HEARTBEAT at 1 Hz, the phase changes and re-plans as STATUSTEXT).
+    assert!(per_s < 150.0, "{per_s:.0} B/s");
 }
 
 /// The farm, seed 1, with every in-flight re-plan taking `latency_s` of simulated time (run

@@ -340,6 +340,34 @@ fn arena_localization_in_the_survey_map_tracks_truth() {
     // lets the scan match lead; with a stronger one it was 0.102 m). Seeds 1-40
     // (RELAX_LOC_SEED): 0.097 m mean, at most 0.106 m. Regression bound:
     assert!(ate < 0.15, "ATE {ate:.3} m");
+    // PX4 flies on GPS here and ignores vision (the stand-in's EKF2_EV_CTRL is 0): the poses
+    // stay off the link, which PX4 would forward to the ground station's radio.
+    assert!(
+        !run.companion_sent.contains_key("ODOMETRY"),
+        "{:?}",
+        run.companion_sent
+    );
+    assert!(notes.any("its ODOMETRY is not sent"), "{notes:?}");
+}
+
+#[test]
+fn localization_sends_odometry_px4_ignores_only_when_asked_to() {
+    // GIVEN PX4 on GPS that ignores vision (EKF2_EV_CTRL 0), and odometry = "always"
+    let (mut sc, mut cfg, opts) = relax::sim::survey::arena_localization(Default::default());
+    sc.time_limit_s = 20.0;
+    cfg.localization.odometry = relax::localization::OdometrySend::Always;
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+    let run = run_mission(sc, 1, cfg, policy, None, &opts);
+    // THEN every pose goes out anyway, at the configured 30 Hz
+    let odometry = run
+        .companion_sent
+        .get("ODOMETRY")
+        .copied()
+        .unwrap_or_default();
+    let hz = odometry.count as f64 / run.report.time_s;
+    assert!(hz > 25.0, "{hz:.1} Hz over {:.0} s", run.report.time_s);
+    assert!(odometry.to_all);
+    assert!(!common::Notes::of(&run).any("its ODOMETRY is not sent"));
 }
 
 #[test]

@@ -125,6 +125,30 @@ impl ParamCheckOptions {
     }
 }
 
+/// Whether PX4's EKF2 uses external vision (relax's ODOMETRY), from EKF2_EV_CTRL.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum VisionFusion {
+    /// A bit of 0-3 is set: horizontal or vertical position, velocity or yaw is fused.
+    Fused,
+    /// None of bits 0-3: EKF2 ignores ODOMETRY.
+    Ignored,
+    /// Asked for, not answered yet.
+    Pending,
+    /// Not read (the parameter check is off), unanswered, or not PX4's integer parameter.
+    Unknown,
+}
+
+impl VisionFusion {
+    /// From EKF2_EV_CTRL's value.
+    pub fn from_ev_ctrl(value: ParamValue) -> VisionFusion {
+        match value {
+            ParamValue::Int(ev) if ev & 0b1111 != 0 => VisionFusion::Fused,
+            ParamValue::Int(_) => VisionFusion::Ignored,
+            ParamValue::Float(_) => VisionFusion::Unknown,
+        }
+    }
+}
+
 /// What a parameter's value means for taking control.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Verdict {
@@ -395,6 +419,25 @@ mod tests {
         assert_eq!(
             ParamValue::from_wire(neg, MavParamType::MAV_PARAM_TYPE_INT8),
             ParamValue::Int(-2)
+        );
+    }
+
+    #[test]
+    fn any_of_ekf2_ev_ctrl_bits_0_to_3_means_vision_is_fused() {
+        use ParamValue::{Float, Int};
+        assert_eq!(VisionFusion::from_ev_ctrl(Int(0)), VisionFusion::Ignored);
+        // Bit 4 and up are not fusion (PX4 v1.16 defines 0-3).
+        assert_eq!(VisionFusion::from_ev_ctrl(Int(16)), VisionFusion::Ignored);
+        for ev in [1, 2, 4, 8, 9, 15] {
+            assert_eq!(
+                VisionFusion::from_ev_ctrl(Int(ev)),
+                VisionFusion::Fused,
+                "{ev}"
+            );
+        }
+        assert_eq!(
+            VisionFusion::from_ev_ctrl(Float(1.0)),
+            VisionFusion::Unknown
         );
     }
 

@@ -5,24 +5,22 @@ use anyhow::{Context, Result, bail};
 use clap::Parser;
 use relax::config::Config;
 use relax::config::parse_xy;
+use relax::daemon::exit_status;
 use relax::mission::{Outcome, StartMode};
 use std::path::PathBuf;
 use std::process::ExitCode;
-
-/// Exit statuses (also in `docs/cli.md`); the systemd unit restarts on none of the mission
-/// outcomes (`RestartPreventExitStatus=`), only on a crash or an error.
-const EXIT_ABORTED: u8 = 3;
-const EXIT_HANDED_BACK: u8 = 4;
-const EXIT_TIMED_OUT: u8 = 5;
 
 /// The relax flight daemon: flies a PX4 drone with one 2D lidar to its target, dodging what it sees.
 #[derive(Parser, Debug)]
 #[command(
     version,
     about,
+    // The statuses are relax::daemon::exit_status; tests/systemd_unit.rs checks that this list
+    // names each of them and that the unit restarts after none of the mission outcomes.
     after_help = "Exit status: 0 target reached (or stopped with no mission), 1 runtime error, \
                   2 usage or configuration error, 3 mission aborted (landed or never flew), \
-                  4 handed back to the pilot, 5 time limit (landed where it was)."
+                  4 handed back to the pilot, 5 time limit (landed where it was). \
+                  The systemd unit restarts relaxd only after 1 (or a crash or the watchdog)."
 )]
 struct Args {
     /// Config file (TOML). Default: /etc/relaxd/relaxd.toml if it exists, else built-in defaults.
@@ -177,7 +175,7 @@ fn main() -> ExitCode {
         Ok(c) => c,
         Err(e) => {
             eprintln!("relaxd: {e:#}");
-            return ExitCode::from(2);
+            return ExitCode::from(exit_status::USAGE);
         }
     };
     if args.print_config {
@@ -188,13 +186,13 @@ fn main() -> ExitCode {
             }
             Err(e) => {
                 eprintln!("relaxd: cannot print config: {e}");
-                return ExitCode::FAILURE;
+                return ExitCode::from(exit_status::RUNTIME_ERROR);
             }
         }
     }
     if let Err(e) = init_logging(&args.log) {
         eprintln!("relaxd: {e:#}");
-        return ExitCode::from(2);
+        return ExitCode::from(exit_status::USAGE);
     }
     let rt = match tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -203,7 +201,7 @@ fn main() -> ExitCode {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("relaxd: cannot start the runtime: {e}");
-            return ExitCode::FAILURE;
+            return ExitCode::from(exit_status::RUNTIME_ERROR);
         }
     };
     if cfg.mission.start == StartMode::Auto {
@@ -212,21 +210,17 @@ fn main() -> ExitCode {
     match rt.block_on(relax::daemon::run(cfg, shutdown_signal())) {
         Ok(Some(Outcome::Reached)) => {
             tracing::info!("mission complete: target reached");
-            ExitCode::SUCCESS
+            ExitCode::from(exit_status::REACHED)
         }
         Ok(Some(other)) => {
             tracing::warn!("mission ended: {other:?}");
-            ExitCode::from(match other {
-                Outcome::HandedBack(_) => EXIT_HANDED_BACK,
-                Outcome::TimedOut => EXIT_TIMED_OUT,
-                _ => EXIT_ABORTED,
-            })
+            ExitCode::from(other.exit_status())
         }
-        Ok(None) => ExitCode::SUCCESS,
+        Ok(None) => ExitCode::from(exit_status::REACHED),
         Err(e) => {
             tracing::error!("{e}");
             eprintln!("relaxd: {e}");
-            ExitCode::FAILURE
+            ExitCode::from(exit_status::RUNTIME_ERROR)
         }
     }
 }

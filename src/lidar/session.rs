@@ -47,7 +47,9 @@ pub enum ScanMode {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LidarOptions {
-    /// Serial device, e.g. `/dev/ttyUSB0` or a udev alias (used by the daemon, not the session).
+    /// Serial device (used by the daemon, not the session). Default `/dev/rplidar`: the udev
+    /// alias `firmware-config/99-rplidar.rules` gives the A1's CP210x adapter, which is the
+    /// same adapter whatever order USB enumerates in (`/dev/ttyUSB0` may be another device).
     pub port: String,
     /// Baud rate (A1: 115200). The session also uses it to date the records of one read by the
     /// bytes that followed them on the wire.
@@ -80,7 +82,7 @@ pub struct LidarOptions {
 impl Default for LidarOptions {
     fn default() -> Self {
         LidarOptions {
-            port: "/dev/ttyUSB0".into(),
+            port: "/dev/rplidar".into(),
             baud: 115_200,
             mode: ScanMode::Standard,
             settle_ms: 50,

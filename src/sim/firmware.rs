@@ -367,7 +367,7 @@ impl Udp {
     }
 
     /// Every datagram received by now, with its whole frames.
-    fn recv(&mut self, buf: &mut [u8]) -> Vec<(Vec<u8>, Vec<(MavHeader, MavMessage)>)> {
+    fn recv(&mut self, buf: &mut [u8]) -> Vec<Datagram> {
         let mut out = Vec::new();
         loop {
             match self.socket.recv_from(buf) {
@@ -391,6 +391,9 @@ impl Udp {
         out
     }
 }
+
+/// A datagram's bytes and the whole MAVLink frames in it.
+type Datagram = (Vec<u8>, Vec<(MavHeader, MavMessage)>);
 
 /// Sockets made before the switch to a private network namespace, so that they stay on the
 /// machine's own network: the user's ground-station relay and the companion relay.

@@ -172,6 +172,21 @@ pub struct LockstepRun {
     pub px4_states: Vec<(f64, super::px4::NavMode, bool, bool)>,
     /// GPS off: PX4's vision fusion counters at the end.
     pub px4_vision: Option<crate::sim::estimator::EvStats>,
+    /// Every message the daemon core sent toward PX4 (before any injected loss), by MAVLink
+    /// name.
+    pub companion_sent: std::collections::BTreeMap<&'static str, Sent>,
+}
+
+/// What the daemon core sent of one message type in a run.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
+pub struct Sent {
+    /// Messages.
+    pub count: u64,
+    /// Bytes on the wire (whole MAVLink 2 frames).
+    pub bytes: u64,
+    /// The message has no target system (or targets system 0): PX4 forwards it to every other
+    /// link with forwarding on, the ground station's radio among them.
+    pub to_all: bool,
 }
 
 /// Pushes `bytes` through `deframer` and hands each whole frame to `to`; a corrupt frame is
@@ -267,6 +282,7 @@ pub fn run_mission(
     let mut truth = Vec::new();
     let mut px4_estimate = Vec::new();
     let mut px4_states: Vec<(f64, super::px4::NavMode, bool, bool)> = Vec::new();
+    let mut companion_sent = std::collections::BTreeMap::<&'static str, Sent>::new();
     let mut next_truth = Timestamp::ZERO;
     loop {
         now += opts.io_dt;
@@ -389,11 +405,18 @@ pub fn run_mission(
         }
         bytes.clear();
         while flight.poll_transmit(&mut bytes) {}
-        if !bytes.is_empty() && !up_lost {
+        if !bytes.is_empty() {
+            let mut frame = Vec::new();
             relay(&mut to_px4, &bytes, |h, m| {
-                if !(odometry_lost
-                    && matches!(m, mavlink::dialects::common::MavMessage::ODOMETRY(_)))
-                {
+                use mavlink::Message;
+                frame.clear();
+                encode(h, m, &mut frame);
+                let sent = companion_sent.entry(m.message_name()).or_default();
+                sent.count += 1;
+                sent.bytes += frame.len() as u64;
+                sent.to_all = m.target_system_id().is_none_or(|s| s == 0);
+                let odometry = matches!(m, mavlink::dialects::common::MavMessage::ODOMETRY(_));
+                if !(up_lost || odometry_lost && odometry) {
                     sitl.px4_receive(LinkId::Onboard, h, m);
                 }
             });
@@ -451,5 +474,6 @@ pub fn run_mission(
         px4_vision: sitl.px4().vision_stats(),
         px4_estimate,
         px4_states,
+        companion_sent,
     }
 }

@@ -143,7 +143,7 @@ const GPS_DENIED_PARAMS: &[(&str, &str)] = &[
 enum Backend {
     StandIn {
         sitl: Box<Sitl>,
-        server: Server,
+        server: Box<Server>,
         opts: ServeOptions,
     },
     Px4 {
@@ -171,7 +171,7 @@ impl Backend {
         let server = Server::bind(opts.clone())?;
         Ok(Backend::StandIn {
             sitl: Box::new(sitl),
-            server,
+            server: Box::new(server),
             opts,
         })
     }
@@ -472,7 +472,7 @@ fn serve(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode> {
     };
     println!("lidar: {}", backend.lidar_path().display());
     let n = args.instance as u16;
-    match &backend {
+    let companion = match &backend {
         Backend::Px4 {
             ports:
                 FirmwarePorts {
@@ -481,18 +481,30 @@ fn serve(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode> {
                     ..
                 },
             ..
-        } => println!(
-            "mavlink onboard: PX4's own, udp 0.0.0.0:{} -> 127.0.0.1:{}",
-            14580 + *px4_instance as u16,
-            14540 + *px4_instance as u16
-        ),
-        _ => println!(
-            "mavlink onboard: udp 0.0.0.0:{} -> 127.0.0.1:{}",
-            14580 + n,
+        } => {
+            let i = *px4_instance as u16;
+            println!(
+                "mavlink onboard: PX4's own, udp 0.0.0.0:{} -> 127.0.0.1:{}",
+                14580 + i,
+                14540 + i
+            );
+            14540 + i
+        }
+        _ => {
+            println!(
+                "mavlink onboard: udp 0.0.0.0:{} -> 127.0.0.1:{}",
+                14580 + n,
+                14540 + n
+            );
             14540 + n
-        ),
-    }
+        }
+    };
     println!("mavlink gcs: -> 127.0.0.1:{}", args.gcs_port);
+    // relaxd's defaults are the Pi's wiring (serial:/dev/serial0, /dev/rplidar): name both.
+    println!(
+        "relaxd: relaxd --serial {} --mavlink udpin:127.0.0.1:{companion}",
+        backend.lidar_path().display()
+    );
     let t = backend.view().surroundings().target_local();
     println!(
         "target (local ENU): {:.2},{:.2} altitude {:.1}",
