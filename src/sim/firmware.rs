@@ -395,6 +395,9 @@ impl Udp {
     }
 }
 
+/// A datagram's bytes and the whole MAVLink frames in it.
+type Datagram = (Vec<u8>, Vec<(MavHeader, MavMessage)>);
+
 /// Sockets made before the switch to a private network namespace, so that they stay on the
 /// machine's own network: the user's ground-station relay and the companion relay.
 pub struct OuterSockets {
@@ -590,7 +593,10 @@ impl FirmwareSitl {
     }
 
     fn heartbeat_if_due(&mut self) {
-        if Instant::now() < self.next_heartbeat || self.pilot.is_some() {
+        // A pilot sends its own heartbeats once PX4 is up; until then PX4 must hear a ground
+        // station on this link before it talks on it.
+        if Instant::now() < self.next_heartbeat || (self.pilot.is_some() && self.px4_ids.is_some())
+        {
             return;
         }
         self.next_heartbeat += Duration::from_secs(1);
