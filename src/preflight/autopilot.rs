@@ -435,7 +435,7 @@ mod tests {
         assert!(c.done(Timestamp::from_secs_f64(5.0)));
         let f = c.finish(Timestamp::from_secs_f64(5.0), None);
         assert!(f.heard.is_none());
-        assert_eq!(f.connection, "udpin:0.0.0.0:14540");
+        assert_eq!(f.connection, AutopilotConfig::default().connection);
         assert_eq!(f.heartbeat_wait_s, 5.0);
     }
 }

@@ -395,9 +395,6 @@ impl Udp {
     }
 }
 
-/// A datagram's bytes and the whole MAVLink frames in it.
-type Datagram = (Vec<u8>, Vec<(MavHeader, MavMessage)>);
-
 /// Sockets made before the switch to a private network namespace, so that they stay on the
 /// machine's own network: the user's ground-station relay and the companion relay.
 pub struct OuterSockets {

@@ -177,7 +177,7 @@ impl Backend {
             gcs_port: args.gcs_port,
             lidar_link: args.lidar_link.clone(),
         };
-        let server = Box::new(Server::bind(opts.clone())?);
+        let server = Server::bind(opts.clone())?;
         Ok(Backend::StandIn {
             sitl: Box::new(sitl),
             server: Box::new(server),
