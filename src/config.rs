@@ -283,6 +283,18 @@ impl Config {
         problems.extend(self.planning.problems());
         problems.extend(self.mapping.problems());
         problems.extend(self.localization.problems());
+        if self.mission.target_frame == crate::mission::TargetFrame::Map
+            && self.planning.map.is_none()
+        {
+            problems.push(
+                "mission.target_frame = \"map\" needs planning.map (or --map): the survey map whose frame the target is in".into(),
+            );
+        }
+        if self.localization.enabled && self.planning.placement == crate::route::MapPlacement::Geo {
+            problems.push(
+                "planning.placement = \"geo\" cannot be used with localization.enabled: scan matching places the map (planning.map_origin_in_local_m is its first guess); use \"auto\" or \"offset\"".into(),
+            );
+        }
         problems
     }
 }

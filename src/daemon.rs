@@ -162,20 +162,29 @@ fn write_map(
     save: crate::mapping::live::MapSave,
     render_ms: f64,
 ) {
-    use crate::mapping::map_file::{save_map, save_trajectory, trajectory_path};
+    use crate::mapping::map_file::{save_map_geo, save_trajectory, trajectory_path};
     let t0 = Instant::now();
     let reason = save.reason;
     let result = std::fs::create_dir_all(dir)
         .map_err(|e| format!("cannot create {}: {e}", dir.display()))
         .and_then(|_| {
-            save_map(path, &save.image)
+            save_map_geo(path, &save.image, save.geo.as_ref())
                 .and_then(|_| save_trajectory(trajectory_path(path), save.trajectory))
                 .map_err(|e| e.to_string())
         });
     let write_ms = format_args!("{:.1}", t0.elapsed().as_secs_f64() * 1e3);
     let render_ms = format_args!("{render_ms:.1}");
     match result {
-        Ok(()) => info!(path = %path.display(), ?reason, render_ms, write_ms, "map saved"),
+        Ok(()) => match save.geo {
+            Some(g) => info!(
+                path = %path.display(), ?reason, render_ms, write_ms,
+                lat = g.origin.lat_deg, lon = g.origin.lon_deg, "map saved"
+            ),
+            None => warn!(
+                path = %path.display(), ?reason, render_ms, write_ms,
+                "map saved without a place on Earth: PX4 reported no global origin (no GPS fix?); a later flight needs --map-origin"
+            ),
+        },
         Err(e) => error!(?reason, render_ms, write_ms, "map not saved: {e}"),
     }
 }

@@ -42,7 +42,23 @@ pub struct Flight {
     decisions: u64,
     /// Re-plans are handed to the caller ([`Flight::poll_replan`]) instead of run at once.
     background_replans: bool,
+    /// PX4's global origin is needed: to save a survey map with its place on Earth, to place
+    /// a geo-referenced map, or to tell a GPS-less PX4 where the map is.
+    origin_wanted: bool,
+    /// When GPS_GLOBAL_ORIGIN is asked for next, and how often it has been.
+    next_origin_request: Option<Timestamp>,
+    origin_requests: u32,
+    /// Localization mode with a geo-referenced map: where PX4's local origin is on Earth,
+    /// sent to a PX4 that has no origin of its own (no GPS) once.
+    origin_for_px4: Option<crate::frames::Geodetic>,
+    origin_sent: bool,
 }
+
+/// How often GPS_GLOBAL_ORIGIN is asked for while PX4 has none, and while mapping once it has
+/// one (EKF2 may move it), seconds.
+const ORIGIN_REQUEST_S: (f64, f64) = (2.0, 10.0);
+/// Unanswered GPS_GLOBAL_ORIGIN requests after which a GPS-less PX4 is told the map's origin.
+const ORIGIN_REQUESTS_BEFORE_SET: u32 = 3;
 
 impl Flight {
     /// A core for `config`, deciding with `policy`. Fails only on navigator options that
@@ -55,6 +71,19 @@ impl Flight {
         policy: Box<dyn Policy>,
         planner: Option<RoutePlanner>,
     ) -> Result<Self, NavigatorError> {
+        // Localization places the map by scan matching; the map's geodetic origin then only
+        // tells a GPS-less PX4 where on Earth its local frame is.
+        let planner = match planner {
+            Some(p) if config.localization.enabled => Some(p.placed_by_offset()),
+            p => p,
+        };
+        let origin_for_px4 = planner
+            .as_ref()
+            .filter(|_| config.localization.enabled)
+            .and_then(|p| p.local_origin_on_earth());
+        let origin_wanted = config.mapping.enabled
+            || origin_for_px4.is_some()
+            || planner.as_ref().is_some_and(|p| p.wants_global_origin());
         Ok(Flight {
             link: Link::new(config.autopilot.link.clone()),
             mission: Mission::new(config.mission.clone(), planner).with_param_check(
@@ -75,6 +104,11 @@ impl Flight {
             scans: 0,
             decisions: 0,
             background_replans: false,
+            origin_wanted,
+            next_origin_request: None,
+            origin_requests: 0,
+            origin_for_px4,
+            origin_sent: false,
         })
     }
 
@@ -213,6 +247,7 @@ impl Flight {
                 VisionFusion::Unknown
             });
         }
+        self.global_origin_timer(now);
         self.link.handle_timeout(now);
         self.drain_link_events(now);
         self.mission.tick(now, &mut self.link);
@@ -224,6 +259,48 @@ impl Flight {
                 self.link.odometry(&odo);
             }
         }
+    }
+
+    /// Asks PX4 for its global origin while it is needed; tells a GPS-less PX4 the map's.
+    fn global_origin_timer(&mut self, now: Timestamp) {
+        if !self.origin_wanted
+            || self.link.autopilot_ids().is_none()
+            || self.next_origin_request.is_some_and(|t| now < t)
+        {
+            return;
+        }
+        let known = self.link.global_origin().is_some();
+        if known && self.mapper.is_none() {
+            return;
+        }
+        let period = if known {
+            ORIGIN_REQUEST_S.1
+        } else {
+            ORIGIN_REQUEST_S.0
+        };
+        self.next_origin_request = Some(now + std::time::Duration::from_secs_f64(period));
+        if !known
+            && !self.origin_sent
+            && self.origin_requests >= ORIGIN_REQUESTS_BEFORE_SET
+            && let Some(o) = self.origin_for_px4
+        {
+            self.link.set_global_origin(now, &o);
+            self.origin_sent = true;
+            self.notes.push((
+                Severity::Info,
+                format!(
+                    "relax: PX4 has no global origin (no GPS): set it from the map, {:.7}, {:.7}",
+                    o.lat_deg, o.lon_deg
+                ),
+            ));
+        }
+        self.link.command(
+            now,
+            crate::autopilot::Command::RequestMessage(
+                crate::autopilot::link::msg_id::GPS_GLOBAL_ORIGIN,
+            ),
+        );
+        self.origin_requests += 1;
     }
 
     /// Whether the localizer's poses go to PX4. ODOMETRY has no target, so PX4 forwards each
@@ -293,6 +370,15 @@ impl Flight {
                 | LinkEvent::ParamUnanswered { .. } => {
                     self.mission.on_link_event(now, &ev, &mut self.link);
                 }
+                LinkEvent::GlobalOrigin(o) => {
+                    self.notes.push((
+                        Severity::Info,
+                        format!(
+                            "relax: PX4's global origin: {:.7}, {:.7}, {:.1} m",
+                            o.lat_deg, o.lon_deg, o.alt_m
+                        ),
+                    ));
+                }
                 LinkEvent::Px4Event { severity, text } => {
                     // What PX4 would have told a ground station, for relaxd's journal.
                     self.notes.push((*severity, format!("PX4: {text}")));
@@ -326,7 +412,16 @@ impl Flight {
     /// Mapping mode: a map due for saving (checkpoint, disarm, shutdown) and why. The caller
     /// writes it (`map_file::save_map` is atomic).
     pub fn poll_map_save(&mut self, now: Timestamp) -> Option<MapSave> {
-        self.mapper.as_mut()?.poll_save(now)
+        let mut save = self.mapper.as_mut()?.poll_save(now)?;
+        // The map is in PX4's local frame: its origin is PX4's global origin.
+        save.geo = self
+            .link
+            .global_origin()
+            .map(|origin| crate::mapping::MapGeo {
+                origin,
+                heading_deg: 0.0,
+            });
+        Some(save)
     }
 
     /// Mapping mode: the daemon is stopping; the next [`Flight::poll_map_save`] hands out the

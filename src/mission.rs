@@ -61,16 +61,32 @@ impl StartMode {
     }
 }
 
+/// The frame a mission's target and waypoints are given in (`[mission] target_frame`).
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TargetFrame {
+    /// PX4's local frame of this boot (ENU metres from the EKF origin).
+    #[default]
+    Local,
+    /// The survey map's frame: what `relax plan` and the map image show.
+    Map,
+}
+
 /// Mission settings: the `[mission]` section of the daemon's config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MissionOptions {
     /// Target, metres east and north of the autopilot's local origin (the EKF origin, normally
-    /// the takeoff point). `None` means no mission: the daemon flies nothing and waits.
+    /// the takeoff point), or of the survey map's origin with `target_frame = "map"`. `None`
+    /// means no mission: the daemon flies nothing and waits.
     pub target_m: Option<[f64; 2]>,
-    /// Waypoints to pass on the way to the target, metres east and north of the local origin
-    /// (usually the mission planner's path; empty: straight for the target).
+    /// Waypoints to pass on the way to the target, in the same frame as the target (usually
+    /// the mission planner's path; empty: straight for the target).
     pub waypoints_m: Vec<[f64; 2]>,
+    /// The frame of `target_m` and `waypoints_m`: `"local"` (PX4's local frame of this boot,
+    /// the default) or `"map"` (the survey map's frame, placed as `[planning] placement`
+    /// says before the route is planned; needs `planning.map`).
+    pub target_frame: TargetFrame,
     /// Who starts the mission: `"pilot"` (default) or `"command"` ([`StartMode`]).
     pub start: StartMode,
     /// The navigator steers for the first waypoint at least this far ahead, metres (> 0): a
@@ -125,6 +141,7 @@ impl Default for MissionOptions {
         MissionOptions {
             target_m: None,
             waypoints_m: Vec::new(),
+            target_frame: TargetFrame::Local,
             start: StartMode::Pilot,
             lookahead_m: 3.0,
             altitude_m: 2.5,
@@ -396,6 +413,10 @@ pub struct Mission {
     /// The survey map and planner, when the mission is planned before takeoff (shared with
     /// the re-plans running off the decision loop).
     planner: Option<Arc<RoutePlanner>>,
+    /// The map is placed in the local frame and the target is in the local frame.
+    placed: bool,
+    /// Since when relax has waited for PX4's global origin to place the map.
+    origin_wait_since: Option<Timestamp>,
     /// Index of the route point the navigator steers for (the route is the waypoints, then the
     /// target).
     route_index: usize,
@@ -415,6 +436,9 @@ pub struct Mission {
 
 /// Period of the executive's own tick (setpoint refresh, staleness checks).
 const TICK: Duration = Duration::from_millis(50);
+/// How long relax waits for PX4's global origin to place a geo-referenced map, seconds (PX4
+/// sets its origin at the first GPS fix).
+const ORIGIN_WAIT_S: f64 = 10.0;
 /// How long after PX4 refused a command relax tries again.
 const RETRY_AFTER: Duration = Duration::from_secs(1);
 
@@ -430,6 +454,8 @@ impl Mission {
             replan_job: None,
             replanned_tight: None,
             planner: planner.map(Arc::new),
+            placed: false,
+            origin_wait_since: None,
             opts,
             phase: Phase::WaitAutopilot,
             outcome: None,
@@ -877,6 +903,9 @@ impl Mission {
                     Severity::Info,
                     format!("relax: PX4 parameters: {}", self.params.summary()),
                 );
+                if self.place_map(now, link) != Some(true) {
+                    return;
+                }
                 if !self.plan_route(link, &v) {
                     return;
                 }
@@ -1032,6 +1061,60 @@ impl Mission {
         link.set_setpoint(now, sp);
         let detail = format!("{how}; to {:.1} m", self.opts.altitude_m);
         self.set_phase(link, Phase::Climb, &detail, Severity::Info);
+    }
+
+    /// Places the survey map in this boot's local frame (by its geodetic origin when it has
+    /// one, see [`crate::route::MapPlacement`]) and brings a map-frame target into the local
+    /// frame. `None` while it waits for PX4's global origin; `Some(false)` when the mission
+    /// was aborted.
+    fn place_map(&mut self, now: Timestamp, link: &mut Link) -> Option<bool> {
+        if self.placed {
+            return Some(true);
+        }
+        let mut origin_in_local = None;
+        let mut placed_text = None;
+        if let Some(planner) = &mut self.planner {
+            if planner.wants_global_origin() {
+                let Some(px4_origin) = link.global_origin() else {
+                    let since = *self.origin_wait_since.get_or_insert(now);
+                    if now.secs_since(since) < ORIGIN_WAIT_S {
+                        return None;
+                    }
+                    let why = format!(
+                        "not taking control: the survey map is geo-referenced but PX4 reported no global origin in {ORIGIN_WAIT_S:.0} s (no GPS fix yet?); wait for the fix, or fly on an offset with [planning] placement = \"offset\""
+                    );
+                    self.finish(link, Outcome::Aborted(why));
+                    return Some(false);
+                };
+                let o = Arc::make_mut(planner).place(&px4_origin);
+                placed_text = Some(format!(
+                    "relax: map placed by its geodetic origin: the map's (0, 0) is {:.2} m east, {:.2} m north of PX4's origin",
+                    o[0], o[1]
+                ));
+            }
+            origin_in_local = Some(planner.map_origin_in_local());
+        }
+        if let Some(text) = placed_text {
+            self.note(link, Severity::Info, text);
+        }
+        if self.opts.target_frame == TargetFrame::Map {
+            // Validated with the config: a map-frame target comes with a map.
+            let o = origin_in_local.unwrap_or([0.0, 0.0]);
+            let to_local = |p: [f64; 2]| [p[0] + o[0], p[1] + o[1]];
+            self.opts.waypoints_m = self.opts.waypoints_m.iter().map(|&p| to_local(p)).collect();
+            if let Some(t) = self.opts.target_m {
+                let l = to_local(t);
+                self.opts.target_m = Some(l);
+                let text = format!(
+                    "relax: target ({:.2}, {:.2}) on the map is ({:.2}, {:.2}) in the local frame",
+                    t[0], t[1], l[0], l[1]
+                );
+                self.note(link, Severity::Info, text);
+            }
+            self.opts.target_frame = TargetFrame::Local;
+        }
+        self.placed = true;
+        Some(true)
     }
 
     /// Plans the route on the survey map from where the vehicle is; false (and the mission

@@ -2,7 +2,8 @@
 //! transform from the map frame to PX4's local frame. Pure: the daemon loads the map file once at
 //! start-up (refusing to run when it cannot be read) and the mission plans before takeoff.
 
-use crate::mapping::map_file::{MapFileError, MapImage, load_map};
+use crate::frames::{Geodetic, geodetic_to_enu};
+use crate::mapping::map_file::{MapFileError, MapGeo, MapImage, load_map_geo};
 use crate::planning::api::PLANNER_NAMES;
 use crate::planning::api::plan_on_grid;
 use crate::planning::{CostGrid, InflateOptions, OccGrid, PlanOptions, PlannedPath, UnknownPolicy};
@@ -28,6 +29,23 @@ pub struct PlanningConfig {
     /// point). A rotation and scale fit from corner correspondences is in
     /// `planning::transform`.
     pub map_origin_in_local_m: [f64; 2],
+    /// How the map is placed in PX4's local frame before planning (see [`MapPlacement`]).
+    pub placement: MapPlacement,
+}
+
+/// How a survey map is placed in the local frame of this flight (`[planning] placement`).
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MapPlacement {
+    /// By the map's geodetic origin (its YAML's `geo_origin`) and PX4's global origin of this
+    /// boot, when the map has one; otherwise by `map_origin_in_local_m`.
+    #[default]
+    Auto,
+    /// Only by the geodetic origin: a map without one is refused at start, and relax does not
+    /// take control until PX4 reports its global origin.
+    Geo,
+    /// Only by `map_origin_in_local_m`.
+    Offset,
 }
 
 impl Default for PlanningConfig {
@@ -44,6 +62,7 @@ impl Default for PlanningConfig {
             },
             seed: 1,
             map_origin_in_local_m: [0.0, 0.0],
+            placement: MapPlacement::Auto,
         }
     }
 }
@@ -91,6 +110,14 @@ pub enum RouteError {
     /// The planner refused (point outside, in an obstacle, no path, ...).
     #[error("{0}")]
     Plan(#[from] crate::planning::PlanError),
+    /// The map's place on Earth cannot be used as `[planning] placement` asks.
+    #[error("survey map {path}: {why}")]
+    Placement {
+        /// The map file.
+        path: PathBuf,
+        /// What is wrong.
+        why: String,
+    },
 }
 
 /// Node expansions (or samples) a local re-plan may spend.
@@ -104,6 +131,10 @@ pub struct RoutePlanner {
     /// depends on the start point, so every plan inflates afresh.
     cost: Option<Arc<CostGrid>>,
     cfg: PlanningConfig,
+    /// The map's place on Earth, from its YAML.
+    geo: Option<MapGeo>,
+    /// Whether [`RoutePlanner::place`] has placed the map by its geodetic origin.
+    placed: bool,
 }
 
 impl RoutePlanner {
@@ -111,7 +142,12 @@ impl RoutePlanner {
     pub fn load(cfg: &PlanningConfig) -> Result<Option<RoutePlanner>, RouteError> {
         match &cfg.map {
             None => Ok(None),
-            Some(path) => Ok(Some(RoutePlanner::from_image(&load_map(path)?, cfg, path)?)),
+            Some(path) => {
+                let (image, geo) = load_map_geo(path)?;
+                Ok(Some(
+                    RoutePlanner::from_image(&image, cfg, path)?.with_geo(geo, path)?,
+                ))
+            }
         }
     }
 
@@ -136,7 +172,84 @@ impl RoutePlanner {
             grid,
             cost,
             cfg: cfg.clone(),
+            geo: None,
+            placed: false,
         })
+    }
+
+    /// The map's place on Earth (`source` names the map in errors). Refused: a rotated map
+    /// (relax places by translation only), and `placement = "geo"` without a place.
+    pub fn with_geo(mut self, geo: Option<MapGeo>, source: &Path) -> Result<Self, RouteError> {
+        let refuse = |why: String| RouteError::Placement {
+            path: source.to_path_buf(),
+            why,
+        };
+        match geo {
+            Some(g) if g.heading_deg.abs() > 1e-6 && self.cfg.placement != MapPlacement::Offset => {
+                return Err(refuse(format!(
+                    "geo_heading {} degrees: relax places only maps whose axes are east and north (geo_heading 0), or by planning.map_origin_in_local_m with placement = \"offset\"",
+                    g.heading_deg
+                )));
+            }
+            None if self.cfg.placement == MapPlacement::Geo => {
+                return Err(refuse(
+                    "planning.placement = \"geo\" but the map has no geo_origin (it was surveyed without a global origin; use placement = \"offset\" and map_origin_in_local_m)".into(),
+                ));
+            }
+            _ => {}
+        }
+        self.geo = geo;
+        Ok(self)
+    }
+
+    /// The map's place on Earth, from its YAML.
+    pub fn geo(&self) -> Option<&MapGeo> {
+        self.geo.as_ref()
+    }
+
+    /// Never place the map by its geodetic origin (localization mode: scan matching sets
+    /// the map frame).
+    pub fn placed_by_offset(mut self) -> Self {
+        self.cfg.placement = MapPlacement::Offset;
+        self
+    }
+
+    /// Whether the map is placed by its geodetic origin and so waits for PX4's global origin.
+    pub fn wants_global_origin(&self) -> bool {
+        self.cfg.placement != MapPlacement::Offset && self.geo.is_some()
+    }
+
+    /// Places the map by its geodetic origin, PX4's global origin of this boot being
+    /// `px4_origin`; returns where the map's (0, 0) lies in the local frame. Without a
+    /// geodetic origin (or with placement `offset`) the configured offset stays.
+    pub fn place(&mut self, px4_origin: &Geodetic) -> [f64; 2] {
+        if let (true, Some(g)) = (self.wants_global_origin(), &self.geo) {
+            let enu = geodetic_to_enu(px4_origin, &g.origin);
+            self.cfg.map_origin_in_local_m = [enu.x, enu.y];
+            self.placed = true;
+        }
+        self.cfg.map_origin_in_local_m
+    }
+
+    /// Where the map's (0, 0) lies in PX4's local frame (east, north, metres).
+    pub fn map_origin_in_local(&self) -> [f64; 2] {
+        self.cfg.map_origin_in_local_m
+    }
+
+    /// Whether [`RoutePlanner::place`] placed the map by its geodetic origin.
+    pub fn placed_by_geo(&self) -> bool {
+        self.placed
+    }
+
+    /// The geodetic position of PX4's local origin when the map's (0, 0) is at
+    /// `map_origin_in_local_m` there: what PX4 is told when it has no global origin.
+    pub fn local_origin_on_earth(&self) -> Option<Geodetic> {
+        let g = self.geo.as_ref()?;
+        let o = self.cfg.map_origin_in_local_m;
+        Some(crate::frames::enu_to_geodetic(
+            &g.origin,
+            nalgebra::Vector3::new(-o[0], -o[1], 0.0),
+        ))
     }
 
     /// The planner's obstacle clearance: the vehicle radius plus the margin, metres.

@@ -43,6 +43,8 @@ pub mod msg_id {
     pub const ATTITUDE: u32 = 30;
     /// LOCAL_POSITION_NED.
     pub const LOCAL_POSITION_NED: u32 = 32;
+    /// GPS_GLOBAL_ORIGIN (asked for with REQUEST_MESSAGE: PX4 sends it when it changes).
+    pub const GPS_GLOBAL_ORIGIN: u32 = 49;
     /// BATTERY_STATUS.
     pub const BATTERY_STATUS: u32 = 147;
     /// HOME_POSITION.
@@ -400,6 +402,8 @@ pub enum LinkEvent {
     ModeChanged(FlightMode),
     /// EXTENDED_SYS_STATE.landed_state changed.
     LandedChanged(LandedState),
+    /// PX4's global origin (GPS_GLOBAL_ORIGIN) was heard for the first time, or moved.
+    GlobalOrigin(crate::frames::Geodetic),
     /// An event from PX4 (the MAVLink events protocol), decoded with PX4's own definitions:
     /// what a ground station would show. Checks of PX4's health report are not reported one by
     /// one; [`Link::refusal_reason`] gives them when PX4 refuses something.
@@ -569,6 +573,8 @@ pub struct Link {
     vehicle: VehicleState,
     /// Home, ENU metres, and its altitude AMSL in metres.
     home: Option<(Vector3<f64>, f64)>,
+    /// The EKF's origin on Earth (GPS_GLOBAL_ORIGIN), once PX4 has sent it.
+    global_origin: Option<crate::frames::Geodetic>,
     sequence: u8,
     next_command_id: u64,
     pending: Vec<Pending>,
@@ -602,6 +608,7 @@ impl Link {
             next_heartbeat: None,
             vehicle: VehicleState::default(),
             home: None,
+            global_origin: None,
             sequence: 0,
             next_command_id: 1,
             pending: Vec::new(),
@@ -634,6 +641,33 @@ impl Link {
     /// Home position (ENU metres from the EKF origin) once PX4 has sent HOME_POSITION.
     pub fn home(&self) -> Option<Vector3<f64>> {
         self.home.map(|(p, _)| p)
+    }
+
+    /// Where PX4's local frame has its origin on Earth, once PX4 has sent GPS_GLOBAL_ORIGIN
+    /// (PX4 has one after a GPS fix, or after SET_GPS_GLOBAL_ORIGIN).
+    pub fn global_origin(&self) -> Option<crate::frames::Geodetic> {
+        self.global_origin
+    }
+
+    /// Tells PX4 where its local frame's origin is on Earth (SET_GPS_GLOBAL_ORIGIN), for a
+    /// vehicle without GPS: PX4's Hold and Return need a global position. Nothing is sent
+    /// before the autopilot was heard.
+    // The message, not its successor MAV_CMD_DO_SET_GLOBAL_ORIGIN: PX4 v1.16 handles only the
+    // message.
+    #[allow(deprecated)]
+    pub fn set_global_origin(&mut self, now: Timestamp, origin: &crate::frames::Geodetic) {
+        let Some((sys, _)) = self.autopilot else {
+            return;
+        };
+        self.tx.push_back(MavMessage::SET_GPS_GLOBAL_ORIGIN(
+            mavlink::dialects::common::SET_GPS_GLOBAL_ORIGIN_DATA {
+                latitude: (origin.lat_deg * 1e7).round() as i32,
+                longitude: (origin.lon_deg * 1e7).round() as i32,
+                altitude: (origin.alt_m * 1e3).round() as i32,
+                target_system: sys,
+                time_usec: self.px4_time_us(now).unwrap_or(0),
+            },
+        ));
     }
 
     /// The autopilot's (system id, component id), once its heartbeat was heard.
@@ -788,6 +822,17 @@ impl Link {
             MavMessage::HOME_POSITION(h) => {
                 let p = Vector3::new(h.x as f64, h.y as f64, h.z as f64);
                 self.home = Some((frames::ned_to_enu(p), h.altitude as f64 / 1000.0));
+            }
+            MavMessage::GPS_GLOBAL_ORIGIN(g) => {
+                let origin = crate::frames::Geodetic {
+                    lat_deg: g.latitude as f64 * 1e-7,
+                    lon_deg: g.longitude as f64 * 1e-7,
+                    alt_m: g.altitude as f64 * 1e-3,
+                };
+                if self.global_origin != Some(origin) {
+                    self.events.push_back(LinkEvent::GlobalOrigin(origin));
+                }
+                self.global_origin = Some(origin);
             }
             MavMessage::COMMAND_ACK(ack) => self.on_ack(now, ack),
             MavMessage::TIMESYNC(ts) if self.opts.answer_timesync => {

@@ -174,6 +174,10 @@ pub struct MapSave {
     /// autopilot's local frame as the map has it now): saved beside the map
     /// ([`super::map_file::trajectory_path`]).
     pub trajectory: Vec<(f64, Pose2)>,
+    /// Where the map frame (the autopilot's local frame) is on Earth: the autopilot's global
+    /// origin, which the caller knows (`Flight::poll_map_save` fills it in); `None` without
+    /// one, and the map is saved without a place.
+    pub geo: Option<super::map_file::MapGeo>,
 }
 
 /// The live mapper. See the module doc.
@@ -271,6 +275,7 @@ impl LiveMapper {
                 .into_iter()
                 .map(|(t, p)| (t.as_secs_f64(), p))
                 .collect(),
+            geo: None,
         })
     }
 

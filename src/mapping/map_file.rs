@@ -169,6 +169,20 @@ pub struct MapMeta {
     pub free_thresh: f64,
     /// Pixel interpretation.
     pub mode: MapMode,
+    /// Where the map frame is on Earth (relax's `geo_origin` and `geo_heading` keys), when
+    /// the survey had a global origin.
+    pub geo: Option<MapGeo>,
+}
+
+/// Where a map's frame lies on Earth: the geodetic position of its (0, 0, 0) and the bearing
+/// of its +y axis. Written by relax beside map_server's keys, which ROS tools ignore.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MapGeo {
+    /// The map frame's origin: latitude, longitude, and the altitude of its z = 0, AMSL.
+    pub origin: crate::frames::Geodetic,
+    /// Bearing of the map's +y axis, degrees clockwise from true north. A survey map's axes
+    /// are PX4's east and north, so relax writes 0 (and places only such maps).
+    pub heading_deg: f64,
 }
 
 /// Errors of map file loading and saving; each names the file, and the line or key where known.
@@ -382,26 +396,7 @@ pub fn parse_meta(yaml_path: &Path, text: &str) -> Result<(MapMeta, usize), MapF
     }
 
     let or_e = get("origin").ok_or_else(|| missing("origin"))?;
-    let ov = or_e.value.trim();
-    let Some(inner) = ov.strip_prefix('[').and_then(|s| s.strip_suffix(']')) else {
-        return Err(bad(
-            or_e,
-            "origin",
-            format!("expected `[x, y, yaw]`, found `{ov}`"),
-        ));
-    };
-    let parts: Vec<&str> = inner.split(',').map(str::trim).collect();
-    if parts.len() != 3 {
-        return Err(bad(
-            or_e,
-            "origin",
-            format!("expected 3 numbers, found {}", parts.len()),
-        ));
-    }
-    let mut origin = [0.0; 3];
-    for (o, p) in origin.iter_mut().zip(&parts) {
-        *o = parse_f64(yaml_path, "origin", or_e, p)?;
-    }
+    let origin = parse_list::<3>(yaml_path, "origin", or_e, "[x, y, yaw]")?;
 
     let negate = match get("negate") {
         None => false,
@@ -450,6 +445,45 @@ pub fn parse_meta(yaml_path: &Path, text: &str) -> Result<(MapMeta, usize), MapF
             }
         },
     };
+    let geo = match (get("geo_origin"), get("geo_heading")) {
+        (None, None) => None,
+        (None, Some(e)) => {
+            return Err(bad(
+                e,
+                "geo_heading",
+                "given without `geo_origin: [lat, lon, alt]`".into(),
+            ));
+        }
+        (Some(e), heading) => {
+            let v = parse_list::<3>(yaml_path, "geo_origin", e, "[lat, lon, alt]")?;
+            if !(-90.0..=90.0).contains(&v[0]) {
+                return Err(bad(
+                    e,
+                    "geo_origin",
+                    format!("latitude {} is outside [-90, 90] degrees", v[0]),
+                ));
+            }
+            if !(-180.0..=180.0).contains(&v[1]) {
+                return Err(bad(
+                    e,
+                    "geo_origin",
+                    format!("longitude {} is outside [-180, 180] degrees", v[1]),
+                ));
+            }
+            let heading_deg = match heading {
+                None => 0.0,
+                Some(h) => parse_f64(yaml_path, "geo_heading", h, &h.value)?,
+            };
+            Some(MapGeo {
+                origin: crate::frames::Geodetic {
+                    lat_deg: v[0],
+                    lon_deg: v[1],
+                    alt_m: v[2],
+                },
+                heading_deg,
+            })
+        }
+    };
     Ok((
         MapMeta {
             image: PathBuf::from(image),
@@ -459,9 +493,38 @@ pub fn parse_meta(yaml_path: &Path, text: &str) -> Result<(MapMeta, usize), MapF
             occupied_thresh,
             free_thresh,
             mode,
+            geo,
         },
         image_e.line,
     ))
+}
+
+/// A `[a, b, c]` list of `N` finite numbers (`shape` names it in errors).
+fn parse_list<const N: usize>(
+    path: &Path,
+    key: &str,
+    e: &Entry,
+    shape: &str,
+) -> Result<[f64; N], MapFileError> {
+    let bad = |msg: String| MapFileError::BadValue {
+        path: path.to_path_buf(),
+        line: e.line,
+        key: key.to_string(),
+        msg,
+    };
+    let v = e.value.trim();
+    let Some(inner) = v.strip_prefix('[').and_then(|s| s.strip_suffix(']')) else {
+        return Err(bad(format!("expected `{shape}`, found `{v}`")));
+    };
+    let parts: Vec<&str> = inner.split(',').map(str::trim).collect();
+    if parts.len() != N {
+        return Err(bad(format!("expected {N} numbers, found {}", parts.len())));
+    }
+    let mut out = [0.0; N];
+    for (o, p) in out.iter_mut().zip(&parts) {
+        *o = parse_f64(path, key, e, p)?;
+    }
+    Ok(out)
 }
 
 /// A decoded PGM: dimensions, maxval and pixel values, top row first.
@@ -658,6 +721,13 @@ fn classify(meta: &MapMeta, v: u8, maxval: u32) -> Cell {
 
 /// Loads a map from its YAML file (the image path is taken relative to the YAML's folder).
 pub fn load_map(yaml_path: impl AsRef<Path>) -> Result<MapImage, MapFileError> {
+    Ok(load_map_geo(yaml_path)?.0)
+}
+
+/// [`load_map`], and where the map is on Earth when its YAML says so.
+pub fn load_map_geo(
+    yaml_path: impl AsRef<Path>,
+) -> Result<(MapImage, Option<MapGeo>), MapFileError> {
     let yaml_path = yaml_path.as_ref();
     let (meta, image_line) = load_meta(yaml_path)?;
     let image_path = if meta.image.is_absolute() {
@@ -679,7 +749,7 @@ pub fn load_map(yaml_path: impl AsRef<Path>) -> Result<MapImage, MapFileError> {
         }
         Err(e) => return Err(io_err(&image_path)(e)),
     };
-    map_from_pgm(&meta, &image_path, &data)
+    Ok((map_from_pgm(&meta, &image_path, &data)?, meta.geo))
 }
 
 /// Decodes the PGM bytes of a map described by `meta` (`image_path` only names it in errors).
@@ -755,7 +825,30 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), MapFileError> {
 /// Both files go to temporary names first and are renamed into place, the image first and the
 /// YAML last, so a crash leaves either the old map or the new one, never a torn one.
 pub fn save_map(yaml_path: impl AsRef<Path>, map: &MapImage) -> Result<(), MapFileError> {
+    save_map_geo(yaml_path, map, None)
+}
+
+/// [`save_map`], with the map frame's place on Earth in the YAML when `geo` is given.
+pub fn save_map_geo(
+    yaml_path: impl AsRef<Path>,
+    map: &MapImage,
+    geo: Option<&MapGeo>,
+) -> Result<(), MapFileError> {
     let yaml_path = yaml_path.as_ref();
+    if let Some(g) = geo {
+        let o = &g.origin;
+        let ok = [o.lat_deg, o.lon_deg, o.alt_m, g.heading_deg]
+            .iter()
+            .all(|v| v.is_finite())
+            && o.lat_deg.abs() <= 90.0
+            && o.lon_deg.abs() <= 180.0;
+        if !ok {
+            return Err(MapFileError::InvalidMap {
+                path: yaml_path.to_path_buf(),
+                msg: format!("geodetic origin {g:?} is not a place on Earth"),
+            });
+        }
+    }
     map.check().map_err(|msg| MapFileError::InvalidMap {
         path: yaml_path.to_path_buf(),
         msg,
@@ -785,6 +878,19 @@ pub fn save_map(yaml_path: impl AsRef<Path>, map: &MapImage) -> Result<(), MapFi
     let _ = writeln!(yaml, "negate: 0");
     let _ = writeln!(yaml, "occupied_thresh: 0.65");
     let _ = writeln!(yaml, "free_thresh: 0.196");
+    if let Some(g) = geo {
+        // 1e-9 degrees is 0.1 mm: the place survives the round trip through text.
+        let _ = writeln!(
+            yaml,
+            "# relax: the map frame on Earth (WGS-84 lat, lon degrees, alt m AMSL of its (0, 0, 0); its +y axis's bearing, degrees from true north); map_server ignores these keys"
+        );
+        let _ = writeln!(
+            yaml,
+            "geo_origin: [{:.9}, {:.9}, {:.3}]",
+            g.origin.lat_deg, g.origin.lon_deg, g.origin.alt_m
+        );
+        let _ = writeln!(yaml, "geo_heading: {}", g.heading_deg);
+    }
     write_atomic(yaml_path, yaml.as_bytes())
 }
 
@@ -932,6 +1038,54 @@ mod tests {
         let p = dir.join(name);
         fs::write(&p, bytes).expect("scratch write");
         p
+    }
+
+    #[test]
+    fn geodetic_origin_round_trips_and_bad_ones_are_named() {
+        let dir = scratch("geo");
+        let m = sample_map();
+        let y = dir.join("site.yaml");
+        let geo = MapGeo {
+            origin: crate::frames::Geodetic {
+                lat_deg: 47.397_742_123,
+                lon_deg: -8.545_594_987,
+                alt_m: 488.125,
+            },
+            heading_deg: 0.0,
+        };
+        save_map_geo(&y, &m, Some(&geo)).expect("save");
+        let (back, g) = load_map_geo(&y).expect("load");
+        assert_eq!(back, m);
+        assert_eq!(g, Some(geo));
+        // map_server's own keys are unchanged; a map without the keys has no place.
+        save_map(&y, &m).expect("save");
+        assert_eq!(load_map_geo(&y).expect("load").1, None);
+        for (extra, key, what) in [
+            ("geo_origin: [91, 8, 400]\n", "geo_origin", "latitude 91"),
+            (
+                "geo_origin: [47, 181, 400]\n",
+                "geo_origin",
+                "longitude 181",
+            ),
+            ("geo_origin: [47, 8]\n", "geo_origin", "expected 3 numbers"),
+            ("geo_heading: 0\n", "geo_heading", "without `geo_origin"),
+            (
+                "geo_origin: [47, 8, 400]\ngeo_heading: north\n",
+                "geo_heading",
+                "not a finite number",
+            ),
+        ] {
+            let text = format!("{YAML_OK}{extra}");
+            let e = parse_meta(Path::new("m.yaml"), &text)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key) && e.contains(what), "{extra}: {e}");
+        }
+        let bad = MapGeo {
+            heading_deg: f64::NAN,
+            ..geo
+        };
+        assert!(save_map_geo(&y, &m, Some(&bad)).is_err());
     }
 
     #[test]

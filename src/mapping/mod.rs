@@ -19,7 +19,7 @@ pub mod pyramid;
 pub mod slam;
 
 pub use bench::{BenchOptions, MappingError, SlamBenchResult, bench_dataset, build_map_from_log};
-pub use map_file::{Cell, MapFileError, MapImage, load_map, save_map};
+pub use map_file::{Cell, MapFileError, MapGeo, MapImage, load_map, save_map};
 pub use slam::{LoopClosureOptions, Slam, SlamOptions};
 
 /// Settings checks: a problem for each of `fields` (name, value) under `key` that `ok` refuses,

@@ -164,6 +164,8 @@ pub struct LockstepRun {
     pub map_saves: Vec<(f64, SaveReason)>,
     /// Mapping mode: the last map handed out for saving.
     pub saved_map: Option<MapImage>,
+    /// Mapping mode: that map's place on Earth, as it would be saved.
+    pub saved_map_geo: Option<crate::mapping::MapGeo>,
     /// With a pilot: the phase it ended in.
     pub pilot_phase: Option<super::pilot::PilotPhase>,
     /// PX4's position estimate at the times of `truth` (local frame, its heading as reported).
@@ -207,7 +209,8 @@ fn relay(
 /// Flies one mission of `scenario` with seed `seed` and returns the verdict.
 ///
 /// `config.mission.target_m` is overwritten with the scenario's target in PX4's local frame
-/// (unless a pilot flies, see [`LockstepOptions::pilot`]), and the altitude with the scenario's.
+/// (unless a pilot flies, see [`LockstepOptions::pilot`], or the target is given in the map's
+/// frame), and the altitude with the scenario's.
 pub fn run_mission(
     scenario: Scenario,
     seed: u64,
@@ -224,7 +227,12 @@ pub fn run_mission(
     };
     let mut sitl = Sitl::new(scenario, seed, sitl_opts);
     if opts.pilot.is_none() {
-        config.mission.target_m = Some(sitl.target_local());
+        // A map-frame target is the caller's: only it knows the map's frame.
+        if config.mission.target_frame != crate::mission::TargetFrame::Map
+            || config.mission.target_m.is_none()
+        {
+            config.mission.target_m = Some(sitl.target_local());
+        }
         config.mission.start = opts.start;
     }
     let mut pilot = opts.pilot.clone().map(Pilot::new);
@@ -233,6 +241,7 @@ pub fn run_mission(
     let mut pilot_seq = 0u8;
     let mut map_saves = Vec::new();
     let mut saved_map = None;
+    let mut saved_map_geo = None;
     config.mission.altitude_m = sitl.scenario().altitude;
     config.mission.time_limit_s = sitl.scenario().time_limit_s;
     let mut notes: Vec<(f64, String)> = Vec::new();
@@ -428,6 +437,7 @@ pub fn run_mission(
         if let Some(save) = flight.poll_map_save(now) {
             map_saves.push((now.as_secs_f64(), save.reason));
             saved_map = Some(save.image);
+            saved_map_geo = save.geo;
         }
 
         // The run ends a little after the daemon's mission is over and the vehicle is down and
@@ -470,6 +480,7 @@ pub fn run_mission(
             .unwrap_or_default(),
         map_saves,
         saved_map,
+        saved_map_geo,
         pilot_phase: pilot.map(|p| p.phase().clone()),
         px4_vision: sitl.px4().vision_stats(),
         px4_estimate,

@@ -18,8 +18,8 @@
 #![allow(deprecated)]
 
 use crate::frames::{
-    attitude_flu_to_frd, body_to_map_2d, enu_to_ned, ned_to_enu, wrap_pi, yaw_enu_to_ned,
-    yaw_ned_to_enu,
+    Geodetic, attitude_flu_to_frd, body_to_map_2d, enu_to_geodetic, enu_to_ned, ned_to_enu,
+    wrap_pi, yaw_enu_to_ned, yaw_ned_to_enu,
 };
 use crate::msg::{FlightMode, LandedState};
 use crate::sim::estimator::{DeadReckoning, EvFusion, EvStats, HorizontalEstimator};
@@ -882,6 +882,9 @@ pub struct Px4 {
     /// GPS off: the horizontal estimator (None with GPS), the true horizontal position and
     /// velocity last observed, and the velocity before it (for the true acceleration).
     hekf: Option<HorizontalEstimator>,
+    /// GPS off: the global origin a companion set with SET_GPS_GLOBAL_ORIGIN (EKF2 takes one
+    /// while it has no GNSS of its own); with it, a valid local position is a global one.
+    external_origin: Option<Geodetic>,
     truth_xy: (Vector2<f64>, Vector2<f64>),
     prev_vel: Option<(Timestamp, Vector2<f64>)>,
     /// What the vehicle's controller flies: the target moved from the estimate to the truth.
@@ -960,6 +963,7 @@ impl Px4 {
             intent_changed: false,
             man_ctl: ManualCtl::default(),
             hekf: None,
+            external_origin: None,
             truth_xy: (Vector2::zeros(), Vector2::zeros()),
             prev_vel: None,
             target_truth: ControlTarget::Idle,
@@ -1044,9 +1048,21 @@ impl Px4 {
         self.p.EKF2_GPS_CTRL & 1 != 0
     }
 
-    /// Whether EKF2 has a global position: only with GPS fused (vision gives a local one).
+    /// Whether EKF2 has a global position: with GPS fused, or without GPS once a companion
+    /// set the origin (vision alone gives a local position only).
     pub fn global_position_valid(&self) -> bool {
-        self.aligned && self.gps()
+        self.aligned
+            && (self.gps() || (self.external_origin.is_some() && self.local_position_valid()))
+    }
+
+    /// Where the local frame's origin is on Earth: the configured one, or the one a companion
+    /// set without GPS.
+    fn origin(&self) -> Geodetic {
+        self.external_origin.unwrap_or(Geodetic {
+            lat_deg: self.sim.origin_lat_deg,
+            lon_deg: self.sim.origin_lon_deg,
+            alt_m: self.sim.origin_alt_m,
+        })
     }
 
     /// The landed state as EXTENDED_SYS_STATE reports it.
@@ -1178,6 +1194,16 @@ impl Px4 {
                 self.handle_setpoint(now, sp);
             }
             MavMessage::ODOMETRY(o) => self.handle_odometry(now, o),
+            MavMessage::SET_GPS_GLOBAL_ORIGIN(g) => {
+                // EKF2 takes a companion's origin only while no GNSS sets its own.
+                if (g.target_system == 0 || g.target_system == self.sysid) && !self.gps() {
+                    self.external_origin = Some(Geodetic {
+                        lat_deg: g.latitude as f64 * 1e-7,
+                        lon_deg: g.longitude as f64 * 1e-7,
+                        alt_m: g.altitude as f64 * 1e-3,
+                    });
+                }
+            }
             MavMessage::MANUAL_CONTROL(m) => {
                 if (m.target != 0 && m.target != self.sysid)
                     || !(1..=3).contains(&self.p.COM_RC_IN_MODE)
@@ -2837,15 +2863,11 @@ impl Px4 {
     }
 
     fn geodetic(&self, pos_enu: Vector3<f64>) -> (i32, i32, i32) {
-        let ned = enu_to_ned(pos_enu);
-        let lat0 = self.sim.origin_lat_deg.to_radians();
-        let lat = self.sim.origin_lat_deg + (ned.x / EARTH_RADIUS_M).to_degrees();
-        let lon = self.sim.origin_lon_deg + (ned.y / (EARTH_RADIUS_M * lat0.cos())).to_degrees();
-        let alt_mm = (self.sim.origin_alt_m - ned.z) * 1000.0;
+        let g = enu_to_geodetic(&self.origin(), pos_enu);
         (
-            (lat * 1e7).round() as i32,
-            (lon * 1e7).round() as i32,
-            alt_mm.round() as i32,
+            (g.lat_deg * 1e7).round() as i32,
+            (g.lon_deg * 1e7).round() as i32,
+            (g.alt_m * 1000.0).round() as i32,
         )
     }
 
@@ -3147,7 +3169,6 @@ impl Px4 {
 /// Firmware version reported in AUTOPILOT_VERSION: v1.16.0 release (major<<24|minor<<16|
 /// patch<<8|255), the era whose behaviour the stand-in follows.
 pub const PX4_VERSION: u32 = 0x0110_00FF;
-const EARTH_RADIUS_M: f64 = 6_371_000.0;
 const BATTERY_CURRENT_A: f64 = 10.0;
 const BATTERY_IDLE_CURRENT_A: f64 = 0.5;
 const TAKEOFF_Z_GAIN: f64 = 1.0;
@@ -4323,6 +4344,44 @@ mod tests {
         sim.run(3.0);
         for id in [GPS_RAW_INT_DATA::ID, GPS_GLOBAL_ORIGIN_DATA::ID] {
             assert_eq!(ask(&mut sim, id), (MavResult::MAV_RESULT_DENIED, None));
+        }
+        // A companion's origin, without GPS: a global position once vision gives a local one.
+        let set = |sim: &mut Sim| {
+            sim.send(
+                LinkId::Onboard,
+                COMPANION,
+                MavMessage::SET_GPS_GLOBAL_ORIGIN(SET_GPS_GLOBAL_ORIGIN_DATA {
+                    latitude: 473_000_000,
+                    longitude: -85_000_000,
+                    altitude: 400_000,
+                    target_system: 1,
+                    time_usec: 0,
+                }),
+            )
+        };
+        set(&mut sim);
+        assert!(!sim.px4.global_position_valid(), "no local position yet");
+        sim.vision = true;
+        sim.run(2.0);
+        assert!(sim.px4.global_position_valid());
+        match ask(&mut sim, GPS_GLOBAL_ORIGIN_DATA::ID) {
+            (MavResult::MAV_RESULT_ACCEPTED, Some(MavMessage::GPS_GLOBAL_ORIGIN(g))) => {
+                assert_eq!(
+                    (g.latitude, g.longitude, g.altitude),
+                    (473_000_000, -85_000_000, 400_000)
+                );
+            }
+            other => panic!("{other:?}"),
+        }
+        // With GPS, EKF2 keeps its own.
+        let mut sim = Sim::new(Px4Params::default());
+        sim.run(3.0);
+        set(&mut sim);
+        match ask(&mut sim, GPS_GLOBAL_ORIGIN_DATA::ID) {
+            (MavResult::MAV_RESULT_ACCEPTED, Some(MavMessage::GPS_GLOBAL_ORIGIN(g))) => {
+                assert_eq!(g.latitude, 473_977_420);
+            }
+            other => panic!("{other:?}"),
         }
     }
 
