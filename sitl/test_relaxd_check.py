@@ -8,7 +8,7 @@ does not exist, a MAVLink port nobody sends to.
 
 No pymavlink here: relaxd's check is the only MAVLink peer besides the simulator. The two tests
 run on their own instances (26 and 27, ground-station ports 14770 and 14775), so they can run
-side by side.
+side by side. A third runs the check against the real PX4 v1.16 firmware (instance 4, port 14800).
 """
 import os
 import re
@@ -32,15 +32,15 @@ def binary(name):
 class Served:
     """`relax sim --serve` on one instance: the lidar's pty and the companion's UDP port."""
 
-    def __init__(self, tmp_path, instance, gcs_port):
+    def __init__(self, tmp_path, instance, gcs_port, autopilot=()):
         self.tmp = tmp_path
         self.log_path = tmp_path / "relax-sim.log"
         self.log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
             [binary("relax"), "sim", "--scenario", "arena", "--serve", "--instance", str(instance),
-             "--gcs-port", str(gcs_port), "--out", str(tmp_path / "out")],
+             "--gcs-port", str(gcs_port), "--out", str(tmp_path / "out"), *autopilot],
             stdout=self.log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=tmp_path)
-        end = time.time() + 30
+        end = time.time() + (90 if autopilot else 30)
         self.lidar = self.port = None
         while self.lidar is None or self.port is None:
             assert self.proc.poll() is None, "relax sim ended:\n" + self.output()
@@ -88,8 +88,8 @@ class Served:
 def served(tmp_path):
     sims = []
 
-    def start(instance, gcs_port):
-        s = Served(tmp_path, instance, gcs_port)
+    def start(instance, gcs_port, autopilot=()):
+        s = Served(tmp_path, instance, gcs_port, autopilot)
         sims.append(s)
         return s
 
@@ -183,3 +183,29 @@ def test_check_fails_on_a_wrong_serial_path_a_silent_port_and_a_refused_paramete
     fail = line(lines, "FAIL param COM_OF_LOSS_T:")
     assert "COM_OF_LOSS_T is 1.0 s" in fail and "max_offboard_loss_s" in fail, fail
     assert [x for x in lines if x.startswith("FAIL")] == [fail], lines
+
+
+@pytest.mark.parametrize("autopilot", ["px4"])
+def test_check_against_the_real_px4_firmware(served, autopilot):
+    sim = served(4, 14800, ("--autopilot", "px4"))
+    # PX4 needs its GPS fix and EKF2's alignment first: the check only reads, so it is simply
+    # run again until the estimator is ready (or the wait is over).
+    end = time.time() + 60
+    while True:
+        code, lines, err, _ = sim.check()
+        if code == 0 or time.time() > end:
+            break
+        time.sleep(3)
+    assert code == 0, "\n".join(lines) + err + sim.output()
+    assert_tagged(lines)
+    assert line(lines, "OK   autopilot version:").startswith("OK   autopilot version: PX4 v1.16.0"), lines
+    assert line(lines, "OK   param COM_OF_LOSS_T:") == "OK   param COM_OF_LOSS_T: 1 s"
+    line(lines, "OK   param COM_OBL_RC_ACT:")
+    line(lines, "OK   local position:")
+    assert "GPS" in line(lines, "OK   global position:")
+    assert line(lines, "OK   armed:") == "OK   armed: disarmed, on the ground"
+    # A parameter rule PX4's own value breaks: named, exit 1.
+    code, lines, _, _ = sim.check(config="[autopilot.params]\nmax_offboard_loss_s = 0.5\n")
+    assert code == 1, lines
+    fail = line(lines, "FAIL param COM_OF_LOSS_T:")
+    assert "max_offboard_loss_s" in fail, fail

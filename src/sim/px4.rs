@@ -3029,8 +3029,8 @@ impl Px4 {
                 })
             }
             GLOBAL_POSITION_INT_DATA::ID => {
-                // Without GPS there is no global position (no origin is set by vision here).
-                if !self.aligned || !self.gps() {
+                // Without GPS, a global position only once a companion set the origin.
+                if !self.global_position_valid() {
                     return None;
                 }
                 let (lat, lon, alt) = self.geodetic(self.est.pos);
