@@ -39,7 +39,7 @@ struct Args {
     mavlink: Option<String>,
     /// Mission target "X,Y": metres east,north of the autopilot's local origin (overrides
     /// mission.target_m).
-    #[arg(long, global = true, value_parser = parse_xy)]
+    #[arg(long, global = true, value_parser = parse_xy, allow_hyphen_values = true)]
     target: Option<[f64; 2]>,
     /// Survey map (ROS map_server YAML) to plan the mission on before takeoff (overrides
     /// planning.map).
@@ -55,17 +55,33 @@ struct Args {
     #[arg(long, global = true, value_enum)]
     start: Option<StartArg>,
     /// Cruise altitude, metres (overrides mission.altitude_m).
-    #[arg(long, global = true)]
+    #[arg(long, global = true, allow_negative_numbers = true)]
     altitude: Option<f64>,
     /// Mission time limit, seconds (overrides mission.time_limit_s).
-    #[arg(long, global = true)]
+    #[arg(long, global = true, allow_negative_numbers = true)]
     time_limit: Option<f64>,
-    /// Print the effective configuration as TOML and exit.
+    /// Print the effective configuration (TOML; JSON with --json) and exit. Not with a
+    /// subcommand.
     #[arg(long)]
     print_config: bool,
-    /// Log format: auto (journald under systemd, else text), journald, text.
-    #[arg(long, global = true, default_value = "auto")]
-    log: String,
+    /// Log format.
+    #[arg(long, global = true, value_enum, default_value_t = LogArg::Auto)]
+    log: LogArg,
+    /// Machine-readable output of `relaxd check` and `--print-config`: stdout carries one JSON
+    /// document (docs/cli.md). A flight has no stdout output: it logs to stderr or journald.
+    #[arg(long, global = true, display_order = 100)]
+    json: bool,
+}
+
+/// `--log`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum LogArg {
+    /// journald under systemd (`JOURNAL_STREAM` set), else text.
+    Auto,
+    /// The systemd journal.
+    Journald,
+    /// Text lines on stderr.
+    Text,
 }
 
 #[derive(Subcommand, Debug)]
@@ -80,11 +96,21 @@ enum Sub {
 struct CheckArgs {
     /// How long each item may wait, seconds: the lidar to answer and scan, PX4's heartbeat,
     /// PX4's answers (0.5-120).
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = 5.0, allow_negative_numbers = true)]
     wait: f64,
     /// How long the lidar's scan rate and returns are measured, seconds (0.5-60).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
     lidar_seconds: f64,
+}
+
+/// `relaxd check`'s exit statuses (the flight's are [`exit_status`]).
+mod check_status {
+    /// Every item OK or WARN: a flight could start.
+    pub const FLIGHT_COULD_START: u8 = 0;
+    /// An item FAILed, or the check could not run.
+    pub const FAILED: u8 = 1;
+    /// A bad flag or value.
+    pub const USAGE: u8 = relax::daemon::exit_status::USAGE;
 }
 
 #[derive(Copy, Clone, Debug, clap::ValueEnum)]
@@ -95,15 +121,14 @@ enum StartArg {
 }
 
 /// Sets up logging; `default_level` applies unless RUST_LOG is set.
-fn init_logging(kind: &str, default_level: &str) -> Result<()> {
+fn init_logging(kind: LogArg, default_level: &str) -> Result<()> {
     use tracing_subscriber::prelude::*;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level));
     let journald = match kind {
-        "journald" => true,
-        "text" => false,
-        "auto" => std::env::var_os("JOURNAL_STREAM").is_some(),
-        other => bail!("--log {other:?}: expected auto, journald or text"),
+        LogArg::Journald => true,
+        LogArg::Text => false,
+        LogArg::Auto => std::env::var_os("JOURNAL_STREAM").is_some(),
     };
     if journald {
         let layer = tracing_journald::layer().context("cannot connect to journald")?;
@@ -214,10 +239,10 @@ fn check(args: &Args, c: &CheckArgs) -> Result<ExitCode> {
         Ok(o) => o,
         Err(e) => {
             eprintln!("relaxd check: {e}");
-            return Ok(ExitCode::from(2));
+            return Ok(ExitCode::from(check_status::USAGE));
         }
     };
-    init_logging(&args.log, "warn")?;
+    init_logging(args.log, "warn")?;
     let file = config_file(args);
     let source = file
         .as_ref()
@@ -228,8 +253,15 @@ fn check(args: &Args, c: &CheckArgs) -> Result<ExitCode> {
             Ok(cfg) => cfg,
             Err(e) => {
                 // Nothing to check with: the file does not read or parse.
-                println!("FAIL config: {e}; fix the file (systemd/relaxd.toml lists every key)");
-                return Ok(ExitCode::FAILURE);
+                let report = relax::preflight::Report {
+                    lines: vec![relax::preflight::Line {
+                        level: relax::preflight::Level::Fail,
+                        item: "config".into(),
+                        detail: format!("{e}; fix the file (systemd/relaxd.toml lists every key)"),
+                    }],
+                };
+                print_report(&report, args.json)?;
+                return Ok(ExitCode::from(check_status::FAILED));
             }
         },
         None => Config::default(),
@@ -259,9 +291,7 @@ fn check(args: &Args, c: &CheckArgs) -> Result<ExitCode> {
     tracing::info!("preflight check: only reading, commanding nothing");
     let facts = rt.block_on(probe::gather(&cfg, config, &opts));
     let report = judge(&facts);
-    for line in &report.lines {
-        println!("{line}");
-    }
+    print_report(&report, args.json)?;
     use relax::preflight::Level;
     let (ok, warn, fail) = (
         report.count(Level::Ok),
@@ -270,10 +300,56 @@ fn check(args: &Args, c: &CheckArgs) -> Result<ExitCode> {
     );
     if report.flight_could_start() {
         eprintln!("relaxd check: a flight could start ({ok} OK, {warn} WARN)");
-        Ok(ExitCode::SUCCESS)
+        Ok(ExitCode::from(check_status::FLIGHT_COULD_START))
     } else {
         eprintln!("relaxd check: no flight: {fail} FAIL ({ok} OK, {warn} WARN)");
-        Ok(ExitCode::FAILURE)
+        Ok(ExitCode::from(check_status::FAILED))
+    }
+}
+
+/// The check's report on stdout: one `OK`/`WARN`/`FAIL` line per item, or with `--json` one
+/// document `{"flight_could_start", "ok", "warn", "fail", "items": [{"level", "item",
+/// "detail"}]}`.
+fn print_report(report: &relax::preflight::Report, json: bool) -> Result<()> {
+    use relax::preflight::Level;
+    if !json {
+        for line in &report.lines {
+            println!("{line}");
+        }
+        return Ok(());
+    }
+    let items: Vec<serde_json::Value> = report
+        .lines
+        .iter()
+        .map(|l| {
+            serde_json::json!({
+                "level": l.level.tag().trim().to_lowercase(),
+                "item": l.item,
+                "detail": l.detail,
+            })
+        })
+        .collect();
+    let doc = serde_json::json!({
+        "flight_could_start": report.flight_could_start(),
+        "ok": report.count(Level::Ok),
+        "warn": report.count(Level::Warn),
+        "fail": report.count(Level::Fail),
+        "items": items,
+    });
+    println!("{}", serde_json::to_string(&doc)?);
+    Ok(())
+}
+
+/// Flags that would be ignored in the mode the command line asks for: a usage error naming them.
+fn refused_combination(args: &Args) -> Option<&'static str> {
+    match (&args.command, args.print_config, args.json) {
+        (Some(Sub::Check(_)), true, _) => {
+            Some("--print-config with `relaxd check`: give one (the check prints its own report)")
+        }
+        (None, false, true) => Some(
+            "--json is for `relaxd check` and --print-config: a flight prints nothing on stdout (its log goes to stderr or journald)",
+        ),
+        _ => None,
     }
 }
 
@@ -291,6 +367,11 @@ async fn shutdown_signal() {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    if let Some(why) = refused_combination(&args) {
+        let _ =
+            clap::Error::raw(clap::error::ErrorKind::ArgumentConflict, format!("{why}\n")).print();
+        return ExitCode::from(exit_status::USAGE);
+    }
     if let Some(Sub::Check(c)) = &args.command {
         return match check(&args, c) {
             Ok(code) => code,
@@ -308,7 +389,14 @@ fn main() -> ExitCode {
         }
     };
     if args.print_config {
-        match toml::to_string_pretty(&cfg) {
+        let text = if args.json {
+            serde_json::to_string(&cfg)
+                .map(|s| s + "\n")
+                .map_err(|e| e.to_string())
+        } else {
+            toml::to_string_pretty(&cfg).map_err(|e| e.to_string())
+        };
+        match text {
             Ok(s) => {
                 print!("{s}");
                 return ExitCode::SUCCESS;
@@ -319,7 +407,7 @@ fn main() -> ExitCode {
             }
         }
     }
-    if let Err(e) = init_logging(&args.log, "info") {
+    if let Err(e) = init_logging(args.log, "info") {
         eprintln!("relaxd: {e:#}");
         return ExitCode::from(exit_status::USAGE);
     }
