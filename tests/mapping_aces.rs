@@ -143,13 +143,12 @@ fn bench_slam_reports_the_issue_fields() {
         .output()
         .expect("relax runs");
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    // With --json stdout is the one document; the table goes to stderr.
+    assert_eq!(stdout.lines().count(), 1, "{stdout}");
     let last = stdout.lines().last().expect("output");
-    let v: serde_json::Value = serde_json::from_str(last).expect("the last line is JSON");
+    let v: serde_json::Value = serde_json::from_str(last).expect("stdout is JSON");
     for ds in ["aces", "fr079"] {
         for field in [
             "trans_mean_m",
@@ -186,10 +185,10 @@ fn bench_slam_reports_the_issue_fields() {
         "{last}"
     );
     assert!(
-        stdout.contains("| aces | relax (loop closure) |"),
-        "{stdout}"
+        stderr.contains("| aces | relax (loop closure) |"),
+        "{stderr}"
     );
-    assert!(stdout.contains("target: ACES real-time factor"), "{stdout}");
+    assert!(stderr.contains("target: ACES real-time factor"), "{stderr}");
     // The survey over seeds 1 and 2: each row, and the targets judged on their mean.
     let seeds = &v["sitl_survey_seeds"];
     let rows = seeds["seeds"].as_array().expect("sitl_survey_seeds.seeds");
@@ -203,7 +202,7 @@ fn bench_slam_reports_the_issue_fields() {
     for field in ["ate_aligned_mean_m", "precision_mean", "recall_mean"] {
         assert!(seeds[field].as_f64().is_some(), "{field} missing: {last}");
     }
-    assert!(stdout.contains("| **mean of 2 seeds** |"), "{stdout}");
+    assert!(stderr.contains("| **mean of 2 seeds** |"), "{stderr}");
     // The GPS-denied circuit over seeds 1-3: every flight scored, and seed 1 as the test
     // `circuit_without_gps_on_relax_odometry_keeps_px4_estimate_bounded` measures it.
     let loc = &v["sitl_gps_denied"];
@@ -221,15 +220,15 @@ fn bench_slam_reports_the_issue_fields() {
         assert!(loc[field].as_f64().is_some(), "{field} missing: {last}");
     }
     assert!(
-        stdout.contains("| SITL GPS-denied circuit (arena, lockstep) |"),
-        "{stdout}"
+        stderr.contains("| SITL GPS-denied circuit (arena, lockstep) |"),
+        "{stderr}"
     );
     assert!(
-        stdout.contains(
+        stderr.contains(
             "target: SITL survey ATE RMS (aligned, the TUM definition), mean of 2 seeds at most 0.05 m"
-        ) && stdout.contains(
+        ) && stderr.contains(
             "target: SITL survey ATE RMS in PX4's frame (no alignment), mean of 2 seeds at most 0.05 m"
         ),
-        "{stdout}"
+        "{stderr}"
     );
 }

@@ -1,16 +1,20 @@
-//! `relax`: the bench tool: simulate, evaluate, benchmark (and later map, plan, train).
-//! Argument parsing and printing only; the work is in the library.
+//! `relax`: the bench tool: simulate, evaluate, benchmark, map, plan and train.
+//! Argument parsing and printing only; the work is in the library. The conventions every
+//! command shares (exit statuses, `--json`) are in `relax/cli.rs` and docs/cli.md.
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
+use cli::{emit_json, exit, parse_u64_hex, scenario_arg};
 use relax::config::{Config, parse_xy};
 use relax::flight::Flight;
-use relax::route::RoutePlanner;
+use relax::route::{PlanningConfig, RoutePlanner};
 use relax::sim::lockstep::{LockstepOptions, run_mission};
 use relax::sim::scenario::Scenario;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode};
 
+#[path = "relax/cli.rs"]
+mod cli;
 #[path = "relax/eval.rs"]
 mod eval;
 #[path = "relax/sim.rs"]
@@ -21,11 +25,16 @@ mod train;
 #[derive(Parser, Debug)]
 #[command(
     version,
-    about = "relax bench tool: SITL missions, evaluation and benchmarks"
+    about = "relax bench tool: SITL missions, evaluation, benchmarks, maps, plans and training",
+    after_help = exit::HELP
 )]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
+    /// Machine-readable output: stdout carries exactly one JSON document on one line (see
+    /// docs/cli.md for each command's); the text the command prints goes to stderr.
+    #[arg(long, global = true, display_order = 100)]
+    json: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -36,7 +45,7 @@ enum Cmd {
     /// Lockstep episodes (simulated time, no sockets), one row per policy, as a table.
     Eval(eval::EvalArgs),
     /// Plan a path on a saved map (ROS map_server YAML + PGM): waypoints as JSON and CSV, and a
-    /// PNG of the map, its inflation and the path.
+    /// PNG of the map, its inflation and the path. The defaults are relaxd's `[planning]`.
     Plan(PlanArgs),
     /// Build a map from a recorded laser log (CARMEN .clf or .clf.bz2): PGM + YAML, PNG and the
     /// trajectory (one pose per scan).
@@ -56,22 +65,28 @@ struct PlanArgs {
     #[arg(long)]
     map: PathBuf,
     /// Start "X,Y" in the map frame, metres.
-    #[arg(long, value_parser = parse_xy)]
+    #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
     from: [f64; 2],
     /// Goal "X,Y" in the map frame, metres.
-    #[arg(long, value_parser = parse_xy)]
+    #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
     to: [f64; 2],
-    /// Planner: rrt, rrt-connect, rrt-star, astar, dijkstra, theta-star.
-    #[arg(long, default_value = "rrt-connect")]
+    /// Planner (relaxd's `planning.planner`).
+    #[arg(
+        long,
+        default_value_t = PlanningConfig::default().planner,
+        value_parser = clap::builder::PossibleValuesParser::new(cli::planner_values())
+    )]
     planner: String,
-    /// Vehicle radius used for inflation, metres.
-    #[arg(long, default_value_t = 0.3)]
+    /// Vehicle radius used for inflation, metres (relaxd's `planning.inflate.vehicle_radius_m`).
+    #[arg(long, default_value_t = PlanningConfig::default().inflate.vehicle_radius_m,
+          value_parser = cli::non_negative, allow_negative_numbers = true)]
     radius: f64,
-    /// Extra safety margin beyond the radius, metres.
-    #[arg(long, default_value_t = 0.2)]
+    /// Extra safety margin beyond the radius, metres (relaxd's `planning.inflate.margin_m`).
+    #[arg(long, default_value_t = PlanningConfig::default().inflate.margin_m,
+          value_parser = cli::non_negative, allow_negative_numbers = true)]
     margin: f64,
-    /// Seed of the sampling planners.
-    #[arg(long, default_value_t = 1)]
+    /// Seed of the sampling planners (relaxd's `planning.seed`).
+    #[arg(long, default_value_t = PlanningConfig::default().seed, allow_negative_numbers = true)]
     seed: u64,
     /// Output folder (waypoints.json, waypoints.csv, plan.png).
     #[arg(long, default_value = "out")]
@@ -88,18 +103,35 @@ struct MapArgs {
     out: PathBuf,
 }
 
+/// `relax bench plan --maps`: the generated benchmark maps.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum BenchMapArg {
+    /// Random rectangles, about 24% of the cells.
+    Rects24,
+    /// Random rectangles, about 41% of the cells.
+    Rects41,
+    /// A maze.
+    Maze,
+}
+
 #[derive(Subcommand, Debug)]
 enum BenchCmd {
     /// The mission planners on generated maps (1000 x 1000 cells: rectangles at ~24% and ~41%,
     /// a maze), the shared benchmark maps and the farm's survey map, beside OMPL's published
     /// native timings.
     Plan {
-        /// Runs per sampling planner (median reported).
-        #[arg(long, default_value_t = 20)]
+        /// Runs per sampling planner (median reported), >= 1.
+        #[arg(long, default_value_t = 20, allow_negative_numbers = true,
+              value_parser = clap::value_parser!(u64).range(1..))]
         seeds: u64,
-        /// Maps: comma-separated from rects24, rects41, maze.
-        #[arg(long, default_value = "rects24,rects41,maze")]
-        maps: String,
+        /// Generated maps, comma-separated.
+        #[arg(
+            long,
+            value_enum,
+            value_delimiter = ',',
+            default_value = "rects24,rects41,maze"
+        )]
+        maps: Vec<BenchMapArg>,
         /// Also the shared maps in this folder (skipped if absent).
         #[arg(long, default_value = "../shared/data/maps")]
         shared: PathBuf,
@@ -110,12 +142,10 @@ enum BenchCmd {
         /// bench/ompl/setup.sh first if .venv-bench is missing) and print it beside ours.
         #[arg(long)]
         ompl: bool,
-        /// Runs per OMPL planner and map (default: --seeds).
-        #[arg(long)]
+        /// Runs per OMPL planner and map (default: --seeds). Only with --ompl.
+        #[arg(long, requires = "ompl", conflicts_with = "ompl_json", allow_negative_numbers = true,
+              value_parser = clap::value_parser!(u64).range(1..))]
         ompl_runs: Option<u64>,
-        /// JSON output.
-        #[arg(long)]
-        json: bool,
     },
     /// The mapper on the ACES and Freiburg 079 logs: the Kuemmerle relations metric beside
     /// Cartographer's and Graph Mapping's published figures.
@@ -124,61 +154,75 @@ enum BenchCmd {
         #[arg(long, default_value = "../shared/data/slam")]
         data: PathBuf,
         /// Replay only this many scans per log.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         max_scans: Option<usize>,
         /// Mapper settings as `SlamOptions` JSON, unset fields at their defaults (tuning
         /// experiments), e.g. '{"loop_closure":{"min_constraint_ratio":0.1}}'.
-        #[arg(long)]
-        slam: Option<String>,
+        #[arg(long, value_parser = slam_options_arg)]
+        slam: Option<Box<relax::mapping::SlamOptions>>,
         /// Fly the lockstep SITL survey with seeds 1..=N and print each and their mean (one
         /// seed is a noisy yardstick: seeds differ by more than most settings do), >= 1.
-        #[arg(long, default_value_t = 6, value_parser = clap::value_parser!(u64).range(1..))]
+        #[arg(long, default_value_t = 6, allow_negative_numbers = true,
+              value_parser = clap::value_parser!(u64).range(1..))]
         survey_seeds: u64,
         /// Fly the lockstep GPS-denied localization circuit (the arena, PX4 on relax's
         /// ODOMETRY alone) with seeds 1..=N and print how many flew it and PX4's error, >= 1.
-        #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+        #[arg(long, default_value_t = 20, allow_negative_numbers = true,
+              value_parser = clap::value_parser!(u64).range(1..))]
         loc_seeds: u64,
         /// The SITL lidar's noise salt for both (decimal or 0x hex); the default is the noise
         /// the mapper and localizer were tuned on, another gives fresh noise.
-        #[arg(long, value_parser = parse_u64_hex, default_value_t = relax::sim::sitl::LIDAR_SALT)]
+        #[arg(long, value_parser = parse_u64_hex, default_value_t = relax::sim::sitl::LIDAR_SALT,
+              allow_negative_numbers = true)]
         lidar_salt: u64,
-        /// JSON output.
-        #[arg(long)]
-        json: bool,
     },
     /// Steps per second of the lockstep RL environment (`relax::rl::env`), one core, against
     /// the 100k steps/s target: a table per beam count, per CPU-second of the
     /// benchmark thread (and wall-clock, for comparison on a busy machine).
     Env {
         /// Beams per revolution, comma-separated (8 shows the cost of everything but the lidar).
-        #[arg(long, default_value = "360,36,8")]
-        beams: String,
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "360,36,8",
+            allow_negative_numbers = true
+        )]
+        beams: Vec<usize>,
         /// Scenario name or path (the training default).
-        #[arg(long, default_value = "train")]
+        #[arg(long, default_value = "train", value_parser = scenario_arg)]
         scenario: String,
-        /// Steps per timed run.
-        #[arg(long, default_value_t = 50_000)]
+        /// Steps per timed run, >= 1.
+        #[arg(long, default_value_t = 50_000, allow_negative_numbers = true,
+              value_parser = clap::value_parser!(u64).range(1..))]
         steps: u64,
-        /// Timed runs per beam count (best and median reported: the machine may be shared).
-        #[arg(long, default_value_t = 5)]
-        runs: usize,
-        /// JSON output.
-        #[arg(long)]
-        json: bool,
+        /// Timed runs per beam count (best and median reported: the machine may be shared), >= 1.
+        #[arg(long, default_value_t = 5, allow_negative_numbers = true,
+              value_parser = clap::value_parser!(u64).range(1..))]
+        runs: u64,
     },
     /// Per-scan decision time of the daemon core (navigator + policy) over lockstep missions,
     /// with the in-flight re-plans off the decision as relaxd runs them: p50/p99 table.
     Decision {
         /// Scenario name or path.
-        #[arg(long, default_value = "farm")]
+        #[arg(long, default_value = "farm", value_parser = scenario_arg)]
         scenario: String,
-        /// Missions to fly.
-        #[arg(long, default_value_t = 5)]
+        /// Missions to fly, >= 1.
+        #[arg(long, default_value_t = 5, allow_negative_numbers = true,
+              value_parser = clap::value_parser!(u64).range(1..))]
         episodes: u64,
-        /// JSON output.
-        #[arg(long)]
-        json: bool,
     },
+}
+
+/// `relax bench slam --slam`: `SlamOptions` JSON, judged before any log is read.
+fn slam_options_arg(text: &str) -> std::result::Result<Box<relax::mapping::SlamOptions>, String> {
+    let opts: relax::mapping::SlamOptions =
+        serde_json::from_str(text).map_err(|e| format!("not SlamOptions JSON: {e}"))?;
+    let problems = opts.problems("--slam");
+    if problems.is_empty() {
+        Ok(Box::new(opts))
+    } else {
+        Err(problems.join("; "))
+    }
 }
 
 /// A CARMEN log as plain text: `.bz2` files are decompressed with the system's `bzip2` into a
@@ -222,16 +266,17 @@ mod tempfile_guard {
     }
 }
 
-fn plan(args: PlanArgs) -> Result<ExitCode> {
+fn plan(args: PlanArgs, json: bool) -> Result<ExitCode> {
     use relax::planning::{CostGrid, InflateOptions, OccGrid, PlanOptions, plan_on_map};
     let image = relax::mapping::map_file::load_map(&args.map)?;
     let grid = OccGrid::try_from_map(&image)?;
+    // relaxd's inflation (its unknown-cell policy too), with the flags' radius and margin.
     let opts = PlanOptions {
         seed: args.seed,
         inflate: InflateOptions {
             vehicle_radius_m: args.radius,
             margin_m: args.margin,
-            ..InflateOptions::default()
+            ..PlanningConfig::default().inflate
         },
         ..PlanOptions::default()
     };
@@ -278,10 +323,26 @@ fn plan(args: PlanArgs) -> Result<ExitCode> {
         csv_path.display(),
         png_path.display()
     );
+    if json {
+        emit_json(&serde_json::json!({
+            "planner": path.planner,
+            "radius_m": args.radius,
+            "margin_m": args.margin,
+            "waypoints": path.waypoints.len(),
+            "length_m": path.length_m,
+            "raw_length_m": path.raw_length_m,
+            "checks": path.checks,
+            "iterations": path.iterations,
+            "ms": ms,
+            "waypoints_json": json_path.display().to_string(),
+            "waypoints_csv": csv_path.display().to_string(),
+            "png": png_path.display().to_string(),
+        }))?;
+    }
     Ok(ExitCode::SUCCESS)
 }
 
-fn map(args: MapArgs) -> Result<ExitCode> {
+fn map(args: MapArgs, json: bool) -> Result<ExitCode> {
     use relax::mapping::bench::{BenchOptions, build_map_from_log};
     let (log, _guard) = plain_log(&args.log)?;
     let t0 = std::time::Instant::now();
@@ -321,6 +382,18 @@ fn map(args: MapArgs) -> Result<ExitCode> {
         png.display(),
         traj.display()
     );
+    if json {
+        emit_json(&serde_json::json!({
+            "scans": trajectory.len(),
+            "seconds": secs,
+            "width": image.width,
+            "height": image.height,
+            "resolution_m": image.resolution,
+            "yaml": yaml.display().to_string(),
+            "png": png.display().to_string(),
+            "trajectory": traj.display().to_string(),
+        }))?;
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -372,29 +445,22 @@ fn thread_cpu_s() -> Option<f64> {
     Some(ns as f64 * 1e-9)
 }
 
-/// A `u64` written in decimal or as `0x` hex (underscores allowed), for clap.
-fn parse_u64_hex(text: &str) -> std::result::Result<u64, String> {
-    let t = text.trim().replace('_', "");
-    let parsed = match t.strip_prefix("0x").or_else(|| t.strip_prefix("0X")) {
-        Some(hex) => u64::from_str_radix(hex, 16),
-        None => t.parse(),
-    };
-    parsed.map_err(|e| format!("`{text}` is not a decimal or 0x-hex u64: {e}"))
-}
-
-fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -> Result<ExitCode> {
+fn bench_env(
+    beams: &[usize],
+    scenario: &str,
+    steps: u64,
+    runs: u64,
+    json: bool,
+) -> Result<ExitCode> {
     use relax::rl::env::{Env, EnvConfig, WorldPool, drive};
-    if steps == 0 || runs == 0 {
-        bail!("--steps and --runs must be >= 1");
-    }
+    let runs = runs as usize;
     let mut rows = Vec::new();
     println!(
         "| beams | steps/run | runs | best steps/CPU-s | median steps/CPU-s | median steps/s (wall) | us/step (best) | vs {:.0}k target | fingerprint (first run) |",
         ENV_TARGET_STEPS_PER_S / 1e3
     );
     println!("|---|---|---|---|---|---|---|---|---|");
-    for b in beams.split(',').map(str::trim).filter(|b| !b.is_empty()) {
-        let beams: usize = b.parse().with_context(|| format!("--beams: `{b}`"))?;
+    for &beams in beams {
         let cfg = EnvConfig {
             scenario: scenario.into(),
             beams,
@@ -447,12 +513,12 @@ fn bench_env(beams: &str, scenario: &str, steps: u64, runs: usize, json: bool) -
         }));
     }
     if json {
-        println!("{}", serde_json::Value::Array(rows));
+        emit_json(&rows)?;
     }
     Ok(ExitCode::SUCCESS)
 }
 
-fn bench(what: BenchCmd) -> Result<ExitCode> {
+fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
     match what {
         BenchCmd::Plan {
             seeds,
@@ -461,20 +527,18 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             ompl_json,
             ompl,
             ompl_runs,
-            json,
         } => {
             use relax::planning::bench::{
                 BenchOptions, MapKind, load_bench_map, ompl_options_for, run_bench, run_ompl,
             };
-            let mut kinds = Vec::new();
-            for m in maps.split(',').map(str::trim).filter(|m| !m.is_empty()) {
-                kinds.push(match m {
-                    "rects24" => MapKind::Rects24,
-                    "rects41" => MapKind::Rects41,
-                    "maze" => MapKind::Maze,
-                    other => bail!("--maps: unknown map {other:?} (known: rects24, rects41, maze)"),
-                });
-            }
+            let kinds = maps
+                .iter()
+                .map(|m| match m {
+                    BenchMapArg::Rects24 => MapKind::Rects24,
+                    BenchMapArg::Rects41 => MapKind::Rects41,
+                    BenchMapArg::Maze => MapKind::Maze,
+                })
+                .collect();
             let mut extra = Vec::new();
             if shared.is_dir() {
                 for name in ["rects24_s1", "rects41_s2", "maze_s3"] {
@@ -522,7 +586,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             }
             println!("{}", report.table());
             if json {
-                println!("{}", serde_json::to_string(&report)?);
+                emit_json(&report)?;
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -533,7 +597,6 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             survey_seeds,
             loc_seeds,
             lidar_salt,
-            json,
         } => {
             use relax::mapping::bench::{BenchOptions, bench_dataset};
             let salt_note = if lidar_salt == relax::sim::sitl::LIDAR_SALT {
@@ -562,12 +625,8 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                 max_scans,
                 ..Default::default()
             };
-            if let Some(j) = slam {
-                opts.slam = serde_json::from_str(&j).context("--slam is SlamOptions JSON")?;
-                let problems = opts.slam.problems("--slam");
-                if !problems.is_empty() {
-                    bail!("--slam: {}", problems.join("; "));
-                }
+            if let Some(slam) = slam {
+                opts.slam = *slam;
             }
             let mut out = serde_json::Map::new();
             let mut aces_rt = None;
@@ -771,7 +830,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                 )
             );
             if json {
-                println!("{}", serde_json::Value::Object(out));
+                emit_json(&serde_json::Value::Object(out))?;
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -780,13 +839,8 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             scenario,
             steps,
             runs,
-            json,
         } => bench_env(&beams, &scenario, steps, runs, json),
-        BenchCmd::Decision {
-            scenario,
-            episodes,
-            json,
-        } => {
+        BenchCmd::Decision { scenario, episodes } => {
             let sc = load_scenario(&scenario)?;
             let cfg = Config::default();
             // Re-plans handed back after the decision, as relaxd runs them (on its blocking
@@ -818,10 +872,9 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
                 max
             );
             if json {
-                println!(
-                    "{}",
-                    serde_json::json!({"decisions": all.len(), "p50_us": p50, "p99_us": p99, "max_us": max})
-                );
+                emit_json(
+                    &serde_json::json!({"decisions": all.len(), "p50_us": p50, "p99_us": p99, "max_us": max}),
+                )?;
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -830,6 +883,12 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if cli.json
+        && let Err(e) = cli::divert_stdout_for_json()
+    {
+        eprintln!("relax: --json: cannot set stdout aside: {e:#}");
+        return ExitCode::from(exit::RUNTIME_ERROR);
+    }
     // The in-process cores (lockstep sims, eval, train) log through tracing too; quiet unless
     // asked for (`RUST_LOG=relax::mission=trace` shows every navigator decision).
     if let Ok(filter) = tracing_subscriber::EnvFilter::try_from_default_env() {
@@ -839,20 +898,18 @@ fn main() -> ExitCode {
             .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
             .init();
     }
+    let json = cli.json;
     let r = match cli.cmd {
-        Cmd::Sim(a) => sim::sim(a),
-        Cmd::Eval(a) => eval::eval(a),
-        Cmd::Plan(a) => plan(a),
-        Cmd::Map(a) => map(a),
-        Cmd::Train(a) => train::train(a),
-        Cmd::Bench { what } => bench(what),
+        Cmd::Sim(a) => sim::sim(a, json),
+        Cmd::Eval(a) => eval::eval(a, json),
+        Cmd::Plan(a) => plan(a, json),
+        Cmd::Map(a) => map(a, json),
+        Cmd::Train(a) => train::train(a, json),
+        Cmd::Bench { what } => bench(what, json),
     };
     match r {
         Ok(code) => code,
-        Err(e) => {
-            eprintln!("relax: {e:#}");
-            ExitCode::from(2)
-        }
+        Err(e) => ExitCode::from(cli::report_error(&e)),
     }
 }
 

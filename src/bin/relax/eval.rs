@@ -16,19 +16,20 @@ use std::time::Instant;
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
     /// Scenario name or path.
-    #[arg(long, default_value = "farm")]
+    #[arg(long, default_value = "farm", value_parser = super::scenario_arg)]
     scenario: String,
-    /// Number of episodes per row (seeds seed..seed+episodes).
-    #[arg(long, default_value_t = 20)]
+    /// Number of episodes per row (seeds seed..seed+episodes), >= 1.
+    #[arg(long, default_value_t = 20, allow_negative_numbers = true,
+          value_parser = clap::value_parser!(u64).range(1..))]
     episodes: u64,
     /// First seed.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
     seed: u64,
     /// Config file for the daemon core.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// JSON output (one array on the last line).
-    #[arg(long)]
+    /// `relax --json`: the rows as one JSON array, the only stdout line.
+    #[arg(skip)]
     json: bool,
     /// Fly straight for the target instead of along the path planned on the survey map.
     #[arg(long)]
@@ -38,25 +39,55 @@ pub struct EvalArgs {
     /// for every decision), `qnet:PATH` (the trainer's JSON).
     /// Without `+shield` the shield is off. Repeatable; default: the config's policy as
     /// configured. `--rows paper` gives the five rows of the issue.
-    #[arg(long = "policy")]
+    #[arg(long = "policy", value_parser = policy_spec_arg)]
     policies: Vec<String>,
-    /// A preset of rows: `paper` = direct, baseline, onnx:models/dqn.onnx,
-    /// onnx:models/d3qn.onnx, onnx:models/d3qn.onnx+shield.
-    #[arg(long)]
-    rows: Option<String>,
-    /// Episodes run in parallel (results do not depend on it).
-    #[arg(long, default_value_t = 2)]
-    threads: usize,
+    /// A preset of rows, after any --policy rows.
+    #[arg(long, value_enum)]
+    rows: Option<Rows>,
+    /// Episodes run in parallel (results do not depend on it), >= 1.
+    #[arg(long, default_value_t = 2, allow_negative_numbers = true,
+          value_parser = clap::value_parser!(u16).range(1..))]
+    threads: u16,
     /// Every in-flight re-plan takes this long, seconds of simulated time, and runs off the
     /// decision loop as relaxd runs it (the old route flown meanwhile): a slower computer.
     /// Default: re-plans take no time.
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", value_parser = super::cli::non_negative,
+          allow_negative_numbers = true)]
     replan_latency: Option<f64>,
     /// The SITL lidar's noise salt (decimal or 0x hex): the default is the noise the
     /// navigator's settings were chosen on, another gives the same episodes with fresh lidar
     /// noise.
-    #[arg(long, value_parser = super::parse_u64_hex, default_value_t = relax::sim::sitl::LIDAR_SALT)]
+    #[arg(long, value_parser = super::parse_u64_hex, default_value_t = relax::sim::sitl::LIDAR_SALT,
+          allow_negative_numbers = true)]
     lidar_salt: u64,
+}
+
+/// `relax eval --rows`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Rows {
+    /// The issue's five rows: direct, baseline, onnx:models/dqn.onnx, onnx:models/d3qn.onnx,
+    /// onnx:models/d3qn.onnx+shield.
+    Paper,
+}
+
+/// The forms a `--policy` row takes (its `+shield` suffix aside).
+const POLICY_FORMS: &str = "direct, baseline, config, onnx:PATH, onnx-tract:PATH, qnet:PATH";
+
+/// `--policy`: the form of the spec judged at once (the model files are read before the first
+/// episode).
+fn policy_spec_arg(spec: &str) -> std::result::Result<String, String> {
+    let p = spec.strip_suffix("+shield").unwrap_or(spec);
+    let known = matches!(p, "direct" | "baseline" | "config")
+        || ["onnx:", "onnx-tract:", "qnet:"]
+            .iter()
+            .any(|pre| p.strip_prefix(pre).is_some_and(|path| !path.is_empty()));
+    if known {
+        Ok(spec.to_string())
+    } else {
+        Err(format!(
+            "expected POLICY[+shield], POLICY one of {POLICY_FORMS}"
+        ))
+    }
 }
 
 /// A policy that times every call.
@@ -123,10 +154,7 @@ pub fn policy_from_spec(spec: &str, cfg: &Config, announce: bool) -> Result<Box<
             }
             Box::new(p)
         }
-        other => bail!(
-            "--policy {other:?} is not known (known: direct, baseline, config, onnx:PATH, \
-             onnx-tract:PATH, qnet:PATH)"
-        ),
+        other => bail!("--policy {other:?} is not known (known: {POLICY_FORMS})"),
     })
 }
 
@@ -144,13 +172,14 @@ fn percentile_us(sorted: &[u64], q: f64) -> f64 {
     sorted[i] as f64 / 1000.0
 }
 
-pub fn eval(args: EvalArgs) -> Result<ExitCode> {
+pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
+    args.json = json;
     let scenario = super::load_scenario(&args.scenario)?;
     let cfg = super::load_config(&args.config)?;
     let mut specs = args.policies.clone();
-    match args.rows.as_deref() {
+    match args.rows {
         None => {}
-        Some("paper") => specs.extend(
+        Some(Rows::Paper) => specs.extend(
             [
                 "direct",
                 "baseline",
@@ -160,7 +189,6 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
             ]
             .map(String::from),
         ),
-        Some(other) => bail!("--rows {other:?} is not known (known: paper)"),
     }
     if specs.is_empty() {
         specs.push(if cfg.navigator.shield_m > 0.0 {
@@ -175,11 +203,7 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
         Some(super::survey_planner(&scenario, &cfg)?)
     };
     let lockstep = LockstepOptions {
-        replan_latency: match args.replan_latency {
-            None => None,
-            Some(s) if s.is_finite() && s >= 0.0 => Some(std::time::Duration::from_secs_f64(s)),
-            Some(s) => bail!("--replan-latency must be >= 0 seconds, got {s}"),
-        },
+        replan_latency: args.replan_latency.map(std::time::Duration::from_secs_f64),
         lidar_salt: args.lidar_salt,
         ..LockstepOptions::default()
     };
@@ -203,7 +227,7 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
         let ns = Arc::new(Mutex::new(Vec::new()));
         let lockstep = &lockstep;
         let seeds: Vec<u64> = (args.seed..args.seed + args.episodes).collect();
-        let threads = args.threads.max(1);
+        let threads = usize::from(args.threads);
         let results: Vec<Result<(u64, MissionReport)>> = std::thread::scope(|sc| {
             let handles: Vec<_> = (0..threads)
                 .map(|t| {
@@ -263,11 +287,11 @@ pub fn eval(args: EvalArgs) -> Result<ExitCode> {
             infer_ns,
         });
     }
-    print_rows(&rows, args.json);
+    print_rows(&rows, args.json)?;
     Ok(ExitCode::SUCCESS)
 }
 
-fn print_rows(rows: &[Row], json: bool) {
+fn print_rows(rows: &[Row], json: bool) -> Result<()> {
     println!();
     println!(
         "| policy | episodes | success | collision | missed | timeout | mean time (s) | path / optimal | infer p50 (us) | infer p99 (us) |"
@@ -323,6 +347,7 @@ fn print_rows(rows: &[Row], json: bool) {
         }));
     }
     if json {
-        println!("{}", serde_json::Value::Array(out));
+        super::emit_json(&out)?;
     }
+    Ok(())
 }

@@ -3,6 +3,7 @@
 //! the PX4 stand-in or the real PX4 v1.16 SITL as its autopilot. `--lockstep` flies the
 //! stand-in mission in simulated time in-process; `--serve` runs the simulator alone.
 
+use super::cli::{emit_json, exit, non_negative, scenario_arg, usage};
 use super::{load_config, load_scenario, survey_planner};
 use anyhow::{Context, Result, bail};
 use relax::flight::Flight;
@@ -28,27 +29,30 @@ use std::time::Duration;
 #[derive(clap::Args, Debug)]
 pub struct SimArgs {
     /// Scenario: a built-in name (empty, arena, farm, train, finetune) or a path to a scenario TOML.
-    #[arg(long, default_value = "farm")]
+    #[arg(long, default_value = "farm", value_parser = scenario_arg)]
     scenario: String,
     /// Seed for the random obstacles and the sensor noise.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
     seed: u64,
     /// The autopilot: the PX4 stand-in, or the real PX4 v1.16 firmware as SITL (SIH physics;
     /// `scripts/setup-px4.sh` unpacks it). Only the stand-in flies in lockstep.
     #[arg(long, value_enum, default_value_t = Autopilot::Standin)]
     autopilot: Autopilot,
-    /// Run the simulator alone for an external relaxd or script; print its pty path and UDP ports.
-    #[arg(long)]
+    /// Run the simulator alone for an external relaxd or script; print its pty path and UDP
+    /// ports. No relaxd, so not with the flags of relaxd's flight.
+    #[arg(long, conflicts_with_all = ["lockstep", "survey", "gps_denied", "config", "no_plan", "start", "lidar_fail_after"])]
     serve: bool,
     /// PX4 SITL instance number (shifts the UDP ports, for several simulators on one machine):
     /// 0-9 with --autopilot px4 (PX4's own range), 0-49 with the stand-in.
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=49))]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true,
+          value_parser = clap::value_parser!(u8).range(0..=49))]
     instance: u8,
     /// Port the ground-station link sends to (PX4: 14550).
-    #[arg(long, default_value_t = 14550)]
+    #[arg(long, default_value_t = 14550, allow_negative_numbers = true)]
     gcs_port: u16,
-    /// Fly in simulated time in-process (no child process, no sockets) instead of real time.
-    #[arg(long)]
+    /// Fly in simulated time in-process (no child process, no sockets) instead of real time:
+    /// the stand-in only, and none of the real-time flags.
+    #[arg(long, conflicts_with_all = ["survey", "gps_denied", "instance", "gcs_port", "lidar_link", "start", "lidar_fail_after"])]
     lockstep: bool,
     /// Config file handed to relaxd.
     #[arg(long)]
@@ -56,8 +60,8 @@ pub struct SimArgs {
     /// Where to write the PNG, relaxd's log and (with --autopilot px4) PX4's run folder.
     #[arg(long, default_value = "out")]
     out: PathBuf,
-    /// Print the result as one JSON object on the last stdout line.
-    #[arg(long)]
+    /// `relax --json`: the result as one JSON object, the only stdout line.
+    #[arg(skip)]
     json: bool,
     /// Fly straight for the target instead of along the path planned on the survey map.
     #[arg(long)]
@@ -68,23 +72,25 @@ pub struct SimArgs {
     /// The survey in real time: a scripted pilot flies a circuit by stick in Position mode on
     /// the ground-station link, relaxd maps it as a passenger (mapping mode, 0.05 m cells,
     /// saved on disarm into `--out`), and the simulator's ground truth scores the saved map.
-    /// Not with `--config`, `--lockstep` or `--serve`.
-    #[arg(long)]
+    /// Not with `--config`, `--lockstep`, `--serve`, `--no-plan` or `--start`.
+    #[arg(long, conflicts_with_all = ["config", "gps_denied", "no_plan", "start"])]
     survey: bool,
     /// The survey circuit, "X,Y;X,Y;..." in metres from the takeoff point (ENU); default: the
     /// arena's circuit (other scenarios need one). Only with --survey.
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = circuit_arg)]
     circuit: Option<String>,
     /// The GPS-denied circuit: relaxd localizes in the arena's survey map and PX4 flies on its
-    /// ODOMETRY alone (GPS off), round the arena and down at (0, -14). Not with --survey.
-    #[arg(long)]
+    /// ODOMETRY alone (GPS off), round the arena and down at (0, -14). It writes relaxd's
+    /// configuration itself: not with --survey, --config or --no-plan.
+    #[arg(long, conflicts_with_all = ["config", "no_plan"])]
     gps_denied: bool,
     /// Who starts relaxd's mission: auto (relaxd arms by itself, the simulator's default),
     /// pilot or command (a script of yours is the pilot or the ground station).
     #[arg(long, value_enum, default_value_t = SimStart::Auto)]
     start: SimStart,
     /// Fault: the lidar goes silent for good this many seconds after the vehicle first armed.
-    #[arg(long, value_name = "SECONDS")]
+    /// A real-time flight only (with --survey: --autopilot px4 only).
+    #[arg(long, value_name = "SECONDS", value_parser = non_negative, allow_negative_numbers = true)]
     lidar_fail_after: Option<f64>,
     /// With --autopilot px4: the unpacked PX4 SITL bundle (default: $RELAX_PX4_DIR, or .px4/
     /// where scripts/setup-px4.sh unpacks it).
@@ -92,7 +98,7 @@ pub struct SimArgs {
     px4_dir: Option<PathBuf>,
     /// With --autopilot px4: a PX4 parameter set at start, NAME=VALUE (repeatable), after
     /// those of firmware-config/px4-companion-telem2.params.
-    #[arg(long = "px4-param", value_name = "NAME=VALUE")]
+    #[arg(long = "px4-param", value_name = "NAME=VALUE", value_parser = px4_param_arg)]
     px4_params: Vec<String>,
     /// With --autopilot px4: run PX4 on the instance's own ports instead of in a private
     /// network namespace (which needs root; it is used when permitted).
@@ -389,52 +395,71 @@ fn print_result(report: &MissionReport, png: &Path, extra: serde_json::Value, js
         if let (Some(v), serde_json::Value::Object(more)) = (v.as_object_mut(), extra) {
             v.extend(more);
         }
-        println!("{v}");
+        if let Err(e) = emit_json(&v) {
+            eprintln!("relax sim: cannot write the JSON result: {e:#}");
+        }
     }
 }
 
-/// Refuses flag combinations that would be ignored.
+/// `--circuit`: judged at once (the survey reads it again when it flies).
+fn circuit_arg(text: &str) -> std::result::Result<String, String> {
+    let mut n = 0;
+    for w in text.split(';').map(str::trim).filter(|w| !w.is_empty()) {
+        relax::config::parse_xy(w)?;
+        n += 1;
+    }
+    if n == 0 {
+        return Err("no waypoints: expected \"X,Y;X,Y;...\"".into());
+    }
+    Ok(text.to_string())
+}
+
+/// `--px4-param`: NAME=NUMBER.
+fn px4_param_arg(text: &str) -> std::result::Result<String, String> {
+    match text.split_once('=') {
+        Some((n, v)) if !n.is_empty() && v.trim().parse::<f64>().is_ok() => Ok(text.to_string()),
+        _ => Err("expected NAME=NUMBER".into()),
+    }
+}
+
+/// Refuses the flag combinations that would be ignored or cannot fly and that clap's own
+/// rules cannot express (they depend on a value); each message names both flags.
 fn check_flags(args: &SimArgs) -> Result<()> {
     let px4 = args.autopilot == Autopilot::Px4;
-    if args.lockstep && px4 {
-        bail!(
-            "--lockstep flies the stand-in only: the real PX4 runs in real time (drop --lockstep)"
-        );
-    }
-    if args.lockstep && (args.serve || args.survey || args.gps_denied) {
-        bail!(
-            "--lockstep flies one mission in-process: not with --serve, --survey or --gps-denied"
-        );
-    }
+    // Not clap's `requires`: it holds a required flag that conflicts with another present one
+    // as given, so `--circuit` with `--lockstep` would pass.
     if args.circuit.is_some() && !args.survey {
-        bail!("--circuit is the survey's circuit: give --survey too");
+        return Err(usage(
+            "--circuit is the survey's circuit: give --survey too",
+        ));
     }
-    if args.survey && args.gps_denied {
-        bail!("--survey and --gps-denied are two different flights: give one");
+    if args.lockstep && px4 {
+        return Err(usage(
+            "--lockstep flies the stand-in only: the real PX4 runs in real time (drop --lockstep or --autopilot px4)",
+        ));
     }
     if px4 && args.instance > 9 {
-        bail!(
+        return Err(usage(format!(
             "--instance {} with --autopilot px4: PX4 SITL instances are 0-9",
             args.instance
-        );
+        )));
     }
     if !px4 && (args.px4_dir.is_some() || !args.px4_params.is_empty() || args.no_netns) {
-        bail!("--px4-dir, --px4-param and --no-netns are for --autopilot px4");
+        return Err(usage(
+            "--px4-dir, --px4-param and --no-netns are for --autopilot px4",
+        ));
     }
-    if args
-        .lidar_fail_after
-        .is_some_and(|s| !(s.is_finite() && s >= 0.0))
-    {
-        bail!("--lidar-fail-after must be a number of seconds >= 0");
-    }
-    if args.lidar_fail_after.is_some() && (args.serve || args.lockstep) {
-        bail!("--lidar-fail-after needs a real-time flight (not --serve or --lockstep)");
+    if args.survey && !px4 && args.lidar_fail_after.is_some() {
+        return Err(usage(
+            "--lidar-fail-after with --survey needs --autopilot px4 (the stand-in's survey has no lidar fault)",
+        ));
     }
     Ok(())
 }
 
 /// `relax sim`.
-pub fn sim(args: SimArgs) -> Result<ExitCode> {
+pub fn sim(mut args: SimArgs, json: bool) -> Result<ExitCode> {
+    args.json = json;
     check_flags(&args)?;
     let scenario = load_scenario(&args.scenario)?;
     if args.lockstep {
@@ -519,6 +544,19 @@ fn serve(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode> {
         "target (local ENU): {:.2},{:.2} altitude {:.1}",
         t[0], t[1], scenario.altitude
     );
+    if args.json {
+        emit_json(&serde_json::json!({
+            "lidar": backend.lidar_path().display().to_string(),
+            "companion_port": companion,
+            "gcs_port": args.gcs_port,
+            "relaxd": [
+                "--serial", backend.lidar_path().display().to_string(),
+                "--mavlink", format!("udpin:127.0.0.1:{companion}"),
+            ],
+            "target_local": [t[0], t[1]],
+            "altitude_m": scenario.altitude,
+        }))?;
+    }
     use std::io::Write;
     std::io::stdout().flush().ok();
     let stop = Arc::new(AtomicBool::new(false));
@@ -742,7 +780,9 @@ fn survey_circuit(args: &SimArgs, scenario: &Scenario) -> Result<Vec<[f64; 2]>> 
             .collect::<Result<_>>()?,
         (None, "arena") => relax::sim::survey::ARENA_PILOT_CIRCUIT.to_vec(),
         (None, other) => {
-            bail!("--survey over {other:?}: give the circuit with --circuit \"X,Y;X,Y;...\"")
+            return Err(usage(format!(
+                "--survey over {other:?}: give the circuit with --circuit \"X,Y;X,Y;...\""
+            )));
         }
     };
     if waypoints.is_empty() {
@@ -991,13 +1031,15 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
             "ate": ate,
             "ulog": ulog.map(|u| u.display().to_string()),
         });
-        println!("{v}");
+        emit_json(&v)?;
     }
-    Ok(if ok {
-        ExitCode::SUCCESS
+    Ok(ExitCode::from(if ok {
+        exit::OK
+    } else if collisions > 0 {
+        exit::COLLIDED
     } else {
-        ExitCode::from(1)
-    })
+        exit::NOT_FLOWN
+    }))
 }
 
 /// The simulator's progress line (with the distance to the target when a mission flies) and
@@ -1050,10 +1092,10 @@ fn signal_flag(flag: Arc<AtomicBool>) {
 }
 
 fn exit_for(o: SimOutcome) -> ExitCode {
-    match o {
-        SimOutcome::Reached => ExitCode::SUCCESS,
-        SimOutcome::Collided => ExitCode::from(3),
-        SimOutcome::Timeout => ExitCode::from(4),
-        SimOutcome::Missed => ExitCode::from(5),
-    }
+    ExitCode::from(match o {
+        SimOutcome::Reached => exit::OK,
+        SimOutcome::Collided => exit::COLLIDED,
+        SimOutcome::Timeout => exit::TIMEOUT,
+        SimOutcome::Missed => exit::MISSED,
+    })
 }

@@ -1,6 +1,6 @@
 //! `relax train`: the D3QN/DQN trainer with a progress bar, checkpoints and a model card.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use relax::policy::QNetwork;
 use relax::rl::env::EnvConfig;
@@ -8,27 +8,38 @@ use relax::rl::trainer::{Algorithm, Stage, TrainConfig, Trained, Trainer, evalua
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+/// The flags a resumed run takes from its checkpoint instead.
+const NOT_WITH_RESUME: [&str; 8] = [
+    "algorithm",
+    "seed",
+    "episodes",
+    "scenario",
+    "finetune_episodes",
+    "finetune_scenario",
+    "config",
+    "checkpoint_dir",
+];
+
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
-    /// `d3qn` (the paper's dueling double DQN) or `dqn` (its plain DQN baseline) [default: the
-    /// config's, else d3qn].
-    #[arg(long)]
-    algorithm: Option<String>,
+    /// The algorithm [default: the config's, else d3qn].
+    #[arg(long, value_enum)]
+    algorithm: Option<AlgorithmArg>,
     /// Seed of the run (network init, exploration, episodes) [default: the config's, else 0].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     seed: Option<u64>,
     /// Episodes in the training scenario (Table III: 500) [default: 500]. Any of the four stage
     /// flags replaces the config's stages with these two.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     episodes: Option<u64>,
     /// Training scenario [default: train].
-    #[arg(long)]
+    #[arg(long, value_parser = super::scenario_arg)]
     scenario: Option<String>,
     /// Episodes of fine-tuning after training (0: none) [default: 0].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     finetune_episodes: Option<u64>,
-    /// Fine-tuning scenario [default: finetune].
-    #[arg(long)]
+    /// Fine-tuning scenario [default: finetune]. Only with --finetune-episodes.
+    #[arg(long, requires = "finetune_episodes", value_parser = super::scenario_arg)]
     finetune_scenario: Option<String>,
     /// A TOML file with a full `TrainConfig`; the flags above, where given, override its
     /// algorithm, seed and stages.
@@ -40,12 +51,22 @@ pub struct TrainArgs {
     /// Checkpoint directory (default: `<out>.train/`).
     #[arg(long)]
     checkpoint_dir: Option<PathBuf>,
-    /// Resume the run checkpointed in this directory (ignores the other training flags).
-    #[arg(long)]
+    /// Resume the run checkpointed in this directory: its configuration, seed and stages are
+    /// the checkpoint's, so not with the flags that set them.
+    #[arg(long, conflicts_with_all = NOT_WITH_RESUME)]
     resume: Option<PathBuf>,
     /// Greedy evaluation episodes in the fine-tuning (or training) scenario after training.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = 200, allow_negative_numbers = true)]
     eval_episodes: u64,
+}
+
+/// `--algorithm`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum AlgorithmArg {
+    /// The paper's dueling double DQN.
+    D3qn,
+    /// Its plain DQN baseline.
+    Dqn,
 }
 
 fn load_train_config(path: &Option<PathBuf>) -> Result<TrainConfig> {
@@ -61,11 +82,10 @@ fn load_train_config(path: &Option<PathBuf>) -> Result<TrainConfig> {
 
 /// The flags given on the command line over the config's algorithm, seed and stages.
 fn apply_flags(cfg: &mut TrainConfig, args: &TrainArgs) -> Result<()> {
-    if let Some(a) = &args.algorithm {
-        cfg.algorithm = match a.as_str() {
-            "d3qn" => Algorithm::D3qn,
-            "dqn" => Algorithm::Dqn,
-            other => bail!("--algorithm {other:?} is not known (known: d3qn, dqn)"),
+    if let Some(a) = args.algorithm {
+        cfg.algorithm = match a {
+            AlgorithmArg::D3qn => Algorithm::D3qn,
+            AlgorithmArg::Dqn => Algorithm::Dqn,
         };
     }
     if let Some(seed) = args.seed {
@@ -94,7 +114,7 @@ fn apply_flags(cfg: &mut TrainConfig, args: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn train(args: TrainArgs) -> Result<ExitCode> {
+pub fn train(args: TrainArgs, json: bool) -> Result<ExitCode> {
     let mut command = std::env::args().collect::<Vec<_>>().join(" ");
     if args.resume.is_some() {
         // A resumed run keeps the command that started it (from the card of the first run).
@@ -182,6 +202,27 @@ pub fn train(args: TrainArgs) -> Result<ExitCode> {
         &command,
         &greedy_line(&greedy, &eval_scenario, cfg.shield_in_training),
     )?;
+    if json {
+        let n = greedy.episodes.max(1) as f64;
+        super::emit_json(&serde_json::json!({
+            "algorithm": cfg.algorithm.name(),
+            "seconds": trained.elapsed_s,
+            "episodes": trained.episodes,
+            "steps": trained.steps,
+            "updates": trained.updates,
+            "eval": {
+                "scenario": eval_scenario,
+                "episodes": greedy.episodes,
+                "success_rate": greedy.success_rate(),
+                "collision_rate": greedy.collisions as f64 / n,
+                "timeout_rate": greedy.timeouts as f64 / n,
+                "shield": cfg.shield_in_training,
+            },
+            "onnx": args.out.display().to_string(),
+            "qnet": args.out.with_extension("qnet.json").display().to_string(),
+            "card": args.out.with_extension("md").display().to_string(),
+        }))?;
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -299,7 +340,7 @@ mod tests {
     use super::*;
     use clap::Parser;
 
-    #[derive(Parser)]
+    #[derive(Parser, Debug)]
     struct Cli {
         #[command(flatten)]
         args: TrainArgs,
@@ -373,9 +414,32 @@ mod tests {
     }
 
     #[test]
-    fn an_unknown_algorithm_is_named() {
-        let mut cfg = TrainConfig::default();
-        let e = apply_flags(&mut cfg, &parse(&["--algorithm", "ppo"])).unwrap_err();
-        assert!(e.to_string().contains("\"ppo\""), "{e}");
+    fn an_unknown_algorithm_is_refused_naming_the_known_ones() {
+        let e = Cli::try_parse_from(["train", "--algorithm", "ppo"]).unwrap_err();
+        let text = e.to_string();
+        assert!(
+            text.contains("'ppo'") && text.contains("d3qn") && text.contains("dqn"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn resume_refuses_the_flags_it_would_ignore() {
+        for flag in [
+            &["--seed", "3"][..],
+            &["--algorithm", "dqn"],
+            &["--episodes", "5"],
+            &["--config", "x.toml"],
+            &["--checkpoint-dir", "ck"],
+        ] {
+            let argv = ["train", "--resume", "ck"].iter().chain(flag.iter());
+            let e = Cli::try_parse_from(argv).unwrap_err();
+            assert_eq!(
+                e.kind(),
+                clap::error::ErrorKind::ArgumentConflict,
+                "{flag:?}: {e}"
+            );
+        }
+        assert!(Cli::try_parse_from(["train", "--resume", "ck", "--eval-episodes", "3"]).is_ok());
     }
 }
