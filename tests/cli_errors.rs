@@ -224,3 +224,429 @@ fn a_bad_lidar_salt_is_named_before_anything_runs() {
         );
     }
 }
+
+#[test]
+fn negative_coordinates_need_no_equals_sign() {
+    // The value after a coordinate flag is taken as its value, and the flag after it still parses.
+    let (code, text) = run(relaxd().args([
+        "--target",
+        "-20,5",
+        "--map-origin",
+        "-3,-1",
+        "--log",
+        "text",
+        "--print-config",
+    ]));
+    assert_eq!(code, 0, "{text}");
+    let cfg: toml::Table = toml::from_str(&text).expect("TOML");
+    assert_eq!(
+        cfg["mission"]["target_m"],
+        toml::Value::Array(vec![(-20.0).into(), 5.0.into()])
+    );
+    assert_eq!(
+        cfg["planning"]["map_origin_in_local_m"],
+        toml::Value::Array(vec![(-3.0).into(), (-1.0).into()])
+    );
+    // `--log` after the coordinate is a flag of its own: a bad value is its error.
+    let (code, text) = run(relaxd().args(["--target", "-20,5", "--log", "bogus"]));
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("'--log <LOG>'"), "{text}");
+    // A flag where a value should be is named as the bad value, not swallowed silently.
+    let (code, text) = run(relaxd().args(["--target", "--log", "text"]));
+    assert_eq!(code, 2, "{text}");
+    // `relax plan` (flown in tests/cli_json.rs) and the survey circuit.
+    let (code, text) = run(relax().args([
+        "plan",
+        "--map",
+        "/nonexistent/m.yaml",
+        "--from",
+        "-3,-4",
+        "--to",
+        "20,-5",
+    ]));
+    assert_eq!(code, 1, "parsed, then the map is missing: {text}");
+    assert!(text.contains("/nonexistent/m.yaml"), "{text}");
+    let (code, text) = run(relax().args(["sim", "--circuit", "-1,-2;3,-4", "--lockstep"]));
+    assert_eq!(code, 2, "{text}");
+    assert!(
+        text.contains("--survey"),
+        "parsed, then refused without --survey: {text}"
+    );
+    let (code, text) = run(relax().args(["sim", "--survey", "--circuit", "-1,-2;x,-4"]));
+    assert_eq!(code, 2, "{text}");
+    assert!(
+        text.contains("'--circuit <CIRCUIT>'") && text.contains("\"x,-4\""),
+        "{text}"
+    );
+}
+
+#[test]
+fn a_negative_number_reaches_the_flags_own_check() {
+    // Each flag takes a number; -1 must be judged as its value (never "unexpected argument").
+    let cases: &[(&str, &[&str], &str)] = &[
+        (
+            "relaxd",
+            &["--print-config", "--altitude", "-1"],
+            "mission.altitude_m",
+        ),
+        (
+            "relaxd",
+            &["--print-config", "--time-limit", "-1"],
+            "mission.time_limit_s",
+        ),
+        ("relaxd", &["check", "--wait", "-1"], "the wait"),
+        ("relaxd", &["check", "--lidar-seconds", "-1"], "-1"),
+        (
+            "relax",
+            &[
+                "plan", "--map", "m", "--from", "0,0", "--to", "1,1", "--radius", "-1",
+            ],
+            "--radius",
+        ),
+        (
+            "relax",
+            &[
+                "plan", "--map", "m", "--from", "0,0", "--to", "1,1", "--margin", "-1",
+            ],
+            "--margin",
+        ),
+        (
+            "relax",
+            &[
+                "plan", "--map", "m", "--from", "0,0", "--to", "1,1", "--seed", "-1",
+            ],
+            "--seed",
+        ),
+        ("relax", &["sim", "--seed", "-1"], "--seed"),
+        ("relax", &["sim", "--instance", "-1"], "--instance"),
+        ("relax", &["sim", "--gcs-port", "-1"], "--gcs-port"),
+        (
+            "relax",
+            &["sim", "--lidar-fail-after", "-1"],
+            "--lidar-fail-after",
+        ),
+        ("relax", &["eval", "--episodes", "-1"], "--episodes"),
+        ("relax", &["eval", "--seed", "-1"], "--seed"),
+        ("relax", &["eval", "--threads", "-1"], "--threads"),
+        (
+            "relax",
+            &["eval", "--replan-latency", "-1"],
+            "--replan-latency",
+        ),
+        ("relax", &["eval", "--lidar-salt", "-1"], "--lidar-salt"),
+        ("relax", &["train", "--seed", "-1"], "--seed"),
+        ("relax", &["train", "--episodes", "-1"], "--episodes"),
+        (
+            "relax",
+            &["train", "--finetune-episodes", "-1"],
+            "--finetune-episodes",
+        ),
+        (
+            "relax",
+            &["train", "--eval-episodes", "-1"],
+            "--eval-episodes",
+        ),
+        ("relax", &["bench", "plan", "--seeds", "-1"], "--seeds"),
+        (
+            "relax",
+            &["bench", "plan", "--ompl", "--ompl-runs", "-1"],
+            "--ompl-runs",
+        ),
+        (
+            "relax",
+            &["bench", "slam", "--max-scans", "-1"],
+            "--max-scans",
+        ),
+        (
+            "relax",
+            &["bench", "slam", "--survey-seeds", "-1"],
+            "--survey-seeds",
+        ),
+        (
+            "relax",
+            &["bench", "slam", "--loc-seeds", "-1"],
+            "--loc-seeds",
+        ),
+        (
+            "relax",
+            &["bench", "slam", "--lidar-salt", "-1"],
+            "--lidar-salt",
+        ),
+        ("relax", &["bench", "env", "--beams", "-1"], "--beams"),
+        ("relax", &["bench", "env", "--steps", "-1"], "--steps"),
+        ("relax", &["bench", "env", "--runs", "-1"], "--runs"),
+        (
+            "relax",
+            &["bench", "decision", "--episodes", "-1"],
+            "--episodes",
+        ),
+    ];
+    for (bin, args, names) in cases {
+        let mut cmd = if *bin == "relaxd" { relaxd() } else { relax() };
+        let (code, text) = run(cmd.args(*args));
+        assert_eq!(code, 2, "{bin} {args:?}: {text}");
+        assert!(
+            !text.contains("unexpected argument"),
+            "{bin} {args:?}: {text}"
+        );
+        assert!(text.contains(names), "{bin} {args:?} names {names}: {text}");
+    }
+}
+
+#[test]
+fn choices_are_listed_in_the_help_and_in_the_error() {
+    let cases: &[(&str, &[&str], &str, &str)] = &[
+        ("relaxd", &[], "--log", "journald"),
+        ("relaxd", &[], "--start", "command"),
+        ("relax", &["plan"], "--planner", "lazy-theta-star"),
+        ("relax", &["sim"], "--autopilot", "standin"),
+        ("relax", &["sim"], "--start", "pilot"),
+        ("relax", &["eval"], "--rows", "paper"),
+        ("relax", &["train"], "--algorithm", "d3qn"),
+        ("relax", &["bench", "plan"], "--maps", "rects41"),
+    ];
+    for (bin, sub, flag, choice) in cases {
+        let cmd = || if *bin == "relaxd" { relaxd() } else { relax() };
+        let (code, help) = run(cmd().args(*sub).arg("--help"));
+        assert_eq!(code, 0, "{help}");
+        // The flag's entry: its line and the indented lines under it, to the next flag.
+        let start = help
+            .find(&format!("  {flag} "))
+            .unwrap_or_else(|| panic!("{bin} {sub:?} --help has no {flag}:\n{help}"));
+        let entry = &help[start..];
+        let end = entry[2..].find("\n  -").map_or(entry.len(), |e| e + 2);
+        let entry = &entry[..end];
+        assert!(
+            (entry.contains("[possible values:") || entry.contains("Possible values:"))
+                && entry.contains(choice),
+            "{bin} {sub:?} {flag}: {entry}"
+        );
+        let (code, text) = run(cmd().args(*sub).args([*flag, "bogus"]));
+        assert_eq!(code, 2, "{text}");
+        assert!(
+            text.contains("invalid value 'bogus'")
+                && text.contains("[possible values:")
+                && text.contains(choice),
+            "{bin} {sub:?} {flag} bogus: {text}"
+        );
+    }
+}
+
+#[test]
+fn flags_a_mode_would_ignore_are_refused_naming_both() {
+    let cases: &[(&str, &[&str], &[&str])] = &[
+        (
+            "relax",
+            &["sim", "--survey", "--lockstep"],
+            &["--survey", "--lockstep"],
+        ),
+        (
+            "relax",
+            &["sim", "--circuit", "1,2"],
+            &["--circuit", "--survey"],
+        ),
+        (
+            "relax",
+            &["sim", "--autopilot", "px4", "--lockstep"],
+            &["--autopilot px4", "--lockstep"],
+        ),
+        (
+            "relax",
+            &["sim", "--lockstep", "--instance", "3"],
+            &["--lockstep", "--instance"],
+        ),
+        (
+            "relax",
+            &["sim", "--lockstep", "--start", "pilot"],
+            &["--lockstep", "--start"],
+        ),
+        (
+            "relax",
+            &["sim", "--lockstep", "--gcs-port", "14560"],
+            &["--lockstep", "--gcs-port"],
+        ),
+        (
+            "relax",
+            &["sim", "--lockstep", "--lidar-fail-after", "3"],
+            &["--lockstep", "--lidar-fail-after"],
+        ),
+        (
+            "relax",
+            &["sim", "--serve", "--config", "x.toml"],
+            &["--serve", "--config"],
+        ),
+        (
+            "relax",
+            &["sim", "--serve", "--no-plan"],
+            &["--serve", "--no-plan"],
+        ),
+        (
+            "relax",
+            &["sim", "--serve", "--start", "pilot"],
+            &["--serve", "--start"],
+        ),
+        (
+            "relax",
+            &["sim", "--serve", "--gps-denied"],
+            &["--serve", "--gps-denied"],
+        ),
+        (
+            "relax",
+            &["sim", "--survey", "--config", "x.toml"],
+            &["--survey", "--config"],
+        ),
+        (
+            "relax",
+            &["sim", "--survey", "--no-plan"],
+            &["--survey", "--no-plan"],
+        ),
+        (
+            "relax",
+            &["sim", "--survey", "--start", "pilot"],
+            &["--survey", "--start"],
+        ),
+        (
+            "relax",
+            &["sim", "--survey", "--gps-denied"],
+            &["--survey", "--gps-denied"],
+        ),
+        (
+            "relax",
+            &["sim", "--survey", "--lidar-fail-after", "3"],
+            &["--survey", "--lidar-fail-after"],
+        ),
+        (
+            "relax",
+            &["sim", "--gps-denied", "--config", "x.toml"],
+            &["--gps-denied", "--config"],
+        ),
+        (
+            "relax",
+            &["sim", "--gps-denied", "--no-plan"],
+            &["--gps-denied", "--no-plan"],
+        ),
+        (
+            "relax",
+            &["sim", "--px4-dir", "/x"],
+            &["--px4-dir", "--autopilot px4"],
+        ),
+        (
+            "relax",
+            &["sim", "--no-netns"],
+            &["--no-netns", "--autopilot px4"],
+        ),
+        (
+            "relax",
+            &["sim", "--autopilot", "px4", "--instance", "12"],
+            &["--instance", "--autopilot px4"],
+        ),
+        (
+            "relax",
+            &["train", "--resume", "ck", "--seed", "3"],
+            &["--resume", "--seed"],
+        ),
+        (
+            "relax",
+            &["train", "--resume", "ck", "--config", "t.toml"],
+            &["--resume", "--config"],
+        ),
+        (
+            "relax",
+            &["train", "--finetune-scenario", "arena"],
+            &["--finetune-scenario", "--finetune-episodes"],
+        ),
+        (
+            "relax",
+            &["bench", "plan", "--ompl-runs", "3"],
+            &["--ompl-runs", "--ompl"],
+        ),
+        (
+            "relax",
+            &["bench", "plan", "--ompl", "--ompl-json", "o.json"],
+            &["--ompl", "--ompl-json"],
+        ),
+        (
+            "relaxd",
+            &["--print-config", "check"],
+            &["--print-config", "check"],
+        ),
+        (
+            "relaxd",
+            &["--json"],
+            &["--json", "check", "--print-config"],
+        ),
+    ];
+    for (bin, args, names) in cases {
+        let mut cmd = if *bin == "relaxd" { relaxd() } else { relax() };
+        let (code, text) = run(cmd.args(*args));
+        assert_eq!(code, 2, "{bin} {args:?}: {text}");
+        for n in *names {
+            assert!(text.contains(n), "{bin} {args:?} names {n}: {text}");
+        }
+    }
+}
+
+#[test]
+fn relax_sim_exit_statuses_tell_errors_from_outcomes() {
+    let dir = std::env::temp_dir().join(format!("relax-cli-exit-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // GIVEN the open field with a time limit too short to get there
+    let empty = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/sitl/empty.toml"))
+        .unwrap()
+        .replace("time_limit_s = 120.0", "time_limit_s = 8.0");
+    let sc = dir.join("short.toml");
+    std::fs::write(&sc, empty).unwrap();
+    let out = dir.join("out");
+    // THEN the mission's outcome is its own status: down short of the target, missed
+    let (code, text) = run(relax()
+        .args(["sim", "--lockstep", "--scenario"])
+        .arg(&sc)
+        .arg("--out")
+        .arg(&out));
+    assert_eq!(code, 5, "{text}");
+    assert!(text.contains("missed"), "{text}");
+    // AND a runtime error is 1 (a config file that is not there)
+    let (code, text) = run(relax()
+        .args([
+            "sim",
+            "--lockstep",
+            "--config",
+            "/nonexistent/relaxd.toml",
+            "--out",
+        ])
+        .arg(&out));
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("/nonexistent/relaxd.toml"), "{text}");
+    // AND a usage error is 2, clap's or relax's own
+    let (code, _) = run(relax().args(["sim", "--no-such-flag"]));
+    assert_eq!(code, 2);
+    let (code, _) = run(relax().args(["sim", "--autopilot", "px4", "--lockstep"]));
+    assert_eq!(code, 2);
+    // AND `relax --help` lists them
+    let (_, help) = run(relax().arg("--help"));
+    assert!(help.contains("Exit status: 0 done"), "{help}");
+}
+
+#[test]
+fn relax_plan_defaults_are_relaxds() {
+    let relaxd = relax::route::PlanningConfig::default();
+    let (_, help) = run(relax().args(["plan", "--help"]));
+    let default_of = |flag: &str| {
+        let line = help
+            .lines()
+            .find(|l| l.trim_start().starts_with(&format!("{flag} ")))
+            .unwrap_or_else(|| panic!("no {flag} in {help}"));
+        let d = line.split("[default: ").nth(1).expect("a default");
+        d[..d.find(']').unwrap()].to_string()
+    };
+    assert_eq!(default_of("--planner"), relaxd.planner);
+    assert_eq!(
+        default_of("--radius").parse::<f64>().unwrap(),
+        relaxd.inflate.vehicle_radius_m
+    );
+    assert_eq!(
+        default_of("--margin").parse::<f64>().unwrap(),
+        relaxd.inflate.margin_m
+    );
+    assert_eq!(default_of("--seed").parse::<u64>().unwrap(), relaxd.seed);
+}
