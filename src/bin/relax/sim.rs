@@ -66,13 +66,14 @@ pub struct SimArgs {
     /// Fly straight for the target instead of along the path planned on the survey map.
     #[arg(long)]
     no_plan: bool,
-    /// With --serve: also create this symlink to the lidar's pseudo-terminal.
+    /// Also create this symlink to the lidar's pseudo-terminal (for --serve's external relaxd;
+    /// a real-time flight makes it too).
     #[arg(long)]
     lidar_link: Option<PathBuf>,
     /// The survey in real time: a scripted pilot flies a circuit by stick in Position mode on
     /// the ground-station link, relaxd maps it as a passenger (mapping mode, 0.05 m cells,
     /// saved on disarm into `--out`), and the simulator's ground truth scores the saved map.
-    /// Not with `--config`, `--lockstep`, `--serve`, `--no-plan` or `--start`.
+    /// Not with `--config`, `--lockstep`, `--serve`, `--gps-denied`, `--no-plan` or `--start`.
     #[arg(long, conflicts_with_all = ["config", "gps_denied", "no_plan", "start"])]
     survey: bool,
     /// The survey circuit, "X,Y;X,Y;..." in metres from the takeoff point (ENU); default: the
