@@ -37,10 +37,14 @@ struct Args {
     /// (overrides autopilot.connection).
     #[arg(long, global = true)]
     mavlink: Option<String>,
-    /// Mission target "X,Y": metres east,north of the autopilot's local origin (overrides
-    /// mission.target_m).
+    /// Mission target "X,Y": metres east,north of the autopilot's local origin, or of the
+    /// survey map's origin with --target-frame map (overrides mission.target_m).
     #[arg(long, global = true, value_parser = parse_xy, allow_hyphen_values = true)]
     target: Option<[f64; 2]>,
+    /// The frame of the target and waypoints (overrides mission.target_frame): local (PX4's
+    /// local frame of this boot) or map (the survey map's, placed before planning).
+    #[arg(long, global = true, value_enum)]
+    target_frame: Option<TargetFrameArg>,
     /// Survey map (ROS map_server YAML) to plan the mission on before takeoff (overrides
     /// planning.map).
     #[arg(long, global = true)]
@@ -74,6 +78,15 @@ struct Args {
 }
 
 /// `--log`.
+/// `--target-frame`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum TargetFrameArg {
+    /// PX4's local frame of this boot.
+    Local,
+    /// The survey map's frame.
+    Map,
+}
+
 #[derive(Copy, Clone, Debug, PartialEq, Eq, clap::ValueEnum)]
 enum LogArg {
     /// journald under systemd (`JOURNAL_STREAM` set), else text.
@@ -215,6 +228,12 @@ fn apply_overrides(args: &Args, cfg: &mut Config) {
     }
     if let Some(t) = args.target {
         cfg.mission.target_m = Some(t);
+    }
+    if let Some(f) = args.target_frame {
+        cfg.mission.target_frame = match f {
+            TargetFrameArg::Local => relax::mission::TargetFrame::Local,
+            TargetFrameArg::Map => relax::mission::TargetFrame::Map,
+        };
     }
     if let Some(m) = &args.map {
         cfg.planning.map = Some(m.clone());
