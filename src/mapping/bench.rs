@@ -7,7 +7,8 @@
 use super::clf::{ClfError, ClfLog, LaserReading, read_clf};
 use super::eval::{EvalError, RelationErrors, evaluate, evaluate_within, read_relations};
 use super::map_file::MapImage;
-use super::slam::{Slam, SlamOptions, compose};
+use super::pose::compose;
+use super::slam::{Slam, SlamOptions};
 use crate::msg::Pose2;
 use crate::time::Timestamp;
 use nalgebra::Vector2;

@@ -48,7 +48,7 @@ impl LaserReading {
         Pose2 {
             x: c * dx + s * dy,
             y: -s * dx + c * dy,
-            yaw: super::slam::wrap(self.laser_pose.yaw - self.odom.yaw),
+            yaw: super::pose::wrap(self.laser_pose.yaw - self.odom.yaw),
         }
     }
 }

@@ -299,7 +299,7 @@ fn pose_of(around: Pose2, w: &SearchWindow, ir: i64, tx: i64, ty: i64) -> Pose2 
     Pose2 {
         x: around.x + tx as f64 * w.lattice_m,
         y: around.y + ty as f64 * w.lattice_m,
-        yaw: super::slam::wrap(around.yaw + ir as f64 * w.angular_step_rad.max(1e-4)),
+        yaw: super::pose::wrap(around.yaw + ir as f64 * w.angular_step_rad.max(1e-4)),
     }
 }
 

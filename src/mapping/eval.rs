@@ -6,7 +6,7 @@
 //! `e_r = |wrap(yaw(delta) - yaw)|`. We report their mean and (population) standard deviation.
 //! Poses are matched to relation stamps exactly, by integer microseconds.
 
-use super::slam::{compose, inverse, wrap};
+use super::pose::{compose, inverse, wrap};
 use crate::msg::Pose2;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

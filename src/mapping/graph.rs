@@ -11,7 +11,7 @@
 //! with a few loop edges, whose elimination creates little fill, so a few thousand nodes take
 //! milliseconds (conjugate gradients, used before, needed thousands of iterations on long loops).
 
-use super::slam::{compose, inverse, wrap};
+use super::pose::{compose, inverse, wrap};
 use crate::msg::Pose2;
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use std::collections::{BTreeMap, BTreeSet};

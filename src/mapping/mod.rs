@@ -15,6 +15,7 @@ pub mod live;
 pub mod localizer;
 pub mod map_file;
 pub mod matcher;
+pub mod pose;
 pub mod pyramid;
 pub mod slam;
 

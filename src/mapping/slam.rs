@@ -23,6 +23,7 @@ use super::graph::{Edge, HeadingPrior, PoseGraph, between, information};
 use super::grid::UpdateOptions;
 use super::map_file::MapImage;
 use super::matcher::{MatchResult, MatcherOptions, match_scan};
+use super::pose::{compose, inverse, wrap};
 use super::pyramid::MapPyramid;
 use crate::msg::{Pose2, Scan};
 use crate::time::Timestamp;
@@ -291,33 +292,6 @@ pub struct Keyframe {
 /// A pose tied to a keyframe: the keyframe's index and the pose in that keyframe's frame. It
 /// follows the keyframe when the graph moves it ([`Slam::resolve`]).
 pub type Anchor = (usize, Pose2);
-
-/// Composes `a` then `b` (b expressed in a's frame).
-pub fn compose(a: Pose2, b: Pose2) -> Pose2 {
-    let (s, c) = a.yaw.sin_cos();
-    Pose2 {
-        x: a.x + c * b.x - s * b.y,
-        y: a.y + s * b.x + c * b.y,
-        yaw: wrap(a.yaw + b.yaw),
-    }
-}
-
-/// The inverse transform of `p`.
-pub fn inverse(p: Pose2) -> Pose2 {
-    let (s, c) = p.yaw.sin_cos();
-    Pose2 {
-        x: -(c * p.x + s * p.y),
-        y: -(-s * p.x + c * p.y),
-        yaw: wrap(-p.yaw),
-    }
-}
-
-/// Wraps an angle into (-pi, pi].
-pub fn wrap(a: f64) -> f64 {
-    let t = std::f64::consts::TAU;
-    let r = a.rem_euclid(t);
-    if r > std::f64::consts::PI { r - t } else { r }
-}
 
 fn to_world(pose: Pose2, pts: &[Vector2<f64>]) -> Vec<Vector2<f64>> {
     let (s, c) = pose.yaw.sin_cos();
