@@ -1,8 +1,9 @@
 //! PNG pictures of a world and a flight: obstacles (surveyed in grey, unsurveyed in orange),
-//! start and target, the flown track, the planned path, collisions and a scale bar. North is up.
+//! start and target, the flown track, the planned path, collisions, a scale bar, a title and a
+//! legend of what is drawn. North is up.
 //!
 //! Pure `image` drawing with small helpers of our own (discs, thick lines, shapes rasterised by
-//! their signed distance, a 3x5 digit font for the scale label). [`render_image`] is pure;
+//! their signed distance, a 3x5 font for the labels). [`render_image`] is pure;
 //! [`render_png`] writes the file.
 
 use crate::sim::scenario::Scenario;
@@ -45,6 +46,8 @@ pub struct RenderView {
     pub planned: Option<Vec<[f64; 2]>>,
     /// Where collisions happened (magenta crosses), metres.
     pub collisions: Vec<[f64; 2]>,
+    /// A line of text at the top left (for example the scenario, seed and outcome).
+    pub title: Option<String>,
     /// Largest picture side, pixels (>= 64). Default 1200.
     pub max_size_px: u32,
     /// Finest scale, pixels per metre. Default 40 (4 px per decimetre).
@@ -59,6 +62,7 @@ impl Default for RenderView {
             track: Vec::new(),
             planned: None,
             collisions: Vec::new(),
+            title: None,
             max_size_px: 1200,
             max_px_per_m: 40.0,
         }
@@ -202,9 +206,10 @@ impl Canvas {
     }
 }
 
-/// The 3x5 font: digits, `m` and `.`.
+/// The 3x5 font: digits, capital letters (lower case is drawn as capitals) and a little
+/// punctuation.
 fn glyph(c: char) -> Option<[&'static str; 5]> {
-    Some(match c {
+    Some(match c.to_ascii_uppercase() {
         '0' => ["111", "101", "101", "101", "111"],
         '1' => ["010", "110", "010", "010", "111"],
         '2' => ["111", "001", "111", "100", "111"],
@@ -215,10 +220,103 @@ fn glyph(c: char) -> Option<[&'static str; 5]> {
         '7' => ["111", "001", "001", "001", "001"],
         '8' => ["111", "101", "111", "101", "111"],
         '9' => ["111", "101", "111", "001", "111"],
-        'm' => ["00000", "00000", "11110", "10101", "10101"],
+        'A' => ["010", "101", "111", "101", "101"],
+        'B' => ["110", "101", "110", "101", "110"],
+        'C' => ["011", "100", "100", "100", "011"],
+        'D' => ["110", "101", "101", "101", "110"],
+        'E' => ["111", "100", "110", "100", "111"],
+        'F' => ["111", "100", "110", "100", "100"],
+        'G' => ["011", "100", "101", "101", "011"],
+        'H' => ["101", "101", "111", "101", "101"],
+        'I' => ["111", "010", "010", "010", "111"],
+        'J' => ["001", "001", "001", "101", "010"],
+        'K' => ["101", "101", "110", "101", "101"],
+        'L' => ["100", "100", "100", "100", "111"],
+        'M' => ["10001", "11011", "10101", "10001", "10001"],
+        'N' => ["1001", "1101", "1011", "1001", "1001"],
+        'O' => ["010", "101", "101", "101", "010"],
+        'P' => ["110", "101", "110", "100", "100"],
+        'Q' => ["010", "101", "101", "110", "011"],
+        'R' => ["110", "101", "110", "101", "101"],
+        'S' => ["011", "100", "010", "001", "110"],
+        'T' => ["111", "010", "010", "010", "010"],
+        'U' => ["101", "101", "101", "101", "111"],
+        'V' => ["101", "101", "101", "101", "010"],
+        'W' => ["10001", "10001", "10101", "11011", "10001"],
+        'X' => ["101", "101", "010", "101", "101"],
+        'Y' => ["101", "101", "010", "010", "010"],
+        'Z' => ["111", "001", "010", "100", "111"],
         '.' => ["0", "0", "0", "0", "1"],
+        ',' => ["00", "00", "00", "01", "10"],
+        ':' => ["0", "1", "0", "1", "0"],
+        '-' => ["000", "000", "111", "000", "000"],
+        '+' => ["000", "010", "111", "010", "000"],
+        '(' => ["01", "10", "10", "10", "01"],
+        ')' => ["10", "01", "01", "01", "10"],
+        '/' => ["001", "001", "010", "100", "100"],
         _ => return None,
     })
+}
+
+/// Pixel width of `s` in the 3x5 font at `scale`.
+fn text_width(s: &str, scale: i64) -> i64 {
+    s.chars()
+        .map(|ch| glyph(ch).map_or(4, |g| g[0].len() as i64 + 1))
+        .sum::<i64>()
+        * scale
+}
+
+/// One legend entry's symbol.
+#[derive(Copy, Clone)]
+enum Symbol {
+    Square(Rgb<u8>),
+    Line(Rgb<u8>),
+    Disc(Rgb<u8>),
+    Ring(Rgb<u8>),
+    Cross(Rgb<u8>),
+}
+
+/// The legend box, bottom right: a symbol and a label per entry.
+fn legend(cv: &mut Canvas, entries: &[(Symbol, &str)]) {
+    if entries.is_empty() {
+        return;
+    }
+    let (scale, row) = (2i64, 18i64);
+    let (w, h) = (cv.img.width() as i64, cv.img.height() as i64);
+    let label_w = entries
+        .iter()
+        .map(|(_, l)| text_width(l, scale))
+        .max()
+        .unwrap_or(0);
+    let (bw, bh) = (label_w + 44, entries.len() as i64 * row + 10);
+    let (x0, y0) = ((w - bw - 8).max(0), (h - bh - 8).max(0));
+    for y in y0..(y0 + bh).min(h) {
+        for x in x0..(x0 + bw).min(w) {
+            let edge = y == y0 || y == y0 + bh - 1 || x == x0 || x == x0 + bw - 1;
+            cv.put(x, y, if edge { INK } else { BACKGROUND });
+        }
+    }
+    for (k, (sym, label)) in entries.iter().enumerate() {
+        let cy = (y0 + 5 + k as i64 * row + row / 2) as f64;
+        let cx = (x0 + 18) as f64;
+        match *sym {
+            Symbol::Square(c) => {
+                for y in (cy as i64 - 5)..=(cy as i64 + 5) {
+                    for x in (cx as i64 - 5)..=(cx as i64 + 5) {
+                        cv.put(x, y, c);
+                    }
+                }
+            }
+            Symbol::Line(c) => cv.line([cx - 9.0, cy], [cx + 9.0, cy], 3.0, c),
+            Symbol::Disc(c) => cv.disc([cx, cy], 6.0, c),
+            Symbol::Ring(c) => {
+                cv.ring([cx, cy], 7.0, 2.0, c);
+                cv.cross([cx, cy], 3.0, 1.5, c);
+            }
+            Symbol::Cross(c) => cv.cross([cx, cy], 5.0, 2.5, c),
+        }
+        cv.text(x0 + 36, cy as i64 - 5, label, scale, INK);
+    }
 }
 
 /// Draws the world and the view into an image.
@@ -299,6 +397,40 @@ pub fn render_image(world: &World, view: &RenderView) -> Result<RgbImage, Render
         cv.cross(c, 6.0, 3.0, COLLISION);
     }
 
+    // Legend: what is on this picture.
+    let mut entries: Vec<(Symbol, &str)> = Vec::new();
+    if world.obstacles().iter().any(|o| o.surveyed) {
+        entries.push((Symbol::Square(SURVEYED), "on the survey map"));
+    }
+    if world.obstacles().iter().any(|o| !o.surveyed) {
+        entries.push((Symbol::Square(UNSURVEYED), "not on the map"));
+    }
+    if view.planned.is_some() {
+        entries.push((Symbol::Line(PLANNED), "planned route"));
+    }
+    if !view.track.is_empty() {
+        entries.push((Symbol::Line(TRACK), "flown track"));
+    }
+    if view.start.is_some() {
+        entries.push((Symbol::Disc(START), "start"));
+    }
+    if view.target.is_some() {
+        entries.push((Symbol::Ring(TARGET), "target"));
+    }
+    if !view.collisions.is_empty() {
+        entries.push((Symbol::Cross(COLLISION), "collision"));
+    }
+    legend(&mut cv, &entries);
+    if let Some(t) = &view.title {
+        let tw = text_width(t, 3);
+        for y in 4..30 {
+            for x in 4..(tw + 16).min(wp as i64) {
+                cv.put(x, y, BACKGROUND);
+            }
+        }
+        cv.text(10, 9, t, 3, INK);
+    }
+
     // Scale bar: a round length near a fifth of the width, bottom left.
     let target_m = w_m / 5.0;
     let len_m = [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0]
@@ -355,8 +487,15 @@ mod tests {
         ];
         view.planned = Some(view.track.clone());
         view.collisions = vec![[30.0, 0.0]];
+        view.title = Some("farm seed 3: reached in 71 s, 81 m flown".into());
         let img = render_image(&world, &view).unwrap();
         assert!(img.width() <= 1200 && img.height() <= 1200);
+        // The legend's frame at the bottom right, the title's ink at the top left; a letter of
+        // the font is not blank.
+        let (w, h) = img.dimensions();
+        assert_eq!(*img.get_pixel(w - 9, h - 9), INK);
+        assert!((9..30).any(|y| (10..300).any(|x| *img.get_pixel(x, y) == INK)));
+        assert!(('a'..='z').all(|c| glyph(c).is_some_and(|g| g.concat().contains('1'))));
         assert_eq!(img.width(), 1200, "the longer side fills the cap");
         // Unsurveyed bars show in their own colour, surveyed obstacles in theirs.
         let count = |c: Rgb<u8>| img.pixels().filter(|p| **p == c).count();

@@ -373,6 +373,10 @@ fn write_png(
     let view = relax::sim::render::RenderView {
         track: track.to_vec(),
         collisions: report.collisions.iter().map(|c| c.at).collect(),
+        title: Some(format!(
+            "{} seed {}: {} in {:.0} s, {:.0} m flown",
+            report.scenario, report.seed, report.outcome, report.time_s, report.path_m
+        )),
         ..relax::sim::render::RenderView::for_scenario(sc)
     };
     relax::sim::render::render_png(&png, sitl_world, &view)
