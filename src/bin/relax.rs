@@ -851,30 +851,48 @@ fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
                 ..Default::default()
             };
             let mut all = Vec::new();
+            let mut replans = Vec::new();
             for seed in 0..episodes {
                 let policy = Flight::policy_from_config(&cfg)?;
                 let planner = Some(survey_planner(&sc, &cfg)?);
                 let run = run_mission(sc.clone(), seed, cfg.clone(), policy, planner, &opts);
                 all.extend(run.decision_ns);
+                replans.extend(run.replan_ns);
             }
             all.sort_unstable();
+            replans.sort_unstable();
             let p50 = percentile(&all, 0.5) / 1e3;
             let p99 = percentile(&all, 0.99) / 1e3;
             let max = all.last().copied().unwrap_or(0) as f64 / 1e3;
-            println!("| what | decisions | p50 (us) | p99 (us) | max (us) |");
+            let r50 = percentile(&replans, 0.5) / 1e6;
+            let r99 = percentile(&replans, 0.99) / 1e6;
+            let rmax = replans.last().copied().unwrap_or(0) as f64 / 1e6;
+            println!("| what | count | p50 | p99 | max |");
             println!("|---|---|---|---|---|");
             println!(
-                "| scan -> setpoint (baseline, {}) | {} | {:.2} | {:.2} | {:.2} |",
+                "| scan -> setpoint (baseline, {}) | {} | {:.2} us | {:.2} us | {:.2} us |",
                 sc.name,
                 all.len(),
                 p50,
                 p99,
                 max
             );
+            println!(
+                "| in-flight re-plan ({}, {}) | {} | {:.2} ms | {:.2} ms | {:.2} ms |",
+                cfg.planning.planner,
+                sc.name,
+                replans.len(),
+                r50,
+                r99,
+                rmax
+            );
+            println!("{}", target_line("re-plan p99", r99, 5.0, false, "ms"));
             if json {
-                emit_json(
-                    &serde_json::json!({"decisions": all.len(), "p50_us": p50, "p99_us": p99, "max_us": max}),
-                )?;
+                emit_json(&serde_json::json!({
+                    "decisions": all.len(), "p50_us": p50, "p99_us": p99, "max_us": max,
+                    "replans": replans.len(), "replan_p50_ms": r50, "replan_p99_ms": r99,
+                    "replan_max_ms": rmax,
+                }))?;
             }
             Ok(ExitCode::SUCCESS)
         }

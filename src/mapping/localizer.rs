@@ -40,6 +40,7 @@
 use super::grid::{OccupancyGrid, UpdateOptions, log_odds};
 use super::map_file::{Cell, MapImage};
 use super::matcher::{MatchResult, MatcherOptions, match_scan};
+use super::pose::wrap;
 use super::pyramid::MapPyramid;
 use crate::msg::Pose2;
 use crate::time::Timestamp;
@@ -204,12 +205,7 @@ pub struct Localization {
 /// The map pose `pose_at_scan` moved by `delta`, a motion expressed in the body frame at
 /// `pose_at_scan` (pose composition `pose_at_scan ⊕ delta`).
 pub fn propagate(pose_at_scan: Pose2, delta: Pose2) -> Pose2 {
-    let (s, c) = pose_at_scan.yaw.sin_cos();
-    Pose2 {
-        x: pose_at_scan.x + c * delta.x - s * delta.y,
-        y: pose_at_scan.y + s * delta.x + c * delta.y,
-        yaw: wrap(pose_at_scan.yaw + delta.yaw),
-    }
+    super::pose::compose(pose_at_scan, delta)
 }
 
 /// The motion from `from` to `to` in the body frame at `from` (`from⁻¹ ⊕ to`), so that
@@ -224,11 +220,6 @@ pub fn relative(from: Pose2, to: Pose2) -> Pose2 {
         y: -s * dx + c * dy,
         yaw: wrap(to.yaw - from.yaw),
     }
-}
-
-fn wrap(a: f64) -> f64 {
-    let r = a.rem_euclid(TAU);
-    if r > PI { r - TAU } else { r }
 }
 
 /// Distance from each map cell centre to the nearest occupied cell centre, metres (chamfer).

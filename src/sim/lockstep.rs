@@ -141,6 +141,9 @@ pub struct LockstepRun {
     pub track: Vec<[f64; 2]>,
     /// Wall-clock nanoseconds per navigator decision (empty unless `time_decisions`).
     pub decision_ns: Vec<u64>,
+    /// With [`LockstepOptions::time_decisions`] and re-plans off the loop
+    /// ([`LockstepOptions::replan_latency`]): each re-plan's wall time, nanoseconds.
+    pub replan_ns: Vec<u64>,
     /// Status lines the daemon core produced, with simulated time.
     pub notes: Vec<(f64, String)>,
     /// The true vehicle pose in PX4's local frame every 20 ms: (time, pose).
@@ -269,6 +272,7 @@ pub fn run_mission(
     let mut to_px4 = Deframer::default();
     let mut bytes = Vec::with_capacity(512);
     let mut decision_ns = Vec::new();
+    let mut replan_ns = Vec::new();
     let px4_header = |seq: u8| MavHeader {
         system_id: 1,
         component_id: 1,
@@ -369,7 +373,12 @@ pub fn run_mission(
         if replan.as_ref().is_some_and(|(due, _)| *due <= now)
             && let Some((_, job)) = replan.take()
         {
-            flight.handle_replan(now, job.run());
+            let t0 = opts.time_decisions.then(std::time::Instant::now);
+            let done = job.run();
+            if let Some(t0) = t0 {
+                replan_ns.push(t0.elapsed().as_nanos() as u64);
+            }
+            flight.handle_replan(now, done);
         }
         while lidar.poll_event().is_some() {}
         while let Some(req) = lidar.poll_transmit() {
@@ -459,6 +468,7 @@ pub fn run_mission(
         report: MissionReport::from_sitl(&sitl, seed, daemon_outcome),
         track: sitl.track().to_vec(),
         decision_ns,
+        replan_ns,
         notes,
         truth,
         map: flight.mapper().map(|m| m.map_image()),
