@@ -315,6 +315,45 @@ fn sigterm_to_a_passenger_in_flight_leaves_the_vehicle_to_its_pilot() {
 }
 
 #[test]
+fn relaxd_started_while_a_pilot_flies_commands_nothing() {
+    // GIVEN a pilot flying two legs by stick, and relaxd (re)started 20 s into that flight
+    // with a mission target and the simulator's own go (the most it could be allowed)
+    let mut sc = Scenario::builtin("arena").unwrap();
+    sc.time_limit_s = 120.0;
+    let mut cfg = Config::default();
+    cfg.mission.target_m = Some([14.0, 10.0]);
+    cfg.mission.start = relax::mission::StartMode::Auto;
+    let plan = PilotPlan {
+        waypoints: relax::sim::survey::ARENA_PILOT_CIRCUIT[..2].to_vec(),
+        altitude_m: sc.altitude,
+        eyes: PilotEyes::Telemetry,
+        ..PilotPlan::default()
+    };
+    let opts = LockstepOptions {
+        pilot: Some(plan),
+        daemon_start: std::time::Duration::from_secs(20),
+        start: relax::mission::StartMode::Auto,
+        ..Default::default()
+    };
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+    let run = run_mission(sc, 1, cfg, policy, None, &opts);
+    let notes = common::Notes::of(&run);
+    // THEN relaxd only reports: no Offboard, no Land, no arming of its own; the pilot flies
+    // the flight to its end and lands
+    assert!(notes.any("already armed or flying"), "{notes:?}");
+    assert!(
+        !run.px4_states
+            .iter()
+            .any(|s| matches!(s.1, NavMode::Land | NavMode::Offboard)),
+        "{:?}",
+        run.px4_states
+    );
+    assert!(!notes.any("landing"), "{notes:?}");
+    assert_eq!(run.pilot_phase, Some(PilotPhase::Done), "{notes:?}");
+    assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
+}
+
+#[test]
 fn arena_localization_in_the_survey_map_tracks_truth() {
     let (_, run) = common::arena_localization_flight(Default::default(), Vec::new());
     assert!(run.report.landed, "{}", run.report.summary());

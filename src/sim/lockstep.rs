@@ -112,6 +112,10 @@ pub struct LockstepOptions {
     /// Who starts the mission: [`StartMode::Auto`] (the default: the simulator's own go), or
     /// the pilot or a ground station of the test's.
     pub start: StartMode,
+    /// When relaxd comes up, simulated time from PX4's boot (zero: together). Before it, the
+    /// daemon core hears nothing and the lidar is not started: a relaxd started (or restarted
+    /// by systemd) while a pilot already flies.
+    pub daemon_start: Duration,
 }
 
 impl Default for LockstepOptions {
@@ -128,6 +132,7 @@ impl Default for LockstepOptions {
             replan_latency: None,
             lidar_salt: super::sitl::LIDAR_SALT,
             start: StartMode::Auto,
+            daemon_start: Duration::ZERO,
         }
     }
 }
@@ -280,9 +285,10 @@ pub fn run_mission(
     };
     let mut px4_seq = 0u8;
     let mut now = Timestamp::ZERO;
-    lidar.start(now);
-    let mut flight_due = Some(now);
-    let mut lidar_due = lidar.poll_timeout();
+    let daemon_start = Timestamp::ZERO + opts.daemon_start;
+    let mut daemon_up = false;
+    let mut flight_due = None;
+    let mut lidar_due = None;
     let mut end_at: Option<Timestamp> = None;
 
     let active = |t: Timestamp, pick: fn(&Fault) -> bool| {
@@ -298,6 +304,12 @@ pub fn run_mission(
     let mut companion_sent = std::collections::BTreeMap::<&'static str, Sent>::new();
     let mut next_truth = Timestamp::ZERO;
     loop {
+        if !daemon_up && now >= daemon_start {
+            daemon_up = true;
+            lidar.start(now);
+            lidar_due = lidar.poll_timeout();
+            flight_due = Some(now);
+        }
         now += opts.io_dt;
         sitl.advance_to(now);
         let silent = active(now, |f| matches!(f, Fault::LidarSilent { .. }));
@@ -341,7 +353,7 @@ pub fn run_mission(
                 relay(&mut to_pilot, &bytes, |h, m| p.handle_message(now, h, m));
                 continue;
             }
-            if link != LinkId::Onboard || down_lost {
+            if link != LinkId::Onboard || down_lost || !daemon_up {
                 continue;
             }
             bytes.clear();
@@ -354,7 +366,7 @@ pub fn run_mission(
 
         // Lidar -> companion, as RPLiDAR bytes at the A1's baud rate.
         let out = sitl.lidar_poll_output();
-        if !out.is_empty() {
+        if !out.is_empty() && daemon_up {
             lidar.handle_bytes(now, &out);
         }
         if lidar_due.is_some_and(|t| t <= now) {
@@ -387,7 +399,9 @@ pub fn run_mission(
         while let Some(on) = lidar.poll_motor() {
             sitl.lidar_set_motor(on);
         }
-        lidar_due = lidar.poll_timeout();
+        if daemon_up {
+            lidar_due = lidar.poll_timeout();
+        }
 
         // The pilot's sticks and commands -> PX4's GCS link.
         if let Some(p) = &mut pilot {
@@ -439,7 +453,11 @@ pub fn run_mission(
                 }
             });
         }
-        flight_due = flight.poll_timeout(now);
+        flight_due = if daemon_up {
+            flight.poll_timeout(now)
+        } else {
+            None
+        };
         for (_, text) in flight.drain_notes() {
             notes.push((now.as_secs_f64(), text));
         }
