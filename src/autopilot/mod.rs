@@ -6,6 +6,7 @@
 //! - [`events`]: PX4's events decoded with its own definitions ([`px4_events`]), and its
 //!   latest health report (why it refuses to arm).
 //! - [`params`]: PX4's parameters as relaxd reads them, and the failsafe rules.
+//! - [`signing`]: MAVLink 2 message signing (signer, verifier, key file), clock passed in.
 //! - [`statustext`]: STATUSTEXT chunks put back together.
 //! - [`transport`]: the tokio edge (UDP in/out, serial) and connection strings.
 //!
@@ -15,6 +16,7 @@ pub mod events;
 pub mod link;
 pub mod params;
 pub mod px4_events;
+pub mod signing;
 pub mod statustext;
 pub mod transport;
 pub mod wire;
@@ -24,4 +26,4 @@ pub use link::{
     ObstacleBins, OdometryInput, obstacle_bins_from_sectors,
 };
 pub use transport::{ConnectionString, Transport, TransportError, wait_for_heartbeat};
-pub use wire::{Deframer, WireError, WireStats, encode};
+pub use wire::{Deframer, Frame, WireError, WireStats, encode, encode_signed};

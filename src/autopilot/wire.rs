@@ -8,7 +8,9 @@
 //! or unknown frame never hides the frames that follow it. Errors are returned (and counted in
 //! [`WireStats`]) so the caller can log them; none of them is fatal.
 //!
-//! Signatures are carried but not verified: relax does not use MAVLink signing.
+//! Signed frames (MAVLink 2 signing, [`super::signing`]) are decoded like any other;
+//! [`Deframer::next_frame`] hands out each frame's bytes with it so that the session holding the
+//! key can check the signature ([`super::signing::Verifier`]), and [`encode_signed`] signs.
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
@@ -33,6 +35,37 @@ pub fn encode(header: MavHeader, msg: &MavMessage, out: &mut Vec<u8>) {
     let mut raw = MAVLinkV2MessageRaw::new();
     raw.serialize_message(header, msg);
     out.extend_from_slice(raw.raw_bytes());
+}
+
+/// [`encode`], then signed by `signer` at `now` (MAVLink 2 signing).
+pub fn encode_signed(
+    header: MavHeader,
+    msg: &MavMessage,
+    signer: &mut super::signing::Signer,
+    now: crate::time::Timestamp,
+    out: &mut Vec<u8>,
+) {
+    let start = out.len();
+    encode(header, msg, out);
+    signer.sign(now, out, start);
+}
+
+/// One decoded frame and its bytes on the wire (STX through the signature, if any).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame<'a> {
+    /// The header.
+    pub header: MavHeader,
+    /// The message.
+    pub message: MavMessage,
+    /// The whole frame as received, for [`super::signing::Verifier::check`].
+    pub raw: &'a [u8],
+}
+
+impl Frame<'_> {
+    /// Whether the frame carries a signature (MAVLink 2, incompatibility flag 0x01).
+    pub fn signed(&self) -> bool {
+        self.raw.len() > 2 && self.raw[0] == STX_V2 && self.raw[2] & IFLAG_SIGNED != 0
+    }
 }
 
 /// Why a candidate frame was not decoded. Each is counted in [`WireStats`]; decoding continues
@@ -90,7 +123,7 @@ pub struct WireStats {
     pub frames: u64,
     /// Of those, MAVLink 1 frames.
     pub frames_v1: u64,
-    /// Of those, signed MAVLink 2 frames (signature not verified).
+    /// Of those, signed MAVLink 2 frames (checked by whoever holds the key, not here).
     pub signed: u64,
     /// Bytes skipped while looking for a frame start (including the start byte of every rejected
     /// candidate).
@@ -189,6 +222,12 @@ impl Deframer {
     /// The next frame or error, `None` when the buffered bytes hold no complete frame.
     #[allow(clippy::should_implement_trait)] // a fallible pull over pushed input, not an iterator
     pub fn next(&mut self) -> Option<Result<(MavHeader, MavMessage), WireError>> {
+        self.next_frame()
+            .map(|r| r.map(|frame| (frame.header, frame.message)))
+    }
+
+    /// [`next`](Self::next) with the frame's bytes, to check its signature.
+    pub fn next_frame(&mut self) -> Option<Result<Frame<'_>, WireError>> {
         let rest = &self.buf[self.pos..];
         let Some(start) = rest.iter().position(|&b| b == STX_V1 || b == STX_V2) else {
             self.stats.skipped_bytes += rest.len() as u64;
@@ -240,8 +279,13 @@ impl Deframer {
                 } else if self.buf[self.pos + 2] & IFLAG_SIGNED != 0 {
                     self.stats.signed += 1;
                 }
+                let start = self.pos;
                 self.pos += len;
-                Some(Ok((header, msg)))
+                Some(Ok(Frame {
+                    header,
+                    message: msg,
+                    raw: &self.buf[start..start + len],
+                }))
             }
         }
     }
