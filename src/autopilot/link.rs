@@ -15,9 +15,12 @@
 //!   outcome as [`LinkEvent::CommandResult`];
 //! - streams the latest offboard setpoint at `setpoint_hz` while the caller keeps refreshing it,
 //!   and stops (so PX4's own offboard-loss failsafe takes over) when the caller goes quiet;
-//! - answers PX4's TIMESYNC requests; sends STATUSTEXT, OBSTACLE_DISTANCE and ODOMETRY on demand.
+//! - answers PX4's TIMESYNC requests; sends STATUSTEXT, OBSTACLE_DISTANCE and ODOMETRY on demand;
+//! - with MAVLink 2 signing on ([`Link::enable_signing`]): signs every frame, sends PX4 the key
+//!   with SETUP_SIGNING once connected, obeys only correctly signed commands to its own
+//!   component (frames fed with [`Link::handle_frame`]), and reports what it refused.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeSet, VecDeque};
 use std::time::Duration;
 
 use mavlink::MavHeader;
@@ -31,6 +34,7 @@ use crate::time::{Timestamp, earliest};
 
 use super::events::{Px4Events, unhealthy_sensors};
 use super::params::ParamValue;
+use super::signing::{SignatureCheck, Signer, SigningEpoch, SigningKey, SigningOptions, Verifier};
 use super::wire;
 
 /// MAV_COMP_ID_ONBOARD_COMPUTER.
@@ -439,6 +443,19 @@ pub enum LinkEvent {
         /// The `confirmation` field (0 on the first send, more on resends).
         confirmation: u8,
     },
+    /// Signing is on and a frame was refused (a command to relaxd not correctly signed, or
+    /// telemetry that must be signed and was not). Reported once per source and reason; every
+    /// refusal is counted in [`Link::signing_stats`].
+    FrameRefused {
+        /// Sender's system id.
+        from_system: u8,
+        /// Sender's component id.
+        from_component: u8,
+        /// The message's MAVLink name.
+        message: &'static str,
+        /// Why.
+        why: SignatureCheck,
+    },
     /// A STATUSTEXT from the autopilot (chunks are not reassembled; NULs removed).
     StatusText {
         /// Severity.
@@ -595,6 +612,37 @@ pub struct Link {
     acked: VecDeque<Acked>,
     param_reads: Vec<ParamRead>,
     clock: ClockSync,
+    /// MAVLink 2 signing, when on.
+    signing: Option<LinkSigning>,
+    /// The latest `now` handed in: the time outgoing frames are signed at.
+    now: Timestamp,
+}
+
+/// What signing refused and sent so far.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
+pub struct SigningStats {
+    /// Frames accepted with a valid signature.
+    pub valid: u64,
+    /// Commands to relaxd's own component refused (unsigned, badly signed, replayed).
+    pub refused_commands: u64,
+    /// Other frames refused (telemetry unsigned without `allow_unsigned_from_autopilot`, or
+    /// badly signed, or replayed).
+    pub refused_other: u64,
+    /// Unsigned frames accepted from the autopilot (`allow_unsigned_from_autopilot`).
+    pub unsigned_accepted: u64,
+    /// SETUP_SIGNING messages sent to the autopilot.
+    pub setup_sent: u64,
+}
+
+#[derive(Debug)]
+struct LinkSigning {
+    signer: Signer,
+    verifier: Verifier,
+    epoch: SigningEpoch,
+    allow_unsigned_from_autopilot: bool,
+    stats: SigningStats,
+    /// (source, reason) pairs already reported with [`LinkEvent::FrameRefused`].
+    reported: BTreeSet<((u8, u8), SignatureCheck)>,
 }
 
 impl Link {
@@ -625,7 +673,109 @@ impl Link {
             acked: VecDeque::new(),
             param_reads: Vec::new(),
             clock: ClockSync::default(),
+            signing: None,
+            now: Timestamp::ZERO,
         }
+    }
+
+    /// Turns MAVLink 2 signing on (`[autopilot.signing]`): frames are signed with `key` and
+    /// `opts.link_id`, their timestamps `epoch` + `now`.
+    pub fn enable_signing(&mut self, key: SigningKey, epoch: SigningEpoch, opts: &SigningOptions) {
+        self.signing = Some(LinkSigning {
+            signer: Signer::new(key.clone(), opts.link_id, epoch),
+            verifier: Verifier::new(key),
+            epoch,
+            allow_unsigned_from_autopilot: opts.allow_unsigned_from_autopilot,
+            stats: SigningStats::default(),
+            reported: BTreeSet::new(),
+        });
+    }
+
+    /// Signing's counters, when signing is on.
+    pub fn signing_stats(&self) -> Option<SigningStats> {
+        self.signing.as_ref().map(|s| s.stats)
+    }
+
+    /// Feeds one received frame, with its bytes for the signature check. Without signing it is
+    /// [`handle_message`](Self::handle_message).
+    pub fn handle_frame(&mut self, now: Timestamp, frame: &wire::Frame<'_>) {
+        let check = match &mut self.signing {
+            Some(s) => s.verifier.check(frame.raw),
+            None => SignatureCheck::Unverified,
+        };
+        self.handle_checked(now, frame.header, &frame.message, check);
+    }
+
+    /// Whether signing lets this frame through; counts and reports a refusal.
+    fn signing_admits(
+        &mut self,
+        header: MavHeader,
+        msg: &MavMessage,
+        check: SignatureCheck,
+    ) -> bool {
+        let own = (self.system_id(), self.opts.component_id);
+        let Some(s) = &mut self.signing else {
+            return true;
+        };
+        if check.valid() {
+            s.stats.valid += 1;
+            return true;
+        }
+        let to_us = match msg {
+            MavMessage::COMMAND_LONG(c) => (c.target_system, c.target_component) == own,
+            MavMessage::COMMAND_INT(c) => (c.target_system, c.target_component) == own,
+            _ => false,
+        };
+        let unsigned = matches!(check, SignatureCheck::Unsigned | SignatureCheck::Unverified);
+        if !to_us && unsigned && s.allow_unsigned_from_autopilot {
+            s.stats.unsigned_accepted += 1;
+            return true;
+        }
+        if to_us {
+            s.stats.refused_commands += 1;
+        } else {
+            s.stats.refused_other += 1;
+        }
+        let from = (header.system_id.min(255) as u8, header.component_id);
+        let why = if unsigned {
+            SignatureCheck::Unsigned
+        } else {
+            check
+        };
+        if s.reported.insert((from, why)) {
+            use mavlink::Message;
+            self.events.push_back(LinkEvent::FrameRefused {
+                from_system: from.0,
+                from_component: from.1,
+                message: msg.message_name(),
+                why,
+            });
+        }
+        // An autopilot that does not sign yet cannot be heard until it has the key: hand it
+        // over at each of its unsigned heartbeats until it signs.
+        if unsigned
+            && self.autopilot.is_none()
+            && let MavMessage::HEARTBEAT(hb) = msg
+            && is_autopilot(hb)
+        {
+            self.setup_signing(self.now, from.0, from.1);
+        }
+        false
+    }
+
+    /// Installs relaxd's key on the autopilot (SETUP_SIGNING), when signing is on.
+    fn setup_signing(&mut self, now: Timestamp, sys: u8, comp: u8) {
+        let Some(s) = &mut self.signing else {
+            return;
+        };
+        s.stats.setup_sent += 1;
+        self.tx
+            .push_back(MavMessage::SETUP_SIGNING(SETUP_SIGNING_DATA {
+                initial_timestamp: s.epoch.ticks(now),
+                target_system: sys,
+                target_component: comp,
+                secret_key: *s.signer.key().bytes(),
+            }));
     }
 
     /// The options it runs with.
@@ -715,8 +865,23 @@ impl Link {
         h
     }
 
-    /// Feeds one received message.
+    /// Feeds one received message. With signing on, a message without its bytes counts as
+    /// unsigned: use [`handle_frame`](Self::handle_frame).
     pub fn handle_message(&mut self, now: Timestamp, header: MavHeader, msg: &MavMessage) {
+        self.handle_checked(now, header, msg, SignatureCheck::Unverified);
+    }
+
+    fn handle_checked(
+        &mut self,
+        now: Timestamp,
+        header: MavHeader,
+        msg: &MavMessage,
+        check: SignatureCheck,
+    ) {
+        self.now = self.now.max(now);
+        if !self.signing_admits(header, msg, check) {
+            return;
+        }
         if let MavMessage::HEARTBEAT(hb) = msg {
             self.on_heartbeat(now, header, hb);
             return;
@@ -867,12 +1032,7 @@ impl Link {
         };
         match self.autopilot {
             None => {
-                let is_autopilot = hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID
-                    && !matches!(
-                        hb.mavtype,
-                        MavType::MAV_TYPE_GCS | MavType::MAV_TYPE_ONBOARD_CONTROLLER
-                    );
-                if !is_autopilot {
+                if !is_autopilot(hb) {
                     return;
                 }
                 self.autopilot = Some((sys, header.component_id));
@@ -882,6 +1042,7 @@ impl Link {
                 });
                 // Our heartbeat goes out with the learned id at once.
                 self.next_heartbeat = None;
+                self.setup_signing(now, sys, header.component_id);
                 self.request_intervals();
             }
             Some((s, c)) if s == sys && c == header.component_id => {
@@ -889,6 +1050,7 @@ impl Link {
                     self.lost = false;
                     self.events.push_back(LinkEvent::Regained);
                     // PX4 may have rebooted and forgotten our stream requests.
+                    self.setup_signing(now, sys, header.component_id);
                     self.request_intervals();
                 }
             }
@@ -1153,6 +1315,7 @@ impl Link {
 
     /// Advances timers: heartbeat, heartbeat loss, command retries, setpoint stream.
     pub fn handle_timeout(&mut self, now: Timestamp) {
+        self.now = self.now.max(now);
         // Our heartbeat.
         if self.next_heartbeat.is_none_or(|t| now >= t) {
             self.tx.push_back(self.own_heartbeat());
@@ -1378,14 +1541,18 @@ impl Link {
         self.tx.pop_front()
     }
 
-    /// Frames the next message to send (MAVLink 2, our header, next sequence number) onto `out`.
-    /// Returns false when there was nothing to send.
+    /// Frames the next message to send (MAVLink 2, our header, next sequence number) onto `out`,
+    /// signed when signing is on (at the latest `now` handed in). Returns false when there was
+    /// nothing to send.
     pub fn poll_transmit_frame(&mut self, out: &mut Vec<u8>) -> bool {
         let Some(msg) = self.tx.pop_front() else {
             return false;
         };
         let header = self.next_header();
-        wire::encode(header, &msg, out);
+        match &mut self.signing {
+            Some(s) => wire::encode_signed(header, &msg, &mut s.signer, self.now, out),
+            None => wire::encode(header, &msg, out),
+        }
         true
     }
 
@@ -1438,6 +1605,15 @@ impl Link {
             mavlink_version: 3,
         })
     }
+}
+
+/// Whether a HEARTBEAT is an autopilot's (not a ground station's or a companion's).
+fn is_autopilot(hb: &HEARTBEAT_DATA) -> bool {
+    hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID
+        && !matches!(
+            hb.mavtype,
+            MavType::MAV_TYPE_GCS | MavType::MAV_TYPE_ONBOARD_CONTROLLER
+        )
 }
 
 /// Body yaw rate, FRD (clockwise seen from above) into FLU (counter-clockwise).
@@ -2345,6 +2521,175 @@ mod tests {
             .map(|r| r.expect("valid").0.sequence)
             .collect();
         assert_eq!(seqs, vec![0, 1]);
+    }
+
+    /// Frames `msg` from `h` as bytes and feeds it through a deframer, as the daemon does.
+    fn feed(link: &mut Link, now: Timestamp, bytes: &[u8]) {
+        let mut d = wire::Deframer::new();
+        d.push(bytes);
+        while let Some(f) = d.next_frame() {
+            link.handle_frame(now, &f.expect("valid frame"));
+        }
+    }
+
+    #[test]
+    fn signing_obeys_only_signed_commands_and_sets_up_the_autopilot() {
+        use super::super::signing::{SigningKey, SigningOptions, Verifier};
+        let key = SigningKey::from_bytes([9; 32]);
+        let opts = SigningOptions {
+            enabled: true,
+            link_id: 3,
+            ..SigningOptions::default()
+        };
+        let mut link = Link::new(LinkOptions::default());
+        link.enable_signing(key.clone(), SigningEpoch::LOCKSTEP, &opts);
+        link.handle_timeout(t(0.0));
+        // PX4 without signing: its unsigned heartbeat is taken (allow_unsigned_from_autopilot)
+        // and answered with SETUP_SIGNING to its ids.
+        let mut hb = Vec::new();
+        wire::encode(PX4, &px4_heartbeat(0x0304_0000, 29), &mut hb);
+        feed(&mut link, t(0.1), &hb);
+        assert_eq!(link.autopilot_ids(), Some((1, 1)));
+        let setup: Vec<_> = drain_tx(&mut link)
+            .into_iter()
+            .filter_map(|m| match m {
+                MavMessage::SETUP_SIGNING(s) => Some(s),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(setup.len(), 1);
+        assert_eq!((setup[0].target_system, setup[0].target_component), (1, 1));
+        assert_eq!(&setup[0].secret_key, key.bytes());
+        assert_eq!(
+            setup[0].initial_timestamp,
+            SigningEpoch::LOCKSTEP.ticks(t(0.1))
+        );
+        drain_events(&mut link);
+
+        // Every frame relaxd sends is signed with the key and link id 3.
+        link.status_text(Severity::Info, "hello");
+        link.handle_timeout(t(1.5));
+        let mut out = Vec::new();
+        let mut sent = 0;
+        let mut v = Verifier::new(key.clone());
+        while link.poll_transmit_frame(&mut out) {
+            let mut d = wire::Deframer::new();
+            d.push(&out);
+            let f = d.next_frame().unwrap().unwrap();
+            assert!(f.signed());
+            assert_eq!(f.raw[f.raw.len() - 13], 3);
+            assert!(v.check(f.raw).valid());
+            out.clear();
+            sent += 1;
+        }
+        assert!(sent >= 2, "{sent}");
+
+        // A ground station's MISSION_START to component 191: unsigned, ignored and reported
+        // once; signed, obeyed; the same signed bytes again, a replay, ignored.
+        let gcs = MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence: 0,
+        };
+        let start = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            command: MavCmd::MAV_CMD_MISSION_START,
+            target_system: 1,
+            target_component: 191,
+            ..COMMAND_LONG_DATA::default()
+        });
+        let mut unsigned = Vec::new();
+        wire::encode(gcs, &start, &mut unsigned);
+        feed(&mut link, t(2.0), &unsigned);
+        feed(&mut link, t(2.1), &unsigned);
+        let ev = drain_events(&mut link);
+        assert_eq!(
+            ev,
+            vec![LinkEvent::FrameRefused {
+                from_system: 255,
+                from_component: 190,
+                message: "COMMAND_LONG",
+                why: SignatureCheck::Unsigned,
+            }]
+        );
+        let mut gcs_signer = Signer::new(key.clone(), 1, SigningEpoch::LOCKSTEP);
+        let mut signed = Vec::new();
+        wire::encode_signed(gcs, &start, &mut gcs_signer, t(2.2), &mut signed);
+        feed(&mut link, t(2.2), &signed);
+        let ev = drain_events(&mut link);
+        assert!(
+            matches!(
+                ev.as_slice(),
+                [LinkEvent::CommandReceived {
+                    from_system: 255,
+                    from_component: 190,
+                    command: MavCmd::MAV_CMD_MISSION_START,
+                    ..
+                }]
+            ),
+            "{ev:?}"
+        );
+        feed(&mut link, t(2.3), &signed);
+        let ev = drain_events(&mut link);
+        assert!(
+            matches!(
+                ev.as_slice(),
+                [LinkEvent::FrameRefused {
+                    why: SignatureCheck::Replayed,
+                    ..
+                }]
+            ),
+            "{ev:?}"
+        );
+        // Signed with another key: refused.
+        let mut wrong = Signer::new(SigningKey::from_bytes([1; 32]), 1, SigningEpoch::LOCKSTEP);
+        let mut bad = Vec::new();
+        wire::encode_signed(gcs, &start, &mut wrong, t(2.4), &mut bad);
+        feed(&mut link, t(2.4), &bad);
+        assert!(matches!(
+            drain_events(&mut link).as_slice(),
+            [LinkEvent::FrameRefused {
+                why: SignatureCheck::BadSignature,
+                ..
+            }]
+        ));
+        let s = link.signing_stats().unwrap();
+        assert_eq!(s.refused_commands, 4, "{s:?}");
+        assert_eq!(s.setup_sent, 1);
+    }
+
+    #[test]
+    fn signing_without_unsigned_telemetry_hands_the_key_over_first() {
+        use super::super::signing::{SigningKey, SigningOptions};
+        let key = SigningKey::from_bytes([9; 32]);
+        let opts = SigningOptions {
+            enabled: true,
+            allow_unsigned_from_autopilot: false,
+            ..SigningOptions::default()
+        };
+        let mut link = Link::new(LinkOptions::default());
+        link.enable_signing(key.clone(), SigningEpoch::LOCKSTEP, &opts);
+        let mut hb = Vec::new();
+        wire::encode(PX4, &px4_heartbeat(0x0304_0000, 29), &mut hb);
+        feed(&mut link, t(0.1), &hb);
+        // Not heard (its heartbeat is unsigned), but given the key.
+        assert_eq!(link.autopilot_ids(), None);
+        assert!(
+            drain_tx(&mut link)
+                .iter()
+                .any(|m| matches!(m, MavMessage::SETUP_SIGNING(_)))
+        );
+        // Once it signs, it is heard.
+        let mut px4 = Signer::new(key, 0, SigningEpoch::LOCKSTEP);
+        let mut shb = Vec::new();
+        wire::encode_signed(
+            PX4,
+            &px4_heartbeat(0x0304_0000, 29),
+            &mut px4,
+            t(1.1),
+            &mut shb,
+        );
+        feed(&mut link, t(1.1), &shb);
+        assert_eq!(link.autopilot_ids(), Some((1, 1)));
     }
 
     #[test]

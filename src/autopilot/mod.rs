@@ -23,7 +23,7 @@ pub mod wire;
 
 pub use link::{
     Command, CommandId, CommandOutcome, Link, LinkEvent, LinkOptions, MessageInterval,
-    ObstacleBins, OdometryInput, obstacle_bins_from_sectors,
+    ObstacleBins, OdometryInput, SigningStats, obstacle_bins_from_sectors,
 };
 pub use transport::{ConnectionString, Transport, TransportError, wait_for_heartbeat};
 pub use wire::{Deframer, Frame, WireError, WireStats, encode, encode_signed};
