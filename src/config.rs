@@ -63,6 +63,8 @@ pub struct AutopilotConfig {
     pub link: LinkOptions,
     /// `[autopilot.params]`: PX4's failsafe parameters, read before relax takes control.
     pub params: crate::autopilot::params::ParamCheckOptions,
+    /// `[autopilot.signing]`: MAVLink 2 signing on the link (off by default).
+    pub signing: crate::autopilot::signing::SigningOptions,
 }
 
 impl Default for AutopilotConfig {
@@ -72,6 +74,7 @@ impl Default for AutopilotConfig {
             heartbeat_wait_s: 30.0,
             link: LinkOptions::default(),
             params: crate::autopilot::params::ParamCheckOptions::default(),
+            signing: crate::autopilot::signing::SigningOptions::default(),
         }
     }
 }
@@ -95,6 +98,7 @@ impl AutopilotConfig {
         }
         p.extend(self.link.problems());
         p.extend(self.params.problems());
+        p.extend(self.signing.problems());
         p
     }
 }
@@ -497,6 +501,7 @@ mod tests {
         ("autopilot.params", "mavlink_instance = 10"),
         ("autopilot.params", "max_offboard_loss_s = inf"),
         ("autopilot.params", "read_timeout_s = 0.5"),
+        ("autopilot.signing", "key_file = \"\""),
         ("localization.localizer.matcher", "iterations_fine = 0"),
         (
             "localization.localizer.matcher",
@@ -542,6 +547,10 @@ mod tests {
         ),
         ("mission", "mode_change_grace_s = 0.0"),
         ("mission", "mode_change_grace_s = 10.0"),
+        (
+            "autopilot.signing",
+            "enabled = true\nlink_id = 255\nallow_unsigned_from_autopilot = false",
+        ),
         ("mapping", "min_height_m = 0.0"),
         (
             "localization.localizer",

@@ -80,6 +80,9 @@ pub enum DaemonError {
     /// The navigator options are invalid.
     #[error("navigator: {0}")]
     Navigator(#[from] crate::navigator::NavigatorError),
+    /// `[autopilot.signing]` is on and its key file cannot be used.
+    #[error(transparent)]
+    SigningKey(#[from] crate::autopilot::signing::KeyFileError),
     /// The MAVLink transport failed while running.
     #[error("autopilot link {connection}: {source}")]
     Io {
@@ -88,6 +91,16 @@ pub enum DaemonError {
         /// Why.
         source: std::io::Error,
     },
+}
+
+impl DaemonError {
+    /// relaxd's exit status for it: a key file to fix is a configuration error.
+    pub fn exit_status(&self) -> u8 {
+        match self {
+            DaemonError::SigningKey(_) => exit_status::USAGE,
+            _ => exit_status::RUNTIME_ERROR,
+        }
+    }
 }
 
 fn log_note(sev: Severity, text: &str) {
@@ -198,6 +211,13 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<Option<Outcome>, DaemonError> {
     let clock = Clock::new(Instant::now());
+    // Read before any port opens: a key to fix stops relaxd at once.
+    let signing_key = config
+        .autopilot
+        .signing
+        .enabled
+        .then(|| crate::autopilot::signing::load_key_file(&config.autopilot.signing.key_file))
+        .transpose()?;
     let planner = crate::route::RoutePlanner::load(&config.planning)?;
     if let Some(map) = &config.planning.map {
         info!(map = %map.display(), planner = %config.planning.planner, "survey map loaded");
@@ -240,6 +260,16 @@ pub async fn run(
     // Re-plans run on tokio's blocking pool: a whole-site plan can take longer than PX4's
     // offboard-loss timeout (COM_OF_LOSS_T, 1 s), and this loop must keep streaming setpoints.
     let mut flight = Flight::new(&config, policy, planner)?.with_background_replans();
+    if let Some(key) = signing_key {
+        // Signing time is wall-clock time: the clock's epoch (its zero) on the Unix clock.
+        let unix_us = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_micros() as u64)
+            .saturating_sub(clock.now().as_micros());
+        let epoch = crate::autopilot::signing::SigningEpoch::from_unix_us(unix_us);
+        flight = flight.with_signing(key, epoch, &config.autopilot.signing);
+        info!(key_file = %config.autopilot.signing.key_file.display(), link_id = config.autopilot.signing.link_id, "MAVLink signing on");
+    }
     let (replan_tx, mut replan_rx) =
         tokio::sync::mpsc::channel::<Result<crate::replan::ReplanDone, String>>(1);
     if config.localization.enabled {
@@ -286,9 +316,9 @@ pub async fn run(
                     deframer.push(&buf[..n]);
                 }
                 let now = clock.now();
-                while let Some(frame) = deframer.next() {
+                while let Some(frame) = deframer.next_frame() {
                     match frame {
-                        Ok((h, m)) => flight.handle_mavlink(now, h, &m),
+                        Ok(f) => flight.handle_mavlink_frame(now, &f),
                         Err(e) => debug!("mavlink frame dropped: {e}"),
                     }
                 }
@@ -390,6 +420,15 @@ pub async fn run(
     map_writer.finish().await;
     let (scans, decisions) = flight.counters();
     info!(scans, decisions, "daemon stopping");
+    if let Some(s) = flight.link().signing_stats() {
+        info!(
+            valid = s.valid,
+            refused_commands = s.refused_commands,
+            refused_other = s.refused_other,
+            unsigned_accepted = s.unsigned_accepted,
+            "MAVLink signing"
+        );
+    }
     let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
     let _ = lidar_stop_tx.send(());
     let _ = tokio::time::timeout(Duration::from_secs(2), lidar_task).await;

@@ -151,6 +151,25 @@ impl Flight {
         self.drain_link_events(now);
     }
 
+    /// A MAVLink frame from the autopilot, with its bytes: what a signed link needs
+    /// ([`Flight::with_signing`]); otherwise the same as [`Flight::handle_mavlink`].
+    pub fn handle_mavlink_frame(&mut self, now: Timestamp, frame: &crate::autopilot::Frame<'_>) {
+        self.link.handle_frame(now, frame);
+        self.drain_link_events(now);
+    }
+
+    /// MAVLink 2 signing on the autopilot link (`[autopilot.signing]`, its key read by the
+    /// caller): see [`Link::enable_signing`].
+    pub fn with_signing(
+        mut self,
+        key: crate::autopilot::signing::SigningKey,
+        epoch: crate::autopilot::signing::SigningEpoch,
+        opts: &crate::autopilot::signing::SigningOptions,
+    ) -> Self {
+        self.link.enable_signing(key, epoch, opts);
+        self
+    }
+
     /// A new lidar revolution. Returns the navigator's decision when one was made.
     pub fn handle_scan(&mut self, now: Timestamp, scan: &Scan) -> Option<NavDecision> {
         self.scans += 1;
@@ -376,6 +395,20 @@ impl Flight {
                         format!(
                             "relax: PX4's global origin: {:.7}, {:.7}, {:.1} m",
                             o.lat_deg, o.lon_deg, o.alt_m
+                        ),
+                    ));
+                }
+                LinkEvent::FrameRefused {
+                    from_system,
+                    from_component,
+                    message,
+                    why,
+                } => {
+                    self.notes.push((
+                        Severity::Warning,
+                        format!(
+                            "relax: MAVLink signing: ignored {message} from system {from_system} component {from_component}: {} (further ones from it are counted, not logged)",
+                            why.reason()
                         ),
                     ));
                 }

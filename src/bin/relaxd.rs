@@ -103,6 +103,36 @@ enum Sub {
     /// flags relaxd flies with, reads the map and the model, and prints one line per item
     /// (OK, WARN or FAIL). It only reads: it never arms, changes a mode or sends a setpoint.
     Check(CheckArgs),
+    /// Makes a MAVLink 2 signing key for `[autopilot.signing]`: 32 random bytes from the
+    /// operating system, written as 64 hex digits to a new file with mode 0600 (an existing
+    /// file is never overwritten). Nothing else is read or started.
+    SigningKey(SigningKeyArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct SigningKeyArgs {
+    /// The file to create, e.g. /var/lib/relaxd/mavlink-signing.key (autopilot.signing.key_file).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// `relaxd signing-key`: 0 written, 1 not (the file exists, or cannot be created).
+fn signing_key(a: &SigningKeyArgs) -> ExitCode {
+    use relax::autopilot::signing::{SigningKey, write_key_file};
+    let written = SigningKey::generate().and_then(|k| write_key_file(&a.out, &k));
+    match written {
+        Ok(()) => {
+            eprintln!(
+                "relaxd: wrote a MAVLink signing key to {} (mode 0600); the ground station needs the same key",
+                a.out.display()
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("relaxd: cannot write {}: {e}", a.out.display());
+            ExitCode::from(exit_status::RUNTIME_ERROR)
+        }
+    }
 }
 
 #[derive(clap::Args, Debug)]
@@ -296,6 +326,11 @@ fn check(args: &Args, c: &CheckArgs) -> Result<ExitCode> {
         Err(e) => problems.push(e.to_string()),
     }
     problems.extend(auto_start_on_serial(&cfg));
+    if cfg.autopilot.signing.enabled
+        && let Err(e) = relax::autopilot::signing::load_key_file(&cfg.autopilot.signing.key_file)
+    {
+        problems.push(e.to_string());
+    }
     let config = ConfigFacts {
         source,
         problems,
@@ -365,6 +400,12 @@ fn refused_combination(args: &Args) -> Option<&'static str> {
         (Some(Sub::Check(_)), true, _) => {
             Some("--print-config with `relaxd check`: give one (the check prints its own report)")
         }
+        (Some(Sub::SigningKey(_)), true, _) => {
+            Some("--print-config with `relaxd signing-key`: give one")
+        }
+        (Some(Sub::SigningKey(_)), _, true) => {
+            Some("--json with `relaxd signing-key`: it prints nothing on stdout")
+        }
         (None, false, true) => Some(
             "--json is for `relaxd check` and --print-config: a flight prints nothing on stdout (its log goes to stderr or journald)",
         ),
@@ -390,6 +431,9 @@ fn main() -> ExitCode {
         let _ =
             clap::Error::raw(clap::error::ErrorKind::ArgumentConflict, format!("{why}\n")).print();
         return ExitCode::from(exit_status::USAGE);
+    }
+    if let Some(Sub::SigningKey(a)) = &args.command {
+        return signing_key(a);
     }
     if let Some(Sub::Check(c)) = &args.command {
         return match check(&args, c) {
@@ -456,7 +500,7 @@ fn main() -> ExitCode {
         Err(e) => {
             tracing::error!("{e}");
             eprintln!("relaxd: {e}");
-            ExitCode::from(exit_status::RUNTIME_ERROR)
+            ExitCode::from(e.exit_status())
         }
     }
 }
