@@ -10,6 +10,7 @@ use super::px4::{LinkId, Px4Params, Px4Sim};
 use super::report::MissionReport;
 use super::scenario::Scenario;
 use super::sitl::{Sitl, SitlOptions};
+use crate::autopilot::signing::{SigningEpoch, SigningKey};
 use crate::autopilot::wire::{Deframer, encode};
 use crate::config::Config;
 use crate::flight::Flight;
@@ -112,7 +113,18 @@ pub struct LockstepOptions {
     /// Who starts the mission: [`StartMode::Auto`] (the default: the simulator's own go), or
     /// the pilot or a ground station of the test's.
     pub start: StartMode,
+    /// With `config.autopilot.signing.enabled`: the key relaxd's core signs with (none:
+    /// [`LOCKSTEP_SIGNING_KEY`]); its clock starts at [`SigningEpoch::LOCKSTEP`]. No key file
+    /// is read.
+    pub signing_key: Option<SigningKey>,
+    /// Frames a ground station sends relaxd through PX4's forwarding (its MISSION_START with
+    /// `--start command`): (simulated time, s, the whole frame, signed or not), handed to
+    /// relaxd's core as PX4 forwards them, signature intact.
+    pub gcs_frames: Vec<(f64, Vec<u8>)>,
 }
+
+/// The key a lockstep run with signing on uses when [`LockstepOptions::signing_key`] is unset.
+pub const LOCKSTEP_SIGNING_KEY: SigningKey = SigningKey::from_bytes([0x5a; 32]);
 
 impl Default for LockstepOptions {
     fn default() -> Self {
@@ -128,6 +140,8 @@ impl Default for LockstepOptions {
             replan_latency: None,
             lidar_salt: super::sitl::LIDAR_SALT,
             start: StartMode::Auto,
+            signing_key: None,
+            gcs_frames: Vec::new(),
         }
     }
 }
@@ -177,6 +191,13 @@ pub struct LockstepRun {
     /// Every message the daemon core sent toward PX4 (before any injected loss), by MAVLink
     /// name.
     pub companion_sent: std::collections::BTreeMap<&'static str, Sent>,
+    /// Signing on: what relaxd's core accepted and refused.
+    pub signing: Option<crate::autopilot::SigningStats>,
+    /// Frames the PX4 stand-in refused on relaxd's link for their signature (`None`: it got no
+    /// SETUP_SIGNING).
+    pub px4_signing_refused: Option<u64>,
+    /// Of the frames PX4 sent relaxd, how many were signed.
+    pub px4_signed_frames: u64,
 }
 
 /// What the daemon core sent of one message type in a run.
@@ -202,6 +223,20 @@ fn relay(
     while let Some(frame) = deframer.next() {
         if let Ok((h, m)) = frame {
             to(h, &m);
+        }
+    }
+}
+
+/// [`relay`] with each frame's bytes, for a side that checks signatures.
+fn relay_frames(
+    deframer: &mut Deframer,
+    bytes: &[u8],
+    mut to: impl FnMut(&crate::autopilot::wire::Frame<'_>),
+) {
+    deframer.push(bytes);
+    while let Some(frame) = deframer.next_frame() {
+        if let Ok(f) = frame {
+            to(&f);
         }
     }
 }
@@ -252,6 +287,14 @@ pub fn run_mission(
     if opts.replan_latency.is_some() {
         flight = flight.with_background_replans();
     }
+    if config.autopilot.signing.enabled {
+        let key = opts.signing_key.clone().unwrap_or(LOCKSTEP_SIGNING_KEY);
+        flight = flight.with_signing(key, SigningEpoch::LOCKSTEP, &config.autopilot.signing);
+    }
+    let mut gcs_frames: Vec<(f64, Vec<u8>)> = opts.gcs_frames.clone();
+    gcs_frames.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut gcs_frames = std::collections::VecDeque::from(gcs_frames);
+    let mut px4_signed_frames = 0u64;
     // A re-plan running "off the loop": when it finishes, and the job.
     let mut replan: Option<(Timestamp, crate::replan::ReplanJob)> = None;
     if let Some(map) = &opts.localization_map {
@@ -332,7 +375,7 @@ pub fn run_mission(
                 && let Some(p) = &mut pilot
             {
                 bytes.clear();
-                encode(px4_header(px4_seq), &msg, &mut bytes);
+                sitl.px4_encode(link, px4_header(px4_seq), &msg, &mut bytes);
                 px4_seq = px4_seq.wrapping_add(1);
                 relay(&mut to_pilot, &bytes, |h, m| p.handle_message(now, h, m));
                 continue;
@@ -341,10 +384,21 @@ pub fn run_mission(
                 continue;
             }
             bytes.clear();
-            encode(px4_header(px4_seq), &msg, &mut bytes);
+            sitl.px4_encode(link, px4_header(px4_seq), &msg, &mut bytes);
             px4_seq = px4_seq.wrapping_add(1);
-            relay(&mut to_daemon, &bytes, |h, m| {
-                flight.handle_mavlink(now, h, m)
+            relay_frames(&mut to_daemon, &bytes, |f| {
+                px4_signed_frames += f.signed() as u64;
+                flight.handle_mavlink_frame(now, f)
+            });
+        }
+        // A ground station's frames, forwarded by PX4 as they are.
+        while gcs_frames
+            .front()
+            .is_some_and(|(t, _)| *t <= now.as_secs_f64())
+        {
+            let (_, frame) = gcs_frames.pop_front().expect("front");
+            relay_frames(&mut to_daemon, &frame, |f| {
+                flight.handle_mavlink_frame(now, f)
             });
         }
 
@@ -395,8 +449,8 @@ pub fn run_mission(
                 encode(h, &m, &mut bytes);
             }
             if !bytes.is_empty() {
-                relay(&mut from_pilot, &bytes, |h, m| {
-                    sitl.px4_receive(LinkId::Gcs, h, m)
+                relay_frames(&mut from_pilot, &bytes, |f| {
+                    sitl.px4_receive_frame(LinkId::Gcs, f)
                 });
             }
             for (t, text) in p.drain_notes() {
@@ -415,18 +469,16 @@ pub fn run_mission(
         bytes.clear();
         while flight.poll_transmit(&mut bytes) {}
         if !bytes.is_empty() {
-            let mut frame = Vec::new();
-            relay(&mut to_px4, &bytes, |h, m| {
+            relay_frames(&mut to_px4, &bytes, |f| {
                 use mavlink::Message;
-                frame.clear();
-                encode(h, m, &mut frame);
+                let m = &f.message;
                 let sent = companion_sent.entry(m.message_name()).or_default();
                 sent.count += 1;
-                sent.bytes += frame.len() as u64;
+                sent.bytes += f.raw.len() as u64;
                 sent.to_all = m.target_system_id().is_none_or(|s| s == 0);
                 let odometry = matches!(m, mavlink::dialects::common::MavMessage::ODOMETRY(_));
                 if !(up_lost || odometry_lost && odometry) {
-                    sitl.px4_receive(LinkId::Onboard, h, m);
+                    sitl.px4_receive_frame(LinkId::Onboard, f);
                 }
             });
         }
@@ -486,5 +538,8 @@ pub fn run_mission(
         px4_estimate,
         px4_states,
         companion_sent,
+        signing: flight.link().signing_stats(),
+        px4_signing_refused: sitl.px4().signing(LinkId::Onboard),
+        px4_signed_frames,
     }
 }

@@ -8,8 +8,9 @@
 //! failsafes and land detector. `sitl/MAVLINK.md` documents what is modelled and what is not.
 //!
 //! It works at the message level: the caller frames and sends the [`MavMessage`]s that
-//! [`Px4::poll_transmit`] yields (with [`Px4::header`]) and hands every received message to
-//! [`Px4::handle_message`]. [`Px4::update`] must be called every physics step with the simulated
+//! [`Px4::poll_transmit`] yields (with [`Px4::header`], through [`Px4::encode`], which signs on a
+//! link that has a key) and hands every received frame to [`Px4::handle_frame`] (or a bare
+//! message to [`Px4::handle_message`], which checks no signature). [`Px4::update`] must be called every physics step with the simulated
 //! [`Vehicle`]; [`Px4::control_target`] is what the vehicle's position controller flies.
 //! Internally everything is ENU/FLU; NED/FRD appears only in the MAVLink messages, converted
 //! with [`crate::frames`].
@@ -649,7 +650,24 @@ struct Link {
     status: VecDeque<(Timestamp, MavSeverity, String)>,
     gcs_heartbeat_at: Option<Timestamp>,
     seen: Vec<(u32, u8)>,
+    /// MAVLink 2 signing, once a SETUP_SIGNING arrived on this link.
+    signing: Option<LinkSigning>,
 }
+
+/// A link's signing state: PX4's with MAV_SIGN_CFG on, for this link.
+#[derive(Clone, Debug)]
+struct LinkSigning {
+    signer: crate::autopilot::signing::Signer,
+    verifier: crate::autopilot::signing::Verifier,
+    refused: u64,
+}
+
+/// Messages PX4 accepts unsigned on a signed link (`MavlinkSignControl`'s list).
+const UNSIGNED_ACCEPTED: [u32; 3] = [
+    109, // RADIO_STATUS
+    246, // ADSB_VEHICLE
+    247, // COLLISION
+];
 
 impl Link {
     fn new(id: LinkId) -> Self {
@@ -667,6 +685,7 @@ impl Link {
             status: VecDeque::new(),
             gcs_heartbeat_at: None,
             seen: Vec::new(),
+            signing: None,
         }
     }
 
@@ -1094,6 +1113,60 @@ impl Px4 {
     // ----------------------------------------------------------------------------------------
     // Input
 
+    /// Handles one received frame from `link`. Once the link has a key (SETUP_SIGNING), a frame
+    /// that is not correctly signed with a fresh timestamp is dropped and counted, as PX4 drops
+    /// it, unless it is one PX4 takes unsigned (RADIO_STATUS, ADSB_VEHICLE, COLLISION). Without
+    /// a key it is [`Px4::handle_message`].
+    pub fn handle_frame(
+        &mut self,
+        now: Timestamp,
+        link: LinkId,
+        frame: &crate::autopilot::wire::Frame<'_>,
+    ) {
+        if let Some(s) = &mut self.links[link.index()].signing
+            && !s.verifier.check(frame.raw).valid()
+            && !UNSIGNED_ACCEPTED.contains(&frame.message.message_id())
+        {
+            s.refused += 1;
+            return;
+        }
+        self.handle_message(now, link, frame.header, &frame.message);
+    }
+
+    /// Frames `msg` for `link` onto `out`: MAVLink 2, signed when the link has a key.
+    pub fn encode(&mut self, link: LinkId, header: MavHeader, msg: &MavMessage, out: &mut Vec<u8>) {
+        match &mut self.links[link.index()].signing {
+            Some(s) => {
+                crate::autopilot::wire::encode_signed(header, msg, &mut s.signer, self.now, out)
+            }
+            None => crate::autopilot::wire::encode(header, msg, out),
+        }
+    }
+
+    /// Whether `link` has a signing key, and how many frames it refused for their signature.
+    pub fn signing(&self, link: LinkId) -> Option<u64> {
+        self.links[link.index()].signing.as_ref().map(|s| s.refused)
+    }
+
+    /// SETUP_SIGNING for us: the key and the timestamp to sign from on this link, as PX4 stores
+    /// them; an all-zero key with timestamp 0 switches signing off.
+    fn setup_signing(&mut self, now: Timestamp, link: LinkId, ss: &SETUP_SIGNING_DATA) {
+        use crate::autopilot::signing::{Signer, SigningEpoch, SigningKey, Verifier};
+        let key = SigningKey::from_bytes(ss.secret_key);
+        let l = &mut self.links[link.index()];
+        if key.is_zero() && ss.initial_timestamp == 0 {
+            l.signing = None;
+            return;
+        }
+        let epoch =
+            SigningEpoch::from_ticks(ss.initial_timestamp.saturating_sub(now.as_micros() / 10));
+        l.signing = Some(LinkSigning {
+            signer: Signer::new(key.clone(), link.index() as u8, epoch),
+            verifier: Verifier::new(key),
+            refused: 0,
+        });
+    }
+
     /// Handles one received message from `link` sent by `header`'s system/component.
     // Each arm checks its message's own addressing inside, as PX4's handlers do.
     #[allow(clippy::collapsible_match)]
@@ -1194,6 +1267,12 @@ impl Px4 {
                 self.handle_setpoint(now, sp);
             }
             MavMessage::ODOMETRY(o) => self.handle_odometry(now, o),
+            MavMessage::SETUP_SIGNING(ss)
+                if ss.target_system == self.sysid
+                    && (ss.target_component == 0 || ss.target_component == self.compid) =>
+            {
+                self.setup_signing(now, link, ss);
+            }
             MavMessage::SET_GPS_GLOBAL_ORIGIN(g) => {
                 // EKF2 takes a companion's origin only while no GNSS sets its own.
                 if (g.target_system == 0 || g.target_system == self.sysid) && !self.gps() {
@@ -4741,5 +4820,93 @@ mod tests {
         assert_eq!((p.COM_OBL_RC_ACT, p.MIS_TAKEOFF_ALT), (0, 1.5));
         assert_eq!(unknown, vec!["EKF2_HGT_REF".to_string()]);
         assert!(p.apply_param_file("COM_OBL_RC_ACT x\n").is_err());
+    }
+
+    #[test]
+    fn signs_and_refuses_unsigned_frames_once_setup_signing_arrived() {
+        use crate::autopilot::signing::{Signer, SigningEpoch, SigningKey, Verifier};
+        use crate::autopilot::wire::{Deframer, encode, encode_signed};
+        let key = SigningKey::from_bytes([3; 32]);
+        let mut px4 = Px4::new(Px4Params::default());
+        let feed = |px4: &mut Px4, now: Timestamp, bytes: &[u8]| {
+            let mut d = Deframer::new();
+            d.push(bytes);
+            while let Some(f) = d.next_frame() {
+                px4.handle_frame(now, LinkId::Onboard, &f.unwrap());
+            }
+        };
+        let frames_out = |px4: &mut Px4, now: Timestamp| {
+            let mut out = Vec::new();
+            while let Some((link, m)) = px4.poll_transmit(now) {
+                if link == LinkId::Onboard {
+                    px4.encode(link, px4.header(), &m, &mut out);
+                }
+            }
+            out
+        };
+        let capabilities = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            command: MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+            target_system: 1,
+            target_component: 1,
+            param1: 1.0,
+            ..COMMAND_LONG_DATA::default()
+        });
+        let acks = |bytes: &[u8]| {
+            let mut d = Deframer::new();
+            d.push(bytes);
+            std::iter::from_fn(|| d.next_frame().map(|f| f.map(|f| (f.signed(), f.message))))
+                .filter_map(Result::ok)
+                .filter(|(_, m)| matches!(m, MavMessage::COMMAND_ACK(_)))
+                .map(|(signed, _)| signed)
+                .collect::<Vec<bool>>()
+        };
+        // Before SETUP_SIGNING: unsigned in, unsigned out, as always.
+        let t0 = Timestamp::from_secs_f64(1.0);
+        let mut b = Vec::new();
+        encode(COMPANION, &capabilities, &mut b);
+        feed(&mut px4, t0, &b);
+        assert_eq!(acks(&frames_out(&mut px4, t0)), vec![false]);
+        assert_eq!(px4.signing(LinkId::Onboard), None);
+
+        let t1 = Timestamp::from_secs_f64(2.0);
+        let setup = MavMessage::SETUP_SIGNING(SETUP_SIGNING_DATA {
+            initial_timestamp: SigningEpoch::LOCKSTEP.ticks(t1),
+            target_system: 1,
+            target_component: 1,
+            secret_key: *key.bytes(),
+        });
+        b.clear();
+        encode(COMPANION, &setup, &mut b);
+        feed(&mut px4, t1, &b);
+        assert_eq!(px4.signing(LinkId::Onboard), Some(0));
+        assert_eq!(px4.signing(LinkId::Gcs), None, "only the link it came on");
+
+        // Unsigned: refused, no answer.
+        let t2 = Timestamp::from_secs_f64(3.0);
+        b.clear();
+        encode(COMPANION, &capabilities, &mut b);
+        feed(&mut px4, t2, &b);
+        let out = frames_out(&mut px4, t2);
+        assert!(acks(&out).is_empty());
+        assert_eq!(px4.signing(LinkId::Onboard), Some(1));
+        // Everything it sends now is signed, with timestamps from the companion's clock.
+        let mut v = Verifier::new(key.clone());
+        let mut d = Deframer::new();
+        d.push(&out);
+        let mut n = 0;
+        while let Some(f) = d.next_frame() {
+            let f = f.unwrap();
+            assert!(v.check(f.raw).valid());
+            n += 1;
+        }
+        assert!(n > 0);
+        assert!(v.newest() >= SigningEpoch::LOCKSTEP.ticks(t2));
+        // Signed: answered, signed.
+        let mut companion = Signer::new(key, 0, SigningEpoch::LOCKSTEP);
+        b.clear();
+        encode_signed(COMPANION, &capabilities, &mut companion, t2, &mut b);
+        feed(&mut px4, t2, &b);
+        assert_eq!(acks(&frames_out(&mut px4, t2)), vec![true]);
+        assert_eq!(px4.signing(LinkId::Onboard), Some(1));
     }
 }

@@ -13,7 +13,7 @@
 
 use super::px4::LinkId;
 use super::sitl::Sitl;
-use crate::autopilot::wire::{Deframer, encode};
+use crate::autopilot::wire::{Deframer, Frame, encode};
 use crate::time::Timestamp;
 use mavlink::MavHeader;
 use mavlink::Message;
@@ -235,20 +235,25 @@ impl Server {
                                 link.latched = true;
                             }
                             link.deframer.push_datagram(&buf[..n]);
-                            let mut msgs = Vec::new();
-                            while let Some(frame) = link.deframer.next() {
-                                if let Ok(hm) = frame {
-                                    msgs.push(hm);
+                            let mut frames = Vec::new();
+                            while let Some(frame) = link.deframer.next_frame() {
+                                if let Ok(f) = frame {
+                                    frames.push((f.header, f.message, f.raw.to_vec()));
                                 }
                             }
-                            for (h, m) in msgs {
+                            for (header, message, raw) in frames {
+                                let f = Frame {
+                                    header,
+                                    message,
+                                    raw: &raw,
+                                };
                                 match link_id {
                                     LinkId::Onboard => {
-                                        self.forward_from_companion(h, &m, &mut on_event)
+                                        self.forward_from_companion(&f, &mut on_event)
                                     }
-                                    LinkId::Gcs => self.forward_from_gcs(h, &m),
+                                    LinkId::Gcs => self.forward_from_gcs(&f),
                                 }
-                                sitl.px4_receive(link_id, h, &m);
+                                sitl.px4_receive_frame(link_id, &f);
                             }
                         }
                         Err(e) if e.kind() == ErrorKind::WouldBlock => break,
@@ -266,7 +271,7 @@ impl Server {
                     sequence: seq,
                 };
                 seq = seq.wrapping_add(1);
-                encode(h, &msg, &mut out);
+                sitl.px4_encode(link_id, h, &msg, &mut out);
                 match link_id {
                     LinkId::Gcs => self.gcs.send(&out),
                     LinkId::Onboard => self.onboard.send(&out),
@@ -298,22 +303,17 @@ impl Server {
     /// The ground station's messages on to the companion, as PX4's forwarding GCS link does:
     /// everything but what is addressed to the autopilot itself (MAV_CMD_MISSION_START to
     /// relaxd's component 191 reaches relaxd).
-    fn forward_from_gcs(&mut self, h: MavHeader, m: &MavMessage) {
+    fn forward_from_gcs(&mut self, f: &Frame<'_>) {
+        let m = &f.message;
         let to_autopilot_only =
             m.target_system_id() == Some(1) && m.target_component_id() == Some(1);
         if !to_autopilot_only {
-            let mut out = Vec::with_capacity(300);
-            encode(h, m, &mut out);
-            self.onboard.send(&out);
+            self.onboard.send(&forwarded(f));
         }
     }
 
-    fn forward_from_companion(
-        &mut self,
-        h: MavHeader,
-        m: &MavMessage,
-        on_event: &mut impl FnMut(ServeEvent<'_>),
-    ) {
+    fn forward_from_companion(&mut self, f: &Frame<'_>, on_event: &mut impl FnMut(ServeEvent<'_>)) {
+        let (h, m) = (f.header, &f.message);
         if let MavMessage::STATUSTEXT(st) = m {
             let from = (h.system_id.min(255) as u8, h.component_id);
             for (_, text) in self.texts.push(from, st) {
@@ -323,9 +323,18 @@ impl Server {
         let to_autopilot = matches!(m.target_system_id(), Some(s) if s == 1 || s == 0)
             && !matches!(m, MavMessage::STATUSTEXT(_) | MavMessage::HEARTBEAT(_));
         if !to_autopilot {
-            let mut out = Vec::with_capacity(300);
-            encode(h, m, &mut out);
-            self.gcs.send(&out);
+            self.gcs.send(&forwarded(f));
         }
     }
+}
+
+/// A frame as PX4 forwards it: a signed one as it came (its signature stays valid for the
+/// receiver), any other framed again as MAVLink 2.
+fn forwarded(f: &Frame<'_>) -> Vec<u8> {
+    if f.signed() {
+        return f.raw.to_vec();
+    }
+    let mut out = Vec::with_capacity(300);
+    encode(f.header, &f.message, &mut out);
+    out
 }

@@ -210,6 +210,23 @@ impl Sitl {
         self.px4.handle_message(self.now, link, header, msg);
     }
 
+    /// A frame for PX4's `link`, with its bytes for the signature check ([`super::px4::Px4::handle_frame`]).
+    pub fn px4_receive_frame(&mut self, link: LinkId, frame: &crate::autopilot::wire::Frame<'_>) {
+        self.px4.handle_frame(self.now, link, frame);
+    }
+
+    /// Frames a message of PX4's for `link` onto `out`, signed when the link has a key
+    /// ([`super::px4::Px4::encode`]).
+    pub fn px4_encode(
+        &mut self,
+        link: LinkId,
+        header: MavHeader,
+        msg: &MavMessage,
+        out: &mut Vec<u8>,
+    ) {
+        self.px4.encode(link, header, msg, out);
+    }
+
     /// The next MAVLink message PX4 sends, and on which link.
     pub fn px4_poll_transmit(&mut self) -> Option<(LinkId, MavMessage)> {
         self.px4.poll_transmit(self.now)
