@@ -444,8 +444,8 @@ pub enum LinkEvent {
         confirmation: u8,
     },
     /// Signing is on and a frame was refused (a command to relaxd not correctly signed, or
-    /// telemetry that must be signed and was not). Reported once per source and reason; every
-    /// refusal is counted in [`Link::signing_stats`].
+    /// telemetry that must be signed and was not). Reported once per source, reason, and
+    /// whether it was a command to relaxd; every refusal is counted in [`Link::signing_stats`].
     FrameRefused {
         /// Sender's system id.
         from_system: u8,
@@ -641,8 +641,10 @@ struct LinkSigning {
     epoch: SigningEpoch,
     allow_unsigned_from_autopilot: bool,
     stats: SigningStats,
-    /// (source, reason) pairs already reported with [`LinkEvent::FrameRefused`].
-    reported: BTreeSet<((u8, u8), SignatureCheck)>,
+    /// (source, a command to relaxd or not, reason) already reported with
+    /// [`LinkEvent::FrameRefused`]: a refused command is reported even after the same sender's
+    /// refused heartbeats.
+    reported: BTreeSet<((u8, u8), bool, SignatureCheck)>,
 }
 
 impl Link {
@@ -742,7 +744,7 @@ impl Link {
         } else {
             check
         };
-        if s.reported.insert((from, why)) {
+        if s.reported.insert((from, to_us, why)) {
             use mavlink::Message;
             self.events.push_back(LinkEvent::FrameRefused {
                 from_system: from.0,
