@@ -103,6 +103,42 @@ impl DaemonError {
     }
 }
 
+/// `[autopilot.signing]` on: its key, read before any port opens (a key to fix stops relaxd at
+/// once).
+fn signing_key(
+    config: &Config,
+) -> Result<Option<crate::autopilot::signing::SigningKey>, DaemonError> {
+    let s = &config.autopilot.signing;
+    if !s.enabled {
+        return Ok(None);
+    }
+    let key = crate::autopilot::signing::load_key_file(&s.key_file)?;
+    info!(key_file = %s.key_file.display(), link_id = s.link_id, "MAVLink signing on");
+    Ok(Some(key))
+}
+
+/// Signing time is wall-clock time: where the clock's zero is on the Unix clock.
+fn signing_epoch(clock: &Clock) -> crate::autopilot::signing::SigningEpoch {
+    let unix_us = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
+        .saturating_sub(clock.now().as_micros());
+    crate::autopilot::signing::SigningEpoch::from_unix_us(unix_us)
+}
+
+/// What signing accepted and refused in the flight, at shutdown.
+fn log_signing_stats(flight: &Flight) {
+    if let Some(s) = flight.link().signing_stats() {
+        info!(
+            valid = s.valid,
+            refused_commands = s.refused_commands,
+            refused_other = s.refused_other,
+            unsigned_accepted = s.unsigned_accepted,
+            "MAVLink signing"
+        );
+    }
+}
+
 fn log_note(sev: Severity, text: &str) {
     match sev {
         Severity::Emergency | Severity::Alert | Severity::Critical | Severity::Error => {
@@ -211,13 +247,7 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<Option<Outcome>, DaemonError> {
     let clock = Clock::new(Instant::now());
-    // Read before any port opens: a key to fix stops relaxd at once.
-    let signing_key = config
-        .autopilot
-        .signing
-        .enabled
-        .then(|| crate::autopilot::signing::load_key_file(&config.autopilot.signing.key_file))
-        .transpose()?;
+    let signing_key = signing_key(&config)?;
     let planner = crate::route::RoutePlanner::load(&config.planning)?;
     if let Some(map) = &config.planning.map {
         info!(map = %map.display(), planner = %config.planning.planner, "survey map loaded");
@@ -261,14 +291,7 @@ pub async fn run(
     // offboard-loss timeout (COM_OF_LOSS_T, 1 s), and this loop must keep streaming setpoints.
     let mut flight = Flight::new(&config, policy, planner)?.with_background_replans();
     if let Some(key) = signing_key {
-        // Signing time is wall-clock time: the clock's epoch (its zero) on the Unix clock.
-        let unix_us = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_micros() as u64)
-            .saturating_sub(clock.now().as_micros());
-        let epoch = crate::autopilot::signing::SigningEpoch::from_unix_us(unix_us);
-        flight = flight.with_signing(key, epoch, &config.autopilot.signing);
-        info!(key_file = %config.autopilot.signing.key_file.display(), link_id = config.autopilot.signing.link_id, "MAVLink signing on");
+        flight = flight.with_signing(key, signing_epoch(&clock), &config.autopilot.signing);
     }
     let (replan_tx, mut replan_rx) =
         tokio::sync::mpsc::channel::<Result<crate::replan::ReplanDone, String>>(1);
@@ -420,15 +443,7 @@ pub async fn run(
     map_writer.finish().await;
     let (scans, decisions) = flight.counters();
     info!(scans, decisions, "daemon stopping");
-    if let Some(s) = flight.link().signing_stats() {
-        info!(
-            valid = s.valid,
-            refused_commands = s.refused_commands,
-            refused_other = s.refused_other,
-            unsigned_accepted = s.unsigned_accepted,
-            "MAVLink signing"
-        );
-    }
+    log_signing_stats(&flight);
     let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
     let _ = lidar_stop_tx.send(());
     let _ = tokio::time::timeout(Duration::from_secs(2), lidar_task).await;

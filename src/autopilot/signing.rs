@@ -13,7 +13,7 @@
 //!   than the last one of its stream (link id, system, component), and for a new stream not more
 //!   than a minute older than the newest timestamp accepted.
 //! - [`SigningKey`] and its file (64 hex digits or 32 raw bytes, readable by its owner only).
-//! - [`SigningOptions`]: `[autopilot.signing]`.
+//! - [`SigningOptions`]: the `autopilot.signing` section of the configuration.
 
 use crate::time::Timestamp;
 use mavlink::Message;
