@@ -650,3 +650,51 @@ fn relax_plan_defaults_are_relaxds() {
     );
     assert_eq!(default_of("--seed").parse::<u64>().unwrap(), relaxd.seed);
 }
+
+#[test]
+fn signing_key_is_made_once_and_a_bad_key_file_is_a_configuration_error() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = std::env::temp_dir().join(format!("relax-cli-sign-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let key = dir.join("mavlink-signing.key");
+    let (code, text) = run(relaxd().arg("signing-key").arg("--out").arg(&key));
+    assert_eq!(code, 0, "{text}");
+    let meta = std::fs::metadata(&key).unwrap();
+    assert_eq!(meta.permissions().mode() & 0o777, 0o600);
+    let hex = std::fs::read_to_string(&key).unwrap();
+    assert_eq!(hex.trim().len(), 64, "{hex}");
+    assert!(hex.trim().bytes().all(|b| b.is_ascii_hexdigit()), "{hex}");
+    // Never overwritten.
+    let (code, text) = run(relaxd().arg("signing-key").arg("--out").arg(&key));
+    assert_eq!(code, 1, "{text}");
+    assert_eq!(std::fs::read_to_string(&key).unwrap(), hex);
+
+    // Readable by the group: relaxd stops at start-up, exit 2, naming the file and why.
+    std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o640)).unwrap();
+    let cfg = dir.join("signing.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[autopilot.signing]\nenabled = true\nkey_file = \"{}\"\n",
+            key.display()
+        ),
+    )
+    .unwrap();
+    let (code, text) = run(relaxd().arg("--config").arg(&cfg).args([
+        "--serial",
+        "/dev/does-not-exist-relax",
+        "--mavlink",
+        "udpin:127.0.0.1:0",
+        "--log",
+        "text",
+    ]));
+    assert_eq!(code, 2, "{text}");
+    assert!(text.contains("mavlink-signing.key"), "{text}");
+    assert!(text.contains("readable by others"), "{text}");
+    assert!(
+        !text.contains("does-not-exist"),
+        "the key is read before the ports: {text}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
