@@ -294,7 +294,8 @@ pub enum Phase {
 }
 
 impl Phase {
-    fn name(&self) -> &'static str {
+    /// The phase's name, as the status lines give it.
+    pub fn name(&self) -> &'static str {
         match self {
             Phase::WaitAutopilot => "waiting for autopilot",
             Phase::WaitLidar => "waiting for lidar",
@@ -502,6 +503,11 @@ impl Mission {
         self.opts.waypoints_m = waypoints_m;
         self.route_index = 0;
         self.replanned_tight = None;
+    }
+
+    /// The status lines [`Mission::drain_notes`] would hand out now, left in place.
+    pub fn notes(&self) -> &[(Severity, String)] {
+        &self.notes
     }
 
     /// Status lines produced since the last call (phase changes, failsafes), for the log.

@@ -139,6 +139,33 @@ impl RoutePlanner {
         })
     }
 
+    /// The survey map planned on, as a map image (what the flight recorder keeps).
+    pub fn map_image(&self) -> MapImage {
+        use crate::mapping::map_file::Cell;
+        use crate::planning::CellClass;
+        let g = &self.grid;
+        MapImage {
+            width: g.width as u32,
+            height: g.height as u32,
+            resolution: g.resolution,
+            origin: g.origin,
+            cells: g
+                .cells
+                .iter()
+                .map(|c| match c {
+                    CellClass::Free => Cell::Free,
+                    CellClass::Occupied => Cell::Occupied,
+                    CellClass::Unknown => Cell::Unknown,
+                })
+                .collect(),
+        }
+    }
+
+    /// The planning settings this planner was made with.
+    pub fn planning(&self) -> &PlanningConfig {
+        &self.cfg
+    }
+
     /// The planner's obstacle clearance: the vehicle radius plus the margin, metres.
     pub fn radius_m(&self) -> f64 {
         self.cfg.inflate.radius_m()

@@ -681,6 +681,31 @@ impl Link {
         h
     }
 
+    /// Whether [`Link::handle_message`] reads messages with this id; it ignores every other, so
+    /// the flight recorder may leave those out. A message `handle_message` learns to read
+    /// belongs here too (the recorder's replay test fails otherwise).
+    pub fn reads_message(id: u32) -> bool {
+        use mavlink::MessageData;
+        use mavlink::dialects::common::*;
+        [
+            HEARTBEAT_DATA::ID,
+            COMMAND_LONG_DATA::ID,
+            LOCAL_POSITION_NED_DATA::ID,
+            ATTITUDE_DATA::ID,
+            EXTENDED_SYS_STATE_DATA::ID,
+            SYS_STATUS_DATA::ID,
+            EVENT_DATA::ID,
+            CURRENT_EVENT_SEQUENCE_DATA::ID,
+            PARAM_VALUE_DATA::ID,
+            BATTERY_STATUS_DATA::ID,
+            HOME_POSITION_DATA::ID,
+            COMMAND_ACK_DATA::ID,
+            TIMESYNC_DATA::ID,
+            STATUSTEXT_DATA::ID,
+        ]
+        .contains(&id)
+    }
+
     /// Feeds one received message.
     pub fn handle_message(&mut self, now: Timestamp, header: MavHeader, msg: &MavMessage) {
         if let MavMessage::HEARTBEAT(hb) = msg {
@@ -1244,6 +1269,11 @@ impl Link {
                 self.stream_timer(now);
             }
         }
+    }
+
+    /// The setpoint being streamed, if the stream runs.
+    pub fn setpoint(&self) -> Option<&Setpoint> {
+        self.stream.as_ref().map(|s| &s.setpoint)
     }
 
     /// Stops the setpoint stream (no [`LinkEvent::SetpointStreamStopped`] for a deliberate stop).

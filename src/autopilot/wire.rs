@@ -133,6 +133,8 @@ pub struct Deframer {
     /// No frame may extend past this index of `buf` (the end of the last datagram or of the input).
     boundary: Option<usize>,
     stats: WireStats,
+    /// Where in `buf` the frame [`Deframer::next`] returned last lies (start, length).
+    last: Option<(usize, usize)>,
 }
 
 // Transient, on the stack only: boxing the message would cost an allocation per frame.
@@ -156,6 +158,7 @@ impl Deframer {
 
     /// Appends bytes from a stream.
     pub fn push(&mut self, bytes: &[u8]) {
+        self.last = None;
         if self.pos >= COMPACT_AFTER || (self.pos > 0 && self.pos == self.buf.len()) {
             self.buf.drain(..self.pos);
             self.boundary = self.boundary.map(|b| b.saturating_sub(self.pos));
@@ -181,6 +184,15 @@ impl Deframer {
         self.stats
     }
 
+    /// The raw bytes of the frame [`Deframer::next`] decoded last, as they came (until the next
+    /// push); empty when its last answer was not a frame.
+    pub fn last_frame(&self) -> &[u8] {
+        match self.last {
+            Some((start, len)) => &self.buf[start..start + len],
+            None => &[],
+        }
+    }
+
     /// Bytes held that have not been decoded or skipped yet.
     pub fn pending(&self) -> usize {
         self.buf.len() - self.pos
@@ -189,6 +201,7 @@ impl Deframer {
     /// The next frame or error, `None` when the buffered bytes hold no complete frame.
     #[allow(clippy::should_implement_trait)] // a fallible pull over pushed input, not an iterator
     pub fn next(&mut self) -> Option<Result<(MavHeader, MavMessage), WireError>> {
+        self.last = None;
         let rest = &self.buf[self.pos..];
         let Some(start) = rest.iter().position(|&b| b == STX_V1 || b == STX_V2) else {
             self.stats.skipped_bytes += rest.len() as u64;
@@ -240,6 +253,7 @@ impl Deframer {
                 } else if self.buf[self.pos + 2] & IFLAG_SIGNED != 0 {
                     self.stats.signed += 1;
                 }
+                self.last = Some((self.pos, len));
                 self.pos += len;
                 Some(Ok((header, msg)))
             }

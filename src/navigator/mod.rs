@@ -310,6 +310,11 @@ pub struct NavDecision {
     /// The action flown: the policy's, or the shield's replacement; when the shield holds, the
     /// policy's first choice (not flown).
     pub action: Action,
+    /// The policy's own first choice, before the shield.
+    pub chosen: Action,
+    /// The policy's Q-values behind `chosen`, when it has them ([`Policy::has_q_values`]) and
+    /// the shield asked for them.
+    pub q_values: Option<[f32; ACTIONS]>,
     /// What the safety shield did.
     pub shield: ShieldVerdict,
     /// The position setpoint to send (always [`Setpoint::Position`]).
@@ -558,17 +563,26 @@ impl Navigator {
         } else {
             self.opts.shield_m as f32
         };
-        let (action, verdict) = if shield_m > 0.0 {
+        let mut q_values = None;
+        let (action, verdict, chosen) = if shield_m > 0.0 {
             let prefs = self.policy.preferences(&percept.observation);
+            if self.policy.has_q_values() {
+                q_values = Some(prefs);
+            }
             match shield_choice(&prefs, &percept, shield_m) {
-                (Some(a), first) if a == first => (a, ShieldVerdict::Passed),
-                (Some(a), _) => (a, ShieldVerdict::Replaced),
-                (None, first) => (first, ShieldVerdict::Held),
+                (Some(a), first) if a == first => (a, ShieldVerdict::Passed, first),
+                (Some(a), first) => (a, ShieldVerdict::Replaced, first),
+                (None, first) => (first, ShieldVerdict::Held, first),
             }
         } else {
-            (self.policy.act(&percept.observation), ShieldVerdict::Off)
+            let a = self.policy.act(&percept.observation);
+            (a, ShieldVerdict::Off, a)
         };
-        self.command(&percept, action, verdict, state)
+        NavDecision {
+            chosen,
+            q_values,
+            ..self.command(&percept, action, verdict, state)
+        }
     }
 
     /// Steps 1-4 of the chain: levelling, min-pooling, the filter and the observation. The RL
@@ -685,6 +699,8 @@ impl Navigator {
             observation: percept.observation,
             raw_sectors: *raw,
             action,
+            chosen: action,
+            q_values: None,
             shield,
             setpoint: Setpoint::Position {
                 position,

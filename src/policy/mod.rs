@@ -46,4 +46,9 @@ pub trait Policy: Send {
     }
     /// Forgets any per-episode state. The default does nothing.
     fn reset(&mut self) {}
+    /// Whether [`Policy::preferences`] are Q-values (a learned policy's), worth recording; the
+    /// default's scores only mark `act`'s choice.
+    fn has_q_values(&self) -> bool {
+        false
+    }
 }

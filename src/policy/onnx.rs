@@ -885,6 +885,10 @@ impl Policy for OnnxPolicy {
         Action::new(argmax(&q)).expect("argmax < ACTIONS")
     }
 
+    fn has_q_values(&self) -> bool {
+        true
+    }
+
     fn preferences(&mut self, obs: &Observation) -> [f32; ACTIONS] {
         match self.q_values(&obs.to_array()) {
             Ok(q) => q,
