@@ -172,6 +172,8 @@ pub struct Config {
     pub mapping: MappingConfig,
     /// `[localization]`: localization mode in the survey map (`planning.map`).
     pub localization: LocalizationConfig,
+    /// `[recorder]`: the flight recorder (one MCAP file per flight).
+    pub recorder: crate::recorder::RecorderConfig,
 }
 
 /// Parses a command-line point `"X,Y"` (metres), naming what is wrong.
@@ -283,6 +285,7 @@ impl Config {
         problems.extend(self.planning.problems());
         problems.extend(self.mapping.problems());
         problems.extend(self.localization.problems());
+        problems.extend(self.recorder.problems());
         problems
     }
 }
@@ -486,6 +489,13 @@ mod tests {
         ("autopilot.params", "max_offboard_loss_s = inf"),
         ("autopilot.params", "read_timeout_s = 0.5"),
         ("localization.localizer.matcher", "iterations_fine = 0"),
+        ("recorder", "directory = \"\""),
+        ("recorder", "max_file_mb = 0.5"),
+        ("recorder", "max_file_mb = nan"),
+        ("recorder", "budget_mb = 10.0"),
+        ("recorder", "budget_mb = inf"),
+        ("recorder", "flush_s = 0.05"),
+        ("recorder", "flush_s = 61.0"),
         (
             "localization.localizer.matcher",
             "max_translation_step_m = inf",
@@ -531,6 +541,14 @@ mod tests {
         ("mission", "mode_change_grace_s = 0.0"),
         ("mission", "mode_change_grace_s = 10.0"),
         ("mapping", "min_height_m = 0.0"),
+        (
+            "recorder",
+            "max_file_mb = 1.0\nbudget_mb = 1.0\nflush_s = 0.1\nenabled = false",
+        ),
+        (
+            "recorder",
+            "max_file_mb = 4096.0\nbudget_mb = 4096.0\nflush_s = 60.0",
+        ),
         (
             "localization.localizer",
             "min_score = 0.0\nmin_inlier_fraction = 0.0\nsearch_step_rad = 3.14159",

@@ -208,10 +208,15 @@ pub async fn run(
         "autopilot heard"
     );
 
+    // Before the lidar starts, so that the recording holds the session's every input.
+    let policy = Flight::policy_from_config(&config)?;
+    let recorder =
+        crate::recorder::for_daemon(&config, policy.name(), planner.as_ref(), clock.now());
+    let tap = recorder.as_ref().map(|r| r.sink());
     let (lidar_tx, mut lidar_rx) = tokio::sync::mpsc::channel::<LidarOutput>(2);
     let (lidar_stop_tx, lidar_stop_rx) = tokio::sync::oneshot::channel::<()>();
     let session = LidarSession::new(config.lidar.clone());
-    let lidar_task = tokio::spawn(crate::lidar::driver::run(
+    let lidar_task = tokio::spawn(crate::lidar::driver::run_recorded(
         io,
         motor,
         session,
@@ -220,9 +225,9 @@ pub async fn run(
         async move {
             let _ = lidar_stop_rx.await;
         },
+        tap.clone(),
     ));
 
-    let policy = Flight::policy_from_config(&config)?;
     info!(
         policy = policy.name(),
         shield_m = config.navigator.shield_m,
@@ -249,6 +254,9 @@ pub async fn run(
         .map_err(|e| DaemonError::Localizer(e.to_string()))?;
         info!(map = %path.display(), odometry = ?config.localization.odometry, "localization mode: ODOMETRY to PX4");
         flight = flight.with_localizer(loc);
+    }
+    if let Some(t) = &tap {
+        flight = flight.with_recorder(t.clone());
     }
     let mut buf = vec![0u8; 2048];
     let mut out = Vec::with_capacity(2048);
@@ -279,7 +287,12 @@ pub async fn run(
                 let now = clock.now();
                 while let Some(frame) = deframer.next() {
                     match frame {
-                        Ok((h, m)) => flight.handle_mavlink(now, h, &m),
+                        Ok((h, m)) => {
+                            if let Some(t) = &tap {
+                                t.mavlink_in(now, deframer.last_frame());
+                            }
+                            flight.handle_mavlink(now, h, &m)
+                        }
                         Err(e) => debug!("mavlink frame dropped: {e}"),
                     }
                 }
@@ -384,5 +397,15 @@ pub async fn run(
     let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
     let _ = lidar_stop_tx.send(());
     let _ = tokio::time::timeout(Duration::from_secs(2), lidar_task).await;
+    if let Some(r) = recorder {
+        match tokio::task::spawn_blocking(move || r.finish()).await {
+            Ok(Ok(s)) => info!(
+                files = ?s.files, records = s.records, dropped = s.dropped, bytes = s.bytes,
+                "flight recorder: closed"
+            ),
+            Ok(Err(e)) => error!("{e}"),
+            Err(e) => error!("flight recorder: {e}"),
+        }
+    }
     Ok(flight.outcome().cloned())
 }

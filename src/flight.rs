@@ -14,6 +14,7 @@ use crate::mission::{Mission, Outcome, Phase, StartReply};
 use crate::msg::{Scan, Severity};
 use crate::navigator::{NavDecision, Navigator, NavigatorError};
 use crate::policy::Policy;
+use crate::recorder::{FlightTap, Record, RecordSink, ScanIn};
 use crate::replan::{ReplanDone, ReplanJob};
 use crate::route::RoutePlanner;
 use crate::time::{Timestamp, earliest};
@@ -42,6 +43,8 @@ pub struct Flight {
     decisions: u64,
     /// Re-plans are handed to the caller ([`Flight::poll_replan`]) instead of run at once.
     background_replans: bool,
+    /// The flight recorder ([`Flight::with_recorder`]); it only observes.
+    recorder: Option<FlightTap>,
 }
 
 impl Flight {
@@ -75,6 +78,7 @@ impl Flight {
             scans: 0,
             decisions: 0,
             background_replans: false,
+            recorder: None,
         })
     }
 
@@ -82,6 +86,26 @@ impl Flight {
     pub fn with_localizer(mut self, localizer: LiveLocalizer) -> Self {
         self.localizer = Some(localizer);
         self
+    }
+
+    /// Records every input and output to `sink` ([`crate::recorder`]); decides nothing.
+    pub fn with_recorder(mut self, sink: RecordSink) -> Self {
+        self.recorder = Some(FlightTap::new(sink));
+        self
+    }
+
+    /// After a call: the recorder sees what changed.
+    fn observe(&mut self, now: Timestamp) {
+        if let Some(r) = &mut self.recorder {
+            r.observe(now, &self.mission, &self.link, &self.notes);
+        }
+    }
+
+    /// An input for the recorder.
+    fn record(&mut self, now: Timestamp, input: impl FnOnce() -> Record) {
+        if let Some(r) = &mut self.recorder {
+            r.input(now, input());
+        }
     }
 
     /// The live localizer, in localization mode (its `status()` is the failsafe hook).
@@ -115,10 +139,21 @@ impl Flight {
     pub fn handle_mavlink(&mut self, now: Timestamp, header: MavHeader, msg: &MavMessage) {
         self.link.handle_message(now, header, msg);
         self.drain_link_events(now);
+        self.observe(now);
     }
 
     /// A new lidar revolution. Returns the navigator's decision when one was made.
     pub fn handle_scan(&mut self, now: Timestamp, scan: &Scan) -> Option<NavDecision> {
+        if let Some(r) = &mut self.recorder {
+            let vehicle = self.link.vehicle().clone();
+            r.input(
+                now,
+                Record::Scan(Box::new(ScanIn {
+                    scan: scan.clone(),
+                    vehicle,
+                })),
+            );
+        }
         self.scans += 1;
         if let Some(m) = &mut self.mapper {
             m.on_scan(now, scan, self.link.vehicle());
@@ -128,7 +163,10 @@ impl Flight {
         if let Some(l) = &mut self.localizer
             && self.link.vehicle().attitude_at.is_some()
         {
-            let (_, note) = l.on_scan(scan, self.link.vehicle());
+            let (loc, note) = l.on_scan(scan, self.link.vehicle());
+            if let Some(r) = &self.recorder {
+                r.output(Record::Localizer(Box::new(loc)));
+            }
             if let Some(text) = note {
                 let sev = match l.status() {
                     Some(LocStatus::Diverged) => Severity::Critical,
@@ -160,8 +198,11 @@ impl Flight {
         let d = self
             .mission
             .on_scan(now, scan, &mut self.link, &mut self.nav);
-        if d.is_some() {
+        if let Some(d) = &d {
             self.decisions += 1;
+            if let Some(r) = &self.recorder {
+                r.output(Record::Decision(Box::new(*d)));
+            }
         }
         if !self.background_replans
             && let Some(job) = self.mission.take_replan_job()
@@ -169,6 +210,7 @@ impl Flight {
             let done = job.run();
             self.mission.on_replan_done(now, done, &mut self.link);
         }
+        self.observe(now);
         d
     }
 
@@ -193,16 +235,23 @@ impl Flight {
 
     /// A re-plan from [`Flight::poll_replan`] has finished.
     pub fn handle_replan(&mut self, now: Timestamp, done: ReplanDone) {
+        self.record(now, || Record::ReplanDone);
         self.mission.on_replan_done(now, done, &mut self.link);
+        self.observe(now);
     }
 
     /// A re-plan from [`Flight::poll_replan`] will never finish (its thread panicked).
     pub fn replan_lost(&mut self, why: &str) {
+        if let Some(r) = &mut self.recorder {
+            r.output(Record::ReplanLost(why.into()));
+        }
         self.mission.on_replan_lost(&mut self.link, why);
+        self.observe(Timestamp::ZERO);
     }
 
     /// Timers: the link's streams and retries, the mission's tick.
     pub fn handle_timeout(&mut self, now: Timestamp) {
+        self.record(now, || Record::Timer);
         if self.localizer.is_some() && self.vision.is_none() {
             // Asked at once, also for a passenger (which reads no other parameter); the link
             // sends it when it has heard the autopilot.
@@ -224,6 +273,7 @@ impl Flight {
                 self.link.odometry(&odo);
             }
         }
+        self.observe(now);
     }
 
     /// Whether the localizer's poses go to PX4. ODOMETRY has no target, so PX4 forwards each
@@ -263,7 +313,9 @@ impl Flight {
     /// Ends the mission safely from outside (SIGTERM): lands if flying; a passenger leaves
     /// the vehicle to its pilot.
     pub fn abort(&mut self, now: Timestamp, why: &str) {
+        self.record(now, || Record::Abort(why.into()));
         self.mission.abort(now, &mut self.link, why);
+        self.observe(now);
     }
 
     /// Whether relax flies no mission here (no target): a passenger that maps or localizes.
@@ -326,7 +378,11 @@ impl Flight {
     /// Mapping mode: a map due for saving (checkpoint, disarm, shutdown) and why. The caller
     /// writes it (`map_file::save_map` is atomic).
     pub fn poll_map_save(&mut self, now: Timestamp) -> Option<MapSave> {
-        self.mapper.as_mut()?.poll_save(now)
+        let save = self.mapper.as_mut()?.poll_save(now);
+        if save.is_some() {
+            self.record(now, || Record::MapSave);
+        }
+        save
     }
 
     /// Mapping mode: the daemon is stopping; the next [`Flight::poll_map_save`] hands out the
@@ -334,6 +390,9 @@ impl Flight {
     pub fn shutdown_mapping(&mut self) {
         if let Some(m) = &mut self.mapper {
             m.on_shutdown();
+            if let Some(r) = &mut self.recorder {
+                r.output(Record::ShutdownMapping);
+            }
         }
     }
 
@@ -344,7 +403,12 @@ impl Flight {
 
     /// Appends the next outgoing MAVLink frame to `out`; false when nothing is queued.
     pub fn poll_transmit(&mut self, out: &mut Vec<u8>) -> bool {
-        self.link.poll_transmit_frame(out)
+        let start = out.len();
+        let sent = self.link.poll_transmit_frame(out);
+        if sent && let Some(r) = &self.recorder {
+            r.output(Record::MavlinkOut(out[start..].to_vec()));
+        }
+        sent
     }
 
     /// The next time [`Flight::handle_timeout`] must be called.
@@ -365,6 +429,9 @@ impl Flight {
     pub fn drain_notes(&mut self) -> Vec<(Severity, String)> {
         let mut notes = std::mem::take(&mut self.notes);
         notes.extend(self.mission.drain_notes());
+        if let Some(r) = &mut self.recorder {
+            r.notes_drained();
+        }
         notes
     }
 

@@ -26,6 +26,8 @@
 //! - [`config`]: the daemon's TOML configuration.
 //! - [`daemon`]: the only place that spawns tasks and touches sockets and serial ports for the
 //!   flight daemon.
+//! - [`recorder`]: the flight recorder: every flight as an MCAP file (Foxglove's schemas where it
+//!   has them, the raw MAVLink and lidar bytes), and its replay through today's core.
 //! - [`preflight`]: `relaxd check`, the preflight check: facts from the lidar, PX4, the map and
 //!   the model judged OK, WARN or FAIL; it only reads.
 //!
@@ -50,6 +52,7 @@ pub mod perception;
 pub mod planning;
 pub mod policy;
 pub mod preflight;
+pub mod recorder;
 pub mod replan;
 pub mod rl;
 pub mod route;

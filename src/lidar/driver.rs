@@ -9,6 +9,7 @@
 
 use crate::lidar::session::{LidarEvent, LidarSession, LidarStatus};
 use crate::msg::Scan;
+use crate::recorder::{LidarInput, RecordSink};
 use crate::time::Timestamp;
 use std::collections::VecDeque;
 use std::fs::File;
@@ -335,9 +336,9 @@ const MAX_PENDING_EVENTS: usize = 64;
 /// Pumps bytes between `io` and `session` until `shutdown` completes, `out` is closed, or the
 /// port fails. On shutdown it sends STOP and turns the motor off. Returns the final status.
 pub async fn run<S, M>(
-    mut io: S,
-    mut motor: M,
-    mut session: LidarSession,
+    io: S,
+    motor: M,
+    session: LidarSession,
     clock: Clock,
     out: mpsc::Sender<LidarOutput>,
     shutdown: impl Future<Output = ()>,
@@ -346,11 +347,36 @@ where
     S: AsyncRead + AsyncWrite + Unpin,
     M: MotorControl,
 {
+    run_recorded(io, motor, session, clock, out, shutdown, None).await
+}
+
+/// [`run`], with every input of the session (start, bytes, timers, stop) handed to `recorder`
+/// first, stamped as the session gets it, so that a replay feeds the session the same.
+pub async fn run_recorded<S, M>(
+    mut io: S,
+    mut motor: M,
+    mut session: LidarSession,
+    clock: Clock,
+    out: mpsc::Sender<LidarOutput>,
+    shutdown: impl Future<Output = ()>,
+    recorder: Option<RecordSink>,
+) -> Result<LidarStatus, LidarError>
+where
+    S: AsyncRead + AsyncWrite + Unpin,
+    M: MotorControl,
+{
+    let record = |now: Timestamp, input: LidarInput| {
+        if let Some(r) = &recorder {
+            r.lidar(now, input);
+        }
+    };
     let mut shutdown = std::pin::pin!(shutdown);
     let mut buf = vec![0u8; 1024];
     let mut pending_events: VecDeque<LidarEvent> = VecDeque::new();
     let mut dropped_scans: u64 = 0;
-    session.start(clock.now());
+    let now = clock.now();
+    record(now, LidarInput::Start);
+    session.start(now);
     loop {
         flush_session(&mut io, &mut motor, &mut session).await?;
         while let Some(s) = session.poll_scan() {
@@ -401,18 +427,26 @@ where
         };
         tokio::select! {
             _ = &mut shutdown => {
-                session.stop(clock.now());
+                let now = clock.now();
+                record(now, LidarInput::Stop);
+                session.stop(now);
                 flush_session(&mut io, &mut motor, &mut session).await?;
                 return Ok(session.status());
             }
             r = io.read(&mut buf) => match r {
                 Ok(0) => return Err(LidarError::Closed),
-                Ok(n) => session.handle_bytes(clock.now(), &buf[..n]),
+                Ok(n) => {
+                    let now = clock.now();
+                    record(now, LidarInput::Bytes(buf[..n].to_vec()));
+                    session.handle_bytes(now, &buf[..n]);
+                }
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
                 Err(source) => return Err(LidarError::Io { op: "read", source }),
             },
             _ = sleep_until_opt(deadline.map(|t| clock.instant(t))) => {
-                session.handle_timeout(clock.now());
+                let now = clock.now();
+                record(now, LidarInput::Timeout);
+                session.handle_timeout(now);
             }
         }
     }

@@ -19,6 +19,7 @@ use crate::mapping::map_file::MapImage;
 use crate::mission::StartMode;
 use crate::msg::Pose2;
 use crate::policy::Policy;
+use crate::recorder::{FlightSetup, LidarInput, Recorder, RecorderOptions, RecorderSummary};
 use crate::route::RoutePlanner;
 use crate::time::Timestamp;
 use mavlink::MavHeader;
@@ -112,6 +113,9 @@ pub struct LockstepOptions {
     /// Who starts the mission: [`StartMode::Auto`] (the default: the simulator's own go), or
     /// the pilot or a ground station of the test's.
     pub start: StartMode,
+    /// Record the flight ([`crate::recorder`]) as relaxd would; with
+    /// [`crate::recorder::SinkMode::Lossless`] nothing is dropped and its replay is exact.
+    pub record: Option<RecorderOptions>,
 }
 
 impl Default for LockstepOptions {
@@ -128,6 +132,7 @@ impl Default for LockstepOptions {
             replan_latency: None,
             lidar_salt: super::sitl::LIDAR_SALT,
             start: StartMode::Auto,
+            record: None,
         }
     }
 }
@@ -175,6 +180,8 @@ pub struct LockstepRun {
     /// Every message the daemon core sent toward PX4 (before any injected loss), by MAVLink
     /// name.
     pub companion_sent: std::collections::BTreeMap<&'static str, Sent>,
+    /// With [`LockstepOptions::record`]: what the recorder wrote, or why it could not.
+    pub recording: Option<Result<RecorderSummary, String>>,
 }
 
 /// What the daemon core sent of one message type in a run.
@@ -238,6 +245,12 @@ pub fn run_mission(
     let mut notes: Vec<(f64, String)> = Vec::new();
     let deadline =
         Timestamp::from_secs_f64(sitl.scenario().time_limit_s + 30.0) + opts.landing_grace;
+    let policy_name = policy.name().to_string();
+    let planner_setup = opts
+        .record
+        .as_ref()
+        .and(planner.as_ref())
+        .map(|p| (p.map_image(), p.planning().clone()));
     let mut flight = Flight::new(&config, policy, planner)
         .expect("navigator options are validated with the config");
     if opts.replan_latency.is_some() {
@@ -255,6 +268,26 @@ pub fn run_mission(
             Err(e) => notes.push((0.0, format!("localization map refused: {e}"))),
         }
     }
+    let mut recording: Option<Result<RecorderSummary, String>> = None;
+    let mut recorder = None;
+    if let Some(ropts) = &opts.record {
+        let setup = FlightSetup {
+            source: "lockstep".into(),
+            config: config.clone(),
+            policy: policy_name,
+            background_replans: opts.replan_latency.is_some(),
+            planner: planner_setup,
+            localization_map: flight.localizer().and(opts.localization_map.clone()),
+        };
+        match Recorder::start(ropts.clone(), setup, Timestamp::ZERO) {
+            Ok(r) => {
+                flight = flight.with_recorder(r.sink());
+                recorder = Some(r);
+            }
+            Err(e) => recording = Some(Err(e.to_string())),
+        }
+    }
+    let sink = recorder.as_ref().map(Recorder::sink);
     let mut lidar = LidarSession::new(config.lidar.clone());
     let mut to_daemon = Deframer::default();
     let mut to_px4 = Deframer::default();
@@ -267,6 +300,9 @@ pub fn run_mission(
     };
     let mut px4_seq = 0u8;
     let mut now = Timestamp::ZERO;
+    if let Some(s) = &sink {
+        s.lidar(now, LidarInput::Start);
+    }
     lidar.start(now);
     let mut flight_due = Some(now);
     let mut lidar_due = lidar.poll_timeout();
@@ -334,17 +370,30 @@ pub fn run_mission(
             bytes.clear();
             encode(px4_header(px4_seq), &msg, &mut bytes);
             px4_seq = px4_seq.wrapping_add(1);
-            relay(&mut to_daemon, &bytes, |h, m| {
-                flight.handle_mavlink(now, h, m)
-            });
+            // As `relay`, with each whole frame recorded as the daemon's edge records it.
+            to_daemon.push(&bytes);
+            while let Some(frame) = to_daemon.next() {
+                if let Ok((h, m)) = frame {
+                    if let Some(s) = &sink {
+                        s.mavlink_in(now, to_daemon.last_frame());
+                    }
+                    flight.handle_mavlink(now, h, &m);
+                }
+            }
         }
 
         // Lidar -> companion, as RPLiDAR bytes at the A1's baud rate.
         let out = sitl.lidar_poll_output();
         if !out.is_empty() {
+            if let Some(s) = &sink {
+                s.lidar(now, LidarInput::Bytes(out.to_vec()));
+            }
             lidar.handle_bytes(now, &out);
         }
         if lidar_due.is_some_and(|t| t <= now) {
+            if let Some(s) = &sink {
+                s.lidar(now, LidarInput::Timeout);
+            }
             lidar.handle_timeout(now);
         }
         while let Some(scan) = lidar.poll_scan() {
@@ -444,6 +493,9 @@ pub fn run_mission(
             break;
         }
     }
+    if let Some(r) = recorder {
+        recording = Some(r.finish().map_err(|e| e.to_string()));
+    }
     let daemon_outcome = flight.outcome().map(|o| format!("{o:?}"));
     LockstepRun {
         report: MissionReport::from_sitl(&sitl, seed, daemon_outcome),
@@ -475,5 +527,6 @@ pub fn run_mission(
         px4_estimate,
         px4_states,
         companion_sent,
+        recording,
     }
 }
