@@ -49,7 +49,7 @@ impl Default for RecorderConfig {
             directory: PathBuf::from("/var/lib/relaxd/flights"),
             max_file_mb: 64.0,
             budget_mb: 1024.0,
-            flush_s: 1.0,
+            flush_s: 2.0,
             mavlink_in: MavlinkFrames::Read,
             file: None,
         }

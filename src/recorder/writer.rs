@@ -337,6 +337,8 @@ struct Thread {
     at: Timestamp,
     /// Dropped records already reported on the stats channel.
     dropped_reported: u64,
+    /// The flight's time at the last flush.
+    flushed_at: Timestamp,
 }
 
 impl Thread {
@@ -441,7 +443,10 @@ impl Thread {
                 Ok(Msg::Finish) | Err(RecvTimeoutError::Disconnected) => break,
                 Err(RecvTimeoutError::Timeout) => {}
             }
-            if Instant::now() >= next_flush {
+            // By the wall clock (what a power cut loses) or by the flight's (a lockstep flight
+            // runs many seconds in one: its chunks stay as long as relaxd's).
+            if Instant::now() >= next_flush || self.at >= self.flushed_at + self.opts.flush {
+                self.flushed_at = self.at;
                 next_flush = Instant::now() + self.opts.flush;
                 if self.counters.dropped.load(Ordering::Relaxed) != self.dropped_reported {
                     self.stats()?;
@@ -496,6 +501,7 @@ impl Recorder {
             },
             at,
             dropped_reported: 0,
+            flushed_at: at,
         };
         thread.budget(&first);
         let handle = std::thread::Builder::new()
