@@ -13,6 +13,8 @@ use std::process::{Command, ExitCode};
 
 #[path = "relax/eval.rs"]
 mod eval;
+#[path = "relax/replay.rs"]
+mod replay;
 #[path = "relax/sim.rs"]
 mod sim;
 #[path = "relax/train.rs"]
@@ -43,6 +45,10 @@ enum Cmd {
     Map(MapArgs),
     /// Train the re-planner's Q-network (D3QN or DQN) in the lockstep environment.
     Train(train::TrainArgs),
+    /// Fly a flight recording (MCAP, from relaxd or `relax sim --record`) again through this
+    /// build's flight core and report where its decisions differ. Exit status: 0 identical,
+    /// 1 different, 2 the file cannot be read or replayed.
+    Replay(replay::ReplayArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -845,6 +851,7 @@ fn main() -> ExitCode {
         Cmd::Plan(a) => plan(a),
         Cmd::Map(a) => map(a),
         Cmd::Train(a) => train::train(a),
+        Cmd::Replay(a) => replay::replay(a),
         Cmd::Bench { what } => bench(what),
     };
     match r {

@@ -60,6 +60,10 @@ struct Args {
     /// Mission time limit, seconds (overrides mission.time_limit_s).
     #[arg(long, global = true)]
     time_limit: Option<f64>,
+    /// The flight recorder: record into this folder, or into this file when the name ends in
+    /// `.mcap` (either enables the recorder), or `off` (overrides the `[recorder]` section).
+    #[arg(long, global = true, value_name = "DIR|FILE.mcap|off")]
+    record: Option<PathBuf>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -202,6 +206,14 @@ fn apply_overrides(args: &Args, cfg: &mut Config) {
     }
     if let Some(t) = args.time_limit {
         cfg.mission.time_limit_s = t;
+    }
+    if let Some(r) = &args.record {
+        cfg.recorder.enabled = r.as_os_str() != "off";
+        if r.extension().is_some_and(|e| e == "mcap") {
+            cfg.recorder.file = Some(r.clone());
+        } else if cfg.recorder.enabled {
+            cfg.recorder.directory = r.clone();
+        }
     }
 }
 

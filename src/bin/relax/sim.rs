@@ -98,6 +98,11 @@ pub struct SimArgs {
     /// network namespace (which needs root; it is used when permitted).
     #[arg(long)]
     no_netns: bool,
+    /// Record the flight as relaxd's flight recorder does (MCAP): into this file when the name
+    /// ends in `.mcap`, else into a numbered file in this folder. `relax replay` flies it again.
+    /// Without it relaxd records nothing here.
+    #[arg(long, value_name = "DIR|FILE.mcap")]
+    record: Option<PathBuf>,
 }
 
 /// Which autopilot flies.
@@ -445,14 +450,42 @@ pub fn sim(args: SimArgs) -> Result<ExitCode> {
         } else {
             Some(survey_planner(&scenario, &cfg)?)
         };
+        let record = args
+            .record
+            .as_ref()
+            .map(|p| relax::recorder::RecorderOptions {
+                target: relax::recorder::Target::from_path(p),
+                ..relax::recorder::RecorderOptions::from_config(
+                    &cfg.recorder,
+                    relax::recorder::SinkMode::Lossless,
+                )
+            });
         let run = run_mission(
             scenario.clone(),
             args.seed,
             cfg,
             policy,
             planner,
-            &LockstepOptions::default(),
+            &LockstepOptions {
+                record,
+                ..LockstepOptions::default()
+            },
         );
+        match &run.recording {
+            Some(Ok(s)) => {
+                for f in &s.files {
+                    println!("recording: {}", f.display());
+                }
+                println!(
+                    "recording: {} records, {:.2} MB, {} dropped",
+                    s.records,
+                    s.bytes as f64 / 1e6,
+                    s.dropped
+                );
+            }
+            Some(Err(e)) => bail!("{e}"),
+            None => {}
+        }
         for (t, n) in &run.notes {
             println!("[{t:7.2}s] {n}");
         }
@@ -532,7 +565,12 @@ fn serve(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode> {
 
 /// relaxd as the simulator's child: the lidar on `lidar`, MAVLink on `companion_port`, text
 /// logs into `log_path`; the caller adds the mission's arguments.
-fn relaxd_command(lidar: &Path, companion_port: u16, log_path: &Path) -> Result<Command> {
+fn relaxd_command(
+    lidar: &Path,
+    companion_port: u16,
+    log_path: &Path,
+    record: Option<&Path>,
+) -> Result<Command> {
     let log = std::fs::File::create(log_path)
         .with_context(|| format!("cannot create {}", log_path.display()))?;
     let mut cmd = Command::new(relaxd_path()?);
@@ -542,6 +580,8 @@ fn relaxd_command(lidar: &Path, companion_port: u16, log_path: &Path) -> Result<
         .arg(format!("udpin:127.0.0.1:{companion_port}"))
         .arg("--log")
         .arg("text")
+        .arg("--record")
+        .arg(record.unwrap_or(Path::new("off")))
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log);
@@ -629,7 +669,12 @@ fn sim_mission(args: &SimArgs, mut scenario: Scenario, out: &Path) -> Result<Exi
     };
     let log_path = out.join(format!("relaxd-{}-seed{}.log", scenario.name, args.seed));
     let t = backend.view().surroundings().target_local();
-    let mut cmd = relaxd_command(&backend.lidar_path(), backend.companion_port(), &log_path)?;
+    let mut cmd = relaxd_command(
+        &backend.lidar_path(),
+        backend.companion_port(),
+        &log_path,
+        args.record.as_deref(),
+    )?;
     cmd.arg(format!("--target={:.3},{:.3}", t[0], t[1]))
         .arg("--start")
         .arg(args.start.as_str())
@@ -700,7 +745,12 @@ fn sim_mission(args: &SimArgs, mut scenario: Scenario, out: &Path) -> Result<Exi
     if let Some(u) = &ulog {
         println!("PX4 ULog: {}", u.display());
     }
+    let recording = args.record.as_deref().and_then(relaxd_recording);
+    if let Some(r) = &recording {
+        println!("recording: {}", r.display());
+    }
     let extra = serde_json::json!({
+        "recording": recording.map(|r| r.display().to_string()),
         "autopilot": format!("{:?}", args.autopilot).to_lowercase(),
         "relaxd_exit": daemon_exit.and_then(|s| s.code()),
         "px4_estimate_error": estimate,
@@ -709,6 +759,18 @@ fn sim_mission(args: &SimArgs, mut scenario: Scenario, out: &Path) -> Result<Exi
     });
     print_result(&report, &png, extra, args.json);
     Ok(exit_for(report.outcome))
+}
+
+/// The recording relaxd made with `--record path`: that file, or the newest in that folder.
+fn relaxd_recording(path: &Path) -> Option<PathBuf> {
+    match relax::recorder::Target::from_path(path) {
+        relax::recorder::Target::File(f) => f.exists().then_some(f),
+        relax::recorder::Target::Directory(d) => relax::recorder::files::recordings(&d)
+            .ok()?
+            .into_iter()
+            .rfind(|r| r.part == 1)
+            .map(|r| r.path),
+    }
 }
 
 /// SIGTERM to `child` (relaxd lands if airborne and saves its map), then SIGKILL after `grace`.
@@ -807,7 +869,12 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
         )?,
     };
     let log_path = out.join(format!("relaxd-{name}.log"));
-    let mut cmd = relaxd_command(&backend.lidar_path(), backend.companion_port(), &log_path)?;
+    let mut cmd = relaxd_command(
+        &backend.lidar_path(),
+        backend.companion_port(),
+        &log_path,
+        args.record.as_deref(),
+    )?;
     cmd.arg("--config").arg(&cfg_path);
     let mut child = cmd.spawn().context("cannot start relaxd")?;
     println!(
