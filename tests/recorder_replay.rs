@@ -291,7 +291,7 @@ fn the_committed_recording_still_reads_and_replays() {
 }
 
 /// Writes tests/data/empty-seed1-short.mcap anew: `cargo test --release --test
-/// recorder_replay -- --ignored`. The empty field with a stop (SIGTERM) 16 s in, 3 s into the cruise: relax lands there.
+/// recorder_replay -- --ignored`. The empty field with a stop (SIGTERM) 15 s in, 2 s into the cruise: relax lands there.
 #[test]
 #[ignore]
 fn write_the_committed_recording() {
@@ -300,8 +300,8 @@ fn write_the_committed_recording() {
     let opts = LockstepOptions {
         record: Some(record_to(&path)),
         faults: vec![relax::sim::lockstep::Fault::Shutdown {
-            from_s: 16.0,
-            until_s: 16.0,
+            from_s: 15.0,
+            until_s: 15.0,
         }],
         landing_grace: Duration::from_secs(5),
         ..Default::default()

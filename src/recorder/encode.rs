@@ -13,7 +13,6 @@ use base64::Engine as _;
 use nalgebra::UnitQuaternion;
 use prost::Message as _;
 use serde_json::{Value, json};
-use std::collections::HashMap;
 
 /// Bins of the levelled scan: one per degree.
 pub const SCAN_BINS: usize = 360;
@@ -29,12 +28,43 @@ pub const BATCH: std::time::Duration = std::time::Duration::from_millis(100);
 /// At most this many events in one batch.
 pub const BATCH_EVENTS: usize = 512;
 
+/// One event of a columnar batch: its time step, a number of its own (the lidar event, the
+/// input number's step), and its bytes.
+struct Column {
+    dt_us: u64,
+    number: u64,
+    bytes: Vec<u8>,
+}
+
+fn columns(events: Vec<Column>) -> (Vec<u64>, Vec<u64>, Vec<u32>, Vec<u8>) {
+    let mut dt = Vec::with_capacity(events.len());
+    let mut number = Vec::with_capacity(events.len());
+    let mut size = Vec::with_capacity(events.len());
+    let mut data = Vec::new();
+    for e in events {
+        dt.push(e.dt_us);
+        number.push(e.number);
+        size.push(e.bytes.len() as u32);
+        data.extend_from_slice(&e.bytes);
+    }
+    (dt, number, size, data)
+}
+
 /// Events waiting for their batch's message.
-#[derive(Default)]
 struct Batch<T> {
     first: Timestamp,
     last: Timestamp,
     events: Vec<T>,
+}
+
+impl<T> Default for Batch<T> {
+    fn default() -> Self {
+        Batch {
+            first: Timestamp::ZERO,
+            last: Timestamp::ZERO,
+            events: Vec::new(),
+        }
+    }
 }
 
 impl<T> Batch<T> {
@@ -67,16 +97,17 @@ pub struct Encoder {
     nav: NavigatorOptions,
     level: LevelOptions,
     levelled: Vec<LevelSample>,
-    /// MAVLink message names by id, as they are met.
-    names: HashMap<u32, &'static str>,
     /// Pending batches.
-    lidar: Batch<proto::LidarInput>,
-    mavlink: Batch<proto::MavlinkIn>,
-    mavlink_out: Batch<proto::MavlinkOut>,
+    lidar: Batch<Column>,
+    mavlink: Batch<Column>,
+    mavlink_out: Batch<Column>,
     inputs: Batch<Value>,
     /// The core's inputs so far (MAVLink frames and the rest share one count, so that replay
     /// puts them back in order).
     seq: u64,
+    /// The number the open MAVLink batch counts from, and the last frame's in it.
+    mavlink_seq0: u64,
+    mavlink_seq: u64,
 }
 
 impl std::fmt::Debug for Encoder {
@@ -199,7 +230,7 @@ pub fn grid_to_map(v: &Value) -> Result<MapImage, String> {
     let data = base64::engine::general_purpose::STANDARD
         .decode(v["data"].as_str().ok_or("no data")?)
         .map_err(|e| format!("data is not base64: {e}"))?;
-    if data.len() as u64 % width != 0 {
+    if !(data.len() as u64).is_multiple_of(width) {
         return Err(format!("{} cells do not fill rows of {width}", data.len()));
     }
     let cells = data
@@ -261,34 +292,50 @@ impl Encoder {
             level: nav.level_options(),
             nav,
             levelled: Vec::with_capacity(1024),
-            names: HashMap::new(),
             lidar: Batch::default(),
             mavlink: Batch::default(),
             mavlink_out: Batch::default(),
             inputs: Batch::default(),
             seq: 0,
+            mavlink_seq0: 0,
+            mavlink_seq: 0,
         }
     }
 
     fn emit_lidar(&mut self, out: &mut Vec<Encoded>) {
-        let events = std::mem::take(&mut self.lidar.events);
-        let t0_us = self.lidar.first.0;
-        let data = proto::LidarInputBatch { events, t0_us }.encode_to_vec();
-        out.push((ch::LIDAR_RAW, self.lidar.first, data));
+        let (dt_us, event, size, data) = columns(std::mem::take(&mut self.lidar.events));
+        let b = proto::LidarInputBatch {
+            t0_us: self.lidar.first.0,
+            dt_us,
+            event: event.into_iter().map(|e| e as u32).collect(),
+            size,
+            data,
+        };
+        out.push((ch::LIDAR_RAW, self.lidar.first, b.encode_to_vec()));
     }
 
     fn emit_mavlink(&mut self, out: &mut Vec<Encoded>) {
-        let events = std::mem::take(&mut self.mavlink.events);
-        let t0_us = self.mavlink.first.0;
-        let data = proto::MavlinkInBatch { events, t0_us }.encode_to_vec();
-        out.push((ch::MAVLINK_IN, self.mavlink.first, data));
+        let (dt_us, seq_step, size, data) = columns(std::mem::take(&mut self.mavlink.events));
+        let b = proto::MavlinkInBatch {
+            t0_us: self.mavlink.first.0,
+            dt_us,
+            seq_step,
+            size,
+            data,
+            seq0: self.mavlink_seq0,
+        };
+        out.push((ch::MAVLINK_IN, self.mavlink.first, b.encode_to_vec()));
     }
 
     fn emit_mavlink_out(&mut self, out: &mut Vec<Encoded>) {
-        let events = std::mem::take(&mut self.mavlink_out.events);
-        let t0_us = self.mavlink_out.first.0;
-        let data = proto::MavlinkOutBatch { events, t0_us }.encode_to_vec();
-        out.push((ch::MAVLINK_OUT, self.mavlink_out.first, data));
+        let (dt_us, _, size, data) = columns(std::mem::take(&mut self.mavlink_out.events));
+        let b = proto::MavlinkOutBatch {
+            t0_us: self.mavlink_out.first.0,
+            dt_us,
+            size,
+            data,
+        };
+        out.push((ch::MAVLINK_OUT, self.mavlink_out.first, b.encode_to_vec()));
     }
 
     fn emit_inputs(&mut self, out: &mut Vec<Encoded>) {
@@ -347,14 +394,6 @@ impl Encoder {
             out.push((ch::LOCALIZATION_MAP, at, to_json(&map_grid(at, map))));
         }
         out
-    }
-
-    fn name_of(&mut self, id: u32) -> &'static str {
-        use mavlink::Message as _;
-        *self.names.entry(id).or_insert_with(|| {
-            mavlink::dialects::common::MavMessage::default_message_from_id(id)
-                .map_or("UNKNOWN", |m| m.message_name())
-        })
     }
 
     fn laser_scan(&mut self, at: Timestamp, scan: &Scan, v: &VehicleState) -> Vec<u8> {
@@ -501,34 +540,35 @@ impl Encoder {
         let input = |kind: &str| json!({ "kind": kind });
         match record {
             Record::MavlinkIn(f) => {
-                let msg_id = frame_fields(f).map_or(u32::MAX, |f| f.0);
                 if self.mavlink.due(at) {
                     self.emit_mavlink(out);
                 }
-                let e = proto::MavlinkIn {
-                    seq: self.next_seq(),
+                let seq = self.next_seq();
+                if self.mavlink.events.is_empty() {
+                    self.mavlink_seq0 = seq;
+                    self.mavlink_seq = seq;
+                }
+                let e = Column {
                     dt_us: self.mavlink.dt(at),
-                    msg_id,
-                    name: self.name_of(msg_id).into(),
-                    data: f.clone(),
+                    number: seq - self.mavlink_seq,
+                    bytes: f.clone(),
                 };
+                self.mavlink_seq = seq;
                 self.mavlink.events.push(e);
             }
             Record::MavlinkOut(f) => {
-                let msg_id = frame_fields(f).map_or(u32::MAX, |f| f.0);
                 if self.mavlink_out.due(at) {
                     self.emit_mavlink_out(out);
                 }
-                let e = proto::MavlinkOut {
+                let e = Column {
                     dt_us: self.mavlink_out.dt(at),
-                    msg_id,
-                    name: self.name_of(msg_id).into(),
-                    data: f.clone(),
+                    number: 0,
+                    bytes: f.clone(),
                 };
                 self.mavlink_out.events.push(e);
             }
             Record::Lidar(l) => {
-                let (event, data) = match l {
+                let (event, bytes) = match l {
                     LidarInput::Start => (proto::LIDAR_START, Vec::new()),
                     LidarInput::Bytes(b) => (proto::LIDAR_BYTES, b.clone()),
                     LidarInput::Timeout => (proto::LIDAR_TIMEOUT, Vec::new()),
@@ -537,10 +577,10 @@ impl Encoder {
                 if self.lidar.due(at) {
                     self.emit_lidar(out);
                 }
-                let e = proto::LidarInput {
+                let e = Column {
                     dt_us: self.lidar.dt(at),
-                    event,
-                    data,
+                    number: u64::from(event),
+                    bytes,
                 };
                 self.lidar.events.push(e);
             }

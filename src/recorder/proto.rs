@@ -2,125 +2,119 @@
 //! encoding `protobuf`). The serial bytes and MAVLink frames are most of a recording; as
 //! base64 in JSON they compressed to about twice their binary size.
 //!
-//! `relax/recorder.proto`, which [`descriptor_set`] describes. Times are microseconds on the
-//! flight's clock: a batch's `t0_us`, and each event's `dt_us` after the one before it (the
-//! first: after `t0_us`), which compress far better than whole stamps.
+//! `relax/recorder.proto`, which [`descriptor_set`] describes. A batch holds up to 0.1 s of
+//! events column by column: the bytes of all its reads (or frames) in one `data`, cut by
+//! `size`; each event's time as `dt_us` after the one before it (the first: after `t0_us`,
+//! microseconds on the flight's clock). Columns compress far better than one message per read:
+//! the serial bytes stay contiguous, and the small, repetitive numbers apart.
 //!
 //! ```text
 //! syntax = "proto3";
 //! package relax;
-//! message LidarInput { uint64 dt_us = 1; uint32 event = 2; bytes data = 3; }
-//! message LidarInputBatch { repeated LidarInput events = 1; uint64 t0_us = 2; }
-//! message MavlinkIn { uint64 seq = 1; uint64 dt_us = 2; uint32 msg_id = 3; string name = 4; bytes data = 5; }
-//! message MavlinkInBatch { repeated MavlinkIn events = 1; uint64 t0_us = 2; }
-//! message MavlinkOut { uint64 dt_us = 2; uint32 msg_id = 3; string name = 4; bytes data = 5; }
-//! message MavlinkOutBatch { repeated MavlinkOut events = 1; uint64 t0_us = 2; }
+//! // event: 0 bytes read (size > 0), 1 the session started, 2 its timer, 3 it stopped.
+//! message LidarInputBatch { uint64 t0_us = 1; repeated uint64 dt_us = 2; repeated uint32 event = 3;
+//!                           repeated uint32 size = 4; bytes data = 5; }
+//! // seq: each frame's number among the core's inputs (shared with /relax/input), as the step
+//! // from the frame before (the first: from seq0).
+//! message MavlinkInBatch { uint64 t0_us = 1; repeated uint64 dt_us = 2; repeated uint64 seq_step = 3;
+//!                          repeated uint32 size = 4; bytes data = 5; uint64 seq0 = 6; }
+//! message MavlinkOutBatch { uint64 t0_us = 1; repeated uint64 dt_us = 2; repeated uint32 size = 4;
+//!                           bytes data = 5; }
 //! ```
 
 use prost::Message as _;
 
-/// [`LidarInput::event`]: bytes read from the port (`data`).
+/// [`LidarInputBatch::event`]: bytes read from the port.
 pub const LIDAR_BYTES: u32 = 0;
-/// [`LidarInput::event`]: the session started.
+/// [`LidarInputBatch::event`]: the session started.
 pub const LIDAR_START: u32 = 1;
-/// [`LidarInput::event`]: the session's timer.
+/// [`LidarInputBatch::event`]: the session's timer.
 pub const LIDAR_TIMEOUT: u32 = 2;
-/// [`LidarInput::event`]: the session stopped.
+/// [`LidarInputBatch::event`]: the session stopped.
 pub const LIDAR_STOP: u32 = 3;
 
-/// One input of the lidar session.
-#[derive(Clone, PartialEq, prost::Message)]
-pub struct LidarInput {
-    /// Microseconds after the event before it in the batch (the first: after `t0_us`).
-    #[prost(uint64, tag = "1")]
-    pub dt_us: u64,
-    /// What: [`LIDAR_BYTES`], [`LIDAR_START`], [`LIDAR_TIMEOUT`] or [`LIDAR_STOP`].
-    #[prost(uint32, tag = "2")]
-    pub event: u32,
-    /// The bytes read, for [`LIDAR_BYTES`].
-    #[prost(bytes = "vec", tag = "3")]
-    pub data: Vec<u8>,
-}
-
-/// The lidar session's inputs of one batch.
+/// The lidar session's inputs of one batch, column by column.
 #[derive(Clone, PartialEq, prost::Message)]
 pub struct LidarInputBatch {
-    /// In order.
-    #[prost(message, repeated, tag = "1")]
-    pub events: Vec<LidarInput>,
     /// The batch's start, microseconds on the flight's clock.
-    #[prost(uint64, tag = "2")]
-    pub t0_us: u64,
-}
-
-/// One MAVLink frame from the autopilot, as read.
-#[derive(Clone, PartialEq, prost::Message)]
-pub struct MavlinkIn {
-    /// Its number among the core's inputs (shared with /relax/input).
     #[prost(uint64, tag = "1")]
-    pub seq: u64,
-    /// Microseconds after the event before it in the batch (the first: after `t0_us`).
-    #[prost(uint64, tag = "2")]
-    pub dt_us: u64,
-    /// The message id.
-    #[prost(uint32, tag = "3")]
-    pub msg_id: u32,
-    /// The message's name.
-    #[prost(string, tag = "4")]
-    pub name: String,
-    /// The whole frame.
+    pub t0_us: u64,
+    /// Each event's time after the one before (the first: after `t0_us`), microseconds.
+    #[prost(uint64, repeated, tag = "2")]
+    pub dt_us: Vec<u64>,
+    /// Each event: [`LIDAR_BYTES`], [`LIDAR_START`], [`LIDAR_TIMEOUT`] or [`LIDAR_STOP`].
+    #[prost(uint32, repeated, tag = "3")]
+    pub event: Vec<u32>,
+    /// Each event's share of `data`, bytes (0 but for reads).
+    #[prost(uint32, repeated, tag = "4")]
+    pub size: Vec<u32>,
+    /// The bytes read, one read after the other.
     #[prost(bytes = "vec", tag = "5")]
     pub data: Vec<u8>,
 }
 
-/// The MAVLink frames of one batch.
+/// The MAVLink frames from the autopilot of one batch, column by column.
 #[derive(Clone, PartialEq, prost::Message)]
 pub struct MavlinkInBatch {
-    /// In order.
-    #[prost(message, repeated, tag = "1")]
-    pub events: Vec<MavlinkIn>,
     /// The batch's start, microseconds on the flight's clock.
-    #[prost(uint64, tag = "2")]
+    #[prost(uint64, tag = "1")]
     pub t0_us: u64,
-}
-
-/// One MAVLink frame to the autopilot.
-#[derive(Clone, PartialEq, prost::Message)]
-pub struct MavlinkOut {
-    /// Microseconds after the event before it in the batch (the first: after `t0_us`).
-    #[prost(uint64, tag = "2")]
-    pub dt_us: u64,
-    /// The message id.
-    #[prost(uint32, tag = "3")]
-    pub msg_id: u32,
-    /// The message's name.
-    #[prost(string, tag = "4")]
-    pub name: String,
-    /// The whole frame.
+    /// Each frame's time after the one before (the first: after `t0_us`), microseconds.
+    #[prost(uint64, repeated, tag = "2")]
+    pub dt_us: Vec<u64>,
+    /// Each frame's number among the core's inputs, as the step from the frame before (the
+    /// first: from `seq0`).
+    #[prost(uint64, repeated, tag = "3")]
+    pub seq_step: Vec<u64>,
+    /// Each frame's length, bytes.
+    #[prost(uint32, repeated, tag = "4")]
+    pub size: Vec<u32>,
+    /// The whole frames, one after the other.
     #[prost(bytes = "vec", tag = "5")]
     pub data: Vec<u8>,
+    /// The number before the first frame's (its `seq_step` counts from here).
+    #[prost(uint64, tag = "6")]
+    pub seq0: u64,
 }
 
-/// The MAVLink frames to the autopilot of one batch.
+/// The MAVLink frames to the autopilot of one batch, column by column.
 #[derive(Clone, PartialEq, prost::Message)]
 pub struct MavlinkOutBatch {
-    /// In order.
-    #[prost(message, repeated, tag = "1")]
-    pub events: Vec<MavlinkOut>,
     /// The batch's start, microseconds on the flight's clock.
-    #[prost(uint64, tag = "2")]
+    #[prost(uint64, tag = "1")]
     pub t0_us: u64,
+    /// Each frame's time after the one before (the first: after `t0_us`), microseconds.
+    #[prost(uint64, repeated, tag = "2")]
+    pub dt_us: Vec<u64>,
+    /// Each frame's length, bytes.
+    #[prost(uint32, repeated, tag = "4")]
+    pub size: Vec<u32>,
+    /// The whole frames, one after the other.
+    #[prost(bytes = "vec", tag = "5")]
+    pub data: Vec<u8>,
 }
 
 /// Turns a batch's relative times back into times on the flight's clock.
-pub fn absolute(t0_us: u64, dts: impl IntoIterator<Item = u64>) -> Vec<u64> {
+pub fn absolute(t0_us: u64, dts: &[u64]) -> Vec<u64> {
     let mut t = t0_us;
-    dts.into_iter()
+    dts.iter()
         .map(|dt| {
-            t = t.saturating_add(dt);
+            t = t.saturating_add(*dt);
             t
         })
         .collect()
+}
+
+/// `data` cut into pieces of `sizes`; `None` when they do not add up to it.
+pub fn pieces<'a>(data: &'a [u8], sizes: &[u32]) -> Option<Vec<&'a [u8]>> {
+    let mut at = 0usize;
+    let mut out = Vec::with_capacity(sizes.len());
+    for &n in sizes {
+        let end = at.checked_add(n as usize)?;
+        out.push(data.get(at..end)?);
+        at = end;
+    }
+    (at == data.len()).then_some(out)
 }
 
 // descriptor.proto, as far as a schema needs it.
@@ -167,8 +161,6 @@ struct FieldDescriptorProto {
 const LABEL_OPTIONAL: i32 = 1;
 const LABEL_REPEATED: i32 = 3;
 const TYPE_UINT64: i32 = 4;
-const TYPE_STRING: i32 = 9;
-const TYPE_MESSAGE: i32 = 11;
 const TYPE_BYTES: i32 = 12;
 const TYPE_UINT32: i32 = 13;
 
@@ -182,11 +174,11 @@ fn field(name: &str, number: i32, ty: i32) -> FieldDescriptorProto {
     }
 }
 
-fn repeated(name: &str, number: i32, message: &str) -> FieldDescriptorProto {
+/// A repeated scalar (packed, as proto3 packs them).
+fn repeated(name: &str, number: i32, ty: i32) -> FieldDescriptorProto {
     FieldDescriptorProto {
         label: Some(LABEL_REPEATED),
-        type_name: Some(format!(".relax.{message}")),
-        ..field(name, number, TYPE_MESSAGE)
+        ..field(name, number, ty)
     }
 }
 
@@ -205,51 +197,33 @@ pub fn descriptor_set() -> Vec<u8> {
             package: Some("relax".into()),
             message_type: vec![
                 message(
-                    "LidarInput",
-                    vec![
-                        field("dt_us", 1, TYPE_UINT64),
-                        field("event", 2, TYPE_UINT32),
-                        field("data", 3, TYPE_BYTES),
-                    ],
-                ),
-                message(
                     "LidarInputBatch",
                     vec![
-                        repeated("events", 1, "LidarInput"),
-                        field("t0_us", 2, TYPE_UINT64),
-                    ],
-                ),
-                message(
-                    "MavlinkIn",
-                    vec![
-                        field("seq", 1, TYPE_UINT64),
-                        field("dt_us", 2, TYPE_UINT64),
-                        field("msg_id", 3, TYPE_UINT32),
-                        field("name", 4, TYPE_STRING),
+                        field("t0_us", 1, TYPE_UINT64),
+                        repeated("dt_us", 2, TYPE_UINT64),
+                        repeated("event", 3, TYPE_UINT32),
+                        repeated("size", 4, TYPE_UINT32),
                         field("data", 5, TYPE_BYTES),
                     ],
                 ),
                 message(
                     "MavlinkInBatch",
                     vec![
-                        repeated("events", 1, "MavlinkIn"),
-                        field("t0_us", 2, TYPE_UINT64),
-                    ],
-                ),
-                message(
-                    "MavlinkOut",
-                    vec![
-                        field("dt_us", 2, TYPE_UINT64),
-                        field("msg_id", 3, TYPE_UINT32),
-                        field("name", 4, TYPE_STRING),
+                        field("t0_us", 1, TYPE_UINT64),
+                        repeated("dt_us", 2, TYPE_UINT64),
+                        repeated("seq_step", 3, TYPE_UINT64),
+                        repeated("size", 4, TYPE_UINT32),
                         field("data", 5, TYPE_BYTES),
+                        field("seq0", 6, TYPE_UINT64),
                     ],
                 ),
                 message(
                     "MavlinkOutBatch",
                     vec![
-                        repeated("events", 1, "MavlinkOut"),
-                        field("t0_us", 2, TYPE_UINT64),
+                        field("t0_us", 1, TYPE_UINT64),
+                        repeated("dt_us", 2, TYPE_UINT64),
+                        repeated("size", 4, TYPE_UINT32),
+                        field("data", 5, TYPE_BYTES),
                     ],
                 ),
             ],
@@ -261,11 +235,8 @@ pub fn descriptor_set() -> Vec<u8> {
 
 /// The message names [`descriptor_set`] holds.
 pub const MESSAGES: &[&str] = &[
-    "relax.LidarInput",
     "relax.LidarInputBatch",
-    "relax.MavlinkIn",
     "relax.MavlinkInBatch",
-    "relax.MavlinkOut",
     "relax.MavlinkOutBatch",
 ];
 
@@ -277,15 +248,20 @@ mod tests {
     fn a_batch_round_trips_and_the_descriptor_names_its_messages() {
         let b = MavlinkInBatch {
             t0_us: 1_000_000,
-            events: vec![MavlinkIn {
-                seq: 3,
-                dt_us: 1,
-                msg_id: 30,
-                name: "ATTITUDE".into(),
-                data: vec![0xFD, 1, 2],
-            }],
+            dt_us: vec![1, 0, 5],
+            seq_step: vec![1, 3, 1],
+            size: vec![2, 1, 0],
+            data: vec![0xFD, 1, 2],
+            seq0: 7,
         };
         assert_eq!(MavlinkInBatch::decode(&*b.encode_to_vec()).unwrap(), b);
+        assert_eq!(
+            absolute(b.t0_us, &b.dt_us),
+            [1_000_001, 1_000_001, 1_000_006]
+        );
+        let cut: &[&[u8]] = &[&[0xFD, 1], &[2], &[]];
+        assert_eq!(pieces(&b.data, &b.size).as_deref(), Some(cut));
+        assert_eq!(pieces(&b.data, &[1, 1]), None);
         let set = FileDescriptorSet::decode(&*descriptor_set()).unwrap();
         let names: Vec<String> = set.file[0]
             .message_type

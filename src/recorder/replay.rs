@@ -107,7 +107,7 @@ impl ReplayReport {
 
 /// One recorded input of the core.
 enum Fed {
-    Mavlink(proto::MavlinkIn),
+    Mavlink(Vec<u8>),
     Core(serde_json::Value),
 }
 
@@ -126,8 +126,8 @@ fn collecting_sink() -> (RecordSink, Receiver<Msg>) {
 struct Replayer<'a> {
     flight: Flight,
     lidar: LidarSession,
-    /// The lidar session's recorded inputs still to feed, with their times.
-    lidar_events: VecDeque<(Timestamp, proto::LidarInput)>,
+    /// The lidar session's recorded inputs still to feed: time, event, bytes.
+    lidar_events: VecDeque<(Timestamp, u32, Vec<u8>)>,
     scans: VecDeque<Scan>,
     deframer: Deframer,
     pending: VecDeque<ReplanDone>,
@@ -187,20 +187,20 @@ impl Replayer<'_> {
                 Some(_) => return Ok(None),
                 None => {}
             }
-            let Some((at, e)) = self.lidar_events.pop_front() else {
+            let Some((at, event, bytes)) = self.lidar_events.pop_front() else {
                 return Ok(None);
             };
             self.report.inputs += 1;
-            self.lidar(at, &e)?;
+            self.lidar(at, event, &bytes)?;
         }
     }
 
-    fn lidar(&mut self, at: Timestamp, e: &proto::LidarInput) -> Result<(), String> {
-        match e.event {
+    fn lidar(&mut self, at: Timestamp, event: u32, bytes: &[u8]) -> Result<(), String> {
+        match event {
             proto::LIDAR_START => self.lidar.start(at),
             proto::LIDAR_TIMEOUT => self.lidar.handle_timeout(at),
             proto::LIDAR_STOP => self.lidar.stop(at),
-            proto::LIDAR_BYTES => self.lidar.handle_bytes(at, &e.data),
+            proto::LIDAR_BYTES => self.lidar.handle_bytes(at, bytes),
             other => return Err(format!("unknown lidar event {other}")),
         }
         while let Some(s) = self.lidar.poll_scan() {
@@ -212,18 +212,17 @@ impl Replayer<'_> {
         Ok(())
     }
 
-    fn mavlink(&mut self, at: Timestamp, e: &proto::MavlinkIn) -> Result<(), String> {
-        self.deframer.push_datagram(&e.data);
+    fn mavlink(&mut self, at: Timestamp, frame: &[u8]) -> Result<(), String> {
+        self.deframer.push_datagram(frame);
         match self.deframer.next() {
             Some(Ok((h, m))) => {
                 self.flight.handle_mavlink(at, h, &m);
                 Ok(())
             }
             Some(Err(err)) => {
-                self.report.input_mismatches.push(format!(
-                    "{at}: a recorded {} frame does not decode: {err}",
-                    e.name
-                ));
+                self.report
+                    .input_mismatches
+                    .push(format!("{at}: a recorded frame does not decode: {err}"));
                 Ok(())
             }
             None => Err("an empty frame".into()),
@@ -354,10 +353,12 @@ pub fn replay(rec: &Recording) -> Result<ReplayReport, ReplayError> {
         if *topic == schema::MAVLINK_OUT {
             let b = proto::MavlinkOutBatch::decode(&data[..])
                 .map_err(|e| bad(&format!("not a MavlinkOutBatch: {e}")))?;
-            let times = proto::absolute(b.t0_us, b.events.iter().map(|e| e.dt_us));
+            let cut = proto::pieces(&b.data, &b.size)
+                .filter(|p| p.len() == b.dt_us.len())
+                .ok_or_else(|| bad("its sizes do not cut its data"))?;
             let frames = recorded.entry(*topic).or_default();
-            for (t, e) in times.into_iter().zip(b.events) {
-                frames.push((t * 1000, e.data));
+            for (t, f) in proto::absolute(b.t0_us, &b.dt_us).into_iter().zip(cut) {
+                frames.push((t * 1000, f.to_vec()));
             }
             continue;
         }
@@ -378,15 +379,27 @@ pub fn replay(rec: &Recording) -> Result<ReplayReport, ReplayError> {
             schema::LIDAR_RAW => {
                 let b = proto::LidarInputBatch::decode(&data[..])
                     .map_err(|e| bad(&format!("not a LidarInputBatch: {e}")))?;
-                let times = proto::absolute(b.t0_us, b.events.iter().map(|e| e.dt_us));
-                lidar_events.extend(times.into_iter().map(Timestamp).zip(b.events));
+                let n = b.dt_us.len();
+                let cut = proto::pieces(&b.data, &b.size)
+                    .filter(|p| p.len() == n && b.event.len() == n)
+                    .ok_or_else(|| bad("its columns do not agree"))?;
+                let times = proto::absolute(b.t0_us, &b.dt_us);
+                for ((t, e), bytes) in times.into_iter().zip(b.event).zip(cut) {
+                    lidar_events.push_back((Timestamp(t), e, bytes.to_vec()));
+                }
             }
             schema::MAVLINK_IN => {
                 let b = proto::MavlinkInBatch::decode(&data[..])
                     .map_err(|e| bad(&format!("not a MavlinkInBatch: {e}")))?;
-                let times = proto::absolute(b.t0_us, b.events.iter().map(|e| e.dt_us));
-                for (t, e) in times.into_iter().zip(b.events) {
-                    inputs.push((e.seq, Timestamp(t), Fed::Mavlink(e)));
+                let n = b.dt_us.len();
+                let cut = proto::pieces(&b.data, &b.size)
+                    .filter(|p| p.len() == n && b.seq_step.len() == n)
+                    .ok_or_else(|| bad("its columns do not agree"))?;
+                let mut seq = b.seq0;
+                let times = proto::absolute(b.t0_us, &b.dt_us);
+                for ((t, step), frame) in times.into_iter().zip(b.seq_step).zip(cut) {
+                    seq += step;
+                    inputs.push((seq, Timestamp(t), Fed::Mavlink(frame.to_vec())));
                 }
             }
             _ => {
