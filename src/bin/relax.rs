@@ -181,6 +181,10 @@ enum BenchCmd {
         /// Missions to fly.
         #[arg(long, default_value_t = 5)]
         episodes: u64,
+        /// Record each mission into this folder as relaxd does (its writer thread beside the
+        /// decisions, a queue that drops rather than waits), to time the decisions with it.
+        #[arg(long, value_name = "DIR")]
+        record: Option<PathBuf>,
         /// JSON output.
         #[arg(long)]
         json: bool,
@@ -791,6 +795,7 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
         BenchCmd::Decision {
             scenario,
             episodes,
+            record,
             json,
         } => {
             let sc = load_scenario(&scenario)?;
@@ -800,14 +805,31 @@ fn bench(what: BenchCmd) -> Result<ExitCode> {
             let opts = LockstepOptions {
                 time_decisions: true,
                 replan_latency: Some(std::time::Duration::ZERO),
+                record: record.map(|dir| relax::recorder::RecorderOptions {
+                    target: relax::recorder::Target::Directory(dir),
+                    ..relax::recorder::RecorderOptions::from_config(
+                        &cfg.recorder,
+                        relax::recorder::SinkMode::Lossy,
+                    )
+                }),
                 ..Default::default()
             };
             let mut all = Vec::new();
+            let mut dropped = 0;
             for seed in 0..episodes {
                 let policy = Flight::policy_from_config(&cfg)?;
                 let planner = Some(survey_planner(&sc, &cfg)?);
                 let run = run_mission(sc.clone(), seed, cfg.clone(), policy, planner, &opts);
                 all.extend(run.decision_ns);
+                match run.recording {
+                    Some(Ok(s)) => dropped += s.dropped,
+                    Some(Err(e)) => bail!("{e}"),
+                    None => {}
+                }
+            }
+            if opts.record.is_some() {
+                // Simulated time outruns the writer: a real-time flight drops nothing.
+                println!("recorded: {dropped} records dropped on a full queue");
             }
             all.sort_unstable();
             let p50 = percentile(&all, 0.5) / 1e3;
