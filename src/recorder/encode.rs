@@ -309,7 +309,8 @@ impl Encoder {
             dt_us,
             event: event.into_iter().map(|e| e as u32).collect(),
             size,
-            data,
+            data: proto::to_planes(&data, proto::LIDAR_PLANES),
+            planes: proto::LIDAR_PLANES,
         };
         out.push((ch::LIDAR_RAW, self.lidar.first, b.encode_to_vec()));
     }

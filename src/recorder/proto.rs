@@ -12,8 +12,11 @@
 //! syntax = "proto3";
 //! package relax;
 //! // event: 0 bytes read (size > 0), 1 the session started, 2 its timer, 3 it stopped.
+//! // planes: data holds the bytes read as this many byte planes (every planes-th byte from the
+//! // first, then from the second, ...; 0 or 1: as read). The A1's 5-byte scan nodes put its
+//! // quality, angle and distance bytes each in a plane of their own: a third smaller.
 //! message LidarInputBatch { uint64 t0_us = 1; repeated uint64 dt_us = 2; repeated uint32 event = 3;
-//!                           repeated uint32 size = 4; bytes data = 5; }
+//!                           repeated uint32 size = 4; bytes data = 5; uint32 planes = 6; }
 //! // seq: each frame's number among the core's inputs (shared with /relax/input), as the step
 //! // from the frame before (the first: from seq0).
 //! message MavlinkInBatch { uint64 t0_us = 1; repeated uint64 dt_us = 2; repeated uint64 seq_step = 3;
@@ -48,9 +51,39 @@ pub struct LidarInputBatch {
     /// Each event's share of `data`, bytes (0 but for reads).
     #[prost(uint32, repeated, tag = "4")]
     pub size: Vec<u32>,
-    /// The bytes read, one read after the other.
+    /// The bytes read, one read after the other, as `planes` byte planes ([`to_planes`]).
     #[prost(bytes = "vec", tag = "5")]
     pub data: Vec<u8>,
+    /// How many byte planes `data` is cut into (0 or 1: as read).
+    #[prost(uint32, tag = "6")]
+    pub planes: u32,
+}
+
+/// The byte planes the lidar's bytes are written in: the size of an A1 scan node.
+pub const LIDAR_PLANES: u32 = 5;
+
+/// `data` as `n` byte planes: every `n`-th byte from the first, then from the second, ...
+pub fn to_planes(data: &[u8], n: u32) -> Vec<u8> {
+    let n = n.max(1) as usize;
+    (0..n)
+        .flat_map(|k| data.iter().skip(k).step_by(n).copied())
+        .collect()
+}
+
+/// The bytes [`to_planes`] made `planes` of.
+pub fn from_planes(planes: &[u8], n: u32) -> Vec<u8> {
+    let n = n.max(1) as usize;
+    let len = planes.len();
+    let mut out = vec![0u8; len];
+    let mut at = 0;
+    for k in 0..n.min(len) {
+        let count = (len - k).div_ceil(n);
+        for (i, b) in planes[at..at + count].iter().enumerate() {
+            out[k + i * n] = *b;
+        }
+        at += count;
+    }
+    out
 }
 
 /// The MAVLink frames from the autopilot of one batch, column by column.
@@ -204,6 +237,7 @@ pub fn descriptor_set() -> Vec<u8> {
                         repeated("event", 3, TYPE_UINT32),
                         repeated("size", 4, TYPE_UINT32),
                         field("data", 5, TYPE_BYTES),
+                        field("planes", 6, TYPE_UINT32),
                     ],
                 ),
                 message(
@@ -262,6 +296,12 @@ mod tests {
         let cut: &[&[u8]] = &[&[0xFD, 1], &[2], &[]];
         assert_eq!(pieces(&b.data, &b.size).as_deref(), Some(cut));
         assert_eq!(pieces(&b.data, &[1, 1]), None);
+        for len in [0, 1, 4, 5, 6, 23] {
+            let data: Vec<u8> = (0..len).collect();
+            let planes = to_planes(&data, LIDAR_PLANES);
+            assert_eq!(from_planes(&planes, LIDAR_PLANES), data, "{len} bytes");
+        }
+        assert_eq!(to_planes(&[1, 2, 3, 4, 5, 6, 7], 5), [1, 6, 2, 7, 3, 4, 5]);
         let set = FileDescriptorSet::decode(&*descriptor_set()).unwrap();
         let names: Vec<String> = set.file[0]
             .message_type

@@ -380,7 +380,8 @@ pub fn replay(rec: &Recording) -> Result<ReplayReport, ReplayError> {
                 let b = proto::LidarInputBatch::decode(&data[..])
                     .map_err(|e| bad(&format!("not a LidarInputBatch: {e}")))?;
                 let n = b.dt_us.len();
-                let cut = proto::pieces(&b.data, &b.size)
+                let bytes = proto::from_planes(&b.data, b.planes);
+                let cut = proto::pieces(&bytes, &b.size)
                     .filter(|p| p.len() == n && b.event.len() == n)
                     .ok_or_else(|| bad("its columns do not agree"))?;
                 let times = proto::absolute(b.t0_us, &b.dt_us);
