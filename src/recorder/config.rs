@@ -34,7 +34,7 @@ pub struct RecorderConfig {
     pub flush_s: f64,
     /// Which MAVLink frames from PX4 are kept: `read`, the messages relax's link reads (what
     /// replay needs; PX4's ODOMETRY, ATTITUDE_QUATERNION and GLOBAL_POSITION_INT streams are
-    /// most of the rest, about 0.5 MB a minute), or `all`.
+    /// the rest: about 0.2 MB more a minute), or `all`.
     pub mavlink_in: MavlinkFrames,
     /// Not in the file: `relaxd --record FILE.mcap` records into this file (replaced if it
     /// exists, further parts beside it) instead of a numbered one in `directory`.
