@@ -318,3 +318,50 @@ fn write_the_committed_recording() {
     let report = replay(&read(&path).unwrap()).unwrap();
     assert!(report.identical(), "{report:#?}");
 }
+
+/// Mapping mode (a pilot flies the arena's circuit; relaxd maps it as a passenger, its map
+/// saves are inputs) and localization mode (GPS off, PX4 on relax's ODOMETRY: the localizer's
+/// map rides in the recording) replay with no difference too.
+#[test]
+fn a_survey_and_a_gps_denied_flight_replay_with_no_difference() {
+    let tmp = Temp::new("recorder-modes");
+    let flights = [
+        ("survey", relax::sim::survey::arena_survey()),
+        (
+            "gps-denied",
+            relax::sim::survey::arena_localization(relax::sim::survey::gps_denied()),
+        ),
+    ];
+    for (name, (sc, cfg, mut opts)) in flights {
+        let path = tmp.file(&format!("{name}.mcap"));
+        opts.record = Some(record_to(&path));
+        let policy = Flight::policy_from_config(&cfg).unwrap();
+        let run = run_mission(sc, 1, cfg, policy, None, &opts);
+        run.recording.unwrap().unwrap();
+        let rec = read(&path).unwrap_or_else(|e| panic!("{e}"));
+        let report = replay(&rec).unwrap_or_else(|e| panic!("{e}"));
+        assert!(report.identical(), "{name}: {report:#?}");
+        assert!(report.scans > 100, "{name}: {report:?}");
+        match name {
+            "survey" => {
+                assert!(rec.setup.config.mapping.enabled);
+                let saves = rec
+                    .messages
+                    .iter()
+                    .filter(|m| m.topic == "/relax/input")
+                    .filter(|m| String::from_utf8_lossy(&m.data).contains("map_save"))
+                    .count();
+                assert!(saves > 0, "no map save recorded");
+            }
+            _ => {
+                assert!(rec.setup.localization_map.is_some());
+                let poses = rec
+                    .messages
+                    .iter()
+                    .filter(|m| m.topic == "/localizer/pose")
+                    .count();
+                assert!(poses > 100, "{poses} localizer poses");
+            }
+        }
+    }
+}

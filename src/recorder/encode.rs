@@ -636,6 +636,15 @@ impl Encoder {
                         "pose": {"position": vec3(x, y, 0.0), "orientation": yaw_quat(yaw)},
                     })),
                 ));
+                out.push((
+                    ch::TF,
+                    at,
+                    to_json(&json!({
+                        "timestamp": time(at), "parent_frame_id": "map",
+                        "child_frame_id": "base_localized",
+                        "translation": vec3(x, y, 0.0), "rotation": yaw_quat(yaw),
+                    })),
+                ));
             }
             Record::Route(r) => out.push((ch::ROUTE, at, to_json(&Self::route(at, r)))),
         }

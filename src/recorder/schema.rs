@@ -7,7 +7,8 @@
 //!
 //! Frames: `local` is PX4's local frame (ENU, the EKF's origin), `map` the survey map's (local
 //! shifted by `planning.map_origin_in_local_m`), `base_link` the vehicle (FLU), `base_level` the
-//! vehicle's position with its heading alone (the levelled scan's frame).
+//! vehicle's position with its heading alone (the levelled scan's frame), `base_localized` the
+//! localizer's pose of the vehicle in the map.
 
 use serde_json::{Value, json};
 
@@ -104,7 +105,7 @@ pub const CHANNELS: &[Channel] = &[
     Channel {
         topic: TF,
         schema: "foxglove.FrameTransform",
-        what: "local -> base_link, local -> base_level with each pose; local -> map",
+        what: "local -> base_link, local -> base_level with each pose; local -> map; map -> base_localized with each match",
     },
     Channel {
         topic: LOCALIZER_POSE,
