@@ -176,6 +176,8 @@ pub struct Config {
     pub mapping: MappingConfig,
     /// `[localization]`: localization mode in the survey map (`planning.map`).
     pub localization: LocalizationConfig,
+    /// `[recorder]`: the flight recorder (one MCAP file per flight).
+    pub recorder: crate::recorder::RecorderConfig,
 }
 
 /// Parses a command-line point `"X,Y"` (metres), naming what is wrong.
@@ -299,6 +301,7 @@ impl Config {
                 "planning.placement = \"geo\" cannot be used with localization.enabled: scan matching places the map (planning.map_origin_in_local_m is its first guess); use \"auto\" or \"offset\"".into(),
             );
         }
+        problems.extend(self.recorder.problems());
         problems
     }
 }
@@ -503,6 +506,13 @@ mod tests {
         ("autopilot.params", "read_timeout_s = 0.5"),
         ("autopilot.signing", "key_file = \"\""),
         ("localization.localizer.matcher", "iterations_fine = 0"),
+        ("recorder", "directory = \"\""),
+        ("recorder", "max_file_mb = 0.5"),
+        ("recorder", "max_file_mb = nan"),
+        ("recorder", "budget_mb = 10.0"),
+        ("recorder", "budget_mb = inf"),
+        ("recorder", "flush_s = 0.05"),
+        ("recorder", "flush_s = 61.0"),
         (
             "localization.localizer.matcher",
             "max_translation_step_m = inf",
@@ -552,6 +562,14 @@ mod tests {
             "enabled = true\nlink_id = 255\nallow_unsigned_from_autopilot = false",
         ),
         ("mapping", "min_height_m = 0.0"),
+        (
+            "recorder",
+            "max_file_mb = 1.0\nbudget_mb = 1.0\nflush_s = 0.1\nenabled = false",
+        ),
+        (
+            "recorder",
+            "max_file_mb = 4096.0\nbudget_mb = 4096.0\nflush_s = 60.0",
+        ),
         (
             "localization.localizer",
             "min_score = 0.0\nmin_inlier_fraction = 0.0\nsearch_step_rad = 3.14159",

@@ -17,6 +17,8 @@ use std::process::{Command, ExitCode};
 mod cli;
 #[path = "relax/eval.rs"]
 mod eval;
+#[path = "relax/replay.rs"]
+mod replay;
 #[path = "relax/sim.rs"]
 mod sim;
 #[path = "relax/train.rs"]
@@ -52,6 +54,10 @@ enum Cmd {
     Map(MapArgs),
     /// Train the re-planner's Q-network (D3QN or DQN) in the lockstep environment.
     Train(train::TrainArgs),
+    /// Fly a flight recording (MCAP, from relaxd or `relax sim --record`) again through this
+    /// build's flight core and report where its decisions differ. Exit status: 0 identical,
+    /// 1 different, 2 the file cannot be read or replayed.
+    Replay(replay::ReplayArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -210,6 +216,10 @@ enum BenchCmd {
         #[arg(long, default_value_t = 5, allow_negative_numbers = true,
               value_parser = clap::value_parser!(u64).range(1..))]
         episodes: u64,
+        /// Record each mission into this folder as relaxd does (its writer thread beside the
+        /// decisions, a queue that drops rather than waits), to time the decisions with it.
+        #[arg(long, value_name = "DIR")]
+        record: Option<PathBuf>,
     },
 }
 
@@ -840,7 +850,11 @@ fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
             steps,
             runs,
         } => bench_env(&beams, &scenario, steps, runs, json),
-        BenchCmd::Decision { scenario, episodes } => {
+        BenchCmd::Decision {
+            scenario,
+            episodes,
+            record,
+        } => {
             let sc = load_scenario(&scenario)?;
             let cfg = Config::default();
             // Re-plans handed back after the decision, as relaxd runs them (on its blocking
@@ -848,16 +862,33 @@ fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
             let opts = LockstepOptions {
                 time_decisions: true,
                 replan_latency: Some(std::time::Duration::ZERO),
+                record: record.map(|dir| relax::recorder::RecorderOptions {
+                    target: relax::recorder::Target::Directory(dir),
+                    ..relax::recorder::RecorderOptions::from_config(
+                        &cfg.recorder,
+                        relax::recorder::SinkMode::Lossy,
+                    )
+                }),
                 ..Default::default()
             };
             let mut all = Vec::new();
             let mut replans = Vec::new();
+            let mut dropped = 0;
             for seed in 0..episodes {
                 let policy = Flight::policy_from_config(&cfg)?;
                 let planner = Some(survey_planner(&sc, &cfg)?);
                 let run = run_mission(sc.clone(), seed, cfg.clone(), policy, planner, &opts);
                 all.extend(run.decision_ns);
                 replans.extend(run.replan_ns);
+                match run.recording {
+                    Some(Ok(s)) => dropped += s.dropped,
+                    Some(Err(e)) => bail!("{e}"),
+                    None => {}
+                }
+            }
+            if opts.record.is_some() {
+                // Simulated time outruns the writer: a real-time flight drops nothing.
+                println!("recorded: {dropped} records dropped on a full queue");
             }
             all.sort_unstable();
             replans.sort_unstable();
@@ -923,6 +954,7 @@ fn main() -> ExitCode {
         Cmd::Plan(a) => plan(a, json),
         Cmd::Map(a) => map(a, json),
         Cmd::Train(a) => train::train(a, json),
+        Cmd::Replay(a) => replay::replay(a),
         Cmd::Bench { what } => bench(what, json),
     };
     match r {

@@ -20,6 +20,7 @@ use crate::mapping::map_file::MapImage;
 use crate::mission::StartMode;
 use crate::msg::Pose2;
 use crate::policy::Policy;
+use crate::recorder::{FlightSetup, LidarInput, Recorder, RecorderOptions, RecorderSummary};
 use crate::route::RoutePlanner;
 use crate::time::Timestamp;
 use mavlink::MavHeader;
@@ -125,6 +126,9 @@ pub struct LockstepOptions {
     /// `--start command`): (simulated time, s, the whole frame, signed or not), handed to
     /// relaxd's core as PX4 forwards them, signature intact.
     pub gcs_frames: Vec<(f64, Vec<u8>)>,
+    /// Record the flight ([`crate::recorder`]) as relaxd would; with
+    /// [`crate::recorder::SinkMode::Lossless`] nothing is dropped and its replay is exact.
+    pub record: Option<RecorderOptions>,
 }
 
 /// The key a lockstep run with signing on uses when [`LockstepOptions::signing_key`] is unset.
@@ -147,6 +151,7 @@ impl Default for LockstepOptions {
             daemon_start: Duration::ZERO,
             signing_key: None,
             gcs_frames: Vec::new(),
+            record: None,
         }
     }
 }
@@ -206,6 +211,8 @@ pub struct LockstepRun {
     pub px4_signing_refused: Option<u64>,
     /// Of the frames PX4 sent relaxd, how many were signed.
     pub px4_signed_frames: u64,
+    /// With [`LockstepOptions::record`]: what the recorder wrote, or why it could not.
+    pub recording: Option<Result<RecorderSummary, String>>,
 }
 
 /// What the daemon core sent of one message type in a run.
@@ -290,6 +297,12 @@ pub fn run_mission(
     let mut notes: Vec<(f64, String)> = Vec::new();
     let deadline =
         Timestamp::from_secs_f64(sitl.scenario().time_limit_s + 30.0) + opts.landing_grace;
+    let policy_name = policy.name().to_string();
+    let planner_setup = opts
+        .record
+        .as_ref()
+        .and(planner.as_ref())
+        .map(|p| (p.map_image(), p.planning().clone()));
     let mut flight = Flight::new(&config, policy, planner)
         .expect("navigator options are validated with the config");
     if opts.replan_latency.is_some() {
@@ -315,6 +328,26 @@ pub fn run_mission(
             Err(e) => notes.push((0.0, format!("localization map refused: {e}"))),
         }
     }
+    let mut recording: Option<Result<RecorderSummary, String>> = None;
+    let mut recorder = None;
+    if let Some(ropts) = &opts.record {
+        let setup = FlightSetup {
+            source: "lockstep".into(),
+            config: config.clone(),
+            policy: policy_name,
+            background_replans: opts.replan_latency.is_some(),
+            planner: planner_setup,
+            localization_map: flight.localizer().and(opts.localization_map.clone()),
+        };
+        match Recorder::start(ropts.clone(), setup, Timestamp::ZERO) {
+            Ok(r) => {
+                flight = flight.with_recorder(r.sink());
+                recorder = Some(r);
+            }
+            Err(e) => recording = Some(Err(e.to_string())),
+        }
+    }
+    let sink = recorder.as_ref().map(Recorder::sink);
     let mut lidar = LidarSession::new(config.lidar.clone());
     let mut to_daemon = Deframer::default();
     let mut to_px4 = Deframer::default();
@@ -349,6 +382,9 @@ pub fn run_mission(
     loop {
         if !daemon_up && now >= daemon_start {
             daemon_up = true;
+            if let Some(s) = &sink {
+                s.lidar(now, LidarInput::Start);
+            }
             lidar.start(now);
             lidar_due = lidar.poll_timeout();
             flight_due = Some(now);
@@ -404,6 +440,9 @@ pub fn run_mission(
             px4_seq = px4_seq.wrapping_add(1);
             relay_frames(&mut to_daemon, &bytes, |f| {
                 px4_signed_frames += f.signed() as u64;
+                if let Some(s) = &sink {
+                    s.mavlink_in(now, f.raw);
+                }
                 flight.handle_mavlink_frame(now, f)
             });
         }
@@ -414,6 +453,9 @@ pub fn run_mission(
         {
             let (_, frame) = gcs_frames.pop_front().expect("front");
             relay_frames(&mut to_daemon, &frame, |f| {
+                if let Some(s) = &sink {
+                    s.mavlink_in(now, f.raw);
+                }
                 flight.handle_mavlink_frame(now, f)
             });
         }
@@ -421,9 +463,15 @@ pub fn run_mission(
         // Lidar -> companion, as RPLiDAR bytes at the A1's baud rate.
         let out = sitl.lidar_poll_output();
         if !out.is_empty() && daemon_up {
+            if let Some(s) = &sink {
+                s.lidar(now, LidarInput::Bytes(out.to_vec()));
+            }
             lidar.handle_bytes(now, &out);
         }
         if lidar_due.is_some_and(|t| t <= now) {
+            if let Some(s) = &sink {
+                s.lidar(now, LidarInput::Timeout);
+            }
             lidar.handle_timeout(now);
         }
         while let Some(scan) = lidar.poll_scan() {
@@ -533,6 +581,9 @@ pub fn run_mission(
             break;
         }
     }
+    if let Some(r) = recorder {
+        recording = Some(r.finish().map_err(|e| e.to_string()));
+    }
     let daemon_outcome = flight.outcome().map(|o| format!("{o:?}"));
     LockstepRun {
         report: MissionReport::from_sitl(&sitl, seed, daemon_outcome),
@@ -569,5 +620,6 @@ pub fn run_mission(
         signing: flight.link().signing_stats(),
         px4_signing_refused: sitl.px4().signing(LinkId::Onboard),
         px4_signed_frames,
+        recording,
     }
 }
