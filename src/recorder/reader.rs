@@ -217,6 +217,14 @@ fn setup_of(path: &Path, file: &File) -> Result<FlightSetup, ReadError> {
             ),
         )
     })?;
+    // relaxd flew only a valid configuration; an edited one must not reach the core.
+    let problems = config.problems();
+    if !problems.is_empty() {
+        return Err(not_relax(
+            path,
+            format!("its config.toml is not valid: {}", problems.join("; ")),
+        ));
+    }
     let grid = |topic: &str| -> Result<Option<crate::mapping::map_file::MapImage>, ReadError> {
         let Some(m) = file.messages.iter().find(|m| m.topic == topic) else {
             return Ok(None);

@@ -160,7 +160,7 @@ impl Replayer<'_> {
                 self.replayed
                     .entry(schema::MAVLINK_OUT)
                     .or_default()
-                    .push((at.0 * 1000, frame));
+                    .push((at.0.saturating_mul(1000), frame));
                 continue;
             }
             self.encoder.encode(at, &record, &mut self.encoded);
@@ -169,7 +169,7 @@ impl Replayer<'_> {
                     self.replayed
                         .entry(topic)
                         .or_default()
-                        .push((t.0 * 1000, data));
+                        .push((t.0.saturating_mul(1000), data));
                 }
             }
         }
@@ -358,7 +358,7 @@ pub fn replay(rec: &Recording) -> Result<ReplayReport, ReplayError> {
                 .ok_or_else(|| bad("its sizes do not cut its data"))?;
             let frames = recorded.entry(*topic).or_default();
             for (t, f) in proto::absolute(b.t0_us, &b.dt_us).into_iter().zip(cut) {
-                frames.push((t * 1000, f.to_vec()));
+                frames.push((t.saturating_mul(1000), f.to_vec()));
             }
             continue;
         }
