@@ -7,9 +7,10 @@
 //! and never blocks the reader), in-flight re-plans and map writes on tokio's blocking pool (a
 //! plan over the whole site can outlast PX4's offboard-loss timeout, an `fsync` on an SD card
 //! can take most of a second), and the decision loop here (MAVLink in and out, scans, re-plan
-//! results, timers, systemd readiness and watchdog). If the decision loop hangs, the setpoint
-//! stream stops with it and PX4 runs its offboard-loss failsafe; the systemd watchdog then
-//! restarts the service.
+//! results, timers, systemd readiness and watchdog). The flight recorder writes on a thread of
+//! its own, fed through a queue that drops rather than waits. If the decision loop hangs, the
+//! setpoint stream stops with it and PX4 runs its offboard-loss failsafe; the systemd watchdog
+//! then restarts the service.
 
 use crate::autopilot::transport::{
     ConnectionString, Transport, TransportError, wait_for_heartbeat,

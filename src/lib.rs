@@ -32,7 +32,8 @@
 //!   the model judged OK, WARN or FAIL; it only reads.
 //!
 //! # The sans-IO rule
-//! Everything but `daemon`, the `*::driver`/`*::transport` edges, `preflight::probe` and
+//! Everything but `daemon`, the `*::driver`/`*::transport` edges, `preflight::probe`, the
+//! recorder's files (`recorder::writer`, `recorder::files`, `recorder::reader`) and
 //! `sim::server` is plain synchronous Rust that takes `now` as an argument and never reads a
 //! clock or a socket.
 #![warn(missing_docs)]
