@@ -131,4 +131,4 @@ def test_relaxd_records_a_realtime_flight(sim_factory, tmp_path):
     total = sum(read(files[0])[3].values())
     assert messages > total / 2, (messages, total)
     r = subprocess.run([relax_bin(), "replay", str(cut)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and str(cut) in r.stderr and "mcap recover" in r.stderr, r.stderr
+    assert r.returncode == 1 and str(cut) in r.stderr and "mcap recover" in r.stderr, r.stderr

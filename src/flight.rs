@@ -181,6 +181,7 @@ impl Flight {
     pub fn handle_mavlink_frame(&mut self, now: Timestamp, frame: &crate::autopilot::Frame<'_>) {
         self.link.handle_frame(now, frame);
         self.drain_link_events(now);
+        self.observe(now);
     }
 
     /// MAVLink 2 signing on the autopilot link (`[autopilot.signing]`, its key read by the

@@ -216,11 +216,16 @@ fn relax_replay_says_identical_finds_a_changed_decision_and_refuses_bad_files() 
         (1, 5),
         "{report:#?}"
     );
-    let (code, out, _) = relax(&["replay", changed.to_str().unwrap(), "--json"]);
-    assert_eq!(code, Some(1), "{out}");
+    // With --json the report is stdout's one JSON document, the text on stderr.
+    let (code, json, text) = relax(&["replay", changed.to_str().unwrap(), "--json"]);
+    assert_eq!(code, Some(7), "{json}{text}");
     assert!(
-        out.contains("first difference") && out.contains("/relax/action"),
-        "{out}"
+        text.contains("first difference") && text.contains("/relax/action"),
+        "{text}"
+    );
+    assert!(
+        serde_json::from_str::<serde_json::Value>(json.trim()).is_ok(),
+        "{json}"
     );
 
     // Bad files: exit 2, the file named and what is wrong with it, never a panic.
@@ -266,7 +271,7 @@ fn relax_replay_says_identical_finds_a_changed_decision_and_refuses_bad_files() 
     ] {
         let f = file.to_str().unwrap();
         let (code, out, err) = relax(&["replay", f]);
-        assert_eq!(code, Some(2), "{f}: {out}{err}");
+        assert_eq!(code, Some(1), "{f}: {out}{err}");
         assert!(err.contains(f) && err.contains(what), "{f}: {err}");
         assert!(!err.contains("panicked"), "{err}");
     }

@@ -55,8 +55,8 @@ enum Cmd {
     /// Train the re-planner's Q-network (D3QN or DQN) in the lockstep environment.
     Train(train::TrainArgs),
     /// Fly a flight recording (MCAP, from relaxd or `relax sim --record`) again through this
-    /// build's flight core and report where its decisions differ. Exit status: 0 identical,
-    /// 1 different, 2 the file cannot be read or replayed.
+    /// build's flight core and report where its decisions differ. It exits 0 when they are
+    /// identical, 7 when they differ, 1 when the file cannot be read or replayed.
     Replay(replay::ReplayArgs),
     /// Benchmarks.
     Bench {
@@ -954,7 +954,7 @@ fn main() -> ExitCode {
         Cmd::Plan(a) => plan(a, json),
         Cmd::Map(a) => map(a, json),
         Cmd::Train(a) => train::train(a, json),
-        Cmd::Replay(a) => replay::replay(a),
+        Cmd::Replay(a) => replay::replay(a, json),
         Cmd::Bench { what } => bench(what, json),
     };
     match r {

@@ -22,9 +22,11 @@ pub mod exit {
     pub const MISSED: u8 = 5;
     /// `relax sim --survey`: the pilot did not fly the circuit to its end.
     pub const NOT_FLOWN: u8 = 6;
+    /// `relax replay`: this build decides otherwise than the recording.
+    pub const DIFFERENT: u8 = 7;
     /// Every status, in order.
     #[cfg(test)]
-    pub const ALL: [u8; 7] = [
+    pub const ALL: [u8; 8] = [
         OK,
         RUNTIME_ERROR,
         USAGE,
@@ -32,10 +34,12 @@ pub mod exit {
         TIMEOUT,
         MISSED,
         NOT_FLOWN,
+        DIFFERENT,
     ];
     /// The statuses as `relax --help` lists them: each item opens with its number.
     pub const HELP: &str = "Exit status: 0 done (reached or flown), 1 runtime error, 2 usage error, \
-        3 collided, 4 timeout, 5 missed the target, 6 survey not flown to its end.";
+        3 collided, 4 timeout, 5 missed the target, 6 survey not flown to its end, 7 replay \
+        differs from the recording.";
 }
 
 /// A usage error (exit status 2) that clap could not see: a combination of flags or a value

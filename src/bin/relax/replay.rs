@@ -13,13 +13,9 @@ pub struct ReplayArgs {
     /// The recording: its first file (`flight-NNNNNN.mcap`); its further parts beside it
     /// (`flight-NNNNNN-2.mcap`, ...) are read too.
     file: PathBuf,
-    /// Print the report as one JSON object on the last stdout line.
-    #[arg(long)]
-    json: bool,
 }
 
-/// Exit status when the replay differs from the recording.
-const DIFFERENT: u8 = 1;
+use super::exit::DIFFERENT;
 
 fn json(report: &ReplayReport) -> serde_json::Value {
     serde_json::json!({
@@ -36,7 +32,7 @@ fn json(report: &ReplayReport) -> serde_json::Value {
 }
 
 /// `relax replay`.
-pub fn replay(args: ReplayArgs) -> Result<ExitCode> {
+pub fn replay(args: ReplayArgs, json_out: bool) -> Result<ExitCode> {
     let rec = read(&args.file)?;
     let report = replay_recording(&rec)
         .map_err(|e| anyhow::anyhow!("{}: cannot replay: {e}", args.file.display()))?;
@@ -103,8 +99,8 @@ pub fn replay(args: ReplayArgs) -> Result<ExitCode> {
     } else {
         println!("DIFFERENT: this build and configuration decide otherwise than the recording");
     }
-    if args.json {
-        println!("{}", json(&report));
+    if json_out {
+        super::emit_json(&json(&report))?;
     }
     Ok(if report.identical() {
         ExitCode::SUCCESS
