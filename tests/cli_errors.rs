@@ -334,6 +334,16 @@ fn a_negative_number_reaches_the_flags_own_check() {
             "--replan-latency",
         ),
         ("relax", &["eval", "--lidar-salt", "-1"], "--lidar-salt"),
+        (
+            "relax",
+            &["eval", "--heading-error-deg", "-1"],
+            "--heading-error-deg",
+        ),
+        (
+            "relax",
+            &["eval", "--heading-error-tau-s", "0"],
+            "--heading-error-tau-s",
+        ),
         ("relax", &["train", "--seed", "-1"], "--seed"),
         ("relax", &["train", "--episodes", "-1"], "--episodes"),
         (

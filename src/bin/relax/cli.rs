@@ -120,6 +120,15 @@ pub fn non_negative(s: &str) -> Result<f64, String> {
     }
 }
 
+/// A number of seconds (or metres) that must be positive: `> 0` and finite.
+pub fn positive(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        Ok(v) => Err(format!("must be a finite number > 0, got {v}")),
+        Err(e) => Err(format!("not a number: {e}")),
+    }
+}
+
 /// A `u64` written in decimal or as `0x` hex (underscores allowed), for clap.
 pub fn parse_u64_hex(text: &str) -> std::result::Result<u64, String> {
     let t = text.trim().replace('_', "");

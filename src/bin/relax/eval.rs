@@ -60,6 +60,16 @@ pub struct EvalArgs {
     #[arg(long, value_parser = super::parse_u64_hex, default_value_t = relax::sim::sitl::LIDAR_SALT,
           allow_negative_numbers = true)]
     lidar_salt: u64,
+    /// The stand-in estimator's heading error: the stationary standard deviation of a
+    /// Gauss-Markov wander of PX4's yaw, degrees (each episode its own draw). Default 0, the
+    /// true heading. Real PX4 v1.16 (SIH) flew the farm 4-19 degrees RMS off its true heading.
+    #[arg(long, value_name = "DEGREES", default_value_t = 0.0,
+          value_parser = super::cli::non_negative, allow_negative_numbers = true)]
+    heading_error_deg: f64,
+    /// Correlation time of that heading wander, seconds, > 0.
+    #[arg(long, value_name = "SECONDS", default_value_t = 20.0,
+          value_parser = super::cli::positive, allow_negative_numbers = true)]
+    heading_error_tau_s: f64,
 }
 
 /// `relax eval --rows`.
@@ -88,6 +98,14 @@ fn policy_spec_arg(spec: &str) -> std::result::Result<String, String> {
             "expected POLICY[+shield], POLICY one of {POLICY_FORMS}"
         ))
     }
+}
+
+/// One episode's options: the stand-in's heading wander drawn from the episode's seed, so
+/// that episodes do not share one error history.
+fn episode_options(common: &LockstepOptions, seed: u64) -> LockstepOptions {
+    let mut o = common.clone();
+    o.px4_sim.yaw_error_seed = seed ^ 0x6865_6164_696e_6700;
+    o
 }
 
 /// A policy that times every call.
@@ -202,11 +220,13 @@ pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
     } else {
         Some(super::survey_planner(&scenario, &cfg)?)
     };
-    let lockstep = LockstepOptions {
+    let mut lockstep = LockstepOptions {
         replan_latency: args.replan_latency.map(std::time::Duration::from_secs_f64),
         lidar_salt: args.lidar_salt,
         ..LockstepOptions::default()
     };
+    lockstep.px4_sim.yaw_error_sigma_rad = args.heading_error_deg.to_radians();
+    lockstep.px4_sim.yaw_error_tau_s = args.heading_error_tau_s;
     let mut rows = Vec::new();
     for spec in &specs {
         let (pspec, shield) = match spec.strip_suffix("+shield") {
@@ -252,7 +272,7 @@ pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
                                     row_cfg.clone(),
                                     Box::new(policy),
                                     planner.clone(),
-                                    lockstep,
+                                    &episode_options(lockstep, seed),
                                 );
                                 Ok((seed, run.report))
                             })
