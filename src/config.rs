@@ -178,6 +178,8 @@ pub struct Config {
     pub localization: LocalizationConfig,
     /// `[recorder]`: the flight recorder (one MCAP file per flight).
     pub recorder: crate::recorder::RecorderConfig,
+    /// `[heading_aid]`: PX4's heading checked against the survey map in GPS missions.
+    pub heading_aid: crate::heading::HeadingAidConfig,
 }
 
 /// Parses a command-line point `"X,Y"` (metres), naming what is wrong.
@@ -289,6 +291,7 @@ impl Config {
         problems.extend(self.planning.problems());
         problems.extend(self.mapping.problems());
         problems.extend(self.localization.problems());
+        problems.extend(self.heading_aid.problems());
         if self.mission.target_frame == crate::mission::TargetFrame::Map
             && self.planning.map.is_none()
         {

@@ -7,6 +7,7 @@
 use crate::autopilot::params::VisionFusion;
 use crate::autopilot::{Link, LinkEvent};
 use crate::config::Config;
+use crate::heading::{HeadingAid, HeadingAidConfig};
 use crate::localization::{LiveLocalizer, OdometrySend};
 use crate::mapping::live::{LiveMapper, MapSave};
 use crate::mapping::localizer::LocStatus;
@@ -30,6 +31,11 @@ pub struct Flight {
     mapper: Option<LiveMapper>,
     /// Localization mode, when enabled.
     localizer: Option<LiveLocalizer>,
+    /// `[heading_aid]`, and the aid once the mission flies on a placed survey map (GPS
+    /// missions only); `heading_off` once it could not be made.
+    heading_cfg: HeadingAidConfig,
+    heading: Option<HeadingAid>,
+    heading_off: bool,
     /// `[localization] odometry`.
     odometry: OdometrySend,
     /// Localization mode: whether PX4 fuses the ODOMETRY, from EKF2_EV_CTRL; None until it
@@ -100,6 +106,9 @@ impl Flight {
                 .enabled
                 .then(|| LiveMapper::new(config.mapping.clone())),
             localizer: None,
+            heading_cfg: config.heading_aid.clone(),
+            heading: None,
+            heading_off: false,
             odometry: config.localization.odometry,
             vision: None,
             read_params: config.autopilot.params.enabled,
@@ -249,6 +258,7 @@ impl Flight {
                 }
             }
         }
+        self.heading_aid(scan);
         let d = self
             .mission
             .on_scan(now, scan, &mut self.link, &mut self.nav);
@@ -266,6 +276,46 @@ impl Flight {
         }
         self.observe(now);
         d
+    }
+
+    /// The heading aid's scan ([`crate::heading`]): made when the mission starts flying on a
+    /// placed survey map (PX4's heading is best on the ground), then one match per scan, its
+    /// correction handed to the mission.
+    fn heading_aid(&mut self, scan: &Scan) {
+        if !self.heading_cfg.enabled
+            || self.localizer.is_some()
+            || !self.mission.flying()
+            || self.link.vehicle().attitude_at.is_none()
+        {
+            return;
+        }
+        if self.heading.is_none()
+            && !self.heading_off
+            && let Some((planner, origin)) = self.mission.placed_map()
+        {
+            match HeadingAid::new(&planner.map_image(), self.heading_cfg.clone(), origin) {
+                Ok(aid) => self.heading = Some(aid),
+                Err(e) => {
+                    self.heading_off = true;
+                    let text = format!("relax: heading aid off: the survey map {e}");
+                    self.link.status_text(Severity::Warning, &text);
+                    self.notes.push((Severity::Warning, text));
+                }
+            }
+        }
+        let Some(aid) = &mut self.heading else {
+            return;
+        };
+        if let Some(text) = aid.on_scan(scan, self.link.vehicle()) {
+            let sev = if aid.tracking() {
+                Severity::Info
+            } else {
+                Severity::Warning
+            };
+            self.link.status_text(sev, &text);
+            self.notes.push((sev, text));
+        }
+        self.mission.set_heading_correction(aid.correction());
     }
 
     /// Hands re-plans to the caller ([`Flight::poll_replan`], [`Flight::handle_replan`]) to

@@ -21,6 +21,7 @@
 //! - [`flight`]: the daemon's whole pure core (lidar session + autopilot link + mission), the one
 //!   thing the tokio daemon and the lockstep simulator both drive.
 //! - [`localization`]: localization mode: the pose in the saved map, ODOMETRY to PX4.
+//! - [`heading`]: the heading aid: PX4's heading checked against the survey map in GPS missions.
 //! - [`mapping`], [`planning`]: occupancy grids and map files; mission planners.
 //! - [`sim`]: the software-in-the-loop stand-in for PX4, the RPLiDAR and the world.
 //! - [`config`]: the daemon's TOML configuration.
@@ -43,6 +44,7 @@ pub mod config;
 pub mod daemon;
 pub mod flight;
 pub mod frames;
+pub mod heading;
 pub mod lidar;
 pub mod localization;
 pub mod mapping;

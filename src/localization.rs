@@ -156,6 +156,9 @@ pub struct LiveLocalizer {
     next_send: Timestamp,
     status: Option<LocStatus>,
     trajectory: Vec<(Timestamp, Pose2)>,
+    /// [`LiveLocalizer::restart`]: start again at the next scan from the autopilot's pose,
+    /// its heading turned by this, radians.
+    restart: Option<f64>,
 }
 
 impl LiveLocalizer {
@@ -175,6 +178,7 @@ impl LiveLocalizer {
             next_send: Timestamp::ZERO,
             status: None,
             trajectory: Vec::new(),
+            restart: None,
         })
     }
 
@@ -212,6 +216,13 @@ impl LiveLocalizer {
             at: scan_middle(scan),
         };
         let mut found = None;
+        if let Some(turn) = self.restart.take() {
+            self.last = None;
+            self.loc.set_pose(Pose2 {
+                yaw: crate::frames::wrap_pi(ap.pose.yaw + turn),
+                ..ap.pose
+            });
+        }
         if self.last.is_none() && self.loc.pose().is_none() {
             match self.cfg.start {
                 StartPose::Takeoff => self.loc.set_pose(ap.pose),
@@ -319,6 +330,18 @@ impl LiveLocalizer {
     /// The latest status: the hook for failsafes (None before the first scan).
     pub fn status(&self) -> Option<LocStatus> {
         self.status
+    }
+
+    /// Starts again at the next scan from the autopilot's pose, its heading turned by
+    /// `yaw_offset` radians (the start search then looks about it), as at takeoff.
+    pub fn restart(&mut self, yaw_offset: f64) {
+        self.restart = Some(yaw_offset);
+    }
+
+    /// The autopilot's heading at the last scan's middle (map frame = PX4's local frame
+    /// turned by nothing), radians; None before the first scan.
+    pub fn autopilot_yaw_at_last_scan(&self) -> Option<f64> {
+        self.last.as_ref().map(|(_, a)| a.pose.yaw)
     }
 
     /// Matched poses per scan, in the map frame.

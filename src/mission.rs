@@ -416,6 +416,9 @@ pub struct Mission {
     planner: Option<Arc<RoutePlanner>>,
     /// The map is placed in the local frame and the target is in the local frame.
     placed: bool,
+    /// Added to PX4's heading for the navigator and the obstacle memory, radians
+    /// ([`crate::heading`]); the setpoints keep PX4's heading.
+    heading_correction: f64,
     /// Since when relax has waited for PX4's global origin to place the map.
     origin_wait_since: Option<Timestamp>,
     /// Index of the route point the navigator steers for (the route is the waypoints, then the
@@ -456,6 +459,7 @@ impl Mission {
             replanned_tight: None,
             planner: planner.map(Arc::new),
             placed: false,
+            heading_correction: 0.0,
             origin_wait_since: None,
             opts,
             phase: Phase::WaitAutopilot,
@@ -1263,6 +1267,18 @@ impl Mission {
         }
     }
 
+    /// The survey map and where its (0, 0) lies in PX4's local frame, once it is placed for
+    /// this flight; None without a map or before.
+    pub fn placed_map(&self) -> Option<(&RoutePlanner, [f64; 2])> {
+        let p = self.planner.as_deref().filter(|_| self.placed)?;
+        Some((p, p.map_origin_in_local()))
+    }
+
+    /// The heading aid's correction of PX4's heading, radians ([`crate::heading`]).
+    pub fn set_heading_correction(&mut self, radians: f64) {
+        self.heading_correction = radians;
+    }
+
     /// A new scan: in Cruise, one navigator decision and its setpoint.
     pub fn on_scan(
         &mut self,
@@ -1276,7 +1292,13 @@ impl Mission {
             return None;
         }
         let route = self.route();
-        let v = link.vehicle().clone();
+        let px4_yaw = link.vehicle().yaw;
+        let mut v = link.vehicle().clone();
+        // The scan is turned into the map frame with the corrected heading; the setpoint keeps
+        // PX4's (below), so the vehicle does not turn.
+        if self.heading_correction != 0.0 {
+            v.yaw = crate::frames::wrap_pi(px4_yaw + self.heading_correction);
+        }
         // Look ahead along the route: skip waypoints already within `lookahead_m`, but never
         // past one the vehicle cannot see straight from here in the grid of the latest
         // re-plan (a route bending round a bar it is pressed against would otherwise put the
@@ -1305,7 +1327,8 @@ impl Mission {
         }
         let last = self.route_index + 1 == route.len();
         nav.set_squeeze(self.replanned_tight == Some(true));
-        let decision = nav.step(scan, &v);
+        let mut decision = nav.step(scan, &v);
+        decision.setpoint = with_yaw(decision.setpoint, px4_yaw);
         tracing::trace!(
             t = now.as_secs_f64(),
             x = here.x,
@@ -1327,7 +1350,7 @@ impl Mission {
             self.reach_m = nav.options().reach_radius_m;
             let sp = Setpoint::Position {
                 position: goal,
-                yaw: v.yaw,
+                yaw: px4_yaw,
             };
             self.setpoint = Some(sp);
             link.set_setpoint(now, sp);
@@ -1518,5 +1541,13 @@ fn describe(command: Command) -> String {
         Command::SetMode(m) => format!("mode {m:?}"),
         Command::Land => "Land".into(),
         other => format!("{other:?}"),
+    }
+}
+
+/// `sp` with its heading replaced.
+fn with_yaw(sp: Setpoint, yaw: f64) -> Setpoint {
+    match sp {
+        Setpoint::Position { position, .. } => Setpoint::Position { position, yaw },
+        Setpoint::Velocity { velocity, .. } => Setpoint::Velocity { velocity, yaw },
     }
 }

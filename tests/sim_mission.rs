@@ -202,3 +202,45 @@ fn uplink_loss_triggers_px4_failsafe_and_relax_hands_back() {
     assert!(run.report.collisions.is_empty());
     assert!(run.report.landed, "{text}");
 }
+
+/// Farm seed 37 with PX4's heading wandering as the real PX4 v1.16 (SIH) did in flight (20
+/// degrees, smoothed over 3 s, from takeoff; `relax eval --heading-error-deg 20`).
+fn farm_with_a_wandering_heading(aid: bool) -> LockstepRun {
+    let sc = Scenario::builtin("farm").unwrap();
+    let seed = 37;
+    let mut opts = LockstepOptions::default();
+    let px4 = &mut opts.px4_sim;
+    px4.yaw_error_sigma_rad = 20f64.to_radians();
+    px4.yaw_error_tau_s = 20.0;
+    px4.yaw_error_in_flight_only = true;
+    px4.yaw_error_smooth_s = 3.0;
+    px4.yaw_error_seed = seed ^ 0x6865_6164_696e_6700;
+    let mut cfg = Config::default();
+    cfg.heading_aid.enabled = aid;
+    let policy = Flight::policy_from_config(&cfg).expect("the baseline policy always loads");
+    let planner = Some(planner(&sc, &cfg));
+    run_mission(sc, seed, cfg, policy, planner, &opts)
+}
+
+#[test]
+fn the_heading_aid_keeps_a_wandering_compass_off_the_bars() {
+    // GIVEN PX4's heading wandering in flight, the vehicle holding its true heading
+    // WHEN the mission flies with the heading aid (the default) and without it
+    let with = farm_with_a_wandering_heading(true);
+    let without = farm_with_a_wandering_heading(false);
+    // THEN without it the scans are turned by PX4's error and the vehicle hits a bar;
+    // with it the scans are turned back by the survey map and it lands at the target
+    assert_eq!(
+        without.report.outcome,
+        SimOutcome::Collided,
+        "{}",
+        notes(&without)
+    );
+    assert_eq!(with.report.outcome, SimOutcome::Reached, "{}", notes(&with));
+    assert!(with.report.collisions.is_empty());
+    let text = notes(&with);
+    assert!(
+        text.contains("heading aid tracking the survey map"),
+        "{text}"
+    );
+}

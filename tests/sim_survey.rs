@@ -262,13 +262,14 @@ fn arena_survey_flown_by_a_manual_pilot_is_mapped_and_saved_on_disarm() {
         run.report.time_s,
         run.report.path_m,
     );
-    // Measured (seed 1, PX4 heading error as in the Offboard survey): 793 scans, ATE 0.205 m
-    // (online 0.138 m), precision 0.634, recall 0.932, 4 loop closures, saves at 34, 64, 94,
-    // 124 s (checkpoints) and 152 s (disarm), 155 s and 135 m flown. Heading priors that took
+    // Measured (seed 1, PX4 heading error as in the Offboard survey, the vehicle holding its
+    // heading in PX4's estimate as PX4 does): 793 scans, ATE 0.285 m (online 0.340 m),
+    // precision 0.605, recall 0.904, 5 loop closures, saves at 34, 64, 94, 124 s
+    // (checkpoints) and 152 s (disarm), 155 s and 135 m flown. Heading priors that took
     // each keyframe's heading error as its own held the map to PX4's wandering heading: ATE
     // 0.328 m, precision 0.548, recall 0.839. Regression bounds:
     assert!(run.map_trajectory.len() > 600);
-    assert!(ate < 0.28, "ATE {ate:.3} m");
+    assert!(ate < 0.31, "ATE {ate:.3} m");
     assert!(run.map_loop_stats.expect("mapping mode").accepted >= 1);
     assert!(score.precision > 0.58, "{score:?}");
     assert!(score.recall > 0.88, "{score:?}");

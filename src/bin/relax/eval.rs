@@ -61,8 +61,9 @@ pub struct EvalArgs {
           allow_negative_numbers = true)]
     lidar_salt: u64,
     /// The stand-in estimator's heading error: the stationary standard deviation of a
-    /// Gauss-Markov wander of PX4's yaw, degrees (each episode its own draw). Default 0, the
-    /// true heading. Real PX4 v1.16 (SIH) flew the farm 4-19 degrees RMS off its true heading.
+    /// Gauss-Markov wander of PX4's yaw from takeoff on, degrees (each episode its own draw).
+    /// Default 0, the true heading. Real PX4 v1.16 (SIH) flew the farm 3-19 degrees RMS off
+    /// its true heading.
     #[arg(long, value_name = "DEGREES", default_value_t = 0.0,
           value_parser = super::cli::non_negative, allow_negative_numbers = true)]
     heading_error_deg: f64,
@@ -99,6 +100,10 @@ fn policy_spec_arg(spec: &str) -> std::result::Result<String, String> {
         ))
     }
 }
+
+/// The heading wander's smoothing, seconds ([`relax::sim::px4::Px4Sim::yaw_error_smooth_s`]):
+/// with it the wander steps by about 0.3 degree per revolution at 20 degrees, as PX4's did.
+const HEADING_ERROR_SMOOTH_S: f64 = 3.0;
 
 /// One episode's options: the stand-in's heading wander drawn from the episode's seed, so
 /// that episodes do not share one error history.
@@ -227,6 +232,8 @@ pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
     };
     lockstep.px4_sim.yaw_error_sigma_rad = args.heading_error_deg.to_radians();
     lockstep.px4_sim.yaw_error_tau_s = args.heading_error_tau_s;
+    lockstep.px4_sim.yaw_error_in_flight_only = true;
+    lockstep.px4_sim.yaw_error_smooth_s = HEADING_ERROR_SMOOTH_S;
     let mut rows = Vec::new();
     for spec in &specs {
         let (pspec, shield) = match spec.strip_suffix("+shield") {

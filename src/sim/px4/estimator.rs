@@ -116,23 +116,34 @@ impl Px4 {
     }
 
     /// Moves a target from the estimate's frame to the truth's: positions by the position
-    /// error, velocities by the velocity error (horizontal only; the altitude is the truth).
+    /// error, velocities by the velocity error (horizontal only; the altitude is the truth),
+    /// the heading by the heading error. PX4's controllers fly on the estimate: a yaw setpoint
+    /// equal to the estimated heading holds the vehicle's heading, whatever the truth.
     pub(super) fn to_truth(&self, t: ControlTarget) -> ControlTarget {
-        if self.hekf.is_none() {
+        let gps_error = self.gps_err.is_some();
+        if self.hekf.is_none() && !gps_error && self.heading_offset == 0.0 {
             return t;
         }
         let dp = self.est.pos.xy() - self.truth_xy.0;
         let dv = self.est.vel.xy() - self.truth_xy.1;
         let shift = |v: Vector3<f64>, d: Vector2<f64>| Vector3::new(v.x - d.x, v.y - d.y, v.z);
+        let offset = self.heading_offset;
+        let turn = |yaw: Option<f64>| {
+            if offset == 0.0 {
+                yaw
+            } else {
+                yaw.map(|y| wrap_pi(y - offset))
+            }
+        };
         match t {
             ControlTarget::Idle => t,
             ControlTarget::Position { position, yaw } => ControlTarget::Position {
                 position: shift(position, dp),
-                yaw,
+                yaw: turn(yaw),
             },
             ControlTarget::Velocity { velocity, yaw } => ControlTarget::Velocity {
                 velocity: shift(velocity, dv),
-                yaw,
+                yaw: turn(yaw),
             },
             ControlTarget::PositionVelocity {
                 position,
@@ -141,7 +152,7 @@ impl Px4 {
             } => ControlTarget::PositionVelocity {
                 position: shift(position, dp),
                 velocity: shift(velocity, dv),
-                yaw,
+                yaw: turn(yaw),
             },
         }
     }
@@ -194,7 +205,8 @@ impl Px4 {
         }
         self.est.roll = v.roll;
         self.est.pitch = v.pitch;
-        self.est.yaw = wrap_pi(v.yaw + self.yaw_error(now));
+        self.heading_offset = self.yaw_error(now, v.on_ground);
+        self.est.yaw = wrap_pi(v.yaw + self.heading_offset);
         self.est.on_ground = v.on_ground;
         self.have_vehicle = true;
         if v.crashed && !self.crashed {
@@ -232,11 +244,19 @@ impl Px4 {
 
     /// The estimator's heading error now (see
     /// [`Px4Sim::yaw_error_sigma_rad`](super::Px4Sim::yaw_error_sigma_rad)).
-    fn yaw_error(&mut self, now: Timestamp) -> f64 {
+    fn yaw_error(&mut self, now: Timestamp, on_ground: bool) -> f64 {
         let sigma = self.sim.yaw_error_sigma_rad;
         if sigma.is_nan() || sigma <= 0.0 {
             return self.sim.yaw_error_bias_rad;
         }
+        if self.sim.yaw_error_in_flight_only && on_ground {
+            self.yaw_err = Some((0.0, now));
+            self.yaw_err_smooth = 0.0;
+            return self.sim.yaw_error_bias_rad;
+        }
+        let dt = self
+            .yaw_err
+            .map_or(0.0, |(_, t)| now.secs_since(t).max(0.0));
         let mut normal = || standard_normal(&mut self.yaw_rng);
         let e = match self.yaw_err {
             None => sigma * normal(),
@@ -246,6 +266,11 @@ impl Px4 {
             }
         };
         self.yaw_err = Some((e, now));
+        let tau = self.sim.yaw_error_smooth_s;
+        if tau > 0.0 {
+            self.yaw_err_smooth += (1.0 - (-dt / tau).exp()) * (e - self.yaw_err_smooth);
+            return self.yaw_err_smooth + self.sim.yaw_error_bias_rad;
+        }
         e + self.sim.yaw_error_bias_rad
     }
 }

@@ -122,6 +122,10 @@ pub struct Px4 {
     unix_offset_us: i64,
     /// Heading error state: (wander, time of the last update), and its random numbers.
     yaw_err: Option<(f64, Timestamp)>,
+    /// The estimate's heading minus the truth's as of the last update, radians.
+    heading_offset: f64,
+    /// The low-passed wander ([`Px4Sim::yaw_error_smooth_s`]).
+    yaw_err_smooth: f64,
     yaw_rng: rand_chacha::ChaCha8Rng,
     /// GPS position and velocity error (east/north, metres and m/s) and when they were last
     /// advanced (see [`Px4Sim::gps_velocity_error_mps`]), and its random numbers.
@@ -209,6 +213,8 @@ impl Px4 {
             gcs_hb_at: None,
             gcs_lost: false,
             yaw_err: None,
+            heading_offset: 0.0,
+            yaw_err_smooth: 0.0,
             yaw_rng: rand::SeedableRng::seed_from_u64(yaw_seed),
             gps_err: None,
             gps_rng: rand::SeedableRng::seed_from_u64(gps_seed),

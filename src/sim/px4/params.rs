@@ -317,6 +317,15 @@ pub struct Px4Sim {
     pub yaw_error_bias_rad: f64,
     /// Seed of the heading error's random numbers (deterministic runs).
     pub yaw_error_seed: u64,
+    /// The heading wander starts at takeoff, from zero: on the ground the estimate keeps the
+    /// true heading, as the real PX4 v1.16 (SIH) did (within 0.1 degree), and the error grows
+    /// in flight. Default `false`: the wander runs from boot, in its stationary state.
+    pub yaw_error_in_flight_only: bool,
+    /// The wander low-passed with this time constant, seconds, >= 0: PX4's heading error
+    /// moved smoothly in the SIH flights (0.2-0.4 degree per lidar revolution, correlated
+    /// over 5-10 s), where the Gauss-Markov process alone steps by `sigma · √(2·dt/tau)`.
+    /// Default 0: not filtered.
+    pub yaw_error_smooth_s: f64,
     /// The accelerometer error behind the dead reckoning when GPS is off (EKF2_GPS_CTRL).
     pub dead_reckoning: DeadReckoning,
     /// With GPS: the estimator's horizontal velocity error, the stationary standard deviation
@@ -359,6 +368,8 @@ impl Default for Px4Sim {
             yaw_error_tau_s: 60.0,
             yaw_error_bias_rad: 0.0,
             yaw_error_seed: 1,
+            yaw_error_in_flight_only: false,
+            yaw_error_smooth_s: 0.0,
             dead_reckoning: DeadReckoning::default(),
             gps_velocity_error_mps: 0.0,
             gps_velocity_error_tau_s: 2.0,
