@@ -1,10 +1,11 @@
 //! PNG pictures of a world and a flight: obstacles (surveyed in grey, unsurveyed in orange),
 //! start and target, the flown track, the planned path, collisions, a scale bar, a title and a
-//! legend of what is drawn. North is up.
+//! legend of what is drawn. North is up. And the benchmarks' line charts ([`Chart`]): series on
+//! linear or logarithmic axes with ticks, labels, reference lines and a legend.
 //!
 //! Pure `image` drawing with small helpers of our own (discs, thick lines, shapes rasterised by
-//! their signed distance, a 3x5 font for the labels). [`render_image`] is pure;
-//! [`render_png`] writes the file.
+//! their signed distance, a 3x5 font for the labels). [`render_image`] and [`render_chart`] are
+//! pure; [`render_png`] and [`chart_png`] write the file.
 
 use crate::sim::scenario::Scenario;
 use crate::sim::world::World;
@@ -30,6 +31,12 @@ pub enum RenderError {
         min: [f64; 2],
         /// North-east corner.
         max: [f64; 2],
+    },
+    /// A chart has no point it can draw (none finite, or none positive on a log axis).
+    #[error("cannot plot {title:?}: no point to draw")]
+    EmptyChart {
+        /// The chart's title.
+        title: String,
     },
 }
 
@@ -179,31 +186,49 @@ impl Canvas {
 
     /// Text in the 3x5 font, `scale` pixels per font dot, top-left at pixel `(x, y)`.
     fn text(&mut self, x: i64, y: i64, s: &str, scale: i64, col: Rgb<u8>) {
-        let mut cx = x;
-        for ch in s.chars() {
-            let Some(rows) = glyph(ch) else {
-                cx += 4 * scale;
-                continue;
-            };
-            let w = rows[0].len() as i64;
-            for (ry, row) in rows.iter().enumerate() {
-                for (rx, bit) in row.bytes().enumerate() {
-                    if bit == b'1' {
-                        for dy in 0..scale {
-                            for dx in 0..scale {
-                                self.put(
-                                    cx + rx as i64 * scale + dx,
-                                    y + ry as i64 * scale + dy,
-                                    col,
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-            cx += (w + 1) * scale;
+        for (along, row) in ink(s) {
+            self.dot(x + along * scale, y + row * scale, scale, col);
         }
     }
+
+    /// Text in the 3x5 font turned a quarter left (read bottom to top), its baseline's start at
+    /// pixel `(x, y)`: the glyphs' tops face `x` and the string runs up from `y`.
+    fn text_up(&mut self, x: i64, y: i64, s: &str, scale: i64, col: Rgb<u8>) {
+        for (along, row) in ink(s) {
+            self.dot(x + row * scale, y - (along + 1) * scale, scale, col);
+        }
+    }
+
+    /// A `scale` x `scale` square, top-left at pixel `(x, y)`: one dot of the font.
+    fn dot(&mut self, x: i64, y: i64, scale: i64, col: Rgb<u8>) {
+        for dy in 0..scale {
+            for dx in 0..scale {
+                self.put(x + dx, y + dy, col);
+            }
+        }
+    }
+}
+
+/// The inked dots of `s` in the 3x5 font: (dots along the line from its start, row from the
+/// top). A glyph is followed by one blank column; a character without one leaves four.
+fn ink(s: &str) -> Vec<(i64, i64)> {
+    let mut dots = Vec::new();
+    let mut at = 0;
+    for ch in s.chars() {
+        let Some(rows) = glyph(ch) else {
+            at += 4;
+            continue;
+        };
+        for (ry, row) in rows.iter().enumerate() {
+            for (rx, bit) in row.bytes().enumerate() {
+                if bit == b'1' {
+                    dots.push((at + rx as i64, ry as i64));
+                }
+            }
+        }
+        at += rows[0].len() as i64 + 1;
+    }
+    dots
 }
 
 /// The 3x5 font: digits, capital letters (lower case is drawn as capitals) and a little
@@ -254,6 +279,13 @@ fn glyph(c: char) -> Option<[&'static str; 5]> {
         '(' => ["01", "10", "10", "10", "01"],
         ')' => ["10", "01", "01", "01", "10"],
         '/' => ["001", "001", "010", "100", "100"],
+        '%' => ["101", "001", "010", "100", "101"],
+        '=' => ["000", "111", "000", "111", "000"],
+        '<' => ["001", "010", "100", "010", "001"],
+        '>' => ["100", "010", "001", "010", "100"],
+        '*' => ["000", "101", "010", "101", "000"],
+        '_' => ["000", "000", "000", "000", "111"],
+        '\'' => ["1", "1", "0", "0", "0"],
         _ => return None,
     })
 }
@@ -467,9 +499,591 @@ pub fn render_png(path: &Path, world: &World, view: &RenderView) -> Result<(), R
         })
 }
 
+/// A line chart of a benchmark: series of points on linear or logarithmic axes, with a title,
+/// ticks and tick labels, axis labels, dashed reference lines (targets, budgets) and a legend
+/// beside the plot area.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Chart {
+    /// The line of text above the plot.
+    pub title: String,
+    /// The horizontal axis.
+    pub x: ChartAxis,
+    /// The vertical axis.
+    pub y: ChartAxis,
+    /// The curves, drawn in order (the last on top).
+    pub series: Vec<Series>,
+    /// Reference lines across the plot area.
+    pub guides: Vec<Guide>,
+    /// Picture width, pixels (at least 320).
+    pub width_px: u32,
+    /// Picture height, pixels (at least 200).
+    pub height_px: u32,
+}
+
+impl Chart {
+    /// An empty chart of 960 x 600 pixels on linear axes.
+    pub fn new(title: impl Into<String>, x_label: &str, y_label: &str) -> Chart {
+        Chart {
+            title: title.into(),
+            x: ChartAxis::linear(x_label),
+            y: ChartAxis::linear(y_label),
+            series: Vec::new(),
+            guides: Vec::new(),
+            width_px: 960,
+            height_px: 600,
+        }
+    }
+}
+
+/// One axis of a [`Chart`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct ChartAxis {
+    /// What the axis measures, with its unit.
+    pub label: String,
+    /// Logarithmic (decades); points at or below zero are left out.
+    pub log: bool,
+    /// The range shown; `None` fits the data (from zero on a linear axis whose data are all
+    /// positive, whole decades on a log axis).
+    pub range: Option<[f64; 2]>,
+}
+
+impl ChartAxis {
+    /// A linear axis fitted to the data.
+    pub fn linear(label: &str) -> ChartAxis {
+        ChartAxis {
+            label: label.into(),
+            log: false,
+            range: None,
+        }
+    }
+
+    /// A logarithmic axis fitted to the data.
+    pub fn log(label: &str) -> ChartAxis {
+        ChartAxis {
+            log: true,
+            ..ChartAxis::linear(label)
+        }
+    }
+}
+
+/// One curve of a [`Chart`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Series {
+    /// Its legend entry; `None` keeps it out of the legend (one of many alike curves).
+    pub label: Option<String>,
+    /// The points, `[x, y]`, joined in order; non-finite ones are left out.
+    pub points: Vec<[f64; 2]>,
+    /// RGB colour.
+    pub colour: [u8; 3],
+    /// Line width, pixels.
+    pub width_px: f64,
+    /// A dot at each point.
+    pub markers: bool,
+}
+
+impl Series {
+    /// A labelled curve 2.5 pixels wide with a dot at each point.
+    pub fn new(label: impl Into<String>, points: Vec<[f64; 2]>, colour: [u8; 3]) -> Series {
+        Series {
+            label: Some(label.into()),
+            points,
+            colour,
+            width_px: 2.5,
+            markers: true,
+        }
+    }
+}
+
+/// A dashed reference line across a [`Chart`]'s plot area, in the legend under its label.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Guide {
+    /// A vertical line at `x = at`; otherwise a horizontal one at `y = at`.
+    pub vertical: bool,
+    /// Where, in the axis's units.
+    pub at: f64,
+    /// Its legend entry.
+    pub label: String,
+    /// RGB colour.
+    pub colour: [u8; 3],
+}
+
+/// Colours for a chart's curves, told apart in print and by most colour-blind readers
+/// (Okabe and Ito's palette).
+pub const CHART_COLOURS: [[u8; 3]; 7] = [
+    [0, 114, 178],
+    [213, 94, 0],
+    [0, 158, 115],
+    [204, 121, 167],
+    [230, 159, 0],
+    [86, 180, 233],
+    [0, 0, 0],
+];
+
+/// A chart axis mapped onto pixels.
+#[derive(Copy, Clone, Debug)]
+struct Scale {
+    lo: f64,
+    hi: f64,
+    log: bool,
+    /// The pixel of `lo` and of `hi`.
+    px: [f64; 2],
+}
+
+impl Scale {
+    fn at(&self, v: f64) -> f64 {
+        let t = if self.log {
+            (v.log10() - self.lo.log10()) / (self.hi.log10() - self.lo.log10())
+        } else {
+            (v - self.lo) / (self.hi - self.lo)
+        };
+        self.px[0] + t * (self.px[1] - self.px[0])
+    }
+}
+
+/// A round step near a fifth of `span`: 1, 2 or 5 times a power of ten.
+fn tick_step(span: f64) -> f64 {
+    let raw = span / 5.0;
+    let mag = 10f64.powf(raw.log10().floor());
+    let norm = raw / mag;
+    mag * if norm < 1.5 {
+        1.0
+    } else if norm < 3.5 {
+        2.0
+    } else if norm < 7.5 {
+        5.0
+    } else {
+        10.0
+    }
+}
+
+/// An axis's range: the one asked for, or fitted to the values `vs` (finite, and positive on a
+/// log axis; at least one).
+fn axis_range(axis: &ChartAxis, vs: &[f64]) -> [f64; 2] {
+    let (min, max) = vs
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    if let Some([lo, hi]) = axis.range
+        && hi > lo
+        && (!axis.log || lo > 0.0)
+    {
+        return [lo, hi];
+    }
+    if axis.log {
+        let (lo, hi) = (min.log10().floor(), max.log10().ceil());
+        [
+            10f64.powf(lo),
+            10f64.powf(if hi > lo { hi } else { lo + 1.0 }),
+        ]
+    } else {
+        let (lo, hi) = (min.min(0.0), max.max(0.0));
+        let (lo, hi) = if hi > lo {
+            (lo, hi)
+        } else {
+            (lo - 1.0, hi + 1.0)
+        };
+        let step = tick_step(hi - lo);
+        [(lo / step).floor() * step, (hi / step).ceil() * step]
+    }
+}
+
+/// The ticks of an axis over `[lo, hi]` with their labels.
+fn axis_ticks(log: bool, lo: f64, hi: f64) -> Vec<(f64, String)> {
+    let eps = (hi - lo).abs() * 1e-9;
+    if log {
+        let (d0, d1) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+        // Under three decades, 2 and 5 of each decade too.
+        let mults: &[f64] = if d1 - d0 < 3 {
+            &[1.0, 2.0, 5.0]
+        } else {
+            &[1.0]
+        };
+        let mut ticks = Vec::new();
+        for d in d0..=d1 {
+            for &m in mults {
+                let v = m * 10f64.powi(d);
+                if v >= lo * (1.0 - 1e-9) && v <= hi * (1.0 + 1e-9) {
+                    let label = if v >= 1e6 {
+                        format!("{m}E{d}")
+                    } else if v >= 1.0 {
+                        format!("{v:.0}")
+                    } else {
+                        format!("{v:.*}", (-v.log10().floor()) as usize)
+                    };
+                    ticks.push((v, label));
+                }
+            }
+        }
+        ticks
+    } else {
+        let step = tick_step(hi - lo);
+        let decimals = (-step.log10().floor()).max(0.0) as usize;
+        let mut v = (lo / step).ceil() * step;
+        let mut ticks = Vec::new();
+        while v <= hi + eps {
+            // -0.0 prints as "-0".
+            let t = if v.abs() < eps { 0.0 } else { v };
+            ticks.push((t, format!("{t:.decimals$}")));
+            v += step;
+        }
+        ticks
+    }
+}
+
+/// The plot area of a `width` x `height` chart whose tick labels are at most `ytick_w` pixels
+/// wide and whose legend is `legend_w` wide: `[left, top, right, bottom]` pixels.
+fn plot_area(width: i64, height: i64, ytick_w: i64, legend_w: i64) -> [i64; 4] {
+    let left = 14 + 10 + 8 + ytick_w + 6;
+    let right = width - 16 - legend_w;
+    [left, 44, right.max(left + 40), (height - 56).max(84)]
+}
+
+/// Draws a chart into an image.
+pub fn render_chart(chart: &Chart) -> Result<RgbImage, RenderError> {
+    let drawable = |axis: &ChartAxis, v: f64| v.is_finite() && (!axis.log || v > 0.0);
+    let series: Vec<Vec<[f64; 2]>> = chart
+        .series
+        .iter()
+        .map(|s| {
+            s.points
+                .iter()
+                .copied()
+                .filter(|p| drawable(&chart.x, p[0]) && drawable(&chart.y, p[1]))
+                .collect()
+        })
+        .collect();
+    let mut xs: Vec<f64> = series.iter().flatten().map(|p| p[0]).collect();
+    let mut ys: Vec<f64> = series.iter().flatten().map(|p| p[1]).collect();
+    if xs.is_empty() {
+        return Err(RenderError::EmptyChart {
+            title: chart.title.clone(),
+        });
+    }
+    // A fitted axis shows the guides too: a target off the chart would say nothing.
+    for g in &chart.guides {
+        let (axis, vs) = if g.vertical {
+            (&chart.x, &mut xs)
+        } else {
+            (&chart.y, &mut ys)
+        };
+        if drawable(axis, g.at) {
+            vs.push(g.at);
+        }
+    }
+    let [x0, x1] = axis_range(&chart.x, &xs);
+    let [y0, y1] = axis_range(&chart.y, &ys);
+    let (xticks, yticks) = (
+        axis_ticks(chart.x.log, x0, x1),
+        axis_ticks(chart.y.log, y0, y1),
+    );
+    let (w, h) = (
+        chart.width_px.max(320) as i64,
+        chart.height_px.max(200) as i64,
+    );
+    let ytick_w = yticks
+        .iter()
+        .map(|(_, l)| text_width(l, 2))
+        .max()
+        .unwrap_or(0);
+    let mut entries: Vec<(Rgb<u8>, bool, &str)> = chart
+        .series
+        .iter()
+        .filter_map(|s| Some((Rgb(s.colour), false, s.label.as_deref()?)))
+        .collect();
+    entries.extend(
+        chart
+            .guides
+            .iter()
+            .map(|g| (Rgb(g.colour), true, g.label.as_str())),
+    );
+    let legend_w = entries
+        .iter()
+        .map(|(_, _, l)| text_width(l, 2) + 44)
+        .max()
+        .unwrap_or(0);
+    let [left, top, right, bottom] = plot_area(w, h, ytick_w, legend_w);
+    let sx = Scale {
+        lo: x0,
+        hi: x1,
+        log: chart.x.log,
+        px: [left as f64, right as f64],
+    };
+    let sy = Scale {
+        lo: y0,
+        hi: y1,
+        log: chart.y.log,
+        px: [bottom as f64, top as f64],
+    };
+    let mut cv = Canvas {
+        img: RgbImage::from_pixel(w as u32, h as u32, BACKGROUND),
+        min: [0.0, 0.0],
+        max_y: 0.0,
+        ppm: 1.0,
+    };
+    // The plot area on a canvas of its own, so nothing drawn in it spills over the axes.
+    let (pw, ph) = (right - left + 1, bottom - top + 1);
+    let mut area = Canvas {
+        img: RgbImage::from_pixel(pw as u32, ph as u32, BACKGROUND),
+        min: [0.0, 0.0],
+        max_y: 0.0,
+        ppm: 1.0,
+    };
+    let (ox, oy) = (left as f64, top as f64);
+    for (v, _) in &xticks {
+        let x = sx.at(*v) - ox;
+        area.line([x, 0.0], [x, ph as f64], 1.0, GRID);
+    }
+    for (v, _) in &yticks {
+        let y = sy.at(*v) - oy;
+        area.line([0.0, y], [pw as f64, y], 1.0, GRID);
+    }
+    for g in &chart.guides {
+        let axis = if g.vertical { &chart.x } else { &chart.y };
+        if !drawable(axis, g.at) {
+            continue;
+        }
+        let (a, b) = if g.vertical {
+            let x = sx.at(g.at) - ox;
+            ([x, 0.0], [x, ph as f64])
+        } else {
+            let y = sy.at(g.at) - oy;
+            ([0.0, y], [pw as f64, y])
+        };
+        dashed(&mut area, a, b, Rgb(g.colour));
+    }
+    for (s, pts) in chart.series.iter().zip(&series) {
+        let px: Vec<[f64; 2]> = pts
+            .iter()
+            .map(|p| [sx.at(p[0]) - ox, sy.at(p[1]) - oy])
+            .collect();
+        for seg in px.windows(2) {
+            area.line(seg[0], seg[1], s.width_px, Rgb(s.colour));
+        }
+        if s.markers || px.len() == 1 {
+            for &p in &px {
+                area.disc(p, s.width_px + 1.5, Rgb(s.colour));
+            }
+        }
+    }
+    image::GenericImage::copy_from(&mut cv.img, &area.img, left as u32, top as u32)
+        .expect("the plot area lies inside the picture");
+
+    // The frame, the ticks and their labels.
+    let (l, t, r, b) = (left as f64, top as f64, right as f64, bottom as f64);
+    for (a, z) in [
+        ([l, t], [r, t]),
+        ([r, t], [r, b]),
+        ([r, b], [l, b]),
+        ([l, b], [l, t]),
+    ] {
+        cv.line(a, z, 1.0, INK);
+    }
+    for (v, label) in &xticks {
+        let x = sx.at(*v);
+        cv.line([x, b], [x, b + 6.0], 1.0, INK);
+        cv.text(
+            x.round() as i64 - text_width(label, 2) / 2,
+            bottom + 10,
+            label,
+            2,
+            INK,
+        );
+    }
+    for (v, label) in &yticks {
+        let y = sy.at(*v);
+        cv.line([l - 6.0, y], [l, y], 1.0, INK);
+        cv.text(
+            left - 8 - text_width(label, 2),
+            y.round() as i64 - 5,
+            label,
+            2,
+            INK,
+        );
+    }
+    let xl = &chart.x.label;
+    cv.text(
+        (left + right) / 2 - text_width(xl, 2) / 2,
+        bottom + 30,
+        xl,
+        2,
+        INK,
+    );
+    let yl = &chart.y.label;
+    cv.text_up(14, (top + bottom) / 2 + text_width(yl, 2) / 2, yl, 2, INK);
+    cv.text(left, 14, &chart.title, 3, INK);
+
+    // The legend, beside the plot area at its top.
+    let (lx, row) = (right + 12, 18i64);
+    for (k, (col, guide, label)) in entries.iter().enumerate() {
+        let cy = (top + 4 + k as i64 * row + row / 2) as f64;
+        let cx = (lx + 14) as f64;
+        if *guide {
+            dashed(&mut cv, [cx - 10.0, cy], [cx + 10.0, cy], *col);
+        } else {
+            cv.line([cx - 10.0, cy], [cx + 10.0, cy], 2.5, *col);
+            cv.disc([cx, cy], 4.0, *col);
+        }
+        cv.text(lx + 32, cy as i64 - 5, label, 2, INK);
+    }
+    Ok(cv.img)
+}
+
+/// A dashed line, 2 pixels wide: 8 on, 5 off.
+fn dashed(cv: &mut Canvas, a: [f64; 2], b: [f64; 2], col: Rgb<u8>) {
+    let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+    let at = |d: f64| {
+        let t = (d / len.max(1e-9)).min(1.0);
+        [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t]
+    };
+    let mut d = 0.0;
+    while d < len {
+        cv.line(at(d), at(d + 8.0), 2.0, col);
+        d += 13.0;
+    }
+}
+
+/// Draws a chart to a PNG file.
+pub fn chart_png(path: &Path, chart: &Chart) -> Result<(), RenderError> {
+    render_chart(chart)?
+        .save_with_format(path, image::ImageFormat::Png)
+        .map_err(|source| RenderError::Write {
+            path: path.display().to_string(),
+            source,
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A chart of two curves on a log axis, with a guide.
+    fn two_curves() -> Chart {
+        let mut c = Chart::new(
+            "steps/s against beams",
+            "beams per revolution",
+            "steps/CPU-s",
+        );
+        c.x = ChartAxis::log("beams per revolution");
+        c.series.push(Series::new(
+            "best",
+            vec![[8.0, 410_000.0], [36.0, 240_000.0], [360.0, 48_000.0]],
+            CHART_COLOURS[0],
+        ));
+        c.series.push(Series::new(
+            "median",
+            vec![[8.0, 380_000.0], [36.0, 220_000.0], [360.0, 45_000.0]],
+            CHART_COLOURS[1],
+        ));
+        c.guides.push(Guide {
+            vertical: false,
+            at: 100_000.0,
+            label: "target 100k".into(),
+            colour: CHART_COLOURS[2],
+        });
+        c
+    }
+
+    #[test]
+    fn a_chart_draws_its_curves_inside_the_plot_area_and_writes_a_png() {
+        let chart = two_curves();
+        let img = render_chart(&chart).unwrap();
+        assert_eq!(img.dimensions(), (960, 600));
+        // The plot area as the layout placed it: the frame is ink, the curves inside it.
+        let ytick_w = axis_ticks(false, 0.0, 500_000.0)
+            .iter()
+            .map(|(_, l)| text_width(l, 2))
+            .max()
+            .unwrap();
+        let legend_w = text_width("target 100k", 2) + 44;
+        let [l, t, r, b] = plot_area(960, 600, ytick_w, legend_w);
+        assert_eq!(*img.get_pixel(l as u32, t as u32), INK);
+        assert_eq!(*img.get_pixel(r as u32, b as u32), INK);
+        let inside =
+            |x: u32, y: u32| (x as i64) > l && (x as i64) < r && (y as i64) > t && (y as i64) < b;
+        let mut drawn = [0usize; 3];
+        for (x, y, p) in img.enumerate_pixels() {
+            for (k, c) in CHART_COLOURS[..3].iter().enumerate() {
+                if *p == Rgb(*c) && inside(x, y) {
+                    drawn[k] += 1;
+                }
+            }
+        }
+        assert!(drawn.iter().all(|&n| n > 100), "{drawn:?}");
+        // Tick labels under the plot area and left of it.
+        let ink = |x0: i64, x1: i64, y0: i64, y1: i64| {
+            (y0..y1).any(|y| (x0..x1).any(|x| *img.get_pixel(x as u32, y as u32) == INK))
+        };
+        assert!(ink(l, r, b + 8, b + 22), "x tick labels");
+        assert!(ink(14, l - 6, t, b), "y tick labels and label");
+        // The PNG on disk reads back as the same picture.
+        let dir = std::env::temp_dir().join(format!("relax-chart-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("chart.png");
+        chart_png(&path, &chart).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+        assert_eq!(image::open(&path).unwrap().to_rgb8(), img);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_curve_outside_a_fixed_range_stays_inside_the_frame() {
+        let mut chart = two_curves();
+        chart.y.range = Some([0.0, 100_000.0]);
+        chart.guides.clear();
+        let img = render_chart(&chart).unwrap();
+        let ytick_w = axis_ticks(false, 0.0, 100_000.0)
+            .iter()
+            .map(|(_, l)| text_width(l, 2))
+            .max()
+            .unwrap();
+        let [l, t, r, b] = plot_area(960, 600, ytick_w, text_width("median", 2) + 44);
+        for (x, y, p) in img.enumerate_pixels() {
+            let (x, y) = (x as i64, y as i64);
+            let in_legend = x > r;
+            if *p == Rgb(CHART_COLOURS[0]) && !in_legend {
+                assert!(x >= l && x <= r && y >= t && y <= b, "({x}, {y}) outside");
+            }
+        }
+    }
+
+    #[test]
+    fn ticks_are_round_and_log_axes_leave_out_what_they_cannot_show() {
+        let lin: Vec<String> = axis_ticks(false, 0.0, 100.0)
+            .into_iter()
+            .map(|t| t.1)
+            .collect();
+        assert_eq!(lin, ["0", "20", "40", "60", "80", "100"]);
+        let small: Vec<String> = axis_ticks(false, 0.0, 0.5)
+            .into_iter()
+            .map(|t| t.1)
+            .collect();
+        assert_eq!(small, ["0.0", "0.1", "0.2", "0.3", "0.4", "0.5"]);
+        let log: Vec<String> = axis_ticks(true, 0.1, 10.0)
+            .into_iter()
+            .map(|t| t.1)
+            .collect();
+        assert_eq!(log, ["0.1", "0.2", "0.5", "1", "2", "5", "10"]);
+        assert_eq!(
+            axis_range(&ChartAxis::log(""), &[3.0, 420.0]),
+            [1.0, 1000.0]
+        );
+        assert_eq!(
+            axis_range(&ChartAxis::linear(""), &[3.0, 87.0]),
+            [0.0, 100.0]
+        );
+        // A log axis drops the points at zero; with none left there is nothing to plot.
+        let mut chart = Chart::new("empty", "x", "y");
+        chart.x = ChartAxis::log("x");
+        chart
+            .series
+            .push(Series::new("zero", vec![[0.0, 1.0]], CHART_COLOURS[0]));
+        let e = render_chart(&chart).unwrap_err();
+        assert!(e.to_string().contains("empty"), "{e}");
+        chart.series[0].points.push([2.0, 1.0]);
+        assert!(render_chart(&chart).is_ok());
+    }
 
     #[test]
     fn renders_the_farm_to_png() {

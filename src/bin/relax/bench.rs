@@ -9,8 +9,9 @@ use clap::Subcommand;
 use relax::config::Config;
 use relax::flight::Flight;
 use relax::sim::lockstep::{LockstepOptions, run_mission};
+use relax::sim::render::{CHART_COLOURS, Chart, ChartAxis, Guide, Series};
 use relax::sim::scenario::Scenario;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 /// `relax bench plan --maps`: the generated benchmark maps.
@@ -85,6 +86,10 @@ pub enum BenchCmd {
         #[arg(long, value_parser = parse_u64_hex, default_value_t = relax::sim::sitl::LIDAR_SALT,
               allow_negative_numbers = true)]
         lidar_salt: u64,
+        /// Also draw PX4's position error in each GPS-denied flight against the distance
+        /// flown, and the median over the flights, to this PNG.
+        #[arg(long, value_name = "FILE")]
+        png: Option<PathBuf>,
     },
     /// Steps per second of the lockstep RL environment (`relax::rl::env`), one core, against
     /// the 100k steps/s target: a table per beam count, per CPU-second of the
@@ -109,6 +114,10 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 5, allow_negative_numbers = true,
               value_parser = clap::value_parser!(u64).range(1..))]
         runs: u64,
+        /// Also draw steps per second against beams (best and median per CPU-second, median
+        /// per wall-clock second, the target) to this PNG.
+        #[arg(long, value_name = "FILE")]
+        png: Option<PathBuf>,
     },
     /// Per-scan decision time of the daemon core (navigator + policy) over lockstep missions,
     /// with the in-flight re-plans off the decision as relaxd runs them: p50/p99 table.
@@ -124,6 +133,10 @@ pub enum BenchCmd {
         /// decisions, a queue that drops rather than waits), to time the decisions with it.
         #[arg(long, value_name = "DIR")]
         record: Option<PathBuf>,
+        /// Also draw the share of re-plans and of decisions done within each latency budget
+        /// (with the re-plan target and deadline) to this PNG.
+        #[arg(long, value_name = "FILE")]
+        png: Option<PathBuf>,
     },
 }
 
@@ -163,11 +176,14 @@ fn bench_env(
     scenario: &str,
     steps: u64,
     runs: u64,
+    png: Option<&Path>,
     json: bool,
 ) -> Result<ExitCode> {
     use relax::rl::env::{Env, EnvConfig, WorldPool, drive};
     let runs = runs as usize;
     let mut rows = Vec::new();
+    // (beams, best, median) per CPU-second and the wall-clock median, for the plot.
+    let mut curves = Vec::new();
     println!(
         "| beams | steps/run | runs | best steps/CPU-s | median steps/CPU-s | median steps/s (wall) | us/step (best) | vs {:.0}k target | fingerprint (first run) |",
         ENV_TARGET_STEPS_PER_S / 1e3
@@ -218,6 +234,7 @@ fn bench_env(
             "| {beams} | {steps} | {runs} | {best:.0} | {median:.0} | {wall_median:.0} | {:.2} | {verdict} | {fingerprint} |",
             1e6 / best
         );
+        curves.push([beams as f64, best, median, wall_median]);
         rows.push(serde_json::json!({
             "beams": beams, "steps": steps, "runs": runs, "best_steps_per_cpu_s": best,
             "median_steps_per_cpu_s": median, "median_steps_per_wall_s": wall_median,
@@ -225,10 +242,71 @@ fn bench_env(
             "met": best >= ENV_TARGET_STEPS_PER_S, "fingerprint": fingerprint,
         }));
     }
+    if let Some(path) = png {
+        write_chart(path, &env_chart(scenario, steps, runs, &curves))?;
+    }
     if json {
         emit_json(&rows)?;
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `bench env --png`: steps per second against beams on a log axis, one curve per statistic.
+fn env_chart(scenario: &str, steps: u64, runs: usize, curves: &[[f64; 4]]) -> Chart {
+    let mut chart = Chart::new(
+        format!("RL environment ({scenario}): {steps} steps x {runs} runs per beam count"),
+        "beams per revolution",
+        "steps per second",
+    );
+    chart.x = ChartAxis::log("beams per revolution");
+    for (k, label) in [
+        "best, per CPU-second",
+        "median, per CPU-second",
+        "median, per wall-clock second",
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let points = curves.iter().map(|c| [c[0], c[k + 1]]).collect();
+        chart
+            .series
+            .push(Series::new(label, points, CHART_COLOURS[k]));
+    }
+    chart.guides.push(Guide {
+        vertical: false,
+        at: ENV_TARGET_STEPS_PER_S,
+        label: format!("target {:.0}k per core", ENV_TARGET_STEPS_PER_S / 1e3),
+        colour: CHART_COLOURS[6],
+    });
+    chart
+}
+
+/// Writes a `--png` chart and says where.
+fn write_chart(path: &Path, chart: &Chart) -> Result<()> {
+    relax::sim::render::chart_png(path, chart)?;
+    println!("wrote {}", path.display());
+    Ok(())
+}
+
+/// The share of `sorted` durations (nanoseconds) done within each budget, as a step curve of
+/// at most about 400 steps: `[budget ms, percent]`.
+fn within_budget(sorted: &[u64]) -> Vec<[f64; 2]> {
+    let n = sorted.len();
+    let stride = n.div_ceil(400).max(1);
+    let mut points = Vec::new();
+    let mut below = 0.0;
+    for i in (stride - 1..n)
+        .step_by(stride)
+        .chain((n > 0).then_some(n - 1))
+    {
+        let ms = sorted[i] as f64 / 1e6;
+        let share = 100.0 * (i + 1) as f64 / n as f64;
+        points.push([ms, below]);
+        points.push([ms, share]);
+        below = share;
+    }
+    points.dedup();
+    points
 }
 
 pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
@@ -310,6 +388,7 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
             survey_seeds,
             loc_seeds,
             lidar_salt,
+            png,
         } => {
             use relax::mapping::bench::{BenchOptions, bench_dataset};
             let salt_note = if lidar_salt == relax::sim::sitl::LIDAR_SALT {
@@ -392,13 +471,27 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
                 out.insert(
                     name.to_string(),
                     serde_json::json!({
+                        "system": system,
                         "trans_mean_m": r.trans_mean_m,
                         "trans_std_m": r.trans_std_m,
                         "rot_mean_deg": r.rot_mean_deg,
                         "rot_std_deg": r.rot_std_deg,
+                        "local_trans_mean_m": r.local.as_ref().map(|l| l.trans_mean_m),
+                        "local_trans_std_m": r.local.as_ref().map(|l| l.trans_std_m),
                         "scans_per_s": r.scans_per_s,
                         "realtime_factor": r.realtime_factor,
                         "peak_rss_mib": peak_mib,
+                        "published": {
+                            "cartographer": {
+                                "trans_mean_m": carto.0, "trans_std_m": carto.1,
+                                "rot_mean_deg": carto.2, "rot_std_deg": carto.3,
+                                "realtime_factor": data_s / carto_s,
+                            },
+                            "graph_mapping": {
+                                "trans_mean_m": graph.0, "trans_std_m": graph.1,
+                                "rot_mean_deg": graph.2, "rot_std_deg": graph.3,
+                            },
+                        },
                     }),
                 );
                 if name == "aces" {
@@ -465,10 +558,14 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
                 relax::sim::survey::arena_localization(relax::sim::survey::gps_denied());
             lopts.lidar_salt = lidar_salt;
             let mut flights = Vec::new();
+            let mut tracks = Vec::new();
             for seed in 1..=loc_seeds {
                 let policy = Flight::policy_from_config(&lcfg).context("localization policy")?;
                 let run = run_mission(lsc.clone(), seed, lcfg.clone(), policy, None, &lopts);
                 let score = relax::sim::survey::score_estimate(&run);
+                if png.is_some() {
+                    tracks.push((score.flown, error_by_distance(&run)));
+                }
                 if !score.flown {
                     // Which flights failed, and how: the outcome and relax's last words.
                     let last = run.notes.iter().rev().take(2).rev();
@@ -511,6 +608,9 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
                     "lidar_salt": lidar_salt,
                 }),
             );
+            if let Some(path) = png {
+                write_chart(&path, &gps_denied_chart(&tracks, &salt_note))?;
+            }
             println!();
             if let Some(rt) = aces_rt {
                 println!(
@@ -552,11 +652,13 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
             scenario,
             steps,
             runs,
-        } => bench_env(&beams, &scenario, steps, runs, json),
+            png,
+        } => bench_env(&beams, &scenario, steps, runs, png.as_deref(), json),
         BenchCmd::Decision {
             scenario,
             episodes,
             record,
+            png,
         } => {
             let sc = load_scenario(&scenario)?;
             let cfg = Config::default();
@@ -621,6 +723,9 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
                 rmax
             );
             println!("{}", target_line("re-plan p99", r99, 5.0, false, "ms"));
+            if let Some(path) = png {
+                write_chart(&path, &decision_chart(&sc.name, &cfg, &all, &replans))?;
+            }
             if json {
                 emit_json(&serde_json::json!({
                     "decisions": all.len(), "p50_us": p50, "p99_us": p99, "max_us": max,
@@ -631,6 +736,141 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// PX4's horizontal position error against the distance flown so far, over the airborne part
+/// of a flight (the window [`relax::sim::survey::score_estimate`] scores), a point every 0.25 m.
+fn error_by_distance(run: &relax::sim::lockstep::LockstepRun) -> Vec<[f64; 2]> {
+    let window = 10.0..run.report.time_s - 15.0;
+    let (mut flown, mut last) = (0.0, None::<[f64; 2]>);
+    let mut points: Vec<[f64; 2]> = Vec::new();
+    for ((t, truth), (_, estimate)) in run.truth.iter().zip(&run.px4_estimate) {
+        if let Some([x, y]) = last {
+            flown += (truth.x - x).hypot(truth.y - y);
+        }
+        last = Some([truth.x, truth.y]);
+        let error = (estimate.x - truth.x).hypot(estimate.y - truth.y);
+        if window.contains(&t.as_secs_f64()) && points.last().is_none_or(|p| flown - p[0] >= 0.25) {
+            points.push([flown, error]);
+        }
+    }
+    points
+}
+
+/// `bench slam --png`: each GPS-denied flight's error against the distance flown (the ones
+/// not flown in their own colour) and the median over the flights in 1 m bins.
+fn gps_denied_chart(tracks: &[(bool, Vec<[f64; 2]>)], salt_note: &str) -> Chart {
+    let flown = tracks.iter().filter(|(f, _)| *f).count();
+    let mut chart = Chart::new(
+        format!(
+            "GPS-denied circuit (arena, lockstep{salt_note}): {flown} of {} flights flown",
+            tracks.len()
+        ),
+        "distance flown (m)",
+        "PX4's position error (m)",
+    );
+    // The flights not flown last, on top of the others.
+    let (ok, failed): (Vec<_>, Vec<_>) = tracks.iter().partition(|(f, _)| *f);
+    for (k, (_, points)) in ok.iter().enumerate() {
+        chart.series.push(Series {
+            label: (k == 0).then(|| format!("each flight flown ({flown})")),
+            points: points.clone(),
+            colour: [185, 185, 185],
+            width_px: 1.0,
+            markers: false,
+        });
+    }
+    for (k, (_, points)) in failed.iter().enumerate() {
+        chart.series.push(Series {
+            label: (k == 0).then(|| format!("not flown ({})", failed.len())),
+            points: points.clone(),
+            colour: CHART_COLOURS[1],
+            width_px: 2.0,
+            markers: false,
+        });
+    }
+    // Per flight the mean error in each metre, then the median over the flights that got there
+    // (a bin reached by fewer than half of them is left out).
+    let mut bins: Vec<Vec<f64>> = Vec::new();
+    for (_, points) in tracks {
+        let mut sums: Vec<(f64, usize)> = Vec::new();
+        for p in points {
+            let b = p[0] as usize;
+            if sums.len() <= b {
+                sums.resize(b + 1, (0.0, 0));
+            }
+            sums[b].0 += p[1];
+            sums[b].1 += 1;
+        }
+        if bins.len() < sums.len() {
+            bins.resize(sums.len(), Vec::new());
+        }
+        for (b, (sum, n)) in sums.into_iter().enumerate() {
+            if n > 0 {
+                bins[b].push(sum / n as f64);
+            }
+        }
+    }
+    let median: Vec<[f64; 2]> = bins
+        .iter_mut()
+        .enumerate()
+        .filter(|(_, v)| 2 * v.len() >= tracks.len() && !v.is_empty())
+        .map(|(b, v)| {
+            v.sort_by(f64::total_cmp);
+            [b as f64 + 0.5, v[v.len() / 2]]
+        })
+        .collect();
+    chart.series.push(Series {
+        markers: false,
+        width_px: 3.0,
+        ..Series::new("median over the flights", median, CHART_COLOURS[0])
+    });
+    chart
+}
+
+/// `bench decision --png`: the share of re-plans and of decisions done within a latency
+/// budget, on a log axis from microseconds to seconds.
+fn decision_chart(scenario: &str, cfg: &Config, decisions: &[u64], replans: &[u64]) -> Chart {
+    let mut chart = Chart::new(
+        format!(
+            "Decision and re-plan latency ({scenario}, {} decisions, {} re-plans)",
+            decisions.len(),
+            replans.len()
+        ),
+        "latency budget (ms)",
+        "done within the budget (%)",
+    );
+    chart.x = ChartAxis::log("latency budget (ms)");
+    chart.y.range = Some([0.0, 100.0]);
+    chart.series.push(Series {
+        markers: false,
+        ..Series::new(
+            "scan -> setpoint (navigator + policy)",
+            within_budget(decisions),
+            CHART_COLOURS[0],
+        )
+    });
+    chart.series.push(Series {
+        markers: false,
+        ..Series::new(
+            format!("in-flight re-plan ({})", cfg.planning.planner),
+            within_budget(replans),
+            CHART_COLOURS[1],
+        )
+    });
+    chart.guides.push(Guide {
+        vertical: true,
+        at: 5.0,
+        label: "re-plan target, p99 5 ms".into(),
+        colour: CHART_COLOURS[2],
+    });
+    chart.guides.push(Guide {
+        vertical: true,
+        at: cfg.mission.replan.deadline_s * 1e3,
+        label: format!("re-plan deadline {} s", cfg.mission.replan.deadline_s),
+        colour: CHART_COLOURS[6],
+    });
+    chart
 }
 
 /// Resets the process's peak resident set size (Linux: `5` to `/proc/self/clear_refs`), so
@@ -670,4 +910,72 @@ fn target_line(what: &str, value: f64, target: f64, higher_is_better: bool, unit
         format!("missed by {ratio:.1}x")
     };
     format!("target: {what} {bound} {target}{unit}: {value:.3}{unit}, {verdict}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_share_within_a_budget_steps_up_at_each_duration() {
+        // Four durations of 1-4 ms: a quarter more at each.
+        let ns = [1_000_000, 2_000_000, 3_000_000, 4_000_000];
+        let points = within_budget(&ns);
+        assert_eq!(
+            points,
+            [
+                [1.0, 0.0],
+                [1.0, 25.0],
+                [2.0, 25.0],
+                [2.0, 50.0],
+                [3.0, 50.0],
+                [3.0, 75.0],
+                [4.0, 75.0],
+                [4.0, 100.0]
+            ]
+        );
+        // Many durations: at most about 400 steps, still ending at the longest and at 100%.
+        let many: Vec<u64> = (1..=10_000).map(|k| k * 1_000).collect();
+        let points = within_budget(&many);
+        assert!(points.len() <= 2 * 401, "{}", points.len());
+        assert_eq!(points.last(), Some(&[10.0, 100.0]));
+        assert!(within_budget(&[]).is_empty());
+    }
+
+    #[test]
+    fn the_gps_denied_chart_draws_each_flight_and_their_median() {
+        // Three flights flown with errors 0.1, 0.3 and 0.2 m over 0-5 m, one not flown.
+        let flight = |e: f64, n: usize| (0..n).map(|k| [k as f64 * 0.5, e]).collect::<Vec<_>>();
+        let tracks = vec![
+            (true, flight(0.1, 10)),
+            (true, flight(0.3, 10)),
+            (false, flight(0.9, 4)),
+            (true, flight(0.2, 10)),
+        ];
+        let chart = gps_denied_chart(&tracks, "");
+        assert_eq!(chart.series.len(), 5);
+        let labels: Vec<&str> = chart
+            .series
+            .iter()
+            .filter_map(|s| s.label.as_deref())
+            .collect();
+        assert_eq!(
+            labels,
+            [
+                "each flight flown (3)",
+                "not flown (1)",
+                "median over the flights"
+            ]
+        );
+        // The not-flown flight is drawn after (over) the flown ones.
+        assert_eq!(chart.series[3].colour, CHART_COLOURS[1]);
+        // The median: 0.3 m in the first two metres (all four flights), 0.2 m after (the three
+        // that got there); each point at its bin's middle.
+        let median = &chart.series[4].points;
+        assert_eq!(median.len(), 5);
+        assert_eq!(median[0], [0.5, 0.3]);
+        assert_eq!(median[1], [1.5, 0.3]);
+        assert_eq!(median[2], [2.5, 0.2]);
+        assert!(relax::sim::render::render_chart(&chart).is_ok());
+    }
 }
