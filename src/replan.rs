@@ -381,6 +381,7 @@ impl ReplanJob {
         let (planner, here, rest) = (&*self.planner, self.ask.here, &self.ask.rest[..]);
         let detour_m = DETOUR_FACTOR * polyline_m(here, rest) + DETOUR_SLACK_M;
         let mut notes = Vec::new();
+        sync_grids(planner, &mut self.grids, &self.seen, here);
         // Stalled at a gap only the vehicle-radius grid opens: close it, unless the way round
         // is itself a detour (then the gap is still the best chance, and it stays open).
         let mut closed = self
@@ -430,7 +431,7 @@ const DETOUR_FACTOR: f64 = 1.5;
 const DETOUR_SLACK_M: f64 = 10.0;
 
 /// Length of the polyline from `from` through `points`, metres.
-fn polyline_m(from: [f64; 2], points: &[[f64; 2]]) -> f64 {
+pub(crate) fn polyline_m(from: [f64; 2], points: &[[f64; 2]]) -> f64 {
     let mut prev = from;
     points
         .iter()
@@ -488,6 +489,11 @@ pub const STILL_M: f64 = 0.05;
 
 /// The route re-planned on the full-clearance grid and, when that fails or is longer than
 /// `detour_m`, on the vehicle-radius grid too: the shorter plan, or the last error if none.
+///
+/// When the full-clearance grid has no local route, its plan over the whole map (the slowest
+/// part, up to a second) is left until it is needed: not when flood fills prove it longer
+/// than `detour_m` and longer than the vehicle-radius route (which is then taken, as the
+/// longer one would lose to it anyway).
 #[allow(clippy::too_many_arguments)]
 fn best_replan(
     planner: &RoutePlanner,
@@ -500,21 +506,59 @@ fn best_replan(
 ) -> (Option<Replanned>, Option<RouteError>) {
     let mut best: Option<Replanned> = None;
     let mut error: Option<RouteError> = None;
+    let target = rest.last().copied();
+    // The full-clearance plan over the whole map, put off (from this start): it is longer
+    // than `detour_m`.
+    let mut put_off = None;
     for (k, slot) in grids.iter_mut().enumerate() {
         let tight = k == 1;
-        let planned = with_memory(planner, slot, seen, here, tight)
-            .and_then(|grid| planner.replan(grid, here, rest, rejoin));
+        let planned = with_memory(planner, slot, seen, here, tight).and_then(|grid| {
+            let start = planner.replan_start(grid, here);
+            if let Some(local) = planner.replan_local(grid, here, start, rest, rejoin) {
+                return Ok(Some(local));
+            }
+            if !tight
+                && target
+                    .is_some_and(|t| planner.replan_longer_than(grid, (here, start), t, detour_m))
+            {
+                put_off = Some(start);
+                return Ok(None);
+            }
+            planner.replan_whole(grid, start, rest).map(Some)
+        });
         match planned {
-            Ok((route, path)) => {
+            Ok(Some((route, path))) => {
                 let len = polyline_m(here, &route);
                 if best.as_ref().is_none_or(|b| len < b.0) {
                     best = Some((len, route, path, tight));
                 }
             }
+            Ok(None) => {}
             Err(e) => error = Some(e),
         }
         if best.as_ref().is_some_and(|b| b.0 <= detour_m) {
             break;
+        }
+    }
+    if let (Some(start), Some(target), Some((full, _))) = (put_off, target, &grids[0]) {
+        // It loses to the vehicle-radius route when that is no detour, or when it is proved
+        // longer still; otherwise it is planned now, and it wins ties, as when planned first.
+        let loses = best.as_ref().is_some_and(|b| {
+            b.0 <= detour_m || planner.replan_longer_than(full, (here, start), target, b.0)
+        });
+        if !loses {
+            match planner.replan_whole(full, start, rest) {
+                Ok((route, path)) => {
+                    let len = polyline_m(here, &route);
+                    if best.as_ref().is_none_or(|b| len <= b.0) {
+                        best = Some((len, route, path, false));
+                    }
+                }
+                // The vehicle-radius plan's error, planned after it, is the one reported.
+                Err(e) => {
+                    error.get_or_insert(e);
+                }
+            }
         }
     }
     (best, error)
@@ -584,6 +628,24 @@ fn close_stalled_gap(
         gap[0], gap[1], d
     );
     Some((text, open))
+}
+
+/// Both grids brought up to date with the memory when the planner has them ready made: a
+/// re-plan that first needs the vehicle-radius grid then finds it current, instead of adding
+/// the whole flight's obstacles to it. (Grids that depend on where they are first built from
+/// are left to [`with_memory`], as they are needed.)
+fn sync_grids(
+    planner: &RoutePlanner,
+    grids: &mut FlightGrids,
+    seen: &SeenObstacles,
+    here: [f64; 2],
+) {
+    if planner.flight_grids_ready() {
+        for (k, slot) in grids.iter_mut().enumerate() {
+            // Ready-made grids are copied, which cannot fail.
+            let _ = with_memory(planner, slot, seen, here, k == 1);
+        }
+    }
 }
 
 /// The flight grid in `slot` (built on first use) with every remembered obstacle added once.
@@ -878,6 +940,106 @@ mod tests {
         assert_eq!(
             rejoin_index(&rp, &grid, &route, [2.0, 5.0], [11.0, 4.5], 3.0),
             None
+        );
+    }
+
+    /// The re-plan of [`best_replan`] with every plan made in turn, none put off.
+    fn best_replan_in_turn(
+        planner: &RoutePlanner,
+        grids: &mut FlightGrids,
+        seen: &SeenObstacles,
+        (here, rest, rejoin, detour_m): ([f64; 2], &[[f64; 2]], f64, f64),
+    ) -> (Option<Replanned>, Option<RouteError>) {
+        let mut best: Option<Replanned> = None;
+        let mut error = None;
+        for (k, slot) in grids.iter_mut().enumerate() {
+            match with_memory(planner, slot, seen, here, k == 1)
+                .and_then(|grid| planner.replan(grid, here, rest, rejoin))
+            {
+                Ok((route, path)) => {
+                    let len = polyline_m(here, &route);
+                    if best.as_ref().is_none_or(|b| len < b.0) {
+                        best = Some((len, route, path, k == 1));
+                    }
+                }
+                Err(e) => error = Some(e),
+            }
+            if best.as_ref().is_some_and(|b| b.0 <= detour_m) {
+                break;
+            }
+        }
+        (best, error)
+    }
+
+    #[test]
+    fn putting_off_the_full_clearance_plan_changes_no_re_plan() {
+        use rand::{Rng, SeedableRng};
+        // GIVEN a 40 x 20 m field split by a wall at x = 20, with a gate only the vehicle
+        // radius passes at y = 3..4 and a wide one far north at y = 16..19
+        let mut m = MapImage::new(400, 200, 0.1, [0.0, 0.0, 0.0], Cell::Free);
+        for iy in 0..200 {
+            if !(30..40).contains(&iy) && !(160..190).contains(&iy) {
+                m.set(200, iy, Cell::Occupied);
+            }
+        }
+        let rp =
+            RoutePlanner::from_image(&m, &PlanningConfig::default(), std::path::Path::new("<f>"))
+                .unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (mut detours, mut tight) = (0, 0);
+        for case in 0..60 {
+            // WHEN the vehicle re-plans from the west field to the east one, with bars seen
+            // here and there, locally or (a stall) to the target
+            let here: [f64; 2] = [rng.random_range(5.0..18.0), rng.random_range(1.0..7.0)];
+            let target: [f64; 2] = [rng.random_range(23.0..38.0), rng.random_range(1.0..7.0)];
+            let n = (here[0] - target[0]).hypot(here[1] - target[1]).ceil() as usize;
+            let rest: Vec<[f64; 2]> = (1..=n)
+                .map(|k| {
+                    let t = k as f64 / n as f64;
+                    [
+                        here[0] + t * (target[0] - here[0]),
+                        here[1] + t * (target[1] - here[1]),
+                    ]
+                })
+                .collect();
+            let mut cells = Vec::new();
+            for _ in 0..rng.random_range(0..4) {
+                let (x, y) = (rng.random_range(2.0..38.0), rng.random_range(0.5..19.5));
+                let vertical = rng.random_bool(0.5);
+                cells.extend((0..25).map(|k| {
+                    let t = f64::from(k) * 0.1;
+                    if vertical { [x, y + t] } else { [x + t, y] }
+                }));
+            }
+            let seen = SeenObstacles { cells, cell_m: 0.1 };
+            let rejoin = if case % 3 == 0 { 0.0 } else { 15.0 };
+            let detour_m = DETOUR_FACTOR * polyline_m(here, &rest) + DETOUR_SLACK_M;
+            let mut later: FlightGrids = [None, None];
+            sync_grids(&rp, &mut later, &seen, here);
+            let mut in_turn: FlightGrids = [None, None];
+            let (a, a_err) = best_replan(&rp, &mut later, &seen, here, &rest, rejoin, detour_m);
+            let (b, b_err) =
+                best_replan_in_turn(&rp, &mut in_turn, &seen, (here, &rest, rejoin, detour_m));
+            // THEN both give the same route (or fail for the same reason)
+            let key = |r: &Option<Replanned>| r.as_ref().map(|r| (r.0, r.1.clone(), r.3));
+            assert_eq!(key(&a), key(&b), "case {case}: {here:?} -> {target:?}");
+            if a.is_none() {
+                let msg = |e: &Option<RouteError>| e.as_ref().map(|e| e.to_string());
+                assert_eq!(msg(&a_err), msg(&b_err), "case {case}");
+            }
+            // (counting the re-plans whose full-clearance route was a detour, or none)
+            let full = with_memory(&rp, &mut in_turn[0], &seen, here, false)
+                .ok()
+                .and_then(|g| rp.replan(g, here, &rest, rejoin).ok());
+            let full_len = full.map(|(route, _)| polyline_m(here, &route));
+            if full_len.is_none_or(|l| l > detour_m) {
+                detours += 1;
+            }
+            tight += usize::from(a.as_ref().is_some_and(|a| a.3));
+        }
+        assert!(
+            detours >= 5 && tight >= 5,
+            "{detours} detours, {tight} tight"
         );
     }
 }

@@ -123,6 +123,12 @@ pub enum RouteError {
 /// Node expansions (or samples) a local re-plan may spend.
 const LOCAL_BUDGET: u64 = 200_000;
 
+/// A local re-plan's detour to its rejoin point is at most this times the old route there
+/// (plus [`LOCAL_DETOUR_SLACK_M`]); a longer way round is left to the whole-map plan.
+pub const LOCAL_DETOUR_FACTOR: f64 = 1.5;
+/// See [`LOCAL_DETOUR_FACTOR`], metres.
+pub const LOCAL_DETOUR_SLACK_M: f64 = 10.0;
+
 /// A loaded survey map ready to plan on.
 #[derive(Clone, Debug)]
 pub struct RoutePlanner {
@@ -130,6 +136,9 @@ pub struct RoutePlanner {
     /// The survey map inflated once (shared by clones); `None` when the unknown-cell policy
     /// depends on the start point, so every plan inflates afresh.
     cost: Option<Arc<CostGrid>>,
+    /// The in-flight re-planner's grids made once, at the full clearance and at the vehicle
+    /// radius ([`RoutePlanner::flight_grid`]), under the same condition as `cost`.
+    flight: Option<Arc<[CostGrid; 2]>>,
     cfg: PlanningConfig,
     /// The map's place on Earth, from its YAML.
     geo: Option<MapGeo>,
@@ -163,14 +172,19 @@ impl RoutePlanner {
                 msg: e.to_string(),
             })
         })?;
-        let cost = if cfg.inflate.unknown == UnknownPolicy::OccupiedFreeStart {
-            None
+        let (cost, flight) = if cfg.inflate.unknown == UnknownPolicy::OccupiedFreeStart {
+            (None, None)
         } else {
-            Some(Arc::new(CostGrid::new(&grid, &cfg.inflate, None)?))
+            let cost = CostGrid::new(&grid, &cfg.inflate, None)?;
+            let mut full = cost.clone();
+            full.cap_clearance();
+            let tight = tight_grid(&grid, &cfg.inflate, None)?;
+            (Some(Arc::new(cost)), Some(Arc::new([full, tight])))
         };
         Ok(RoutePlanner {
             grid,
             cost,
+            flight,
             cfg: cfg.clone(),
             geo: None,
             placed: false,
@@ -303,7 +317,7 @@ impl RoutePlanner {
     /// Plans from `from` to `to` (PX4 local frame, metres); returns the path in the local frame.
     pub fn plan(&self, from: [f64; 2], to: [f64; 2]) -> Result<PlannedPath, RouteError> {
         let grid = self.survey_cost(self.to_map(from))?;
-        self.plan_on(&grid, from, to, true)
+        self.plan_on(&grid, from, to, None)
     }
 
     /// The survey map as the in-flight re-planner's grid (obstacles are added to it with
@@ -312,17 +326,21 @@ impl RoutePlanner {
     /// out at the full clearance); `from` (local frame) is only used by the
     /// `occupied-free-start` unknown-cell policy.
     pub fn flight_grid(&self, from: [f64; 2], tight: bool) -> Result<CostGrid, RouteError> {
-        let mut g = if tight {
-            let inflate = InflateOptions {
-                margin_m: 0.0,
-                ..self.cfg.inflate
-            };
-            CostGrid::new(&self.grid, &inflate, Some(self.to_map(from)))?
-        } else {
-            (*self.survey_cost(self.to_map(from))?).clone()
-        };
+        if let Some(made) = &self.flight {
+            return Ok(made[usize::from(tight)].clone());
+        }
+        if tight {
+            return tight_grid(&self.grid, &self.cfg.inflate, Some(self.to_map(from)));
+        }
+        let mut g = (*self.survey_cost(self.to_map(from))?).clone();
         g.cap_clearance();
         Ok(g)
+    }
+
+    /// Whether [`RoutePlanner::flight_grid`] is the same from every start point (the
+    /// unknown-cell policy does not depend on it), and ready made.
+    pub fn flight_grids_ready(&self) -> bool {
+        self.flight.is_some()
     }
 
     /// Adds obstacles the lidar saw (local frame: centres of square cells of side `cell_m`,
@@ -370,11 +388,12 @@ impl RoutePlanner {
     /// obstacles seen so far). `rest` is the route still to fly (its last point the target).
     ///
     /// With `rejoin_m > 0` the plan is local: from `from` to the first point of `rest` at least
-    /// `rejoin_m` along it that is free now, then the old route on (a short search with a small
-    /// budget); when that fails, or with `rejoin_m = 0`, to the target over the whole map. A
-    /// `from` inside the inflation (next to a bar it is passing, or in a gate) plans from the
-    /// nearest free point within one clearance radius plus two cells; the navigator's shield
-    /// guards those metres.
+    /// `rejoin_m` along it that is free now, then the old route on (a short search: it gives up
+    /// when the detour would be longer than [`LOCAL_DETOUR_FACTOR`] times the old route to that
+    /// point plus [`LOCAL_DETOUR_SLACK_M`]); when that fails, or with `rejoin_m = 0`, to the
+    /// target over the whole map. A `from` inside the inflation (next to a bar it is passing,
+    /// or in a gate) plans from the nearest free point within one clearance radius plus two
+    /// cells; the navigator's shield guards those metres.
     ///
     /// Returns the new route still to fly (its last point the target) and the plan that made it.
     pub fn replan(
@@ -384,49 +403,107 @@ impl RoutePlanner {
         rest: &[[f64; 2]],
         rejoin_m: f64,
     ) -> Result<(Vec<[f64; 2]>, PlannedPath), RouteError> {
+        let start = self.replan_start(grid, from);
+        match self.replan_local(grid, from, start, rest, rejoin_m) {
+            Some(local) => Ok(local),
+            None => self.replan_whole(grid, start, rest),
+        }
+    }
+
+    /// The local half of [`RoutePlanner::replan`], from `start` (the vehicle at `from`,
+    /// [`RoutePlanner::replan_start`]): `None` when it plans no local route (no rejoin point,
+    /// or no detour to it short enough).
+    pub fn replan_local(
+        &self,
+        grid: &CostGrid,
+        from: [f64; 2],
+        start: [f64; 2],
+        rest: &[[f64; 2]],
+        rejoin_m: f64,
+    ) -> Option<(Vec<[f64; 2]>, PlannedPath)> {
+        if rejoin_m <= 0.0 {
+            return None;
+        }
+        // The rejoin point: far enough along the old route, and free now.
+        let mut along = 0.0;
+        let mut prev = from;
+        let mut rejoin = None;
+        for (j, &p) in rest.iter().enumerate() {
+            along += ((p[0] - prev[0]).powi(2) + (p[1] - prev[1]).powi(2)).sqrt();
+            prev = p;
+            if j + 1 < rest.len() && along >= rejoin_m && grid.is_free(self.to_map(p)) {
+                rejoin = Some((j, along));
+                break;
+            }
+        }
+        let (j, along) = rejoin?;
+        let max_m = LOCAL_DETOUR_FACTOR * along + LOCAL_DETOUR_SLACK_M;
+        let path = self.plan_on(grid, start, rest[j], Some(max_m)).ok()?;
+        let mut route = path.waypoints.clone();
+        route.extend_from_slice(&rest[j + 1..]);
+        Some((route, path))
+    }
+
+    /// The whole-map half of [`RoutePlanner::replan`]: from `start`
+    /// ([`RoutePlanner::replan_start`]) to the target, the last point of `rest`.
+    pub fn replan_whole(
+        &self,
+        grid: &CostGrid,
+        start: [f64; 2],
+        rest: &[[f64; 2]],
+    ) -> Result<(Vec<[f64; 2]>, PlannedPath), RouteError> {
         let Some(&target) = rest.last() else {
             return Err(RouteError::Plan(crate::planning::PlanError::BadParameter {
                 name: "route",
                 why: "no route left to re-plan".into(),
             }));
         };
-        let o = self.cfg.map_origin_in_local_m;
-        let escape = grid.radius_m() + 2.0 * grid.resolution();
-        let start = match grid.nearest_free(self.to_map(from), escape) {
-            Some(p) => [p[0] + o[0], p[1] + o[1]],
-            None => from,
-        };
-        // The rejoin point: far enough along the old route, and free now.
-        let mut rejoin = None;
-        if rejoin_m > 0.0 {
-            let mut along = 0.0;
-            let mut prev = from;
-            for (j, &p) in rest.iter().enumerate() {
-                along += ((p[0] - prev[0]).powi(2) + (p[1] - prev[1]).powi(2)).sqrt();
-                prev = p;
-                if j + 1 < rest.len() && along >= rejoin_m && grid.is_free(self.to_map(p)) {
-                    rejoin = Some(j);
-                    break;
-                }
-            }
-        }
-        if let Some(j) = rejoin
-            && let Ok(path) = self.plan_on(grid, start, rest[j], false)
-        {
-            let mut route = path.waypoints.clone();
-            route.extend_from_slice(&rest[j + 1..]);
-            return Ok((route, path));
-        }
-        let path = self.plan_on(grid, start, target, true)?;
+        let path = self.plan_on(grid, start, target, None)?;
         Ok((path.waypoints.clone(), path))
     }
 
+    /// Whether every route [`RoutePlanner::replan_whole`] could plan from `start` to
+    /// `target` on `grid` is longer than `len_m`, counted from `from` (the vehicle), or there
+    /// is none: a flood fill (milliseconds) that proves a plan over the whole map (up to a
+    /// second) unneeded when only a route that short would be taken. False when it cannot
+    /// tell.
+    pub fn replan_longer_than(
+        &self,
+        grid: &CostGrid,
+        (from, start): ([f64; 2], [f64; 2]),
+        target: [f64; 2],
+        len_m: f64,
+    ) -> bool {
+        // A micrometre of slack for the rounding of the route's length.
+        let within = len_m - (start[0] - from[0]).hypot(start[1] - from[1]) + 1e-6;
+        within < 0.0
+            || !crate::planning::validate::connected_within(
+                grid,
+                self.to_map(start),
+                self.to_map(target),
+                within,
+            )
+    }
+
+    /// Where a re-plan from `from` starts: `from` itself, or the nearest free point within
+    /// one clearance radius plus two cells when `from` is inside the inflation.
+    pub fn replan_start(&self, grid: &CostGrid, from: [f64; 2]) -> [f64; 2] {
+        let o = self.cfg.map_origin_in_local_m;
+        let escape = grid.radius_m() + 2.0 * grid.resolution();
+        match grid.nearest_free(self.to_map(from), escape) {
+            Some(p) => [p[0] + o[0], p[1] + o[1]],
+            None => from,
+        }
+    }
+
+    /// Plans on `grid` from `from` to `to` (local frame): over the whole map, or with
+    /// `local_max_m` a local detour at most that long.
     fn plan_on(
         &self,
         grid: &CostGrid,
         from: [f64; 2],
         to: [f64; 2],
-        whole_map: bool,
+        local_max_m: Option<f64>,
     ) -> Result<PlannedPath, RouteError> {
         let o = self.cfg.map_origin_in_local_m;
         let mut opts = PlanOptions {
@@ -434,12 +511,14 @@ impl RoutePlanner {
             seed: self.cfg.seed,
             ..PlanOptions::default()
         };
-        if !whole_map {
-            // A local detour: no whole-map flood fill first, and a budget that gives up in
-            // milliseconds when the rejoin point is cut off (the whole-map plan follows).
+        if let Some(max_m) = local_max_m {
+            // A local detour: no whole-map flood fill first, a fill confined to the detours
+            // short enough instead, and a budget, so that a rejoin point cut off from the
+            // vehicle fails in milliseconds (the whole-map plan follows).
             opts.precheck_connectivity = false;
             opts.max_expansions = LOCAL_BUDGET;
             opts.max_iterations = LOCAL_BUDGET;
+            opts.max_length_m = Some(max_m);
         }
         let mut path = plan_on_grid(
             grid,
@@ -455,6 +534,21 @@ impl RoutePlanner {
         }
         Ok(path)
     }
+}
+
+/// The vehicle-radius flight grid of `map`: inflated by the vehicle radius alone, capped.
+fn tight_grid(
+    map: &OccGrid,
+    inflate: &InflateOptions,
+    start: Option<[f64; 2]>,
+) -> Result<CostGrid, RouteError> {
+    let inflate = InflateOptions {
+        margin_m: 0.0,
+        ..*inflate
+    };
+    let mut g = CostGrid::new(map, &inflate, start)?;
+    g.cap_clearance();
+    Ok(g)
 }
 
 #[cfg(test)]
@@ -539,5 +633,59 @@ mod tests {
             .replan(&grid, [3.0, 2.0], &[[18.0, 2.0]], 15.0)
             .unwrap_err();
         assert!(e.to_string().contains("no path"), "{e}");
+    }
+
+    #[test]
+    fn ready_made_flight_grids_are_the_ones_a_start_point_would_make() {
+        let rp = field();
+        assert!(rp.flight_grids_ready());
+        let from = [3.0, 2.0];
+        let mut full = CostGrid::new(&rp.grid, &rp.cfg.inflate, None).unwrap();
+        full.cap_clearance();
+        let tight = tight_grid(&rp.grid, &rp.cfg.inflate, Some(rp.to_map(from))).unwrap();
+        for (made, fresh) in [(false, &full), (true, &tight)] {
+            let made = rp.flight_grid(from, made).unwrap();
+            for row in 0..fresh.height() as i64 {
+                for col in 0..fresh.width() as i64 {
+                    let p = fresh.to_world([col as f64 + 0.5, row as f64 + 0.5]);
+                    assert_eq!(made.blocked_reason(p), fresh.blocked_reason(p));
+                    assert_eq!(made.obstacle_distance_m(p), fresh.obstacle_distance_m(p));
+                    assert_eq!(
+                        made.clearance_cells(col, row),
+                        fresh.clearance_cells(col, row)
+                    );
+                }
+            }
+        }
+        // A grid that depends on where it is made from is made each time.
+        let cfg = PlanningConfig {
+            inflate: InflateOptions {
+                unknown: UnknownPolicy::OccupiedFreeStart,
+                ..PlanningConfig::default().inflate
+            },
+            ..PlanningConfig::default()
+        };
+        let m = MapImage::new(50, 40, 0.1, [0.0, 0.0, 0.0], Cell::Unknown);
+        let rp = RoutePlanner::from_image(&m, &cfg, Path::new("<unknown>")).unwrap();
+        assert!(!rp.flight_grids_ready());
+        let g = rp.flight_grid([1.0, 1.0], true).unwrap();
+        assert!(g.is_free([1.0, 1.0]) && !g.is_free([4.0, 3.0]));
+    }
+
+    #[test]
+    fn a_route_as_short_as_a_plan_is_never_ruled_out_and_a_wall_rules_out_the_rest() {
+        let rp = field();
+        let grid = rp.flight_grid([3.0, 7.0], false).unwrap();
+        // GIVEN the route from (3, 7) to (18, 7), through the gate at y = 1..3
+        let (from, target) = ([3.0, 7.0], [18.0, 7.0]);
+        let start = rp.replan_start(&grid, from);
+        let (route, _) = rp.replan_whole(&grid, start, &[target]).unwrap();
+        let len = crate::replan::polyline_m(from, &route);
+        assert!(len > 16.5, "{len}");
+        // THEN no route that long is ruled out
+        assert!(!rp.replan_longer_than(&grid, (from, start), target, len));
+        // AND one shorter than the way through the gate is (the straight line is walled)
+        assert!(rp.replan_longer_than(&grid, (from, start), target, 15.5));
+        assert!(rp.replan_longer_than(&grid, (from, start), target, 14.0));
     }
 }

@@ -13,7 +13,7 @@ use super::rrt::{Rrt, RrtParams};
 use super::rrt_connect::RrtConnect;
 use super::rrt_star::{RrtStar, RrtStarParams};
 use super::smooth::{resample, shortcut};
-use super::validate::{check_endpoints, connected};
+use super::validate::{check_endpoints, connected, connected_within};
 use super::{Budget, PlanError, Planner, Point, Problem, polyline_length};
 
 /// Names accepted by [`make_planner`] and [`plan_on_map`].
@@ -52,6 +52,12 @@ pub struct PlanOptions {
     /// Flood-fill start and goal before planning, so a disconnected query fails at once with
     /// `NoPath { disconnected: true }` instead of spending the whole budget.
     pub precheck_connectivity: bool,
+    /// Only paths at most this long are wanted, m: a query with no free path this short fails
+    /// at once with `NoPathWithin` (a flood fill confined to the ellipse such a path lies in),
+    /// and the grid searches give up rather than expand a cell outside that ellipse (a path
+    /// they find is the unbounded search's). The sampling planners only get the fill. `None`:
+    /// no bound.
+    pub max_length_m: Option<f64>,
 }
 
 impl Default for PlanOptions {
@@ -68,6 +74,7 @@ impl Default for PlanOptions {
             shortcut: true,
             waypoint_step_m: 1.0,
             precheck_connectivity: true,
+            max_length_m: None,
         }
     }
 }
@@ -92,11 +99,19 @@ pub fn make_planner(name: &str, opts: &PlanOptions) -> Result<Box<dyn Planner>, 
             rrt: opts.rrt,
             rewire_factor: opts.rewire_factor,
         })),
-        "astar" | "a-star" => Box::new(GridSearch::new(GridSearchKind::AStar)),
-        "dijkstra" => Box::new(GridSearch::new(GridSearchKind::Dijkstra)),
-        "theta-star" | "thetastar" => Box::new(GridSearch::new(GridSearchKind::ThetaStar)),
-        "lazy-theta-star" => Box::new(GridSearch::new(GridSearchKind::LazyThetaStar)),
+        "astar" | "a-star" => grid_search(GridSearchKind::AStar, opts),
+        "dijkstra" => grid_search(GridSearchKind::Dijkstra, opts),
+        "theta-star" | "thetastar" => grid_search(GridSearchKind::ThetaStar, opts),
+        "lazy-theta-star" => grid_search(GridSearchKind::LazyThetaStar, opts),
         other => return Err(PlanError::UnknownPlanner(other.to_string())),
+    })
+}
+
+/// A grid search of `kind` with the length bound of `opts`.
+fn grid_search(kind: GridSearchKind, opts: &PlanOptions) -> Box<dyn Planner> {
+    Box::new(GridSearch {
+        max_length_m: opts.max_length_m,
+        ..GridSearch::new(kind)
     })
 }
 
@@ -148,6 +163,11 @@ pub fn plan_on_grid(
         goal: to,
     };
     check_endpoints(&problem)?;
+    if let Some(max_length_m) = opts.max_length_m
+        && !connected_within(grid, from, to, max_length_m)
+    {
+        return Err(PlanError::NoPathWithin { max_length_m });
+    }
     if opts.precheck_connectivity && !connected(grid, from, to) {
         return Err(PlanError::NoPath { disconnected: true });
     }

@@ -9,9 +9,6 @@
 //! Nodes sit at cell centres, except the start and goal nodes, which sit at the exact start and
 //! goal points (so every returned segment is what was checked).
 
-use std::cmp::Reverse;
-use std::collections::BinaryHeap;
-
 use rand_chacha::ChaCha8Rng;
 
 use super::rrt::{finish, same_point};
@@ -36,17 +33,125 @@ pub enum GridSearchKind {
 pub struct GridSearch {
     /// Which search.
     pub kind: GridSearchKind,
+    /// Give up (`NoPathWithin`) rather than expand a node whose cell centre lies farther than
+    /// this from start and goal together, m: no path through it can be this short. The search
+    /// is otherwise the unbounded one, node for node, so a path it finds is the unbounded
+    /// search's path.
+    pub max_length_m: Option<f64>,
 }
 
 impl GridSearch {
     /// A grid search of `kind`.
     pub fn new(kind: GridSearchKind) -> Self {
-        GridSearch { kind }
+        GridSearch {
+            kind,
+            max_length_m: None,
+        }
     }
 }
 
 const SQRT2: f64 = std::f64::consts::SQRT_2;
 const NONE: u32 = u32::MAX;
+
+/// One cell's search state. `stamp` says which search wrote it: `2 * generation` while it is
+/// open, `2 * generation + 1` once closed; an older stamp means untouched (no cost, no parent).
+#[derive(Clone, Copy)]
+struct Node {
+    g: f64,
+    parent: u32,
+    stamp: u32,
+}
+
+/// The search state of every cell, kept between searches on a thread: a search then costs what
+/// it touches, not a fresh 16 bytes for every cell of the map (8 MB on a farm at 0.1 m).
+struct Scratch {
+    nodes: Vec<Node>,
+    generation: u32,
+    open: MinHeap4,
+}
+
+impl Scratch {
+    /// Ready for a search over `cells` cells: every node untouched. Returns the open stamp.
+    fn begin(&mut self, cells: usize) -> u32 {
+        if self.nodes.len() != cells || self.generation >= u32::MAX / 2 - 1 {
+            self.nodes.clear();
+            self.nodes.resize(
+                cells,
+                Node {
+                    g: f64::INFINITY,
+                    parent: NONE,
+                    stamp: 0,
+                },
+            );
+            self.generation = 0;
+        }
+        self.generation += 1;
+        self.open.v.clear();
+        2 * self.generation
+    }
+}
+
+/// The open list: a 4-ary min-heap on (f, h, cell) (non-negative f64 order like their bit
+/// patterns). Its keys are unique, so the cells come out in the one order any min-heap gives;
+/// four children a level halve the levels of a binary heap, and sit in one cache line.
+struct MinHeap4 {
+    v: Vec<(u64, u64, u32)>,
+}
+
+impl MinHeap4 {
+    fn push(&mut self, x: (u64, u64, u32)) {
+        let mut i = self.v.len();
+        self.v.push(x);
+        while i > 0 {
+            let p = (i - 1) / 4;
+            if self.v[p] <= x {
+                break;
+            }
+            self.v[i] = self.v[p];
+            i = p;
+        }
+        self.v[i] = x;
+    }
+
+    fn pop(&mut self) -> Option<(u64, u64, u32)> {
+        let last = self.v.pop()?;
+        let n = self.v.len();
+        if n == 0 {
+            return Some(last);
+        }
+        let top = self.v[0];
+        let mut i = 0;
+        loop {
+            let first = 4 * i + 1;
+            if first >= n {
+                break;
+            }
+            let mut m = first;
+            for c in first + 1..(first + 4).min(n) {
+                if self.v[c] < self.v[m] {
+                    m = c;
+                }
+            }
+            if self.v[m] >= last {
+                break;
+            }
+            self.v[i] = self.v[m];
+            i = m;
+        }
+        self.v[i] = last;
+        Some(top)
+    }
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = const {
+        std::cell::RefCell::new(Scratch {
+            nodes: Vec::new(),
+            generation: 0,
+            open: MinHeap4 { v: Vec::new() },
+        })
+    };
+}
 
 impl Planner for GridSearch {
     fn name(&self) -> &str {
@@ -63,6 +168,17 @@ impl Planner for GridSearch {
         problem: &Problem,
         _rng: &mut ChaCha8Rng,
         budget: &Budget,
+    ) -> Result<Plan, PlanError> {
+        SCRATCH.with(|s| self.search(problem, budget, &mut s.borrow_mut()))
+    }
+}
+
+impl GridSearch {
+    fn search(
+        &self,
+        problem: &Problem,
+        budget: &Budget,
+        scratch: &mut Scratch,
     ) -> Result<Plan, PlanError> {
         check_endpoints(problem)?;
         if let Some(p) = same_point(problem) {
@@ -107,14 +223,25 @@ impl Planner for GridSearch {
                 }
             }
         };
-        let mut gcost = vec![f64::INFINITY; w * h];
-        let mut parent = vec![NONE; w * h];
-        let mut closed = vec![false; w * h];
+        // The bound in cells: a node beyond it ends the search.
+        let bound = self.max_length_m.map(|m| m / g.resolution());
+        let outside = |i: usize| -> bool {
+            bound.is_some_and(|b| {
+                let p = pos(i);
+                super::rrt::dist(p, sp) + super::rrt::dist(p, gp) > b
+            })
+        };
+        let open_stamp = scratch.begin(w * h);
+        let closed_stamp = open_stamp + 1;
+        let Scratch { nodes, open, .. } = scratch;
         // Min-heap on (f, h, index); non-negative f64 order like their bit patterns.
-        let mut open: BinaryHeap<Reverse<(u64, u64, u32)>> = BinaryHeap::new();
-        gcost[s_idx] = 0.0;
+        nodes[s_idx] = Node {
+            g: 0.0,
+            parent: NONE,
+            stamp: open_stamp,
+        };
         let h0 = heur(s_idx);
-        open.push(Reverse((h0.to_bits(), h0.to_bits(), s_idx as u32)));
+        open.push((h0.to_bits(), h0.to_bits(), s_idx as u32));
         let mut expansions = 0u64;
         const NEIGH: [(i64, i64); 8] = [
             (1, 0),
@@ -142,17 +269,32 @@ impl Planner for GridSearch {
             }
             true
         };
-        while let Some(Reverse((_, _, cur))) = open.pop() {
+        // The cost and parent a node has in this search (untouched: none yet).
+        let state = |nodes: &[Node], i: usize| -> (f64, u32) {
+            let n = nodes[i];
+            if n.stamp >= open_stamp {
+                (n.g, n.parent)
+            } else {
+                (f64::INFINITY, NONE)
+            }
+        };
+        while let Some((_, _, cur)) = open.pop() {
             let cur = cur as usize;
-            if closed[cur] {
+            if nodes[cur].stamp == closed_stamp {
                 continue;
+            }
+            if outside(cur) {
+                return Err(PlanError::NoPathWithin {
+                    max_length_m: self.max_length_m.unwrap_or(f64::INFINITY),
+                });
             }
             // Lazy Theta*: the parent was assumed in sight; check it now, and if it is not,
             // take the best expanded neighbour instead (the one that put `cur` on the open
             // list is among them, so there is always one).
+            let cur_parent = nodes[cur].parent;
             if lazy
-                && parent[cur] != NONE
-                && !g.segment_free_c(pos(parent[cur] as usize), pos(cur), &mut checks)
+                && cur_parent != NONE
+                && !g.segment_free_c(pos(cur_parent as usize), pos(cur), &mut checks)
             {
                 let (cx, cy) = ((cur % w) as i64, (cur / w) as i64);
                 let mut best = (f64::INFINITY, NONE);
@@ -163,10 +305,10 @@ impl Planner for GridSearch {
                         continue;
                     }
                     let nb = ny as usize * w + nx as usize;
-                    if !closed[nb] || !legal(nx, ny, -dx, -dy, &mut checks) {
+                    if nodes[nb].stamp != closed_stamp || !legal(nx, ny, -dx, -dy, &mut checks) {
                         continue;
                     }
-                    let c = gcost[nb] + super::rrt::dist(pos(nb), pos(cur));
+                    let c = nodes[nb].g + super::rrt::dist(pos(nb), pos(cur));
                     if c < best.0 {
                         best = (c, nb as u32);
                     }
@@ -174,16 +316,16 @@ impl Planner for GridSearch {
                 if best.1 == NONE {
                     continue;
                 }
-                gcost[cur] = best.0;
-                parent[cur] = best.1;
+                nodes[cur].g = best.0;
+                nodes[cur].parent = best.1;
             }
-            closed[cur] = true;
+            nodes[cur].stamp = closed_stamp;
             if cur == g_idx {
                 let mut cells = Vec::new();
                 let mut k = cur;
                 while k != NONE as usize {
                     cells.push(pos(k));
-                    k = parent[k] as usize;
+                    k = nodes[k].parent as usize;
                 }
                 cells.reverse();
                 let cells = if matches!(
@@ -201,50 +343,75 @@ impl Planner for GridSearch {
                 break;
             }
             let (cx, cy) = ((cur % w) as i64, (cur / w) as i64);
+            let (cur_g, pp) = (nodes[cur].g, nodes[cur].parent);
+            let cur_pos = pos(cur);
+            // The parent's cost and place, read once for the eight neighbours.
+            let pp_at = (pp != NONE).then(|| (nodes[pp as usize].g, pos(pp as usize)));
+            // `legal` for the moves out of `cur`, from one read of its neighbours.
+            let around = g.blocked_3x3(cx, cy);
+            let blocked = |dx: i64, dy: i64| around >> (3 * (dy + 1) + dx + 1) & 1 != 0;
             for &(dx, dy) in &NEIGH {
                 let (nx, ny) = (cx + dx, cy + dy);
-                if !legal(cx, cy, dx, dy, &mut checks) {
+                checks += 1;
+                if blocked(dx, dy) {
                     continue;
+                }
+                if dx != 0 && dy != 0 {
+                    checks += 2;
+                    if blocked(dx, 0) || blocked(0, dy) {
+                        continue;
+                    }
                 }
                 let n = ny as usize * w + nx as usize;
-                if closed[n] {
+                let node = nodes[n];
+                if node.stamp == closed_stamp {
                     continue;
                 }
+                let n_g = if node.stamp == open_stamp {
+                    node.g
+                } else {
+                    f64::INFINITY
+                };
                 let (ng, np) = if lazy {
                     // The parent's parent is assumed to see `n` (checked when `n` is expanded).
-                    let from = match parent[cur] {
+                    let from = match pp {
                         NONE => cur,
                         pp => pp as usize,
                     };
                     (
-                        gcost[from] + super::rrt::dist(pos(from), pos(n)),
+                        state(nodes, from).0 + super::rrt::dist(pos(from), pos(n)),
                         from as u32,
                     )
                 } else if self.kind == GridSearchKind::ThetaStar {
-                    let pp = parent[cur];
                     let pn = pos(n);
-                    let via_cur = gcost[cur] + super::rrt::dist(pos(cur), pn);
-                    let via_pp = (pp != NONE)
-                        .then(|| gcost[pp as usize] + super::rrt::dist(pos(pp as usize), pn));
+                    let via_cur = cur_g + super::rrt::dist(cur_pos, pn);
+                    let via_pp = pp_at.map(|(pp_g, pp_pos)| pp_g + super::rrt::dist(pp_pos, pn));
                     // The line-of-sight check only decides between the two costs: when neither
                     // beats what `n` has, `n` keeps it whatever the check says, so it is
                     // skipped (the same search, without most of its longest checks).
-                    if via_cur >= gcost[n] && via_pp.is_none_or(|c| c >= gcost[n]) {
+                    if via_cur >= n_g && via_pp.is_none_or(|c| c >= n_g) {
                         continue;
                     }
-                    match via_pp {
-                        Some(c) if g.segment_free_c(pos(pp as usize), pn, &mut checks) => (c, pp),
+                    match (via_pp, pp_at) {
+                        (Some(c), Some((_, pp_pos)))
+                            if g.segment_free_c(pp_pos, pn, &mut checks) =>
+                        {
+                            (c, pp)
+                        }
                         _ => (via_cur, cur as u32),
                     }
                 } else {
                     let step = if dx != 0 && dy != 0 { SQRT2 } else { 1.0 };
-                    (gcost[cur] + step, cur as u32)
+                    (cur_g + step, cur as u32)
                 };
-                if ng < gcost[n] {
-                    gcost[n] = ng;
-                    parent[n] = np;
+                if ng < n_g {
+                    nodes[n] = Node {
+                        g: ng,
+                        parent: np,
+                        stamp: open_stamp,
+                    };
                     let hn = heur(n);
-                    open.push(Reverse(((ng + hn).to_bits(), hn.to_bits(), n as u32)));
+                    open.push(((ng + hn).to_bits(), hn.to_bits(), n as u32));
                 }
             }
         }
@@ -275,29 +442,40 @@ fn collapse_collinear(cells: &[[f64; 2]]) -> Vec<[f64; 2]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planning::bench::{MapKind, generate_map_with};
+    use crate::planning::bench::{BenchMap, MapKind, generate_map_with};
     use crate::planning::{CostGrid, InflateOptions, UnknownPolicy};
     use rand::SeedableRng;
 
-    #[test]
-    fn lazy_theta_star_plans_as_short_as_theta_star_with_fewer_checks() {
+    /// A generated map, its grid inflated by 0.1 m, and the problem of crossing it.
+    fn generated(kind: MapKind, seed: u64, size: usize) -> (BenchMap, CostGrid) {
         let inflate = InflateOptions {
             vehicle_radius_m: 0.1,
             margin_m: 0.0,
             unknown: UnknownPolicy::Occupied,
         };
+        let m = generate_map_with(kind, seed, size, 0.1);
+        let grid = CostGrid::new(&m.grid, &inflate, Some(m.start)).unwrap();
+        (m, grid)
+    }
+
+    fn problem<'a>((m, grid): &'a (BenchMap, CostGrid)) -> Problem<'a> {
+        Problem {
+            grid,
+            start: m.start,
+            goal: m.goal,
+        }
+    }
+
+    #[test]
+    fn lazy_theta_star_plans_as_short_as_theta_star_with_fewer_checks() {
         for (kind, seed) in [
             (MapKind::Rects24, 1),
             (MapKind::Rects41, 2),
             (MapKind::Maze, 3),
         ] {
-            let m = generate_map_with(kind, seed, 200, 0.1);
-            let grid = CostGrid::new(&m.grid, &inflate, Some(m.start)).unwrap();
-            let problem = Problem {
-                grid: &grid,
-                start: m.start,
-                goal: m.goal,
-            };
+            let g = generated(kind, seed, 200);
+            let (m, grid) = &g;
+            let problem = problem(&g);
             let mut rng = ChaCha8Rng::seed_from_u64(0);
             let budget = Budget::default();
             let theta = GridSearch::new(GridSearchKind::ThetaStar)
@@ -332,6 +510,78 @@ mod tests {
                 lazy.checks,
                 theta.checks
             );
+        }
+    }
+
+    #[test]
+    fn a_search_after_others_on_other_grids_is_the_same_search() {
+        let maps = [
+            generated(MapKind::Rects24, 4, 120),
+            generated(MapKind::Maze, 5, 90),
+        ];
+        let plan = |k: usize, kind: GridSearchKind| {
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            GridSearch::new(kind)
+                .plan(&problem(&maps[k]), &mut rng, &Budget::default())
+                .unwrap()
+        };
+        for kind in [
+            GridSearchKind::AStar,
+            GridSearchKind::ThetaStar,
+            GridSearchKind::LazyThetaStar,
+        ] {
+            // GIVEN a search on the first map
+            let first = plan(0, kind);
+            // WHEN searches on another map (another size) and of other kinds ran in between
+            plan(1, kind);
+            plan(1, GridSearchKind::Dijkstra);
+            // THEN the same search again gives the same plan, look-up for look-up
+            assert_eq!(plan(0, kind), first, "{kind:?}");
+            // AND it is a way through free space from start to goal
+            let grid = &maps[0].1;
+            for w in first.waypoints.windows(2) {
+                assert!(grid.segment_free(w[0], w[1]), "{kind:?}: {w:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_bounded_search_finds_the_unbounded_path_or_gives_up() {
+        for (kind, seed) in [(MapKind::Rects41, 6), (MapKind::Maze, 7)] {
+            let g = generated(kind, seed, 150);
+            let (m, problem) = (&g.0, problem(&g));
+            let search = |max_length_m: Option<f64>| {
+                let mut rng = ChaCha8Rng::seed_from_u64(0);
+                GridSearch {
+                    max_length_m,
+                    ..GridSearch::new(GridSearchKind::ThetaStar)
+                }
+                .plan(&problem, &mut rng, &Budget::default())
+            };
+            // GIVEN the unbounded plan
+            let free = search(None).unwrap();
+            let straight = (m.goal[0] - m.start[0]).hypot(m.goal[1] - m.start[1]);
+            // WHEN bounded with room to spare: THEN it is that plan
+            assert_eq!(
+                search(Some(free.length_m * 1.5)).unwrap(),
+                free,
+                "{}",
+                m.name
+            );
+            // WHEN bounded below the straight line: THEN it gives up, saying so
+            match search(Some(straight * 0.9)) {
+                Err(PlanError::NoPathWithin { max_length_m }) => {
+                    assert_eq!(max_length_m, straight * 0.9)
+                }
+                other => panic!("{}: {other:?}", m.name),
+            }
+            // AND every bound gives either that plan or no plan
+            for f in [0.95, 1.0, 1.05, 1.2] {
+                match search(Some(free.length_m * f)) {
+                    Ok(p) => assert_eq!(p, free, "{}: {f}", m.name),
+                    Err(e) => assert!(matches!(e, PlanError::NoPathWithin { .. }), "{e}"),
+                }
+            }
         }
     }
 }

@@ -193,47 +193,120 @@ impl CostGrid {
 
     /// Adds discs of radius `disc_m` around `centres` (world m) as obstacles, inflated by the
     /// grid's radius: every cell whose centre lies within `disc_m + radius_m` of a centre is
-    /// blocked, and the clearances around it are lowered exactly (never above the true distance
-    /// to a blocked cell). The grid must have been capped with [`CostGrid::cap_clearance`]
-    /// first. A centre within two cells of a map obstacle (a surveyed wall seen again) is
-    /// skipped: its disc would add at most a cell's width to that obstacle's inflation.
+    /// blocked, and the clearances around the newly blocked cells are lowered (never above the
+    /// true distance to a blocked cell). The grid must have been capped with
+    /// [`CostGrid::cap_clearance`] first. A centre within two cells of a map obstacle (a
+    /// surveyed wall seen again) is skipped: its disc would add at most a cell's width to that
+    /// obstacle's inflation.
     pub fn add_obstacles(&mut self, centres: &[Point], disc_m: f64) {
         let res = self.resolution;
         let block = (disc_m.max(0.0) + self.radius_m) / res;
-        let reach = block + FLIGHT_CLEARANCE_CELLS + 1.0;
         let (w, h) = (self.width as i64, self.height as i64);
+        // The newly blocked cells' bounding box: (col0, row0, col1, row1).
+        let mut bbox: Option<(i64, i64, i64, i64)> = None;
         for &p in centres {
             let cf = self.to_cellf(p);
             if self.near_map_obstacle(floor_i64(cf[0]), floor_i64(cf[1]), 2) {
                 continue;
             }
             let (c0, c1) = (
-                floor_i64(cf[0] - reach).max(0),
-                floor_i64(cf[0] + reach).min(w - 1),
+                floor_i64(cf[0] - block).max(0),
+                floor_i64(cf[0] + block).min(w - 1),
             );
             let (r0, r1) = (
-                floor_i64(cf[1] - reach).max(0),
-                floor_i64(cf[1] + reach).min(h - 1),
+                floor_i64(cf[1] - block).max(0),
+                floor_i64(cf[1] + block).min(h - 1),
             );
             for row in r0..=r1 {
                 let dy = row as f64 + 0.5 - cf[1];
                 for col in c0..=c1 {
-                    let i = row as usize * self.width + col as usize;
                     let dx = col as f64 + 0.5 - cf[0];
                     let d = (dx * dx + dy * dy).sqrt();
-                    if d <= block {
-                        // Also where an earlier disc already blocked the cell: the obstacle
-                        // distance is the nearest disc's.
-                        let om = (d * res - disc_m).max(0.0) as f32;
-                        self.obstacle_m[i] = self.obstacle_m[i].min(om);
-                        if self.clearance[i] != 0 {
-                            self.clearance[i] = 0;
-                            self.why[i] = Blocked::Inflation;
-                        }
-                    } else if self.clearance[i] != 0 && d - block < FLIGHT_CLEARANCE_CELLS {
-                        // Every newly blocked centre is within `block` of the disc's centre.
-                        self.clearance[i] = self.clearance[i].min(clearance_code(d - block));
+                    if d > block {
+                        continue;
                     }
+                    let i = row as usize * self.width + col as usize;
+                    // Also where an earlier disc already blocked the cell: the obstacle
+                    // distance is the nearest disc's.
+                    let om = (d * res - disc_m).max(0.0) as f32;
+                    self.obstacle_m[i] = self.obstacle_m[i].min(om);
+                    if self.clearance[i] != 0 {
+                        self.clearance[i] = 0;
+                        self.why[i] = Blocked::Inflation;
+                        let b = bbox.get_or_insert((col, row, col, row));
+                        *b = (b.0.min(col), b.1.min(row), b.2.max(col), b.3.max(row));
+                    }
+                }
+            }
+        }
+        if let Some(b) = bbox {
+            self.lower_clearance_near(b);
+        }
+    }
+
+    /// Lowers the clearances near the cells blocked in the box `(col0, row0, col1, row1)`:
+    /// the box and a margin of the cap (farther cells hold no more than the cap, which is less
+    /// than their distance to the box) get at most their distance to the nearest of its blocked
+    /// cells. That distance is the octile one of a two-pass chamfer transform, scaled down by
+    /// its largest excess over the Euclidean one (8.24%), so it never exceeds the true distance.
+    fn lower_clearance_near(&mut self, (col0, row0, col1, row1): (i64, i64, i64, i64)) {
+        const OCTILE_EXCESS: f32 = 1.082_5;
+        let m = FLIGHT_CLEARANCE_CELLS as i64 + 1;
+        let (w, h) = (self.width as i64, self.height as i64);
+        let (c0, c1) = ((col0 - m).max(0), (col1 + m).min(w - 1));
+        let (r0, r1) = ((row0 - m).max(0), (row1 + m).min(h - 1));
+        let (ww, wh) = ((c1 - c0 + 1) as usize, (r1 - r0 + 1) as usize);
+        let grid_i = |x: usize, y: usize| (r0 as usize + y) * self.width + c0 as usize + x;
+        // Sources: every blocked cell in the box (the new ones and those already blocked).
+        let mut d = vec![f32::INFINITY; ww * wh];
+        for y in (row0 - r0) as usize..=(row1 - r0) as usize {
+            for x in (col0 - c0) as usize..=(col1 - c0) as usize {
+                if self.clearance[grid_i(x, y)] == 0 {
+                    d[y * ww + x] = 0.0;
+                }
+            }
+        }
+        let diag = std::f32::consts::SQRT_2;
+        for y in 0..wh {
+            for x in 0..ww {
+                let mut v = d[y * ww + x];
+                if x > 0 {
+                    v = v.min(d[y * ww + x - 1] + 1.0);
+                }
+                if y > 0 {
+                    let up = (y - 1) * ww + x;
+                    v = v.min(d[up] + 1.0);
+                    if x > 0 {
+                        v = v.min(d[up - 1] + diag);
+                    }
+                    if x + 1 < ww {
+                        v = v.min(d[up + 1] + diag);
+                    }
+                }
+                d[y * ww + x] = v;
+            }
+        }
+        for y in (0..wh).rev() {
+            for x in (0..ww).rev() {
+                let mut v = d[y * ww + x];
+                if x + 1 < ww {
+                    v = v.min(d[y * ww + x + 1] + 1.0);
+                }
+                if y + 1 < wh {
+                    let down = (y + 1) * ww + x;
+                    v = v.min(d[down] + 1.0);
+                    if x + 1 < ww {
+                        v = v.min(d[down + 1] + diag);
+                    }
+                    if x > 0 {
+                        v = v.min(d[down - 1] + diag);
+                    }
+                }
+                d[y * ww + x] = v;
+                let i = grid_i(x, y);
+                let c = f64::from(v / OCTILE_EXCESS);
+                if self.clearance[i] != 0 && c < FLIGHT_CLEARANCE_CELLS {
+                    self.clearance[i] = self.clearance[i].min(clearance_code(c));
                 }
             }
         }
@@ -351,6 +424,37 @@ impl CostGrid {
         self.clearance[row as usize * self.width + col as usize] == 0
     }
 
+    /// Which of the 3 x 3 cells round (col, row) are blocked: bit `3 * (dy + 1) + dx + 1` for
+    /// the cell (col + dx, row + dy), as [`CostGrid::cell_blocked`] says (one read of three
+    /// rows where the cells are all on the grid).
+    #[inline]
+    pub fn blocked_3x3(&self, col: i64, row: i64) -> u16 {
+        let mut m = 0u16;
+        if col >= 1 && row >= 1 && col + 1 < self.width as i64 && row + 1 < self.height as i64 {
+            let w = self.width;
+            let base = (row as usize - 1) * w + col as usize - 1;
+            for dy in 0..3 {
+                let cells = &self.clearance[base + dy * w..base + dy * w + 3];
+                for (dx, &c) in cells.iter().enumerate() {
+                    m |= u16::from(c == 0) << (3 * dy + dx);
+                }
+            }
+        } else {
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    let blocked = self.cell_blocked(col + dx - 1, row + dy - 1);
+                    m |= u16::from(blocked) << (3 * dy + dx);
+                }
+            }
+        }
+        m
+    }
+
+    /// Each cell's clearance code, row-major: 0 for a blocked cell (what the fills read).
+    pub(crate) fn clearance_codes(&self) -> &[u8] {
+        &self.clearance
+    }
+
     /// Free-space mask (true = free), row-major.
     pub fn free_mask(&self) -> Vec<bool> {
         self.why.iter().map(|&b| b == Blocked::No).collect()
@@ -388,8 +492,6 @@ impl CostGrid {
             // (Also when a and b differ by less than the square root of the smallest double.)
             return self.free_c(a, checks);
         }
-        // Unit direction, for the jumps (in cells per unit of arc length).
-        let (ux, uy) = (dx / len, dy / len);
         let sx: i64 = if dx > 0.0 {
             1
         } else if dx < 0.0 {
@@ -404,16 +506,10 @@ impl CostGrid {
         } else {
             0
         };
-        let tdx = if dx != 0.0 {
-            1.0 / dx.abs()
-        } else {
-            f64::INFINITY
-        };
-        let tdy = if dy != 0.0 {
-            1.0 / dy.abs()
-        } else {
-            f64::INFINITY
-        };
+        // Reciprocals once, for the crossings: the walk divides by nothing.
+        let (inv_dx, inv_dy, inv_len) = (1.0 / dx, 1.0 / dy, 1.0 / len);
+        let tdx = inv_dx.abs();
+        let tdy = inv_dy.abs();
         // Corner crossings within this parameter distance are treated as exact corners
         // (conservative: the two side cells are checked too).
         const CORNER_EPS: f64 = 1e-9;
@@ -425,13 +521,13 @@ impl CostGrid {
             let mut cx = floor_i64(px);
             let mut cy = floor_i64(py);
             let mut tmx = match sx {
-                1 => t + ((cx + 1) as f64 - px) / dx,
-                -1 => t + (cx as f64 - px) / dx,
+                1 => t + ((cx + 1) as f64 - px) * inv_dx,
+                -1 => t + (cx as f64 - px) * inv_dx,
                 _ => f64::INFINITY,
             };
             let mut tmy = match sy {
-                1 => t + ((cy + 1) as f64 - py) / dy,
-                -1 => t + (cy as f64 - py) / dy,
+                1 => t + ((cy + 1) as f64 - py) * inv_dy,
+                -1 => t + (cy as f64 - py) * inv_dy,
                 _ => f64::INFINITY,
             };
             // Parameter at which the walk entered the current cell.
@@ -441,32 +537,18 @@ impl CostGrid {
                 // The segment lies inside the map (both ends do and the map is convex), so
                 // the cell is in range; a blocked cell has clearance 0, so one look-up answers
                 // both questions.
-                let code = if cx < 0 || cy < 0 || cx >= w as i64 || cy >= self.height as i64 {
-                    0
-                } else {
+                let code = if (cx as u64) < w as u64 && (cy as u64) < self.height as u64 {
                     self.clearance[cy as usize * w + cx as usize]
+                } else {
+                    0
                 };
                 if code == 0 {
                     return false;
                 }
-                let clear = CLEARANCE_CELLS[code as usize] as f64;
-                // Every point of a blocked cell is within sqrt(2)/2 of its centre, so the open
-                // disk of radius clear - sqrt(2)/2 around this cell's centre holds no point of
-                // a blocked cell. The segment is free from the entry point to where it leaves
-                // that disk (the entry point is inside it: within sqrt(2)/2 of the centre).
-                let r = clear - std::f64::consts::FRAC_1_SQRT_2 - 1e-6;
-                if r > 2.0 {
-                    let vx = a[0] + dx * t_cur - (cx as f64 + 0.5);
-                    let vy = a[1] + dy * t_cur - (cy as f64 + 0.5);
-                    let bq = vx * ux + vy * uy;
-                    let cq = vx * vx + vy * vy - r * r;
-                    // cq < 0 (inside), so the root is real and positive.
-                    let exit = -bq + (bq * bq - cq).sqrt();
-                    let skip = exit - 1e-6;
-                    if skip > 1.5 {
-                        t = t_cur + skip / len;
-                        break true;
-                    }
+                let skip = SKIP_CELLS[code as usize];
+                if skip > 1.5 {
+                    t = t_cur + skip * inv_len;
+                    break true;
                 }
                 if tmx >= 1.0 && tmy >= 1.0 {
                     break false;
@@ -513,6 +595,21 @@ pub const CLEARANCE_CELLS: [f32; 256] = {
         } else {
             16.0 + (k - 128) as f32 * 4.0
         };
+        k += 1;
+    }
+    t
+};
+
+/// How far a segment through a cell of each clearance code is free from where it enters the
+/// cell, cells. Every point of a blocked cell is within sqrt(2)/2 of its centre, so the open
+/// disk of radius clear - sqrt(2)/2 round this cell's centre holds no point of a blocked cell;
+/// the entry point lies within sqrt(2)/2 of that centre too, so the segment is free for
+/// clear - sqrt(2) from it (less a margin for rounding).
+const SKIP_CELLS: [f64; 256] = {
+    let mut t = [0.0f64; 256];
+    let mut k = 0;
+    while k < 256 {
+        t[k] = CLEARANCE_CELLS[k] as f64 - std::f64::consts::SQRT_2 - 2e-6;
         k += 1;
     }
     t
@@ -762,5 +859,145 @@ mod tests {
         );
         assert_eq!(g.nearest_free([5.6, 5.6], 0.5), Some([5.6, 5.6]));
         assert_eq!(g.nearest_free([5.05, 5.05], 0.05), None);
+    }
+
+    /// The supercover walk with no jumps: every cell the segment touches, one by one (with the
+    /// walk's rule for corners).
+    fn walked_free(g: &CostGrid, a: Point, b: Point) -> bool {
+        let (a, b) = (g.to_cellf(a), g.to_cellf(b));
+        let blocked = |c: [f64; 2]| g.cell_blocked(c[0].floor() as i64, c[1].floor() as i64);
+        if blocked(a) || blocked(b) {
+            return false;
+        }
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let (sx, sy) = (dx.signum() as i64, dy.signum() as i64);
+        let (mut cx, mut cy) = (a[0].floor() as i64, a[1].floor() as i64);
+        let next = |c: i64, s: i64, p: f64, d: f64| match s {
+            _ if d == 0.0 => f64::INFINITY,
+            1 => ((c + 1) as f64 - p) / d,
+            _ => (c as f64 - p) / d,
+        };
+        let (mut tmx, mut tmy) = (next(cx, sx, a[0], dx), next(cy, sy, a[1], dy));
+        let (tdx, tdy) = (1.0 / dx.abs(), 1.0 / dy.abs());
+        loop {
+            if g.cell_blocked(cx, cy) {
+                return false;
+            }
+            if tmx >= 1.0 && tmy >= 1.0 {
+                return true;
+            }
+            if (tmx - tmy).abs() <= 1e-9 {
+                if g.cell_blocked(cx + sx, cy) || g.cell_blocked(cx, cy + sy) {
+                    return false;
+                }
+                (cx, cy, tmx, tmy) = (cx + sx, cy + sy, tmx + tdx, tmy + tdy);
+            } else if tmx < tmy {
+                (cx, tmx) = (cx + sx, tmx + tdx);
+            } else {
+                (cy, tmy) = (cy + sy, tmy + tdy);
+            }
+        }
+    }
+
+    #[test]
+    fn obstacles_added_in_flight_match_the_grid_recomputed_from_scratch() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // GIVEN a 12 x 9 m survey at 0.1 m with a wall and scattered posts, inflated at the
+        // full clearance and at the vehicle radius, capped for flight
+        let (w, h, res) = (120usize, 90usize, 0.1);
+        let mut occ = vec![false; w * h];
+        for row in 10..70 {
+            occ[row * w + 80] = true;
+        }
+        for _ in 0..12 {
+            occ[rng.random_range(0..w * h)] = true;
+        }
+        let map = OccGrid::from_occupied(w, h, res, [-1.0, 2.0, 0.0], &occ).unwrap();
+        let disc_m = 0.1 * std::f64::consts::FRAC_1_SQRT_2;
+        for radius in [0.6, 0.3] {
+            let opts = InflateOptions {
+                vehicle_radius_m: radius,
+                margin_m: 0.0,
+                unknown: UnknownPolicy::Occupied,
+            };
+            let survey = CostGrid::new(&map, &opts, None).unwrap();
+            let mut g = survey.clone();
+            g.cap_clearance();
+            let block = (disc_m + radius) / res;
+            let mut kept: Vec<[f64; 2]> = Vec::new();
+            for batch in 0..6 {
+                // WHEN a batch of seen cells is added: a bar (cells 0.1 m apart along a random
+                // line, as the obstacle memory confirms them) and a few strays
+                let (x0, y0) = (rng.random_range(-1.0..11.0), rng.random_range(2.0..11.0));
+                let heading: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                let n = rng.random_range(5..40);
+                let mut centres: Vec<[f64; 2]> = (0..n)
+                    .map(|k| {
+                        let t = f64::from(k) * 0.1;
+                        [x0 + t * heading.cos(), y0 + t * heading.sin()]
+                    })
+                    .collect();
+                centres.extend(
+                    (0..3).map(|_| [rng.random_range(-1.0..11.0), rng.random_range(2.0..11.0)]),
+                );
+                g.add_obstacles(&centres, disc_m);
+                kept.extend(centres.iter().filter(|&&p| {
+                    let c = g.to_cellf(p);
+                    !g.near_map_obstacle(c[0].floor() as i64, c[1].floor() as i64, 2)
+                }));
+                // THEN each cell is blocked, and says why, and keeps its obstacle distance,
+                // exactly as if every disc were stamped on the survey afresh
+                let mut blocked = vec![false; w * h];
+                for row in 0..h {
+                    for col in 0..w {
+                        let i = row * w + col;
+                        let near: Vec<f64> = kept
+                            .iter()
+                            .map(|&p| {
+                                let c = g.to_cellf(p);
+                                let (dx, dy) = (col as f64 + 0.5 - c[0], row as f64 + 0.5 - c[1]);
+                                (dx * dx + dy * dy).sqrt()
+                            })
+                            .filter(|&d| d <= block)
+                            .collect();
+                        let om = near
+                            .iter()
+                            .map(|&d| (d * res - disc_m).max(0.0) as f32)
+                            .fold(survey.obstacle_m[i], f32::min);
+                        let why = match survey.why[i] {
+                            Blocked::No if !near.is_empty() => Blocked::Inflation,
+                            why => why,
+                        };
+                        let at = format!("radius {radius}, batch {batch}, cell {col},{row}");
+                        assert_eq!(g.obstacle_m[i], om, "{at}");
+                        assert_eq!(g.why[i], why, "{at}");
+                        assert_eq!(g.clearance[i] == 0, why != Blocked::No, "{at}");
+                        blocked[i] = why != Blocked::No;
+                    }
+                }
+                // AND every clearance is at most the true distance to a blocked cell, and at
+                // least that distance (up to the cap) less the transform's 8.25 % and an
+                // eighth of a cell
+                let truth = crate::planning::distance::squared_edt(&blocked, w, h);
+                for row in 0..h as i64 {
+                    for col in 0..w as i64 {
+                        let d = truth[row as usize * w + col as usize].sqrt();
+                        let c = g.clearance_cells(col, row);
+                        let at = format!("radius {radius}, batch {batch}, cell {col},{row}");
+                        assert!(c <= d + 1e-9, "{at}: {c} > {d}");
+                        let floor = d.min(FLIGHT_CLEARANCE_CELLS) / 1.0825 - 0.125;
+                        assert!(c >= floor - 1e-9, "{at}: {c} < {floor}");
+                    }
+                }
+                // AND segments are free exactly where a walk through every touched cell is
+                for _ in 0..400 {
+                    let p = |rng: &mut ChaCha8Rng| {
+                        [rng.random_range(-1.0..11.0), rng.random_range(2.0..11.0)]
+                    };
+                    let (a, b) = (p(&mut rng), p(&mut rng));
+                    assert_eq!(g.segment_free(a, b), walked_free(&g, a, b), "{a:?} {b:?}");
+                }
+            }
+        }
     }
 }

@@ -129,6 +129,13 @@ pub enum PlanError {
         /// True if a flood fill proved start and goal disconnected.
         disconnected: bool,
     },
+    /// No path as short as [`api::PlanOptions::max_length_m`] exists, or the grid search found
+    /// none before it would have had to look farther.
+    #[error("no path found within {max_length_m:.1} m")]
+    NoPathWithin {
+        /// The bound, m.
+        max_length_m: f64,
+    },
     /// The planner name is not one of [`api::PLANNER_NAMES`].
     #[error(
         "unknown planner {0:?} (known: rrt, rrt-connect, rrt-star, astar, dijkstra, theta-star, lazy-theta-star)"
