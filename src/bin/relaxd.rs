@@ -437,7 +437,25 @@ async fn shutdown_signal() {
     }
 }
 
+/// glibc's malloc tuned for a small resident set, before any thread starts.
+fn tune_malloc() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters, and no other thread exists yet.
+    unsafe {
+        // A fixed mmap threshold: the grids and a plan's search arrays (0.5-4 MB each) are
+        // mapped and handed back to the kernel when freed. By default glibc raises the
+        // threshold after the first such free, and later ones stay in an arena: after a
+        // re-plan on the blocking pool about 10 MB would stay resident for the rest of the flight.
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 128 * 1024);
+        // Two arenas: the decision loop's, and one that the recorder's thread (the first other
+        // thread to allocate) shares with the blocking pool. glibc otherwise gives every new
+        // thread an arena of its own, and an arena is never handed back.
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
+}
+
 fn main() -> ExitCode {
+    tune_malloc();
     let args = Args::parse();
     if let Some(why) = refused_combination(&args) {
         let _ =

@@ -26,8 +26,16 @@ use std::time::{Duration, Instant};
 /// The recording format's version, in the `relax` metadata record.
 pub const FORMAT: &str = "1";
 
-/// Records that may wait for the writer; past this a lossy sink drops them.
-pub const QUEUE_RECORDS: usize = 16384;
+/// Records that may wait for the writer; past this a lossy sink drops them. A flight makes about
+/// 400 a second, so this is 10 s of a stalled card; the channel allocates every slot up front
+/// (56 bytes each).
+pub const QUEUE_RECORDS: usize = 4096;
+
+/// zstd's level for the chunks. mcap streams a chunk into zstd without its size, so zstd sizes
+/// its tables for a large input: 11 MB of them at level 9, under 1 MB at level 3. A chunk (2 s
+/// of flight, about 90 kB) is too small for the larger tables to find much more: level 9 files
+/// are only about 3% smaller.
+const ZSTD_LEVEL: u32 = 3;
 
 /// Why the recorder could not record.
 #[derive(Debug, thiserror::Error)]
@@ -219,9 +227,7 @@ impl Part {
         let w = write_err(path);
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
-            // Level 9: about 9% smaller than zstd's default 3 for a few percent of one core's
-            // time at a flight's 100 kB/s.
-            .compression_level(9)
+            .compression_level(ZSTD_LEVEL)
             .profile("")
             .library(concat!("relax ", env!("CARGO_PKG_VERSION")))
             // Chunks close by time (`flush`); this only bounds one chunk's memory.
