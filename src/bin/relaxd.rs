@@ -445,11 +445,12 @@ fn tune_malloc() {
         // A fixed mmap threshold: the grids and a plan's search arrays (0.5-4 MB each) are
         // mapped and handed back to the kernel when freed. By default glibc raises the
         // threshold after the first such free, and later ones stay in an arena: after a
-        // re-plan on the blocking pool about 10 MB would stay resident for the rest of the flight.
+        // re-plan on the blocking pool about 8 MB would stay resident for the rest of the flight.
         libc::mallopt(libc::M_MMAP_THRESHOLD, 128 * 1024);
-        // Two arenas: the decision loop's, and one that the recorder's thread (the first other
-        // thread to allocate) shares with the blocking pool. glibc otherwise gives every new
-        // thread an arena of its own, and an arena is never handed back.
+        // Two arenas. The recorder's thread, the first other thread to allocate, takes the
+        // second, so the decision loop never waits for a lock held at the recorder's lower
+        // priority; the blocking pool's threads share the two. glibc otherwise gives each new
+        // thread an arena of its own (up to 8 per core), and an arena is never handed back.
         libc::mallopt(libc::M_ARENA_MAX, 2);
     }
 }
