@@ -22,6 +22,12 @@ pub struct PlanningConfig {
     pub planner: String,
     /// Inflation: vehicle radius and margin, unknown-cell policy.
     pub inflate: InflateOptions,
+    /// The margin kept by the vehicle-radius grid, the fallback when a pocket of bars leaves
+    /// no way out at the full clearance, metres (0 to `inflate.margin_m`). Default 0.15: a
+    /// route with none passes the vehicle's edge along the bar, and real PX4 (SIH) holds a
+    /// position setpoint only to 0.1-0.3 m; two of six farm flights against it touched a bar
+    /// or a gate post that way.
+    pub squeeze_margin_m: f64,
     /// Seed of the sampling planners (plans are reproducible).
     pub seed: u64,
     /// Where the map frame's origin lies in PX4's local frame (east, north, metres): the map is
@@ -57,9 +63,12 @@ impl Default for PlanningConfig {
             planner: "theta-star".into(),
             inflate: InflateOptions {
                 vehicle_radius_m: 0.3,
-                margin_m: 0.3,
+                // Real PX4 (SIH) passed gate posts 0.3 m closer than the route at 0.3: on the
+                // stand-in's farm 0.5 flies as well or better (BENCHMARKS.md).
+                margin_m: 0.5,
                 ..InflateOptions::default()
             },
+            squeeze_margin_m: 0.15,
             seed: 1,
             map_origin_in_local_m: [0.0, 0.0],
             placement: MapPlacement::Auto,
@@ -87,6 +96,13 @@ impl PlanningConfig {
                     "planning.{key} must be a finite number >= 0 m, got {v}"
                 ));
             }
+        }
+        let m = self.squeeze_margin_m;
+        if !(0.0..=self.inflate.margin_m).contains(&m) {
+            p.push(format!(
+                "planning.squeeze_margin_m must be within [0, inflate.margin_m = {}] m, got {m}",
+                self.inflate.margin_m
+            ));
         }
         if !self.map_origin_in_local_m.iter().all(|v| v.is_finite()) {
             p.push(format!(
@@ -178,7 +194,7 @@ impl RoutePlanner {
             let cost = CostGrid::new(&grid, &cfg.inflate, None)?;
             let mut full = cost.clone();
             full.cap_clearance();
-            let tight = tight_grid(&grid, &cfg.inflate, None)?;
+            let tight = tight_grid(&grid, cfg, None)?;
             (Some(Arc::new(cost)), Some(Arc::new([full, tight])))
         };
         Ok(RoutePlanner {
@@ -322,7 +338,7 @@ impl RoutePlanner {
 
     /// The survey map as the in-flight re-planner's grid (obstacles are added to it with
     /// [`RoutePlanner::add_obstacles`]), inflated by the vehicle radius plus the margin, or with
-    /// `tight` by the vehicle radius alone (the fallback when a pocket of bars leaves no way
+    /// `tight` by the vehicle radius plus `squeeze_margin_m` (the fallback when a pocket of bars leaves no way
     /// out at the full clearance); `from` (local frame) is only used by the
     /// `occupied-free-start` unknown-cell policy.
     pub fn flight_grid(&self, from: [f64; 2], tight: bool) -> Result<CostGrid, RouteError> {
@@ -330,7 +346,7 @@ impl RoutePlanner {
             return Ok(made[usize::from(tight)].clone());
         }
         if tight {
-            return tight_grid(&self.grid, &self.cfg.inflate, Some(self.to_map(from)));
+            return tight_grid(&self.grid, &self.cfg, Some(self.to_map(from)));
         }
         let mut g = (*self.survey_cost(self.to_map(from))?).clone();
         g.cap_clearance();
@@ -536,15 +552,16 @@ impl RoutePlanner {
     }
 }
 
-/// The vehicle-radius flight grid of `map`: inflated by the vehicle radius alone, capped.
+/// The vehicle-radius flight grid of `map`: inflated by the vehicle radius and the squeeze
+/// margin, capped.
 fn tight_grid(
     map: &OccGrid,
-    inflate: &InflateOptions,
+    cfg: &PlanningConfig,
     start: Option<[f64; 2]>,
 ) -> Result<CostGrid, RouteError> {
     let inflate = InflateOptions {
-        margin_m: 0.0,
-        ..*inflate
+        margin_m: cfg.squeeze_margin_m,
+        ..cfg.inflate
     };
     let mut g = CostGrid::new(map, &inflate, start)?;
     g.cap_clearance();
@@ -642,7 +659,7 @@ mod tests {
         let from = [3.0, 2.0];
         let mut full = CostGrid::new(&rp.grid, &rp.cfg.inflate, None).unwrap();
         full.cap_clearance();
-        let tight = tight_grid(&rp.grid, &rp.cfg.inflate, Some(rp.to_map(from))).unwrap();
+        let tight = tight_grid(&rp.grid, &rp.cfg, Some(rp.to_map(from))).unwrap();
         for (made, fresh) in [(false, &full), (true, &tight)] {
             let made = rp.flight_grid(from, made).unwrap();
             for row in 0..fresh.height() as i64 {

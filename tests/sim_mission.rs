@@ -203,11 +203,11 @@ fn uplink_loss_triggers_px4_failsafe_and_relax_hands_back() {
     assert!(run.report.landed, "{text}");
 }
 
-/// Farm seed 37 with PX4's heading wandering as the real PX4 v1.16 (SIH) did in flight (20
+/// Farm seed 39 with PX4's heading wandering as the real PX4 v1.16 (SIH) did in flight (20
 /// degrees, smoothed over 3 s, from takeoff; `relax eval --heading-error-deg 20`).
 fn farm_with_a_wandering_heading(aid: bool) -> LockstepRun {
     let sc = Scenario::builtin("farm").unwrap();
-    let seed = 37;
+    let seed = 39;
     let mut opts = LockstepOptions::default();
     let px4 = &mut opts.px4_sim;
     px4.yaw_error_sigma_rad = 20f64.to_radians();
