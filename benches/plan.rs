@@ -1,7 +1,7 @@
 //! Planner benchmark: `cargo bench --bench plan`.
 //!
 //! Runs `planning::bench::run_bench` on the generated 1000 x 1000 maps and on the shared maps in
-//! `$RELAX_MAPS` (default /work/shared/data/maps) when present, prints the table and then the
+//! `$RELAX_MAPS` (default the repository's data/maps) when present, prints the table and then the
 //! JSON report. `OMPL_JSON=path` merges bench/ompl/run.py's output as the `ompl_py` column;
 //! `PLAN_OMPL=1` runs run.py itself on the shared maps (bench/ompl/setup.sh first if needed).
 //! `PLAN_SEEDS` overrides the 20 runs per sampling planner; `PLAN_ONLY_SHARED=1` skips the
@@ -14,7 +14,8 @@ use relax::planning::bench::{BenchOptions, load_bench_map, ompl_options_for, run
 
 fn main() {
     // `cargo bench` passes `--bench`; nothing else is parsed.
-    let dir = std::env::var("RELAX_MAPS").unwrap_or_else(|_| "/work/shared/data/maps".into());
+    let dir = std::env::var("RELAX_MAPS")
+        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps").into());
     let mut opts = BenchOptions::default();
     if let Ok(s) = std::env::var("PLAN_SEEDS") {
         opts.seeds = s.parse().unwrap_or(opts.seeds);

@@ -475,8 +475,8 @@ PLAN = "relax bench plan --seeds 5 --json"
 # returns the table's lines.
 TABLES = {
     "eval-paper": (
-        ["eval-paper-1000.json"],
-        ["relax eval --scenario farm --rows paper --episodes 1000 --threads 2 --json"],
+        ["eval-paper-200.json"],
+        ["relax eval --scenario farm --rows paper --episodes 200 --threads 2 --json"],
         eval_paper,
     ),
     "decision": (

@@ -5,7 +5,8 @@
 
 Each seed is `relax sim --autopilot px4 --scenario farm --seed N --json` on its own PX4 instance
 (5 and 6) and ground-station port; its JSON line goes to OUT/seedN.json, its output to
-OUT/seedN.log. Real time: run it with nothing else busy on the machine, as a CPU-starved PX4
+OUT/seedN.log. `--config FILE` gives every flight's relaxd that config (`relax sim --config`).
+Real time: run it with nothing else busy on the machine, as a CPU-starved PX4
 steers late. Exit status 0 when every flight reached its target without a collision.
 """
 import argparse
@@ -27,10 +28,12 @@ def seeds(text):
     return out
 
 
-def fly(relax, seed, slot, out):
+def fly(relax, seed, slot, out, config=None):
     log = out / f"seed{seed}.log"
     cmd = [relax, "sim", "--autopilot", "px4", "--scenario", "farm", "--seed", str(seed), "--json",
            "--instance", str(5 + slot), "--gcs-port", str(15000 + seed), "--out", str(out / f"seed{seed}")]
+    if config:
+        cmd += ["--config", config]
     t0 = time.time()
     with open(log, "w") as f:
         p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=f, text=True)
@@ -53,6 +56,7 @@ def main():
     ap.add_argument("--seeds", default="1-20")
     ap.add_argument("--out", default="out/px4-farm")
     ap.add_argument("--bin", default=os.environ.get("RELAX_BIN", "target/release"))
+    ap.add_argument("--config", help="relaxd config for every flight (relax sim --config)")
     args = ap.parse_args()
     if not os.environ.get("RELAX_PX4_DIR"):
         sys.exit("px4-farm-batch: set RELAX_PX4_DIR (RELAX_PX4_DIR=$(scripts/setup-px4.sh))")
@@ -68,7 +72,7 @@ def main():
     def run(seed):
         slot = slots.get()
         try:
-            return fly(relax, seed, slot, out)
+            return fly(relax, seed, slot, out, args.config)
         finally:
             slots.put(slot)
 

@@ -7,6 +7,8 @@ cd "$(dirname "$0")/.."
 export CARGO_TERM_COLOR=never
 # Each phase prints the seconds since the start, so a slow CI run shows where its time went.
 phase() { echo "== [$SECONDS s] $*"; }
+phase "benchmark data checksums (data/SHA256SUMS)"
+(cd data && sha256sum --check --quiet SHA256SUMS)
 phase "cargo fmt --check"
 cargo fmt --all -- --check
 phase "cargo build --release (bins, tests)"

@@ -109,7 +109,8 @@ impl AutopilotConfig {
 pub struct PolicyConfig {
     /// `baseline` (default): the classical reactive rule (steer to the free sector closest to
     /// the target); `onnx`: a trained Q-network (`model`), behind the navigator's shield.
-    /// *(ours)* The D3QN wins on the farm (99.8% over 1000 episodes, the baseline 99.1%) but,
+    /// *(ours)* The D3QN flies the farm as well as the baseline (both 100% over farm seeds
+    /// 0-199) but,
     /// flown in place of the baseline, it timed out in the GPS-denied
     /// arena circuit and, with the shield off, hit a pole on the survey circuit. A D3QN trained
     /// in the arena too flew 308 of 320 GPS-denied circuits against the baseline's 318; so the
@@ -444,7 +445,7 @@ mod tests {
         ("navigator", "speckle_tolerance_m = 0.0"),
         ("navigator", "shield_m = 5.0"),
         ("navigator", "shield_corridor_m = 2.5"),
-        ("navigator", "squeeze_corridor_m = 0.6"),
+        ("navigator", "squeeze_corridor_m = 0.8"),
         ("navigator", "squeeze_shield_m = 1.1"),
         ("navigator", "shield_lead_s = 3.5"),
         ("navigator", "ground_min_depression_deg = 90.0"),

@@ -705,4 +705,25 @@ mod tests {
         assert!(rp.replan_longer_than(&grid, (from, start), target, 15.5));
         assert!(rp.replan_longer_than(&grid, (from, start), target, 14.0));
     }
+
+    #[test]
+    fn the_squeeze_grid_keeps_its_margin_and_a_bad_one_is_named() {
+        let rp = field();
+        // GIVEN the wall at x = 10 (cells 100.0-100.1 m) and the default squeeze margin 0.15
+        let tight = rp.flight_grid([3.0, 2.0], true).unwrap();
+        let r = rp.vehicle_radius_m() + rp.cfg.squeeze_margin_m;
+        // THEN the vehicle-radius grid is closed within radius + margin of the wall, open beyond
+        assert!(!tight.is_free([10.0 - (r - 0.15), 6.0]));
+        assert!(tight.is_free([10.0 - (r + 0.15), 6.0]));
+        // AND a margin over the full one is refused by name
+        let cfg = PlanningConfig {
+            squeeze_margin_m: 0.6,
+            ..PlanningConfig::default()
+        };
+        let p = cfg.problems();
+        assert!(
+            p.len() == 1 && p[0].contains("planning.squeeze_margin_m") && p[0].contains("0.6"),
+            "{p:?}"
+        );
+    }
 }

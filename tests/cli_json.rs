@@ -334,7 +334,7 @@ fn bench_plan() {
             "1",
             "--maps",
             "maze",
-            "--shared",
+            "--maps-dir",
             "/nonexistent/relax-maps",
             "--json",
         ]),

@@ -1,16 +1,18 @@
-//! Regression of the mapper on real laser data: the ACES log (shared/data/slam), decompressed
-//! with the `bzip2` tool into a temporary folder. Skips with a note when the data or the tool is
-//! absent.
+//! Regression of the mapper on real laser data: the ACES log (data/slam), decompressed with the
+//! `bzip2` tool into a temporary folder.
 
 use relax::mapping::bench::{BenchOptions, bench_dataset};
 use std::path::{Path, PathBuf};
 
-fn shared_slam() -> Option<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    ["../shared/data/slam", "../../shared/data/slam"]
-        .iter()
-        .map(|r| root.join(r))
-        .find(|d| d.join("aces.clf.bz2").is_file())
+/// The repository's data/slam (data/README.md).
+fn slam_data() -> PathBuf {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/slam");
+    assert!(
+        dir.join("aces.clf.bz2").is_file(),
+        "{} has no aces.clf.bz2",
+        dir.display()
+    );
+    dir
 }
 
 /// Decompresses `name.clf.bz2` once per test process into the temp folder.
@@ -35,10 +37,7 @@ fn decompressed(dir: &Path, name: &str) -> Option<PathBuf> {
 
 #[test]
 fn aces_first_500_scans() {
-    let Some(dir) = shared_slam() else {
-        println!("skipping: shared/data/slam not found beside the checkout");
-        return;
-    };
+    let dir = slam_data();
     let Some(clf) = decompressed(&dir, "aces") else {
         println!("skipping: could not decompress aces.clf.bz2 (is bzip2 installed?)");
         return;
@@ -63,10 +62,7 @@ fn aces_first_500_scans() {
 #[test]
 #[ignore]
 fn full_logs_figures() {
-    let Some(dir) = shared_slam() else {
-        println!("skipping: shared/data/slam not found beside the checkout");
-        return;
-    };
+    let dir = slam_data();
     // Optional overrides for tuning: RELAX_SLAM_BENCH='{"slam": {...}}' (BenchOptions as JSON).
     let opts: BenchOptions = std::env::var("RELAX_SLAM_BENCH")
         .ok()
@@ -114,10 +110,7 @@ fn full_logs_figures() {
 /// the SITL survey, and the target lines in its table.
 #[test]
 fn bench_slam_reports_the_issue_fields() {
-    let Some(dir) = shared_slam() else {
-        println!("skipping: shared/data/slam not found beside the checkout");
-        return;
-    };
+    let dir = slam_data();
     if std::process::Command::new("bzip2")
         .arg("--help")
         .output()

@@ -1,4 +1,4 @@
-//! The planners on the shared benchmark map files (skipped when /work/shared/data/maps is absent):
+//! The planners on the benchmark map files of data/maps:
 //! loading through `mapping::map_file`, and no returned path touching the inflated obstacles.
 
 use std::path::Path;
@@ -8,13 +8,9 @@ use relax::planning::bench::load_bench_map;
 use relax::planning::inflate::{CostGrid, InflateOptions};
 
 #[test]
-fn shared_rects24_rrt_connect_and_astar_paths_are_free() {
-    let yaml = Path::new("/work/shared/data/maps/rects24_s1.yaml");
-    if !yaml.exists() {
-        eprintln!("skipping: {} not present", yaml.display());
-        return;
-    }
-    let m = load_bench_map(yaml).unwrap();
+fn rects24_rrt_connect_and_astar_paths_are_free() {
+    let yaml = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/maps/rects24_s1.yaml");
+    let m = load_bench_map(&yaml).unwrap();
     assert_eq!((m.grid.width, m.grid.height), (1000, 1000));
     assert!((m.start[0] - 0.55).abs() < 1e-9 && (m.goal[1] - 99.45).abs() < 1e-9);
     let f = m.grid.occupied_fraction();

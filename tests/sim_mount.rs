@@ -162,7 +162,7 @@ fn planner(sc: &Scenario, cfg: &Config) -> RoutePlanner {
     RoutePlanner::from_image(&image, &planning, Path::new("survey")).expect("survey map plans")
 }
 
-/// The farm, seed 1, with the SITL's A1 mounted as `sitl` and relaxd told `told`.
+/// The farm, seed 2, with the SITL's A1 mounted as `sitl` and relaxd told `told`.
 fn farm(sitl: LidarMount, told: LidarMount) -> (LockstepRun, String) {
     let mut sc = Scenario::builtin("farm").unwrap();
     sc.lidar.mount = sitl;
@@ -173,7 +173,7 @@ fn farm(sitl: LidarMount, told: LidarMount) -> (LockstepRun, String) {
     let planner = planner(&sc, &cfg);
     let run = run_mission(
         sc,
-        1,
+        2,
         cfg,
         policy,
         Some(planner),
@@ -187,7 +187,7 @@ fn farm(sitl: LidarMount, told: LidarMount) -> (LockstepRun, String) {
         .join("\n");
     let r = &run.report;
     eprintln!(
-        "farm seed 1, A1 {sitl:?}, relaxd told {told:?}: {:?} in {:.1} s, path {:.1} m, {} collision(s)",
+        "farm seed 2, A1 {sitl:?}, relaxd told {told:?}: {:?} in {:.1} s, path {:.1} m, {} collision(s)",
         r.outcome,
         r.time_s,
         r.path_m,

@@ -1314,17 +1314,8 @@ mod tests {
     }
 
     #[test]
-    fn shared_benchmark_maps_load() {
-        // CI checks `shared` out beside the clone; the helpers' worktrees sit one level deeper.
-        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let Some(dir) = ["../shared/data/maps", "../../shared/data/maps"]
-            .iter()
-            .map(|r| root.join(r))
-            .find(|d| d.is_dir())
-        else {
-            println!("skipping: no shared/data/maps beside {}", root.display());
-            return;
-        };
+    fn benchmark_maps_load() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/maps");
         let mut n = 0;
         for e in fs::read_dir(&dir).expect("readable folder") {
             let p = e.expect("dir entry").path();

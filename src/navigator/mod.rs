@@ -127,10 +127,12 @@ pub struct NavigatorOptions {
     /// The shield also sweeps a disc of this radius along each move through the levelled
     /// returns (not only the move's own 45° sector): a move is excluded when the disc would
     /// touch a return within `shield_m`. Metres, `>= 0`; 0 judges by the sector alone.
-    /// Default 0.5: the airframe radius (0.25 m) plus 0.25 m, so a bar just outside the move's
+    /// Default 0.7: the airframe radius (0.25 m) plus 0.45 m, so a bar just outside the move's
     /// sector, or a fence the drone flies along, still counts, with room for the vehicle's
-    /// momentum past a bar end (farm seeds 0-99 with D3QN: 3 collisions at 0.4 m, none at
-    /// 0.5 m, which also had none over seeds 100-299).
+    /// momentum past a bar end and for how loosely real PX4 holds a setpoint: against PX4
+    /// v1.16 (SIH) in real time, farm seeds 1-20 gave 20 of 20 at 0.7 m and 13 of 20 at
+    /// 0.5 m, where the stand-in (which tracks its setpoints closely) flew 100 of 100 with
+    /// either.
     pub shield_corridor_m: f64,
     /// The swept disc's radius while the mission squeezes through a gap that only the
     /// vehicle-radius re-plan grid opens ([`Navigator::set_squeeze`]), metres,
@@ -176,7 +178,7 @@ impl Default for NavigatorOptions {
             speckle_below_m: 1.5,
             speckle_tolerance_m: 0.2,
             shield_m: 1.0,
-            shield_corridor_m: 0.5,
+            shield_corridor_m: 0.7,
             squeeze_corridor_m: 0.35,
             squeeze_shield_m: 0.0,
             shield_lead_s: 0.5,

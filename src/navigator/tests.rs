@@ -521,7 +521,12 @@ fn shield_replaces_a_move_into_a_close_pole_and_holds_when_boxed_in() {
     let mut prefs = [0.0; ACTIONS];
     prefs[1] = 3.0;
     prefs[2] = 2.0;
-    let mut nav = Navigator::new(NavigatorOptions::default(), Box::new(Scores(prefs))).unwrap();
+    // (a 0.5 m swept disc: the default 0.7 m one would exclude north-east too)
+    let narrow = NavigatorOptions {
+        shield_corridor_m: 0.5,
+        ..Default::default()
+    };
+    let mut nav = Navigator::new(narrow, Box::new(Scores(prefs))).unwrap();
     nav.set_target(Vector3::new(10.0, 0.0, 2.0));
     // WHEN it steps
     let d = nav.step(
@@ -592,7 +597,7 @@ fn squeeze_mode_passes_a_gap_the_full_corridor_excludes() {
     let st = state_at(0.0, 0.0, 2.0, 0.0);
     let mut nav = Navigator::new(NavigatorOptions::default(), Box::new(Scores(prefs))).unwrap();
     nav.set_target(Vector3::new(10.0, 0.0, 2.0));
-    // WHEN it steps with the full 0.5 m corridor THEN east is excluded
+    // WHEN it steps with the full corridor THEN east is excluded
     let d = nav.step(&scan, &st);
     assert_ne!(d.action.index(), 1, "{:?}", d.shield);
     // WHEN squeeze mode is on (0.35 m disc) THEN east is flown
@@ -625,7 +630,7 @@ fn squeeze_mode_passes_a_gap_the_full_corridor_excludes() {
     // AND a squeeze disc wider than the corridor, or a squeeze threshold above the shield's,
     // is refused by name
     let wide = NavigatorOptions {
-        squeeze_corridor_m: 0.6,
+        squeeze_corridor_m: 0.8,
         ..Default::default()
     };
     let high = NavigatorOptions {

@@ -6,7 +6,7 @@
 //! the one place that spawns a process: the OMPL side (bench/ompl/run.py in the repository's
 //! `.venv-bench`, created by bench/ompl/setup.sh when missing).
 //!
-//! Maps follow /work/shared/data/maps/README.md: square grids at 0.1 m (1000 x 1000 = 100 m by
+//! Maps follow data/maps/README.md: square grids at 0.1 m (1000 x 1000 = 100 m by
 //! default), random axis-aligned rectangles at about 24% or 41% occupancy, or a perfect maze with
 //! 2 m passages and 0.5 m walls; start and goal are the centres of cells (5, 5) and
 //! (n-6, n-6), with the corner squares around them kept free.
@@ -211,7 +211,7 @@ fn maze(occ: &mut [bool], n: usize, rng: &mut ChaCha8Rng) {
     }
 }
 
-/// A map file (e.g. /work/shared/data/maps/rects24_s1.yaml) as a benchmark map named after its
+/// A map file (e.g. data/maps/rects24_s1.yaml) as a benchmark map named after its
 /// file stem, with start and goal at the centres of cells (5, 5) and (w-6, h-6) as in the README.
 /// Reads the file through [`crate::mapping::map_file::load_map`].
 pub fn load_bench_map(yaml: &std::path::Path) -> Result<BenchMap, PlanError> {
@@ -262,7 +262,7 @@ pub fn thread_cpu_s() -> Option<f64> {
     None
 }
 
-/// Native OMPL medians from /work/shared/data/maps/README.md: (map, radius m, planner, ms).
+/// Native OMPL medians on the maps of data/maps (Debian's libompl-dev, C++, 2-core VM): (map, radius m, planner, ms).
 pub const NATIVE_OMPL_MS: &[(&str, f64, &str, f64)] = &[
     ("rects24_s1", 0.0, "rrt", 1.33),
     ("rects24_s1", 0.0, "rrt-connect", 0.38),
@@ -608,7 +608,7 @@ impl Default for OmplOptions {
     fn default() -> Self {
         OmplOptions {
             repo_root: PathBuf::from(env!("CARGO_MANIFEST_DIR")),
-            maps_dir: PathBuf::from("/work/shared/data/maps"),
+            maps_dir: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps")),
             only: Vec::new(),
             planners: ["rrt", "rrt-connect", "rrt-star"]
                 .iter()

@@ -43,9 +43,10 @@ pub enum BenchCmd {
             default_value = "rects24,rects41,maze"
         )]
         maps: Vec<BenchMapArg>,
-        /// Also the shared maps in this folder (skipped if absent).
-        #[arg(long, default_value = "../shared/data/maps")]
-        shared: PathBuf,
+        /// Also the benchmark maps in this folder (data/maps of the repository; skipped if
+        /// absent).
+        #[arg(long, alias = "shared", default_value = "data/maps")]
+        maps_dir: PathBuf,
         /// OMPL wheel results (JSON from bench/ompl/run.py) to print beside ours.
         #[arg(long, conflicts_with = "ompl")]
         ompl_json: Option<PathBuf>,
@@ -61,8 +62,9 @@ pub enum BenchCmd {
     /// The mapper on the ACES and Freiburg 079 logs: the Kuemmerle relations metric beside
     /// Cartographer's and Graph Mapping's published figures.
     Slam {
-        /// Folder with aces.clf(.bz2), aces.relations, fr079.clf(.bz2), fr079.relations.
-        #[arg(long, default_value = "../shared/data/slam")]
+        /// Folder with aces.clf(.bz2), aces.relations, fr079.clf(.bz2), fr079.relations
+        /// (data/slam of the repository).
+        #[arg(long, default_value = "data/slam")]
         data: PathBuf,
         /// Replay only this many scans per log.
         #[arg(long, allow_negative_numbers = true)]
@@ -314,7 +316,7 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
         BenchCmd::Plan {
             seeds,
             maps,
-            shared,
+            maps_dir: shared,
             ompl_json,
             ompl,
             ompl_runs,
