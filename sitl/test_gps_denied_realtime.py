@@ -13,7 +13,7 @@ import pytest
 from conftest import autopilot_args, ulog_note
 
 
-@pytest.mark.parametrize("autopilot,instance,gcs_port", [("standin", 21, 14610)])
+@pytest.mark.parametrize("autopilot,instance,gcs_port", [("standin", 21, 14615)])
 def test_gps_denied_circuit_reaches_on_relax_odometry(sim_factory, autopilot, instance, gcs_port):
     sim = sim_factory(["sim", "--gps-denied", "--json", "--instance", str(instance), "--gcs-port",
                        str(gcs_port), "--out", "out"] + autopilot_args(autopilot))

@@ -11,7 +11,7 @@ import time
 from conftest import gcs_heartbeat, mavutil
 
 RELAX_COMPONENT = 191
-INSTANCE = 30
+INSTANCE = 30  # onboard ports 14570 and 14610: no test may use them as its GCS port
 GCS_PORT = 14830
 
 
