@@ -239,6 +239,12 @@ impl Flight {
                 self.link.status_text(sev, &text);
                 self.notes.push((sev, text));
             }
+            // From the landing on the scan plane meets the floor: the few returns left hold
+            // the match along one wall at most, and it slides with PX4's own drift.
+            let trusted = l.status() == Some(LocStatus::Tracking)
+                && !matches!(self.mission.phase(), Phase::Landing);
+            self.mission
+                .set_position_trusted(trusted, self.link.vehicle());
             // The failsafe on the hook: without a position source the only safe thing is down,
             // and before takeoff, to stay there.
             if l.status() == Some(LocStatus::Diverged) && l.land_on_divergence() {

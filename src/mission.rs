@@ -436,6 +436,9 @@ pub struct Mission {
     /// Which flight grid the current route was re-planned on (`Some(true)`: the tight one);
     /// `None` while it is the survey map's route.
     replanned_tight: Option<bool>,
+    /// Where PX4's position was last trusted, once a position source said it was not (in
+    /// localization mode, the localizer lost its match): `None` while it is trusted.
+    untrusted_since_xy: Option<[f64; 2]>,
 }
 
 /// Period of the executive's own tick (setpoint refresh, staleness checks).
@@ -457,6 +460,7 @@ impl Mission {
             flight_grids: [None, None],
             replan_job: None,
             replanned_tight: None,
+            untrusted_since_xy: None,
             planner: planner.map(Arc::new),
             placed: false,
             heading_correction: 0.0,
@@ -1023,6 +1027,16 @@ impl Mission {
                     self.request = None;
                 }
                 if !v.armed {
+                    if let Some([x, y]) = self.untrusted_since_xy {
+                        let drift = (v.position.x - x).hypot(v.position.y - y);
+                        self.note(
+                            link,
+                            Severity::Info,
+                            format!(
+                                "relax: touchdown judged at ({x:.2}, {y:.2}), where PX4's position was last trusted (localization): it moved {drift:.1} m from there after"
+                            ),
+                        );
+                    }
                     let outcome = match self.land_reason.clone() {
                         Some(Outcome::Reached) | None => self.judge_touchdown(&v),
                         Some(other) => other,
@@ -1256,7 +1270,10 @@ impl Mission {
         let Some(t) = self.opts.target_m else {
             return Outcome::Reached;
         };
-        let d = (v.position.x - t[0]).hypot(v.position.y - t[1]);
+        let [x, y] = self
+            .untrusted_since_xy
+            .unwrap_or([v.position.x, v.position.y]);
+        let d = (x - t[0]).hypot(y - t[1]);
         if d <= self.reach_m {
             Outcome::Reached
         } else {
@@ -1272,6 +1289,19 @@ impl Mission {
     pub fn placed_map(&self) -> Option<(&RoutePlanner, [f64; 2])> {
         let p = self.planner.as_deref().filter(|_| self.placed)?;
         Some((p, p.map_origin_in_local()))
+    }
+
+    /// Whether PX4's horizontal position is trusted now. In localization mode PX4 flies on
+    /// relax's own ODOMETRY, and in the landing's last metre the scan plane meets the floor:
+    /// the match loses hold and PX4 drifts (in the real PX4 SITL by 13-25 m within seconds of
+    /// the touchdown). The touchdown is then judged where the position was last trusted: the
+    /// vehicle stood still over the target there, and PX4's Land goes straight down.
+    pub fn set_position_trusted(&mut self, trusted: bool, v: &VehicleState) {
+        if trusted {
+            self.untrusted_since_xy = None;
+        } else if self.untrusted_since_xy.is_none() {
+            self.untrusted_since_xy = Some([v.position.x, v.position.y]);
+        }
     }
 
     /// The heading aid's correction of PX4's heading, radians ([`crate::heading`]).
@@ -1549,5 +1579,36 @@ fn with_yaw(sp: Setpoint, yaw: f64) -> Setpoint {
     match sp {
         Setpoint::Position { position, .. } => Setpoint::Position { position, yaw },
         Setpoint::Velocity { velocity, .. } => Setpoint::Velocity { velocity, yaw },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_touchdown_is_judged_where_the_position_was_last_trusted() {
+        let opts = MissionOptions {
+            target_m: Some([0.0, -14.0]),
+            ..MissionOptions::default()
+        };
+        let mut m = Mission::new(opts, None);
+        let mut v = VehicleState {
+            position: Vector3::new(0.2, -13.9, 0.4),
+            ..VehicleState::default()
+        };
+        m.set_position_trusted(true, &v);
+        assert_eq!(m.judge_touchdown(&v), Outcome::Reached);
+        // GIVEN the localization lost over the target, and PX4 dead-reckoning 13 m away
+        m.set_position_trusted(false, &v);
+        v.position.x = 13.0;
+        m.set_position_trusted(false, &v);
+        // THEN the touchdown is where the position was last trusted
+        assert_eq!(m.judge_touchdown(&v), Outcome::Reached);
+        // WHEN the position is trusted again THEN PX4's own position is judged
+        m.set_position_trusted(true, &v);
+        assert!(
+            matches!(m.judge_touchdown(&v), Outcome::Aborted(t) if t.contains("outside the reach radius"))
+        );
     }
 }

@@ -115,6 +115,8 @@ impl ParamCheckOptions {
         if localization {
             v.push(("EKF2_EV_CTRL".to_string(), true));
             v.push(("EKF2_GPS_CTRL".to_string(), true));
+            // Not required: PX4 before v1.14 named it EKF2_HGT_MODE.
+            v.push(("EKF2_HGT_REF".to_string(), false));
         }
         let n = self.mavlink_instance;
         // A SITL build has no MAV_n_CONFIG (its links are started by script): not required.
@@ -223,7 +225,7 @@ pub fn judge(
                 "COM_OBL_RC_ACT reads as a float ({v}): not PX4's integer parameter"
             )),
         },
-        "EKF2_EV_CTRL" | "EKF2_GPS_CTRL" => match int {
+        "EKF2_EV_CTRL" | "EKF2_GPS_CTRL" | "EKF2_HGT_REF" => match int {
             Some(_) => Verdict::Ok,
             None => Verdict::Refuse(format!(
                 "{name} reads as a float ({v}): written as a float, not byte-wise; set it again as an integer"
@@ -344,7 +346,13 @@ impl ParamCheck {
         else {
             return Verdict::Ok;
         };
+        // Without GPS a GPS height reference holds a stale height: in the real PX4 SITL the
+        // vehicle sank from 2.1 m to 0.2 m while EKF2 still read 2 m.
+        let height = self.value("EKF2_HGT_REF");
         match (ev & 1 != 0, gps & 1 != 0) {
+            (true, false) if height == Some(1) => Verdict::Refuse(format!(
+                "EKF2_HGT_REF is 1 (GPS) and EKF2_GPS_CTRL is {gps}: without GPS EKF2 has no height reference and holds a stale height; set EKF2_HGT_REF 2 (range finder) or 0 (barometer)"
+            )),
             (true, _) => Verdict::Ok,
             (false, true) => Verdict::Warn(format!(
                 "EKF2_EV_CTRL is {ev}: PX4 ignores relax's ODOMETRY and flies on GPS (EKF2_GPS_CTRL {gps}); set EKF2_EV_CTRL 1 (9 to fuse relax's yaw as well) to fly without GPS"
@@ -539,7 +547,7 @@ mod tests {
     #[test]
     fn localization_needs_px4_to_fuse_relax_odometry_without_gps() {
         use ParamValue::Int;
-        let check = |ev: i32, gps: i32| {
+        let check_h = |ev: i32, gps: i32, hgt: i32| {
             let mut c = ParamCheck::new(ParamCheckOptions::default(), true, 0.5);
             c.reads = ParamCheckOptions::default()
                 .wanted(true)
@@ -550,11 +558,13 @@ mod tests {
             c.on_value("COM_OBL_RC_ACT", Int(4));
             c.on_value("EKF2_EV_CTRL", Int(ev));
             c.on_value("EKF2_GPS_CTRL", Int(gps));
+            c.on_value("EKF2_HGT_REF", Int(hgt));
             for n in ["MAV_1_CONFIG", "MAV_1_MODE", "MAV_1_FORWARD"] {
                 c.on_unanswered(n);
             }
             (c.refusals(), c.warnings())
         };
+        let check = |ev: i32, gps: i32| check_h(ev, gps, 2);
         let (refused, _) = check(0, 0);
         assert_eq!(refused.len(), 1, "{refused:?}");
         assert!(refused[0].starts_with("EKF2_EV_CTRL is 0"), "{refused:?}");
@@ -565,6 +575,15 @@ mod tests {
             "{warned:?}"
         );
         assert!(check(15, 0).0.is_empty());
+        // Vision fused without GPS, but the height from GPS: refused, naming the parameter.
+        let (refused, _) = check_h(9, 0, 1);
+        assert_eq!(refused.len(), 1, "{refused:?}");
+        assert!(
+            refused[0].starts_with("EKF2_HGT_REF is 1 (GPS)"),
+            "{refused:?}"
+        );
+        assert!(check_h(9, 0, 0).0.is_empty(), "the barometer is a height");
+        assert!(check_h(9, 7, 1).0.is_empty(), "with GPS its height is fine");
         // A required parameter that PX4 never answered blocks.
         let mut c = ParamCheck::new(ParamCheckOptions::default(), false, 0.5);
         c.reads = vec![("COM_OBL_RC_ACT".into(), true, Some(None))];
@@ -581,6 +600,7 @@ mod tests {
         c.on_value("COM_OBL_RC_ACT", Int(4));
         c.on_value("EKF2_EV_CTRL", Int(9));
         c.on_value("EKF2_GPS_CTRL", Int(0));
+        c.on_value("EKF2_HGT_REF", Int(2));
         c.on_value("MAV_1_MODE", Int(2));
         assert!(!c.done(crate::time::Timestamp::ZERO));
         // WHEN the caller's time is up, THEN the rest count as unanswered
@@ -595,6 +615,7 @@ mod tests {
                 "COM_OBL_RC_ACT",
                 "EKF2_EV_CTRL",
                 "EKF2_GPS_CTRL",
+                "EKF2_HGT_REF",
                 "MAV_1_CONFIG",
                 "MAV_1_MODE",
                 "MAV_1_FORWARD",
@@ -604,10 +625,10 @@ mod tests {
         assert!(matches!(r[0].verdict, Verdict::Refuse(_)));
         assert_eq!(r[0].value, Some(Float(10.0)));
         assert_eq!(r[1].verdict, Verdict::Ok);
-        assert_eq!(r[4].value, None);
-        assert!(matches!(&r[4].verdict, Verdict::Warn(t) if t.contains("could not be read")));
+        assert_eq!(r[5].value, None);
+        assert!(matches!(&r[5].verdict, Verdict::Warn(t) if t.contains("could not be read")));
         assert_eq!(
-            r[7].verdict,
+            r[8].verdict,
             Verdict::Ok,
             "EKF2_EV_CTRL 9 fuses the position"
         );

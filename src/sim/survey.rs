@@ -365,6 +365,8 @@ pub fn gps_denied() -> super::px4::Px4Params {
     super::px4::Px4Params {
         EKF2_GPS_CTRL: 0,
         EKF2_EV_CTRL: 1,
+        // A height without GPS: the range finder, as the real-PX4 circuit sets.
+        EKF2_HGT_REF: 2,
         ..super::px4::Px4Params::default()
     }
 }

@@ -156,6 +156,11 @@ const GPS_DENIED_PARAMS: &[(&str, &str)] = &[
     ("EKF2_GPS_CTRL", "0"),
     ("SYS_HAS_GPS", "0"),
     ("EKF2_EV_CTRL", "9"),
+    // v1.16 takes its height from GPS by default, which holds a stale height with GPS off;
+    // the barometer alone let it wander 1.3 m (the lidar then saw over the arena's boxes).
+    // SIH's vehicle has a downward range finder.
+    ("EKF2_HGT_REF", "2"),
+    ("EKF2_RNG_CTRL", "2"),
     // A degraded match (quality 0) is PX4's own motion fed back: not fused.
     ("EKF2_EV_QMIN", "1"),
 ];

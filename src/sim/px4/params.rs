@@ -214,6 +214,10 @@ px4_params! {
     /// Vision delay relative to IMU measurements, milliseconds (0-300): subtracted from the
     /// ODOMETRY's time on PX4's clock ([`crate::sim::timesync`]) to get the time of the pose.
     EKF2_EV_DELAY: f32 = 0.0;
+    /// EKF2's height reference: 0 barometer, 1 GPS (v1.16's default), 2 range finder, 3
+    /// vision. Read by relaxd's parameter check; the stand-in's height does not depend on it
+    /// (in the real firmware GPS with GPS off holds a stale height: relaxd refuses that).
+    EKF2_HGT_REF: i32 = 1;
     /// Dead-reckoning time limit, microseconds: with no aiding fused for this long the local
     /// position is invalid.
     EKF2_NOAID_TOUT: i32 = 5_000_000;

@@ -1436,11 +1436,11 @@ fn param_and_mission_protocols() {
     let mut p = Px4Params::default();
     let unknown = p
         .apply_param_file(
-            "# comment\n1 1 COM_OBL_RC_ACT 0 6\nparam set MIS_TAKEOFF_ALT 1.5\nEKF2_HGT_REF 3\n",
+            "# comment\n1 1 COM_OBL_RC_ACT 0 6\nparam set MIS_TAKEOFF_ALT 1.5\nEKF2_OF_CTRL 1\n",
         )
         .expect("parses");
     assert_eq!((p.COM_OBL_RC_ACT, p.MIS_TAKEOFF_ALT), (0, 1.5));
-    assert_eq!(unknown, vec!["EKF2_HGT_REF".to_string()]);
+    assert_eq!(unknown, vec!["EKF2_OF_CTRL".to_string()]);
     assert!(p.apply_param_file("COM_OBL_RC_ACT x\n").is_err());
 }
 
