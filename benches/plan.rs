@@ -10,12 +10,13 @@
 
 use std::path::Path;
 
-use relax::planning::bench::{BenchOptions, load_bench_map, ompl_options_for, run_bench, run_ompl};
+use relax::planning::bench::{
+    BenchOptions, MAPS_DIR, load_bench_map, ompl_options_for, run_bench, run_ompl,
+};
 
 fn main() {
     // `cargo bench` passes `--bench`; nothing else is parsed.
-    let dir = std::env::var("RELAX_MAPS")
-        .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps").into());
+    let dir = std::env::var("RELAX_MAPS").unwrap_or_else(|_| MAPS_DIR.into());
     let mut opts = BenchOptions::default();
     if let Ok(s) = std::env::var("PLAN_SEEDS") {
         opts.seeds = s.parse().unwrap_or(opts.seeds);

@@ -25,8 +25,8 @@ pub struct PlanningConfig {
     /// The margin kept by the vehicle-radius grid, the fallback when a pocket of bars leaves
     /// no way out at the full clearance, metres (0 to `inflate.margin_m`). Default 0.15: a
     /// route with none passes the vehicle's edge along the bar, and real PX4 (SIH) holds a
-    /// position setpoint only to 0.1-0.3 m; two of six farm flights against it touched a bar
-    /// or a gate post that way.
+    /// position setpoint only to 0.1-0.3 m: its farm collisions came from passing a bar's or a
+    /// gate post's end at 0.22-0.27 m.
     pub squeeze_margin_m: f64,
     /// Seed of the sampling planners (plans are reproducible).
     pub seed: u64,

@@ -343,7 +343,7 @@ fn bench_plan() {
     let rows = v["rows"].as_array().expect("rows");
     assert!(!rows.is_empty());
     has(&rows[0], &["map", "planner", "runs", "successes"]);
-    assert!(err.contains("shared maps skipped"), "{err}");
+    assert!(err.contains("benchmark maps skipped"), "{err}");
 }
 
 #[test]

@@ -1315,9 +1315,9 @@ mod tests {
 
     #[test]
     fn benchmark_maps_load() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/maps");
+        let dir = Path::new(crate::planning::bench::MAPS_DIR);
         let mut n = 0;
-        for e in fs::read_dir(&dir).expect("readable folder") {
+        for e in fs::read_dir(dir).expect("readable folder") {
             let p = e.expect("dir entry").path();
             if p.extension().and_then(|x| x.to_str()) != Some("yaml") {
                 continue;

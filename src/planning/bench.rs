@@ -604,11 +604,14 @@ pub struct OmplOptions {
     pub timeout_s: f64,
 }
 
+/// The repository's benchmark maps (data/maps), as built into this binary.
+pub const MAPS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps");
+
 impl Default for OmplOptions {
     fn default() -> Self {
         OmplOptions {
             repo_root: PathBuf::from(env!("CARGO_MANIFEST_DIR")),
-            maps_dir: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/data/maps")),
+            maps_dir: PathBuf::from(MAPS_DIR),
             only: Vec::new(),
             planners: ["rrt", "rrt-connect", "rrt-star"]
                 .iter()

@@ -28,7 +28,7 @@ pub enum BenchMapArg {
 #[derive(Subcommand, Debug)]
 pub enum BenchCmd {
     /// The mission planners on generated maps (1000 x 1000 cells: rectangles at ~24% and ~41%,
-    /// a maze), the shared benchmark maps and the farm's survey map, beside OMPL's published
+    /// a maze), the benchmark maps (data/maps) and the farm's survey map, beside OMPL's published
     /// native timings.
     Plan {
         /// Runs per sampling planner (median reported), >= 1.
@@ -50,7 +50,7 @@ pub enum BenchCmd {
         /// OMPL wheel results (JSON from bench/ompl/run.py) to print beside ours.
         #[arg(long, conflicts_with = "ompl")]
         ompl_json: Option<PathBuf>,
-        /// Run the OMPL side too (bench/ompl/run.py on the shared maps; runs
+        /// Run the OMPL side too (bench/ompl/run.py on the benchmark maps; runs
         /// bench/ompl/setup.sh first if .venv-bench is missing) and print it beside ours.
         #[arg(long)]
         ompl: bool,
@@ -316,7 +316,7 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
         BenchCmd::Plan {
             seeds,
             maps,
-            maps_dir: shared,
+            maps_dir,
             ompl_json,
             ompl,
             ompl_runs,
@@ -333,15 +333,18 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
                 })
                 .collect();
             let mut extra = Vec::new();
-            if shared.is_dir() {
+            if maps_dir.is_dir() {
                 for name in ["rects24_s1", "rects41_s2", "maze_s3"] {
-                    let yaml = shared.join(format!("{name}.yaml"));
+                    let yaml = maps_dir.join(format!("{name}.yaml"));
                     if yaml.exists() {
                         extra.push(load_bench_map(&yaml)?);
                     }
                 }
             } else {
-                eprintln!("note: {} not found; shared maps skipped", shared.display());
+                eprintln!(
+                    "note: {} not found; benchmark maps skipped",
+                    maps_dir.display()
+                );
             }
             // The farm's survey map (fences, house, trees; 0.1 m cells), house to tower.
             let farm = Scenario::builtin("farm")?;
@@ -368,12 +371,12 @@ pub fn bench(what: BenchCmd, json: bool) -> Result<ExitCode> {
                     .with_context(|| format!("{}: not OMPL bench JSON", p.display()))?;
             }
             if ompl {
-                let mut o = ompl_options_for(&report, &opts, &shared);
+                let mut o = ompl_options_for(&report, &opts, &maps_dir);
                 if o.only.is_empty() {
-                    bail!("--ompl: no shared map YAML in {}", shared.display());
+                    bail!("--ompl: no benchmark map YAML in {}", maps_dir.display());
                 }
-                o.maps_dir = std::fs::canonicalize(&shared)
-                    .with_context(|| format!("cannot resolve {}", shared.display()))?;
+                o.maps_dir = std::fs::canonicalize(&maps_dir)
+                    .with_context(|| format!("cannot resolve {}", maps_dir.display()))?;
                 o.runs = ompl_runs.unwrap_or(seeds);
                 report = report.with_ompl_entries(&run_ompl(&o)?);
             }
