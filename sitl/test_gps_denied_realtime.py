@@ -3,9 +3,9 @@ EKF2 on relax's ODOMETRY alone; relaxd localizes in the arena's survey map by sc
 flies the square circuit to the target.
 
 Only the stand-in flies it here. Against the real PX4 v1.16 SITL (height from SIH's range
-finder, EKF2_HGT_REF 2) the circuit was reached in 4 of 5 runs with the defaults; in the fifth,
+finder, EKF2_HGT_REF 2) the circuit was reached in 6 of 7 runs with the defaults; in the other,
 flying beside the east wall, the match slid along the wall with PX4's own drift until the
-localization diverged and relaxd landed (BENCHMARKS.md). A flight that fails one run in five
+localization diverged and relaxd landed (BENCHMARKS.md). A flight that fails one run in seven
 would fail the suite at random, so it joins once that is mended.
 """
 import json
