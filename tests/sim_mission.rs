@@ -244,3 +244,49 @@ fn the_heading_aid_keeps_a_wandering_compass_off_the_bars() {
         "{text}"
     );
 }
+
+/// The farm, seed 0, with the committed D3QN; `shield` on or off.
+fn farm_d3qn(shield: bool) -> LockstepRun {
+    let sc = Scenario::builtin("farm").unwrap();
+    let mut cfg = Config::default();
+    cfg.policy.kind = "onnx".into();
+    if !shield {
+        cfg.navigator.shield_m = 0.0;
+    }
+    let policy = Flight::policy_from_config(&cfg).expect("the built-in D3QN loads");
+    let planner = Some(planner(&sc, &cfg));
+    run_mission(sc, 0, cfg, policy, planner, &LockstepOptions::default())
+}
+
+#[test]
+fn the_shields_overrides_and_the_least_clearance_are_counted() {
+    // GIVEN the D3QN behind the shield on the farm
+    let run = farm_d3qn(true);
+    assert!(run.shield.decisions > 100, "{:?}", run.shield);
+    // THEN the shield replaced some of its moves, and the flight kept clear of everything
+    assert!(run.shield.replaced > 0, "{:?}", run.shield);
+    let share = run.shield.overrides_per_100();
+    assert!(share > 0.0 && share < 100.0, "{share}");
+    assert!(
+        run.report.collisions.is_empty(),
+        "{:?}",
+        run.report.collisions
+    );
+    assert!(
+        run.min_clearance_m > 0.0 && run.min_clearance_m < 2.0,
+        "{}",
+        run.min_clearance_m
+    );
+    // GIVEN the same without the shield THEN nothing is replaced, and where the judge saw a
+    // collision the least clearance is below zero
+    let bare = farm_d3qn(false);
+    assert_eq!((bare.shield.replaced, bare.shield.held), (0, 0));
+    assert!(bare.shield.decisions > 0);
+    assert_eq!(
+        bare.report.collisions.is_empty(),
+        bare.min_clearance_m >= 0.0,
+        "{} {:?}",
+        bare.min_clearance_m,
+        bare.report.collisions
+    );
+}

@@ -19,6 +19,7 @@ use crate::mapping::live::SaveReason;
 use crate::mapping::map_file::MapImage;
 use crate::mission::StartMode;
 use crate::msg::Pose2;
+use crate::navigator::ShieldVerdict;
 use crate::policy::Policy;
 use crate::recorder::{FlightSetup, LidarInput, Recorder, RecorderOptions, RecorderSummary};
 use crate::route::RoutePlanner;
@@ -156,9 +157,32 @@ impl Default for LockstepOptions {
     }
 }
 
+/// What the safety shield did over a flight's decisions.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
+pub struct ShieldTally {
+    /// Navigator decisions made.
+    pub decisions: u64,
+    /// Decisions where the shield replaced the policy's move.
+    pub replaced: u64,
+    /// Decisions where the shield excluded every move and held the position.
+    pub held: u64,
+}
+
+impl ShieldTally {
+    /// Overrides (replaced or held) per 100 decisions; 0 without decisions.
+    pub fn overrides_per_100(&self) -> f64 {
+        100.0 * (self.replaced + self.held) as f64 / self.decisions.max(1) as f64
+    }
+}
+
 /// A finished lockstep run.
 #[derive(Debug)]
 pub struct LockstepRun {
+    /// What the shield did to the policy's decisions.
+    pub shield: ShieldTally,
+    /// The smallest distance from the vehicle's edge to an obstacle along the flown track,
+    /// metres (negative: it overlapped one); infinite in a world without obstacles.
+    pub min_clearance_m: f64,
     /// The ground truth's verdict.
     pub report: MissionReport,
     /// The flown track in the world frame.
@@ -353,6 +377,7 @@ pub fn run_mission(
     let mut to_px4 = Deframer::default();
     let mut bytes = Vec::with_capacity(512);
     let mut decision_ns = Vec::new();
+    let mut shield = ShieldTally::default();
     let mut replan_ns = Vec::new();
     let px4_header = |seq: u8| MavHeader {
         system_id: 1,
@@ -477,8 +502,16 @@ pub fn run_mission(
         while let Some(scan) = lidar.poll_scan() {
             let t0 = opts.time_decisions.then(std::time::Instant::now);
             let d = flight.handle_scan(now, &scan);
-            if let (Some(t0), Some(_)) = (t0, d) {
+            if let (Some(t0), Some(_)) = (t0, &d) {
                 decision_ns.push(t0.elapsed().as_nanos() as u64);
+            }
+            if let Some(d) = &d {
+                shield.decisions += 1;
+                match d.shield {
+                    ShieldVerdict::Replaced => shield.replaced += 1,
+                    ShieldVerdict::Held => shield.held += 1,
+                    ShieldVerdict::Off | ShieldVerdict::Passed => {}
+                }
             }
         }
         if let (Some(latency), Some(job)) = (opts.replan_latency, flight.poll_replan()) {
@@ -585,7 +618,15 @@ pub fn run_mission(
         recording = Some(r.finish().map_err(|e| e.to_string()));
     }
     let daemon_outcome = flight.outcome().map(|o| format!("{o:?}"));
+    let radius = sitl.scenario().vehicle.radius;
+    let min_clearance_m = sitl
+        .track()
+        .iter()
+        .map(|p| sitl.world().clearance(*p).0 - radius)
+        .fold(f64::INFINITY, f64::min);
     LockstepRun {
+        shield,
+        min_clearance_m,
         report: MissionReport::from_sitl(&sitl, seed, daemon_outcome),
         track: sitl.track().to_vec(),
         decision_ns,

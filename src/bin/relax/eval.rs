@@ -6,7 +6,7 @@ use relax::policy::{
     ACTIONS, Action, DirectPolicy, Observation, OnnxEngine, Policy, QNetwork, QNetworkPolicy,
     ReactiveBaseline,
 };
-use relax::sim::lockstep::{LockstepOptions, run_mission};
+use relax::sim::lockstep::{LockstepOptions, ShieldTally, run_mission};
 use relax::sim::report::{MissionReport, SimOutcome};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -184,8 +184,16 @@ pub fn policy_from_spec(spec: &str, cfg: &Config, announce: bool) -> Result<Box<
 struct Row {
     name: String,
     reports: Vec<MissionReport>,
+    /// The shield's work summed over the row's episodes.
+    shield: ShieldTally,
+    /// The least clearance flown in any of the row's episodes, metres.
+    min_clearance_m: f64,
     infer_ns: Vec<u64>,
 }
+
+/// One evaluated episode: its seed, the judge's report, the shield's tally and the least
+/// clearance flown.
+type Episode = (u64, MissionReport, ShieldTally, f64);
 
 fn percentile_us(sorted: &[u64], q: f64) -> f64 {
     if sorted.is_empty() {
@@ -255,7 +263,7 @@ pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
         let lockstep = &lockstep;
         let seeds: Vec<u64> = (args.seed..args.seed + args.episodes).collect();
         let threads = usize::from(args.threads);
-        let results: Vec<Result<(u64, MissionReport)>> = std::thread::scope(|sc| {
+        let results: Vec<Result<Episode>> = std::thread::scope(|sc| {
             let handles: Vec<_> = (0..threads)
                 .map(|t| {
                     let seeds = &seeds;
@@ -263,7 +271,7 @@ pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
                     let scenario = &scenario;
                     let planner = &planner;
                     let ns = ns.clone();
-                    sc.spawn(move || -> Vec<Result<(u64, MissionReport)>> {
+                    sc.spawn(move || -> Vec<Result<Episode>> {
                         seeds
                             .iter()
                             .skip(t)
@@ -281,7 +289,7 @@ pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
                                     planner.clone(),
                                     &episode_options(lockstep, seed),
                                 );
-                                Ok((seed, run.report))
+                                Ok((seed, run.report, run.shield, run.min_clearance_m))
                             })
                             .collect()
                     })
@@ -300,17 +308,29 @@ pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
         for r in results {
             reports.push(r?);
         }
-        reports.sort_by_key(|(s, _)| *s);
-        for (_, r) in &reports {
+        reports.sort_by_key(|(s, ..)| *s);
+        for (_, r, ..) in &reports {
             if r.outcome != SimOutcome::Reached {
                 eprintln!("  {}", r.summary());
             }
         }
+        let mut shield = ShieldTally::default();
+        for (_, _, t, _) in &reports {
+            shield.decisions += t.decisions;
+            shield.replaced += t.replaced;
+            shield.held += t.held;
+        }
+        let min_clearance_m = reports
+            .iter()
+            .map(|(.., c)| *c)
+            .fold(f64::INFINITY, f64::min);
         let mut infer_ns = ns.lock().map(|v| v.clone()).unwrap_or_default();
         infer_ns.sort_unstable();
         rows.push(Row {
             name,
-            reports: reports.into_iter().map(|(_, r)| r).collect(),
+            reports: reports.into_iter().map(|(_, r, ..)| r).collect(),
+            shield,
+            min_clearance_m,
             infer_ns,
         });
     }
@@ -321,9 +341,9 @@ pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
 fn print_rows(rows: &[Row], json: bool) -> Result<()> {
     println!();
     println!(
-        "| policy | episodes | success | collision | missed | timeout | mean time (s) | path / optimal | infer p50 (us) | infer p99 (us) |"
+        "| policy | episodes | success | collision | missed | timeout | mean time (s) | path / optimal | shield overrides / 100 decisions | least clearance (m) | infer p50 (us) | infer p99 (us) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut out = Vec::new();
     for row in rows {
         let n = row.reports.len().max(1) as f64;
@@ -348,7 +368,7 @@ fn print_rows(rows: &[Row], json: bool) -> Result<()> {
             percentile_us(&row.infer_ns, 0.99),
         );
         println!(
-            "| {} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.1} | {:.2} | {:.2} | {:.2} |",
+            "| {} | {} | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
             row.name,
             row.reports.len(),
             100.0 * count(SimOutcome::Reached),
@@ -357,6 +377,8 @@ fn print_rows(rows: &[Row], json: bool) -> Result<()> {
             100.0 * count(SimOutcome::Timeout),
             mean_time,
             path_ratio,
+            row.shield.overrides_per_100(),
+            row.min_clearance_m,
             p50,
             p99
         );
@@ -368,6 +390,11 @@ fn print_rows(rows: &[Row], json: bool) -> Result<()> {
             "missed_rate": count(SimOutcome::Missed),
             "timeout_rate": count(SimOutcome::Timeout),
             "path_ratio": path_ratio,
+            "decisions": row.shield.decisions,
+            "shield_replaced": row.shield.replaced,
+            "shield_held": row.shield.held,
+            "shield_overrides_per_100": row.shield.overrides_per_100(),
+            "min_clearance_m": row.min_clearance_m,
             "mean_time_s": mean_time,
             "infer_p50_us": p50,
             "infer_p99_us": p99,
