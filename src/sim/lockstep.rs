@@ -168,6 +168,14 @@ pub struct ShieldTally {
     pub held: u64,
 }
 
+impl std::ops::AddAssign for ShieldTally {
+    fn add_assign(&mut self, o: Self) {
+        self.decisions += o.decisions;
+        self.replaced += o.replaced;
+        self.held += o.held;
+    }
+}
+
 impl ShieldTally {
     /// Overrides (replaced or held) per 100 decisions; 0 without decisions.
     pub fn overrides_per_100(&self) -> f64 {
@@ -180,8 +188,7 @@ impl ShieldTally {
 pub struct LockstepRun {
     /// What the shield did to the policy's decisions.
     pub shield: ShieldTally,
-    /// The smallest distance from the vehicle's edge to an obstacle along the flown track,
-    /// metres (negative: it overlapped one); infinite in a world without obstacles.
+    /// [`super::surroundings::Surroundings::least_clearance_m`] of the flight.
     pub min_clearance_m: f64,
     /// The ground truth's verdict.
     pub report: MissionReport,
@@ -618,15 +625,9 @@ pub fn run_mission(
         recording = Some(r.finish().map_err(|e| e.to_string()));
     }
     let daemon_outcome = flight.outcome().map(|o| format!("{o:?}"));
-    let radius = sitl.scenario().vehicle.radius;
-    let min_clearance_m = sitl
-        .track()
-        .iter()
-        .map(|p| sitl.world().clearance(*p).0 - radius)
-        .fold(f64::INFINITY, f64::min);
     LockstepRun {
         shield,
-        min_clearance_m,
+        min_clearance_m: sitl.surroundings().least_clearance_m(),
         report: MissionReport::from_sitl(&sitl, seed, daemon_outcome),
         track: sitl.track().to_vec(),
         decision_ns,

@@ -225,6 +225,16 @@ impl Surroundings {
         self.path_m
     }
 
+    /// The smallest distance from the vehicle's edge to an obstacle along the track, metres
+    /// (negative: it overlapped one); infinite in a world without obstacles.
+    pub fn least_clearance_m(&self) -> f64 {
+        let radius = self.scenario.vehicle.radius;
+        self.track
+            .iter()
+            .map(|p| self.world.clearance(*p).0 - radius)
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// Collisions so far.
     pub fn collisions(&self) -> &[Collision] {
         &self.collisions

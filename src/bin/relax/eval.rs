@@ -316,9 +316,7 @@ pub fn eval(mut args: EvalArgs, json: bool) -> Result<ExitCode> {
         }
         let mut shield = ShieldTally::default();
         for (_, _, t, _) in &reports {
-            shield.decisions += t.decisions;
-            shield.replaced += t.replaced;
-            shield.held += t.held;
+            shield += *t;
         }
         let min_clearance_m = reports
             .iter()
