@@ -8,11 +8,11 @@ use crate::autopilot::params::VisionFusion;
 use crate::autopilot::{Link, LinkEvent};
 use crate::config::Config;
 use crate::heading::{HeadingAid, HeadingAidConfig};
-use crate::localization::{LiveLocalizer, OdometrySend};
+use crate::localization::{LandingHold, LiveLocalizer, OdometrySend};
 use crate::mapping::live::{LiveMapper, MapSave};
 use crate::mapping::localizer::LocStatus;
 use crate::mission::{Mission, Outcome, Phase, StartReply};
-use crate::msg::{Scan, Severity};
+use crate::msg::{FlightMode, Scan, Severity};
 use crate::navigator::{NavDecision, Navigator, NavigatorError};
 use crate::policy::Policy;
 use crate::recorder::{FlightTap, Record, RecordSink, ScanIn};
@@ -38,6 +38,8 @@ pub struct Flight {
     heading_off: bool,
     /// `[localization] odometry`.
     odometry: OdometrySend,
+    /// The pose PX4 fuses, held in Land once the match is lost near the floor.
+    landing_hold: LandingHold,
     /// Localization mode: whether PX4 fuses the ODOMETRY, from EKF2_EV_CTRL; None until it
     /// is asked for (with the link's first timer, once the localizer is set).
     vision: Option<VisionFusion>,
@@ -110,6 +112,7 @@ impl Flight {
             heading: None,
             heading_off: false,
             odometry: config.localization.odometry,
+            landing_hold: LandingHold::default(),
             vision: None,
             read_params: config.autopilot.params.enabled,
             notes: Vec::new(),
@@ -379,6 +382,18 @@ impl Flight {
         if let Some(l) = &mut self.localizer
             && let Some(odo) = l.poll_odometry(now, self.link.vehicle())
         {
+            let in_land = matches!(self.mission.phase(), Phase::Landing)
+                && self.link.vehicle().mode == Some(FlightMode::Land);
+            let tracking = l.status() == Some(LocStatus::Tracking);
+            let (odo, began) = self.landing_hold.apply(odo, in_land, tracking);
+            if let Some(h) = began {
+                let text = format!(
+                    "relax: landing: the match is lost near the floor; PX4 is told the vehicle stays at ({:.2}, {:.2}) until it leaves Land",
+                    h.position.x, h.position.y
+                );
+                self.link.status_text(Severity::Info, &text);
+                self.notes.push((Severity::Info, text));
+            }
             // Polled either way, so that the localizer's schedule moves on.
             if self.odometry_wanted() {
                 self.link.odometry(&odo);

@@ -350,6 +350,67 @@ impl LiveLocalizer {
     }
 }
 
+/// The landing's hold on the poses PX4 fuses.
+///
+/// In the landing's last decimetres and on the ground the scan plane tilts into the floor
+/// (the real PX4 SITL touched down at 2-5 degrees): the levelled scan keeps a few returns or
+/// none, and the match is lost. Without a fused position EKF2 dead-reckons, and on the ground
+/// its velocity ran away to 1.4 m/s within seconds. PX4's controller then tilted the landed
+/// vehicle by up to 20 degrees against that drift and its land detector waited 9 s. A vehicle
+/// in PX4's Land mode descends on the spot and a landed one does not move, so from the first
+/// scan that does not track in Land, the pose last sent goes on being sent, unchanged but
+/// for its time and attitude, until the vehicle leaves Land (it disarmed, or a pilot took it).
+#[derive(Clone, Debug, Default)]
+pub struct LandingHold {
+    last_sent: Option<OdometryInput>,
+    held: Option<OdometryInput>,
+}
+
+impl LandingHold {
+    /// The ODOMETRY to send in place of `odo`. `in_land`: the mission is landing and PX4 is in
+    /// Land; `tracking`: the localizer's latest scan tracked. Returns the held pose when the
+    /// hold began with this call.
+    pub fn apply(
+        &mut self,
+        odo: OdometryInput,
+        in_land: bool,
+        tracking: bool,
+    ) -> (OdometryInput, Option<OdometryInput>) {
+        if !in_land {
+            self.held = None;
+        } else if self.held.is_none() && !tracking {
+            // Only a pose PX4 fused is worth holding (quality -1 and 0 are not fused).
+            self.held = self.last_sent.filter(|o| o.quality > 0);
+            if let Some(h) = self.held {
+                return (Self::hold(h, &odo), Some(h));
+            }
+        }
+        match self.held {
+            Some(h) => (Self::hold(h, &odo), None),
+            None => {
+                self.last_sent = Some(odo);
+                (odo, None)
+            }
+        }
+    }
+
+    /// Whether the poses sent are held.
+    pub fn holding(&self) -> bool {
+        self.held.is_some()
+    }
+
+    /// `held` as of `now`'s time, attitude and height (those are PX4's own).
+    fn hold(held: OdometryInput, now: &OdometryInput) -> OdometryInput {
+        OdometryInput {
+            stamp: now.stamp,
+            roll: now.roll,
+            pitch: now.pitch,
+            position: Vector3::new(held.position.x, held.position.y, now.position.z),
+            ..held
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -360,6 +421,69 @@ mod tests {
             velocity: [vx, vy],
             at: Timestamp::from_secs_f64(t_s),
         }
+    }
+
+    fn odometry(x: f64, t_s: f64, quality: i8) -> OdometryInput {
+        OdometryInput {
+            stamp: Timestamp::from_secs_f64(t_s),
+            position: Vector3::new(x, 2.0, 0.5),
+            roll: 0.01,
+            pitch: 0.02,
+            yaw: 0.3,
+            var_xy_m2: 0.004,
+            // Finite, so that poses compare equal (relax sends NaN).
+            var_z_m2: 1.0,
+            var_yaw_rad2: 0.001,
+            reset_counter: 3,
+            quality,
+            local_frd: false,
+        }
+    }
+
+    #[test]
+    fn the_landing_holds_the_last_fused_pose_once_the_match_is_lost_and_only_in_land() {
+        let mut hold = LandingHold::default();
+        // Cruising, and landing while the match tracks: the poses go out as they are.
+        let (o, began) = hold.apply(odometry(1.0, 1.0, 90), false, false);
+        assert_eq!((o, began), (odometry(1.0, 1.0, 90), None));
+        let (o, began) = hold.apply(odometry(1.1, 1.1, 80), true, true);
+        assert_eq!((o, began), (odometry(1.1, 1.1, 80), None));
+        // The match is lost in Land: the last pose sent is held from then on, at the new
+        // time, attitude and height; the slide in x and the failed quality do not go out.
+        let mut lost = odometry(1.6, 1.2, -1);
+        lost.roll = 0.07;
+        lost.position.z = 0.1;
+        let (o, began) = hold.apply(lost, true, false);
+        assert_eq!(began, Some(odometry(1.1, 1.1, 80)));
+        assert!(hold.holding());
+        assert_eq!(
+            (o.position, o.stamp, o.roll, o.quality, o.reset_counter),
+            (Vector3::new(1.1, 2.0, 0.1), lost.stamp, 0.07, 80, 3)
+        );
+        // A match that tracks again does not end the hold (on the ground it slides).
+        let (o, began) = hold.apply(odometry(2.0, 1.3, 95), true, true);
+        assert_eq!(
+            (o.position.x, o.stamp, began),
+            (1.1, Timestamp::from_secs_f64(1.3), None)
+        );
+        // Out of Land (disarmed, or a pilot's mode): the poses go out as they are again.
+        let (o, _) = hold.apply(odometry(2.1, 1.4, 95), false, true);
+        assert_eq!(o, odometry(2.1, 1.4, 95));
+        assert!(!hold.holding());
+    }
+
+    #[test]
+    fn the_landing_holds_nothing_px4_did_not_fuse() {
+        // GIVEN the match already lost before the landing (a divergence landing): the last
+        // pose sent carried quality 0
+        let mut hold = LandingHold::default();
+        hold.apply(odometry(1.0, 1.0, 0), false, false);
+        // THEN nothing is held: PX4's own failsafe and estimate keep the vehicle
+        let (o, began) = hold.apply(odometry(1.5, 1.1, -1), true, false);
+        assert_eq!(
+            (o, began, hold.holding()),
+            (odometry(1.5, 1.1, -1), None, false)
+        );
     }
 
     #[test]

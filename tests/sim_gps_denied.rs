@@ -6,7 +6,7 @@ mod common;
 
 use relax::flight::Flight;
 use relax::sim::lockstep::run_mission;
-use relax::sim::lockstep::{Fault, LockstepRun};
+use relax::sim::lockstep::{Fault, LockstepRun, OdometrySent};
 use relax::sim::px4::NavMode;
 use relax::sim::scenario::Scenario;
 use relax::sim::survey::{
@@ -153,6 +153,63 @@ fn odometry_cut_in_flight_drifts_and_px4_descends_not_silently() {
         at_end > 0.2 && at_end > at_invalid,
         "the estimate drifts without vision: {at_invalid:.3} -> {at_end:.3} m"
     );
+}
+
+#[test]
+fn a_scan_lost_in_the_floor_on_landing_holds_the_last_fused_pose_until_disarmed() {
+    // GIVEN the circuit, with every revolution below 0.4 m empty once airborne: the scan
+    // plane in the floor, as the real PX4 SITL's vehicle touched down tilted
+    let (_, run) = localization_flight(vec![Fault::LidarBlindBelow {
+        from_s: 30.0,
+        until_s: f64::INFINITY,
+        below_m: 0.4,
+    }]);
+    let notes = common::Notes::of(&run);
+    let (held_at, _) = run
+        .notes
+        .iter()
+        .find(|(_, n)| n.contains("the match is lost near the floor"))
+        .unwrap_or_else(|| panic!("no hold: {notes:?}"));
+    let landing = run.notes.iter().find(|(_, n)| n.contains("landing:"));
+    assert!(
+        landing.is_some_and(|(t, _)| t <= held_at),
+        "the hold is for the landing only: {notes:?}"
+    );
+    let (done_at, _) = run
+        .notes
+        .iter()
+        .find(|(_, n)| n.contains("done:"))
+        .expect("the mission ends");
+    // THEN from then on until the vehicle disarms every ODOMETRY carries the pose last sent
+    // before it, with its quality (PX4 fuses it), however the match slides
+    let (before, after): (Vec<&OdometrySent>, Vec<_>) = run
+        .odometry_sent
+        .iter()
+        .filter(|o| o.t_s < *done_at)
+        .partition(|o| o.t_s < *held_at);
+    let last = before.last().expect("poses before the hold");
+    assert!(last.quality > 0, "the held pose was fused: {last:?}");
+    assert!(after.len() > 30, "{} poses after the hold", after.len());
+    for o in &after {
+        assert_eq!(
+            (o.xy, o.quality),
+            (last.xy, last.quality),
+            "at {:.2} s",
+            o.t_s
+        );
+    }
+    // AND the held pose is where the vehicle was (it descends on the spot)
+    let truth = run
+        .truth
+        .iter()
+        .find(|(t, _)| t.as_secs_f64() >= *held_at)
+        .expect("truth")
+        .1;
+    let off = (truth.x - last.xy[0]).hypot(truth.y - last.xy[1]);
+    assert!(off < 0.3, "held {:?}, truth {truth:?}: {off:.2} m", last.xy);
+    // AND the mission ends as without the fault: landed at the target, nothing hit
+    assert!(notes.any("done: target reached"), "{notes:?}");
+    assert!(run.report.collisions.is_empty(), "{}", run.report.summary());
 }
 
 #[test]

@@ -27,6 +27,17 @@ use crate::time::Timestamp;
 use mavlink::MavHeader;
 use std::time::Duration;
 
+/// One ODOMETRY the daemon core sent toward PX4.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct OdometrySent {
+    /// When, s.
+    pub t_s: f64,
+    /// Its position, PX4's local frame, ENU metres.
+    pub xy: [f64; 2],
+    /// Its quality (-1 failed, 0 unknown, 1-100).
+    pub quality: i8,
+}
+
 /// A fault injected into a lockstep run, between two simulated times (seconds).
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub enum Fault {
@@ -58,6 +69,17 @@ pub enum Fault {
         /// End, s.
         until_s: f64,
     },
+    /// Each revolution taken below `below_m` (true height above the ground) reaches relax
+    /// with no returns: the scan plane in the floor, as the real PX4 SITL's vehicle touched
+    /// down tilted by 2-5 degrees.
+    LidarBlindBelow {
+        /// Start, s.
+        from_s: f64,
+        /// End, s.
+        until_s: f64,
+        /// Height, metres.
+        below_m: f64,
+    },
     /// relaxd is asked to stop (SIGTERM: `systemctl stop`) at `from_s`, as the daemon asks
     /// the flight core ([`Flight::abort`]); `until_s` is not used.
     Shutdown {
@@ -74,7 +96,10 @@ impl Fault {
             Fault::LidarSilent { from_s, until_s }
             | Fault::CompanionToPx4Lost { from_s, until_s }
             | Fault::Px4ToCompanionLost { from_s, until_s }
-            | Fault::OdometryLost { from_s, until_s } => (from_s, until_s),
+            | Fault::OdometryLost { from_s, until_s }
+            | Fault::LidarBlindBelow {
+                from_s, until_s, ..
+            } => (from_s, until_s),
             Fault::Shutdown { from_s, .. } => (from_s, f64::INFINITY),
         };
         t >= a && t < b
@@ -232,6 +257,8 @@ pub struct LockstepRun {
     pub px4_states: Vec<(f64, super::px4::NavMode, bool, bool)>,
     /// GPS off: PX4's vision fusion counters at the end.
     pub px4_vision: Option<crate::sim::estimator::EvStats>,
+    /// Every ODOMETRY the daemon core sent (before any injected loss).
+    pub odometry_sent: Vec<OdometrySent>,
     /// Every message the daemon core sent toward PX4 (before any injected loss), by MAVLink
     /// name.
     pub companion_sent: std::collections::BTreeMap<&'static str, Sent>,
@@ -410,6 +437,7 @@ pub fn run_mission(
     let mut px4_estimate = Vec::new();
     let mut px4_states: Vec<(f64, super::px4::NavMode, bool, bool)> = Vec::new();
     let mut companion_sent = std::collections::BTreeMap::<&'static str, Sent>::new();
+    let mut odometry_sent = Vec::new();
     let mut next_truth = Timestamp::ZERO;
     loop {
         if !daemon_up && now >= daemon_start {
@@ -506,7 +534,15 @@ pub fn run_mission(
             }
             lidar.handle_timeout(now);
         }
-        while let Some(scan) = lidar.poll_scan() {
+        while let Some(mut scan) = lidar.poll_scan() {
+            let height = sitl.vehicle().position.z;
+            let blind = opts.faults.iter().any(|f| {
+                matches!(*f, Fault::LidarBlindBelow { below_m, .. } if height < below_m)
+                    && f.active(now.as_secs_f64())
+            });
+            if blind {
+                scan.samples.iter_mut().for_each(|s| s.range_m = 0.0);
+            }
             let t0 = opts.time_decisions.then(std::time::Instant::now);
             let d = flight.handle_scan(now, &scan);
             if let (Some(t0), Some(_)) = (t0, &d) {
@@ -587,7 +623,18 @@ pub fn run_mission(
                 sent.count += 1;
                 sent.bytes += f.raw.len() as u64;
                 sent.to_all = m.target_system_id().is_none_or(|s| s == 0);
-                let odometry = matches!(m, mavlink::dialects::common::MavMessage::ODOMETRY(_));
+                let odometry = match m {
+                    mavlink::dialects::common::MavMessage::ODOMETRY(o) => {
+                        // NED on the wire.
+                        odometry_sent.push(OdometrySent {
+                            t_s: now.as_secs_f64(),
+                            xy: [o.y as f64, o.x as f64],
+                            quality: o.quality,
+                        });
+                        true
+                    }
+                    _ => false,
+                };
                 if !(up_lost || odometry_lost && odometry) {
                     sitl.px4_receive_frame(LinkId::Onboard, f);
                 }
@@ -659,6 +706,7 @@ pub fn run_mission(
         px4_estimate,
         px4_states,
         companion_sent,
+        odometry_sent,
         signing: flight.link().signing_stats(),
         px4_signing_refused: sitl.px4().signing(LinkId::Onboard),
         px4_signed_frames,
