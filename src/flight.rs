@@ -8,7 +8,7 @@ use crate::autopilot::params::VisionFusion;
 use crate::autopilot::{Link, LinkEvent};
 use crate::config::Config;
 use crate::heading::{HeadingAid, HeadingAidConfig};
-use crate::localization::{LandingHold, LiveLocalizer, OdometrySend};
+use crate::localization::{LANDING_HOLD_BELOW_M, LandingHold, LiveLocalizer, OdometrySend};
 use crate::mapping::live::{LiveMapper, MapSave};
 use crate::mapping::localizer::LocStatus;
 use crate::mission::{Mission, Outcome, Phase, StartReply};
@@ -38,7 +38,7 @@ pub struct Flight {
     heading_off: bool,
     /// `[localization] odometry`.
     odometry: OdometrySend,
-    /// The pose PX4 fuses, held in Land once the match is lost near the floor.
+    /// The pose PX4 fuses, held in Land near the floor.
     landing_hold: LandingHold,
     /// Localization mode: whether PX4 fuses the ODOMETRY, from EKF2_EV_CTRL; None until it
     /// is asked for (with the link's first timer, once the localizer is set).
@@ -382,13 +382,19 @@ impl Flight {
         if let Some(l) = &mut self.localizer
             && let Some(odo) = l.poll_odometry(now, self.link.vehicle())
         {
+            // From relax's Land request on: PX4's heartbeat shows Land up to a second later,
+            // when the vehicle may already be on the floor. A pilot's mode ends the hold.
             let in_land = matches!(self.mission.phase(), Phase::Landing)
-                && self.link.vehicle().mode == Some(FlightMode::Land);
-            let tracking = l.status() == Some(LocStatus::Tracking);
-            let (odo, began) = self.landing_hold.apply(odo, in_land, tracking);
+                && matches!(
+                    self.link.vehicle().mode,
+                    Some(FlightMode::Land | FlightMode::Offboard)
+                );
+            let matching = l.status() == Some(LocStatus::Tracking)
+                && self.link.vehicle().position.z > LANDING_HOLD_BELOW_M;
+            let (odo, began) = self.landing_hold.apply(odo, in_land, matching);
             if let Some(h) = began {
                 let text = format!(
-                    "relax: landing: the match is lost near the floor; PX4 is told the vehicle stays at ({:.2}, {:.2}) until it leaves Land",
+                    "relax: landing: the scan plane nears the floor; PX4 is told the vehicle stays at ({:.2}, {:.2}) until it leaves Land",
                     h.position.x, h.position.y
                 );
                 self.link.status_text(Severity::Info, &text);

@@ -350,16 +350,23 @@ impl LiveLocalizer {
     }
 }
 
+/// PX4's height (above its local origin, the takeoff point) below which a landing in Land
+/// holds the pose ([`LandingHold`]) even while the match tracks: the landing's last metre, where
+/// the scan plane meets the floor. At the touchdown in the real PX4 SITL the matches slid
+/// 0.7 m while still tracking.
+pub const LANDING_HOLD_BELOW_M: f64 = 1.0;
+
 /// The landing's hold on the poses PX4 fuses.
 ///
-/// In the landing's last decimetres and on the ground the scan plane tilts into the floor
-/// (the real PX4 SITL touched down at 2-5 degrees): the levelled scan keeps a few returns or
-/// none, and the match is lost. Without a fused position EKF2 dead-reckons, and on the ground
+/// In the landing's last metre and on the ground the scan plane tilts into the floor (the real
+/// PX4 SITL touched down at 2-5 degrees): the levelled scan keeps a few returns or none, and
+/// the match slides or is lost. Without a fused position EKF2 dead-reckons, and on the ground
 /// its velocity ran away to 1.4 m/s within seconds. PX4's controller then tilted the landed
 /// vehicle by up to 20 degrees against that drift and its land detector waited 9 s. A vehicle
-/// in PX4's Land mode descends on the spot and a landed one does not move, so from the first
-/// scan that does not track in Land, the pose last sent goes on being sent, unchanged but
-/// for its time and attitude, until the vehicle leaves Land (it disarmed, or a pilot took it).
+/// in PX4's Land mode descends on the spot and a landed one does not move, so once in Land the
+/// match no longer counts (below [`LANDING_HOLD_BELOW_M`], or a scan that does not track), the
+/// pose last sent goes on being sent, unchanged but for its time and attitude, until the
+/// vehicle leaves Land (it disarmed, or a pilot took it).
 #[derive(Clone, Debug, Default)]
 pub struct LandingHold {
     last_sent: Option<OdometryInput>,
@@ -368,17 +375,17 @@ pub struct LandingHold {
 
 impl LandingHold {
     /// The ODOMETRY to send in place of `odo`. `in_land`: the mission is landing and PX4 is in
-    /// Land; `tracking`: the localizer's latest scan tracked. Returns the held pose when the
-    /// hold began with this call.
+    /// Land (or still in Offboard, relax's Land request on its way); `matching`: the localizer's latest scan tracked, above the landing's last metre.
+    /// Returns the held pose when the hold began with this call.
     pub fn apply(
         &mut self,
         odo: OdometryInput,
         in_land: bool,
-        tracking: bool,
+        matching: bool,
     ) -> (OdometryInput, Option<OdometryInput>) {
         if !in_land {
             self.held = None;
-        } else if self.held.is_none() && !tracking {
+        } else if self.held.is_none() && !matching {
             // Only a pose PX4 fused is worth holding (quality -1 and 0 are not fused).
             self.held = self.last_sent.filter(|o| o.quality > 0);
             if let Some(h) = self.held {

@@ -168,7 +168,7 @@ fn a_scan_lost_in_the_floor_on_landing_holds_the_last_fused_pose_until_disarmed(
     let (held_at, _) = run
         .notes
         .iter()
-        .find(|(_, n)| n.contains("the match is lost near the floor"))
+        .find(|(_, n)| n.contains("the scan plane nears the floor"))
         .unwrap_or_else(|| panic!("no hold: {notes:?}"));
     let landing = run.notes.iter().find(|(_, n)| n.contains("landing:"));
     assert!(
