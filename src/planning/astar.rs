@@ -74,20 +74,34 @@ impl Scratch {
     /// Ready for a search over `cells` cells: every node untouched. Returns the open stamp.
     fn begin(&mut self, cells: usize) -> u32 {
         if self.nodes.len() != cells || self.generation >= u32::MAX / 2 - 1 {
-            self.nodes.clear();
-            self.nodes.resize(
-                cells,
-                Node {
-                    g: f64::INFINITY,
-                    parent: NONE,
-                    stamp: 0,
-                },
-            );
+            self.nodes = zeroed_nodes(cells);
             self.generation = 0;
         }
         self.generation += 1;
         self.open.v.clear();
         2 * self.generation
+    }
+}
+
+/// `cells` untouched nodes from zeroed memory. Stamp 0 means untouched, and an untouched node's
+/// cost and parent are never read, so all-zero bytes are a valid start. A large zeroed
+/// allocation is fresh pages from the kernel that become resident only where a search writes:
+/// a search over a corner of the map does not cost the whole map's 16 bytes a cell (8 MB on a
+/// farm at 0.1 m).
+fn zeroed_nodes(cells: usize) -> Vec<Node> {
+    if cells == 0 {
+        return Vec::new();
+    }
+    let layout = std::alloc::Layout::array::<Node>(cells).expect("a grid's nodes fit in memory");
+    // SAFETY: the layout is not zero-sized (cells > 0, Node is 16 bytes); all-zero bytes are a
+    // valid Node (g 0.0, parent 0, stamp 0); the pointer comes from the global allocator with
+    // this very layout, which is what Vec frees it with, and every element is initialised.
+    unsafe {
+        let p = std::alloc::alloc_zeroed(layout).cast::<Node>();
+        if p.is_null() {
+            std::alloc::handle_alloc_error(layout);
+        }
+        Vec::from_raw_parts(p, cells, cells)
     }
 }
 
