@@ -12,6 +12,8 @@
 //! `clearance - sqrt(2)/2` cells of the current cell's centre can lie in a blocked cell, so the
 //! walk jumps to where the segment leaves that disk (sphere tracing on the distance field).
 
+use std::sync::Arc;
+
 use super::distance::squared_edt;
 use super::grid::{self, CellClass, OccGrid};
 use super::{PlanError, Point};
@@ -82,9 +84,12 @@ pub struct CostGrid {
     resolution: f64,
     origin: [f64; 3],
     radius_m: f64,
-    classes: Vec<CellClass>,
+    /// Shared by the copies of one map's grid: none changes it.
+    classes: Arc<[CellClass]>,
     /// Distance from each cell centre to the nearest occupied cell centre, m (inf if none).
-    obstacle_m: Vec<f32>,
+    /// Shared by the copies of one map's grid until [`CostGrid::add_obstacles`] writes to one
+    /// (copy on write): the in-flight re-planner keeps several copies of the survey's grid.
+    obstacle_m: Arc<Vec<f32>>,
     why: Vec<Blocked>,
     /// Distance from each cell centre to the nearest blocked cell centre as a code into
     /// [`CLEARANCE_CELLS`] (rounded down; 0 = blocked). One byte per cell keeps the array the
@@ -171,11 +176,13 @@ impl CostGrid {
             resolution: map.resolution,
             origin: map.origin,
             radius_m: r,
-            classes,
-            obstacle_m: d_occ
-                .into_iter()
-                .map(|d2| (d2.sqrt() * map.resolution) as f32)
-                .collect(),
+            classes: classes.into(),
+            obstacle_m: Arc::new(
+                d_occ
+                    .into_iter()
+                    .map(|d2| (d2.sqrt() * map.resolution) as f32)
+                    .collect(),
+            ),
             why,
             clearance,
         })
@@ -229,7 +236,9 @@ impl CostGrid {
                     // Also where an earlier disc already blocked the cell: the obstacle
                     // distance is the nearest disc's.
                     let om = (d * res - disc_m).max(0.0) as f32;
-                    self.obstacle_m[i] = self.obstacle_m[i].min(om);
+                    if om < self.obstacle_m[i] {
+                        Arc::make_mut(&mut self.obstacle_m)[i] = om;
+                    }
                     if self.clearance[i] != 0 {
                         self.clearance[i] = 0;
                         self.why[i] = Blocked::Inflation;

@@ -221,8 +221,9 @@ impl Fill {
     /// Ready for a fill over a `w` x `h` grid; returns side 0's stamp (side 1's is one more).
     fn begin(&mut self, w: usize, h: usize) -> u32 {
         if self.seen.len() != w * h || self.generation >= u32::MAX / 2 - 1 {
-            self.seen.clear();
-            self.seen.resize(w * h, 0);
+            // A fresh zeroed allocation (not a resize, which writes every zero): its pages
+            // become resident only where fills go.
+            self.seen = vec![0; w * h];
             self.generation = 0;
         }
         self.generation += 1;
