@@ -332,6 +332,7 @@ impl Flight {
     /// (the default, for simulated time, where a plan takes no time).
     pub fn with_background_replans(mut self) -> Self {
         self.background_replans = true;
+        self.mission.set_replans_elsewhere(true);
         self
     }
 

@@ -414,6 +414,8 @@ pub struct Mission {
     /// The survey map and planner, when the mission is planned before takeoff (shared with
     /// the re-plans running off the decision loop).
     planner: Option<Arc<RoutePlanner>>,
+    /// The re-plans run on another thread: the route's plan frees this thread's search state.
+    replans_elsewhere: bool,
     /// The map is placed in the local frame and the target is in the local frame.
     placed: bool,
     /// Added to PX4's heading for the navigator and the obstacle memory, radians
@@ -462,6 +464,7 @@ impl Mission {
             replanned_tight: None,
             untrusted_since_xy: None,
             planner: planner.map(Arc::new),
+            replans_elsewhere: false,
             placed: false,
             heading_correction: 0.0,
             origin_wait_since: None,
@@ -483,6 +486,13 @@ impl Mission {
             route_index: 0,
             notes: Vec::new(),
         }
+    }
+
+    /// The in-flight re-plans run on another thread (relaxd's): the route planned before
+    /// takeoff then frees the search state this thread keeps between plans (up to 10 MB on a
+    /// farm), which no later plan here would reuse.
+    pub fn set_replans_elsewhere(&mut self, elsewhere: bool) {
+        self.replans_elsewhere = elsewhere;
     }
 
     /// The parameter check to run before relax takes control: its options, whether relax
@@ -1156,7 +1166,11 @@ impl Mission {
             self.note(link, Severity::Info, text);
             return true;
         }
-        match planner.plan([v.position.x, v.position.y], target) {
+        let planned = planner.plan([v.position.x, v.position.y], target);
+        if self.replans_elsewhere {
+            crate::planning::release_thread_state();
+        }
+        match planned {
             Ok(path) => {
                 let detail = format!(
                     "{} path, {:.1} m, {} waypoints",

@@ -167,6 +167,17 @@ thread_local! {
     };
 }
 
+/// Frees this thread's search state (16 bytes a cell of the last grid searched, resident where
+/// the searches went): for a thread that plans once and then flies.
+pub(crate) fn release_scratch() {
+    SCRATCH.with(|s| {
+        let mut s = s.borrow_mut();
+        s.nodes = Vec::new();
+        s.open.v = Vec::new();
+        s.generation = 0;
+    });
+}
+
 impl Planner for GridSearch {
     fn name(&self) -> &str {
         match self.kind {

@@ -44,6 +44,15 @@ pub mod validate;
 use rand_chacha::ChaCha8Rng;
 
 pub use api::{PlanOptions, PlannedPath, plan_on_map};
+
+/// Frees the search state this thread keeps between plans (the grid searches' per-cell state,
+/// the flood fills' marks), which is what makes the next plan on the same grid cheap. For a
+/// thread that plans once and then flies for minutes (relaxd's mission thread plans its route
+/// before takeoff; its re-plans run on another).
+pub fn release_thread_state() {
+    astar::release_scratch();
+    validate::release_fill();
+}
 pub use grid::{CellClass, OccGrid};
 pub use inflate::{CostGrid, InflateOptions, UnknownPolicy};
 

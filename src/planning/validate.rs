@@ -240,6 +240,15 @@ thread_local! {
     });
 }
 
+/// Frees this thread's flood-fill marks (4 bytes a cell of the last grid filled).
+pub(crate) fn release_fill() {
+    FILL.with(|f| {
+        let mut f = f.borrow_mut();
+        f.seen = Vec::new();
+        f.generation = 0;
+    });
+}
+
 /// The `NoPath` error for `problem`: `disconnected` is true iff the flood fill proves that start
 /// and goal are in different components.
 pub fn no_path(problem: &Problem) -> PlanError {
