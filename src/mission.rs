@@ -400,6 +400,8 @@ pub struct Mission {
     request: Option<Request>,
     /// When a mode other than Offboard was first seen in an Offboard phase.
     off_mode_since: Option<Timestamp>,
+    /// PX4 has shown Land in this landing.
+    land_seen: bool,
     /// A go was given (start command accepted, or auto start).
     go: bool,
     /// The vehicle was armed or in the air when relaxd became ready: it commands nothing
@@ -478,6 +480,7 @@ impl Mission {
             setpoint: None,
             request: None,
             off_mode_since: None,
+            land_seen: false,
             go: false,
             flying_at_start: false,
             params: ParamCheck::new(ParamCheckOptions::default(), false, 0.5),
@@ -678,6 +681,8 @@ impl Mission {
             return;
         }
         self.land_reason = Some(reason);
+        self.land_seen = false;
+        self.off_mode_since = None;
         self.request(now, link, Command::Land);
         let sev = if detail.is_empty() {
             Severity::Info
@@ -1035,6 +1040,27 @@ impl Mission {
                     link.clear_setpoint();
                     self.setpoint = None;
                     self.request = None;
+                    self.land_seen = true;
+                    self.off_mode_since = None;
+                }
+                // A mode relax did not ask for, armed: a pilot's switch or PX4's own failsafe.
+                // Asking for Land again would take the vehicle back from them.
+                let taken = v.armed
+                    && match v.mode {
+                        Some(FlightMode::Land) | None => false,
+                        Some(FlightMode::Offboard) => self.land_seen,
+                        Some(_) => true,
+                    };
+                if taken {
+                    let since = *self.off_mode_since.get_or_insert(now);
+                    if now.secs_since(since) > self.opts.mode_change_grace_s {
+                        let why = format!(
+                            "vehicle taken out of the landing (now {:?}); relax will not take control again in this flight",
+                            v.mode
+                        );
+                        self.finish(link, Outcome::HandedBack(why));
+                    }
+                    return;
                 }
                 if !v.armed {
                     if let Some([x, y]) = self.untrusted_since_xy {
@@ -1599,6 +1625,73 @@ fn with_yaw(sp: Setpoint, yaw: f64) -> Setpoint {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn heartbeat(link: &mut Link, now: Timestamp, mode: FlightMode) {
+        use mavlink::dialects::common::{
+            HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag, MavState, MavType,
+        };
+        let custom_mode = match mode {
+            FlightMode::Land => (4 << 16) | (6 << 24),
+            FlightMode::Offboard => 6 << 16,
+            FlightMode::Position => 3 << 16,
+            other => panic!("no custom mode for {other:?} here"),
+        };
+        let header = mavlink::MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: 0,
+        };
+        let msg = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
+                | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        });
+        link.handle_message(now, header, &msg);
+    }
+
+    #[test]
+    fn a_pilot_taking_the_vehicle_out_of_the_landing_keeps_it() {
+        let at = Timestamp::from_secs_f64;
+        for (first, then) in [
+            // In Land, then the pilot's Position mode.
+            (FlightMode::Land, FlightMode::Position),
+            // Before PX4 showed Land: Position instead of relax's Offboard.
+            (FlightMode::Offboard, FlightMode::Position),
+        ] {
+            let mut link = Link::new(crate::autopilot::LinkOptions::default());
+            let mut m = Mission::new(MissionOptions::default(), None);
+            m.phase = Phase::Landing;
+            m.land_reason = Some(Outcome::Reached);
+            heartbeat(&mut link, at(1.0), first);
+            m.tick(at(1.0), &mut link);
+            assert_eq!(m.outcome(), None, "{first:?}");
+            let asked = m.request.as_ref().map(|r| (r.sent, r.attempts));
+            // WHEN the mode changes to one relax did not ask for, armed
+            heartbeat(&mut link, at(2.0), then);
+            m.tick(at(2.0), &mut link);
+            heartbeat(&mut link, at(3.0), then);
+            m.tick(at(3.0), &mut link);
+            // THEN relax asks for nothing more during the grace, and then hands the vehicle back
+            assert_eq!(
+                m.request.as_ref().map(|r| (r.sent, r.attempts)),
+                asked,
+                "{first:?}"
+            );
+            assert_eq!(m.outcome(), None, "{first:?}");
+            heartbeat(&mut link, at(4.0), then);
+            m.tick(at(4.0), &mut link);
+            assert!(
+                matches!(m.outcome(), Some(Outcome::HandedBack(why)) if why.contains("taken out of the landing")),
+                "{first:?}: {:?}",
+                m.outcome()
+            );
+            assert!(m.request.is_none(), "{first:?}: {:?}", m.request);
+        }
+    }
 
     #[test]
     fn the_touchdown_is_judged_where_the_position_was_last_trusted() {
