@@ -498,6 +498,25 @@ impl Mission {
         self.replans_elsewhere = elsewhere;
     }
 
+    /// The vehicle is in a mode relax did not ask for (`what` says which): once that has lasted
+    /// `mode_change_grace_s`, hands it back for good. Returns whether it did.
+    fn hand_back_after_grace(
+        &mut self,
+        now: Timestamp,
+        link: &mut Link,
+        what: &str,
+        mode: Option<FlightMode>,
+    ) -> bool {
+        let since = *self.off_mode_since.get_or_insert(now);
+        if now.secs_since(since) <= self.opts.mode_change_grace_s {
+            return false;
+        }
+        let why =
+            format!("{what} (now {mode:?}); relax will not take control again in this flight");
+        self.finish(link, Outcome::HandedBack(why));
+        true
+    }
+
     /// The parameter check to run before relax takes control: its options, whether relax
     /// flies on its own ODOMETRY (GPS-denied), and the link's setpoint liveness.
     pub fn with_param_check(
@@ -871,13 +890,7 @@ impl Mission {
         // The pilot or PX4 (failsafe) took the vehicle out of Offboard: hand it back for good.
         if self.in_offboard_phase() {
             if v.mode != Some(FlightMode::Offboard) {
-                let since = *self.off_mode_since.get_or_insert(now);
-                if now.secs_since(since) > self.opts.mode_change_grace_s {
-                    let why = format!(
-                        "vehicle left Offboard (now {:?}); relax will not take control again in this flight",
-                        v.mode
-                    );
-                    self.finish(link, Outcome::HandedBack(why));
+                if self.hand_back_after_grace(now, link, "vehicle left Offboard", v.mode) {
                     return;
                 }
             } else {
@@ -1052,14 +1065,12 @@ impl Mission {
                         Some(_) => true,
                     };
                 if taken {
-                    let since = *self.off_mode_since.get_or_insert(now);
-                    if now.secs_since(since) > self.opts.mode_change_grace_s {
-                        let why = format!(
-                            "vehicle taken out of the landing (now {:?}); relax will not take control again in this flight",
-                            v.mode
-                        );
-                        self.finish(link, Outcome::HandedBack(why));
-                    }
+                    self.hand_back_after_grace(
+                        now,
+                        link,
+                        "vehicle taken out of the landing",
+                        v.mode,
+                    );
                     return;
                 }
                 if !v.armed {
