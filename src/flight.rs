@@ -239,8 +239,7 @@ impl Flight {
                     Some(LocStatus::Degraded) => Severity::Warning,
                     _ => Severity::Info,
                 };
-                self.link.status_text(sev, &text);
-                self.notes.push((sev, text));
+                announce(&mut self.link, &mut self.notes, sev, text);
             }
             // From the landing on the scan plane meets the floor: the few returns left hold
             // the match along one wall at most, and it slides with PX4's own drift.
@@ -307,8 +306,7 @@ impl Flight {
                 Err(e) => {
                     self.heading_off = true;
                     let text = format!("relax: heading aid off: the survey map {e}");
-                    self.link.status_text(Severity::Warning, &text);
-                    self.notes.push((Severity::Warning, text));
+                    announce(&mut self.link, &mut self.notes, Severity::Warning, text);
                 }
             }
         }
@@ -321,8 +319,7 @@ impl Flight {
             } else {
                 Severity::Warning
             };
-            self.link.status_text(sev, &text);
-            self.notes.push((sev, text));
+            announce(&mut self.link, &mut self.notes, sev, text);
         }
         self.mission.set_heading_correction(aid.correction());
     }
@@ -398,8 +395,7 @@ impl Flight {
                     "relax: landing: the scan plane nears the floor; PX4 is told the vehicle stays at ({:.2}, {:.2}) until it leaves Land",
                     h.position.x, h.position.y
                 );
-                self.link.status_text(Severity::Info, &text);
-                self.notes.push((Severity::Info, text));
+                announce(&mut self.link, &mut self.notes, Severity::Info, text);
             }
             // Polled either way, so that the localizer's schedule moves on.
             if self.odometry_wanted() {
@@ -658,4 +654,10 @@ impl Flight {
     pub fn counters(&self) -> (u64, u64) {
         (self.scans, self.decisions)
     }
+}
+
+/// A status line for the ground station (STATUSTEXT) and the log: the core's own lines.
+fn announce(link: &mut Link, notes: &mut Vec<(Severity, String)>, sev: Severity, text: String) {
+    link.status_text(sev, &text);
+    notes.push((sev, text));
 }

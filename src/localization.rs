@@ -375,8 +375,9 @@ pub struct LandingHold {
 
 impl LandingHold {
     /// The ODOMETRY to send in place of `odo`. `in_land`: the mission is landing and PX4 is in
-    /// Land (or still in Offboard, relax's Land request on its way); `matching`: the localizer's latest scan tracked, above the landing's last metre.
-    /// Returns the held pose when the hold began with this call.
+    /// Land (or still in Offboard, relax's Land request on its way); `matching`: the
+    /// localizer's latest scan tracked, above the landing's last metre. Returns the held pose
+    /// when the hold began with this call.
     pub fn apply(
         &mut self,
         odo: OdometryInput,
@@ -399,11 +400,6 @@ impl LandingHold {
                 (odo, None)
             }
         }
-    }
-
-    /// Whether the poses sent are held.
-    pub fn holding(&self) -> bool {
-        self.held.is_some()
     }
 
     /// `held` as of `now`'s time, attitude and height (those are PX4's own).
@@ -462,7 +458,7 @@ mod tests {
         lost.position.z = 0.1;
         let (o, began) = hold.apply(lost, true, false);
         assert_eq!(began, Some(odometry(1.1, 1.1, 80)));
-        assert!(hold.holding());
+        assert!(hold.held.is_some());
         assert_eq!(
             (o.position, o.stamp, o.roll, o.quality, o.reset_counter),
             (Vector3::new(1.1, 2.0, 0.1), lost.stamp, 0.07, 80, 3)
@@ -476,7 +472,7 @@ mod tests {
         // Out of Land (disarmed, or a pilot's mode): the poses go out as they are again.
         let (o, _) = hold.apply(odometry(2.1, 1.4, 95), false, true);
         assert_eq!(o, odometry(2.1, 1.4, 95));
-        assert!(!hold.holding());
+        assert!(hold.held.is_none());
     }
 
     #[test]
@@ -488,7 +484,7 @@ mod tests {
         // THEN nothing is held: PX4's own failsafe and estimate keep the vehicle
         let (o, began) = hold.apply(odometry(1.5, 1.1, -1), true, false);
         assert_eq!(
-            (o, began, hold.holding()),
+            (o, began, hold.held.is_some()),
             (odometry(1.5, 1.1, -1), None, false)
         );
     }

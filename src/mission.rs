@@ -1637,16 +1637,12 @@ fn with_yaw(sp: Setpoint, yaw: f64) -> Setpoint {
 mod tests {
     use super::*;
 
-    fn heartbeat(link: &mut Link, now: Timestamp, mode: FlightMode) {
+    /// PX4's HEARTBEAT, armed, in `mode`.
+    fn heartbeat(link: &mut Link, now: Timestamp, mode: crate::sim::px4::NavMode) {
         use mavlink::dialects::common::{
             HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag, MavState, MavType,
         };
-        let custom_mode = match mode {
-            FlightMode::Land => (4 << 16) | (6 << 24),
-            FlightMode::Offboard => 6 << 16,
-            FlightMode::Position => 3 << 16,
-            other => panic!("no custom mode for {other:?} here"),
-        };
+        let custom_mode = mode.custom_mode();
         let header = mavlink::MavHeader {
             system_id: 1,
             component_id: 1,
@@ -1666,12 +1662,13 @@ mod tests {
 
     #[test]
     fn a_pilot_taking_the_vehicle_out_of_the_landing_keeps_it() {
+        use crate::sim::px4::NavMode;
         let at = Timestamp::from_secs_f64;
         for (first, then) in [
             // In Land, then the pilot's Position mode.
-            (FlightMode::Land, FlightMode::Position),
+            (NavMode::Land, NavMode::Position),
             // Before PX4 showed Land: Position instead of relax's Offboard.
-            (FlightMode::Offboard, FlightMode::Position),
+            (NavMode::Offboard, NavMode::Position),
         ] {
             let mut link = Link::new(crate::autopilot::LinkOptions::default());
             let mut m = Mission::new(MissionOptions::default(), None);
