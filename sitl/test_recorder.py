@@ -14,7 +14,7 @@ from mcap.stream_reader import StreamReader
 
 from conftest import relax_bin
 
-INSTANCE, GCS_PORT = 28, 14785  # this test's own ports (the other flights use 15-27, 3)
+INSTANCE, GCS_PORT = 28, 14785  # this test's own ports (the other flights use 15-27, 3, 31)
 
 # The simulated A1's rotation rate, Hz (sim::rplidar's default, about 5.5 revolutions a second).
 REVOLUTIONS_HZ = 5.5

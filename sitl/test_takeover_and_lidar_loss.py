@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from conftest import (PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LOITER, autopilot_args,
+from conftest import (PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LAND, PX4_SUB_LOITER, autopilot_args,
                       autopilot_sysid, command_acks, gcs_heartbeat, main_mode, mavutil, sub_mode,
                       ulog_note)
 
@@ -28,7 +28,9 @@ class Watch:
         self.hb = None
         self.max_coll = 0
         self.offboard_after_takeover = False
+        self.land_after_takeover = False
         self.took_over = False
+        self.pilot_landing = False
         self.next_hb = 0.0
 
     def step(self):
@@ -43,6 +45,9 @@ class Watch:
             self.hb = m
             if self.took_over and main_mode(m.custom_mode) == PX4_MAIN_OFFBOARD:
                 self.offboard_after_takeover = True
+            if (self.took_over and not self.pilot_landing
+                    and (main_mode(m.custom_mode), sub_mode(m.custom_mode)) == (PX4_MAIN_AUTO, PX4_SUB_LAND)):
+                self.land_after_takeover = True
         elif t == "STATUSTEXT":
             self.texts.append(m.text)
         elif t == "EXTENDED_SYS_STATE":
@@ -52,7 +57,8 @@ class Watch:
             self.max_coll = max(self.max_coll, int(m.value))
 
     def said(self, fragment):
-        return any(fragment in x for x in self.texts)
+        # A long STATUSTEXT arrives in 50-character chunks, one after another.
+        return any(fragment in x for x in self.texts) or fragment in "".join(self.texts)
 
 
 def start(sim_factory, autopilot, instance, gcs_port, extra):
@@ -78,7 +84,18 @@ def test_pilot_takeover_is_final(sim_factory, autopilot, instance, gcs_port):
     while time.time() < deadline and sim.proc.poll() is None and not w.said("relax: cruising"):
         w.step()
     assert w.said("relax: cruising"), f"relaxd never cruised: {w.texts}\n{sim.output()}"
-    # The pilot takes over: Hold. Sent until PX4's heartbeat shows it.
+    take_over_and_land(gcs, sim, sysid, w)
+    code, result, out = result_of(sim)
+    note = ulog_note(out)
+    assert result["relaxd_exit"] == 4, f"relaxd exit {result['relaxd_exit']}, not 4 (handed back):\n{out}{note}"
+    assert result["collisions"] == 0 and w.max_coll == 0, out + note
+    assert not w.offboard_after_takeover, "Offboard again after the pilot's Hold" + note
+    assert "landed and disarmed" in out, "not landed and disarmed at the end:\n" + out[-2000:] + note
+
+
+def take_over_and_land(gcs, sim, sysid, w):
+    """The pilot switches to Hold (sent until PX4's heartbeat shows it), holds for 8 s while
+    relaxd must let go and stay out, then lands the vehicle with NAV_LAND."""
     base = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     for _ in range(5):
         command_acks(gcs, (sysid, 1), mavutil.mavlink.MAV_CMD_DO_SET_MODE, base, PX4_MAIN_AUTO,
@@ -91,22 +108,45 @@ def test_pilot_takeover_is_final(sim_factory, autopilot, instance, gcs_port):
                 PX4_MAIN_AUTO, PX4_SUB_LOITER):
             break
     assert (main_mode(w.hb.custom_mode), sub_mode(w.hb.custom_mode)) == (PX4_MAIN_AUTO, PX4_SUB_LOITER)
-    # Holding for a while: relaxd must let go and stay out.
     end = time.time() + 8.0
     while time.time() < end:
         w.step()
     assert w.said("handed back"), f"relaxd did not hand back: {w.texts}"
     assert not w.offboard_after_takeover, "Offboard again after the pilot's Hold"
-    # The pilot lands (NAV_LAND until PX4 accepts it), then the simulator ends on the disarm.
+    assert not w.land_after_takeover, "Land again after the pilot's Hold, before the pilot's own"
+    w.pilot_landing = True
     for _ in range(5):
         if mavutil.mavlink.MAV_RESULT_ACCEPTED in command_acks(gcs, (sysid, 1), mavutil.mavlink.MAV_CMD_NAV_LAND,
                                                                 wait=1.0):
             break
+    # The simulator ends on the disarm.
     deadline = time.time() + 60
     while time.time() < deadline and sim.proc.poll() is None:
         w.step()
+
+
+@pytest.mark.parametrize("autopilot,instance,gcs_port", [("standin", 31, 14850), ("px4", 5, 14860)])
+def test_pilot_takeover_during_relax_landing_is_final(sim_factory, autopilot, instance, gcs_port):
+    """The lidar is lost, relaxd lands the vehicle; the pilot takes it out of that Land (Hold).
+    relaxd must hand back (exit 4) and not ask for Land again: the pilot decides now."""
+    gcs, sim = start(sim_factory, autopilot, instance, gcs_port, ["--lidar-fail-after", "15"])
+    sysid = autopilot_sysid(autopilot, instance)
+    w = Watch(gcs, sysid)
+    deadline = time.time() + 150
+
+    def in_land():
+        return w.hb is not None and (main_mode(w.hb.custom_mode), sub_mode(w.hb.custom_mode)) == (
+            PX4_MAIN_AUTO, PX4_SUB_LAND)
+
+    while time.time() < deadline and sim.proc.poll() is None and not (w.said("lidar lost: landing") and in_land()):
+        w.step()
+    assert w.said("lidar lost: landing") and in_land(), f"relaxd never landed the vehicle: {w.texts}\n{sim.output()}"
+    assert w.landed[-1:] == [mavutil.mavlink.MAV_LANDED_STATE_IN_AIR] or w.landed[-1:] == [
+        mavutil.mavlink.MAV_LANDED_STATE_LANDING], f"not in the air when the pilot takes over: {w.landed}"
+    take_over_and_land(gcs, sim, sysid, w)
     code, result, out = result_of(sim)
     note = ulog_note(out)
+    assert w.said("taken out of the landing"), f"relaxd's hand-back does not say why: {w.texts}{note}"
     assert result["relaxd_exit"] == 4, f"relaxd exit {result['relaxd_exit']}, not 4 (handed back):\n{out}{note}"
     assert result["collisions"] == 0 and w.max_coll == 0, out + note
     assert not w.offboard_after_takeover, "Offboard again after the pilot's Hold" + note

@@ -305,7 +305,8 @@ impl Flight {
                 Ok(aid) => self.heading = Some(aid),
                 Err(e) => {
                     self.heading_off = true;
-                    let text = format!("relax: heading aid off: the survey map {e}");
+                    let text =
+                        format!("relax: heading aid off: the planning map cannot be matched: {e}");
                     announce(&mut self.link, &mut self.notes, Severity::Warning, text);
                 }
             }
