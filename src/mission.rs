@@ -126,15 +126,21 @@ pub struct MissionOptions {
     /// Land anyway after holding over the target this long, seconds.
     pub settle_timeout_s: f64,
     /// Once still over the target, relax itself descends to this height above the takeoff
-    /// point before PX4's Land takes over, metres (0: Land from the cruise altitude). PX4's Land
-    /// drifts while it descends (the SITL touched down 0.4-1.5 m from where Land was asked,
-    /// hovering); held in Offboard the descent stays over the target.
+    /// point (to within `HANDOVER_ABOVE_M`) before PX4's Land takes over, metres (0: Land from
+    /// where the vehicle stopped). PX4's Land drifts while it descends (the SITL touched down
+    /// 0.4-1.5 m from where Land was asked, hovering; real PX4 about 1 m per metre of descent
+    /// in SIH); held in Offboard the descent stays over the target.
     pub descend_to_m: f64,
     /// Descent rate of that descent, m/s.
     pub descend_speed_m_s: f64,
     /// In-flight re-planning around obstacles the survey map lacks (`[mission.replan]`).
     pub replan: ReplanOptions,
 }
+
+/// How far above `descend_to_m` the descent may end, metres: PX4's Land starts there. Small,
+/// since every metre of PX4's Land descent drifts the touchdown (the real firmware in SIH:
+/// about 1 m per metre, a farm touchdown 1.02 m off after Land from 1.2 m).
+pub const HANDOVER_ABOVE_M: f64 = 0.15;
 
 impl Default for MissionOptions {
     fn default() -> Self {
@@ -1257,7 +1263,8 @@ impl Mission {
         } else {
             return;
         };
-        if v.position.z > self.opts.descend_to_m + self.opts.altitude_tolerance_m {
+        if self.opts.descend_to_m > 0.0 && v.position.z > self.opts.descend_to_m + HANDOVER_ABOVE_M
+        {
             let phase = Phase::Descend {
                 since: now,
                 z: v.position.z,
@@ -1303,7 +1310,7 @@ impl Mission {
         self.setpoint = Some(sp);
         link.set_setpoint(now, sp);
         self.phase = Phase::Descend { since, z, at: now };
-        let low = v.position.z <= floor + self.opts.altitude_tolerance_m;
+        let low = v.position.z <= floor + HANDOVER_ABOVE_M;
         // Long enough for the whole descent and as long again to settle on the floor.
         let budget =
             2.0 * (self.opts.altitude_m / self.opts.descend_speed_m_s) + self.opts.settle_timeout_s;
