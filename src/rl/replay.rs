@@ -119,6 +119,19 @@ impl Replay {
         self.len = (self.len + 1).min(self.capacity);
     }
 
+    /// Transition `i` (storage order): observation, action, reward, next observation, done.
+    #[cfg(test)]
+    pub(crate) fn get(&self, i: usize) -> (&[f32], usize, f32, &[f32], bool) {
+        let o = i * OBS_LEN..(i + 1) * OBS_LEN;
+        (
+            &self.obs[o.clone()],
+            self.action[i] as usize,
+            self.reward[i],
+            &self.next_obs[o],
+            self.done[i] != 0,
+        )
+    }
+
     /// Samples `b` transitions uniformly with replacement into `out`.
     pub fn sample(&self, rng: &mut impl Rng, b: usize, out: &mut Minibatch) {
         out.obs.clear();

@@ -152,6 +152,11 @@ pub struct TrainConfig {
     /// stores; a step where every move is excluded holds position and is not stored. *(ours:
     /// shielded RL; the flown policy is the shielded one.)* Default true.
     pub shield_in_training: bool,
+    /// With the shield in training: a move the shield refused (replaced, or held for) is also
+    /// stored, as a terminal transition with this reward (say the collision's -4000), so the
+    /// network learns that the move it wanted ends like a collision while the vehicle flies
+    /// the shield's. `None` (the default): only the flown move is stored. *(ours)*
+    pub shield_override_reward: Option<f32>,
 }
 
 impl Default for TrainConfig {
@@ -182,6 +187,7 @@ impl Default for TrainConfig {
             updates_per_step: 1.0,
             checkpoint_every_episodes: 500,
             shield_in_training: true,
+            shield_override_reward: None,
         }
     }
 }
@@ -227,6 +233,9 @@ impl TrainConfig {
         }
         if self.net.hidden.is_empty() || self.net.hidden.contains(&0) {
             return bad("net.hidden must list at least one width >= 1");
+        }
+        if self.shield_override_reward.is_some_and(|r| !r.is_finite()) {
+            return bad("shield_override_reward must be a finite number");
         }
         Ok(())
     }
@@ -541,6 +550,7 @@ impl Trainer {
                     argmax(qi)
                 };
                 let mut verdict = ShieldVerdict::Off;
+                let wanted = a;
                 if cfg.shield_in_training && shield_m > 0.0 {
                     let p = envs[i].percept();
                     if p.guarded_distance(a) < shield_m {
@@ -555,11 +565,19 @@ impl Trainer {
                         }
                     }
                 }
+                let before = scaled(&obs[i], &scale);
                 let t = envs[i].step_shielded(Action::ALL[a], verdict);
                 returns[i] += t.reward as f64;
+                if let (Some(r), ShieldVerdict::Replaced | ShieldVerdict::Held) =
+                    (cfg.shield_override_reward, verdict)
+                {
+                    // Terminal: the next state is never read.
+                    self.replay
+                        .push(&before, wanted, r * cfg.reward_scale, &before, true);
+                }
                 if verdict != ShieldVerdict::Held {
                     self.replay.push(
-                        &scaled(&obs[i], &scale),
+                        &before,
                         a,
                         t.reward * cfg.reward_scale,
                         &scaled(&t.observation, &scale),
@@ -785,6 +803,33 @@ mod tests {
         let e = Trainer::resume(&dir).unwrap_err().to_string();
         assert!(e.contains("checkpoint.json"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_move_the_shield_refused_is_remembered_as_a_failure() {
+        let r = -1234.5;
+        let refused = |cfg: TrainConfig| {
+            let scale = cfg.reward_scale;
+            let mut t = Trainer::new(cfg, None).unwrap();
+            t.run(|_| {}).unwrap();
+            let m = &t.replay;
+            (0..m.len())
+                .map(|i| m.get(i))
+                .filter(|&(_, _, reward, _, _)| reward == r * scale)
+                .inspect(|&(obs, _, _, next, done)| {
+                    // Terminal, and its next state is its own (never read).
+                    assert!(done);
+                    assert_eq!(obs, next);
+                })
+                .count()
+        };
+        // GIVEN training behind the shield in the bar-strewn arena
+        let mut cfg = quick(Algorithm::D3qn, 6);
+        assert_eq!(refused(cfg.clone()), 0, "no such transition by default");
+        // WHEN a refused move is to be remembered with its own reward
+        cfg.shield_override_reward = Some(r);
+        // THEN the memory holds it, once per refusal
+        assert!(refused(cfg) > 0, "no refused move stored in six episodes");
     }
 
     #[test]

@@ -23,7 +23,7 @@ use std::f64::consts::SQRT_2;
 use std::path::Path;
 
 /// The scenarios compiled into the binary: (name, file name, text).
-const BUILTINS: [(&str, &str, &str); 5] = [
+const BUILTINS: [(&str, &str, &str); 7] = [
     (
         "empty",
         "sitl/empty.toml",
@@ -48,6 +48,17 @@ const BUILTINS: [(&str, &str, &str); 5] = [
         "finetune",
         "sitl/finetune.toml",
         include_str!("../../sitl/finetune.toml"),
+    ),
+    // Held out: no training stage and no setting was chosen on these two.
+    (
+        "forest",
+        "sitl/forest.toml",
+        include_str!("../../sitl/forest.toml"),
+    ),
+    (
+        "warehouse",
+        "sitl/warehouse.toml",
+        include_str!("../../sitl/warehouse.toml"),
     ),
 ];
 

@@ -28,7 +28,7 @@ use std::time::Duration;
 /// `relax sim`'s arguments.
 #[derive(clap::Args, Debug)]
 pub struct SimArgs {
-    /// Scenario: a built-in name (empty, arena, farm, train, finetune) or a path to a scenario TOML.
+    /// Scenario: a built-in name (empty, arena, farm, train, finetune, forest, warehouse) or a path to a scenario TOML.
     #[arg(long, default_value = "farm", value_parser = scenario_arg)]
     scenario: String,
     /// Seed for the random obstacles and the sensor noise.
