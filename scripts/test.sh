@@ -32,5 +32,6 @@ phase "pymavlink SITL regression, PX4 stand-in (real time)"
 .venv/bin/python -m pytest -q -n 4 -m "not px4" sitl/
 phase "pymavlink SITL regression, real PX4 v1.16 (real time)"
 # Two at a time on two cores: a starved SITL's PX4 steers late, which no flight controller does.
-.venv/bin/python -m pytest -q -n 2 -m px4 sitl/
+# Flights that share a PX4 instance (an xdist_group) fly in turn on one worker.
+.venv/bin/python -m pytest -q -n 2 --dist loadgroup -m px4 sitl/
 phase "done"

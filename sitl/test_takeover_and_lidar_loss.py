@@ -125,7 +125,11 @@ def take_over_and_land(gcs, sim, sysid, w):
         w.step()
 
 
-@pytest.mark.parametrize("autopilot,instance,gcs_port", [("standin", 31, 14850), ("px4", 5, 14860)])
+# The real PX4's instance 5 is also the GPS-denied circuit's: one worker flies both in turn.
+@pytest.mark.parametrize("autopilot,instance,gcs_port", [
+    ("standin", 31, 14850),
+    pytest.param("px4", 5, 14860, marks=pytest.mark.xdist_group("px4-instance-5")),
+])
 def test_pilot_takeover_during_relax_landing_is_final(sim_factory, autopilot, instance, gcs_port):
     """The lidar is lost, relaxd lands the vehicle; the pilot takes it out of that Land (Hold).
     relaxd must hand back (exit 4) and not ask for Land again: the pilot decides now."""
