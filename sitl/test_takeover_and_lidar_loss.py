@@ -15,7 +15,7 @@ import time
 import pytest
 
 from conftest import (PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_LAND, PX4_SUB_LOITER, autopilot_args,
-                      autopilot_sysid, command_acks, gcs_heartbeat, main_mode, mavutil, sub_mode,
+                      autopilot_sysid, command_acks, gcs_heartbeat, main_mode, mavutil, mode_of,
                       ulog_note)
 
 
@@ -45,8 +45,7 @@ class Watch:
             self.hb = m
             if self.took_over and main_mode(m.custom_mode) == PX4_MAIN_OFFBOARD:
                 self.offboard_after_takeover = True
-            if (self.took_over and not self.pilot_landing
-                    and (main_mode(m.custom_mode), sub_mode(m.custom_mode)) == (PX4_MAIN_AUTO, PX4_SUB_LAND)):
+            if self.took_over and not self.pilot_landing and mode_of(m) == (PX4_MAIN_AUTO, PX4_SUB_LAND):
                 self.land_after_takeover = True
         elif t == "STATUSTEXT":
             self.texts.append(m.text)
@@ -58,7 +57,7 @@ class Watch:
 
     def said(self, fragment):
         # A long STATUSTEXT arrives in 50-character chunks, one after another.
-        return any(fragment in x for x in self.texts) or fragment in "".join(self.texts)
+        return fragment in "".join(self.texts)
 
 
 def start(sim_factory, autopilot, instance, gcs_port, extra):
@@ -104,10 +103,9 @@ def take_over_and_land(gcs, sim, sysid, w):
         end = time.time() + 2.0
         while time.time() < end:
             w.step()
-        if w.hb is not None and (main_mode(w.hb.custom_mode), sub_mode(w.hb.custom_mode)) == (
-                PX4_MAIN_AUTO, PX4_SUB_LOITER):
+        if w.hb is not None and mode_of(w.hb) == (PX4_MAIN_AUTO, PX4_SUB_LOITER):
             break
-    assert (main_mode(w.hb.custom_mode), sub_mode(w.hb.custom_mode)) == (PX4_MAIN_AUTO, PX4_SUB_LOITER)
+    assert mode_of(w.hb) == (PX4_MAIN_AUTO, PX4_SUB_LOITER)
     end = time.time() + 8.0
     while time.time() < end:
         w.step()
@@ -139,14 +137,14 @@ def test_pilot_takeover_during_relax_landing_is_final(sim_factory, autopilot, in
     deadline = time.time() + 150
 
     def in_land():
-        return w.hb is not None and (main_mode(w.hb.custom_mode), sub_mode(w.hb.custom_mode)) == (
-            PX4_MAIN_AUTO, PX4_SUB_LAND)
+        return w.hb is not None and mode_of(w.hb) == (PX4_MAIN_AUTO, PX4_SUB_LAND)
 
     while time.time() < deadline and sim.proc.poll() is None and not (w.said("lidar lost: landing") and in_land()):
         w.step()
     assert w.said("lidar lost: landing") and in_land(), f"relaxd never landed the vehicle: {w.texts}\n{sim.output()}"
-    assert w.landed[-1:] == [mavutil.mavlink.MAV_LANDED_STATE_IN_AIR] or w.landed[-1:] == [
-        mavutil.mavlink.MAV_LANDED_STATE_LANDING], f"not in the air when the pilot takes over: {w.landed}"
+    assert w.landed and w.landed[-1] in (mavutil.mavlink.MAV_LANDED_STATE_IN_AIR,
+                                         mavutil.mavlink.MAV_LANDED_STATE_LANDING), \
+        f"not in the air when the pilot takes over: {w.landed}"
     take_over_and_land(gcs, sim, sysid, w)
     code, result, out = result_of(sim)
     note = ulog_note(out)
