@@ -1,22 +1,26 @@
 #!/bin/sh
-# RUSTC_WRAPPER for the fuzz build (scripts/fuzz-smoke.sh): keeps libFuzzer's coverage
-# instrumentation for relax and the fuzz crate, and compiles every crates.io dependency without
-# it. Instrumented, tract-core alone took more than 10 CPU-minutes to build here; the fuzzer
-# steers by the coverage of relax's own code, and a dependency that panics still fails the run.
+# RUSTC_WRAPPER for the fuzz build (scripts/fuzz-smoke.sh). Adds libFuzzer's coverage
+# instrumentation (the flags `cargo fuzz build -s none` passes in RUSTFLAGS) to relax and the fuzz
+# crate only, and leaves every crates.io dependency exactly as the plain release build compiles
+# it. Cargo then reuses the dependencies that build already left in the shared target directory:
+# the fuzz build compiles four crates, not tract again (34 CPU-minutes instrumented, 20 plain).
+# relax itself gets its own artifact there through its `fuzzing` feature.
 rustc=$1
 shift
+# Plain: dependencies, build scripts, and cargo's own questions to rustc (`-vV`, and `--print`
+# with the crate name `___`).
 case "$*" in
-*/registry/src/*) ;;
+*/registry/src/* | *"--crate-name build_script_"* | *"--crate-name ___"*) exec "$rustc" "$@" ;;
+*"--crate-name "*) ;;
 *) exec "$rustc" "$@" ;;
 esac
-for a in "$@"; do
-  shift
-  case $a in
-  -Cpasses=sancov-module | -Cllvm-args=-sanitizer-coverage-* | -Cllvm-args=-simplifycfg-branch-fold-threshold=0) ;;
-  # cargo fuzz asks for one codegen unit because the coverage passes stop cross-unit inlining;
-  # an uninstrumented crate builds in parallel units, as in any release build.
-  -Ccodegen-units=1) set -- "$@" -Ccodegen-units=16 ;;
-  *) set -- "$@" "$a" ;;
-  esac
-done
-exec "$rustc" "$@"
+# One codegen unit: the coverage passes stop inlining across units (cargo fuzz does the same).
+exec "$rustc" "$@" \
+  -Cpasses=sancov-module \
+  -Cllvm-args=-sanitizer-coverage-level=4 \
+  -Cllvm-args=-sanitizer-coverage-inline-8bit-counters \
+  -Cllvm-args=-sanitizer-coverage-pc-table \
+  -Cllvm-args=-sanitizer-coverage-trace-compares \
+  -Cllvm-args=-sanitizer-coverage-stack-depth \
+  -Cllvm-args=-simplifycfg-branch-fold-threshold=0 \
+  --cfg fuzzing -Cdebug-assertions -Coverflow-checks -Ccodegen-units=1

@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
-# Coverage-guided fuzzing smoke: builds every cargo-fuzz target in fuzz/ once (libFuzzer, on the
-# stable toolchain: `-s none`, no sanitizer, needs no nightly), then runs each for a short while
-# from its committed seed corpus. Fails on any crash, panic, hang (an input slower than
+# Coverage-guided fuzzing smoke: builds every libFuzzer target in fuzz/ once, then runs each for a
+# short while from its committed seed corpus. Fails on any crash, panic, hang (an input slower than
 # FUZZ_TIMEOUT seconds) or out-of-memory, leaving the input under fuzz/artifacts/<target>/.
-# Installs cargo-fuzz (pinned) if it is missing. Prints the seconds it took.
+# Prints the seconds it took. Runs on the stable toolchain and needs no cargo-fuzz.
 #
 #   scripts/fuzz-smoke.sh                 # every target, FUZZ_SECONDS (20) each
 #   FUZZ_SECONDS=300 scripts/fuzz-smoke.sh map_pgm config_toml
@@ -11,27 +10,34 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 root=$PWD
 start=$SECONDS
-CARGO_FUZZ_VERSION=0.13.2
 seconds=${FUZZ_SECONDS:-20}
 timeout=${FUZZ_TIMEOUT:-10}
 export CARGO_TERM_COLOR=never
 
-if ! cargo fuzz --version 2>/dev/null | grep -qx "cargo-fuzz $CARGO_FUZZ_VERSION"; then
-  echo "== [$((SECONDS - start)) s] cargo install cargo-fuzz $CARGO_FUZZ_VERSION"
-  cargo install cargo-fuzz --version "$CARGO_FUZZ_VERSION" --locked --quiet
+# The plain release build's target directory and profile, so that every dependency it compiled is
+# reused: fuzz/rustc-wrapper.sh instruments relax and the fuzz crate only (libFuzzer's coverage,
+# debug assertions and overflow checks, no sanitizer), and leaves the dependencies untouched. The
+# targets land beside relax's own binaries (`target/release/lidar_codec`, ...).
+target_dir=${CARGO_TARGET_DIR:-$root/target}
+# That reuse needs fuzz/Cargo.lock to pin the versions Cargo.lock pins; otherwise the build silently
+# recompiles tract and the rest (about 20 CPU-minutes).
+lock_pairs() { awk '/^name = /{n=$3} /^version = /{print n, $3}' "$1" | sort -u; }
+# Packages whose (name, version) only the fuzz lock has, among the names Cargo.lock also has.
+drift=$(comm -13 <(lock_pairs Cargo.lock) <(lock_pairs fuzz/Cargo.lock) | awk '{print $1}' |
+  sort -u | comm -12 - <(lock_pairs Cargo.lock | awk '{print $1}' | sort -u) | tr -d '"' | tr '\n' ' ')
+if [ -n "$drift" ]; then
+  echo "fuzz-smoke: fuzz/Cargo.lock pins other versions than Cargo.lock for:" $drift >&2
+  echo "  fix: cp Cargo.lock fuzz/Cargo.lock && cargo metadata --manifest-path fuzz/Cargo.toml >/dev/null" >&2
+  exit 1
 fi
-
-# One build for every target: release with debug assertions and overflow checks (cargo fuzz's
-# default), no sanitizer (the parsers fuzzed here are safe Rust; AddressSanitizer would need
-# nightly and cost build and run time), and coverage instrumentation for relax and the fuzz
-# crate only (fuzz/rustc-wrapper.sh builds the crates.io dependencies plain).
-echo "== [$((SECONDS - start)) s] cargo fuzz build"
-RUSTC_WRAPPER="$root/fuzz/rustc-wrapper.sh" cargo fuzz build --fuzz-dir fuzz -s none
-bin=${CARGO_TARGET_DIR:-$root/fuzz/target}/x86_64-unknown-linux-gnu/release
+echo "== [$((SECONDS - start)) s] cargo build --release (fuzz/, instrumented)"
+RUSTC_WRAPPER="$root/fuzz/rustc-wrapper.sh" cargo build --release --quiet \
+  --manifest-path fuzz/Cargo.toml --target-dir "$target_dir" --bins
+bin=$target_dir/release
 
 targets=("$@")
 if [ ${#targets[@]} -eq 0 ]; then
-  mapfile -t targets < <(cargo fuzz list --fuzz-dir fuzz)
+  mapfile -t targets < <(cd fuzz/fuzz_targets && ls -- *.rs | sed 's/\.rs$//')
 fi
 
 work=$(mktemp -d)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite, from a fresh clone: formatting, lints, one release build, the Rust tests
-# (unit, property, lockstep SITL missions), then the pymavlink regression flights against the
-# real-time SITL over UDP and a pseudo-terminal. Installs what it needs (Python venv + pymavlink).
+# (unit, property, lockstep SITL missions), a libFuzzer smoke of every parser target, then the
+# pymavlink regression flights against the real-time SITL over UDP and a pseudo-terminal. Installs what it needs (Python venv + pymavlink).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TERM_COLOR=never
@@ -21,6 +21,10 @@ phase "cargo clippy --release --all-targets -- -D warnings"
 cargo clippy --release --all-targets --quiet -- -D warnings
 phase "cargo test --release"
 cargo test --release --quiet 2>&1 | tee target/cargo-test.log
+# Coverage-guided fuzzing of every parser that faces the outside, 15 s per target. Its build
+# reuses the release build's dependencies (about a minute here); fuzz/README.md has longer runs.
+phase "fuzz smoke (libFuzzer, every target in fuzz/)"
+FUZZ_SECONDS=${FUZZ_SECONDS:-15} scripts/fuzz-smoke.sh
 phase "python venv"
 scripts/setup-venv.sh
 phase "PX4 v1.16 SITL bundle"
