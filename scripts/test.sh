@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole test suite, from a fresh clone: formatting, lints, one release build, the Rust tests
 # (unit, property, lockstep SITL missions), a libFuzzer smoke of every parser target, then the
-# pymavlink regression flights against the real-time SITL over UDP and a pseudo-terminal. Installs what it needs (Python venv + pymavlink).
+# pymavlink regression flights against the real-time SITL over UDP and a pseudo-terminal.
+# Installs what it needs (Python venv + pymavlink).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TERM_COLOR=never
