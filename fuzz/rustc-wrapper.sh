@@ -14,7 +14,8 @@ case "$*" in
 *"--crate-name "*) ;;
 *) exec "$rustc" "$@" ;;
 esac
-# One codegen unit: the coverage passes stop inlining across units (cargo fuzz does the same).
+# The release profile's codegen units, not cargo fuzz's one: the build runs on both cores, and a
+# smoke does not need the last inlining across units.
 exec "$rustc" "$@" \
   -Cpasses=sancov-module \
   -Cllvm-args=-sanitizer-coverage-level=4 \
@@ -23,4 +24,4 @@ exec "$rustc" "$@" \
   -Cllvm-args=-sanitizer-coverage-trace-compares \
   -Cllvm-args=-sanitizer-coverage-stack-depth \
   -Cllvm-args=-simplifycfg-branch-fold-threshold=0 \
-  --cfg fuzzing -Cdebug-assertions -Coverflow-checks -Ccodegen-units=1
+  --cfg fuzzing -Cdebug-assertions -Coverflow-checks

@@ -42,28 +42,49 @@ fi
 
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-failed=()
-for t in "${targets[@]}"; do
-  echo "== [$((SECONDS - start)) s] $t: ${seconds} s"
-  dir=$work/$t
+# Targets run FUZZ_JOBS at a time (default: one per core), each on one core.
+jobs=${FUZZ_JOBS:-$(nproc)}
+
+# Runs target $1 and writes its report to $work/$1.report, and $work/$1.ok if it passed (no
+# crash, panic, hang or out-of-memory: exit 0 and no artifact).
+fuzz_one() {
+  local t=$1 dir=$work/$1
   mkdir -p "$dir/corpus" "$dir/artifacts"
   # New inputs go to a scratch corpus; the committed seeds are only read. One job, one
   # worker: the output lands in fuzz-0.log in the job's directory.
-  if ! (cd "$dir" && "$bin/$t" -jobs=1 -workers=1 -max_total_time="$seconds" \
-      -timeout="$timeout" -rss_limit_mb=2048 -print_final_stats=1 \
-      -artifact_prefix="$dir/artifacts/" corpus "$root/fuzz/corpus/$t" >/dev/null 2>&1); then
-    failed+=("$t")
+  local rc=0
+  (cd "$dir" && "$bin/$t" -jobs=1 -workers=1 -max_total_time="$seconds" \
+    -timeout="$timeout" -rss_limit_mb=2048 -print_final_stats=1 \
+    -artifact_prefix="$dir/artifacts/" corpus "$root/fuzz/corpus/$t" >/dev/null 2>&1) || rc=$?
+  {
+    echo "== $t: ${seconds} s, exit $rc"
+    grep -E '^(#[0-9]+[[:space:]]+DONE|stat::number_of_executed_units|stat::peak_rss_mb)' \
+      "$dir/fuzz-0.log" | tr '\n' ' ' || true
+    echo
+    if [ -n "$(ls -A "$dir/artifacts")" ]; then
+      mkdir -p "$root/fuzz/artifacts/$t"
+      cp "$dir/artifacts/"* "$root/fuzz/artifacts/$t/"
+      grep -E -A12 'panicked|ERROR: libFuzzer|SUMMARY' "$dir/fuzz-0.log" | head -n 40 || true
+      echo "   input kept in fuzz/artifacts/$t/:" $(ls "$dir/artifacts")
+    fi
+  } >"$work/$t.report"
+  if [ "$rc" -eq 0 ] && [ -z "$(ls -A "$dir/artifacts")" ]; then
+    touch "$work/$t.ok"
   fi
-  grep -E '^(#[0-9]+[[:space:]]+DONE|stat::number_of_executed_units|stat::peak_rss_mb)' "$dir/fuzz-0.log" |
-    tr '\n' ' ' || true
-  echo
-  if [ -n "$(ls -A "$dir/artifacts")" ]; then
-    failed+=("$t")
-    mkdir -p "$root/fuzz/artifacts/$t"
-    cp "$dir/artifacts/"* "$root/fuzz/artifacts/$t/"
-    grep -E -A12 'panicked|ERROR: libFuzzer|SUMMARY' "$dir/fuzz-0.log" | head -n 40 || true
-    echo "   input kept in fuzz/artifacts/$t/:" $(ls "$dir/artifacts")
-  fi
+}
+
+echo "== [$((SECONDS - start)) s] ${#targets[@]} targets, ${seconds} s each, $jobs at a time"
+for t in "${targets[@]}"; do
+  while [ "$(jobs -rp | wc -l)" -ge "$jobs" ]; do
+    wait -n || true
+  done
+  fuzz_one "$t" &
+done
+wait
+failed=()
+for t in "${targets[@]}"; do
+  cat "$work/$t.report"
+  [ -f "$work/$t.ok" ] || failed+=("$t")
 done
 
 echo "== [$((SECONDS - start)) s] done: ${#targets[@]} targets, $((SECONDS - start)) s"

@@ -22,10 +22,10 @@ phase "cargo clippy --release --all-targets -- -D warnings"
 cargo clippy --release --all-targets --quiet -- -D warnings
 phase "cargo test --release"
 cargo test --release --quiet 2>&1 | tee target/cargo-test.log
-# Coverage-guided fuzzing of every parser that faces the outside, 15 s per target. Its build
-# reuses the release build's dependencies (about a minute here); fuzz/README.md has longer runs.
+# Coverage-guided fuzzing of every parser that faces the outside, 20 s per target, two at a
+# time. Its build reuses the release build's dependencies; fuzz/README.md has longer runs.
 phase "fuzz smoke (libFuzzer, every target in fuzz/)"
-FUZZ_SECONDS=${FUZZ_SECONDS:-15} scripts/fuzz-smoke.sh
+FUZZ_SECONDS=${FUZZ_SECONDS:-20} scripts/fuzz-smoke.sh
 phase "python venv"
 scripts/setup-venv.sh
 phase "PX4 v1.16 SITL bundle"
