@@ -15,6 +15,8 @@ use std::process::ExitCode;
 mod bench;
 #[path = "relax/cli.rs"]
 mod cli;
+#[path = "relax/daemon.rs"]
+mod daemon;
 #[path = "relax/eval.rs"]
 mod eval;
 #[path = "relax/map.rs"]

@@ -230,6 +230,65 @@ fn skip_to_rect(
     Some(if d.0 >= d.1 { (k, minor) } else { (minor, k) })
 }
 
+/// A grid of log-odds cells as the scan matcher reads it: the live grid scans update and the
+/// static grid a saved map becomes share the interpolation below.
+pub trait LogOddsGrid {
+    /// Cell edge length, metres.
+    fn resolution(&self) -> f64;
+
+    /// World position of the lower-left corner of cell (0, 0).
+    fn origin(&self) -> Vector2<f64>;
+
+    /// Log-odds of cell `(ix, iy)`; `None` outside the grid.
+    fn log_odds_at(&self, ix: i64, iy: i64) -> Option<f32>;
+
+    /// Bilinearly interpolated occupancy probability and gradient at world point `p`
+    /// (Kohlbrecher et al. 2011, Eq. 4-6) of the map with every cell's log-odds multiplied by
+    /// `gain` (1: the map itself). A gain below 1 keeps a cell hit ten times above one hit
+    /// twice, where the probability itself is 1 for both. Outside the grid a cell is unknown
+    /// (0.5).
+    #[inline]
+    fn sample_scaled(&self, p: Vector2<f64>, gain: f32) -> MapSample {
+        let prob = |ix: i64, iy: i64| {
+            self.log_odds_at(ix, iy)
+                .map_or(0.5, |l| probability(gain * l) as f64)
+        };
+        let resolution = self.resolution();
+        let m = (p - self.origin()) / resolution - Vector2::new(0.5, 0.5);
+        let x0 = m.x.floor();
+        let y0 = m.y.floor();
+        let fx = m.x - x0;
+        let fy = m.y - y0;
+        let (ix, iy) = (x0 as i64, y0 as i64);
+        let m00 = prob(ix, iy);
+        let m10 = prob(ix + 1, iy);
+        let m01 = prob(ix, iy + 1);
+        let m11 = prob(ix + 1, iy + 1);
+        let value = (1.0 - fy) * ((1.0 - fx) * m00 + fx * m10) + fy * ((1.0 - fx) * m01 + fx * m11);
+        let dx = (1.0 - fy) * (m10 - m00) + fy * (m11 - m01);
+        let dy = (1.0 - fx) * (m01 - m00) + fx * (m11 - m10);
+        MapSample {
+            value,
+            gradient: Vector2::new(dx, dy) / resolution,
+        }
+    }
+}
+
+impl LogOddsGrid for OccupancyGrid {
+    fn resolution(&self) -> f64 {
+        self.resolution
+    }
+
+    fn origin(&self) -> Vector2<f64> {
+        self.origin
+    }
+
+    #[inline]
+    fn log_odds_at(&self, ix: i64, iy: i64) -> Option<f32> {
+        self.index(ix, iy).map(|i| self.cells[i].0)
+    }
+}
+
 impl OccupancyGrid {
     /// A grid of `width` x `height` cells of `resolution` m; `origin` is the world position of
     /// the lower-left corner of cell (0, 0).
@@ -307,40 +366,10 @@ impl OccupancyGrid {
         (m.x.floor() as i64, m.y.floor() as i64)
     }
 
-    /// Probability of log-odds `gain * L` for the cell at `(ix, iy)`, 0.5 outside the grid
-    /// (unknown).
-    fn prob_cell(&self, ix: i64, iy: i64, gain: f32) -> f64 {
-        self.index(ix, iy)
-            .map_or(0.5, |i| probability(gain * self.cells[i].0) as f64)
-    }
-
     /// Bilinearly interpolated occupancy probability and gradient at world point `p`
     /// (Kohlbrecher et al. 2011, Eq. 4-6).
     pub fn sample(&self, p: Vector2<f64>) -> MapSample {
         self.sample_scaled(p, 1.0)
-    }
-
-    /// [`Self::sample`] of the map with every cell's log-odds multiplied by `gain` (1: the map
-    /// itself). A gain below 1 keeps a cell hit ten times above one hit twice, where the
-    /// probability itself is 1 for both.
-    pub fn sample_scaled(&self, p: Vector2<f64>, gain: f32) -> MapSample {
-        let m = (p - self.origin) / self.resolution - Vector2::new(0.5, 0.5);
-        let x0 = m.x.floor();
-        let y0 = m.y.floor();
-        let fx = m.x - x0;
-        let fy = m.y - y0;
-        let (ix, iy) = (x0 as i64, y0 as i64);
-        let m00 = self.prob_cell(ix, iy, gain);
-        let m10 = self.prob_cell(ix + 1, iy, gain);
-        let m01 = self.prob_cell(ix, iy + 1, gain);
-        let m11 = self.prob_cell(ix + 1, iy + 1, gain);
-        let value = (1.0 - fy) * ((1.0 - fx) * m00 + fx * m10) + fy * ((1.0 - fx) * m01 + fx * m11);
-        let dx = (1.0 - fy) * (m10 - m00) + fy * (m11 - m01);
-        let dy = (1.0 - fx) * (m01 - m00) + fx * (m11 - m10);
-        MapSample {
-            value,
-            gradient: Vector2::new(dx, dy) / self.resolution,
-        }
     }
 
     /// Integrates one scan: `origin` is the sensor position and `endpoints` the beam end points,

@@ -37,11 +37,12 @@
 //! of the autopilot's position that its velocity does not explain (an estimator reset) is
 //! left out of that motion (`crate::localization::RESET_JUMP_M`).
 
-use super::grid::{OccupancyGrid, UpdateOptions, log_odds};
+use super::grid::{LogOddsGrid, log_odds};
 use super::map_file::{Cell, MapImage};
 use super::matcher::{MatchResult, MatcherOptions, match_scan};
 use super::pose::wrap;
 use super::pyramid::MapPyramid;
+use super::static_grid::StaticGrid;
 use crate::msg::Pose2;
 use crate::time::Timestamp;
 use nalgebra::{Matrix3, Vector2};
@@ -299,12 +300,21 @@ impl DistanceField {
     /// Distance at world point `(x, y)`; infinite outside the map.
     #[inline]
     fn at(&self, x: f64, y: f64) -> f32 {
+        match self.index(x, y) {
+            Some(i) => self.dist[i],
+            None => f32::INFINITY,
+        }
+    }
+
+    /// The cell of world point `(x, y)`; `None` outside the map.
+    #[inline]
+    fn index(&self, x: f64, y: f64) -> Option<usize> {
         let fx = ((x - self.origin.x) / self.resolution).floor();
         let fy = ((y - self.origin.y) / self.resolution).floor();
         if fx < 0.0 || fy < 0.0 || fx >= self.width as f64 || fy >= self.height as f64 {
-            return f32::INFINITY;
+            return None;
         }
-        self.dist[fy as usize * self.width + fx as usize]
+        Some(fy as usize * self.width + fx as usize)
     }
 }
 
@@ -312,8 +322,8 @@ impl DistanceField {
 #[derive(Clone, Debug)]
 pub struct Localizer {
     opts: LocalizerOptions,
-    map: MapImage,
-    pyramid: MapPyramid,
+    /// The map's levels, finest (the map itself) first.
+    pyramid: MapPyramid<StaticGrid>,
     field: DistanceField,
     pose: Option<Pose2>,
     covariance: Matrix3<f64>,
@@ -429,7 +439,7 @@ impl LocalizerOptions {
 /// Builds the static pyramid: level 0 is the map itself; a coarser cell is occupied if any of
 /// its map cells is, else free if any is, else unknown (occupied wins, as in a scan-built
 /// coarse level where any endpoint in the cell marks it).
-fn build_pyramid(map: &MapImage, opts: &LocalizerOptions) -> Option<MapPyramid> {
+fn build_pyramid(map: &MapImage, opts: &LocalizerOptions) -> Option<MapPyramid<StaticGrid>> {
     let occ = log_odds(opts.occupied_probability);
     let free = log_odds(opts.free_probability);
     let origin = Vector2::new(map.origin[0], map.origin[1]);
@@ -437,13 +447,6 @@ fn build_pyramid(map: &MapImage, opts: &LocalizerOptions) -> Option<MapPyramid> 
         .map(|k| {
             let f = 1u32 << k;
             let (w, h) = (map.width.div_ceil(f), map.height.div_ceil(f));
-            let mut g = OccupancyGrid::new(
-                w,
-                h,
-                map.resolution * f as f64,
-                origin,
-                UpdateOptions::default(),
-            );
             let mut best = vec![Cell::Unknown; w as usize * h as usize];
             for iy in 0..map.height {
                 for ix in 0..map.width {
@@ -457,19 +460,9 @@ fn build_pyramid(map: &MapImage, opts: &LocalizerOptions) -> Option<MapPyramid> 
                     };
                 }
             }
-            for iy in 0..h {
-                for ix in 0..w {
-                    let l = match best[(iy * w + ix) as usize] {
-                        Cell::Occupied => occ,
-                        Cell::Free => free,
-                        Cell::Unknown => 0.0,
-                    };
-                    g.set_log_odds(ix as i64, iy as i64, l);
-                }
-            }
-            g
+            StaticGrid::new(w, h, map.resolution * f as f64, origin, best, free, occ)
         })
-        .collect();
+        .collect::<Option<Vec<_>>>()?;
     MapPyramid::from_levels(levels)
 }
 
@@ -509,9 +502,8 @@ impl Localizer {
         let pyramid = build_pyramid(map, &opts)
             .ok_or_else(|| LocalizerError::BadMap("no pyramid levels".into()))?;
         Ok(Localizer {
-            opts,
-            map: map.clone(),
             field: DistanceField::new(map),
+            opts,
             pyramid,
             pose: None,
             covariance: Matrix3::zeros(),
@@ -528,7 +520,7 @@ impl Localizer {
     }
 
     /// The static pyramid built from the map.
-    pub fn pyramid(&self) -> &MapPyramid {
+    pub fn pyramid(&self) -> &MapPyramid<StaticGrid> {
         &self.pyramid
     }
 
@@ -681,19 +673,19 @@ impl Localizer {
 
     /// Candidate positions: centres of a `step` grid over the map that fall in free cells.
     fn free_positions(&self, step: f64) -> Vec<Vector2<f64>> {
-        let m = &self.map;
-        let w = m.width as f64 * m.resolution;
-        let h = m.height as f64 * m.resolution;
+        let m = self.pyramid.finest();
+        let res = m.resolution();
+        let w = m.width() as f64 * res;
+        let h = m.height() as f64 * res;
         let nx = (w / step).floor() as usize;
         let ny = (h / step).floor() as usize;
         let mut out = Vec::new();
         for j in 0..ny {
             for i in 0..nx {
-                let x = m.origin[0] + (i as f64 + 0.5) * step;
-                let y = m.origin[1] + (j as f64 + 0.5) * step;
-                if let Some((ix, iy)) = m.world_to_cell(x, y)
-                    && m.get(ix as i64, iy as i64) == Some(Cell::Free)
-                {
+                let x = m.origin().x + (i as f64 + 0.5) * step;
+                let y = m.origin().y + (j as f64 + 0.5) * step;
+                let (ix, iy) = m.world_to_cell(Vector2::new(x, y));
+                if m.cell(ix, iy) == Some(Cell::Free) {
                     out.push(Vector2::new(x, y));
                 }
             }
@@ -927,12 +919,13 @@ mod tests {
 
     #[test]
     fn distance_field_measures_to_walls() {
-        let loc = Localizer::from_map(&box_map(), LocalizerOptions::default()).unwrap();
+        let map = box_map();
+        let field = DistanceField::new(&map);
         // Cell (10, 30) centre is 10 cells from the left wall's centre.
-        let (x, y) = loc.map.cell_center(10, 30);
-        assert!((loc.field.at(x, y) - 0.5).abs() < 1e-5);
-        assert_eq!(loc.field.at(-5.0, 0.0), f32::INFINITY);
-        assert_eq!(loc.field.at(-1.99, 0.0), 0.0);
+        let (x, y) = map.cell_center(10, 30);
+        assert!((field.at(x, y) - 0.5).abs() < 1e-5);
+        assert_eq!(field.at(-5.0, 0.0), f32::INFINITY);
+        assert_eq!(field.at(-1.99, 0.0), 0.0);
     }
 
     #[test]

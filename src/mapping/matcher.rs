@@ -9,7 +9,7 @@
 //! invert a singular Hessian. A step is kept only if it lowers the cost (else it is halved, up
 //! to four times), also our addition. Levels are matched coarse to fine.
 
-use super::grid::OccupancyGrid;
+use super::grid::LogOddsGrid;
 use super::pyramid::MapPyramid;
 use crate::msg::Pose2;
 use nalgebra::{Matrix3, Vector2, Vector3};
@@ -112,8 +112,8 @@ fn wrap(a: f64) -> f64 {
 }
 
 /// Data-term Hessian, gradient and residual statistics at `xi`.
-fn linearise(
-    grid: &OccupancyGrid,
+fn linearise<G: LogOddsGrid>(
+    grid: &G,
     points: &[Vector2<f64>],
     xi: Vector3<f64>,
     gain: f32,
@@ -140,8 +140,8 @@ fn linearise(
 }
 
 /// Runs `iterations` Gauss-Newton steps on one grid from `guess`, pulled toward `prior`.
-pub fn match_level(
-    grid: &OccupancyGrid,
+pub fn match_level<G: LogOddsGrid>(
+    grid: &G,
     points: &[Vector2<f64>],
     guess: Pose2,
     prior: Pose2,
@@ -206,8 +206,8 @@ pub fn match_level(
 }
 
 /// Matches `points` (robot frame, metres) against the pyramid, coarse to fine, from `guess`.
-pub fn match_scan(
-    pyramid: &MapPyramid,
+pub fn match_scan<G: LogOddsGrid>(
+    pyramid: &MapPyramid<G>,
     points: &[Vector2<f64>],
     guess: Pose2,
     opts: &MatcherOptions,
@@ -248,7 +248,7 @@ pub fn match_scan(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::mapping::grid::{UpdateOptions, log_odds};
+    use crate::mapping::grid::{OccupancyGrid, UpdateOptions, log_odds};
 
     /// Wall segments of a synthetic world.
     pub(crate) type Segments = Vec<(Vector2<f64>, Vector2<f64>)>;

@@ -18,6 +18,7 @@ pub mod matcher;
 pub mod pose;
 pub mod pyramid;
 pub mod slam;
+pub mod static_grid;
 
 pub use bench::{BenchOptions, MappingError, SlamBenchResult, bench_dataset, build_map_from_log};
 pub use map_file::{Cell, MapFileError, MapGeo, MapImage, load_map, save_map};

@@ -5,10 +5,33 @@ use super::grid::{OccupancyGrid, UpdateOptions};
 use super::map_file::MapImage;
 use nalgebra::Vector2;
 
-/// Grids of one world square at resolutions `r`, `2r`, `4r`, ...
+/// Grids of one world square at resolutions `r`, `2r`, `4r`, ...: live grids that take every
+/// scan (the mapper's), or the static levels of a saved map (the localizer's,
+/// [`StaticGrid`](super::static_grid::StaticGrid)).
 #[derive(Clone, Debug)]
-pub struct MapPyramid {
-    levels: Vec<OccupancyGrid>,
+pub struct MapPyramid<G = OccupancyGrid> {
+    levels: Vec<G>,
+}
+
+impl<G> MapPyramid<G> {
+    /// A pyramid from prebuilt levels, finest first (a static map); `None` if `levels` is empty.
+    pub fn from_levels(levels: Vec<G>) -> Option<Self> {
+        if levels.is_empty() {
+            None
+        } else {
+            Some(MapPyramid { levels })
+        }
+    }
+
+    /// The levels, finest first.
+    pub fn levels(&self) -> &[G] {
+        &self.levels
+    }
+
+    /// The finest grid.
+    pub fn finest(&self) -> &G {
+        &self.levels[0] // Invariant: every constructor makes at least one level.
+    }
 }
 
 impl MapPyramid {
@@ -31,25 +54,6 @@ impl MapPyramid {
             })
             .collect();
         MapPyramid { levels }
-    }
-
-    /// A pyramid from prebuilt levels, finest first (a static map); `None` if `levels` is empty.
-    pub fn from_levels(levels: Vec<OccupancyGrid>) -> Option<Self> {
-        if levels.is_empty() {
-            None
-        } else {
-            Some(MapPyramid { levels })
-        }
-    }
-
-    /// The levels, finest first.
-    pub fn levels(&self) -> &[OccupancyGrid] {
-        &self.levels
-    }
-
-    /// The finest grid.
-    pub fn finest(&self) -> &OccupancyGrid {
-        &self.levels[0] // Invariant: `new` builds at least one level.
     }
 
     /// Integrates one scan (sensor position and beam end points, world metres) into every level.
@@ -109,7 +113,7 @@ mod tests {
 
     #[test]
     fn from_levels_needs_one() {
-        assert!(MapPyramid::from_levels(Vec::new()).is_none());
+        assert!(MapPyramid::<OccupancyGrid>::from_levels(Vec::new()).is_none());
         let g = OccupancyGrid::new(8, 4, 0.1, Vector2::zeros(), UpdateOptions::default());
         let p = MapPyramid::from_levels(vec![g]).unwrap();
         assert_eq!((p.finest().width(), p.finest().height()), (8, 4));

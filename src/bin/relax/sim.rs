@@ -4,6 +4,7 @@
 //! stand-in mission in simulated time in-process; `--serve` runs the simulator alone.
 
 use super::cli::{emit_json, exit, non_negative, scenario_arg, usage};
+use super::daemon::Daemon;
 use super::{load_config, load_scenario, survey_planner};
 use anyhow::{Context, Result, bail};
 use relax::flight::Flight;
@@ -738,7 +739,7 @@ fn sim_mission(args: &SimArgs, mut scenario: Scenario, out: &Path) -> Result<Exi
             .arg(yaml)
             .arg(format!("--map-origin={},{}", origin[0], origin[1]));
     }
-    let mut child = cmd.spawn().context("cannot start relaxd")?;
+    let mut child = Daemon::spawn(&mut cmd)?;
     println!(
         "relax sim: {} seed {}, relaxd pid {} (log {})",
         scenario.name,
@@ -757,10 +758,8 @@ fn sim_mission(args: &SimArgs, mut scenario: Scenario, out: &Path) -> Result<Exi
         |s| {
             let t = s.now().as_secs_f64();
             errors.sample(s);
-            if daemon_exit.is_none()
-                && let Ok(Some(st)) = child.try_wait()
-            {
-                daemon_exit = Some(st);
+            if daemon_exit.is_none() {
+                daemon_exit = child.try_exit();
             }
             // Over when the vehicle is down and disarmed after a flight (PX4 may still be
             // landing by itself after a failsafe when relaxd has already given up), or when the
@@ -776,7 +775,11 @@ fn sim_mission(args: &SimArgs, mut scenario: Scenario, out: &Path) -> Result<Exi
         },
     );
     if daemon_exit.is_none() {
-        daemon_exit = stop_child(&mut child, Duration::from_secs(5));
+        daemon_exit = child.stop(Duration::from_secs(5));
+    }
+    let usage = child.usage();
+    if let Some(u) = &usage {
+        println!("{}", u.summary());
     }
     let view = backend.view();
     let report = MissionReport::from_surroundings(
@@ -794,13 +797,26 @@ fn sim_mission(args: &SimArgs, mut scenario: Scenario, out: &Path) -> Result<Exi
         println!("PX4 ULog: {}", u.display());
     }
     let recording = args.record.as_deref().and_then(relaxd_recording);
+    let recording_mb = recording
+        .as_deref()
+        .and_then(|r| std::fs::metadata(r).ok())
+        .map(|m| m.len() as f64 / 1e6);
     if let Some(r) = &recording {
-        println!("recording: {}", r.display());
+        match (recording_mb, &usage) {
+            (Some(mb), Some(u)) if u.wall_s > 0.0 => println!(
+                "recording: {} ({mb:.2} MB, {:.2} MB a minute of relaxd's run)",
+                r.display(),
+                mb * 60.0 / u.wall_s
+            ),
+            _ => println!("recording: {}", r.display()),
+        }
     }
     let extra = serde_json::json!({
         "recording": recording.map(|r| r.display().to_string()),
+        "recording_mb": recording_mb.map(|mb| (mb * 1000.0).round() / 1000.0),
         "autopilot": format!("{:?}", args.autopilot).to_lowercase(),
         "relaxd_exit": daemon_exit.and_then(|s| s.code()),
+        "relaxd_usage": usage.map(|u| u.json()),
         "px4_estimate_error": estimate,
         "truth_hz": truth_hz,
         "ulog": ulog.map(|u| u.display().to_string()),
@@ -819,26 +835,6 @@ fn relaxd_recording(path: &Path) -> Option<PathBuf> {
             .rfind(|r| r.part == 1)
             .map(|r| r.path),
     }
-}
-
-/// SIGTERM to `child` (relaxd lands if airborne and saves its map), then SIGKILL after `grace`.
-fn stop_child(
-    child: &mut std::process::Child,
-    grace: Duration,
-) -> Option<std::process::ExitStatus> {
-    let _ = nix::sys::signal::kill(
-        nix::unistd::Pid::from_raw(child.id() as i32),
-        nix::sys::signal::Signal::SIGTERM,
-    );
-    let until = std::time::Instant::now() + grace;
-    while std::time::Instant::now() < until {
-        if let Ok(Some(st)) = child.try_wait() {
-            return Some(st);
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let _ = child.kill();
-    child.wait().ok()
 }
 
 /// The survey circuit from `--circuit`, or the arena's.
@@ -926,7 +922,7 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
         args.record.as_deref(),
     )?;
     cmd.arg("--config").arg(&cfg_path);
-    let mut child = cmd.spawn().context("cannot start relaxd")?;
+    let mut child = Daemon::spawn(&mut cmd)?;
     println!(
         "relax sim --survey: {} seed {}, {} waypoints, relaxd pid {} (log {})",
         scenario.name,
@@ -977,10 +973,8 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
                 truth.push((s.now(), s.true_pose()));
             }
             // relaxd gone before the flight is over: nothing will map it, stop now.
-            if early_exit.is_none()
-                && let Ok(Some(st)) = child.try_wait()
-            {
-                early_exit = Some(st);
+            if early_exit.is_none() {
+                early_exit = child.try_exit();
             }
             let pilot_over = pilot_finished.load(Ordering::Relaxed) || s.pilot_finished();
             let over = (pilot_over && !s.armed())
@@ -1018,7 +1012,10 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
         );
     }
     // SIGTERM: relaxd saves once more and exits.
-    let daemon_exit = stop_child(&mut child, Duration::from_secs(10));
+    let daemon_exit = child.stop(Duration::from_secs(10));
+    if let Some(u) = child.usage() {
+        println!("{}", u.summary());
+    }
     let env = backend.view().surroundings();
     let yaml = out.join(format!("{name}.yaml"));
     let map = relax::mapping::map_file::load_map(&yaml)
@@ -1101,6 +1098,7 @@ fn sim_survey(args: &SimArgs, scenario: Scenario, out: &Path) -> Result<ExitCode
             "pilot": format!("{phase:?}"),
             "collisions": collisions,
             "relaxd_exit": daemon_exit.and_then(|s| s.code()),
+            "relaxd_usage": child.usage().map(|u| u.json()),
             "map": yaml.display().to_string(),
             "map_score": score,
             "map_score_aligned": score_aligned,
