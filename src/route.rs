@@ -194,7 +194,10 @@ impl RoutePlanner {
             let cost = CostGrid::new(&grid, &cfg.inflate, None)?;
             let mut full = cost.clone();
             full.cap_clearance();
-            let tight = tight_grid(&grid, cfg, None)?;
+            let mut tight = tight_grid(&grid, cfg, None)?;
+            // The same map under another inflation: one copy of its classes and distances
+            // (2.5 MB on the farm's 960 x 520 cells) serves all three grids.
+            tight.share_map_layers(&cost);
             (Some(Arc::new(cost)), Some(Arc::new([full, tight])))
         };
         Ok(RoutePlanner {

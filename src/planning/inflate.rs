@@ -188,6 +188,21 @@ impl CostGrid {
         })
     }
 
+    /// Shares `other`'s map classes and obstacle distances when they are the same as this
+    /// grid's (two inflations of one map: they differ only in what is blocked), freeing this
+    /// grid's copies; returns whether it did. What the grid answers does not change.
+    pub fn share_map_layers(&mut self, other: &CostGrid) -> bool {
+        let same = (self.width, self.height, self.resolution, self.origin)
+            == (other.width, other.height, other.resolution, other.origin)
+            && self.classes == other.classes
+            && self.obstacle_m == other.obstacle_m;
+        if same {
+            self.classes = other.classes.clone();
+            self.obstacle_m = other.obstacle_m.clone();
+        }
+        same
+    }
+
     /// Caps every clearance at [`FLIGHT_CLEARANCE_CELLS`], so obstacles can be added later
     /// with [`CostGrid::add_obstacles`] without redoing the distance transforms. Segment checks
     /// stay exact; long free segments only take shorter jumps.
@@ -692,6 +707,44 @@ mod tests {
         assert_eq!(c.blocked_reason([3.5, 3.5]), Blocked::No); // sqrt(2) > 1
         assert_eq!(c.blocked_reason([-0.5, 2.5]), Blocked::Outside);
         assert!((c.obstacle_distance_m([4.5, 4.5]).unwrap() - 8f64.sqrt()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn two_inflations_of_one_map_share_its_layers() {
+        let g = grid_from(&["......", "..#...", "......", "....#."], 0.5);
+        let wide = InflateOptions {
+            vehicle_radius_m: 0.5,
+            margin_m: 0.25,
+            ..no_inflation()
+        };
+        let base = CostGrid::new(&g, &wide, None).unwrap();
+        let narrow_opts = InflateOptions {
+            margin_m: 0.0,
+            ..wide
+        };
+        let mut narrow = CostGrid::new(&g, &narrow_opts, None).unwrap();
+        let alone = narrow.clone();
+        assert!(narrow.share_map_layers(&base));
+        assert!(Arc::ptr_eq(&narrow.obstacle_m, &base.obstacle_m));
+        assert!(Arc::ptr_eq(&narrow.classes, &base.classes));
+        // It answers as before: its own inflation, the map's distances.
+        for y in 0..8 {
+            for x in 0..12 {
+                let p = [x as f64 * 0.25 + 0.1, y as f64 * 0.25 + 0.1];
+                assert_eq!(narrow.blocked_reason(p), alone.blocked_reason(p), "{p:?}");
+                assert_eq!(narrow.obstacle_distance_m(p), alone.obstacle_distance_m(p));
+            }
+        }
+        // A grid of another map keeps its own.
+        let other = CostGrid::new(
+            &grid_from(&["......", "......", "......", "....#."], 0.5),
+            &wide,
+            None,
+        )
+        .unwrap();
+        let mut mine = other.clone();
+        assert!(!mine.share_map_layers(&base));
+        assert!(Arc::ptr_eq(&mine.obstacle_m, &other.obstacle_m));
     }
 
     #[test]
