@@ -12,6 +12,7 @@
 //! `clearance - sqrt(2)/2` cells of the current cell's centre can lie in a blocked cell, so the
 //! walk jumps to where the segment leaves that disk (sphere tracing on the distance field).
 
+use std::collections::HashMap;
 use std::sync::Arc;
 
 use super::distance::squared_edt;
@@ -86,15 +87,65 @@ pub struct CostGrid {
     radius_m: f64,
     /// Shared by the copies of one map's grid: none changes it.
     classes: Arc<[CellClass]>,
-    /// Distance from each cell centre to the nearest occupied cell centre, m (inf if none).
-    /// Shared by the copies of one map's grid until [`CostGrid::add_obstacles`] writes to one
-    /// (copy on write): the in-flight re-planner keeps several copies of the survey's grid.
-    obstacle_m: Arc<Vec<f32>>,
+    /// Distance from each cell centre to the nearest obstacle, m (inf if none).
+    obstacle_m: ObstacleDistances,
     why: Vec<Blocked>,
     /// Distance from each cell centre to the nearest blocked cell centre as a code into
     /// [`CLEARANCE_CELLS`] (rounded down; 0 = blocked). One byte per cell keeps the array the
     /// segment walk reads (1 MB for 1000 x 1000) in cache.
     clearance: Vec<u8>,
+}
+
+/// Distance from each cell centre to the nearest obstacle, m: the map's occupied cells'
+/// distances, shared by every copy of one map's grid (the in-flight re-planner keeps several),
+/// and the nearer distances that [`CostGrid::add_obstacles`] gave this copy's cells, kept
+/// apart. Those are a few thousand cells in a flight, where a copy of the whole array would be
+/// 4 bytes a cell (2 MB on a farm at 0.1 m) for each grid.
+#[derive(Clone, Debug)]
+struct ObstacleDistances {
+    map: Arc<Vec<f32>>,
+    /// One bit a cell: whether `nearer` holds its distance (empty until the first).
+    lowered: Vec<u64>,
+    nearer: HashMap<u32, f32>,
+}
+
+impl ObstacleDistances {
+    fn new(map: Vec<f32>) -> Self {
+        ObstacleDistances {
+            map: Arc::new(map),
+            lowered: Vec::new(),
+            nearer: HashMap::new(),
+        }
+    }
+
+    #[inline]
+    fn get(&self, i: usize) -> f32 {
+        if self
+            .lowered
+            .get(i / 64)
+            .is_some_and(|w| w >> (i % 64) & 1 == 1)
+        {
+            self.nearer[&(i as u32)]
+        } else {
+            self.map[i]
+        }
+    }
+
+    /// Lowers cell `i`'s distance to `d` if that is nearer.
+    fn lower(&mut self, i: usize, d: f32) {
+        if d < self.get(i) {
+            if self.lowered.is_empty() {
+                self.lowered = vec![0; self.map.len().div_ceil(64)];
+            }
+            self.lowered[i / 64] |= 1 << (i % 64);
+            self.nearer.insert(i as u32, d);
+        }
+    }
+
+    /// Whether this and `other` are the same map's distances with nothing added.
+    fn same_map(&self, other: &ObstacleDistances) -> bool {
+        self.nearer.is_empty() && other.nearer.is_empty() && self.map == other.map
+    }
 }
 
 impl CostGrid {
@@ -177,7 +228,7 @@ impl CostGrid {
             origin: map.origin,
             radius_m: r,
             classes: classes.into(),
-            obstacle_m: Arc::new(
+            obstacle_m: ObstacleDistances::new(
                 d_occ
                     .into_iter()
                     .map(|d2| (d2.sqrt() * map.resolution) as f32)
@@ -195,10 +246,10 @@ impl CostGrid {
         let same = (self.width, self.height, self.resolution, self.origin)
             == (other.width, other.height, other.resolution, other.origin)
             && self.classes == other.classes
-            && self.obstacle_m == other.obstacle_m;
+            && self.obstacle_m.same_map(&other.obstacle_m);
         if same {
             self.classes = other.classes.clone();
-            self.obstacle_m = other.obstacle_m.clone();
+            self.obstacle_m.map = other.obstacle_m.map.clone();
         }
         same
     }
@@ -251,9 +302,7 @@ impl CostGrid {
                     // Also where an earlier disc already blocked the cell: the obstacle
                     // distance is the nearest disc's.
                     let om = (d * res - disc_m).max(0.0) as f32;
-                    if om < self.obstacle_m[i] {
-                        Arc::make_mut(&mut self.obstacle_m)[i] = om;
-                    }
+                    self.obstacle_m.lower(i, om);
                     if self.clearance[i] != 0 {
                         self.clearance[i] = 0;
                         self.why[i] = Blocked::Inflation;
@@ -417,7 +466,7 @@ impl CostGrid {
     /// (None outside; infinite if the map has no obstacle).
     pub fn obstacle_distance_m(&self, p: Point) -> Option<f64> {
         self.cell_of(p)
-            .map(|(c, r)| self.obstacle_m[r * self.width + c] as f64)
+            .map(|(c, r)| self.obstacle_m.get(r * self.width + c) as f64)
     }
 
     /// Why the cell holding `p` is blocked ([`Blocked::No`] if free).
@@ -725,7 +774,7 @@ mod tests {
         let mut narrow = CostGrid::new(&g, &narrow_opts, None).unwrap();
         let alone = narrow.clone();
         assert!(narrow.share_map_layers(&base));
-        assert!(Arc::ptr_eq(&narrow.obstacle_m, &base.obstacle_m));
+        assert!(Arc::ptr_eq(&narrow.obstacle_m.map, &base.obstacle_m.map));
         assert!(Arc::ptr_eq(&narrow.classes, &base.classes));
         // It answers as before: its own inflation, the map's distances.
         for y in 0..8 {
@@ -744,7 +793,7 @@ mod tests {
         .unwrap();
         let mut mine = other.clone();
         assert!(!mine.share_map_layers(&base));
-        assert!(Arc::ptr_eq(&mine.obstacle_m, &other.obstacle_m));
+        assert!(Arc::ptr_eq(&mine.obstacle_m.map, &other.obstacle_m.map));
     }
 
     #[test]
@@ -1025,13 +1074,13 @@ mod tests {
                         let om = near
                             .iter()
                             .map(|&d| (d * res - disc_m).max(0.0) as f32)
-                            .fold(survey.obstacle_m[i], f32::min);
+                            .fold(survey.obstacle_m.get(i), f32::min);
                         let why = match survey.why[i] {
                             Blocked::No if !near.is_empty() => Blocked::Inflation,
                             why => why,
                         };
                         let at = format!("radius {radius}, batch {batch}, cell {col},{row}");
-                        assert_eq!(g.obstacle_m[i], om, "{at}");
+                        assert_eq!(g.obstacle_m.get(i), om, "{at}");
                         assert_eq!(g.why[i], why, "{at}");
                         assert_eq!(g.clearance[i] == 0, why != Blocked::No, "{at}");
                         blocked[i] = why != Blocked::No;
