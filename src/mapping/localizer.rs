@@ -223,18 +223,74 @@ pub fn relative(from: Pose2, to: Pose2) -> Pose2 {
     }
 }
 
-/// Distance from each map cell centre to the nearest occupied cell centre, metres (chamfer).
+/// Distance from each map cell centre to the nearest occupied cell centre, metres (chamfer), up
+/// to a limit: farther cells read as infinitely far, which is all the localizer asks of them.
 #[derive(Clone, Debug)]
 struct DistanceField {
     width: usize,
     height: usize,
     resolution: f64,
     origin: Vector2<f64>,
-    dist: Vec<f32>,
+    dist: Distances,
+}
+
+/// The field's values. The chamfer distances within a few cells of a wall take only a few
+/// dozen distinct values, so a cell is usually a byte naming one of them (a quarter of the
+/// plain floats' memory, the same values).
+#[derive(Clone, Debug)]
+enum Distances {
+    /// Each cell's index into `values`; [`FAR`] for a cell beyond the limit.
+    Palette { codes: Vec<u8>, values: Vec<f32> },
+    /// Plain floats (more distinct values below the limit than a byte can name).
+    Plain(Vec<f32>),
+}
+
+/// A [`Distances::Palette`] code: beyond the field's limit.
+const FAR: u8 = u8::MAX;
+
+impl Distances {
+    /// `d` with every value above `limit` made infinite.
+    fn new(mut d: Vec<f32>, limit: f32) -> Self {
+        for v in &mut d {
+            if *v > limit {
+                *v = f32::INFINITY;
+            }
+        }
+        let mut values: Vec<f32> = d.iter().copied().filter(|v| v.is_finite()).collect();
+        values.sort_by(f32::total_cmp);
+        values.dedup();
+        if values.len() >= usize::from(FAR) {
+            return Distances::Plain(d);
+        }
+        let codes = d
+            .iter()
+            .map(|v| {
+                if v.is_finite() {
+                    // Invariant: every finite value is in `values`, which has fewer than 255.
+                    values.binary_search_by(|x| x.total_cmp(v)).unwrap_or(0) as u8
+                } else {
+                    FAR
+                }
+            })
+            .collect();
+        Distances::Palette { codes, values }
+    }
+
+    #[inline]
+    fn get(&self, i: usize) -> f32 {
+        match self {
+            Distances::Palette { codes, values } => match codes[i] {
+                FAR => f32::INFINITY,
+                c => values[usize::from(c)],
+            },
+            Distances::Plain(d) => d[i],
+        }
+    }
 }
 
 impl DistanceField {
-    fn new(map: &MapImage) -> Self {
+    /// The field of `map`'s occupied cells, exact up to `limit_m`.
+    fn new(map: &MapImage, limit_m: f64) -> Self {
         let (w, h) = (map.width as usize, map.height as usize);
         let mut d: Vec<f32> = map
             .cells
@@ -293,7 +349,7 @@ impl DistanceField {
             height: h,
             resolution: map.resolution,
             origin: Vector2::new(map.origin[0], map.origin[1]),
-            dist: d,
+            dist: Distances::new(d, limit_m as f32),
         }
     }
 
@@ -301,7 +357,7 @@ impl DistanceField {
     #[inline]
     fn at(&self, x: f64, y: f64) -> f32 {
         match self.index(x, y) {
-            Some(i) => self.dist[i],
+            Some(i) => self.dist.get(i),
             None => f32::INFINITY,
         }
     }
@@ -502,7 +558,9 @@ impl Localizer {
         let pyramid = build_pyramid(map, &opts)
             .ok_or_else(|| LocalizerError::BadMap("no pyramid levels".into()))?;
         Ok(Localizer {
-            field: DistanceField::new(map),
+            // The inlier test reads distances up to inlier_distance_m; the search's score is
+            // zero from search_sigma_m on.
+            field: DistanceField::new(map, opts.inlier_distance_m.max(opts.search_sigma_m)),
             opts,
             pyramid,
             pose: None,
@@ -920,12 +978,28 @@ mod tests {
     #[test]
     fn distance_field_measures_to_walls() {
         let map = box_map();
-        let field = DistanceField::new(&map);
+        let field = DistanceField::new(&map, 1.0);
         // Cell (10, 30) centre is 10 cells from the left wall's centre.
         let (x, y) = map.cell_center(10, 30);
         assert!((field.at(x, y) - 0.5).abs() < 1e-5);
         assert_eq!(field.at(-5.0, 0.0), f32::INFINITY);
         assert_eq!(field.at(-1.99, 0.0), 0.0);
+        // Beyond the limit, and the same values as plain floats below it.
+        let near = DistanceField::new(&map, 0.3);
+        assert!(matches!(near.dist, Distances::Palette { .. }));
+        let (x, y) = map.cell_center(5, 30);
+        assert!((near.at(x, y) - 0.25).abs() < 1e-5);
+        for iy in 0..map.height as i64 {
+            for ix in 0..map.width as i64 {
+                let (x, y) = map.cell_center(ix, iy);
+                let (a, b) = (field.at(x, y), near.at(x, y));
+                if a <= 0.3 {
+                    assert_eq!(a.to_bits(), b.to_bits(), "cell {ix}, {iy}");
+                } else {
+                    assert_eq!(b, f32::INFINITY, "cell {ix}, {iy}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -189,32 +189,46 @@ impl CostGrid {
                 }
             }
         }
-        let occ: Vec<bool> = classes.iter().map(|&c| c == CellClass::Occupied).collect();
-        let d_occ = squared_edt(&occ, w, h);
+        // Each distance transform is 8 bytes a cell (4 MB on a farm at 0.1 m): what is needed of
+        // one is taken from it, and it is dropped, before the next is made, so that the
+        // start-up peak holds one of them, not three.
         let rc = r / map.resolution;
         // A small tolerance so a radius that is an exact multiple of the cell size inflates the
         // same on every machine (and in numpy).
         let rc2 = rc * rc + 1e-9;
-        let blocks_unknown = opts.unknown != UnknownPolicy::Free;
-        let d_unk = if blocks_unknown && classes.contains(&CellClass::Unknown) {
-            let unk: Vec<bool> = classes.iter().map(|&c| c == CellClass::Unknown).collect();
-            Some(squared_edt(&unk, w, h))
-        } else {
-            None
+        let (obstacle_m, near_occ) = {
+            let occ: Vec<bool> = classes.iter().map(|&c| c == CellClass::Occupied).collect();
+            let d_occ = squared_edt(&occ, w, h);
+            let near: Vec<bool> = d_occ.iter().map(|&d2| d2 <= rc2).collect();
+            let metres: Vec<f32> = d_occ
+                .into_iter()
+                .map(|d2| (d2.sqrt() * map.resolution) as f32)
+                .collect();
+            (metres, near)
         };
+        let blocks_unknown = opts.unknown != UnknownPolicy::Free;
+        let near_unk: Option<Vec<bool>> = (blocks_unknown && classes.contains(&CellClass::Unknown))
+            .then(|| {
+                let unk: Vec<bool> = classes.iter().map(|&c| c == CellClass::Unknown).collect();
+                squared_edt(&unk, w, h)
+                    .into_iter()
+                    .map(|d2| d2 <= rc2)
+                    .collect()
+            });
         let why: Vec<Blocked> = (0..w * h)
             .map(|i| {
                 if classes[i] == CellClass::Occupied {
                     Blocked::Obstacle
-                } else if d_occ[i] <= rc2 {
+                } else if near_occ[i] {
                     Blocked::Inflation
-                } else if d_unk.as_ref().is_some_and(|d| d[i] <= rc2) {
+                } else if near_unk.as_ref().is_some_and(|n| n[i]) {
                     Blocked::Unknown
                 } else {
                     Blocked::No
                 }
             })
             .collect();
+        drop((near_occ, near_unk));
         let blocked: Vec<bool> = why.iter().map(|&b| b != Blocked::No).collect();
         let clearance = squared_edt(&blocked, w, h)
             .into_iter()
@@ -228,12 +242,7 @@ impl CostGrid {
             origin: map.origin,
             radius_m: r,
             classes: classes.into(),
-            obstacle_m: ObstacleDistances::new(
-                d_occ
-                    .into_iter()
-                    .map(|d2| (d2.sqrt() * map.resolution) as f32)
-                    .collect(),
-            ),
+            obstacle_m: ObstacleDistances::new(obstacle_m),
             why,
             clearance,
         })
