@@ -242,6 +242,12 @@ pub trait LogOddsGrid {
     /// Log-odds of cell `(ix, iy)`; `None` outside the grid.
     fn log_odds_at(&self, ix: i64, iy: i64) -> Option<f32>;
 
+    /// The cell containing world point `p` (may be outside the grid).
+    fn world_to_cell(&self, p: Vector2<f64>) -> (i64, i64) {
+        let m = (p - self.origin()) / self.resolution();
+        (m.x.floor() as i64, m.y.floor() as i64)
+    }
+
     /// Bilinearly interpolated occupancy probability and gradient at world point `p`
     /// (Kohlbrecher et al. 2011, Eq. 4-6) of the map with every cell's log-odds multiplied by
     /// `gain` (1: the map itself). A gain below 1 keeps a cell hit ten times above one hit
@@ -358,12 +364,6 @@ impl OccupancyGrid {
         } else {
             Some(iy as usize * self.width as usize + ix as usize)
         }
-    }
-
-    /// The cell containing world point `p` (may be outside the grid).
-    pub fn world_to_cell(&self, p: Vector2<f64>) -> (i64, i64) {
-        let m = (p - self.origin) / self.resolution;
-        (m.x.floor() as i64, m.y.floor() as i64)
     }
 
     /// Bilinearly interpolated occupancy probability and gradient at world point `p`

@@ -91,6 +91,7 @@ impl MapPyramid {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mapping::grid::LogOddsGrid;
 
     #[test]
     fn levels_halve_and_share_extent() {

@@ -68,12 +68,6 @@ impl StaticGrid {
         self.index(ix, iy).map(|i| self.cells[i])
     }
 
-    /// The cell containing world point `p` (may be outside the grid).
-    pub fn world_to_cell(&self, p: Vector2<f64>) -> (i64, i64) {
-        let m = (p - self.origin) / self.resolution;
-        (m.x.floor() as i64, m.y.floor() as i64)
-    }
-
     fn index(&self, ix: i64, iy: i64) -> Option<usize> {
         if ix < 0 || iy < 0 || ix >= self.width as i64 || iy >= self.height as i64 {
             None

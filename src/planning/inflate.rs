@@ -104,8 +104,6 @@ pub struct CostGrid {
 #[derive(Clone, Debug)]
 struct ObstacleDistances {
     map: Arc<Vec<f32>>,
-    /// One bit a cell: whether `nearer` holds its distance (empty until the first).
-    lowered: Vec<u64>,
     nearer: HashMap<u32, f32>,
 }
 
@@ -113,31 +111,22 @@ impl ObstacleDistances {
     fn new(map: Vec<f32>) -> Self {
         ObstacleDistances {
             map: Arc::new(map),
-            lowered: Vec::new(),
             nearer: HashMap::new(),
         }
     }
 
     #[inline]
     fn get(&self, i: usize) -> f32 {
-        if self
-            .lowered
-            .get(i / 64)
-            .is_some_and(|w| w >> (i % 64) & 1 == 1)
-        {
-            self.nearer[&(i as u32)]
-        } else {
-            self.map[i]
+        // Empty on the survey grid and until the first unsurveyed obstacle: no lookup then.
+        if self.nearer.is_empty() {
+            return self.map[i];
         }
+        self.nearer.get(&(i as u32)).copied().unwrap_or(self.map[i])
     }
 
     /// Lowers cell `i`'s distance to `d` if that is nearer.
     fn lower(&mut self, i: usize, d: f32) {
         if d < self.get(i) {
-            if self.lowered.is_empty() {
-                self.lowered = vec![0; self.map.len().div_ceil(64)];
-            }
-            self.lowered[i / 64] |= 1 << (i % 64);
             self.nearer.insert(i as u32, d);
         }
     }
