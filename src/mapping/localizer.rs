@@ -44,6 +44,7 @@ use super::pose::wrap;
 use super::pyramid::MapPyramid;
 use super::static_grid::StaticGrid;
 use crate::msg::Pose2;
+use crate::planning::distance::CodedDistances;
 use crate::time::Timestamp;
 use nalgebra::{Matrix3, Vector2};
 use std::f64::consts::{PI, TAU};
@@ -231,61 +232,9 @@ struct DistanceField {
     height: usize,
     resolution: f64,
     origin: Vector2<f64>,
-    dist: Distances,
-}
-
-/// The field's values. The chamfer distances within a few cells of a wall take only a few
-/// dozen distinct values, so a cell is usually a byte naming one of them (a quarter of the
-/// plain floats' memory, the same values).
-#[derive(Clone, Debug)]
-enum Distances {
-    /// Each cell's index into `values`; [`FAR`] for a cell beyond the limit.
-    Palette { codes: Vec<u8>, values: Vec<f32> },
-    /// Plain floats (more distinct values below the limit than a byte can name).
-    Plain(Vec<f32>),
-}
-
-/// A [`Distances::Palette`] code: beyond the field's limit.
-const FAR: u8 = u8::MAX;
-
-impl Distances {
-    /// `d` with every value above `limit` made infinite.
-    fn new(mut d: Vec<f32>, limit: f32) -> Self {
-        for v in &mut d {
-            if *v > limit {
-                *v = f32::INFINITY;
-            }
-        }
-        let mut values: Vec<f32> = d.iter().copied().filter(|v| v.is_finite()).collect();
-        values.sort_by(f32::total_cmp);
-        values.dedup();
-        if values.len() >= usize::from(FAR) {
-            return Distances::Plain(d);
-        }
-        let codes = d
-            .iter()
-            .map(|v| {
-                if v.is_finite() {
-                    // Invariant: every finite value is in `values`, which has fewer than 255.
-                    values.binary_search_by(|x| x.total_cmp(v)).unwrap_or(0) as u8
-                } else {
-                    FAR
-                }
-            })
-            .collect();
-        Distances::Palette { codes, values }
-    }
-
-    #[inline]
-    fn get(&self, i: usize) -> f32 {
-        match self {
-            Distances::Palette { codes, values } => match codes[i] {
-                FAR => f32::INFINITY,
-                c => values[usize::from(c)],
-            },
-            Distances::Plain(d) => d[i],
-        }
-    }
+    /// The chamfer distances within a few cells of a wall take only a few dozen distinct
+    /// values: a byte a cell names them.
+    dist: CodedDistances<u8>,
 }
 
 impl DistanceField {
@@ -349,7 +298,15 @@ impl DistanceField {
             height: h,
             resolution: map.resolution,
             origin: Vector2::new(map.origin[0], map.origin[1]),
-            dist: Distances::new(d, limit_m as f32),
+            dist: {
+                let limit = limit_m as f32;
+                CodedDistances::from_fn(
+                    d.len(),
+                    |i| {
+                        if d[i] > limit { f32::INFINITY } else { d[i] }
+                    },
+                )
+            },
         }
     }
 
@@ -986,7 +943,7 @@ mod tests {
         assert_eq!(field.at(-1.99, 0.0), 0.0);
         // Beyond the limit, and the same values as plain floats below it.
         let near = DistanceField::new(&map, 0.3);
-        assert!(matches!(near.dist, Distances::Palette { .. }));
+        assert!(near.dist.is_coded());
         let (x, y) = map.cell_center(5, 30);
         assert!((near.at(x, y) - 0.25).abs() < 1e-5);
         for iy in 0..map.height as i64 {

@@ -95,6 +95,121 @@ fn edt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z: &mut [f64]) {
     }
 }
 
+/// A cell code of [`CodedDistances`]: an index into its palette, the largest value meaning +inf.
+pub trait DistanceCode: Copy + Eq + std::fmt::Debug {
+    /// The code of an infinite (or not finite) distance.
+    const FAR: Self;
+    /// The code of palette entry `i` (`i` below `FAR`'s index).
+    fn from_index(i: usize) -> Self;
+    /// The palette entry this code names.
+    fn index(self) -> usize;
+}
+
+impl DistanceCode for u8 {
+    const FAR: Self = u8::MAX;
+    fn from_index(i: usize) -> Self {
+        i as u8
+    }
+    #[inline]
+    fn index(self) -> usize {
+        usize::from(self)
+    }
+}
+
+impl DistanceCode for u16 {
+    const FAR: Self = u16::MAX;
+    fn from_index(i: usize) -> Self {
+        i as u16
+    }
+    #[inline]
+    fn index(self) -> usize {
+        usize::from(self)
+    }
+}
+
+/// A grid's distances as a code a cell into a palette of their distinct values: a distance
+/// field takes few distinct values (the distances between cell centres are square roots of
+/// whole numbers of cells²), so a cell is a byte or two, not four, and reads back the very
+/// value it was made from. Where there are too many distinct values for the code, the plain
+/// floats.
+#[derive(Clone, Debug, PartialEq)]
+pub enum CodedDistances<C> {
+    /// Each cell's index into `values` (sorted, distinct, finite); [`DistanceCode::FAR`] for +inf.
+    Coded {
+        /// One code a cell.
+        codes: Vec<C>,
+        /// The distinct finite values.
+        values: Vec<f32>,
+    },
+    /// Plain floats: more distinct values than the code can name.
+    Plain(Vec<f32>),
+}
+
+impl<C: DistanceCode> CodedDistances<C> {
+    /// The `n` values `value(0..n)`; a value that is not finite reads back as +inf. `value` is
+    /// called twice a cell, so that no array of floats is held while the codes are made.
+    pub fn from_fn(n: usize, value: impl Fn(usize) -> f32) -> Self {
+        let mut distinct = std::collections::HashSet::new();
+        for i in 0..n {
+            let v = value(i);
+            if v.is_finite() {
+                // +0.0 and -0.0 are one distance.
+                distinct.insert((v + 0.0).to_bits());
+                if distinct.len() >= C::FAR.index() {
+                    return CodedDistances::Plain(
+                        (0..n)
+                            .map(|i| {
+                                let v = value(i);
+                                if v.is_finite() {
+                                    v + 0.0
+                                } else {
+                                    f32::INFINITY
+                                }
+                            })
+                            .collect(),
+                    );
+                }
+            }
+        }
+        let mut values: Vec<f32> = distinct.into_iter().map(f32::from_bits).collect();
+        values.sort_by(f32::total_cmp);
+        let codes = (0..n)
+            .map(|i| {
+                let v = value(i);
+                if v.is_finite() {
+                    // Invariant: every finite value is in `values`, which has fewer than FAR.
+                    let k = values.binary_search_by(|x| x.total_cmp(&(v + 0.0)));
+                    C::from_index(k.unwrap_or(0))
+                } else {
+                    C::FAR
+                }
+            })
+            .collect();
+        CodedDistances::Coded { codes, values }
+    }
+
+    /// The distance of cell `i`.
+    #[inline]
+    pub fn get(&self, i: usize) -> f32 {
+        match self {
+            CodedDistances::Coded { codes, values } => {
+                let c = codes[i];
+                if c == C::FAR {
+                    f32::INFINITY
+                } else {
+                    values[c.index()]
+                }
+            }
+            CodedDistances::Plain(d) => d[i],
+        }
+    }
+
+    /// Whether the cells are coded (not plain floats).
+    pub fn is_coded(&self) -> bool {
+        matches!(self, CodedDistances::Coded { .. })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -141,5 +256,33 @@ mod tests {
         let m = edt_m(&s, 5, 5, 0.1);
         assert!((m[24] - (32.0f64).sqrt() * 0.1).abs() < 1e-12);
         assert_eq!(m[0], 0.0);
+    }
+
+    #[test]
+    fn coded_distances_read_back_every_value_and_fall_back_to_floats() {
+        // GIVEN the distances of a 40 x 30 field with one site, two cells that are not finite
+        // and a negative zero
+        let (w, h) = (40, 30);
+        let mut sites = vec![false; w * h];
+        sites[7 * w + 11] = true;
+        let mut d: Vec<f32> = edt_m(&sites, w, h, 0.1).iter().map(|&v| v as f32).collect();
+        d[3] = f32::INFINITY;
+        d[4] = f32::NAN;
+        d[5] = -0.0;
+        // WHEN coded with a byte and with two bytes a cell
+        let small = CodedDistances::<u8>::from_fn(d.len(), |i| d[i]);
+        let wide = CodedDistances::<u16>::from_fn(d.len(), |i| d[i]);
+        // THEN two bytes name them all and a byte does not (more than 254 distinct values)
+        assert!(wide.is_coded());
+        assert!(!small.is_coded());
+        for (i, &v) in d.iter().enumerate() {
+            let want = if v.is_finite() {
+                v + 0.0
+            } else {
+                f32::INFINITY
+            };
+            assert_eq!(wide.get(i).to_bits(), want.to_bits(), "cell {i}");
+            assert_eq!(small.get(i).to_bits(), want.to_bits(), "cell {i}");
+        }
     }
 }

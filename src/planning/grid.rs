@@ -26,7 +26,8 @@ pub struct OccGrid {
     /// World pose (x m, y m, yaw rad) of the lower-left corner of cell (0, 0).
     pub origin: [f64; 3],
     /// Row-major cells, row 0 = bottom: index `row * width + col`.
-    pub cells: Vec<CellClass>,
+    /// Shared with the cost grids inflated from it, which need the same classes.
+    pub cells: std::sync::Arc<[CellClass]>,
 }
 
 impl OccGrid {
@@ -64,7 +65,7 @@ impl OccGrid {
             height,
             resolution,
             origin,
-            cells,
+            cells: cells.into(),
         })
     }
 

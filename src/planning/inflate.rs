@@ -15,7 +15,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use super::distance::squared_edt;
+use super::distance::{CodedDistances, squared_edt};
 use super::grid::{self, CellClass, OccGrid};
 use super::{PlanError, Point};
 
@@ -89,7 +89,10 @@ pub struct CostGrid {
     classes: Arc<[CellClass]>,
     /// Distance from each cell centre to the nearest obstacle, m (inf if none).
     obstacle_m: ObstacleDistances,
-    why: Vec<Blocked>,
+    /// Why each cell was blocked when the grid was made, shared by its copies: a cell that
+    /// [`CostGrid::add_obstacles`] blocked later was free here and is blocked by inflation,
+    /// which its zero clearance tells ([`CostGrid::why`]), so no copy needs its own array.
+    why: Arc<[Blocked]>,
     /// Distance from each cell centre to the nearest blocked cell centre as a code into
     /// [`CLEARANCE_CELLS`] (rounded down; 0 = blocked). One byte per cell keeps the array the
     /// segment walk reads (1 MB for 1000 x 1000) in cache.
@@ -101,14 +104,16 @@ pub struct CostGrid {
 /// and the nearer distances that [`CostGrid::add_obstacles`] gave this copy's cells, kept
 /// apart. Those are a few thousand cells in a flight, where a copy of the whole array would be
 /// 4 bytes a cell (2 MB on a farm at 0.1 m) for each grid.
+/// The map's distances take two bytes a cell: the distinct distances between cell centres on
+/// a map that fits in memory are far fewer than 65535.
 #[derive(Clone, Debug)]
 struct ObstacleDistances {
-    map: Arc<Vec<f32>>,
+    map: Arc<CodedDistances<u16>>,
     nearer: HashMap<u32, f32>,
 }
 
 impl ObstacleDistances {
-    fn new(map: Vec<f32>) -> Self {
+    fn new(map: CodedDistances<u16>) -> Self {
         ObstacleDistances {
             map: Arc::new(map),
             nearer: HashMap::new(),
@@ -119,9 +124,12 @@ impl ObstacleDistances {
     fn get(&self, i: usize) -> f32 {
         // Empty on the survey grid and until the first unsurveyed obstacle: no lookup then.
         if self.nearer.is_empty() {
-            return self.map[i];
+            return self.map.get(i);
         }
-        self.nearer.get(&(i as u32)).copied().unwrap_or(self.map[i])
+        self.nearer
+            .get(&(i as u32))
+            .copied()
+            .unwrap_or_else(|| self.map.get(i))
     }
 
     /// Lowers cell `i`'s distance to `d` if that is nearer.
@@ -157,6 +165,7 @@ impl CostGrid {
         let (w, h) = (map.width, map.height);
         let mut classes = map.cells.clone();
         if let (UnknownPolicy::OccupiedFreeStart, Some(s)) = (opts.unknown, start) {
+            let mut own = classes.to_vec();
             let c = map.world_to_cellf(s);
             let rc = (2.0 * r / map.resolution) + 1.0;
             let (c0, c1) = (
@@ -172,11 +181,12 @@ impl CostGrid {
                     let dx = col as f64 + 0.5 - c[0];
                     let dy = row as f64 + 0.5 - c[1];
                     let i = row * w + col;
-                    if dx * dx + dy * dy <= rc * rc && classes[i] == CellClass::Unknown {
-                        classes[i] = CellClass::Free;
+                    if dx * dx + dy * dy <= rc * rc && own[i] == CellClass::Unknown {
+                        own[i] = CellClass::Free;
                     }
                 }
             }
+            classes = own.into();
         }
         // Each distance transform is 8 bytes a cell (4 MB on a farm at 0.1 m): what is needed of
         // one is taken from it, and it is dropped, before the next is made, so that the
@@ -189,10 +199,8 @@ impl CostGrid {
             let occ: Vec<bool> = classes.iter().map(|&c| c == CellClass::Occupied).collect();
             let d_occ = squared_edt(&occ, w, h);
             let near: Vec<bool> = d_occ.iter().map(|&d2| d2 <= rc2).collect();
-            let metres: Vec<f32> = d_occ
-                .into_iter()
-                .map(|d2| (d2.sqrt() * map.resolution) as f32)
-                .collect();
+            let metres =
+                CodedDistances::from_fn(d_occ.len(), |i| (d_occ[i].sqrt() * map.resolution) as f32);
             (metres, near)
         };
         let blocks_unknown = opts.unknown != UnknownPolicy::Free;
@@ -230,9 +238,9 @@ impl CostGrid {
             resolution: map.resolution,
             origin: map.origin,
             radius_m: r,
-            classes: classes.into(),
+            classes,
             obstacle_m: ObstacleDistances::new(obstacle_m),
-            why,
+            why: why.into(),
             clearance,
         })
     }
@@ -302,8 +310,8 @@ impl CostGrid {
                     let om = (d * res - disc_m).max(0.0) as f32;
                     self.obstacle_m.lower(i, om);
                     if self.clearance[i] != 0 {
+                        // Blocked by inflation from now on, as `why` reads a zero clearance.
                         self.clearance[i] = 0;
-                        self.why[i] = Blocked::Inflation;
                         let b = bbox.get_or_insert((col, row, col, row));
                         *b = (b.0.min(col), b.1.min(row), b.2.max(col), b.3.max(row));
                     }
@@ -471,7 +479,17 @@ impl CostGrid {
     pub fn blocked_reason(&self, p: Point) -> Blocked {
         match self.cell_of(p) {
             None => Blocked::Outside,
-            Some((c, r)) => self.why[r * self.width + c],
+            Some((c, r)) => self.why(r * self.width + c),
+        }
+    }
+
+    /// Why cell `i` (row-major) is blocked: as when the grid was made, or by inflation where
+    /// an added obstacle blocked a cell that was free then.
+    #[inline]
+    fn why(&self, i: usize) -> Blocked {
+        match self.why[i] {
+            Blocked::No if self.clearance[i] == 0 => Blocked::Inflation,
+            why => why,
         }
     }
 
@@ -528,7 +546,7 @@ impl CostGrid {
 
     /// Free-space mask (true = free), row-major.
     pub fn free_mask(&self) -> Vec<bool> {
-        self.why.iter().map(|&b| b == Blocked::No).collect()
+        self.clearance.iter().map(|&c| c != 0).collect()
     }
 
     /// Point check in continuous cell coordinates, counting one check.
@@ -792,6 +810,50 @@ mod tests {
         let mut mine = other.clone();
         assert!(!mine.share_map_layers(&base));
         assert!(Arc::ptr_eq(&mine.obstacle_m.map, &other.obstacle_m.map));
+    }
+
+    #[test]
+    fn a_big_maps_layers_are_shared_coded_and_exact() {
+        // GIVEN a 300 x 200 map at 0.1 m, 2% occupied and 5% unknown at random
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let (w, h) = (300, 200);
+        let cells: Vec<CellClass> = (0..w * h)
+            .map(|_| match rng.random_range(0..100) {
+                0..2 => CellClass::Occupied,
+                2..7 => CellClass::Unknown,
+                _ => CellClass::Free,
+            })
+            .collect();
+        let map = OccGrid::new(w, h, 0.1, [0.0; 3], cells).unwrap();
+        let opts = InflateOptions {
+            vehicle_radius_m: 0.3,
+            margin_m: 0.15,
+            unknown: UnknownPolicy::Occupied,
+        };
+        // WHEN it is inflated, and a copy capped for flight
+        let g = CostGrid::new(&map, &opts, None).unwrap();
+        let mut flight = g.clone();
+        flight.cap_clearance();
+        // THEN the grid holds the map's own classes, its distances two bytes a cell, and every
+        // distance is the float of the exact transform's
+        assert!(Arc::ptr_eq(&g.classes, &map.cells));
+        assert!(g.obstacle_m.map.is_coded());
+        let occ: Vec<bool> = map
+            .cells
+            .iter()
+            .map(|&c| c == CellClass::Occupied)
+            .collect();
+        let d2 = squared_edt(&occ, w, h);
+        for (i, &d) in d2.iter().enumerate() {
+            let want = (d.sqrt() * 0.1) as f32;
+            assert_eq!(g.obstacle_m.get(i).to_bits(), want.to_bits(), "cell {i}");
+        }
+        // AND the copy shares why each cell is blocked, and says the same
+        assert!(Arc::ptr_eq(&g.why, &flight.why));
+        for i in 0..w * h {
+            assert_eq!(g.why(i), flight.why(i), "cell {i}");
+            assert_eq!(g.why(i) == Blocked::No, g.clearance[i] != 0, "cell {i}");
+        }
     }
 
     #[test]
@@ -1073,13 +1135,13 @@ mod tests {
                             .iter()
                             .map(|&d| (d * res - disc_m).max(0.0) as f32)
                             .fold(survey.obstacle_m.get(i), f32::min);
-                        let why = match survey.why[i] {
+                        let why = match survey.why(i) {
                             Blocked::No if !near.is_empty() => Blocked::Inflation,
                             why => why,
                         };
                         let at = format!("radius {radius}, batch {batch}, cell {col},{row}");
                         assert_eq!(g.obstacle_m.get(i), om, "{at}");
-                        assert_eq!(g.why[i], why, "{at}");
+                        assert_eq!(g.why(i), why, "{at}");
                         assert_eq!(g.clearance[i] == 0, why != Blocked::No, "{at}");
                         blocked[i] = why != Blocked::No;
                     }
