@@ -622,9 +622,8 @@ impl Localizer {
             step = step.min(radius.max(o.search_step_m / 4.0));
         }
         let positions = loop {
-            let mut pos = self.free_positions(step);
-            if let Some((c, radius, _)) = region {
-                pos.retain(|p| (p.x - c.x).hypot(p.y - c.y) <= radius);
+            let mut pos = self.free_positions(step, region.map(|(c, r, _)| (c, r)));
+            if let Some((c, _, _)) = region {
                 pos.push(Vector2::new(c.x, c.y));
             }
             let count = pos.len() * headings.len();
@@ -686,19 +685,39 @@ impl Localizer {
         best.filter(|(_, fit, r)| *fit >= o.min_inlier_fraction && r.score >= o.min_score)
     }
 
-    /// Candidate positions: centres of a `step` grid over the map that fall in free cells.
-    fn free_positions(&self, step: f64) -> Vec<Vector2<f64>> {
+    /// Candidate positions: centres of a `step` grid over the map that fall in free cells, and
+    /// with `within = (centre, radius m)` no farther than the radius from the centre. Only the
+    /// grid's rows and columns that can reach the disc are walked: a search near the pose
+    /// neither walks nor holds the whole map's candidates.
+    fn free_positions(&self, step: f64, within: Option<(Pose2, f64)>) -> Vec<Vector2<f64>> {
         let m = self.pyramid.finest();
         let res = m.resolution();
         let w = m.width() as f64 * res;
         let h = m.height() as f64 * res;
         let nx = (w / step).floor() as usize;
         let ny = (h / step).floor() as usize;
+        let o = m.origin();
+        // The indices whose centres `o + (k + 0.5) step` lie within `lo..=hi`, padded by one.
+        let span = |lo: f64, hi: f64, n: usize| {
+            let first = ((lo / step - 0.5).floor() - 1.0).max(0.0);
+            let last = ((hi / step - 0.5).ceil() + 2.0).max(0.0);
+            (first.min(n as f64) as usize, last.min(n as f64) as usize)
+        };
+        let ((i0, i1), (j0, j1)) = match within {
+            None => ((0, nx), (0, ny)),
+            Some((c, r)) => (
+                span(c.x - r - o.x, c.x + r - o.x, nx),
+                span(c.y - r - o.y, c.y + r - o.y, ny),
+            ),
+        };
         let mut out = Vec::new();
-        for j in 0..ny {
-            for i in 0..nx {
-                let x = m.origin().x + (i as f64 + 0.5) * step;
-                let y = m.origin().y + (j as f64 + 0.5) * step;
+        for j in j0..j1 {
+            for i in i0..i1 {
+                let x = o.x + (i as f64 + 0.5) * step;
+                let y = o.y + (j as f64 + 0.5) * step;
+                if within.is_some_and(|(c, r)| (x - c.x).hypot(y - c.y) > r) {
+                    continue;
+                }
                 let (ix, iy) = m.world_to_cell(Vector2::new(x, y));
                 if m.cell(ix, iy) == Some(Cell::Free) {
                     out.push(Vector2::new(x, y));
@@ -930,6 +949,38 @@ mod tests {
         m.set(10, 10, Cell::Unknown);
         let loc = Localizer::from_map(&m, LocalizerOptions::default()).unwrap();
         assert_eq!(loc.pyramid().finest().log_odds_at(10, 10), Some(0.0));
+    }
+
+    #[test]
+    fn candidates_near_a_pose_are_the_whole_maps_within_the_radius() {
+        let loc = Localizer::from_map(&box_map(), LocalizerOptions::default()).unwrap();
+        let mut seen = 0;
+        for step in [0.05, 0.1, 0.25, 0.7] {
+            let all = loc.free_positions(step, None);
+            for (x, y, r) in [
+                (1.0, 1.0, 0.6),
+                (-3.0, 0.5, 2.0),
+                (0.3, -0.2, 0.0),
+                (9.0, 9.0, 1.0),
+            ] {
+                let c = Pose2 { x, y, yaw: 0.0 };
+                let want: Vec<_> = all
+                    .iter()
+                    .copied()
+                    .filter(|p| (p.x - c.x).hypot(p.y - c.y) <= r)
+                    .collect();
+                assert_eq!(
+                    loc.free_positions(step, Some((c, r))),
+                    want,
+                    "{step} {c:?} {r}"
+                );
+                seen += want.len();
+            }
+        }
+        assert!(
+            seen > 500,
+            "{seen} candidates: the discs should reach the map"
+        );
     }
 
     #[test]
