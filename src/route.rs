@@ -8,6 +8,7 @@ use crate::planning::api::PLANNER_NAMES;
 use crate::planning::api::plan_on_grid;
 use crate::planning::{CostGrid, InflateOptions, OccGrid, PlanOptions, PlannedPath, UnknownPolicy};
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -149,11 +150,11 @@ pub const LOCAL_DETOUR_SLACK_M: f64 = 10.0;
 #[derive(Clone, Debug)]
 pub struct RoutePlanner {
     grid: OccGrid,
-    /// The survey map inflated once (shared by clones); `None` when the unknown-cell policy
-    /// depends on the start point, so every plan inflates afresh.
-    cost: Option<Arc<CostGrid>>,
-    /// The in-flight re-planner's grids made once, at the full clearance and at the vehicle
-    /// radius ([`RoutePlanner::flight_grid`]), under the same condition as `cost`.
+    /// The survey map inflated once (shared by clones), at the full clearance and at the
+    /// vehicle radius ([`RoutePlanner::flight_grid`]); `None` when the unknown-cell policy
+    /// depends on the start point, so every plan inflates afresh. The first also plans the
+    /// route: its clearances are capped for the obstacles added in flight, which shortens only
+    /// the jumps of a segment check, never what it answers.
     flight: Option<Arc<[CostGrid; 2]>>,
     cfg: PlanningConfig,
     /// The map's place on Earth, from its YAML.
@@ -188,21 +189,19 @@ impl RoutePlanner {
                 msg: e.to_string(),
             })
         })?;
-        let (cost, flight) = if cfg.inflate.unknown == UnknownPolicy::OccupiedFreeStart {
-            (None, None)
+        let flight = if cfg.inflate.unknown == UnknownPolicy::OccupiedFreeStart {
+            None
         } else {
-            let cost = CostGrid::new(&grid, &cfg.inflate, None)?;
-            let mut full = cost.clone();
+            let mut full = CostGrid::new(&grid, &cfg.inflate, None)?;
             full.cap_clearance();
             let mut tight = tight_grid(&grid, cfg, None)?;
             // The same map under another inflation: one copy of its classes and distances
-            // (2.5 MB on the farm's 960 x 520 cells) serves all three grids.
-            tight.share_map_layers(&cost);
-            (Some(Arc::new(cost)), Some(Arc::new([full, tight])))
+            // serves both grids.
+            tight.share_map_layers(&full);
+            Some(Arc::new([full, tight]))
         };
         Ok(RoutePlanner {
             grid,
-            cost,
             flight,
             cfg: cfg.clone(),
             geo: None,
@@ -322,10 +321,11 @@ impl RoutePlanner {
         [p[0] - o[0], p[1] - o[1]]
     }
 
-    fn survey_cost(&self, from_map: [f64; 2]) -> Result<Arc<CostGrid>, RouteError> {
-        Ok(match &self.cost {
-            Some(c) => c.clone(),
-            None => Arc::new(CostGrid::new(
+    /// The survey map at the full clearance: made once, or for this start point.
+    fn survey_cost(&self, from_map: [f64; 2]) -> Result<Cow<'_, CostGrid>, RouteError> {
+        Ok(match &self.flight {
+            Some(made) => Cow::Borrowed(&made[0]),
+            None => Cow::Owned(CostGrid::new(
                 &self.grid,
                 &self.cfg.inflate,
                 Some(from_map),
@@ -351,7 +351,7 @@ impl RoutePlanner {
         if tight {
             return tight_grid(&self.grid, &self.cfg, Some(self.to_map(from)));
         }
-        let mut g = (*self.survey_cost(self.to_map(from))?).clone();
+        let mut g = self.survey_cost(self.to_map(from))?.into_owned();
         g.cap_clearance();
         Ok(g)
     }

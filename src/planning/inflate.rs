@@ -89,10 +89,10 @@ pub struct CostGrid {
     classes: Arc<[CellClass]>,
     /// Distance from each cell centre to the nearest obstacle, m (inf if none).
     obstacle_m: ObstacleDistances,
-    /// Why each cell was blocked when the grid was made, shared by its copies: a cell that
-    /// [`CostGrid::add_obstacles`] blocked later was free here and is blocked by inflation,
-    /// which its zero clearance tells ([`CostGrid::why`]), so no copy needs its own array.
-    why: Arc<[Blocked]>,
+    /// A bit a cell (64 to a word; no words when there are none): blocked by the unknown
+    /// policy when the grid was made. With the classes and the clearance it tells why any cell
+    /// is blocked ([`CostGrid::why`]), a copy's added obstacles too, so the copies share it.
+    unknown_blocked: Arc<[u64]>,
     /// Distance from each cell centre to the nearest blocked cell centre as a code into
     /// [`CLEARANCE_CELLS`] (rounded down; 0 = blocked). One byte per cell keeps the array the
     /// segment walk reads (1 MB for 1000 x 1000) in cache.
@@ -227,6 +227,18 @@ impl CostGrid {
             .collect();
         drop((near_occ, near_unk));
         let blocked: Vec<bool> = why.iter().map(|&b| b != Blocked::No).collect();
+        let unknown_blocked: Arc<[u64]> = if why.contains(&Blocked::Unknown) {
+            why.chunks(64)
+                .map(|word| {
+                    word.iter()
+                        .enumerate()
+                        .fold(0, |m, (k, &b)| m | (u64::from(b == Blocked::Unknown) << k))
+                })
+                .collect()
+        } else {
+            Arc::new([])
+        };
+        drop(why);
         let clearance = squared_edt(&blocked, w, h)
             .into_iter()
             .zip(&blocked)
@@ -240,7 +252,7 @@ impl CostGrid {
             radius_m: r,
             classes,
             obstacle_m: ObstacleDistances::new(obstacle_m),
-            why: why.into(),
+            unknown_blocked,
             clearance,
         })
     }
@@ -483,13 +495,24 @@ impl CostGrid {
         }
     }
 
-    /// Why cell `i` (row-major) is blocked: as when the grid was made, or by inflation where
-    /// an added obstacle blocked a cell that was free then.
+    /// Why cell `i` (row-major) is blocked. A blocked cell (clearance 0) is an obstacle where
+    /// the map is occupied (that comes first when the grid is made, and such a cell never
+    /// changes), unknown where the unknown policy blocked it then, and otherwise within the
+    /// inflation of an obstacle: the map's, or one added since.
     #[inline]
     fn why(&self, i: usize) -> Blocked {
-        match self.why[i] {
-            Blocked::No if self.clearance[i] == 0 => Blocked::Inflation,
-            why => why,
+        if self.clearance[i] != 0 {
+            Blocked::No
+        } else if self.classes[i] == CellClass::Occupied {
+            Blocked::Obstacle
+        } else if self
+            .unknown_blocked
+            .get(i / 64)
+            .is_some_and(|w| w >> (i % 64) & 1 == 1)
+        {
+            Blocked::Unknown
+        } else {
+            Blocked::Inflation
         }
     }
 
@@ -848,12 +871,36 @@ mod tests {
             let want = (d.sqrt() * 0.1) as f32;
             assert_eq!(g.obstacle_m.get(i).to_bits(), want.to_bits(), "cell {i}");
         }
-        // AND the copy shares why each cell is blocked, and says the same
-        assert!(Arc::ptr_eq(&g.why, &flight.why));
+        // AND each cell says why it is blocked as the rules say, and the copy shares that
+        let unk: Vec<bool> = map.cells.iter().map(|&c| c == CellClass::Unknown).collect();
+        let d2_unk = squared_edt(&unk, w, h);
+        let rc2 = (0.45f64 / 0.1).powi(2) + 1e-9;
+        let mut counts = [0; 4];
+        assert!(Arc::ptr_eq(&g.unknown_blocked, &flight.unknown_blocked));
         for i in 0..w * h {
-            assert_eq!(g.why(i), flight.why(i), "cell {i}");
-            assert_eq!(g.why(i) == Blocked::No, g.clearance[i] != 0, "cell {i}");
+            let want = if map.cells[i] == CellClass::Occupied {
+                Blocked::Obstacle
+            } else if d2[i] <= rc2 {
+                Blocked::Inflation
+            } else if d2_unk[i] <= rc2 {
+                Blocked::Unknown
+            } else {
+                Blocked::No
+            };
+            counts[match want {
+                Blocked::No => 0,
+                Blocked::Obstacle => 1,
+                Blocked::Inflation => 2,
+                _ => 3,
+            }] += 1;
+            assert_eq!(g.why(i), want, "cell {i}");
+            assert_eq!(flight.why(i), want, "cell {i}");
+            assert_eq!(g.clearance[i] != 0, want == Blocked::No, "cell {i}");
         }
+        assert!(
+            counts.iter().all(|&n| n > 100),
+            "every reason occurs: {counts:?}"
+        );
     }
 
     #[test]
