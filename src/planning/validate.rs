@@ -104,7 +104,7 @@ fn fill(grid: &CostGrid, a: Point, b: Point, max_length_m: Option<f64>) -> bool 
                     return false;
                 };
                 let i = i as usize;
-                let (mine, theirs) = (stamp + side as u32, stamp + 1 - side as u32);
+                let (mine, theirs) = (stamp + side as u8, stamp + 1 - side as u8);
                 let (c, r) = (i % w, i / w);
                 // Left, right, down, up (off the grid: none).
                 let near = [
@@ -211,18 +211,21 @@ impl Buckets {
 
 /// The fill's marks and open cells, kept between fills on a thread (a fill then costs the cells
 /// it reaches, not the map's size). A cell is marked by this fill when its stamp is this fill's.
+/// A byte a cell: the marks start afresh every 126 fills, which costs the pages those fills
+/// touched again, instead of four bytes a cell resident for good (2 MB a thread on the farm).
 struct Fill {
-    seen: Vec<u32>,
-    generation: u32,
+    seen: Vec<u8>,
+    generation: u8,
     open: [Buckets; 2],
 }
 
 impl Fill {
     /// Ready for a fill over a `w` x `h` grid; returns side 0's stamp (side 1's is one more).
-    fn begin(&mut self, w: usize, h: usize) -> u32 {
-        if self.seen.len() != w * h || self.generation >= u32::MAX / 2 - 1 {
+    fn begin(&mut self, w: usize, h: usize) -> u8 {
+        if self.seen.len() != w * h || self.generation >= u8::MAX / 2 - 1 {
             // A fresh zeroed allocation (not a resize, which writes every zero): its pages
             // become resident only where fills go.
+            self.seen = Vec::new();
             self.seen = vec![0; w * h];
             self.generation = 0;
         }
@@ -240,7 +243,7 @@ thread_local! {
     });
 }
 
-/// Frees this thread's flood-fill marks (4 bytes a cell of the last grid filled).
+/// Frees this thread's flood-fill marks (a byte a cell of the last grid filled).
 pub(crate) fn release_fill() {
     FILL.with(|f| {
         let mut f = f.borrow_mut();
@@ -410,6 +413,36 @@ mod tests {
         }
         // Both answers came up, also for ends joined only by a way longer than allowed.
         assert!(joined > 40 && apart > 20, "{joined} {apart}");
+    }
+
+    #[test]
+    fn fills_on_one_grid_past_the_marks_restart_answer_as_a_plain_fill() {
+        use rand::{Rng, SeedableRng};
+        // GIVEN one grid (the marks are kept between its fills and start afresh every 126)
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (w, h) = (30, 24);
+        // A wall down column 15 and a scatter of posts: ends on one side join, across do not.
+        let occ: Vec<bool> = (0..w * h)
+            .map(|i| i % w == 15 || rng.random_bool(0.03))
+            .collect();
+        let map = OccGrid::from_occupied(w, h, 0.5, [0.0; 3], &occ).unwrap();
+        let opts = InflateOptions {
+            vehicle_radius_m: 0.25,
+            margin_m: 0.0,
+            unknown: UnknownPolicy::Occupied,
+        };
+        let g = CostGrid::new(&map, &opts, None).unwrap();
+        let mut answers = [0; 2];
+        // WHEN it is filled 400 times between random ends
+        for k in 0..400 {
+            let a = [rng.random_range(0.0..15.0), rng.random_range(0.0..12.0)];
+            let b = [rng.random_range(0.0..15.0), rng.random_range(0.0..12.0)];
+            // THEN every fill answers as one from scratch
+            let plain = plain_fill(&g, a, b, None);
+            assert_eq!(connected(&g, a, b), plain, "fill {k}: {a:?} {b:?}");
+            answers[usize::from(plain)] += 1;
+        }
+        assert!(answers.iter().all(|&n| n > 40), "{answers:?}");
     }
 
     #[test]

@@ -384,12 +384,12 @@ impl Encoder {
     pub fn setup_messages(&self, at: Timestamp, setup: &FlightSetup) -> Vec<Encoded> {
         let mut out = Vec::new();
         let origin = match &setup.planner {
-            Some((_, planning)) => planning.map_origin_in_local_m,
+            Some(planner) => planner.planning().map_origin_in_local_m,
             None => setup.config.planning.map_origin_in_local_m,
         };
         out.push((ch::TF, at, to_json(&map_transform(at, origin))));
-        if let Some((map, _)) = &setup.planner {
-            out.push((ch::MAP, at, to_json(&map_grid(at, map))));
+        if let Some(planner) = &setup.planner {
+            out.push((ch::MAP, at, to_json(&map_grid(at, &planner.map_image()))));
         }
         if let Some(map) = &setup.localization_map {
             out.push((ch::LOCALIZATION_MAP, at, to_json(&map_grid(at, map))));

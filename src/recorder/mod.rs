@@ -91,7 +91,7 @@ impl FlightSetup {
             config: config.clone(),
             policy: policy.into(),
             background_replans,
-            planner: planner.map(|p| (p.map_image(), p.planning().clone())),
+            planner: planner.cloned(),
             localization_map,
         }
     }

@@ -8,7 +8,7 @@ use super::record::FlightSetup;
 use super::schema::{self, CHANNELS};
 use super::writer::FORMAT;
 use crate::config::Config;
-use crate::route::PlanningConfig;
+use crate::route::{PlanningConfig, RoutePlanner};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -243,7 +243,10 @@ fn setup_of(path: &Path, file: &File) -> Result<FlightSetup, ReadError> {
                 .map_err(|e| not_relax(path, format!("its planner settings do not read: {e}")))?;
             let map = grid(schema::MAP)?
                 .ok_or_else(|| not_relax(path, "it planned on a map but has no /map message"))?;
-            Some((map, planning))
+            Some(
+                RoutePlanner::from_image(&map, &planning, Path::new(schema::MAP))
+                    .map_err(|e| not_relax(path, format!("its /map does not plan: {e}")))?,
+            )
         }
     };
     let localization_map = if get("localization_map")? == "true" {

@@ -11,7 +11,7 @@ use crate::mapping::localizer::Localization;
 use crate::mapping::map_file::MapImage;
 use crate::msg::{Scan, Setpoint, Severity, VehicleState};
 use crate::navigator::NavDecision;
-use crate::route::PlanningConfig;
+use crate::route::RoutePlanner;
 
 /// An input of the lidar session (`lidar::LidarSession`), as its edge hands it over.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -105,8 +105,10 @@ pub struct FlightSetup {
     pub policy: String,
     /// Re-plans ran off the decision loop (relaxd) rather than inside the scan that asked.
     pub background_replans: bool,
-    /// The survey map the mission was planned on and the planning settings it was loaded with.
-    pub planner: Option<(MapImage, PlanningConfig)>,
+    /// The survey map the mission was planned on, loaded with its planning settings: the
+    /// flight's own planner (its grids are shared, not copied), the map image made from it
+    /// only when a file is opened.
+    pub planner: Option<RoutePlanner>,
     /// Localization mode: the map localized in.
     pub localization_map: Option<MapImage>,
 }

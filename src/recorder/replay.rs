@@ -20,11 +20,9 @@ use crate::flight::Flight;
 use crate::lidar::LidarSession;
 use crate::msg::Scan;
 use crate::replan::ReplanDone;
-use crate::route::RoutePlanner;
 use crate::time::Timestamp;
 use prost::Message as _;
 use std::collections::{BTreeMap, VecDeque};
-use std::path::Path;
 use std::sync::Arc;
 use std::sync::mpsc::{Receiver, sync_channel};
 
@@ -310,13 +308,7 @@ pub fn replay(rec: &Recording) -> Result<ReplayReport, ReplayError> {
             rec.dropped
         ));
     }
-    let planner = match &setup.planner {
-        Some((map, planning)) => Some(
-            RoutePlanner::from_image(map, planning, Path::new("<recorded /map>"))
-                .map_err(|e| ReplayError::Setup(e.to_string()))?,
-        ),
-        None => None,
-    };
+    let planner = setup.planner.clone();
     let (sink, rx) = collecting_sink();
     let mut flight = Flight::new(config, policy, planner)
         .map_err(|e| ReplayError::Setup(e.to_string()))?

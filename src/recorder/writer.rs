@@ -190,10 +190,10 @@ fn setup_metadata(setup: &FlightSetup, flight: &str, part: u32) -> BTreeMap<Stri
     );
     m.insert("flight".into(), flight.into());
     m.insert("part".into(), part.to_string());
-    if let Some((_, planning)) = &setup.planner {
+    if let Some(planner) = &setup.planner {
         m.insert(
             "planner".into(),
-            serde_json::to_string(planning).expect("the planning settings serialise"),
+            serde_json::to_string(planner.planning()).expect("the planning settings serialise"),
         );
     }
     m.insert(

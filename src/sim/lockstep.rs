@@ -356,11 +356,7 @@ pub fn run_mission(
     let deadline =
         Timestamp::from_secs_f64(sitl.scenario().time_limit_s + 30.0) + opts.landing_grace;
     let policy_name = policy.name().to_string();
-    let planner_setup = opts
-        .record
-        .as_ref()
-        .and(planner.as_ref())
-        .map(|p| (p.map_image(), p.planning().clone()));
+    let planner_setup = opts.record.as_ref().and(planner.as_ref()).cloned();
     let mut flight = Flight::new(&config, policy, planner)
         .expect("navigator options are validated with the config");
     if opts.replan_latency.is_some() {
