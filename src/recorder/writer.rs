@@ -20,7 +20,7 @@ use std::io::{self, BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
-use std::sync::mpsc::{Receiver, RecvTimeoutError, sync_channel};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError, sync_channel};
 use std::time::{Duration, Instant};
 
 /// The recording format's version, in the `relax` metadata record.
@@ -30,6 +30,10 @@ pub const FORMAT: &str = "1";
 /// 400 a second, so this is 10 s of a stalled card; the channel allocates every slot up front
 /// (56 bytes each).
 pub const QUEUE_RECORDS: usize = 4096;
+
+/// How often a lossy (relaxd's) writer takes what has queued: about 20 records a time in
+/// flight, well inside [`QUEUE_RECORDS`].
+const DRAIN_EVERY: Duration = Duration::from_millis(50);
 
 /// zstd's level for the chunks. mcap streams a chunk into zstd without its size, so zstd sizes
 /// its tables for a large input: 11 MB of them at level 9, under 1 MB at level 3. A chunk (2 s
@@ -439,7 +443,22 @@ impl Thread {
         let mut next_flush = Instant::now() + self.opts.flush;
         loop {
             let wait = next_flush.saturating_duration_since(Instant::now());
-            match rx.recv_timeout(wait) {
+            let got = if self.opts.mode == SinkMode::Lossy {
+                // Drained in batches: a writer asleep on the channel would be woken (a futex
+                // call and a context switch each) by every one of a flight's ~400 records a
+                // second; asleep on a timer, it costs the producers nothing.
+                match rx.try_recv() {
+                    Ok(m) => Ok(m),
+                    Err(TryRecvError::Empty) => {
+                        std::thread::sleep(DRAIN_EVERY.min(wait));
+                        Err(RecvTimeoutError::Timeout)
+                    }
+                    Err(TryRecvError::Disconnected) => Err(RecvTimeoutError::Disconnected),
+                }
+            } else {
+                rx.recv_timeout(wait)
+            };
+            match got {
                 Ok(Msg::Record(at, record)) => {
                     self.at = self.at.max(at);
                     self.summary.records += 1;
