@@ -6,6 +6,7 @@ One flight in simulated time (`relax sim --lockstep --record FILE`), one in real
 relaxd as the simulator's child recording into a folder (`--record DIR`) on its own instance.
 """
 import json
+import struct
 import subprocess
 
 from mcap.exceptions import McapError
@@ -126,7 +127,9 @@ def test_relaxd_records_a_realtime_flight(sim_factory, tmp_path):
         try:
             for record in StreamReader(f).records:
                 messages += type(record).__name__ == "Message"
-        except (McapError, EOFError, ValueError):
+        # Where the cut ends the reader: inside a chunk it raises its own errors, inside a
+        # message index record (8-byte fields) struct's.
+        except (McapError, EOFError, ValueError, struct.error):
             pass
     total = sum(read(files[0])[3].values())
     assert messages > total / 2, (messages, total)
